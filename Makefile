@@ -1,0 +1,25 @@
+# Single entry point. `make demo` and `make test` each run the idempotent set-up first.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+
+.PHONY: setup demo test test-fast lint bench clean
+
+setup:
+	@bash scripts/setup_env.sh
+
+demo: setup
+	@$(PY) -m ocr_nodes.demo
+
+test: setup
+	@$(PY) -m pytest -q test
+
+lint: setup
+	@$(PY) -m pytest -q test/test_lint.py
+
+bench: setup
+	@$(VENV)/bin/ocr bench all
+
+clean:
+	rm -rf build install log out .pytest_cache

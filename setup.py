@@ -1,0 +1,36 @@
+"""ament_python package ocr_nodes (see package.xml)."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'ocr_nodes'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    package_data={package_name: ['data/*']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*')),
+        ('share/' + package_name + '/launch', glob('launch/*.py')),
+        ('share/' + package_name + '/bags', glob('bags/**/*', recursive=True)),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='ocr_nodes maintainers',
+    maintainer_email='maintainers@ocr-nodes.org',
+    description='Optimal-control recognition of human arm actions (ROS 2 Jazzy).',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'skeleton_ingest = ocr_nodes.skeleton_ingest_node:main',
+            'recognizer = ocr_nodes.recognizer_node:main',
+            'estimator = ocr_nodes.estimator_node:main',
+            'bag_player = ocr_nodes.bag_player_node:main',
+            'ocr = ocr_nodes.cli:main',
+        ],
+    },
+)
