@@ -1,4 +1,5 @@
-"""ocr_nodes: optimal-control recognition of human arm actions (ROS 2 Jazzy).
+"""
+ocr_nodes: optimal-control recognition of human arm actions (ROS 2 Jazzy).
 
 The numerical core lives in :mod:`ocr_nodes.core` and never imports rclpy; the ROS nodes
 are thin layers over it.

@@ -1,4 +1,5 @@
-"""Rewrite the build-machine paths baked into the ROS 2 wheels' CMake export files.
+"""
+Rewrite the build-machine paths baked into the ROS 2 wheels' CMake export files.
 
 The ros-jazzy-* wheels are built on a manylinux image whose Python lives in
 /opt/python/cp311-cp311; their exported ``*.cmake`` files list that interpreter's include

@@ -1,4 +1,5 @@
-"""Pure numerical core of ocr_nodes (no rclpy, no message types).
+"""
+Pure numerical core of ocr_nodes (no rclpy, no message types).
 
 Arm models and anthropometrics (thesis ch. 2, appendices A and B), forward optimal
 control, inverse optimal control (ch. 3), the IMM-style auxiliary particle filter (ch. 4)
