@@ -32,14 +32,27 @@ class SkeletonTrack:
 
     Attributes
     ----------
-    times : (T,) seconds from the start of the bag (receive/record time)
-    stamps : (T,) header stamps in seconds (measurement time)
-    joint_names : names of the J joints (union over frames, first-seen order)
-    positions : (T, J, 3) metres in ``frame_id``; NaN where a joint is absent in a frame
-    confidences : (T, J) in [0, 1]; NaN where unknown
-    body_id, frame_id, topic : as in the messages
-    dropped : number of malformed messages skipped (mismatched array lengths)
-    body_ids : every body id seen on the topic
+    times
+        (T,) seconds from the start of the bag (receive/record time)
+    stamps
+        (T,) header stamps in seconds (measurement time)
+    joint_names
+        names of the J joints (union over frames, first-seen order)
+    positions
+        (T, J, 3) metres in ``frame_id``; NaN where a joint is absent in a frame
+    confidences
+        (T, J) in [0, 1]; NaN where unknown
+    body_id
+        body of the track
+    frame_id
+        frame of ``positions``
+    topic
+        topic read
+    dropped
+        number of malformed messages skipped (mismatched array lengths)
+    body_ids
+        every body id seen on the topic
+
     """
 
     times: np.ndarray
@@ -123,20 +136,36 @@ def write_skeleton_bag(path, times_s, joints, body_id='0', frame_id='world',
                        topic='/skeleton', storage='sqlite3', labels=None,
                        label_topic='/skeleton/ground_truth', confidences=None,
                        start_ns=DEFAULT_START_NS):
+
     """
     Write a Skeleton3D stream (and optional ground-truth ModeLabel stream) to a new bag.
 
     Parameters
     ----------
-    path : directory of the new bag (must not exist)
-    times_s : (T,) seconds from the start of the recording, non-decreasing
-    joints : dict joint name -> (T, 3) positions in metres (NaN rows are left out of the
+    path
+        directory of the new bag (must not exist)
+    times_s
+        (T,) seconds from the start of the recording, non-decreasing
+    joints
+        dict joint name -> (T, 3) positions in metres (NaN rows are left out of the
         message of that frame, as a tracker that lost the joint would do)
-    body_id, frame_id, topic : message fields / topic name
-    storage : 'sqlite3' or 'mcap'
-    labels : optional sequence of T mode names, written as ModeLabel on ``label_topic``
-    confidences : optional dict joint name -> (T,) confidences in [0, 1]
-    start_ns : bag time (ns since the epoch) of t = 0
+    body_id
+        the message's body_id
+    frame_id
+        frame of the positions (header.frame_id)
+    topic
+        Skeleton3D topic name
+    storage
+        'sqlite3' or 'mcap'
+    labels
+        optional sequence of T mode names, written as ModeLabel on ``label_topic``
+    label_topic
+        topic of the ground-truth ModeLabel stream
+    confidences
+        optional dict joint name -> (T,) confidences in [0, 1]
+    start_ns
+        bag time (ns since the epoch) of t = 0
+
     """
     from rosbags.rosbag2 import Writer
     store = typestore()
@@ -210,15 +239,22 @@ def read_skeleton_bag(path, topic=None, body_id=None, start=0.0, end=0.0):
 
     Parameters
     ----------
-    path : bag directory (or its .db3/.mcap file's directory)
-    topic : Skeleton3D topic; None/'' = the only one in the bag
-    body_id : body to read; None/'' = the first body seen
-    start, end : segment in seconds from the bag's start; both 0 = whole bag
+    path
+        bag directory (or its .db3/.mcap file's directory)
+    topic
+        Skeleton3D topic; None/'' = the only one in the bag
+    body_id
+        body to read; None/'' = the first body seen
+    start
+        segment start in seconds from the bag's start
+    end
+        segment end in seconds from the bag's start; start = end = 0 reads the whole bag
 
     Raises
     ------
     BagError
         missing or corrupt bag, topic absent or of the wrong type, no frames in the segment.
+
     """
     if end and end < start:
         raise BagError(f'segment end {end} s is before its start {start} s')

@@ -1,0 +1,59 @@
+"""
+Test session set-up: keep DDS on this machine and isolate each test run.
+
+Every ROS test talks over real Fast DDS on loopback only
+(``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) in a ROS domain chosen for this pytest
+session, so two runs on one machine never see each other. Child processes inherit both.
+"""
+import os
+import pathlib
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+VENV_BIN = pathlib.Path(sys.executable).parent
+
+
+def _domain_id():
+    # 1..100 are valid Fast DDS domains on Linux (port arithmetic); avoid the default 0.
+    return str(1 + (os.getpid() % 100))
+
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('OCR_TEST_DOMAIN_ID', _domain_id())
+os.environ['ROS_DOMAIN_ID'] = os.environ['OCR_TEST_DOMAIN_ID']
+os.environ.pop('ROS_STATIC_PEERS', None)
+
+
+def pytest_configure(config):
+    config.addinivalue_line('markers', 'ros: test uses rclpy and DDS (loopback only)')
+    config.addinivalue_line('markers', 'slow: test takes more than ~30 s')
+
+
+@pytest.fixture(scope='session')
+def ros_env():
+    """Environment for child processes that run ROS nodes (loopback-only DDS)."""
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_DOMAIN_ID'] = os.environ['ROS_DOMAIN_ID']
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+@pytest.fixture
+def rclpy_context():
+    """Initialise rclpy (default context) for one test and shut it down afterwards."""
+    import rclpy
+    rclpy.init()
+    yield rclpy.get_default_context()
+    rclpy.try_shutdown()
+
+
+def console_script(name):
+    """Path of an installed console script, where ``ros2 run ocr_nodes <name>`` finds it."""
+    for base in (VENV_BIN.parent / 'lib' / 'ocr_nodes', VENV_BIN):
+        p = base / name
+        if p.exists():
+            return str(p)
+    raise FileNotFoundError(f'console script {name} not installed (run make setup)')
