@@ -136,7 +136,6 @@ def write_skeleton_bag(path, times_s, joints, body_id='0', frame_id='world',
                        topic='/skeleton', storage='sqlite3', labels=None,
                        label_topic='/skeleton/ground_truth', confidences=None,
                        start_ns=DEFAULT_START_NS):
-
     """
     Write a Skeleton3D stream (and optional ground-truth ModeLabel stream) to a new bag.
 
