@@ -1,0 +1,57 @@
+"""The rosbags-based player republishes a bag's messages unchanged over loopback DDS."""
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from conftest import console_script
+from ocr_nodes.core import bagio
+
+pytestmark = pytest.mark.ros
+
+
+def test_player_publishes_every_message_at_recorded_rate(tmp_path, ros_env, rclpy_context):
+    import rclpy
+    from ocr_msgs.msg import ModeLabel, Skeleton3D
+    from rclpy.qos import qos_profile_sensor_data
+
+    T, rate = 30, 30.0
+    t = np.arange(T) / rate
+    joints = {'r_shoulder': np.zeros((T, 3)), 'r_hand': np.c_[t, -t, 2 * t]}
+    labels = ['a' if k < 15 else 'b' for k in range(T)]
+    bagio.write_skeleton_bag(tmp_path / 'bag', t, joints, labels=labels, storage='mcap')
+
+    node = rclpy.create_node('player_test')
+    got, got_labels = [], []
+    node.create_subscription(Skeleton3D, '/skeleton',
+                             lambda m: got.append((time.monotonic(), m)),
+                             qos_profile_sensor_data)
+    node.create_subscription(ModeLabel, '/truth', got_labels.append, 100)
+    proc = subprocess.Popen([console_script('bag_player'), str(tmp_path / 'bag'),
+                             '--wait-for-subscribers', '1',
+                             '--remap', '/skeleton/ground_truth:=/truth'],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while (len(got) < T or len(got_labels) < T) and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        out = proc.communicate(timeout=20)[0]
+    finally:
+        proc.kill()
+        node.destroy_node()
+    assert proc.returncode == 0, out
+    assert len(got) == T, out
+    assert [m.mode for m in got_labels] == labels
+    hand = np.array([[m.positions[1].x, m.positions[1].y, m.positions[1].z] for _, m in got])
+    np.testing.assert_allclose(hand, joints['r_hand'], atol=1e-12)
+    span = got[-1][0] - got[0][0]
+    assert span == pytest.approx(t[-1], abs=0.25)   # recorded rate, loosely (CI machines)
+
+
+def test_player_reports_a_missing_bag(tmp_path, ros_env):
+    proc = subprocess.run([console_script('bag_player'), str(tmp_path / 'nope')],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert 'bag not found' in proc.stderr
