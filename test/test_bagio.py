@@ -79,3 +79,19 @@ def test_bad_bags_give_clear_errors(tmp_path):
     db.write_bytes(db.read_bytes()[:200])     # truncated file
     with pytest.raises(bagio.BagError):
         bagio.read_skeleton_bag(tmp_path / 'ok')
+
+
+def test_resolve_inside_refuses_escapes(tmp_path):
+    root = tmp_path / 'root'
+    (root / 'bags' / 'a').mkdir(parents=True)
+    (tmp_path / 'secret').mkdir()
+    assert bagio.resolve_inside(root, 'bags/a') == (root / 'bags' / 'a').resolve()
+    assert bagio.resolve_inside(root, str(root / 'bags' / 'a')) == (root / 'bags/a').resolve()
+    (root / 'link').symlink_to(tmp_path / 'secret')
+    (root / 'inner').symlink_to(root / 'bags')
+    assert bagio.resolve_inside(root, 'inner/a') == (root / 'bags' / 'a').resolve()
+    for bad, why in [('', 'empty'), ('bags/../../secret', r'\.\.'),
+                     (str(tmp_path / 'secret'), 'outside'), ('link', 'outside'),
+                     ('/etc/passwd', 'outside')]:
+        with pytest.raises(bagio.BagError, match=why):
+            bagio.resolve_inside(root, bad)

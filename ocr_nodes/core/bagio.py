@@ -358,3 +358,39 @@ def iter_messages(path, topics=None):
             yield conn.topic, conn.msgtype, ns, bytes(raw)
     finally:
         reader.close()
+
+
+def resolve_inside(root, requested):
+    """
+    Resolve a requested bag path and refuse anything outside ``root``.
+
+    Parameters
+    ----------
+    root
+        directory the caller may read bags from
+    requested
+        path relative to ``root``, or absolute inside it
+
+    Returns
+    -------
+    pathlib.Path
+        the resolved path (symbolic links followed), inside ``root``
+
+    Raises
+    ------
+    BagError
+        empty path, a ``..`` component, or a path (after following symbolic links) that
+        leaves ``root``.
+
+    """
+    if not requested:
+        raise BagError('bag_path is empty')
+    req = pathlib.PurePath(requested)
+    if '..' in req.parts:
+        raise BagError(f'bag_path {requested!r} contains ".."; refused')
+    real_root = pathlib.Path(os.path.realpath(root))
+    candidate = req if req.is_absolute() else real_root / req
+    real = pathlib.Path(os.path.realpath(candidate))
+    if real != real_root and real_root not in real.parents:
+        raise BagError(f'bag_path {requested!r} is outside bag_root {str(real_root)!r}; refused')
+    return real

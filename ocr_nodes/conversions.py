@@ -1,0 +1,105 @@
+"""
+The one place that knows both ROS message types and core types.
+
+Callbacks do: message -> conversion -> core -> message; everything numerical stays in
+:mod:`ocr_nodes.core`.
+"""
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, PointStamped
+import numpy as np
+from ocr_msgs.msg import ModePosterior
+from ocr_msgs.srv import FitCostWeights
+from sensor_msgs.msg import JointState
+
+
+def stamp_to_seconds(stamp):
+    """Return a builtin_interfaces/Time as float seconds."""
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
+def seconds_to_stamp(t):
+    """Return float seconds as builtin_interfaces/Time."""
+    sec = int(np.floor(t))
+    return Time(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
+
+
+def skeleton_fields(msg):
+    """Unpack a Skeleton3D into the arguments of :meth:`FrameGate.accept`."""
+    return (msg.body_id, stamp_to_seconds(msg.header.stamp), msg.header.frame_id,
+            list(msg.joint_names), [(p.x, p.y, p.z) for p in msg.positions],
+            list(msg.confidences))
+
+
+def point_to_array(p, action='reach'):
+    """Return a geometry_msgs/Point as a target array: (x, y, z), or (x, z) for punch."""
+    return np.array([p.x, p.z]) if action == 'punch' else np.array([p.x, p.y, p.z])
+
+
+def array_to_point(a):
+    """Return a 3-vector as geometry_msgs/Point."""
+    return Point(x=float(a[0]), y=float(a[1]), z=float(a[2]))
+
+
+def point_stamped(header, a):
+    """Return a 3-vector as geometry_msgs/PointStamped with the given header."""
+    return PointStamped(header=header, point=array_to_point(a))
+
+
+def joint_state(header, names, q, qd=None, effort=None):
+    """Build a sensor_msgs/JointState."""
+    msg = JointState(header=header, name=list(names), position=[float(v) for v in q])
+    if qd is not None:
+        msg.velocity = [float(v) for v in qd]
+    if effort is not None:
+        msg.effort = [float(v) for v in effort]
+    return msg
+
+
+def mode_posterior(header, body_id, modes, result, particles):
+    """Build an ocr_msgs/ModePosterior from a recognizer step result."""
+    probs = np.asarray(result.probabilities, dtype=float)
+    k = int(result.map_index)
+    return ModePosterior(
+        header=header, body_id=body_id, modes=list(modes),
+        probabilities=[float(p) for p in probs], map_index=k, map_mode=modes[k],
+        effective_sample_size=float(result.ess), particles=int(particles),
+        log_likelihood=float(result.log_likelihood), step_time_ms=float(result.step_time_ms),
+        exact_fallback_share=float(result.exact_fallback_share),
+        prediction_only=bool(result.prediction_only), reinitialised=bool(result.reinitialised))
+
+
+def fit_failure(message):
+    """Return a FitCostWeights response that reports a refused/failed request."""
+    res = FitCostWeights.Response(success=False, message=message, cluster=-1)
+    res.log10_wp = res.log10_wv = float('nan')
+    return res
+
+
+def fit_result_to_response(result):
+    """Convert a core FitResult into a FitCostWeights response."""
+    r = result.residuals
+    cluster = -1 if result.cluster is None else int(result.cluster)
+    return FitCostWeights.Response(
+        success=bool(result.success), message=result.message,
+        log10_wp=float(result.log10_wp), log10_wv=float(result.log10_wv),
+        residual_state=float(r['state']), residual_costate=float(r['costate']),
+        residual_control=float(r['control']), residual_terminal=float(r['terminal']),
+        cluster=cluster, condition_number=float(result.condition_number),
+        wp_identifiable=bool(result.wp_identifiable),
+        wv_identifiable=bool(result.wv_identifiable), tf=float(result.tf),
+        frames=int(result.frames), fit_ms=float(result.fit_ms))
+
+
+def diagnostics(node, name, values, error=False, message=''):
+    """Build a one-status DiagnosticArray of key/value figures."""
+    status = DiagnosticStatus(
+        level=DiagnosticStatus.ERROR if error else DiagnosticStatus.OK, name=name,
+        message=message, hardware_id=node.get_fully_qualified_name(),
+        values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
+    return DiagnosticArray(header=_now_header(node), status=[status])
+
+
+def _now_header(node):
+    from std_msgs.msg import Header
+    return Header(stamp=node.get_clock().now().to_msg())

@@ -1,0 +1,133 @@
+"""
+Estimator node: fits cost-function weights of recorded actions (thesis ch. 3) as a service.
+
+Service ``fit_cost_weights`` (ocr_msgs/srv/FitCostWeights): reads a rosbag2 (sqlite3 or
+mcap) under ``bag_root`` with rosbags, selects the segment, runs inverse optimal control
+(:func:`ocr_nodes.core.fit.fit_track`) and answers with the weights, the residuals of the
+optimality conditions and the cluster of the estimate. Requests are served in a reentrant
+callback group on a multi-threaded executor, so a fit never blocks other callbacks or
+other requests; a bad request gets ``success=false`` and a message saying what is wrong,
+and the node never dies on a request.
+
+    ros2 run ocr_nodes estimator --ros-args -p bag_root:=/data/bags
+"""
+import os
+import threading
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from ocr_msgs.srv import FitCostWeights
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+
+from ocr_nodes import conversions
+from ocr_nodes.core import bagio
+from ocr_nodes.params import declare
+
+
+class EstimatorNode(Node):
+    """ROS wrapper of the bag -> inverse-optimal-control fit."""
+
+    def __init__(self, **kwargs):
+        super().__init__('estimator', **kwargs)
+        self.bag_root = declare(self, 'bag_root', os.getcwd(),
+                                'directory whose bags may be read; requests outside it, '
+                                'with "..", or through symbolic links out of it are refused')
+        self.default_height = declare(self, 'default_height', 1.75,
+                                      'subject body height used when a request gives 0 (m)')
+        self.default_mass = declare(self, 'default_mass', 70.0,
+                                    'subject body mass used when a request gives 0 (kg)')
+        self.method = declare(self, 'method', 'cubic',
+                              'estimator: "cubic" (consistent with the forward '
+                              'parameterisation) or "kkt" (thesis eqs. 3.8-3.10)')
+        self.default_topic = declare(self, 'default_topic', '',
+                                     'Skeleton3D topic used when a request gives none')
+        self.diagnostics_period = declare(self, 'diagnostics_period', 1.0,
+                                          'period of /diagnostics messages (s)')
+        self.lock = threading.Lock()
+        self.stats = {'requests': 0, 'succeeded': 0, 'failed': 0, 'in_progress': 0,
+                      'last_fit_ms': 0.0, 'last_error': ''}
+        self.create_service(FitCostWeights, 'fit_cost_weights', self.on_fit,
+                            callback_group=ReentrantCallbackGroup())
+        self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_timer(self.diagnostics_period, self.publish_diagnostics,
+                          callback_group=MutuallyExclusiveCallbackGroup())
+        self.get_logger().info(f'fit_cost_weights ready; bag_root={self.bag_root}')
+
+    def fit(self, request):
+        """Run one fit; return a FitCostWeights.Response (never raises)."""
+        t0 = time.perf_counter()
+        try:
+            from ocr_nodes.core.fit import fit_track, FitError
+        except ImportError as exc:  # a broken install, reported instead of crashing
+            return conversions.fit_failure(f'estimator unavailable: {exc}')
+        try:
+            path = bagio.resolve_inside(self.bag_root, request.bag_path)
+            action = request.action.strip().lower()
+            if action not in ('reach', 'punch'):
+                raise FitError(f'unknown action {request.action!r} (use "reach" or "punch")')
+            track = bagio.read_skeleton_bag(
+                path, topic=request.topic or self.default_topic or None,
+                body_id=request.body_id or None)
+            result = fit_track(
+                track, action=action,
+                target=conversions.point_to_array(request.target, action),
+                height=request.height or self.default_height,
+                mass=request.mass or self.default_mass,
+                start=request.start_time, end=request.end_time, method=self.method)
+        except (bagio.BagError, FitError, ValueError) as exc:
+            return conversions.fit_failure(str(exc))
+        except Exception as exc:  # never let a request take the node down
+            self.get_logger().error(f'fit failed unexpectedly: {exc!r}')
+            return conversions.fit_failure(f'internal error: {exc!r}')
+        response = conversions.fit_result_to_response(result)
+        response.fit_ms = (time.perf_counter() - t0) * 1e3
+        return response
+
+    def on_fit(self, request, response):
+        """Serve one request (runs in the reentrant group, concurrently with others)."""
+        with self.lock:
+            self.stats['requests'] += 1
+            self.stats['in_progress'] += 1
+        out = self.fit(request)
+        with self.lock:
+            self.stats['in_progress'] -= 1
+            self.stats['succeeded' if out.success else 'failed'] += 1
+            self.stats['last_fit_ms'] = out.fit_ms
+            if not out.success:
+                self.stats['last_error'] = out.message
+        level = 'info' if out.success else 'warning'
+        getattr(self.get_logger(), level)(
+            f'fit {request.bag_path!r} [{request.action}]: {out.message}')
+        return out
+
+    def publish_diagnostics(self):
+        """Publish request counters and the last fit time on /diagnostics."""
+        with self.lock:
+            stats = dict(self.stats)
+        self.diag_pub.publish(conversions.diagnostics(
+            self, 'estimator: fit_cost_weights', stats,
+            error=False, message=f"{stats['succeeded']} fits, {stats['failed']} refused"))
+
+
+def main(args=None):
+    """Entry point of ``ros2 run ocr_nodes estimator``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = EstimatorNode()
+        executor = MultiThreadedExecutor(num_threads=4)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

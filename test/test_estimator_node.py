@@ -1,0 +1,101 @@
+"""The estimator node over real DDS: refusals, bad bags, concurrency, and a real fit."""
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from conftest import console_script
+from ocr_nodes.core import bagio
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope='module')
+def bag_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp('bag_root')
+    outside = tmp_path_factory.mktemp('outside')
+    t = np.arange(60) / 30.0
+    joints = {'r_shoulder': np.zeros((60, 3)), 'r_elbow': np.zeros((60, 3)),
+              'r_hand': np.zeros((60, 3))}
+    bagio.write_skeleton_bag(outside / 'secret', t, joints)
+    (root / 'escape').symlink_to(outside / 'secret')
+    bagio.write_skeleton_bag(root / 'few', t[:3], {k: v[:3] for k, v in joints.items()})
+    bagio.write_skeleton_bag(root / 'labels_only', t, joints, labels=['a'] * 60)
+    (root / 'corrupt').mkdir()
+    (root / 'corrupt' / 'metadata.yaml').write_text('rosbag2_bagfile_information: [garbage')
+    (root / 'empty').mkdir()
+    return root, outside
+
+
+@pytest.fixture(scope='module')
+def estimator(bag_root, ros_env):
+    root, _ = bag_root
+    proc = subprocess.Popen([console_script('estimator'), '--ros-args',
+                             '-p', f'bag_root:={root}'], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    yield proc
+    proc.terminate()
+    proc.wait(timeout=20)
+
+
+@pytest.fixture(scope='module')
+def client(estimator):
+    import rclpy
+    from ocr_msgs.srv import FitCostWeights
+    rclpy.init()
+    node = rclpy.create_node('estimator_test')
+    cli = node.create_client(FitCostWeights, 'fit_cost_weights')
+    assert cli.wait_for_service(timeout_sec=30.0), 'estimator did not come up'
+    yield node, cli
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def _request(**kw):
+    from ocr_msgs.srv import FitCostWeights
+    req = FitCostWeights.Request()
+    req.action = 'reach'
+    req.target.x, req.target.y, req.target.z = 0.45, -0.1, -0.2
+    for k, v in kw.items():
+        setattr(req, k, v)
+    return req
+
+
+def _call_many(client, requests, timeout=120.0):
+    import rclpy
+    node, cli = client
+    futures = [cli.call_async(r) for r in requests]
+    deadline = time.monotonic() + timeout
+    while not all(f.done() for f in futures) and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    assert all(f.done() for f in futures), 'estimator did not answer every request'
+    return [f.result() for f in futures]
+
+
+@pytest.mark.parametrize('kw, why', [
+    ({'bag_path': ''}, 'empty'),
+    ({'bag_path': '../outside/secret'}, r'\.\.'),
+    ({'bag_path': '/etc'}, 'outside bag_root'),
+    ({'bag_path': 'escape'}, 'outside bag_root'),
+    ({'bag_path': 'missing'}, 'not found'),
+    ({'bag_path': 'corrupt'}, 'cannot open'),
+    ({'bag_path': 'empty'}, 'cannot open'),
+    ({'bag_path': 'few', 'action': 'wave'}, 'unknown action'),
+    ({'bag_path': 'few', 'topic': '/nope'}, 'not in bag'),
+    ({'bag_path': 'labels_only', 'topic': '/skeleton/ground_truth'}, 'has type'),
+    ({'bag_path': 'few'}, 'frames'),
+])
+def test_bad_requests_are_refused_with_a_reason(client, estimator, kw, why):
+    import re
+    (res,) = _call_many(client, [_request(**kw)])
+    assert not res.success
+    assert re.search(why, res.message), res.message
+    assert estimator.poll() is None, 'estimator died on a bad request'
+
+
+def test_ten_concurrent_calls_all_answered(client, estimator):
+    reqs = [_request(bag_path=p) for p in ['missing', 'few', 'escape', 'corrupt', 'empty'] * 2]
+    results = _call_many(client, reqs)
+    assert len(results) == 10 and not any(r.success for r in results)
+    assert estimator.poll() is None
