@@ -1,0 +1,670 @@
+"""
+IMM-style auxiliary particle filter for switching state-space models, thesis sec. 4.2.
+
+Model (eqs. (4.5)-(4.7)), with modes ``m`` in 0..K-1 and states ``x``:
+
+    P(m_k = i | m_k-1 = j) = P[j, i]                      (4.5), (4.2)
+    x_k ~ N(F(x_k-1, m_k), Sigma_w)                       (4.6), (4.4)
+    y_k ~ p(y | g(x_k))   (Gaussian, eq. (4.7), or heavy-tailed, see ObservationNoise)
+
+One step, given weighted particles ``{x_k^p, m_k^p, w_k^p}`` and ``y_k+1``:
+
+Prediction stage
+    1. sample ``m_hat^p ~ P[m_k^p, :]`` (mode-switching Markov chain);
+    2. ``x_hat^p = F(x_k^p, m_hat^p)``, the conditional expected state (4.12).  The sets
+       ``{x_k^p | m_hat^p = i}`` are the merged priors of eqs. (4.9), (4.14).
+
+Update / resampling stage (auxiliary particle filter of Pitt and Shephard)
+    1. resample ancestors ``a^r`` with ``gamma^p ~ w_k^p p(y | x_hat^p)`` (4.15);
+    2. ``x_k+1^r ~ N(x_hat^(a^r), Sigma_w)``;
+    3. ``w_k+1^r ~ p(y | x_k+1^r) / p(y | x_hat^(a^r))`` (4.16).
+
+Estimates: state ``sum_p w^p x^p`` (4.10), mode posterior
+``sum_{p: m^p = i} w^p`` (4.11), effective sample size ``1 / sum_p (w^p)^2`` and the
+predictive log-likelihood ``log p(y_k | y_1:k-1)``, estimated without bias (on the linear
+scale) by ``log sum_p w_k^p p(y | x_hat^p) + log mean_r w~^r`` with ``w~`` the unnormalised
+second-stage weights (4.16).
+
+Robustness: a missing (``None``) or non-finite observation is a prediction-only step
+(particles propagated through (4.6), weights kept); an observation farther than a gate from
+every particle's prediction is rejected the same way (and flagged); after
+``max_consecutive_rejections`` rejections in a row, or if all weights vanish, the filter is
+re-initialised from the observation by the model's ``sample_initial``.
+
+The filter knows nothing about arms: it works with any model object that has
+
+``n_modes``, ``state_dim``, ``switching_matrix() -> (K, K)``, ``process_noise_chol() ->
+(nx, nx)``, ``predict(states (N, nx), modes (N,), memory) -> (x_hat (N, nx), memory,
+info dict)``, ``observe(states (N, nx)) -> (N, ny)`` and ``sample_initial(n, rng, y) ->
+(states, modes, memory)``.  ``memory`` is ``None``, an array with leading dimension N, or a
+tuple/dict of such arrays (e.g. warm starts); the filter reorders it with the ancestors.
+"""
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+from scipy.special import gammaln, logsumexp
+
+RESAMPLING_SCHEMES = ('systematic', 'multinomial', 'stratified')
+LIKELIHOODS = ('gaussian', 'mixture', 'student_t')
+
+
+def normalise_log_weights(log_weights):
+    """
+    Normalise log weights with logsumexp.
+
+    Parameters
+    ----------
+    log_weights : array_like, shape (N,)
+        Unnormalised log weights.
+
+    Returns
+    -------
+    (numpy.ndarray, float)
+        Normalised log weights (``logsumexp == 0``) and the log of the normaliser
+        (``-inf`` when all weights vanish, in which case the first output is all ``nan``).
+
+    """
+    log_weights = np.asarray(log_weights, dtype=float)
+    total = logsumexp(log_weights) if log_weights.size else -np.inf
+    if not np.isfinite(total):
+        return np.full_like(log_weights, np.nan), float(total) if total == total else -np.inf
+    return log_weights - total, float(total)
+
+
+def effective_sample_size(log_weights):
+    """
+    Effective sample size ``1 / sum w^2`` of normalised log weights (Kong's estimate).
+
+    Parameters
+    ----------
+    log_weights : array_like, shape (N,)
+        Log weights (normalised or not).
+
+    Returns
+    -------
+    float
+        ESS in [1, N].
+
+    """
+    normed, _ = normalise_log_weights(log_weights)
+    return float(np.exp(-logsumexp(2.0 * normed)))
+
+
+def _uniform_positions(offsets, n):
+    return (np.arange(n) + offsets) / n
+
+
+def _search(weights, positions):
+    cdf = np.cumsum(np.asarray(weights, dtype=float))
+    cdf /= cdf[-1]
+    cdf[-1] = 1.0
+    return np.minimum(np.searchsorted(cdf, positions, side='right'), len(cdf) - 1)
+
+
+def multinomial_resample(weights, n, rng):
+    """
+    Multinomial resampling: ``n`` i.i.d. draws from the categorical ``weights``.
+
+    Parameters
+    ----------
+    weights : array_like, shape (M,)
+        Non-negative weights (need not sum to one).
+    n : int
+        Number of ancestors to draw.
+    rng : numpy.random.Generator
+        Source of the uniforms.
+
+    Returns
+    -------
+    numpy.ndarray
+        Ancestor indices, shape (n,), int.
+
+    """
+    return _search(weights, np.sort(rng.random(n)))
+
+
+def stratified_resample(weights, n, rng):
+    """
+    Stratified resampling: one uniform draw in each of the ``n`` strata [i/n, (i+1)/n).
+
+    Parameters
+    ----------
+    weights : array_like, shape (M,)
+        Non-negative weights (need not sum to one).
+    n : int
+        Number of ancestors to draw.
+    rng : numpy.random.Generator
+        Source of the uniforms.
+
+    Returns
+    -------
+    numpy.ndarray
+        Ancestor indices, shape (n,), int, non-decreasing.
+
+    """
+    return _search(weights, _uniform_positions(rng.random(n), n))
+
+
+def systematic_resample(weights, n, rng):
+    """
+    Systematic resampling: one uniform offset shared by ``n`` equally spaced positions.
+
+    Each index ``p`` is drawn ``floor(n w_p)`` or ``ceil(n w_p)`` times.
+
+    Parameters
+    ----------
+    weights : array_like, shape (M,)
+        Non-negative weights (need not sum to one).
+    n : int
+        Number of ancestors to draw.
+    rng : numpy.random.Generator
+        Source of the single uniform offset.
+
+    Returns
+    -------
+    numpy.ndarray
+        Ancestor indices, shape (n,), int, non-decreasing.
+
+    """
+    return _search(weights, _uniform_positions(rng.random(), n))
+
+
+_RESAMPLERS = {'systematic': systematic_resample, 'multinomial': multinomial_resample,
+               'stratified': stratified_resample}
+
+
+def resample(weights, n, rng, scheme='systematic'):
+    """
+    Draw ``n`` ancestor indices with the named scheme (see the ``*_resample`` functions).
+
+    Parameters
+    ----------
+    weights : array_like, shape (M,)
+        Non-negative weights (need not sum to one).
+    n : int
+        Number of ancestors to draw.
+    rng : numpy.random.Generator
+        Source of randomness.
+    scheme : str
+        One of ``RESAMPLING_SCHEMES``.
+
+    Returns
+    -------
+    numpy.ndarray
+
+    """
+    try:
+        return _RESAMPLERS[scheme](weights, n, rng)
+    except KeyError:
+        raise ValueError('unknown resampling scheme %r (use one of %s)'
+                         % (scheme, ', '.join(RESAMPLING_SCHEMES))) from None
+
+
+def sample_modes(modes, transition, rng):
+    """
+    Draw the next mode of each particle from the Markov chain, step 1 of sec. 4.2.
+
+    Parameters
+    ----------
+    modes : array_like of int, shape (N,)
+        Current modes ``m_k``.
+    transition : array_like, shape (K, K)
+        Row-stochastic ``P[j, i] = P(m_k+1 = i | m_k = j)`` (eq. (4.2)).
+    rng : numpy.random.Generator
+        Source of the uniforms.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``m_hat_k+1``, shape (N,), int.
+
+    """
+    modes = np.asarray(modes, dtype=int)
+    cdf = np.cumsum(np.asarray(transition, dtype=float), axis=1)[modes]
+    u = rng.random(modes.shape[0]) * cdf[:, -1]
+    return np.minimum((u[:, None] >= cdf).sum(axis=1), cdf.shape[1] - 1)
+
+
+@dataclass(frozen=True)
+class ObservationNoise:
+    """
+    Observation noise ``y = g(x) + n``, eq. (4.1), with an optional heavy tail.
+
+    Attributes
+    ----------
+    cov : tuple of tuples
+        Covariance Sigma_n of the Gaussian part (ny x ny), e.g. m^2.
+    kind : str
+        ``'gaussian'`` (eq. (4.7)); ``'mixture'``: ``(1 - eps) N(g(x), Sigma_n) + eps U``
+        with ``U`` a uniform density ``1 / outlier_volume`` (an outlier model for tracker
+        glitches); ``'student_t'``: multivariate t with ``dof`` degrees of freedom and scale
+        Sigma_n.
+    outlier_prob : float
+        eps of the mixture.
+    outlier_volume : float
+        Volume of the region outliers fall in (m^3 for a 3D hand point).
+    dof : float
+        Degrees of freedom of the Student-t.
+
+    """
+
+    cov: tuple
+    kind: str = 'gaussian'
+    outlier_prob: float = 0.01
+    outlier_volume: float = 8.0
+    dof: float = 4.0
+
+    def __post_init__(self):
+        """Validate the parameters."""
+        cov = np.atleast_2d(np.asarray(self.cov, dtype=float))
+        if cov.shape[0] != cov.shape[1]:
+            raise ValueError('observation covariance must be square, got %s' % (cov.shape,))
+        if self.kind not in LIKELIHOODS:
+            raise ValueError('unknown likelihood %r (use one of %s)'
+                             % (self.kind, ', '.join(LIKELIHOODS)))
+        np.linalg.cholesky(cov)  # raises if not positive definite
+        if self.kind == 'mixture' and not 0.0 < self.outlier_prob < 1.0:
+            raise ValueError('outlier_prob must be in (0, 1)')
+        if self.kind == 'student_t' and not self.dof > 0.0:
+            raise ValueError('dof must be > 0')
+
+    @classmethod
+    def isotropic(cls, std, dim, **kwargs):
+        """
+        Build an isotropic noise model ``Sigma_n = std^2 I``.
+
+        Parameters
+        ----------
+        std : float
+            Standard deviation per axis.
+        dim : int
+            Observation dimension.
+        **kwargs
+            Other attributes (kind, outlier_prob, ...).
+
+        Returns
+        -------
+        ObservationNoise
+
+        """
+        cov = (float(std) ** 2 * np.eye(int(dim))).tolist()
+        return cls(cov=tuple(tuple(row) for row in cov), **kwargs)
+
+    @property
+    def dim(self):
+        """Observation dimension ny."""
+        return int(np.atleast_2d(np.asarray(self.cov)).shape[0])
+
+    def _chol(self):
+        return np.linalg.cholesky(np.atleast_2d(np.asarray(self.cov, dtype=float)))
+
+    def mahalanobis2(self, residuals):
+        """
+        Squared Mahalanobis distances ``r^T Sigma_n^-1 r``.
+
+        Parameters
+        ----------
+        residuals : array_like, shape (N, ny)
+            ``y - g(x)``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+
+        """
+        residuals = np.atleast_2d(np.asarray(residuals, dtype=float))
+        solved = np.linalg.solve(self._chol(), residuals.T)
+        return np.sum(solved * solved, axis=0)
+
+    def logpdf(self, residuals):
+        """
+        Log density of the residuals ``y - g(x)``, eq. (4.7) or its heavy-tailed variant.
+
+        Parameters
+        ----------
+        residuals : array_like, shape (N, ny)
+            ``y - g(x)``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+
+        """
+        d2 = self.mahalanobis2(residuals)
+        ny = self.dim
+        log_det = 2.0 * np.sum(np.log(np.diag(self._chol())))
+        if self.kind == 'student_t':
+            nu = float(self.dof)
+            return (gammaln(0.5 * (nu + ny)) - gammaln(0.5 * nu)
+                    - 0.5 * ny * math.log(nu * math.pi) - 0.5 * log_det
+                    - 0.5 * (nu + ny) * np.log1p(d2 / nu))
+        gauss = -0.5 * (d2 + ny * math.log(2.0 * math.pi) + log_det)
+        if self.kind == 'gaussian':
+            return gauss
+        eps = float(self.outlier_prob)
+        return np.logaddexp(math.log1p(-eps) + gauss,
+                            math.log(eps) - math.log(self.outlier_volume))
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """
+    Settings of :class:`IMMAuxiliaryParticleFilter`.
+
+    Attributes
+    ----------
+    n_particles : int
+        Number of particles N_s.
+    resampling : str
+        Resampling scheme of step 1 of the update stage (eq. (4.15)).
+    gate_mahalanobis2 : float
+        An observation whose squared Mahalanobis distance (under Sigma_n) to every
+        particle's prediction exceeds this is rejected as an outlier (prediction-only step).
+        ``inf`` disables gating.
+    max_consecutive_rejections : int
+        Re-initialise from the observation after this many rejected frames in a row.
+
+    """
+
+    n_particles: int = 1000
+    resampling: str = 'systematic'
+    gate_mahalanobis2: float = 100.0
+    max_consecutive_rejections: int = 5
+
+    def __post_init__(self):
+        """Validate the settings."""
+        if int(self.n_particles) < 1:
+            raise ValueError('n_particles must be >= 1')
+        if self.resampling not in RESAMPLING_SCHEMES:
+            raise ValueError('unknown resampling scheme %r (use one of %s)'
+                             % (self.resampling, ', '.join(RESAMPLING_SCHEMES)))
+        if not self.gate_mahalanobis2 > 0.0:
+            raise ValueError('gate_mahalanobis2 must be > 0')
+        if int(self.max_consecutive_rejections) < 1:
+            raise ValueError('max_consecutive_rejections must be >= 1')
+
+
+@dataclass(frozen=True)
+class FilterStep:
+    """
+    Result of one :meth:`IMMAuxiliaryParticleFilter.step`.
+
+    Attributes
+    ----------
+    probabilities : numpy.ndarray, shape (K,)
+        Posterior mode probabilities, eq. (4.11).
+    map_index : int
+        Index of the most probable mode.
+    state_mean : numpy.ndarray, shape (nx,)
+        State estimate, eq. (4.10) (``nan`` before the first observation).
+    ess : float
+        Effective sample size after the step.
+    log_likelihood : float
+        ``log p(y_k | y_1:k-1)`` (``nan`` on prediction-only steps).
+    prediction_only : bool
+        The observation was missing, non-finite or rejected.
+    rejected : bool
+        The observation was present but gated out as an outlier.
+    reinitialised : bool
+        The particles were re-drawn from this observation (weights vanished or too many
+        rejections in a row).
+    initialised : bool
+        This step initialised the filter from its first observation.
+    info : dict
+        Model diagnostics from ``predict`` (e.g. solver statistics).
+
+    """
+
+    probabilities: np.ndarray
+    map_index: int
+    state_mean: np.ndarray
+    ess: float
+    log_likelihood: float
+    prediction_only: bool
+    rejected: bool = False
+    reinitialised: bool = False
+    initialised: bool = False
+    info: dict = field(default_factory=dict)
+
+
+def take_memory(memory, index):
+    """
+    Reorder per-particle memory (array, tuple/list or dict of arrays) by ``index``.
+
+    Parameters
+    ----------
+    memory : None, numpy.ndarray, tuple, list or dict
+        Per-particle memory; arrays have the particle index first.
+    index : array_like of int
+        Ancestor indices.
+
+    Returns
+    -------
+    Same structure with every array indexed along its first axis.
+
+    """
+    if memory is None:
+        return None
+    if isinstance(memory, dict):
+        return {key: take_memory(value, index) for key, value in memory.items()}
+    if isinstance(memory, (tuple, list)):
+        return type(memory)(take_memory(value, index) for value in memory)
+    return np.asarray(memory)[index]
+
+
+def _finite_or_minus_inf(log_values):
+    log_values = np.asarray(log_values, dtype=float)
+    return np.where(np.isnan(log_values), -np.inf, log_values)
+
+
+def _missing(y):
+    if y is None:
+        return True
+    y = np.asarray(y, dtype=float)
+    return y.size == 0 or not np.all(np.isfinite(y))
+
+
+class IMMAuxiliaryParticleFilter:
+    """
+    IMM-style auxiliary particle filter of sec. 4.2 (see the module docstring).
+
+    Parameters
+    ----------
+    model : object
+        Switching state-space model (interface in the module docstring).
+    noise : ObservationNoise
+        Observation likelihood p(y | x).
+    config : FilterConfig
+    rng : numpy.random.Generator
+        The only source of randomness: the same seed gives the same output.
+
+    """
+
+    def __init__(self, model, noise, config, rng):
+        self.model = model
+        self.noise = noise
+        self.config = config
+        self.rng = rng
+        self._transition = np.asarray(model.switching_matrix(), dtype=float)
+        k = int(model.n_modes)
+        if self._transition.shape != (k, k):
+            raise ValueError('switching matrix has shape %s, expected (%d, %d)'
+                             % (self._transition.shape, k, k))
+        if not np.allclose(self._transition.sum(axis=1), 1.0, atol=1e-9):
+            raise ValueError('switching matrix rows must sum to 1')
+        self._chol_w = np.atleast_2d(np.asarray(model.process_noise_chol(), dtype=float))
+        self.reset()
+
+    # ---------------------------------------------------------------- state access
+    @property
+    def n_particles(self):
+        """Return the number of particles."""
+        return int(self.config.n_particles)
+
+    @property
+    def initialised(self):
+        """Tell whether particles exist (first observation seen, or reset with states)."""
+        return self.states is not None
+
+    @property
+    def weights(self):
+        """Normalised weights, shape (N,)."""
+        return np.exp(self.log_weights)
+
+    def reset(self, states=None, modes=None, memory=None):
+        """
+        Forget everything; optionally start from given particles (equal weights).
+
+        Parameters
+        ----------
+        states : array_like, shape (N, nx), optional
+            Initial particles; without them the first observation initialises the filter
+            through ``model.sample_initial``.
+        modes : array_like of int, shape (N,), optional
+            Their modes (default: spread evenly over the K modes).
+        memory : optional
+            Per-particle model memory.
+
+        """
+        self.rejections = 0
+        self.steps = 0
+        n = self.n_particles
+        self.log_weights = np.full(n, -math.log(n))
+        self.ancestors = np.arange(n)
+        if states is None:
+            self.states, self.modes, self.memory = None, None, None
+            return
+        states = np.asarray(states, dtype=float)
+        if states.shape != (n, int(self.model.state_dim)):
+            raise ValueError('states must have shape (%d, %d), got %s'
+                             % (n, int(self.model.state_dim), states.shape))
+        self.states = states.copy()
+        self.modes = (np.arange(n) % int(self.model.n_modes) if modes is None
+                      else np.asarray(modes, dtype=int).copy())
+        self.memory = memory
+
+    # ---------------------------------------------------------------- estimates
+    def mode_probabilities(self):
+        """Posterior mode probabilities, eq. (4.11), shape (K,)."""
+        k = int(self.model.n_modes)
+        if self.modes is None:
+            return np.full(k, 1.0 / k)
+        probs = np.bincount(self.modes, weights=self.weights, minlength=k)
+        return probs / probs.sum()
+
+    def state_mean(self):
+        """State estimate, eq. (4.10), shape (nx,)."""
+        if self.states is None:
+            return np.full(int(self.model.state_dim), np.nan)
+        return self.weights @ self.states
+
+    def _result(self, log_likelihood, prediction_only, rejected=False, reinitialised=False,
+                initialised=False, info=None):
+        probs = self.mode_probabilities()
+        ess = (effective_sample_size(self.log_weights) if self.states is not None
+               else float(self.n_particles))
+        return FilterStep(probabilities=probs, map_index=int(np.argmax(probs)),
+                          state_mean=self.state_mean(), ess=ess,
+                          log_likelihood=float(log_likelihood),
+                          prediction_only=bool(prediction_only), rejected=bool(rejected),
+                          reinitialised=bool(reinitialised), initialised=bool(initialised),
+                          info=dict(info or {}))
+
+    # ---------------------------------------------------------------- stages
+    def _initialise_from(self, y):
+        n = self.n_particles
+        states, modes, memory = self.model.sample_initial(n, self.rng, y)
+        self.states = np.asarray(states, dtype=float)
+        self.modes = np.asarray(modes, dtype=int)
+        self.memory = memory
+        self.ancestors = np.arange(n)
+        self.rejections = 0
+        log_lik = _finite_or_minus_inf(self.noise.logpdf(
+            np.asarray(y, dtype=float)[None, :] - self.model.observe(self.states)))
+        self.log_weights, total = normalise_log_weights(log_lik)
+        if not np.all(np.isfinite(self.log_weights)):
+            self.log_weights = np.full(n, -math.log(n))
+            return -np.inf
+        return total - math.log(n)
+
+    def _propagate_noise(self, means):
+        if not np.any(self._chol_w):
+            return means.copy()
+        eps = self.rng.standard_normal(means.shape)
+        return means + eps @ self._chol_w.T
+
+    def step(self, y):
+        """
+        Consume one observation (or ``None`` / NaN for a missing frame).
+
+        Parameters
+        ----------
+        y : array_like, shape (ny,), or None
+            Observation ``y_k``; ``None`` or any NaN means missing.
+
+        Returns
+        -------
+        FilterStep
+
+        """
+        self.steps += 1
+        missing = _missing(y)
+        if self.states is None:
+            if missing:
+                return self._result(np.nan, True)
+            log_lik = self._initialise_from(y)
+            return self._result(log_lik, False, initialised=True)
+        y = None if missing else np.asarray(y, dtype=float).reshape(-1)
+        # prediction stage: mode sampling (4.5) and conditional expected state (4.12)
+        m_hat = sample_modes(self.modes, self._transition, self.rng)
+        x_hat, memory, info = self.model.predict(self.states, m_hat, self.memory)
+        x_hat = np.asarray(x_hat, dtype=float)
+        rejected = False
+        if y is not None:
+            residual_hat = y[None, :] - self.model.observe(x_hat)
+            d2 = self.noise.mahalanobis2(residual_hat)
+            finite = np.isfinite(d2)
+            if not np.any(finite):
+                # every prediction failed or is infinitely far: the weights vanish
+                log_lik = self._initialise_from(y)
+                return self._result(log_lik, False, reinitialised=True, info=info)
+            rejected = float(np.min(d2[finite])) > self.config.gate_mahalanobis2
+        if y is None or rejected:
+            reject = y is not None
+            self.rejections = self.rejections + 1 if reject else 0
+            if reject and self.rejections >= self.config.max_consecutive_rejections:
+                log_lik = self._initialise_from(y)
+                return self._result(log_lik, False, reinitialised=True, info=info)
+            # prediction-only step: x ~ N(F(x, m_hat), Sigma_w) (4.6), weights unchanged
+            self.states = self._propagate_noise(x_hat)
+            self.modes = m_hat
+            self.memory = memory
+            self.ancestors = np.arange(self.n_particles)
+            return self._result(np.nan, True, rejected=reject, info=info)
+        self.rejections = 0
+        # update stage 1: auxiliary resampling, gamma ~ w p(y | x_hat) (4.15)
+        log_first = _finite_or_minus_inf(self.noise.logpdf(residual_hat))
+        log_gamma, log_first_total = normalise_log_weights(self.log_weights + log_first)
+        if not np.isfinite(log_first_total):
+            log_lik = self._initialise_from(y)
+            return self._result(log_lik, False, reinitialised=True, info=info)
+        ancestors = resample(np.exp(log_gamma), self.n_particles, self.rng,
+                             self.config.resampling)
+        # update stage 2: x ~ N(x_hat^a, Sigma_w)
+        states = self._propagate_noise(x_hat[ancestors])
+        # update stage 3: w ~ p(y | x) / p(y | x_hat^a) (4.16)
+        log_second = (_finite_or_minus_inf(
+            self.noise.logpdf(y[None, :] - self.model.observe(states)))
+            - log_first[ancestors])
+        log_weights, log_second_total = normalise_log_weights(log_second)
+        if not np.isfinite(log_second_total):
+            log_lik = self._initialise_from(y)
+            return self._result(log_lik, False, reinitialised=True, info=info)
+        self.states = states
+        self.modes = m_hat[ancestors]
+        self.memory = take_memory(memory, ancestors)
+        self.ancestors = ancestors
+        self.log_weights = log_weights
+        log_lik = log_first_total + log_second_total - math.log(self.n_particles)
+        return self._result(log_lik, False, info=info)
