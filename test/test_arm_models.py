@@ -6,13 +6,19 @@ heights of the centres of mass, (A.18) gravity vector, (B.1)-(B.2) planar kinema
 (B.4)-(B.6) planar dynamics.
 """
 import math
+import pathlib
 import time
 
+import casadi as ca
 import numpy as np
 from ocr_nodes.core.anthropometrics import arm_params, ArmParams, default_params
 from ocr_nodes.core.arm2d import Arm2D
 from ocr_nodes.core.arm3d import Arm3D
+from ocr_nodes.core.pinocchio_model import build_model_2d, build_model_3d, urdf_3d, write_urdf
+import pinocchio as pin
 import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 SUBJECTS = [(1.75, 70.0), (1.55, 52.0), (1.95, 98.0)]
 
@@ -316,5 +322,125 @@ def test_print_inverse_dynamics_timing(arm3d):
     for _ in range(reps):
         f_map(q, qd, qdd)
     per_call = (time.perf_counter() - start) / reps
-    print(f'\nArm3D f_id.map(101) on (4, 101): {per_call * 1e6:.1f} us per call '
+    # evaluation inside a CasADi graph (no numpy conversion): 50 batches per call
+    sym = ca.MX.sym('q', 4, 101)
+    inner = ca.Function('inner', [sym], [ca.sum2(f_map(sym, sym, sym))]).map(50)
+    batch = np.tile(q, (1, 50))
+    inner(batch)
+    start = time.perf_counter()
+    for _ in range(10):
+        inner(batch)
+    in_graph = (time.perf_counter() - start) / 10 / 50
+    print(f'\nArm3D f_id.map(101) on (4, 101): {per_call * 1e6:.1f} us per call from numpy, '
+          f'{in_graph * 1e6:.1f} us inside a CasADi graph '
           f'({arm3d.f_id.n_instructions()} SX instructions per node)')
+
+
+# ---------------------------------------------------------------------- pinocchio
+def _rel_close(actual, expected, rtol=1e-9):
+    actual = np.asarray(actual, dtype=float).ravel()
+    expected = np.asarray(expected, dtype=float).ravel()
+    scale = max(np.abs(expected).max(), 1e-12)
+    np.testing.assert_allclose(actual, expected, rtol=0, atol=rtol * scale)
+
+
+@pytest.mark.parametrize('height, mass', SUBJECTS)
+def test_3d_dynamics_match_pinocchio(height, mass):
+    p = arm_params(height, mass)
+    arm = Arm3D(p)
+    model = build_model_3d(p)
+    data = model.createData()
+    rng = np.random.default_rng(41)
+    q, qd, qdd = _random_states(rng, 40, 4)
+    hand_id = model.getFrameId('hand')
+    wrist_id = model.getFrameId('wrist')
+    for qi, qdi, qddi in zip(q, qd, qdd):
+        _rel_close(arm.f_id(qi, qdi, qddi), pin.rnea(model, data, qi, qdi, qddi))
+        u = rng.normal(scale=5.0, size=4)
+        _rel_close(arm.f_fd(qi, qdi, u), pin.aba(model, data, qi, qdi, u))
+        _rel_close(arm.f_xdot(np.concatenate([qi, qdi]), u)[4:],
+                   pin.aba(model, data, qi, qdi, u))
+        m_pin = pin.crba(model, data, qi)
+        m_pin = np.triu(m_pin) + np.triu(m_pin, 1).T
+        _rel_close(arm.f_mass(qi), m_pin)
+        _rel_close(arm.f_gravity(qi), pin.computeGeneralizedGravity(model, data, qi))
+        _rel_close(arm.f_bias(qi, qdi), pin.nonLinearEffects(model, data, qi, qdi))
+        pin.framesForwardKinematics(model, data, qi)
+        np.testing.assert_allclose(data.oMf[hand_id].translation, arm.fk(qi), rtol=0,
+                                   atol=1e-14)
+        np.testing.assert_allclose(data.oMf[wrist_id].translation, arm.wrist(qi), rtol=0,
+                                   atol=1e-14)
+
+
+@pytest.mark.parametrize('height, mass', SUBJECTS)
+def test_2d_dynamics_match_pinocchio(height, mass):
+    p = arm_params(height, mass)
+    arm = Arm2D(p)
+    model = build_model_2d(p)
+    data = model.createData()
+    rng = np.random.default_rng(42)
+    q, qd, qdd = _random_states(rng, 40, 2)
+    hand_id = model.getFrameId('hand')
+    for qi, qdi, qddi in zip(q, qd, qdd):
+        _rel_close(arm.f_id(qi, qdi, qddi), pin.rnea(model, data, qi, qdi, qddi))
+        u = rng.normal(scale=5.0, size=2)
+        _rel_close(arm.f_fd(qi, qdi, u), pin.aba(model, data, qi, qdi, u))
+        m_pin = pin.crba(model, data, qi)
+        _rel_close(arm.f_mass(qi), np.triu(m_pin) + np.triu(m_pin, 1).T)
+        M, C, N = _planar_closed_forms(qi, qdi, arm)
+        _rel_close(pin.rnea(model, data, qi, qdi, qddi), M @ qddi + C @ qdi + N)
+        pin.framesForwardKinematics(model, data, qi)
+        hand = data.oMf[hand_id].translation
+        assert abs(hand[1]) < 1e-15
+        np.testing.assert_allclose(hand[[0, 2]], arm.fk(qi), rtol=0, atol=1e-14)
+
+
+def test_urdf_matches_pinocchio_model():
+    p = arm_params(1.68, 61.0)
+    model = build_model_3d(p)
+    data = model.createData()
+    from_urdf = pin.buildModelFromXML(urdf_3d(p, side='r'))
+    data_urdf = from_urdf.createData()
+    assert [from_urdf.names[i] for i in range(1, from_urdf.njoints)] == [
+        'r_shoulder_z', 'r_shoulder_y', 'r_shoulder_x', 'r_elbow']
+    for name in ('r_shoulder', 'r_upperarm', 'r_forearm', 'r_wrist', 'r_hand'):
+        assert from_urdf.existFrame(name)
+    rng = np.random.default_rng(43)
+    q, qd, qdd = _random_states(rng, 30, 4)
+    for qi, qdi, qddi in zip(q, qd, qdd):
+        _rel_close(pin.rnea(from_urdf, data_urdf, qi, qdi, qddi),
+                   pin.rnea(model, data, qi, qdi, qddi))
+        pin.framesForwardKinematics(from_urdf, data_urdf, qi)
+        for urdf_frame, frame in (('r_hand', 'hand'), ('r_wrist', 'wrist')):
+            pin.framesForwardKinematics(model, data, qi)
+            np.testing.assert_allclose(
+                data_urdf.oMf[from_urdf.getFrameId(urdf_frame)].translation,
+                data.oMf[model.getFrameId(frame)].translation, rtol=0, atol=1e-14)
+
+
+def test_left_urdf_is_mirror_image():
+    p = default_params()
+    right = pin.buildModelFromXML(urdf_3d(p, side='r'))
+    left = pin.buildModelFromXML(urdf_3d(p, side='l'))
+    data_r, data_l = right.createData(), left.createData()
+    mirror = np.diag([1.0, -1.0, 1.0])
+    rng = np.random.default_rng(44)
+    q, qd, qdd = _random_states(rng, 20, 4)
+    for qi, qdi, qddi in zip(q, qd, qdd):
+        pin.framesForwardKinematics(right, data_r, qi)
+        pin.framesForwardKinematics(left, data_l, qi)
+        np.testing.assert_allclose(data_l.oMf[left.getFrameId('l_hand')].translation,
+                                   mirror @ data_r.oMf[right.getFrameId('r_hand')].translation,
+                                   rtol=0, atol=1e-14)
+        # the mirror image of a motion needs the same joint torques (axes mirrored too)
+        _rel_close(pin.rnea(left, data_l, qi, qdi, qddi),
+                   pin.rnea(right, data_r, qi, qdi, qddi))
+    with pytest.raises(ValueError):
+        urdf_3d(p, side='x')
+
+
+def test_shipped_urdf_is_default_subject(tmp_path):
+    shipped = ROOT / 'config' / 'arm_r.urdf'
+    out = tmp_path / 'arm.urdf'
+    write_urdf(out, default_params())
+    assert shipped.read_text() == out.read_text()
