@@ -1,0 +1,273 @@
+"""
+Closed-form inverse kinematics of the 3D arm (appendix A) and the planar arm (appendix B).
+
+3D arm, q = (thz, thy, thx, the), eq. (A.1). The hand is e = R1 ([0, -L1, 0] +
+Rz(the) [0, -L2, 0]) with R1 = Rz(thz) Ry(thy) Rx(thx) (eqs. (A.4)-(A.5)), so in the
+upper-arm frame the upper arm is -y, the elbow axis z and the forearm direction
+(sin the, -cos the, 0). From body-frame shoulder S, elbow E and hand (or wrist) H:
+
+* upper-arm direction n_u = (E - S)/|E - S| = -R1 e_y            (2 dof)
+* elbow angle the = atan2(|n_u x n_f|, n_u . n_f), n_f = (H - E)/|H - E|   (1 dof)
+* forearm plane: R1 e_x = (n_f - cos(the) n_u) / sin(the)          (1 dof)
+
+which fixes R1 = [R1 e_x, -n_u, R1 e_x x (-n_u)]; the shoulder angles are its z-y-x Euler
+angles. Singularities and ambiguities, and how they are resolved:
+
+* Straight arm (sin the < ``straight_tol``): the roll of the upper arm about its own axis is
+  unobservable; R1 e_x is interpolated in time between the nearest frames before and after
+  where it is observed (carried over from one side at the ends of the track), and
+  re-orthogonalised to the current n_u.
+* Gimbal lock of the z-y-x angles (cos thy < ``gimbal_tol``): thz is carried over from the
+  previous frame and thx solved for.
+* Every posture has four angle sets: the two z-y-x Euler branches (thz + pi, pi - thy,
+  thx + pi) and the elbow mirror (R1 Ry(pi), -the). Frame by frame the set nearest to the
+  previous frame (the first frame: nearest ``q_ref``) is chosen, and angles are unwrapped
+  (shifted by multiples of 2 pi) for continuity, so a trajectory is continuous through
+  +-pi and through a straightening elbow.
+
+Only directions are used, so the result does not depend on the tracked segment lengths;
+``fk(ik(points))`` reproduces the points exactly when the segment lengths equal the model's.
+
+Planar arm, q = (th1, th2), eq. (B.1): e = (-L1 cos th1 - L2 cos(th1 + th2),
+-L1 sin th1 - L2 sin(th1 + th2)) in the sagittal (x, z) plane, so th1 = atan2(-u_z, -u_x)
+and th1 + th2 = atan2(-f_z, -f_x) of the upper-arm and forearm vectors projected onto it.
+"""
+import math
+
+import numpy as np
+
+#: default reference posture: arm hanging at the side, elbow slightly flexed (rad)
+Q_REF_3D = (0.0, 0.0, 0.5 * math.pi, 0.1)
+#: planar arm hanging (th1 = pi/2 puts the upper arm along -z, eq. (B.1))
+Q_REF_2D = (0.5 * math.pi, 0.0)
+#: sin(the) below which the upper-arm roll counts as unobservable (about 1 degree)
+STRAIGHT_TOL = 0.0175
+#: cos(thy) below which the z-y-x angles count as gimbal-locked
+GIMBAL_TOL = 1e-6
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _as_frames(*arrays):
+    out = [np.asarray(a, dtype=float) for a in arrays]
+    single = out[0].ndim == 1
+    out = [np.atleast_2d(a) for a in out]
+    shapes = {a.shape for a in out}
+    if len(shapes) != 1 or out[0].shape[-1] != 3 or out[0].ndim != 2:
+        raise ValueError(f'points must all be (T, 3) or (3,), got {sorted(shapes)}')
+    return out, single
+
+
+def _unit(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        return v / n
+
+
+def _near(angle, ref):
+    """Shift ``angle`` by a multiple of 2 pi to lie within pi of ``ref``."""
+    return angle - _TWO_PI * math.floor((angle - ref) / _TWO_PI + 0.5)
+
+
+def _euler_zyx(rot):
+    """z-y-x angles (a, b, c) with rot = Rz(a) Ry(b) Rx(c); b in [-pi/2, pi/2]."""
+    b = np.arctan2(-rot[:, 2, 0], np.hypot(rot[:, 0, 0], rot[:, 1, 0]))
+    a = np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
+    c = np.arctan2(rot[:, 2, 1], rot[:, 2, 2])
+    return a, b, c
+
+
+def _x_given_zy(rot, a, b):
+    """Return thx solving Rx(c) = Ry(b)^T Rz(a)^T rot (used at gimbal lock)."""
+    ca_, sa = math.cos(a), math.sin(a)
+    cb, sb = math.cos(b), math.sin(b)
+    rz_t = np.array([[ca_, sa, 0.0], [-sa, ca_, 0.0], [0.0, 0.0, 1.0]])
+    ry_t = np.array([[cb, 0.0, -sb], [0.0, 1.0, 0.0], [sb, 0.0, cb]])
+    m = ry_t @ rz_t @ rot
+    return math.atan2(m[2, 1], m[2, 2])
+
+
+def _fill_roll(rx, n_u, observed):
+    """Forearm-plane axis R1 e_x at straight-arm frames from the nearest observed frame."""
+    n = rx.shape[0]
+    out = rx.copy()
+    missing = ~observed
+    if not np.any(missing):
+        return out
+    idx = np.flatnonzero(observed)
+    if idx.size:
+        frames = np.arange(n)
+        prev = np.searchsorted(idx, frames, side='right') - 1
+        nxt = np.clip(prev + 1, 0, idx.size - 1)
+        has_prev = prev >= 0
+        i_prev = idx[np.clip(prev, 0, None)]
+        i_next = idx[np.where(has_prev, np.clip(prev + 1, 0, idx.size - 1), nxt)]
+        has_next = i_next > np.arange(n)
+        a = rx[np.where(has_prev, i_prev, i_next)]
+        b = rx[i_next]
+        # both sides observed: interpolate in time (the elbow may pass through straight,
+        # flipping the measured axis: align the later one with the earlier one first)
+        b = np.where(np.einsum('ti,ti->t', a, b)[:, None] < 0.0, -b, b)
+        span = np.maximum(i_next - i_prev, 1)
+        w = np.where(has_prev & has_next, (frames - i_prev) / span, 0.0)[:, None]
+        cand = (1.0 - w) * a + w * b
+    else:
+        cand = np.broadcast_to(np.array([1.0, 0.0, 0.0]), rx.shape)
+    cand = cand - np.einsum('ti,ti->t', cand, n_u)[:, None] * n_u
+    bad = np.linalg.norm(cand, axis=-1) < 1e-6
+    if np.any(bad):   # carried axis parallel to the upper arm: any perpendicular will do
+        for trial in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])):
+            alt = trial - (n_u[bad] @ trial)[:, None] * n_u[bad]
+            ok = np.linalg.norm(alt, axis=-1) > 1e-6
+            sel = np.flatnonzero(bad)[ok]
+            cand[sel] = alt[ok]
+            bad[sel] = False
+    out[missing] = _unit(cand)[missing]
+    return out
+
+
+def ik_arm3d(shoulder, elbow, hand, straight_tol=STRAIGHT_TOL, gimbal_tol=GIMBAL_TOL,
+             q_ref=Q_REF_3D):
+    """
+    Joint angles of the 3D arm from shoulder, elbow and hand points (closed form).
+
+    Parameters
+    ----------
+    shoulder, elbow, hand : array_like
+        (T, 3) or (3,) body-frame positions (m); frames in time order. ``hand`` may be the
+        wrist: only the forearm direction is used.
+    straight_tol : float
+        sin(the) below which the upper-arm roll is carried over from the nearest frame where
+        the elbow is bent (the roll is unobservable at a straight arm).
+    gimbal_tol : float
+        cos(thy) below which thz is carried over from the previous frame.
+    q_ref : array_like, shape (4,)
+        Posture the first frame's angles are chosen nearest to (default: hanging arm).
+
+    Returns
+    -------
+    numpy.ndarray
+        (T, 4) or (4,) angles (thz, thy, thx, the), eq. (A.1), continuous in time; NaN rows
+        where a point is missing or two points coincide.
+
+    """
+    (s, e, h), single = _as_frames(shoulder, elbow, hand)
+    n = s.shape[0]
+    n_u = _unit(e - s)
+    n_f = _unit(h - e)
+    valid = np.all(np.isfinite(n_u), axis=1) & np.all(np.isfinite(n_f), axis=1)
+    q = np.full((n, 4), np.nan)
+    if not np.any(valid):
+        return q[0] if single else q
+    n_u, n_f = n_u[valid], n_f[valid]
+    cos_e = np.clip(np.einsum('ti,ti->t', n_u, n_f), -1.0, 1.0)
+    perp = n_f - cos_e[:, None] * n_u
+    sin_e = np.linalg.norm(perp, axis=1)
+    the = np.arctan2(sin_e, cos_e)
+    observed = sin_e >= max(float(straight_tol), 1e-12)
+    rx = np.zeros_like(perp)
+    rx[observed] = perp[observed] / sin_e[observed, None]
+    rx = _fill_roll(rx, n_u, observed)
+    ry = -n_u
+    rz = np.cross(rx, ry)
+    rot = np.stack([rx, ry, rz], axis=-1)
+    mirror = rot * np.array([-1.0, 1.0, -1.0])    # R1 Ry(pi): the elbow-mirrored posture
+    cands = []
+    for r_mat, sign in ((rot, 1.0), (mirror, -1.0)):
+        a, b, c = _euler_zyx(r_mat)
+        cands.append((a, b, c, sign * the, r_mat))
+    locked = np.hypot(rot[:, 0, 0], rot[:, 1, 0]) < gimbal_tol
+    prev = [float(v) for v in q_ref]
+    out = np.empty((n_u.shape[0], 4))
+    for t in range(n_u.shape[0]):
+        best, best_d = None, math.inf
+        for a, b, c, el, r_mat in cands:
+            options = [(float(a[t]), float(b[t]), float(c[t]))]
+            options.append((options[0][0] + math.pi, math.pi - options[0][1],
+                            options[0][2] + math.pi))
+            if locked[t]:
+                options = []
+                for bb in (float(b[t]), math.pi - float(b[t])):
+                    aa = prev[0]
+                    options.append((aa, bb, _x_given_zy(r_mat[t], aa, bb)))
+            for aa, bb, cc in options:
+                cand = (_near(aa, prev[0]), _near(bb, prev[1]), _near(cc, prev[2]),
+                        float(el[t]))
+                d = sum((x - y) ** 2 for x, y in zip(cand, prev))
+                if d < best_d:
+                    best, best_d = cand, d
+        out[t] = best
+        prev = list(best)
+    q[valid] = out
+    return q[0] if single else q
+
+
+def ik_arm2d(shoulder, elbow, hand, q_ref=Q_REF_2D):
+    """
+    Joint angles of the planar arm (appendix B) from body-frame arm points.
+
+    Parameters
+    ----------
+    shoulder, elbow, hand : array_like
+        (T, 3) or (3,) body-frame positions (m), x forward, z up; the y coordinate is
+        ignored (projection onto the sagittal plane of Fig. 2.11).
+    q_ref : array_like, shape (2,)
+        Posture the first frame is chosen nearest to (default: arm hanging, th1 = pi/2).
+
+    Returns
+    -------
+    numpy.ndarray
+        (T, 2) or (2,) angles (th1, th2) of eq. (B.1), unwrapped over time; NaN where a
+        point is missing or a projected segment has zero length.
+
+    """
+    (s, e, h), single = _as_frames(shoulder, elbow, hand)
+    u = (e - s)[:, [0, 2]]
+    f = (h - e)[:, [0, 2]]
+    ok = (np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(f), axis=1)
+          & (np.linalg.norm(u, axis=1) > 1e-9) & (np.linalg.norm(f, axis=1) > 1e-9))
+    q = np.full((s.shape[0], 2), np.nan)
+    if np.any(ok):
+        th1 = np.arctan2(-u[ok, 1], -u[ok, 0])
+        phi = np.arctan2(-f[ok, 1], -f[ok, 0])
+        th2 = np.angle(np.exp(1j * (phi - th1)))
+        ref = np.asarray(q_ref, dtype=float)
+        th1[0] = _near(float(th1[0]), float(ref[0]))
+        th2[0] = _near(float(th2[0]), float(ref[1]))
+        q[ok] = np.stack([np.unwrap(th1), np.unwrap(th2)], axis=1)
+    return q[0] if single else q
+
+
+def arm_angles(points, action, **kwargs):
+    """
+    Joint angles of the model used for an action (3D arm for reach, planar for punch).
+
+    Parameters
+    ----------
+    points : dict
+        'shoulder', 'elbow', 'hand' (and optionally 'wrist') -> (T, 3) body-frame points
+        (:func:`ocr_nodes.core.bodyframe.arm_points`). Where the hand is missing the wrist
+        gives the forearm direction.
+    action : {'reach', 'punch'}
+        Selects :func:`ik_arm3d` or :func:`ik_arm2d`.
+    **kwargs
+        Passed on to the IK function.
+
+    Returns
+    -------
+    numpy.ndarray
+        (T, 4) or (T, 2) joint angles.
+
+    """
+    hand = np.asarray(points['hand'], dtype=float)
+    if 'wrist' in points:
+        wrist = np.asarray(points['wrist'], dtype=float)
+        missing = ~np.all(np.isfinite(hand), axis=-1)
+        if np.any(missing):
+            hand = hand.copy()
+            hand[missing] = wrist[missing]
+    if action == 'reach':
+        return ik_arm3d(points['shoulder'], points['elbow'], hand, **kwargs)
+    if action == 'punch':
+        return ik_arm2d(points['shoulder'], points['elbow'], hand, **kwargs)
+    raise ValueError(f"unknown action {action!r}; expected 'reach' or 'punch'")
