@@ -54,3 +54,22 @@ def test_optional_joints_are_dropped_not_the_frame():
     assert gate.counts['unknown_joint'] == 1 and gate.counts['nonfinite_joint'] == 1
     gate.forget('0')
     assert gate.accept('0', 0.5, 'w', NAMES, POS)[1] is None     # forgotten body restarts
+
+
+def test_marker_grouping_and_joint_map():
+    from ocr_nodes.core.skeleton import group_markers, parse_joint_map
+    jm = parse_joint_map([])
+    assert jm[12] == 'r_shoulder' and jm[15] == 'r_hand' and jm[5] == 'l_shoulder'
+    assert parse_joint_map(['3:r_hand', '4: r_elbow']) == {3: 'r_hand', 4: 'r_elbow'}
+    for bad in (['r_hand'], ['x:r_hand'], ['3:']):
+        try:
+            parse_joint_map(bad)
+        except ValueError as exc:
+            assert repr(bad[0]) in str(exc)
+        else:
+            raise AssertionError(f'{bad} accepted')
+    markers = [(112, 1.0, 'cam', (1, 2, 3)), (115, 1.1, 'cam', (4, 5, 6)),
+               (212, 1.0, 'cam', (7, 8, 9)), (199, 1.0, 'cam', (0, 0, 0))]
+    out = group_markers(markers, jm)
+    assert out == [('1', 1.1, 'cam', ['r_shoulder', 'r_hand'], [(1, 2, 3), (4, 5, 6)]),
+                   ('2', 1.0, 'cam', ['r_shoulder'], [(7, 8, 9)])]

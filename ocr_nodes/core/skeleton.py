@@ -170,3 +170,64 @@ class FrameGate:
         self.last_stamp[body_id] = stamp
         self.counts['accepted'] += 1
         return SkeletonFrame(body_id, float(stamp), frame_id, joints, confs), None
+
+
+#: Azure Kinect Body Tracking SDK joint ids (k4abt_joint_id_t) -> REP-155 style names
+AZURE_KINECT_JOINTS = {
+    0: 'pelvis', 1: 'spine_navel', 2: 'spine_chest', 3: 'neck', 4: 'l_clavicle',
+    5: 'l_shoulder', 6: 'l_elbow', 7: 'l_wrist', 8: 'l_hand', 9: 'l_handtip', 10: 'l_thumb',
+    11: 'r_clavicle', 12: 'r_shoulder', 13: 'r_elbow', 14: 'r_wrist', 15: 'r_hand',
+    16: 'r_handtip', 17: 'r_thumb', 18: 'l_hip', 19: 'l_knee', 20: 'l_ankle', 21: 'l_foot',
+    22: 'r_hip', 23: 'r_knee', 24: 'r_ankle', 25: 'r_foot', 26: 'head', 27: 'nose',
+    28: 'l_eye', 29: 'l_ear', 30: 'r_eye', 31: 'r_ear',
+}
+
+
+def parse_joint_map(entries):
+    """
+    Parse ``["12:r_shoulder", ...]`` into {12: 'r_shoulder'}; empty = Azure Kinect map.
+
+    Raises ValueError naming the first malformed entry.
+    """
+    if not entries:
+        return dict(AZURE_KINECT_JOINTS)
+    out = {}
+    for e in entries:
+        key, sep, name = str(e).partition(':')
+        if not sep or not key.strip().lstrip('-').isdigit() or not name.strip():
+            raise ValueError(f'joint map entry {e!r} is not "<marker id>:<joint name>"')
+        out[int(key)] = name.strip()
+    return out
+
+
+def group_markers(markers, joint_map, id_stride=100):
+    """
+    Group skeleton markers (Azure Kinect ROS driver style) into per-body raw frames.
+
+    Parameters
+    ----------
+    markers
+        iterable of (marker_id, stamp_s, frame_id, (x, y, z)); the driver numbers markers
+        ``body_id * id_stride + joint_id``
+    joint_map
+        joint id -> joint name (see :func:`parse_joint_map`)
+    id_stride
+        marker ids per body
+
+    Returns
+    -------
+    list of (body_id, stamp, frame_id, names, positions), one per body, for
+    :meth:`FrameGate.accept`; markers with unmapped joint ids are left out.
+
+    """
+    bodies = {}
+    for marker_id, stamp, frame_id, xyz in markers:
+        body, joint = divmod(int(marker_id), int(id_stride))
+        name = joint_map.get(joint)
+        if name is None:
+            continue
+        b = bodies.setdefault(body, [stamp, frame_id, [], []])
+        b[0] = max(b[0], stamp)
+        b[2].append(name)
+        b[3].append(tuple(xyz))
+    return [(str(k), v[0], v[1], v[2], v[3]) for k, v in sorted(bodies.items())]

@@ -1,0 +1,115 @@
+"""
+Online ingest of validated skeleton frames: body frame, arm angles, shoulder-relative hand.
+
+The offline path (:mod:`ocr_nodes.core.fit`) processes a whole segment at once; online, each
+frame is processed as it arrives, with per-body memory so that joint angles stay continuous
+(the inverse kinematics picks the angle set nearest the previous frame's, thesis appendix A)
+and joint velocities come from consecutive frames. The body frame is the thesis's (sec.
+3.2): x forward, y to the body's left, z up, origin at the shoulder of the modelled arm.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from ocr_nodes.core.bodyframe import arm_points, body_frame
+from ocr_nodes.core.ik import ik_arm3d, Q_REF_3D
+
+
+def arm_joint_names(side='r'):
+    """Return the REP-155 style joint names of the 3D arm, in the order of eq. (A.1)."""
+    return (f'{side}_shoulder_z', f'{side}_shoulder_y', f'{side}_shoulder_x', f'{side}_elbow')
+
+
+@dataclass(frozen=True)
+class ArmSample:
+    """
+    One processed frame of one body.
+
+    Attributes
+    ----------
+    stamp
+        measurement time (s)
+    q
+        (4,) joint angles (thz, thy, thx, the), eq. (A.1), continuous in time
+    qd
+        (4,) joint velocities from the previous frame (zeros on a body's first frame)
+    hand
+        (3,) hand (or wrist) position relative to the shoulder in the body frame (m): the
+        observation y of eq. (4.1)
+    elbow
+        (3,) elbow position relative to the shoulder in the body frame (m)
+    upper_arm_length
+        tracked shoulder-elbow distance (m)
+    forearm_length
+        tracked elbow-hand distance (m)
+    rotation
+        (3, 3) rows are the body axes in the tracker frame
+    shoulder
+        (3,) shoulder position in the tracker frame
+
+    """
+
+    stamp: float
+    q: np.ndarray
+    qd: np.ndarray
+    hand: np.ndarray
+    elbow: np.ndarray
+    upper_arm_length: float
+    forearm_length: float
+    rotation: np.ndarray
+    shoulder: np.ndarray
+
+
+class ArmIngest:
+    """
+    Per-body online processing of :class:`ocr_nodes.core.skeleton.SkeletonFrame` objects.
+
+    Parameters
+    ----------
+    side
+        'r' or 'l': the arm modelled
+    up
+        the tracker frame's upward vertical
+
+    """
+
+    def __init__(self, side='r', up=(0.0, 0.0, 1.0)):
+        self.side = side
+        self.up = tuple(float(u) for u in up)
+        self.previous = {}
+
+    def forget(self, body_id):
+        """Drop a body's memory (it left the scene)."""
+        self.previous.pop(body_id, None)
+
+    def process(self, frame):
+        """
+        Process one validated frame; return an :class:`ArmSample` or None.
+
+        None when the arm's shoulder, elbow and hand/wrist are not all present or the
+        points are degenerate (coincident).
+        """
+        s = self.side
+        hand_name = f'{s}_hand' if frame.has(f'{s}_hand') else f'{s}_wrist'
+        if not frame.has(f'{s}_shoulder', f'{s}_elbow', hand_name):
+            return None
+        joints = {n: np.asarray(p, dtype=float)[None, :] for n, p in frame.joints.items()}
+        bf = body_frame(joints, side=s, up=self.up, per_frame=True)
+        pts, _ = arm_points(joints, side=s, frame=bf)
+        elbow, hand = pts['elbow'][0], pts[hand_name.split('_', 1)[1]][0]
+        prev = self.previous.get(frame.body_id)
+        q_ref = prev.q if prev is not None else Q_REF_3D
+        q = ik_arm3d(np.zeros(3), elbow, hand, q_ref=q_ref)
+        if not np.all(np.isfinite(q)):
+            return None
+        if prev is not None and frame.stamp > prev.stamp:
+            qd = (q - prev.q) / (frame.stamp - prev.stamp)
+        else:
+            qd = np.zeros(4)
+        sample = ArmSample(
+            stamp=frame.stamp, q=q, qd=qd, hand=hand, elbow=elbow,
+            upper_arm_length=float(np.linalg.norm(elbow)),
+            forearm_length=float(np.linalg.norm(hand - elbow)),
+            rotation=bf.rotation[0], shoulder=bf.origin[0])
+        self.previous[frame.body_id] = sample
+        return sample
