@@ -116,11 +116,11 @@ class SkeletonIngestNode(Node):
         hand_pub.publish(conversions.point_stamped(header, sample.hand))
 
     def on_skeleton(self, msg):
-        """Skeleton3D callback."""
+        """Handle one Skeleton3D message."""
         self.process_frame(*conversions.skeleton_fields(msg))
 
     def on_markers(self, msg):
-        """MarkerArray callback (Azure Kinect body tracking style)."""
+        """Handle a MarkerArray of skeleton joints (Azure Kinect body tracking style)."""
         markers = [(m.id, conversions.stamp_to_seconds(m.header.stamp), m.header.frame_id,
                     (m.pose.position.x, m.pose.position.y, m.pose.position.z))
                    for m in msg.markers]
