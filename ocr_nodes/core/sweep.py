@@ -1,0 +1,694 @@
+"""
+Sweeps of the cost weights and K-means clustering of the optimal trajectories.
+
+Thesis sec. 2.2.3 and 2.3: the forward optimal control problem (reaching, eq. (2.7), on the
+3D arm; punching, eq. (2.8), on the planar arm) is solved on a grid of log10 w_p x log10 w_v
+for several subjects (body heights and masses), and the optimal hand trajectories are
+clustered with K-means (Figs. 2.6, 2.7 for reaching, Fig. 2.14 for punching). Two weight
+vectors are "close" when they fall into the same cluster; the cluster map of the default
+subject is shipped in ``config/cluster_map_<action>.json``.
+
+Features of one optimal trajectory (what is clustered): the hand displacement from its
+start position, divided by the initial hand-target distance, sampled at ``n_samples``
+equally spaced points of the normalised time t / tf (flattened), followed by
+``duration_weight * tf`` (tf in s). Scaling by the initial distance makes trajectories of
+subjects with different arm lengths comparable (as the scaled position error of Fig. 2.2 and
+Table 2.1); normalised time with the duration keeps the velocity profile.
+
+The sweep is resumable: each solved cell is appended as one JSON line to a cache file, keyed
+by the action, the subject, the two log-weights and a fingerprint of the problem (start,
+target, number of grid points); a rerun skips the cells it finds. Cells are solved in
+parallel worker processes, each of which builds its solver once per subject.
+"""
+from dataclasses import asdict, dataclass, field
+import hashlib
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+
+import numpy as np
+
+REACH_LOG_WP = (0.0, 4.0)
+REACH_LOG_WV = (0.0, 3.0)
+PUNCH_LOG_WP = (0.0, 6.0)
+PUNCH_LOG_WV = (-1.0, 6.0)
+
+# Default problems. Reach (3D arm, q = thz, thy, thx, the): from the arm hanging at rest
+# at the side (an equilibrium, so that "no movement" costs nothing, as for w_p < 1 in
+# sec. 2.2.3) to a target in front of the body below shoulder height, 0.63 m from the
+# start hand position for the default subject (thesis: targets 60-70 cm away). Punch
+# (planar arm, q = th1, th2): from a guard (upper arm 100 degrees below the backward
+# horizontal, i.e. 10 degrees forward of vertical, elbow flexed 140 degrees, hand at the chin)
+# to a target straight ahead at shoulder height.
+DEFAULT_REACH_START = (0.0, 0.0, math.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0)
+DEFAULT_REACH_TARGET = (0.35, -0.1, -0.25)
+DEFAULT_PUNCH_START = (math.radians(100.0), math.radians(140.0), 0.0, 0.0)
+DEFAULT_PUNCH_TARGET = (0.6, 0.0)
+
+FEATURES_DESCRIPTION = (
+    'hand displacement from the start, divided by the initial hand-target distance, at {n} '
+    'equally spaced points of normalised time t/tf (flattened), then {w} * tf (s); K-means '
+    '(scikit-learn, n_init={n_init}, random_state={seed}) on all successful cells of all '
+    'subjects; labels ordered by the mean log10 w_p, then log10 w_v, of their members; -1 = '
+    'solver failed')
+
+
+def grid_axis(start, stop, step):
+    """
+    Inclusive, evenly spaced axis of log10 weights.
+
+    Parameters
+    ----------
+    start, stop, step : float
+        First value, last value (included when on the grid) and spacing (> 0).
+
+    Returns
+    -------
+    tuple of float
+        Values rounded to 9 decimals, so that cache keys are reproducible.
+
+    """
+    if not step > 0.0:
+        raise ValueError(f'step must be positive, got {step}')
+    if stop < start:
+        raise ValueError(f'empty axis {start}..{stop}')
+    count = int(math.floor((stop - start) / step + 1e-9)) + 1
+    return tuple(round(start + i * step, 9) for i in range(count))
+
+
+def default_problem(action):
+    """
+    Return the default start state and target of an action.
+
+    Parameters
+    ----------
+    action : str
+        'reach' or 'punch'.
+
+    Returns
+    -------
+    tuple
+        ``(start, target)``: start state x0 (2 nq,) and target hand position, m.
+
+    """
+    if action == 'reach':
+        return DEFAULT_REACH_START, DEFAULT_REACH_TARGET
+    if action == 'punch':
+        return DEFAULT_PUNCH_START, DEFAULT_PUNCH_TARGET
+    raise ValueError(f"unknown action {action!r}; expected 'reach' or 'punch'")
+
+
+@dataclass(frozen=True)
+class SweepCell:
+    """One grid cell: subject and log10 weights, with its indices on the grid."""
+
+    action: str
+    height: float
+    mass: float
+    log_wp: float
+    log_wv: float
+    i: int
+    j: int
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """
+    Definition of a sweep: action, weight grid, subjects and the problem solved.
+
+    Attributes
+    ----------
+    action : str
+        'reach' (eq. (2.7), 3D arm) or 'punch' (eq. (2.8), planar arm).
+    log_wp, log_wv : tuple of float
+        Grid axes of log10 w_p and log10 w_v.
+    subjects : tuple of tuple
+        ``(height_m, mass_kg)`` pairs; the first is the subject of the cluster map.
+    start : tuple of float
+        Start state x0 = (q, qd).
+    target : tuple of float
+        Target hand position c, m.
+    n_points : int
+        Number of time grid points M of the transcription.
+
+    """
+
+    action: str
+    log_wp: tuple
+    log_wv: tuple
+    subjects: tuple
+    start: tuple
+    target: tuple
+    n_points: int = 101
+
+    def __post_init__(self):
+        default_problem(self.action)  # validates the action
+        if not self.subjects:
+            raise ValueError('a sweep needs at least one subject')
+        nq = 4 if self.action == 'reach' else 2
+        if len(self.start) != 2 * nq or len(self.target) != (3 if nq == 4 else 2):
+            raise ValueError(f'{self.action}: start must have {2 * nq} entries and target '
+                             f'{3 if nq == 4 else 2}')
+
+    @property
+    def fingerprint(self):
+        """Short hash of what changes the optimal trajectories (not the grid itself)."""
+        text = json.dumps([self.action, [round(v, 12) for v in self.start],
+                           [round(v, 12) for v in self.target], int(self.n_points)])
+        return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+    def cells(self):
+        """
+        List all cells, grouped by subject.
+
+        Returns
+        -------
+        list of SweepCell
+            ``len(subjects) * len(log_wp) * len(log_wv)`` cells.
+
+        """
+        return [SweepCell(self.action, float(h), float(m), float(a), float(b), i, j)
+                for h, m in self.subjects
+                for i, a in enumerate(self.log_wp)
+                for j, b in enumerate(self.log_wv)]
+
+    def key(self, cell):
+        """Return the cache key of a cell."""
+        return (f'{self.fingerprint}|{cell.action}|{cell.height:.4f}|{cell.mass:.3f}|'
+                f'{cell.log_wp:.6f}|{cell.log_wv:.6f}')
+
+
+def _default_solver_factory(action, height, mass, n_points):
+    """Build the forward solver of one subject (imports the solver lazily)."""
+    from ocr_nodes.core.anthropometrics import arm_params
+    from ocr_nodes.core.forward import CubicOCP
+    params = arm_params(height, mass)
+    if action == 'reach':
+        from ocr_nodes.core.arm3d import Arm3D
+        arm = Arm3D(params)
+    else:
+        from ocr_nodes.core.arm2d import Arm2D
+        arm = Arm2D(params)
+    return CubicOCP(arm, action=action, M=n_points)
+
+
+def solve_cell(solver, spec, cell):
+    """
+    Solve the forward problem of one cell and return its cache record.
+
+    Parameters
+    ----------
+    solver : object
+        Built forward solver with ``solve(x0, target, w_p, w_v, warm=None)`` returning a
+        ForwardSolution (:class:`ocr_nodes.core.forward.CubicOCP`).
+    spec : SweepSpec
+        The sweep.
+    cell : SweepCell
+        The cell.
+
+    Returns
+    -------
+    dict
+        JSON-serialisable record (key, subject, weights, success, message, tf, cost,
+        cost terms, solve time, time grid and hand path).
+
+    """
+    w_p = 10.0 ** cell.log_wp
+    w_v = 10.0 ** cell.log_wv
+    start = time.perf_counter()
+    try:
+        sol = solver.solve(np.asarray(spec.start, dtype=float),
+                           np.asarray(spec.target, dtype=float), w_p, w_v)
+    except Exception as exc:  # a solver crash is a failed cell, not a failed sweep
+        return {'key': spec.key(cell), **asdict(cell), 'success': False,
+                'message': f'{type(exc).__name__}: {exc}', 'tf': float('nan'),
+                'cost': float('nan'), 'cost_terms': {},
+                'solve_ms': 1e3 * (time.perf_counter() - start), 't': [], 'hand': []}
+    hand = np.asarray(sol.hand, dtype=float)
+    t = np.asarray(sol.t, dtype=float)
+    ok = bool(sol.success) and bool(np.all(np.isfinite(hand))) and float(sol.tf) > 0.0
+    return {
+        'key': spec.key(cell), **asdict(cell), 'success': ok, 'message': str(sol.message),
+        'tf': float(sol.tf), 'cost': float(sol.cost),
+        'cost_terms': {k: float(v) for k, v in dict(sol.cost_terms).items()},
+        'solve_ms': float(sol.solve_ms), 't': t.tolist(), 'hand': hand.tolist(),
+    }
+
+
+# ---------------------------------------------------------------------- worker processes
+_WORKER = {}
+
+
+def _worker_init(spec, factory):
+    _WORKER.clear()
+    _WORKER.update(spec=spec, factory=factory, solvers={})
+
+
+def _worker_solve(cell):
+    solvers = _WORKER['solvers']
+    subject = (cell.height, cell.mass)
+    if subject not in solvers:  # built once per subject and process
+        solvers[subject] = _WORKER['factory'](cell.action, cell.height, cell.mass,
+                                              _WORKER['spec'].n_points)
+    return solve_cell(solvers[subject], _WORKER['spec'], cell)
+
+
+class ProgressBar:
+    """
+    Plain text progress bar on a stream (stderr by default), no dependency.
+
+    Parameters
+    ----------
+    total : int
+        Number of items.
+    stream : file-like, optional
+        Where to draw; ``None`` disables the bar.
+    label : str
+        Text in front of the bar.
+
+    """
+
+    def __init__(self, total, stream=sys.stderr, label='sweep', width=30):
+        self.total = max(int(total), 0)
+        self.stream = stream
+        self.label = label
+        self.width = width
+        self.done = 0
+        self.failed = 0
+        self._start = time.perf_counter()
+        self._last_draw = -1.0
+        self._tty = bool(getattr(stream, 'isatty', lambda: False)())
+
+    def update(self, n=1, failed=0):
+        """Advance by ``n`` items (``failed`` of them failed) and redraw."""
+        self.done += n
+        self.failed += failed
+        if self.stream is None:
+            return
+        now = time.perf_counter()
+        if not self._tty and self.done < self.total and now - self._last_draw < 5.0:
+            return  # a log file gets a line every 5 s, a terminal every update
+        self._last_draw = now
+        frac = self.done / self.total if self.total else 1.0
+        filled = int(round(self.width * frac))
+        elapsed = now - self._start
+        rate = elapsed / self.done if self.done else 0.0
+        eta = rate * (self.total - self.done)
+        bar = '#' * filled + '.' * (self.width - filled)
+        line = (f'{self.label} [{bar}] {self.done}/{self.total} {100 * frac:3.0f}% '
+                f'{rate:5.2f} s/cell ETA {int(eta) // 60}:{int(eta) % 60:02d} '
+                f'failed {self.failed}')
+        self.stream.write('\r' + line if self._tty else line + '\n')
+        self.stream.flush()
+
+    def close(self):
+        """Finish the line."""
+        if self.stream is not None and self._tty:
+            self.stream.write('\n')
+            self.stream.flush()
+
+
+def load_cache(path):
+    """
+    Read a sweep cache (JSON lines); truncated or malformed lines are skipped.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Cache file; a missing file is an empty cache.
+
+    Returns
+    -------
+    dict
+        key -> record (the last record of a key wins).
+
+    """
+    records = {}
+    if not os.path.exists(path):
+        return records
+    with open(path, encoding='utf-8') as handle:
+        for line in handle:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # e.g. the last line of an interrupted run
+            if isinstance(record, dict) and 'key' in record:
+                records[record['key']] = record
+    return records
+
+
+@dataclass
+class SweepRun:
+    """Outcome of :func:`run_sweep`: the records of all cells and the timing."""
+
+    spec: SweepSpec
+    records: list
+    solved: int
+    reused: int
+    wall_s: float
+    jobs: int
+    solve_ms: list = field(default_factory=list)
+
+
+def run_sweep(spec, cache_path, jobs=1, resume=True, progress=sys.stderr,
+              solver_factory=_default_solver_factory):
+    """
+    Solve every cell of a sweep, in parallel, appending each result to the cache.
+
+    Parameters
+    ----------
+    spec : SweepSpec
+        The sweep.
+    cache_path : str or os.PathLike
+        JSON-lines cache; created if missing.
+    jobs : int
+        Number of worker processes (1 = solve in this process).
+    resume : bool
+        Reuse the cells found in the cache; if False an existing cache is renamed to
+        ``<cache>.bak`` first and everything is solved again.
+    progress : file-like or None
+        Stream of the progress bar.
+    solver_factory : callable
+        ``factory(action, height, mass, n_points) -> solver``; must be picklable (a
+        module-level function) when ``jobs > 1``.
+
+    Returns
+    -------
+    SweepRun
+        Records in the order of ``spec.cells()``.
+
+    """
+    cache_path = os.fspath(cache_path)
+    directory = os.path.dirname(cache_path)
+    if directory:
+        os.makedirs(directory, exist_ok=True)
+    if not resume and os.path.exists(cache_path):
+        os.replace(cache_path, cache_path + '.bak')
+    cached = load_cache(cache_path)
+    cells = spec.cells()
+    todo = [c for c in cells if spec.key(c) not in cached]
+    bar = ProgressBar(len(todo), stream=progress if todo else None,
+                      label=f'{spec.action} sweep')
+    start = time.perf_counter()
+    solve_ms = []
+    jobs = max(1, min(int(jobs), len(todo))) if todo else 1
+    with open(cache_path, 'a', encoding='utf-8') as out:
+        def store(record):
+            out.write(json.dumps(record) + '\n')
+            out.flush()
+            cached[record['key']] = record
+            solve_ms.append(record['solve_ms'])
+            bar.update(1, failed=0 if record['success'] else 1)
+
+        if todo and jobs == 1:
+            _worker_init(spec, solver_factory)
+            for cell in todo:
+                store(_worker_solve(cell))
+        elif todo:
+            method = 'fork' if 'fork' in multiprocessing.get_all_start_methods() else 'spawn'
+            ctx = multiprocessing.get_context(method)
+            with ctx.Pool(jobs, initializer=_worker_init,
+                          initargs=(spec, solver_factory)) as pool:
+                for record in pool.imap_unordered(_worker_solve, todo, chunksize=1):
+                    store(record)
+    if todo:
+        bar.close()
+    records = [cached[spec.key(c)] for c in cells]
+    return SweepRun(spec=spec, records=records, solved=len(todo),
+                    reused=len(cells) - len(todo), wall_s=time.perf_counter() - start,
+                    jobs=jobs, solve_ms=solve_ms)
+
+
+# ---------------------------------------------------------------------- features, K-means
+def trajectory_features(record, start_hand, target, n_samples=25, duration_weight=1.0):
+    """
+    Feature vector of one optimal trajectory (see the module docstring).
+
+    Parameters
+    ----------
+    record : dict
+        Cache record with ``t`` (M,), ``hand`` (M, d) and ``tf``.
+    start_hand : array_like
+        Hand position at t = 0, (d,) m.
+    target : array_like
+        Target hand position, (d,) m.
+    n_samples : int
+        Points of normalised time.
+    duration_weight : float
+        Weight of the duration tf (1/s).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(n_samples * d + 1,)`` features.
+
+    """
+    t = np.asarray(record['t'], dtype=float)
+    hand = np.asarray(record['hand'], dtype=float)
+    start_hand = np.asarray(start_hand, dtype=float)
+    scale = float(np.linalg.norm(np.asarray(target, dtype=float) - start_hand))
+    tf = float(record['tf'])
+    tau = np.linspace(0.0, 1.0, n_samples)
+    s = t / tf
+    disp = (hand - start_hand) / scale
+    sampled = np.stack([np.interp(tau, s, disp[:, d]) for d in range(disp.shape[1])], axis=-1)
+    return np.concatenate([sampled.ravel(), [duration_weight * tf]])
+
+
+def start_hand_position(action, height, mass, start):
+    """Hand position of the start state for a subject (3D arm for reach, planar for punch)."""
+    from ocr_nodes.core.anthropometrics import arm_params
+    params = arm_params(height, mass)
+    if action == 'reach':
+        from ocr_nodes.core.arm3d import Arm3D
+        return Arm3D(params).fk(np.asarray(start[:4], dtype=float))
+    from ocr_nodes.core.arm2d import Arm2D
+    return Arm2D(params).fk(np.asarray(start[:2], dtype=float))
+
+
+@dataclass(frozen=True)
+class Clustering:
+    """
+    K-means result over all successful cells of a sweep.
+
+    Attributes
+    ----------
+    labels : numpy.ndarray
+        (n_subjects, n_wp, n_wv) int labels, -1 where the solver failed.
+    k : int
+        Number of clusters.
+    variance_curve : tuple of float
+        Normalised within-cluster variance for 1..k_max clusters (Fig. 2.7).
+    subject_agreement : float
+        Fraction of weight cells (solved for every subject) where all subjects share the
+        label of the first subject.
+    features : numpy.ndarray
+        (n_ok, n_features) features of the successful cells.
+
+    """
+
+    labels: np.ndarray
+    k: int
+    variance_curve: tuple
+    subject_agreement: float
+    features: np.ndarray
+
+
+def cluster_sweep(run_or_records, spec, k=None, k_max=10, n_samples=25, duration_weight=1.0,
+                  random_state=0, n_init=10, threshold=0.05):
+    """
+    Cluster the optimal trajectories of a sweep with K-means (sec. 2.2.3).
+
+    Parameters
+    ----------
+    run_or_records : SweepRun or list of dict
+        Records in the order of ``spec.cells()``.
+    spec : SweepSpec
+        The sweep.
+    k : int or None
+        Number of clusters; None = the fewest clusters whose normalised within-cluster
+        variance is below ``threshold`` (the thesis's criterion, Fig. 2.7).
+    k_max : int
+        Largest number of clusters of the variance curve.
+    n_samples, duration_weight : int, float
+        Feature definition, :func:`trajectory_features`.
+    random_state, n_init : int
+        scikit-learn KMeans settings (fixed: the result is reproducible).
+    threshold : float
+        Variance fraction for the automatic choice of k.
+
+    Returns
+    -------
+    Clustering
+        Labels on the grid of every subject and the variance curve.
+
+    """
+    from sklearn.cluster import KMeans
+    records = getattr(run_or_records, 'records', run_or_records)
+    cells = spec.cells()
+    if len(records) != len(cells):
+        raise ValueError('records do not match the cells of the sweep')
+    starts = {(h, m): start_hand_position(spec.action, h, m, spec.start)
+              for h, m in spec.subjects}
+    ok = [n for n, r in enumerate(records) if r['success']]
+    if len(ok) < (k or 1):
+        raise ValueError(f'only {len(ok)} successful cells for k = {k} clusters')
+    feats = np.array([trajectory_features(records[n], starts[(cells[n].height,
+                                                              cells[n].mass)],
+                                          spec.target, n_samples, duration_weight)
+                      for n in ok])
+    total = float(np.sum((feats - feats.mean(axis=0)) ** 2))
+    curve = []
+    for kk in range(1, min(k_max, len(ok)) + 1):
+        km = KMeans(n_clusters=kk, random_state=random_state, n_init=n_init).fit(feats)
+        curve.append(float(km.inertia_) / total if total > 0 else 0.0)
+    if k is None:
+        k = next((kk for kk, v in enumerate(curve, start=1) if v < threshold), len(curve))
+    km = KMeans(n_clusters=k, random_state=random_state, n_init=n_init).fit(feats)
+    raw = km.labels_
+    # canonical order: by mean log10 w_p, then mean log10 w_v of the members
+    order = sorted(range(k), key=lambda c: (
+        np.mean([cells[ok[n]].log_wp for n in np.flatnonzero(raw == c)]),
+        np.mean([cells[ok[n]].log_wv for n in np.flatnonzero(raw == c)])))
+    relabel = {old: new for new, old in enumerate(order)}
+    shape = (len(spec.subjects), len(spec.log_wp), len(spec.log_wv))
+    labels = -np.ones(shape, dtype=int)
+    subject_index = {(float(h), float(m)): s for s, (h, m) in enumerate(spec.subjects)}
+    for n, lab in zip(ok, raw):
+        c = cells[n]
+        labels[subject_index[(c.height, c.mass)], c.i, c.j] = relabel[int(lab)]
+    solved_all = np.all(labels >= 0, axis=0)
+    same = np.all(labels == labels[:1], axis=0) & solved_all
+    agreement = float(same.sum() / solved_all.sum()) if solved_all.any() else float('nan')
+    return Clustering(labels=labels, k=k, variance_curve=tuple(curve),
+                      subject_agreement=agreement, features=feats)
+
+
+def cluster_map(spec, clustering, n_samples=25, duration_weight=1.0, n_init=10,
+                random_state=0, extra=None):
+    """
+    JSON-serialisable cluster map of the first subject of the sweep.
+
+    Parameters
+    ----------
+    spec : SweepSpec
+        The sweep.
+    clustering : Clustering
+        Result of :func:`cluster_sweep`.
+    n_samples, duration_weight, n_init, random_state : int, float
+        Settings used, for the description.
+    extra : dict, optional
+        More entries (timings, command line).
+
+    Returns
+    -------
+    dict
+        ``{"action", "log_wp", "log_wv", "labels" (len(log_wp) x len(log_wv)), "k",
+        "subject", "target", "start", "features", ...}``.
+
+    """
+    height, mass = spec.subjects[0]
+    out = {
+        'action': spec.action,
+        'log_wp': list(spec.log_wp),
+        'log_wv': list(spec.log_wv),
+        'labels': clustering.labels[0].tolist(),
+        'k': int(clustering.k),
+        'subject': {'height_m': float(height), 'mass_kg': float(mass)},
+        'target': list(spec.target),
+        'start': list(spec.start),
+        'features': FEATURES_DESCRIPTION.format(n=n_samples, w=duration_weight, n_init=n_init,
+                                                seed=random_state),
+        'n_points': int(spec.n_points),
+        'subjects': [{'height_m': float(h), 'mass_kg': float(m)} for h, m in spec.subjects],
+        'labels_by_subject': clustering.labels.tolist(),
+        'subject_agreement': clustering.subject_agreement,
+        'variance_curve': list(clustering.variance_curve),
+    }
+    if extra:
+        out.update(extra)
+    return out
+
+
+def write_cluster_map(path, cmap):
+    """Write a cluster map as JSON (one grid row per line, readable in a diff)."""
+    text = json.dumps(cmap, indent=1)
+    with open(path, 'w', encoding='utf-8') as handle:
+        handle.write(text + '\n')
+
+
+def plot_cluster_map(cmap, path, records=None):
+    """
+    Plot the cluster map (Figs. 2.6 / 2.14) and the variance curve (Fig. 2.7) to a PNG.
+
+    Parameters
+    ----------
+    cmap : dict
+        Cluster map (:func:`cluster_map`).
+    path : str or os.PathLike
+        Output PNG.
+    records : list of dict, optional
+        Records of the map subject in grid order; when given, a third panel shows the
+        hand paths coloured by cluster.
+
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    labels = np.asarray(cmap['labels'])
+    log_wp = np.asarray(cmap['log_wp'])
+    log_wv = np.asarray(cmap['log_wv'])
+    markers = 'osD^vP*Xh<>p'
+    colours = plt.get_cmap('tab10')
+    panels = 3 if records else 2
+    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.6))
+    ax = axes[0]
+    for c in range(int(cmap['k'])):
+        ii, jj = np.nonzero(labels == c)
+        ax.scatter(log_wp[ii], log_wv[jj], marker=markers[c % len(markers)],
+                   color=colours(c % 10), s=55, label=f'cluster {c}')
+    ii, jj = np.nonzero(labels < 0)
+    if len(ii):
+        ax.scatter(log_wp[ii], log_wv[jj], marker='x', color='k', s=40, label='failed')
+    ax.set_xlabel('log10 w_p')
+    ax.set_ylabel('log10 w_v')
+    subject = cmap['subject']
+    ax.set_title(f"{cmap['action']}: K-means, k = {cmap['k']} "
+                 f"(H = {subject['height_m']} m, m = {subject['mass_kg']} kg)", fontsize=9)
+    ax.legend(fontsize=7, loc='best')
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    curve = cmap.get('variance_curve', [])
+    ax.plot(np.arange(1, len(curve) + 1), curve, 'o-k')
+    ax.axhline(0.05, color='grey', ls='--', lw=0.8)
+    ax.set_xlabel('number of clusters')
+    ax.set_ylabel('normalised within-cluster variance')
+    ax.set_title('evaluation of clusters (cf. Fig. 2.7)', fontsize=9)
+    ax.grid(alpha=0.3)
+    if records:
+        ax = axes[2]
+        flat = labels.ravel()
+        for rec, lab in zip(records, flat):
+            if lab < 0 or not rec['hand']:
+                continue
+            hand = np.asarray(rec['hand'])
+            xy = (hand[:, 0], hand[:, 2]) if hand.shape[1] == 3 else (hand[:, 0], hand[:, 1])
+            ax.plot(*xy, color=colours(int(lab) % 10), lw=0.8, alpha=0.8)
+        target = cmap['target']
+        tx, tz = (target[0], target[2]) if len(target) == 3 else (target[0], target[1])
+        ax.plot(tx, tz, 'o', ms=10, mfc='lightgrey', mec='k')
+        ax.set_xlabel('x (m)')
+        ax.set_ylabel('z (m)')
+        ax.set_aspect('equal', adjustable='datalim')
+        ax.set_title('optimal hand paths (x-z), by cluster', fontsize=9)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
