@@ -113,3 +113,49 @@ class ArmIngest:
             rotation=bf.rotation[0], shoulder=bf.origin[0])
         self.previous[frame.body_id] = sample
         return sample
+
+
+def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
+    """
+    Replay a recorded track through the online path (gate + ingest), frame by frame.
+
+    This is exactly what the recognizer node does with live messages, so offline results
+    (``ocr recognize``) and online results agree on the same bag.
+
+    Parameters
+    ----------
+    track
+        :class:`ocr_nodes.core.bagio.SkeletonTrack`
+    side
+        arm modelled, 'r' or 'l'
+    gate
+        a :class:`ocr_nodes.core.skeleton.FrameGate` (default: requires shoulder, elbow and
+        hand of ``side``)
+    up
+        tracker vertical
+
+    Returns
+    -------
+    stamps : (T,) header stamps (s)
+    hands : (T, 3) shoulder-relative hand in the body frame; NaN rows for frames the gate
+        rejected or the ingest could not process (prediction-only steps)
+
+    """
+    from ocr_nodes.core.skeleton import FrameGate, GateConfig
+    if gate is None:
+        gate = FrameGate(GateConfig(required=(f'{side}_shoulder', f'{side}_elbow',
+                                              f'{side}_hand')))
+    ingest = ArmIngest(side=side, up=up)
+    hands = np.full((len(track), 3), np.nan)
+    names = list(track.joint_names)
+    for k in range(len(track)):
+        present = [j for j in range(len(names)) if np.all(np.isfinite(track.positions[k, j]))]
+        conf = track.confidences[k, present]
+        conf = conf if np.all(np.isfinite(conf)) else ()
+        frame, _ = gate.accept(track.body_id, float(track.stamps[k]), track.frame_id,
+                               [names[j] for j in present],
+                               [track.positions[k, j] for j in present], conf)
+        sample = ingest.process(frame) if frame is not None else None
+        if sample is not None:
+            hands[k] = sample.hand
+    return np.asarray(track.stamps, dtype=float), hands
