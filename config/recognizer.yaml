@@ -1,0 +1,20 @@
+# Parameters of the recognizer (ros2 run ocr_nodes recognizer --ros-args --params-file ...)
+recognizer:
+  ros__parameters:
+    primitives_file: ""        # primitive library YAML; "" = the shipped config/primitives.yaml
+    particles: 1000            # particles per body (N_s; 1000 in thesis sec. 4.3)
+    seed: 0                    # random seed; body b uses seed + crc32(b)
+    obs_std: 0.025             # m; hand observation noise per axis (Sigma_n = obs_std^2 I)
+    process_std_q: 0.05        # rad/sqrt(s); joint-angle process noise (Sigma_w)
+    process_std_qd: 0.6        # rad/s/sqrt(s); joint-velocity process noise (Sigma_w)
+    mean_dwell_steps: 0.0      # tau of eq. (4.2) in steps; 0 = the library's value (10)
+    height: 0.0                # m; subject height; 0 = library default
+    mass: 0.0                  # kg; subject mass; 0 = library default (70 kg, sec. 4.3)
+    nominal_rate: 30.0         # Hz; frame rate assumed for a body's first step
+    body_id: ""                # only this body (one recognizer per body); "" = all bodies
+    max_bodies: 4              # bodies tracked at once by this process
+    side: r                    # arm modelled: r or l
+    body_timeout: 5.0          # s; a body unseen this long is dropped
+    input_queue_depth: 5       # skeleton subscription depth
+    input_reliable: false      # true (with a large depth) to replay bags without loss
+    diagnostics_period: 1.0    # s between /diagnostics messages

@@ -1,0 +1,14 @@
+# Parameters of skeleton_ingest (ros2 run ocr_nodes skeleton_ingest --ros-args --params-file ...)
+skeleton_ingest:
+  ros__parameters:
+    side: r                    # arm to model: r or l
+    hand_joint: hand           # distal arm joint: hand, or wrist for trackers without hands
+    up: [0.0, 0.0, 1.0]        # upward vertical of the tracker frame (gravity along -up)
+    marker_topic: ""           # MarkerArray skeleton topic (Azure Kinect style); "" = off
+    marker_joint_map: [""]     # "id:name" entries; [""] = Azure Kinect Body Tracking ids
+    marker_id_stride: 100      # marker id = body_id * stride + joint id
+    max_abs_coordinate: 50.0   # m; farther coordinates are implausible and dropped
+    min_confidence: 0.1        # joints tracked with lower confidence are dropped
+    min_interval: 0.0          # s; frames of one body closer than this are bursts, dropped
+    body_timeout: 5.0          # s; a body unseen this long is forgotten
+    diagnostics_period: 1.0    # s between /diagnostics messages
