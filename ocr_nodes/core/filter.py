@@ -34,10 +34,11 @@ re-initialised from the observation by the model's ``sample_initial``.
 The filter knows nothing about arms: it works with any model object that has
 
 ``n_modes``, ``state_dim``, ``switching_matrix() -> (K, K)``, ``process_noise_chol() ->
-(nx, nx)``, ``predict(states (N, nx), modes (N,), memory) -> (x_hat (N, nx), memory,
-info dict)``, ``observe(states (N, nx)) -> (N, ny)`` and ``sample_initial(n, rng, y) ->
-(states, modes, memory)``.  ``memory`` is ``None``, an array with leading dimension N, or a
-tuple/dict of such arrays (e.g. warm starts); the filter reorders it with the ancestors.
+(nx, nx)`` (a Cholesky factor of Sigma_w, asked at every step), ``predict(states (N, nx),
+modes (N,), memory) -> (x_hat (N, nx), memory, info dict)``, ``observe(states (N, nx)) ->
+(N, ny)`` and ``sample_initial(n, rng, y) -> (states, modes, memory)``. ``memory`` is
+``None``, an array with leading dimension N, or a tuple/dict of such arrays (e.g. warm
+starts); the filter reorders it with the ancestors.
 """
 from dataclasses import dataclass, field
 import math
@@ -493,7 +494,6 @@ class IMMAuxiliaryParticleFilter:
                              % (self._transition.shape, k, k))
         if not np.allclose(self._transition.sum(axis=1), 1.0, atol=1e-9):
             raise ValueError('switching matrix rows must sum to 1')
-        self._chol_w = np.atleast_2d(np.asarray(model.process_noise_chol(), dtype=float))
         self.reset()
 
     # ---------------------------------------------------------------- state access
@@ -589,10 +589,12 @@ class IMMAuxiliaryParticleFilter:
         return total - math.log(n)
 
     def _propagate_noise(self, means):
-        if not np.any(self._chol_w):
+        # asked every step: the model may scale Sigma_w with a varying sampling interval
+        chol = np.atleast_2d(np.asarray(self.model.process_noise_chol(), dtype=float))
+        if not np.any(chol):
             return means.copy()
         eps = self.rng.standard_normal(means.shape)
-        return means + eps @ self._chol_w.T
+        return means + eps @ chol.T
 
     def step(self, y):
         """

@@ -1,0 +1,375 @@
+"""
+Offline recognition of a recorded skeleton track (thesis sec. 4.3 set-up).
+
+From a :class:`~ocr_nodes.core.bagio.SkeletonTrack`: the body frame and the shoulder-relative
+hand (sec. 3.2, :mod:`ocr_nodes.core.bodyframe`), the limb lengths measured on the track
+(the thesis builds the observation function g from the tracker's limb lengths), a subject
+height from them through Winter's fractions (L1 + L2 = 0.44 H), then the same
+:class:`~ocr_nodes.core.recognizer.Recognizer` as online, frame by frame. With a ground-truth
+stream the per-frame truth and the scores of :mod:`ocr_nodes.core.recognition_metrics`.
+"""
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ocr_nodes.core.anthropometrics import (
+    FOREARM_LENGTH_FRACTION, HAND_LENGTH_FRACTION, UPPER_ARM_LENGTH_FRACTION)
+from ocr_nodes.core.bodyframe import arm_points
+from ocr_nodes.core.recognition_metrics import score
+from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+
+ARM_LENGTH_FRACTION = UPPER_ARM_LENGTH_FRACTION + FOREARM_LENGTH_FRACTION + HAND_LENGTH_FRACTION
+
+
+@dataclass(frozen=True)
+class TrackObservations:
+    """
+    Recognizer input extracted from a track.
+
+    Attributes
+    ----------
+    times : numpy.ndarray, shape (T,)
+        Frame times from the first frame (s), from the header stamps.
+    hand : numpy.ndarray, shape (T, 3)
+        Hand relative to the shoulder in the body frame (NaN rows = missing).
+    upper_arm_m, lower_arm_m : float
+        Median shoulder-elbow and elbow-hand distances over the track (NaN if never seen).
+    height_m : float
+        Body height implied by the arm length (L1 + L2 = 0.44 H), NaN if unknown.
+    frame_source : str
+        Joints that fixed the body heading ('shoulders', 'neck', 'torso', 'tracker').
+
+    """
+
+    times: np.ndarray
+    hand: np.ndarray
+    upper_arm_m: float
+    lower_arm_m: float
+    height_m: float
+    frame_source: str
+
+
+def track_observations(track, side='r'):
+    """
+    Shoulder-relative hand positions in the body frame, and limb lengths, from a track.
+
+    Parameters
+    ----------
+    track : SkeletonTrack
+        Track read by :func:`ocr_nodes.core.bagio.read_skeleton_bag`.
+    side : {'r', 'l'}
+        Arm to use.
+
+    Returns
+    -------
+    TrackObservations
+
+    """
+    points, frame = arm_points(track, side=side)
+    stamps = np.asarray(track.stamps, dtype=float)
+    if not np.all(np.isfinite(stamps)) or np.any(np.diff(stamps) <= 0):
+        stamps = np.asarray(track.times, dtype=float)
+    times = stamps - stamps[0]
+    upper = np.linalg.norm(points['elbow'] - points['shoulder'], axis=1)
+    lower = np.linalg.norm(points['hand'] - points['elbow'], axis=1)
+    upper_m = float(np.nanmedian(upper)) if np.any(np.isfinite(upper)) else float('nan')
+    lower_m = float(np.nanmedian(lower)) if np.any(np.isfinite(lower)) else float('nan')
+    height = (upper_m + lower_m) / ARM_LENGTH_FRACTION
+    return TrackObservations(times=times, hand=points['hand'], upper_arm_m=upper_m,
+                             lower_arm_m=lower_m, height_m=float(height),
+                             frame_source=frame.source)
+
+
+def align_labels(frame_times, label_times, label_modes, mode_names, tolerance_s=None):
+    """
+    Ground-truth mode index per frame: the label nearest in time.
+
+    Parameters
+    ----------
+    frame_times : array_like, shape (T,)
+        Bag times of the frames (s from bag start, ``SkeletonTrack.times``).
+    label_times : array_like, shape (L,)
+        Bag times of the labels (s from bag start).
+    label_modes : sequence of str
+        Label per time.
+    mode_names : sequence of str
+        The library's modes (index order).
+    tolerance_s : float, optional
+        Largest accepted time difference (default: half the median frame interval).
+
+    Returns
+    -------
+    numpy.ndarray of int, shape (T,)
+        Mode index, or -1 where no label is close enough or the name is not in the library.
+
+    """
+    frame_times = np.asarray(frame_times, dtype=float)
+    label_times = np.asarray(label_times, dtype=float)
+    truth = np.full(frame_times.size, -1, dtype=int)
+    if label_times.size == 0 or frame_times.size == 0:
+        return truth
+    if tolerance_s is None:
+        tolerance_s = (0.5 * float(np.median(np.diff(frame_times)))
+                       if frame_times.size > 1 else 0.05)
+    order = np.argsort(label_times)
+    label_times = label_times[order]
+    modes = [label_modes[i] for i in order]
+    index = {name: k for k, name in enumerate(mode_names)}
+    pos = np.clip(np.searchsorted(label_times, frame_times), 1, label_times.size - 1) \
+        if label_times.size > 1 else np.zeros(frame_times.size, dtype=int)
+    if label_times.size > 1:
+        left = pos - 1
+        nearer_left = (np.abs(frame_times - label_times[left])
+                       <= np.abs(label_times[pos] - frame_times))
+        pos = np.where(nearer_left, left, pos)
+    close = np.abs(label_times[pos] - frame_times) <= tolerance_s + 1e-9
+    for k in np.flatnonzero(close):
+        truth[k] = index.get(modes[pos[k]], -1)
+    return truth
+
+
+@dataclass(frozen=True)
+class RecognitionRun:
+    """
+    Result of :func:`recognize_track`.
+
+    Attributes
+    ----------
+    mode_names : tuple of str
+        Modes in index order.
+    times : numpy.ndarray, shape (T,)
+        Frame times (s).
+    probabilities : numpy.ndarray, shape (T, K)
+        Posterior per frame, eq. (4.11).
+    map_index : numpy.ndarray of int, shape (T,)
+        MAP mode per frame.
+    ess, log_likelihood, step_time_ms : numpy.ndarray, shape (T,)
+        Per-frame filter diagnostics.
+    prediction_only, reinitialised : numpy.ndarray of bool, shape (T,)
+        Per-frame flags.
+    states : numpy.ndarray, shape (T, 2 nq)
+        State estimates, eq. (4.10).
+    truth : numpy.ndarray of int or None
+        Ground-truth mode index per frame (-1 = unlabelled), when the bag has labels.
+    subject : dict
+        Height and mass used and the limb lengths measured.
+    particles : int
+        Number of particles.
+    seed : int or None
+        Seed of the filter's generator.
+
+    """
+
+    mode_names: tuple
+    times: np.ndarray
+    probabilities: np.ndarray
+    map_index: np.ndarray
+    ess: np.ndarray
+    log_likelihood: np.ndarray
+    step_time_ms: np.ndarray
+    prediction_only: np.ndarray
+    reinitialised: np.ndarray
+    states: np.ndarray
+    truth: np.ndarray
+    subject: dict
+    particles: int
+    seed: int = None
+
+    def scores(self, window_frames=2):
+        """
+        Frame-level scores against the ground truth (None without labels).
+
+        Parameters
+        ----------
+        window_frames : int
+            Switch neighbourhood for boundary errors.
+
+        Returns
+        -------
+        dict or None
+
+        """
+        if self.truth is None:
+            return None
+        return score(self.map_index, self.truth, len(self.mode_names), times=self.times,
+                     window_frames=window_frames)
+
+    def timing(self):
+        """Return step-time statistics (ms) over the frames after the first."""
+        return timing_stats(self.step_time_ms[1:] if self.step_time_ms.size > 1
+                            else self.step_time_ms)
+
+    def to_dict(self):
+        """
+        JSON-ready summary: modes, per-frame t / probabilities / map (and truth), timing.
+
+        Returns
+        -------
+        dict
+
+        """
+        def _list(a, digits=None):
+            a = np.asarray(a, dtype=float)
+            if digits is not None:
+                a = np.round(a, digits)
+            return [None if not np.isfinite(v) else float(v) for v in a.ravel()] \
+                if a.ndim == 1 else [[float(v) for v in row] for row in a]
+
+        out = {
+            'modes': list(self.mode_names),
+            'particles': int(self.particles),
+            'seed': self.seed,
+            'subject': dict(self.subject),
+            'n_frames': int(self.times.size),
+            'frames': {
+                't': _list(self.times, 6),
+                'probabilities': _list(self.probabilities, 6),
+                'map': [int(v) for v in self.map_index],
+                'map_mode': [self.mode_names[int(v)] for v in self.map_index],
+                'ess': _list(self.ess, 2),
+                'log_likelihood': _list(self.log_likelihood, 4),
+                'prediction_only': [bool(v) for v in self.prediction_only],
+                'reinitialised': [bool(v) for v in self.reinitialised],
+            },
+            'step_time_ms': self.timing(),
+            'prediction_only_frames': int(self.prediction_only.sum()),
+            'reinitialisations': int(self.reinitialised.sum()),
+        }
+        if self.truth is not None:
+            out['frames']['truth'] = [int(v) for v in self.truth]
+            out['frames']['truth_mode'] = [self.mode_names[int(v)] if v >= 0 else None
+                                           for v in self.truth]
+            sc = self.scores()
+            out['accuracy'] = sc['accuracy']
+            out['scores'] = sc
+        return out
+
+
+def timing_stats(step_time_ms):
+    """
+    Median, p90, p99, mean and max of step times.
+
+    Parameters
+    ----------
+    step_time_ms : array_like
+        Step times (ms).
+
+    Returns
+    -------
+    dict
+
+    """
+    a = np.asarray(step_time_ms, dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {'median': None, 'p90': None, 'p99': None, 'mean': None, 'max': None}
+    return {'median': float(np.median(a)), 'p90': float(np.percentile(a, 90)),
+            'p99': float(np.percentile(a, 99)), 'mean': float(np.mean(a)),
+            'max': float(np.max(a)), 'n': int(a.size)}
+
+
+def recognize_track(track, library, config=None, rng=None, labels=None, seed=None,
+                    use_track_lengths=True, recognizer=None):
+    """
+    Run the recognizer over a whole track.
+
+    Parameters
+    ----------
+    track : SkeletonTrack
+        The skeleton stream.
+    library : PrimitiveLibrary
+        Modes.
+    config : RecognizerConfig, optional
+        Settings; its ``height_m`` (if set) overrides the track's limb lengths.
+    rng : numpy.random.Generator, optional
+        Filter randomness (default ``default_rng(seed)``).
+    labels : (times, modes), optional
+        Ground truth from :func:`ocr_nodes.core.bagio.read_labels`.
+    seed : int, optional
+        Recorded in the result (and used when ``rng`` is None).
+    use_track_lengths : bool
+        Derive the subject height from the tracked arm length (sec. 4.3) unless the config
+        fixes it.
+    recognizer : Recognizer, optional
+        A prebuilt recognizer to reuse (its subject model is kept; it is reset first).
+
+    Returns
+    -------
+    RecognitionRun
+
+    """
+    config = RecognizerConfig() if config is None else config
+    obs = track_observations(track)
+    if (config.height_m is None and use_track_lengths and np.isfinite(obs.height_m)
+            and 1.0 < obs.height_m < 2.5):
+        config = replace(config, height_m=round(float(obs.height_m), 3))
+    if recognizer is None:
+        rng = np.random.default_rng(seed) if rng is None else rng
+        recognizer = Recognizer(library, config, rng)
+    recognizer.reset()
+    results = recognizer.run(obs.times, obs.hand)
+    truth = None
+    if labels is not None:
+        truth = align_labels(track.times, labels[0], labels[1], library.mode_names)
+    subject = {'height_m': recognizer.height_m, 'mass_kg': recognizer.mass_kg,
+               'tracked_upper_arm_m': obs.upper_arm_m, 'tracked_lower_arm_m': obs.lower_arm_m,
+               'tracked_height_m': obs.height_m, 'body_frame_source': obs.frame_source}
+    return RecognitionRun(
+        mode_names=library.mode_names, times=obs.times,
+        probabilities=np.array([r.probabilities for r in results]),
+        map_index=np.array([r.map_index for r in results], dtype=int),
+        ess=np.array([r.ess for r in results]),
+        log_likelihood=np.array([r.log_likelihood for r in results]),
+        step_time_ms=np.array([r.step_time_ms for r in results]),
+        prediction_only=np.array([r.prediction_only for r in results]),
+        reinitialised=np.array([r.reinitialised for r in results]),
+        states=np.array([r.state_estimate for r in results]),
+        truth=truth, subject=subject, particles=recognizer.filter.n_particles, seed=seed)
+
+
+def plot_run(run, path, title=None):
+    """
+    Posterior mode probabilities over time with the ground truth (like Figs. 4.3-4.4).
+
+    Parameters
+    ----------
+    run : RecognitionRun
+        A recognition result.
+    path : str
+        Image file to write (format from the extension).
+    title : str, optional
+        Figure title.
+
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    k = len(run.mode_names)
+    fig, axes = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True,
+                             gridspec_kw={'height_ratios': [3, 1]})
+    ax = axes[0]
+    for i, name in enumerate(run.mode_names):
+        ax.plot(run.times, run.probabilities[:, i], lw=1.4, label='P(m=%d) %s' % (i + 1, name))
+    ax.set_ylabel('posterior probability (4.11)')
+    ax.set_ylim(-0.03, 1.03)
+    ax.legend(loc='upper right', fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    ax2 = axes[1]
+    ax2.step(run.times, run.map_index + 1, where='post', color='tab:red', lw=1.2,
+             label='MAP mode')
+    if run.truth is not None:
+        truth = np.where(run.truth >= 0, run.truth + 1, np.nan)
+        ax2.step(run.times, truth, where='post', color='tab:blue', lw=2.2, alpha=0.6,
+                 label='ground truth')
+        sc = run.scores()
+        ax.set_title((title or '') + '  accuracy %.1f %%' % (100 * sc['accuracy']))
+    elif title:
+        ax.set_title(title)
+    ax2.set_yticks(range(1, k + 1))
+    ax2.set_ylabel('mode')
+    ax2.set_xlabel('time (s)')
+    ax2.legend(loc='upper right', fontsize=7)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,527 @@
+"""
+Online recognition of cost-function primitives from the hand trajectory, thesis ch. 4.
+
+:class:`Recognizer` runs the IMM-style auxiliary particle filter of sec. 4.2
+(:mod:`ocr_nodes.core.filter`) on the hybrid model of eqs. (4.5)-(4.7):
+
+* modes: the primitives of a :class:`~ocr_nodes.core.primitives.PrimitiveLibrary`, switching
+  by the Markov chain of eq. (4.2);
+* state x = (q, qd) of the arm of appendix A (or B), evolving by the receding-horizon
+  transition x_k+1 = F(x_k, m_k+1) of eq. (4.4) (:mod:`ocr_nodes.core.transition`) plus
+  Gaussian noise Sigma_w (eq. (4.6)); Sigma_w = diag(sigma_q^2, sigma_qd^2) * dt, i.e. the
+  configured standard deviations are per square root of a second;
+* observation y = g(x) + n, eq. (4.1): g is the forward kinematics e(q) of eq. (A.5), the
+  hand relative to the shoulder in the body frame; n is Gaussian with an outlier component
+  (Gaussian + uniform mixture) so that a tracker glitch does not collapse the filter.
+
+The subject model follows sec. 4.3: the body height (hence the segment lengths used by g and
+the dynamics) from the track or the library's default, the mass fixed (70 kg by default).
+Particles are initialised (and re-initialised when the weights vanish) from the hand point
+by inverse kinematics with a plausible elbow: the elbow circle of the two-link arm sampled
+around its lowest, slightly outward point; velocities drawn around zero.
+"""
+from dataclasses import dataclass, replace
+import math
+import time
+
+import numpy as np
+
+from ocr_nodes.core.anthropometrics import arm_params
+from ocr_nodes.core.filter import FilterConfig, IMMAuxiliaryParticleFilter, ObservationNoise
+from ocr_nodes.core.transition import RecedingHorizonTransition
+
+#: hanging arm, elbow slightly flexed: the posture the nominal plans start from
+REST_Q_3D = (0.0, 0.0, 0.5 * math.pi, 0.1)
+REST_Q_2D = (0.5 * math.pi, 0.1)
+
+
+@dataclass(frozen=True)
+class RecognizerConfig:
+    """
+    Settings of :class:`Recognizer`.
+
+    Attributes
+    ----------
+    n_particles : int
+        Particles N_s (1000 in sec. 4.3).
+    resampling : str
+        'systematic', 'stratified' or 'multinomial'.
+    height_m, mass_kg : float or None
+        Subject model; None = the library's defaults (sec. 4.3 fixes the mass at 70 kg).
+    mean_dwell_steps : float or None
+        tau of eq. (4.2); None = the library's value.
+    nominal_rate_hz : float
+        Frame rate assumed for the first step and for duplicate time stamps.
+    obs_std_m : float
+        Standard deviation of the hand observation noise per axis (Sigma_n), m.
+    likelihood : str
+        'mixture' (Gaussian + uniform outliers), 'student_t' or 'gaussian' (eq. (4.7)).
+    outlier_prob : float
+        Weight of the uniform outlier component.
+    outlier_volume_m3 : float
+        Volume the outliers are spread over (m^3).
+    gate_mahalanobis2 : float
+        Observations farther than this (squared Mahalanobis, Sigma_n) from every particle are
+        rejected (prediction-only step).
+    max_consecutive_rejections : int
+        Re-initialise from the observation after this many rejected frames in a row.
+    process_std_q : float
+        sigma_q, joint-angle noise, rad per sqrt(s).
+    process_std_qd : float
+        sigma_qd, joint-velocity noise, rad/s per sqrt(s).
+    init_std_qd : float
+        Spread of the joint velocities at (re-)initialisation, rad/s.
+    init_swivel_std : float
+        Spread of the elbow swivel angle about its lowest point at initialisation, rad.
+    init_angle_std : float
+        Extra joint-angle spread at initialisation, rad.
+    horizon_points : int
+        M, grid points of the free-final-time problem (4.3).
+    path_points : int
+        Points of the predicted hand path under the MAP mode.
+    path_horizon_s : float
+        Look-ahead of the predicted hand path (s; clipped to the plan's tf).
+
+    """
+
+    n_particles: int = 1000
+    resampling: str = 'systematic'
+    height_m: float = None
+    mass_kg: float = None
+    mean_dwell_steps: float = None
+    nominal_rate_hz: float = 30.0
+    obs_std_m: float = 0.025
+    likelihood: str = 'mixture'
+    outlier_prob: float = 0.01
+    outlier_volume_m3: float = 8.0
+    gate_mahalanobis2: float = 100.0
+    max_consecutive_rejections: int = 5
+    process_std_q: float = 0.05
+    process_std_qd: float = 0.6
+    init_std_qd: float = 0.3
+    init_swivel_std: float = 0.35
+    init_angle_std: float = 0.02
+    horizon_points: int = 101
+    path_points: int = 20
+    path_horizon_s: float = 1.5
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """
+    Output of :meth:`Recognizer.step`.
+
+    Attributes
+    ----------
+    t : float
+        Time of the observation (s).
+    probabilities : numpy.ndarray, shape (K,)
+        Posterior mode probabilities, eq. (4.11).
+    map_index : int
+        Most probable mode.
+    ess : float
+        Effective sample size after the step.
+    log_likelihood : float
+        log p(y_k | y_1:k-1) (NaN on prediction-only steps).
+    step_time_ms : float
+        Wall-clock time of the step.
+    prediction_only : bool
+        The observation was missing, non-finite or rejected (or a duplicate time stamp).
+    reinitialised : bool
+        Particles were re-drawn from this observation (all weights vanished or the track
+        jumped).
+    exact_fallback_share : float
+        Share of the receding-horizon solves of this step that failed and fell back to an
+        earlier plan (0..1).
+    state_estimate : numpy.ndarray, shape (2 nq,)
+        State estimate, eq. (4.10) (joint angles and velocities).
+    predicted_hand_path : numpy.ndarray, shape (n, 3)
+        Hand positions (body frame, shoulder origin) along the plan of the most probable
+        particle of the MAP mode; empty (0, 3) before a plan exists.
+    rejected : bool
+        The observation was present but gated out as an outlier.
+    initialised : bool
+        This step initialised the filter (first observation).
+
+    """
+
+    t: float
+    probabilities: np.ndarray
+    map_index: int
+    ess: float
+    log_likelihood: float
+    step_time_ms: float
+    prediction_only: bool
+    reinitialised: bool
+    exact_fallback_share: float
+    state_estimate: np.ndarray
+    predicted_hand_path: np.ndarray
+    rejected: bool = False
+    initialised: bool = False
+
+
+def _unit(v):
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(norm, 1e-12)
+
+
+def sample_postures_3d(params, hand, n, rng, swivel_std=0.35, angle_std=0.0):
+    """
+    Arm postures q of the 3D arm (appendix A) that put the hand at ``hand``.
+
+    The elbow lies on the circle of points at L1 from the shoulder and L2 from the hand; its
+    swivel angle is drawn around the circle's lowest, slightly outward (-y) point. The
+    shoulder angles are the z-y-x Euler angles of R1 = [R1 e_x, -n_u, R1 e_x x -n_u] with
+    n_u the upper-arm direction and R1 e_x the forearm-plane axis, so that eq. (A.4) holds;
+    the elbow angle is in [0, pi) (flexion).
+
+    Parameters
+    ----------
+    params : ArmParams
+        Segment lengths L1, L2.
+    hand : array_like, shape (3,)
+        Hand relative to the shoulder, body frame (m); pulled inside the reachable shell.
+    n : int
+        Number of postures.
+    rng : numpy.random.Generator
+        Source of the swivel angles.
+    swivel_std : float
+        Standard deviation of the swivel angle (rad).
+    angle_std : float
+        Extra Gaussian spread added to all four angles (rad).
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 4)
+        (thz, thy, thx, the).
+
+    """
+    l1, l2 = float(params.L1), float(params.L2)
+    hand = np.asarray(hand, dtype=float).reshape(3)
+    dist = float(np.linalg.norm(hand))
+    direction = hand / dist if dist > 1e-6 else np.array([0.0, 0.0, -1.0])
+    dist = min(max(dist, abs(l1 - l2) + 0.02), l1 + l2 - 0.005)
+    hand = dist * direction
+    along = (l1 ** 2 - l2 ** 2 + dist ** 2) / (2.0 * dist)
+    radius = math.sqrt(max(l1 ** 2 - along ** 2, 0.0))
+    down = np.array([0.0, -0.3, -1.0])
+    u = down - (down @ direction) * direction
+    if np.linalg.norm(u) < 1e-6:
+        u = np.array([1.0, 0.0, 0.0]) - direction[0] * direction
+    u = _unit(u)
+    v = np.cross(direction, u)
+    phi = swivel_std * rng.standard_normal(n)
+    elbow = along * direction + radius * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v)
+    n_u = _unit(elbow)
+    n_f = _unit(hand[None, :] - elbow)
+    cos_e = np.clip(np.sum(n_u * n_f, axis=1), -1.0, 1.0)
+    perp = n_f - cos_e[:, None] * n_u
+    sin_e = np.linalg.norm(perp, axis=1)
+    the = np.arctan2(sin_e, cos_e)
+    fallback = np.cross(n_u, np.array([0.0, 0.0, 1.0]))
+    fallback = np.where(np.linalg.norm(fallback, axis=1, keepdims=True) < 1e-6,
+                        np.array([1.0, 0.0, 0.0]), fallback)
+    rx = np.where(sin_e[:, None] > 1e-6, perp / np.maximum(sin_e, 1e-12)[:, None],
+                  _unit(fallback))
+    ry = -n_u
+    rz = np.cross(rx, ry)
+    rot = np.stack([rx, ry, rz], axis=-1)
+    thy = np.arctan2(-rot[:, 2, 0], np.hypot(rot[:, 0, 0], rot[:, 1, 0]))
+    thz = np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
+    thx = np.arctan2(rot[:, 2, 1], rot[:, 2, 2])
+    q = np.stack([thz, thy, thx, the], axis=1)
+    if angle_std > 0.0:
+        q = q + angle_std * rng.standard_normal(q.shape)
+    return q
+
+
+def sample_postures_2d(params, hand, n, rng, angle_std=0.0):
+    """
+    Postures (th1, th2) of the planar arm (eq. (B.1)) with the hand at ``hand`` = (x, z).
+
+    The elbow-flexed branch (th2 >= 0) is used.
+
+    Parameters
+    ----------
+    params : ArmParams
+        Segment lengths L1, L2.
+    hand : array_like, shape (2,)
+        Hand (x, z) relative to the shoulder (m); pulled inside the reachable annulus.
+    n : int
+        Number of postures.
+    rng : numpy.random.Generator
+        Source of the angle spread.
+    angle_std : float
+        Gaussian spread added to both angles (rad).
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 2)
+
+    """
+    l1, l2 = float(params.L1), float(params.L2)
+    hand = np.asarray(hand, dtype=float).reshape(2)
+    dist = float(np.linalg.norm(hand))
+    direction = hand / dist if dist > 1e-6 else np.array([0.0, -1.0])
+    dist = min(max(dist, abs(l1 - l2) + 0.02), l1 + l2 - 0.005)
+    cos2 = np.clip((dist ** 2 - l1 ** 2 - l2 ** 2) / (2.0 * l1 * l2), -1.0, 1.0)
+    th2 = math.acos(cos2)
+    th1 = (math.atan2(-direction[1], -direction[0])
+           - math.atan2(l2 * math.sin(th2), l1 + l2 * math.cos(th2)))
+    q = np.tile([th1, th2], (n, 1))
+    if angle_std > 0.0:
+        q = q + angle_std * rng.standard_normal(q.shape)
+    return q
+
+
+class ArmSwitchingModel:
+    """
+    The hybrid arm model of eqs. (4.5)-(4.7) in the interface of the generic filter.
+
+    Parameters
+    ----------
+    arm : Arm3D or Arm2D
+        Arm model (numpy ``fk`` for g).
+    transition : RecedingHorizonTransition
+        F(x, m) of eq. (4.4).
+    switching : numpy.ndarray, shape (K, K)
+        Row-stochastic mode transition matrix (eq. (4.2)).
+    config : RecognizerConfig
+        Noise and initialisation settings.
+
+    """
+
+    def __init__(self, arm, transition, switching, config):
+        self.arm = arm
+        self.transition = transition
+        self.config = config
+        self.nq = int(arm.nq)
+        self.state_dim = 2 * self.nq
+        self.n_modes = int(transition.n_modes)
+        self._switching = np.asarray(switching, dtype=float)
+        self.dt = 1.0 / float(config.nominal_rate_hz)
+        self._noise_std = np.r_[np.full(self.nq, float(config.process_std_q)),
+                                np.full(self.nq, float(config.process_std_qd))]
+
+    def switching_matrix(self):
+        """Return P[j, i] = P(m_k+1 = i | m_k = j), eq. (4.2)."""
+        return self._switching
+
+    def process_noise_chol(self):
+        """Return the Cholesky factor of Sigma_w = diag(sigma^2) dt, eq. (4.6)."""
+        return np.diag(self._noise_std * math.sqrt(max(self.dt, 0.0)))
+
+    def predict(self, states, modes, memory):
+        """Conditional expected states F(x, m) (eq. (4.12)), memory and solver info."""
+        return self.transition(states, modes, memory, self.dt)
+
+    def observe(self, states):
+        """Return g(x), the hand relative to the shoulder (eq. (4.1), (A.5))."""
+        return self.arm.fk(np.asarray(states)[:, :self.nq])
+
+    def sample_initial(self, n, rng, y):
+        """Particles from the observation: IK with a plausible elbow, velocities near 0."""
+        cfg = self.config
+        if self.nq == 4:
+            q = sample_postures_3d(self.arm.params, y, n, rng, cfg.init_swivel_std,
+                                   cfg.init_angle_std)
+        else:
+            q = sample_postures_2d(self.arm.params, y, n, rng, cfg.init_angle_std)
+        qd = float(cfg.init_std_qd) * rng.standard_normal((n, self.nq))
+        modes = np.arange(n) % self.n_modes
+        return np.hstack([q, qd]), modes, self.transition.initial_memory(n)
+
+
+def _build_arm(library, height_m, mass_kg):
+    params = arm_params(height_m, mass_kg)
+    if library.arm == '3d':
+        from ocr_nodes.core.arm3d import Arm3D
+        return Arm3D(params)
+    from ocr_nodes.core.arm2d import Arm2D
+    return Arm2D(params)
+
+
+def build_ocps(arm, library, horizon_points=101):
+    """
+    Build the forward optimal control problems of a library's actions (once).
+
+    Parameters
+    ----------
+    arm : Arm3D or Arm2D
+        Arm model.
+    library : PrimitiveLibrary
+        Its actions select the cost structures.
+    horizon_points : int
+        M of eq. (4.3).
+
+    Returns
+    -------
+    dict
+        action -> CubicOCP.
+
+    """
+    from ocr_nodes.core.forward import CubicOCP
+    return {action: CubicOCP(arm, action=action, M=int(horizon_points))
+            for action in sorted({p.action for p in library.primitives})}
+
+
+class Recognizer:
+    """
+    Online mode recognizer: the particle filter of sec. 4.2 on the arm model.
+
+    Parameters
+    ----------
+    library : PrimitiveLibrary
+        The primitives (modes).
+    config : RecognizerConfig, optional
+        Settings.
+    rng : numpy.random.Generator, optional
+        Source of all randomness (default: seed 0).
+    arm : Arm3D or Arm2D, optional
+        Prebuilt arm (must match the subject settings); built from the config otherwise.
+    ocps : dict, optional
+        Prebuilt action -> CubicOCP for ``arm`` (building is the slow part; share them).
+
+    Notes
+    -----
+    Call :meth:`step` once per frame with the frame's time and the hand position relative
+    to the shoulder in the body frame (3,), or ``None`` when the frame is missing.
+
+    """
+
+    def __init__(self, library, config=None, rng=None, arm=None, ocps=None):
+        self.library = library
+        self.config = RecognizerConfig() if config is None else config
+        cfg = self.config
+        self.rng = np.random.default_rng(0) if rng is None else rng
+        self.height_m = float(cfg.height_m or library.subject.height_m)
+        self.mass_kg = float(cfg.mass_kg or library.subject.mass_kg)
+        self.arm = _build_arm(library, self.height_m, self.mass_kg) if arm is None else arm
+        self.ocps = build_ocps(self.arm, library, cfg.horizon_points) if ocps is None else ocps
+        rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
+        reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
+        self.transition = RecedingHorizonTransition(self.ocps, library, reference)
+        tau = cfg.mean_dwell_steps or library.mean_dwell_steps
+        self.model = ArmSwitchingModel(self.arm, self.transition,
+                                       library.switching_matrix(tau), cfg)
+        obs_dim = 3 if self.arm.nq == 4 else 2
+        noise = ObservationNoise.isotropic(cfg.obs_std_m, obs_dim, kind=cfg.likelihood,
+                                           outlier_prob=cfg.outlier_prob,
+                                           outlier_volume=cfg.outlier_volume_m3)
+        self.filter = IMMAuxiliaryParticleFilter(
+            self.model, noise,
+            FilterConfig(n_particles=cfg.n_particles, resampling=cfg.resampling,
+                         gate_mahalanobis2=cfg.gate_mahalanobis2,
+                         max_consecutive_rejections=cfg.max_consecutive_rejections),
+            self.rng)
+        self.reset()
+
+    @property
+    def mode_names(self):
+        """Mode names in index order."""
+        return self.library.mode_names
+
+    @property
+    def n_modes(self):
+        """Return the number of modes K."""
+        return self.library.n_modes
+
+    def reset(self):
+        """Forget the track: the next observation re-initialises the particles."""
+        self.filter.reset()
+        self.t_prev = None
+        self.last = None
+
+    def _observation(self, y):
+        if y is None:
+            return None
+        y = np.asarray(y, dtype=float).reshape(-1)
+        if self.arm.nq == 2 and y.size == 3:
+            return y[[0, 2]]
+        return y
+
+    def _hand_path(self):
+        """Hand path of the best particle of the MAP mode along its latest plan."""
+        empty = np.zeros((0, 3))
+        memory = self.filter.memory
+        if memory is None or self.filter.modes is None:
+            return empty
+        probs = self.filter.mode_probabilities()
+        mode = int(np.argmax(probs))
+        members = np.flatnonzero(self.filter.modes == mode)
+        if members.size == 0:
+            return empty
+        best = members[np.argmax(self.filter.log_weights[members])]
+        origin = memory['origin'][best]
+        z = memory['z'][best, mode]
+        if memory['plan_mode'][best] != mode or not np.all(np.isfinite(origin)) \
+                or not np.all(np.isfinite(z)):
+            return empty
+        times = self.model.dt + np.linspace(0.0, float(self.config.path_horizon_s),
+                                            int(self.config.path_points))
+        states = self.transition.planned_states(mode, origin, z, times)
+        hand = self.arm.fk(states[:, :self.arm.nq])
+        if hand.shape[1] == 2:
+            hand = np.stack([hand[:, 0], np.zeros(len(hand)), hand[:, 1]], axis=1)
+        return hand
+
+    def step(self, t, y):
+        """
+        Consume one frame.
+
+        Parameters
+        ----------
+        t : float
+            Time of the frame (s); must increase (a repeated time stamp returns the previous
+            estimate, marked prediction-only).
+        y : array_like, shape (3,), or None
+            Hand relative to the shoulder in the body frame (m); ``None`` or NaN = missing.
+
+        Returns
+        -------
+        StepResult
+
+        """
+        start = time.perf_counter()
+        t = float(t)
+        if self.t_prev is not None and not t > self.t_prev:
+            if self.last is None:
+                raise ValueError('time stamps must increase')
+            return replace(self.last, t=t, prediction_only=True, reinitialised=False,
+                           initialised=False, rejected=False, log_likelihood=math.nan,
+                           step_time_ms=1e3 * (time.perf_counter() - start))
+        dt = (1.0 / float(self.config.nominal_rate_hz) if self.t_prev is None
+              else t - self.t_prev)
+        self.model.dt = dt
+        result = self.filter.step(self._observation(y))
+        if self.filter.initialised:
+            self.t_prev = t
+        path = self._hand_path()
+        out = StepResult(
+            t=t, probabilities=result.probabilities, map_index=result.map_index,
+            ess=result.ess, log_likelihood=result.log_likelihood,
+            step_time_ms=1e3 * (time.perf_counter() - start),
+            prediction_only=result.prediction_only, reinitialised=result.reinitialised,
+            exact_fallback_share=float(result.info.get('fallback_share', 0.0)),
+            state_estimate=result.state_mean, predicted_hand_path=path,
+            rejected=result.rejected, initialised=result.initialised)
+        self.last = out
+        return out
+
+    def run(self, times, observations):
+        """
+        Filter a whole track offline.
+
+        Parameters
+        ----------
+        times : array_like, shape (T,)
+            Frame times (s).
+        observations : array_like, shape (T, 3)
+            Hand relative to the shoulder per frame (NaN rows = missing).
+
+        Returns
+        -------
+        list of StepResult
+
+        """
+        return [self.step(t, y) for t, y in zip(times, np.asarray(observations, dtype=float))]
