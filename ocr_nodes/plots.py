@@ -70,7 +70,7 @@ def plot_joint_angles(path, ingest_js, est_js, stamp0):
 
 
 def plot_weights_on_map(path, fit, action='reach'):
-    """The fitted weights (and the library's) over the shipped cluster map."""
+    """Plot the fitted weights (and the library's) over the shipped cluster map."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 5))
     map_file = ROOT / 'config' / f'cluster_map_{action}.json'
