@@ -1,0 +1,48 @@
+"""The shipped YAML parameter files load into the nodes and name only declared parameters."""
+import pathlib
+
+import pytest
+import yaml
+
+CONFIG = pathlib.Path(__file__).resolve().parents[1] / 'config'
+
+pytestmark = pytest.mark.ros
+
+
+def _node_class(name):
+    if name == 'estimator':
+        from ocr_nodes.estimator_node import EstimatorNode
+        return EstimatorNode
+    if name == 'skeleton_ingest':
+        from ocr_nodes.skeleton_ingest_node import SkeletonIngestNode
+        return SkeletonIngestNode
+    from ocr_nodes.recognizer_node import RecognizerNode
+    return RecognizerNode
+
+
+@pytest.mark.parametrize('name', ['estimator', 'skeleton_ingest', 'recognizer'])
+def test_params_file_matches_declared_parameters(name, tmp_path):
+    import rclpy
+    path = CONFIG / f'{name}.yaml'
+    params = yaml.safe_load(path.read_text())[name]['ros__parameters']
+    if name == 'estimator':
+        params['bag_root'] = str(tmp_path)
+        path = tmp_path / 'estimator.yaml'
+        path.write_text(yaml.safe_dump({name: {'ros__parameters': params}}))
+    if name == 'recognizer':
+        params['particles'] = 20   # construction builds the solvers; keep the filter small
+        path = tmp_path / 'recognizer.yaml'
+        path.write_text(yaml.safe_dump({name: {'ros__parameters': params}}))
+    rclpy.init(args=['--ros-args', '--params-file', str(path)])
+    try:
+        node = _node_class(name)()
+        try:
+            declared = set(node._parameters) - {'use_sim_time', 'start_type_description_service'}
+            assert set(params) == declared, (set(params) ^ declared)
+            for key, value in params.items():
+                got = node.get_parameter(key).value
+                assert list(got) == value if isinstance(value, list) else got == value, key
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
