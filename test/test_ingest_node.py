@@ -99,8 +99,9 @@ def test_joint_states_and_hand_from_skeletons(ingest, rclpy_context):
     while len(js) < len(qs) and time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.05)
     deadline = time.monotonic() + 5
+    final = {'rejected': '4', 'accepted': str(len(qs))}
     while time.monotonic() < deadline and not any(
-            dict((v.key, v.value) for v in d.status[0].values).get('rejected') == '4'
+            final.items() <= dict((v.key, v.value) for v in d.status[0].values).items()
             for d in diags if d.status[0].name.startswith('skeleton_ingest')):
         rclpy.spin_once(node, timeout_sec=0.05)
     node.destroy_node()
