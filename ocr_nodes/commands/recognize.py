@@ -1,0 +1,144 @@
+"""
+Recognise reaching primitives in a skeleton bag offline (particle filter of thesis ch. 4).
+
+Reads the Skeleton3D stream of BAG, expresses the hand relative to the shoulder in the body
+frame, takes the subject height from the tracked arm length (mass fixed, sec. 4.3) and runs
+the same IMM auxiliary particle filter as the recognizer node, frame by frame. Prints a
+summary (or --json: modes, per-frame t, probabilities and MAP mode, step-time statistics,
+and, when the bag has a ground-truth ModeLabel topic, per-frame truth and the accuracy);
+--plot draws the posterior per mode over time like Figs. 4.3-4.4.
+"""
+import json
+import sys
+
+import numpy as np
+
+
+def add_arguments(parser):
+    """Declare the command line of ``ocr recognize``."""
+    parser.add_argument('bag', help='bag directory (sqlite3 or mcap)')
+    parser.add_argument('--primitives', default=None,
+                        help='primitive library YAML (default: config/primitives.yaml)')
+    parser.add_argument('--particles', type=int, default=1000, help='particles (default 1000)')
+    parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
+    parser.add_argument('--json', action='store_true', help='print the result as JSON')
+    parser.add_argument('--output', default=None, help='also write the JSON to this file')
+    parser.add_argument('--plot', default=None, metavar='P',
+                        help='write the posterior plot (Figs. 4.3-4.4 style) to this image')
+    parser.add_argument('--topic', default=None, help='Skeleton3D topic (default: the only one)')
+    parser.add_argument('--body-id', default=None, help='body to follow (default: the first)')
+    parser.add_argument('--start', type=float, default=0.0,
+                        help='segment start (s from bag start)')
+    parser.add_argument('--end', type=float, default=0.0, help='segment end (0 = to the end)')
+    parser.add_argument('--height', type=float, default=None,
+                        help='subject height (m); default: from the tracked arm length')
+    parser.add_argument('--mass', type=float, default=None,
+                        help='subject mass (kg); default: the library value (70 kg)')
+    parser.add_argument('--obs-std', type=float, default=None,
+                        help='hand observation noise per axis (m)')
+    parser.add_argument('--tau', type=float, default=None,
+                        help='mean dwell time in steps, eq. (4.2) (default: the library value)')
+
+
+def _config(args):
+    from dataclasses import replace
+
+    from ocr_nodes.core.recognizer import RecognizerConfig
+    cfg = RecognizerConfig(n_particles=int(args.particles))
+    changes = {}
+    if args.height:
+        changes['height_m'] = float(args.height)
+    if args.mass:
+        changes['mass_kg'] = float(args.mass)
+    if args.obs_std:
+        changes['obs_std_m'] = float(args.obs_std)
+    if args.tau:
+        changes['mean_dwell_steps'] = float(args.tau)
+    return replace(cfg, **changes)
+
+
+def summary_lines(result):
+    """
+    Human-readable summary of a recognition result dictionary.
+
+    Parameters
+    ----------
+    result : dict
+        Output of :meth:`RecognitionRun.to_dict` (plus ``bag``).
+
+    Returns
+    -------
+    list of str
+
+    """
+    lines = []
+    sub = result['subject']
+    lines.append('bag %s: %d frames, %d particles, seed %s'
+                 % (result.get('bag', '?'), result['n_frames'], result['particles'],
+                    result['seed']))
+    lines.append('subject: H = %.3f m (tracked arm %.3f + %.3f m), m = %.1f kg, body frame '
+                 'from %s' % (sub['height_m'], sub['tracked_upper_arm_m'],
+                              sub['tracked_lower_arm_m'], sub['mass_kg'],
+                              sub['body_frame_source']))
+    st = result['step_time_ms']
+    if st['median'] is not None:
+        lines.append('step time: median %.1f ms, p90 %.1f ms, p99 %.1f ms, max %.1f ms'
+                     % (st['median'], st['p90'], st['p99'], st['max']))
+    lines.append('prediction-only frames %d, re-initialisations %d'
+                 % (result['prediction_only_frames'], result['reinitialisations']))
+    modes = result['modes']
+    maps = result['frames']['map']
+    counts = np.bincount(maps, minlength=len(modes))
+    per_mode = ', '.join('%s %d' % (m, c) for m, c in zip(modes, counts))
+    lines.append('MAP frames per mode: ' + per_mode)
+    if 'accuracy' in result:
+        sc = result['scores']
+        lines.append('accuracy %.1f %% (%d / %d frames); errors within %d frames of a switch '
+                     '%d, elsewhere %d' % (100 * sc['accuracy'], sc['frames'] - sc['errors'],
+                                           sc['frames'], sc['window_frames'],
+                                           sc['errors_near_switch'],
+                                           sc['errors_far_from_switch']))
+        if sc['switches']:
+            lines.append('switches %d, detection latency median %s frames, max %s, '
+                         'undetected %d' % (sc['switches'], sc['latency_frames_median'],
+                                            sc['latency_frames_max'],
+                                            sc['undetected_switches']))
+    return lines
+
+
+def run(args):
+    """Run ``ocr recognize``; returns the exit status."""
+    from ocr_nodes.core import bagio
+    from ocr_nodes.core.offline_recognition import plot_run, recognize_track
+    from ocr_nodes.core.primitives import load_library, PrimitiveLibraryError
+    try:
+        library = load_library(args.primitives)
+    except PrimitiveLibraryError as exc:
+        print('ocr recognize: %s' % exc, file=sys.stderr)
+        return 2
+    try:
+        track = bagio.read_skeleton_bag(args.bag, topic=args.topic, body_id=args.body_id,
+                                        start=args.start, end=args.end)
+    except bagio.BagError as exc:
+        print('ocr recognize: %s' % exc, file=sys.stderr)
+        return 2
+    try:
+        labels = bagio.read_labels(args.bag, body_id=track.body_id)
+    except bagio.BagError:
+        labels = None
+    if labels is not None and len(labels[0]) == 0:
+        labels = None
+    run_ = recognize_track(track, library, _config(args), labels=labels, seed=args.seed)
+    result = {'bag': str(args.bag)}
+    result.update(run_.to_dict())
+    if args.output:
+        with open(args.output, 'w', encoding='utf-8') as stream:
+            json.dump(result, stream)
+    if args.plot:
+        plot_run(run_, args.plot, title=str(args.bag))
+    if args.json:
+        json.dump(result, sys.stdout)
+        sys.stdout.write('\n')
+    else:
+        print('\n'.join(summary_lines(result)))
+    return 0

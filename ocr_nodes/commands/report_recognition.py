@@ -1,0 +1,152 @@
+"""
+Score the recogniser on labelled bags: accuracy, confusion, switch-detection latency.
+
+For every BAG (default: the shipped bags/demo_reach_30hz and bags/demo_reach_7hz) runs
+``ocr recognize`` (or reads its --json output with --from-json) and reports frame-level
+accuracy of the MAP mode against the ground-truth ModeLabel topic (the thesis reports 86 %
+on its data, sec. 4.3), how many errors lie within --window frames of a true switch, the
+confusion matrix, the switch-detection latency and the step time; writes the posterior plots
+(Figs. 4.3-4.4 style), a Markdown report and a JSON file into --out.
+"""
+import json
+import os
+import sys
+
+import numpy as np
+
+DEFAULT_BAGS = ('bags/demo_reach_30hz', 'bags/demo_reach_7hz')
+
+
+def add_arguments(parser):
+    """Declare the command line of ``ocr report-recognition``."""
+    parser.add_argument('bags', nargs='*', help='labelled bags (default: %s)'
+                        % ' '.join(DEFAULT_BAGS))
+    parser.add_argument('--from-json', nargs='+', default=None, metavar='FILE',
+                        help='score saved `ocr recognize --json/--output` results instead')
+    parser.add_argument('--primitives', default=None, help='primitive library YAML')
+    parser.add_argument('--particles', type=int, default=1000, help='particles (default 1000)')
+    parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
+    parser.add_argument('--window', type=int, default=2,
+                        help='frames around a switch counted as boundary (default 2)')
+    parser.add_argument('--out', default='out/recognition', help='report directory')
+    parser.add_argument('--json', action='store_true', help='print the report as JSON')
+
+
+def _score_result(result, window):
+    from ocr_nodes.core.recognition_metrics import score
+    frames = result['frames']
+    if 'truth' not in frames:
+        return None
+    return score(frames['map'], frames['truth'], len(result['modes']), times=frames['t'],
+                 window_frames=window)
+
+
+def _recognize(bag, library, args):
+    from ocr_nodes.core import bagio
+    from ocr_nodes.core.offline_recognition import plot_run, recognize_track
+    from ocr_nodes.core.recognizer import RecognizerConfig
+    track = bagio.read_skeleton_bag(bag)
+    labels = bagio.read_labels(bag, body_id=track.body_id)
+    run_ = recognize_track(track, library, RecognizerConfig(n_particles=args.particles),
+                           labels=labels, seed=args.seed)
+    name = os.path.basename(os.path.normpath(bag))
+    plot = os.path.join(args.out, name + '_posterior.png')
+    plot_run(run_, plot, title=name)
+    result = {'bag': str(bag), 'plot': plot}
+    result.update(run_.to_dict())
+    return result
+
+
+def _markdown(rows, modes):
+    lines = ['# Recognition report', '',
+             '| bag | frames | particles | accuracy | errors near switch | errors elsewhere '
+             '| switches | latency median / max (frames) | step ms median / p99 |',
+             '|---|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        sc, st = r['scores'], r['step_time_ms']
+        lines.append('| %s | %d | %d | %.1f %% | %d | %d | %d | %s / %s | %s / %s |'
+                     % (r['bag'], sc['frames'], r['particles'], 100 * sc['accuracy'],
+                        sc['errors_near_switch'], sc['errors_far_from_switch'], sc['switches'],
+                        sc['latency_frames_median'], sc['latency_frames_max'],
+                        _fmt(st.get('median')), _fmt(st.get('p99'))))
+    for r in rows:
+        lines += ['', '## %s' % r['bag'], '', 'Confusion (rows: truth, columns: MAP):', '',
+                  '| truth \\ MAP | ' + ' | '.join(modes) + ' |',
+                  '|---|' + '---|' * len(modes)]
+        for name, row in zip(modes, r['scores']['confusion']):
+            lines.append('| %s | %s |' % (name, ' | '.join(str(v) for v in row)))
+        if r.get('plot'):
+            lines += ['', '![posterior](%s)' % os.path.basename(r['plot'])]
+    return '\n'.join(lines) + '\n'
+
+
+def _fmt(value):
+    return '-' if value is None else '%.1f' % value
+
+
+def run(args):
+    """Run ``ocr report-recognition``; returns the exit status."""
+    from ocr_nodes.core import bagio
+    from ocr_nodes.core.primitives import load_library, PrimitiveLibraryError
+    os.makedirs(args.out, exist_ok=True)
+    results = []
+    if args.from_json:
+        for path in args.from_json:
+            with open(path, 'r', encoding='utf-8') as stream:
+                results.append(json.load(stream))
+    else:
+        try:
+            library = load_library(args.primitives)
+        except PrimitiveLibraryError as exc:
+            print('ocr report-recognition: %s' % exc, file=sys.stderr)
+            return 2
+        for bag in args.bags or DEFAULT_BAGS:
+            try:
+                results.append(_recognize(bag, library, args))
+            except bagio.BagError as exc:
+                print('ocr report-recognition: %s' % exc, file=sys.stderr)
+                return 2
+    rows = []
+    for result in results:
+        sc = _score_result(result, args.window)
+        if sc is None:
+            print('ocr report-recognition: %s has no ground truth; skipped'
+                  % result.get('bag', '?'), file=sys.stderr)
+            continue
+        rows.append({'bag': result.get('bag', '?'), 'particles': result['particles'],
+                     'seed': result.get('seed'), 'scores': sc,
+                     'step_time_ms': result['step_time_ms'], 'plot': result.get('plot'),
+                     'subject': result.get('subject')})
+    if not rows:
+        print('ocr report-recognition: nothing to score', file=sys.stderr)
+        return 1
+    modes = results[0]['modes']
+    report = {'modes': modes, 'window_frames': args.window, 'bags': rows}
+    with open(os.path.join(args.out, 'recognition_report.json'), 'w', encoding='utf-8') as s:
+        json.dump(report, s, indent=1)
+    with open(os.path.join(args.out, 'recognition_report.md'), 'w', encoding='utf-8') as s:
+        s.write(_markdown(rows, modes))
+    if args.json:
+        json.dump(report, sys.stdout)
+        sys.stdout.write('\n')
+        return 0
+    header = '%-28s %7s %9s %9s %9s %9s %15s %15s' % (
+        'bag', 'frames', 'accuracy', 'err<=%dfr' % args.window, 'err far', 'switches',
+        'latency med/max', 'step ms med/p99')
+    print(header)
+    for r in rows:
+        sc, st = r['scores'], r['step_time_ms']
+        print('%-28s %7d %8.1f%% %9d %9d %9d %15s %15s' % (
+            os.path.basename(os.path.normpath(r['bag'])), sc['frames'], 100 * sc['accuracy'],
+            sc['errors_near_switch'], sc['errors_far_from_switch'], sc['switches'],
+            '%s/%s' % (sc['latency_frames_median'], sc['latency_frames_max']),
+            '%s/%s' % (_fmt(st.get('median')), _fmt(st.get('p99')))))
+    for r in rows:
+        print('\nconfusion %s (rows truth, columns MAP):' % os.path.basename(
+            os.path.normpath(r['bag'])))
+        conf = np.array(r['scores']['confusion'])
+        width = max(len(m) for m in modes)
+        for name, row in zip(modes, conf):
+            print('  %-*s %s' % (width, name, ' '.join('%5d' % v for v in row)))
+    print('\nreport: %s' % os.path.join(args.out, 'recognition_report.md'))
+    return 0
