@@ -42,6 +42,10 @@ def add_arguments(parser):
     parser.add_argument('--resume', action='store_true',
                         help='reuse the cells already in the cache (otherwise the cache is '
                              'moved to .bak and everything is solved again)')
+    parser.add_argument('--passes', type=int, default=3,
+                        help='passes in all: cold solves, then continuation passes that '
+                             're-solve each cell from the solutions of its neighbours and keep '
+                             'the cheapest (default 3)')
     parser.add_argument('--k', default=None,
                         help="number of clusters, or 'auto' = fewest clusters whose "
                              'within-cluster variance is below 5%% (default reach 6, punch '
@@ -77,7 +81,7 @@ def run(args):
     cache = os.path.join(args.out, f'{args.action}_{spec.fingerprint}.jsonl')
     progress = None if args.quiet else sys.stderr
     result = sweep.run_sweep(spec, cache, jobs=args.jobs, resume=args.resume,
-                             progress=progress)
+                             progress=progress, passes=args.passes)
     records = result.records
     n_failed = sum(1 for r in records if not r['success'])
     k_arg = args.k or defaults['k']
@@ -96,6 +100,8 @@ def run(args):
         'failed': n_failed,
         'jobs': result.jobs,
         'wall_s': round(result.wall_s, 2),
+        'passes_run': 1 + max(r.get('pass', 0) for r in records),
+        'improved_by_continuation': sum(1 for r in records if r.get('warm_from')),
         'solve_ms_median': float(np.median(solve_ms)),
         'solve_ms_max': float(np.max(solve_ms)),
         'k': clustering.k,

@@ -56,6 +56,31 @@ FEATURES_DESCRIPTION = (
     'solver failed')
 
 
+SOLVER_SOURCES = ('forward.py', 'costs.py', 'arm3d.py', 'arm2d.py', 'lagrangian.py',
+                  'anthropometrics.py')
+
+
+def solver_version():
+    """
+    Hash of the sources of the forward solver and the arm models.
+
+    Returns
+    -------
+    str
+        12 hex digits of the SHA-1 of :data:`SOLVER_SOURCES` in ``ocr_nodes/core``.
+
+    """
+    digest = hashlib.sha1()
+    here = os.path.dirname(os.path.abspath(__file__))
+    for name in SOLVER_SOURCES:
+        path = os.path.join(here, name)
+        digest.update(name.encode())
+        if os.path.exists(path):
+            with open(path, 'rb') as handle:
+                digest.update(handle.read())
+    return digest.hexdigest()[:12]
+
+
 def grid_axis(start, stop, step):
     """
     Inclusive, evenly spaced axis of log10 weights.
@@ -155,9 +180,16 @@ class SweepSpec:
 
     @property
     def fingerprint(self):
-        """Short hash of what changes the optimal trajectories (not the grid itself)."""
+        """
+        Short hash of what changes the optimal trajectories (not the grid itself).
+
+        Covers the action, start, target, number of grid points and the source of the
+        solver and models (:func:`solver_version`), so a changed solver is not mixed with
+        cached results of the old one.
+        """
         text = json.dumps([self.action, [round(v, 12) for v in self.start],
-                           [round(v, 12) for v in self.target], int(self.n_points)])
+                           [round(v, 12) for v in self.target], int(self.n_points),
+                           solver_version()])
         return hashlib.sha1(text.encode()).hexdigest()[:12]
 
     def cells(self):
@@ -195,7 +227,7 @@ def _default_solver_factory(action, height, mass, n_points):
     return CubicOCP(arm, action=action, M=n_points)
 
 
-def solve_cell(solver, spec, cell):
+def solve_cell(solver, spec, cell, warm=None):
     """
     Solve the forward problem of one cell and return its cache record.
 
@@ -208,34 +240,49 @@ def solve_cell(solver, spec, cell):
         The sweep.
     cell : SweepCell
         The cell.
+    warm : array_like, optional
+        Decision vector to start from (the solver's default starts when None).
 
     Returns
     -------
     dict
         JSON-serialisable record (key, subject, weights, success, message, tf, cost,
-        cost terms, solve time, time grid and hand path).
+        cost terms, solve time, time grid, hand path and the decision vector ``z``).
 
     """
     w_p = 10.0 ** cell.log_wp
     w_v = 10.0 ** cell.log_wv
     start = time.perf_counter()
+    base = {'key': spec.key(cell), **asdict(cell)}
     try:
         sol = solver.solve(np.asarray(spec.start, dtype=float),
-                           np.asarray(spec.target, dtype=float), w_p, w_v)
+                           np.asarray(spec.target, dtype=float), w_p, w_v,
+                           warm=None if warm is None else np.asarray(warm, dtype=float))
     except Exception as exc:  # a solver crash is a failed cell, not a failed sweep
-        return {'key': spec.key(cell), **asdict(cell), 'success': False,
-                'message': f'{type(exc).__name__}: {exc}', 'tf': float('nan'),
-                'cost': float('nan'), 'cost_terms': {},
-                'solve_ms': 1e3 * (time.perf_counter() - start), 't': [], 'hand': []}
+        return {**base, 'success': False, 'message': f'{type(exc).__name__}: {exc}',
+                'tf': float('nan'), 'cost': float('nan'), 'cost_terms': {},
+                'solve_ms': 1e3 * (time.perf_counter() - start), 't': [], 'hand': [],
+                'z': []}
     hand = np.asarray(sol.hand, dtype=float)
     t = np.asarray(sol.t, dtype=float)
-    ok = bool(sol.success) and bool(np.all(np.isfinite(hand))) and float(sol.tf) > 0.0
+    ok = (bool(sol.success) and bool(np.all(np.isfinite(hand))) and float(sol.tf) > 0.0
+          and bool(np.isfinite(sol.cost)))
     return {
-        'key': spec.key(cell), **asdict(cell), 'success': ok, 'message': str(sol.message),
+        **base, 'success': ok, 'message': str(sol.message),
         'tf': float(sol.tf), 'cost': float(sol.cost),
         'cost_terms': {k: float(v) for k, v in dict(sol.cost_terms).items()},
         'solve_ms': float(sol.solve_ms), 't': t.tolist(), 'hand': hand.tolist(),
+        'z': np.asarray(sol.z, dtype=float).ravel().tolist(),
     }
+
+
+def _better(new, old, rtol=1e-9):
+    """Whether record ``new`` is a successful solve with a clearly lower cost than ``old``."""
+    if not new['success']:
+        return False
+    if not old['success']:
+        return True
+    return new['cost'] < old['cost'] - rtol * max(1.0, abs(old['cost']))
 
 
 # ---------------------------------------------------------------------- worker processes
@@ -247,13 +294,41 @@ def _worker_init(spec, factory):
     _WORKER.update(spec=spec, factory=factory, solvers={})
 
 
-def _worker_solve(cell):
+def _worker_solver(cell):
     solvers = _WORKER['solvers']
     subject = (cell.height, cell.mass)
     if subject not in solvers:  # built once per subject and process
         solvers[subject] = _WORKER['factory'](cell.action, cell.height, cell.mass,
                                               _WORKER['spec'].n_points)
-    return solve_cell(solvers[subject], _WORKER['spec'], cell)
+    return solvers[subject]
+
+
+def _worker_solve(task):
+    """Solve one task ``(cell, pass_index, previous_record, warm_starts)``."""
+    cell, pass_index, previous, warm_starts = task
+    solver = _worker_solver(cell)
+    spec = _WORKER['spec']
+    t0 = time.perf_counter()
+    if previous is None:  # pass 0: the solver's own (cold) starts
+        best = solve_cell(solver, spec, cell)
+        best['improved'] = True
+    else:
+        best = dict(previous)
+        best['improved'] = False
+        for source, z in warm_starts:
+            trial = solve_cell(solver, spec, cell, warm=z)
+            if _better(trial, best):
+                best = trial
+                best['improved'] = True
+                best['warm_from'] = source
+    best['pass'] = pass_index
+    best['key'] = _pass_key(spec.key(cell), pass_index)
+    best['task_ms'] = 1e3 * (time.perf_counter() - t0)
+    return best
+
+
+def _pass_key(key, pass_index):
+    return key if pass_index == 0 else f'{key}|pass{pass_index}'
 
 
 class ProgressBar:
@@ -356,10 +431,41 @@ class SweepRun:
     solve_ms: list = field(default_factory=list)
 
 
+def _neighbour_starts(spec, cells, records, n):
+    """Warm starts for cell n: grid neighbours (same subject) and other subjects' solutions."""
+    cell = cells[n]
+    n_wp, n_wv = len(spec.log_wp), len(spec.log_wv)
+    per_subject = n_wp * n_wv
+    s = n // per_subject
+    out = []
+    for di, dj in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        i, j = cell.i + di, cell.j + dj
+        if 0 <= i < n_wp and 0 <= j < n_wv:
+            m = s * per_subject + i * n_wv + j
+            out.append((f'cell({i},{j})', m))
+    for other in range(len(spec.subjects)):
+        if other != s:
+            out.append((f'subject {other}', other * per_subject + cell.i * n_wv + cell.j))
+    own = records[n].get('z') or []
+    starts = []
+    for source, m in out:
+        z = records[m].get('z') or []
+        if records[m]['success'] and z and not np.allclose(z, own, rtol=0, atol=1e-9):
+            starts.append((source, z))
+    return starts
+
+
 def run_sweep(spec, cache_path, jobs=1, resume=True, progress=sys.stderr,
-              solver_factory=_default_solver_factory):
+              solver_factory=_default_solver_factory, passes=3):
     """
     Solve every cell of a sweep, in parallel, appending each result to the cache.
+
+    Pass 0 solves every cell from the solver's default starts. Each further pass
+    (continuation) re-solves every cell warm-started from the previous pass's solutions of
+    its four grid neighbours and of the same weights for the other subjects, and keeps the
+    lowest-cost successful solution; passes stop early when one improves no cell. This
+    removes isolated local minima of the multi-start solver; the result does not depend on
+    the number of jobs or the order of the solves.
 
     Parameters
     ----------
@@ -370,18 +476,21 @@ def run_sweep(spec, cache_path, jobs=1, resume=True, progress=sys.stderr,
     jobs : int
         Number of worker processes (1 = solve in this process).
     resume : bool
-        Reuse the cells found in the cache; if False an existing cache is renamed to
-        ``<cache>.bak`` first and everything is solved again.
+        Reuse the cells (of every pass) found in the cache; if False an existing cache is
+        renamed to ``<cache>.bak`` first and everything is solved again.
     progress : file-like or None
         Stream of the progress bar.
     solver_factory : callable
         ``factory(action, height, mass, n_points) -> solver``; must be picklable (a
         module-level function) when ``jobs > 1``.
+    passes : int
+        Largest number of passes (1 = cold solves only).
 
     Returns
     -------
     SweepRun
-        Records in the order of ``spec.cells()``.
+        Final records in the order of ``spec.cells()`` (``pass`` says which pass produced
+        each, ``improved`` whether the last pass changed it).
 
     """
     cache_path = os.fspath(cache_path)
@@ -392,37 +501,62 @@ def run_sweep(spec, cache_path, jobs=1, resume=True, progress=sys.stderr,
         os.replace(cache_path, cache_path + '.bak')
     cached = load_cache(cache_path)
     cells = spec.cells()
-    todo = [c for c in cells if spec.key(c) not in cached]
-    bar = ProgressBar(len(todo), stream=progress if todo else None,
-                      label=f'{spec.action} sweep')
+    keys = [spec.key(c) for c in cells]
     start = time.perf_counter()
     solve_ms = []
-    jobs = max(1, min(int(jobs), len(todo))) if todo else 1
-    with open(cache_path, 'a', encoding='utf-8') as out:
-        def store(record):
-            out.write(json.dumps(record) + '\n')
-            out.flush()
-            cached[record['key']] = record
-            solve_ms.append(record['solve_ms'])
-            bar.update(1, failed=0 if record['success'] else 1)
+    solved = reused = 0
+    used_jobs = 1
+    records = None
+    with open(cache_path, 'a+', encoding='utf-8') as out:
+        if out.tell() > 0:  # an interrupted run may have left half a line
+            out.seek(out.tell() - 1)
+            if out.read(1) != '\n':
+                out.write('\n')
+        for pass_index in range(max(1, int(passes))):
+            tasks = []
+            for n, cell in enumerate(cells):
+                if _pass_key(keys[n], pass_index) in cached:
+                    continue
+                if pass_index == 0:
+                    tasks.append((cell, 0, None, []))
+                else:
+                    tasks.append((cell, pass_index, records[n],
+                                  _neighbour_starts(spec, cells, records, n)))
+            reused += len(cells) - len(tasks)
+            solved += len(tasks)
+            label = f'{spec.action} sweep, pass {pass_index}'
+            bar = ProgressBar(len(tasks), stream=progress if tasks else None, label=label)
+            for record in _map_tasks(tasks, jobs, spec, solver_factory):
+                out.write(json.dumps(record) + '\n')
+                out.flush()
+                cached[record['key']] = record
+                solve_ms.append(record['task_ms'])
+                bar.update(1, failed=0 if record['success'] else 1)
+            if tasks:
+                bar.close()
+                used_jobs = max(used_jobs, min(int(jobs), len(tasks)))
+            records = [cached[_pass_key(k, pass_index)] for k in keys]
+            if pass_index > 0 and not any(r['improved'] for r in records):
+                break
+    return SweepRun(spec=spec, records=records, solved=solved, reused=reused,
+                    wall_s=time.perf_counter() - start, jobs=used_jobs, solve_ms=solve_ms)
 
-        if todo and jobs == 1:
+
+def _map_tasks(tasks, jobs, spec, solver_factory):
+    """Yield the records of the tasks, solved here (jobs = 1) or in a process pool."""
+    if not tasks:
+        return
+    jobs = max(1, min(int(jobs), len(tasks)))
+    if jobs == 1:
+        if _WORKER.get('spec') != spec or _WORKER.get('factory') is not solver_factory:
             _worker_init(spec, solver_factory)
-            for cell in todo:
-                store(_worker_solve(cell))
-        elif todo:
-            method = 'fork' if 'fork' in multiprocessing.get_all_start_methods() else 'spawn'
-            ctx = multiprocessing.get_context(method)
-            with ctx.Pool(jobs, initializer=_worker_init,
-                          initargs=(spec, solver_factory)) as pool:
-                for record in pool.imap_unordered(_worker_solve, todo, chunksize=1):
-                    store(record)
-    if todo:
-        bar.close()
-    records = [cached[spec.key(c)] for c in cells]
-    return SweepRun(spec=spec, records=records, solved=len(todo),
-                    reused=len(cells) - len(todo), wall_s=time.perf_counter() - start,
-                    jobs=jobs, solve_ms=solve_ms)
+        for task in tasks:
+            yield _worker_solve(task)
+        return
+    method = 'fork' if 'fork' in multiprocessing.get_all_start_methods() else 'spawn'
+    ctx = multiprocessing.get_context(method)
+    with ctx.Pool(jobs, initializer=_worker_init, initargs=(spec, solver_factory)) as pool:
+        yield from pool.imap_unordered(_worker_solve, tasks, chunksize=1)
 
 
 # ---------------------------------------------------------------------- features, K-means
@@ -606,6 +740,7 @@ def cluster_map(spec, clustering, n_samples=25, duration_weight=1.0, n_init=10,
         'features': FEATURES_DESCRIPTION.format(n=n_samples, w=duration_weight, n_init=n_init,
                                                 seed=random_state),
         'n_points': int(spec.n_points),
+        'solver_version': solver_version(),
         'subjects': [{'height_m': float(h), 'mass_kg': float(m)} for h, m in spec.subjects],
         'labels_by_subject': clustering.labels.tolist(),
         'subject_agreement': clustering.subject_agreement,
