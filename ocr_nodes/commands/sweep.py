@@ -65,6 +65,20 @@ def add_arguments(parser):
     parser.add_argument('--json', action='store_true', help='print the summary as JSON')
 
 
+def _command_line(args, log_wp, log_wv):
+    """Equivalent command line of a run (for the provenance of a shipped map)."""
+    def axis(values):
+        step = values[1] - values[0] if len(values) > 1 else 1.0
+        return f'{values[0]:g} {values[-1]:g} {step:g}'
+
+    return (f'ocr sweep {args.action} --log-wp {axis(log_wp)} --log-wv {axis(log_wv)} '
+            f'--heights {" ".join(f"{h:g}" for h in args.heights)} '
+            f'--masses {" ".join(f"{m:g}" for m in args.masses)} '
+            f'--k {args.k or DEFAULTS[args.action]["k"]} --points {args.points} '
+            f'--samples {args.samples} --duration-weight {args.duration_weight:g} '
+            f'--passes {args.passes}')
+
+
 def run(args):
     """Run the sweep, cluster it and write the map (and plot); returns the exit code."""
     from ocr_nodes.core import sweep
@@ -86,9 +100,13 @@ def run(args):
     n_failed = sum(1 for r in records if not r['success'])
     k_arg = args.k or defaults['k']
     k_fixed = None if k_arg == 'auto' else int(k_arg)
-    clustering = sweep.cluster_sweep(result, spec, k=k_fixed, k_max=args.k_max,
-                                     n_samples=args.samples,
-                                     duration_weight=args.duration_weight)
+    try:
+        clustering = sweep.cluster_sweep(result, spec, k=k_fixed, k_max=args.k_max,
+                                         n_samples=args.samples,
+                                         duration_weight=args.duration_weight)
+    except ValueError as exc:
+        print(f'ocr sweep: cannot cluster: {exc} (cache kept in {cache})', file=sys.stderr)
+        return 1
     solve_ms = np.array([r['solve_ms'] for r in records], dtype=float)
     summary = {
         'action': args.action,
@@ -112,7 +130,9 @@ def run(args):
     cmap = sweep.cluster_map(spec, clustering, n_samples=args.samples,
                              duration_weight=args.duration_weight,
                              extra={'sweep': {k: summary[k] for k in (
-                                 'cells', 'subjects', 'failed', 'solve_ms_median')}})
+                                 'cells', 'subjects', 'failed', 'solve_ms_median', 'wall_s',
+                                 'jobs', 'passes_run')},
+                                    'command': _command_line(args, log_wp, log_wv)})
     map_path = args.map or os.path.join(args.out, f'cluster_map_{args.action}.json')
     sweep.write_cluster_map(map_path, cmap)
     summary['map'] = map_path
