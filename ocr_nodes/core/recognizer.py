@@ -76,7 +76,17 @@ class RecognizerConfig:
     init_angle_std : float
         Extra joint-angle spread at initialisation, rad.
     horizon_points : int
-        M, grid points of the free-final-time problem (4.3).
+        M, grid points of the free-final-time problem (4.3). 21 (not the 101 of ch. 2):
+        the receding-horizon step only uses the plan's first ``dt``, and for the default
+        reaches the M = 21 plans match the M = 101 ones to about 1e-3 s in tf and 3e-3
+        in the state at 0.1 s, at a fifth of the cost.
+    tf_min_s : float
+        Lower bound on the planned duration tf. Near the target the free-final-time
+        optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
+        Newton systems well conditioned there.
+    fast_iterations : int
+        Batched Newton iterations per step before the exact per-particle fallback
+        (:mod:`ocr_nodes.core.transition`).
     path_points : int
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
@@ -101,7 +111,9 @@ class RecognizerConfig:
     init_std_qd: float = 0.3
     init_swivel_std: float = 0.35
     init_angle_std: float = 0.02
-    horizon_points: int = 101
+    horizon_points: int = 21
+    tf_min_s: float = 0.1
+    fast_iterations: int = 8
     path_points: int = 20
     path_horizon_s: float = 1.5
 
@@ -170,7 +182,8 @@ def sample_postures_3d(params, hand, n, rng, swivel_std=0.35, angle_std=0.0):
     Arm postures q of the 3D arm (appendix A) that put the hand at ``hand``.
 
     The elbow lies on the circle of points at L1 from the shoulder and L2 from the hand; its
-    swivel angle is drawn around the circle's lowest, slightly outward (-y) point. The
+    swivel angle is drawn around the circle's point nearest the direction down, slightly
+    back and out (-z, -x, -y; for a hanging hand: behind and outward). The
     shoulder angles are the z-y-x Euler angles of R1 = [R1 e_x, -n_u, R1 e_x x -n_u] with
     n_u the upper-arm direction and R1 e_x the forearm-plane axis, so that eq. (A.4) holds;
     the elbow angle is in [0, pi) (flexion).
@@ -204,7 +217,7 @@ def sample_postures_3d(params, hand, n, rng, swivel_std=0.35, angle_std=0.0):
     hand = dist * direction
     along = (l1 ** 2 - l2 ** 2 + dist ** 2) / (2.0 * dist)
     radius = math.sqrt(max(l1 ** 2 - along ** 2, 0.0))
-    down = np.array([0.0, -0.3, -1.0])
+    down = np.array([-0.3, -0.3, -1.0])
     u = down - (down @ direction) * direction
     if np.linalg.norm(u) < 1e-6:
         u = np.array([1.0, 0.0, 0.0]) - direction[0] * direction
@@ -341,7 +354,7 @@ def _build_arm(library, height_m, mass_kg):
     return Arm2D(params)
 
 
-def build_ocps(arm, library, horizon_points=101):
+def build_ocps(arm, library, horizon_points=21, tf_min_s=0.1, tf_max_s=4.0):
     """
     Build the forward optimal control problems of a library's actions (once).
 
@@ -353,6 +366,8 @@ def build_ocps(arm, library, horizon_points=101):
         Its actions select the cost structures.
     horizon_points : int
         M of eq. (4.3).
+    tf_min_s, tf_max_s : float
+        Bounds of the planned duration tf (s).
 
     Returns
     -------
@@ -361,7 +376,8 @@ def build_ocps(arm, library, horizon_points=101):
 
     """
     from ocr_nodes.core.forward import CubicOCP
-    return {action: CubicOCP(arm, action=action, M=int(horizon_points))
+    return {action: CubicOCP(arm, action=action, M=int(horizon_points),
+                             tf_bounds=(float(tf_min_s), float(tf_max_s)))
             for action in sorted({p.action for p in library.primitives})}
 
 
@@ -397,10 +413,12 @@ class Recognizer:
         self.height_m = float(cfg.height_m or library.subject.height_m)
         self.mass_kg = float(cfg.mass_kg or library.subject.mass_kg)
         self.arm = _build_arm(library, self.height_m, self.mass_kg) if arm is None else arm
-        self.ocps = build_ocps(self.arm, library, cfg.horizon_points) if ocps is None else ocps
+        self.ocps = (build_ocps(self.arm, library, cfg.horizon_points, cfg.tf_min_s)
+                     if ocps is None else ocps)
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
-        self.transition = RecedingHorizonTransition(self.ocps, library, reference)
+        self.transition = RecedingHorizonTransition(self.ocps, library, reference,
+                                                    fast_iterations=cfg.fast_iterations)
         tau = cfg.mean_dwell_steps or library.mean_dwell_steps
         self.model = ArmSwitchingModel(self.arm, self.transition,
                                        library.switching_matrix(tau), cfg)

@@ -5,25 +5,252 @@ For a particle in state ``x_k`` whose next mode is ``m_k+1 = i``, the free-final
 optimal control problem of eq. (4.3) is solved for the i-th primitive's cost ``J_i`` (the
 reaching cost of eq. (2.7) with the primitive's target and weights) starting from ``x_k``;
 the optimal control is applied over the sampling interval ``dt`` and the rest of the plan is
-discarded. With the cubic-polynomial transcription of sec. 2.1.1 (engineer B's
-:class:`ocr_nodes.core.forward.CubicOCP`) the dynamics hold by construction, so applying the
-optimal control for ``dt`` is evaluating the planned trajectory at ``t = dt``
-(``CubicOCP.state_at``, clipped to the planned ``tf``).
+discarded. With the cubic-polynomial transcription of sec. 2.1.1
+(:class:`ocr_nodes.core.forward.CubicOCP`, decision vector z = (q_f, qd_f, log tf)) the
+dynamics hold by construction, so applying the optimal control for ``dt`` is evaluating the
+planned trajectory at ``t = dt`` (``CubicOCP.state_at``, clipped to the planned tf).
 
-All particles of one mode are solved in one ``CubicOCP.solve_batch`` call. Each particle
-keeps, per mode, the decision vector ``z`` of its last solve for that mode as the warm start
-of the next one; the memory travels with the particle through resampling (the filter
-reorders it by ancestor). Modes never solved by a particle's lineage start from the mode's
-nominal plan (one cold solve per mode from a reference posture, at construction).
+Solving, for all particles at once:
 
-A solve that reports failure keeps its result only if it is finite; otherwise the particle
-follows its previous plan for that mode (if any) or the nominal one, evaluated from its
-current state. The share of such fallbacks is reported per step.
+* warm start: a particle whose previous plan was for the same mode starts from that plan
+  shifted by ``dt`` (``CubicOCP.shift``: same final state, tf - dt); a particle entering a
+  mode starts from its lineage's last plan for that mode, or from the mode's nominal plan
+  (one cold solve per mode from a reference posture, at construction). Because z is the
+  final state and the duration, these are good starts from any nearby state;
+* fast path (:class:`BatchedNewton`): a few iterations of the same projected damped Newton
+  method as ``CubicOCP._minimise`` (exact Hessian, eigenvalue modification, Levenberg
+  damping, Armijo acceptance, tf kept in its box), vectorised over the particles through
+  CasADi ``map`` of the problem's compiled objective/derivative functions; a particle has
+  converged when its projected gradient meets the solver's tolerance or its last Newton step
+  moved the planned state at ``dt`` by less than ``state_tol``;
+* exact fallback: particles that have not converged within ``fast_iterations`` (or whose
+  evaluation failed) are solved by ``CubicOCP.solve_batch`` to its full tolerance. The share
+  of particles that needed it is reported as ``fallback_share`` (``exact_fallback_share``
+  of the recognizer). A failed exact solve keeps its last finite iterate, otherwise the
+  warm start.
+
+The memory (last z per mode, start state and mode of the latest plan) travels with each
+particle through resampling: the filter reorders it by ancestor.
 """
 import math
 import time
 
 import numpy as np
+
+
+class BatchedNewton:
+    """
+    Projected damped Newton iterations on many cubic problems at once (the fast path).
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        Problem whose ``f_derivatives(z, p) -> (J, g, H)`` and ``f_objective(z, p) -> J``
+        are mapped over the batch; ``p = (x0, c, w_p, w_v)`` per problem.
+    chunks : tuple of int
+        Widths of the CasADi maps (built once); a batch is split into the widest maps that
+        fit, the rest padded to the narrowest.
+
+    """
+
+    def __init__(self, ocp, chunks=(64, 16, 4)):
+        self.ocp = ocp
+        self.widths = tuple(sorted({int(c) for c in chunks}, reverse=True))
+        self.nz = int(ocp.nz)
+        self.tau_lo, self.tau_hi = (math.log(ocp.tf_bounds[0]), math.log(ocp.tf_bounds[1]))
+        self._derivatives = {w: ocp.f_derivatives.map(w) for w in self.widths}
+        self._objective = {w: ocp.f_objective.map(w) for w in self.widths}
+
+    def _plan(self, n):
+        """Split n problems into map calls: widest maps first, the rest padded."""
+        plan, start = [], 0
+        for w in self.widths:
+            while n - start >= w:
+                plan.append((w, start, start + w))
+                start += w
+        if start < n:
+            plan.append((self.widths[-1], start, n))
+        return plan
+
+    def _chunks(self, funs, z, p):
+        n = z.shape[0]
+        outs = []
+        for w, a, b in self._plan(n):
+            zc, pc = z[a:b], p[a:b]
+            if b - a < w:
+                zc = np.vstack([zc, np.repeat(zc[-1:], w - (b - a), axis=0)])
+                pc = np.vstack([pc, np.repeat(pc[-1:], w - (b - a), axis=0)])
+            outs.append((funs[w](zc.T, pc.T), b - a))
+        return outs, n
+
+    def derivatives(self, z, p):
+        """
+        Objective, gradients and Hessians of a batch.
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        p : numpy.ndarray, shape (N, np)
+            Parameter vectors (``CubicOCP.params_vector`` rows).
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray, numpy.ndarray)
+            J (N,), g (N, nz), H (N, nz, nz).
+
+        """
+        outs, n = self._chunks(self._derivatives, z, p)
+        j = np.concatenate([np.asarray(o[0]).ravel()[:k] for o, k in outs])
+        g = np.concatenate([np.asarray(o[1]).T[:k] for o, k in outs])
+        h = np.concatenate([np.asarray(o[2]).reshape(self.nz, -1, self.nz).transpose(1, 0, 2)[:k]
+                            for o, k in outs])
+        return j, g, h
+
+    def objective(self, z, p):
+        """
+        Objective of a batch.
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        p : numpy.ndarray, shape (N, np)
+            Parameter vectors.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+
+        """
+        outs, n = self._chunks(self._objective, z, p)
+        return np.concatenate([np.asarray(o).ravel()[:k] for o, k in outs])
+
+    def _project(self, z, g):
+        g = g.copy()
+        at_lo = (z[:, -1] <= self.tau_lo + 1e-12) & (g[:, -1] > 0)
+        at_hi = (z[:, -1] >= self.tau_hi - 1e-12) & (g[:, -1] < 0)
+        g[at_lo | at_hi, -1] = 0.0
+        return g
+
+    def solve(self, z0, p, iterations=4, state_tol=1e-3, x0=None, dt=None, gtol=1e-8,
+              max_backtracks=8):
+        """
+        Run up to ``iterations`` Newton iterations from ``z0`` on every problem.
+
+        Parameters
+        ----------
+        z0 : numpy.ndarray, shape (N, nz)
+            Warm starts (finite).
+        p : numpy.ndarray, shape (N, np)
+            Parameter vectors.
+        iterations : int
+            Newton iterations at most.
+        state_tol : float
+            With ``x0`` and ``dt``: a problem has converged when its last Newton step
+            changed the planned state at ``dt`` (the only part of the plan the transition
+            uses) by less than this (inf-norm, rad and rad/s); Newton's quadratic
+            convergence leaves the remaining change far smaller. Without them the same
+            test is applied to the step in z.
+        x0 : numpy.ndarray, shape (N, 2 nq), optional
+            Start states (for the state test).
+        dt : float, optional
+            Sampling interval (for the state test).
+        gtol : float
+            Also converged when the projected gradient is below ``gtol * max(1, |J|)``
+            (the criterion of ``CubicOCP``).
+        max_backtracks : int
+            Damping increases tried per iteration before giving up on a problem.
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray, int)
+            z (N, nz), converged (N,) bool and the number of derivative evaluations
+            (problem-wise) spent.
+
+        """
+        z = np.array(z0, dtype=float, copy=True)
+        z[:, -1] = np.clip(z[:, -1], self.tau_lo, self.tau_hi)
+        n = z.shape[0]
+        converged = np.zeros(n, dtype=bool)
+        failed = np.zeros(n, dtype=bool)
+        if n == 0:
+            return z, converged, 0
+        use_state = x0 is not None and dt is not None
+        j, g, h = self.derivatives(z, p)
+        evaluations = n
+        bad = ~(np.isfinite(j) & np.all(np.isfinite(g), axis=1)
+                & np.all(np.isfinite(h), axis=(1, 2)))
+        failed |= bad
+        active = np.flatnonzero(~failed)
+        for it in range(int(iterations)):
+            if active.size == 0:
+                break
+            za, ja, ga, ha = z[active], j[active], g[active], h[active]
+            gp = self._project(za, ga)
+            small = np.max(np.abs(gp), axis=1) <= gtol * np.maximum(1.0, np.abs(ja))
+            converged[active[small]] = True
+            keep = ~small
+            active, za, ja, ga, ha, gp = (active[keep], za[keep], ja[keep], ga[keep], ha[keep],
+                                          gp[keep])
+            if active.size == 0:
+                break
+            fixed = (gp[:, -1] == 0.0) & (ga[:, -1] != 0.0)  # tf held at its bound
+            hs = 0.5 * (ha + np.swapaxes(ha, 1, 2))
+            hs[fixed, -1, :] = 0.0
+            hs[fixed, :, -1] = 0.0
+            hs[fixed, -1, -1] = 1.0
+            gp[fixed, -1] = 0.0
+            eig, vec = np.linalg.eigh(hs)
+            scale = np.maximum(np.max(np.abs(eig), axis=1), 1e-12)
+            proj = np.einsum('nij,ni->nj', vec, gp)
+            mu = np.zeros(active.size)
+            pending = np.ones(active.size, dtype=bool)
+            trial_z = za.copy()
+            for _ in range(int(max_backtracks)):
+                idx = np.flatnonzero(pending)
+                if idx.size == 0:
+                    break
+                modified = (np.maximum(np.abs(eig[idx]), 1e-10 * scale[idx, None])
+                            + mu[idx, None])
+                d = -np.einsum('nij,nj->ni', vec[idx], proj[idx] / modified)
+                d[fixed[idx], -1] = 0.0
+                trial = za[idx] + d
+                trial[:, -1] = np.clip(trial[:, -1], self.tau_lo, self.tau_hi)
+                step = trial - za[idx]
+                slope = np.sum(ga[idx] * step, axis=1)
+                j_trial = self.objective(trial, p[active[idx]])
+                tiny = np.max(np.abs(step), axis=1) < 1e-14
+                ok = (np.isfinite(j_trial) & (j_trial <= ja[idx] + 1e-4 * np.minimum(slope, 0.0))
+                      & ((j_trial < ja[idx]) | tiny))
+                acc = idx[ok]
+                trial_z[acc] = trial[ok]
+                pending[acc] = False
+                rej = idx[~ok]
+                mu[rej] = np.maximum(4.0 * mu[rej], 1e-4 * scale[rej])
+            failed[active[pending]] = True
+            moved = active[~pending]
+            new_z, old_z = trial_z[~pending], za[~pending]
+            if use_state:
+                x_new = self.ocp.state_at(x0[moved], new_z, float(dt))
+                x_old = self.ocp.state_at(x0[moved], old_z, float(dt))
+                change = np.max(np.abs(x_new - x_old), axis=1)
+            else:
+                change = np.max(np.abs(new_z - old_z), axis=1)
+            z[moved] = new_z
+            # only an undamped Newton step is near quadratic convergence
+            done = (change < state_tol) & (mu[~pending] == 0.0)
+            converged[moved[done]] = True
+            active = moved[~done]
+            if active.size and it + 1 < int(iterations):
+                j_a, g_a, h_a = self.derivatives(z[active], p[active])
+                evaluations += active.size
+                finite = (np.isfinite(j_a) & np.all(np.isfinite(g_a), axis=1)
+                          & np.all(np.isfinite(h_a), axis=(1, 2)))
+                j[active], g[active], h[active] = j_a, g_a, h_a
+                failed[active[~finite]] = True
+                active = active[finite]
+        return z, converged & ~failed, evaluations
 
 
 class RecedingHorizonTransition:
@@ -34,22 +261,29 @@ class RecedingHorizonTransition:
     ----------
     ocp : CubicOCP or dict
         Forward optimal control problem built once for the arm (3D or planar), providing
-        ``solve``, ``solve_batch`` and ``state_at``; or a dict action -> CubicOCP when the
+        ``solve``, ``solve_batch``, ``state_at``, ``shift``, ``params_vector`` and the
+        compiled ``f_derivatives`` / ``f_objective``; or a dict action -> CubicOCP when the
         library mixes actions (reach, punch).
     library : PrimitiveLibrary
         The modes (targets ``c`` and weights ``w_p``, ``w_v`` of eq. (2.7)).
     reference_state : array_like, shape (2 nq,)
         Posture from which the nominal plan of each mode is computed (the cold warm start).
+    fast_iterations : int
+        Newton iterations of the fast path before the exact fallback (0 = always exact).
+    state_tol : float
+        Convergence threshold of the fast path: change of the planned state at ``dt`` made
+        by the last Newton step (inf-norm; rad, rad/s).
 
     """
 
-    def __init__(self, ocp, library, reference_state):
+    def __init__(self, ocp, library, reference_state, fast_iterations=8, state_tol=1e-3):
         actions = sorted({p.action for p in library.primitives})
         self.ocps = dict(ocp) if isinstance(ocp, dict) else {a: ocp for a in actions}
         missing = [a for a in actions if a not in self.ocps]
         if missing:
             raise ValueError('no optimal control problem for action(s) %s' % ', '.join(missing))
         self.mode_ocps = [self.ocps[p.action] for p in library.primitives]
+        self.mode_actions = [p.action for p in library.primitives]
         self.library = library
         self.n_modes = library.n_modes
         self.targets = library.targets
@@ -57,6 +291,9 @@ class RecedingHorizonTransition:
         self.w_v = np.array([p.w_v for p in library.primitives], dtype=float)
         self.reference_state = np.asarray(reference_state, dtype=float)
         self.state_dim = self.reference_state.size
+        self.fast_iterations = int(fast_iterations)
+        self.state_tol = float(state_tol)
+        self.newton = {a: BatchedNewton(o) for a, o in self.ocps.items()}
         nominal, nominal_tf, ok = [], [], []
         for i in range(self.n_modes):
             sol = self.mode_ocps[i].solve(self.reference_state, self.targets[i], self.w_p[i],
@@ -91,29 +328,42 @@ class RecedingHorizonTransition:
                 'origin': np.full((n, self.state_dim), np.nan),
                 'plan_mode': np.full(n, -1, dtype=int)}
 
-    def warm_starts(self, memory, index, mode):
+    def warm_starts(self, memory, modes, dt):
         """
-        Warm-start decision vectors of the particles ``index`` for ``mode``.
+        Warm-start decision vectors of every particle for its next mode.
 
         Parameters
         ----------
         memory : dict
             Per-particle memory (:meth:`initial_memory`).
-        index : numpy.ndarray of int
-            Particle indices.
-        mode : int
-            Mode index.
+        modes : numpy.ndarray of int, shape (N,)
+            Next mode of each particle.
+        dt : float
+            Time since the latest plans were made (s).
 
         Returns
         -------
-        numpy.ndarray, shape (len(index), nz)
-            The particle's last ``z`` for this mode, or the mode's nominal ``z``.
+        numpy.ndarray, shape (N, nz)
+            The previous plan shifted by ``dt`` when it was for the same mode; else the
+            lineage's last plan for the mode; else the mode's nominal plan.
 
         """
-        warm = memory['z'][index, mode].copy()
+        n = modes.size
+        warm = memory['z'][np.arange(n), modes].copy()
+        same = memory['plan_mode'] == modes
+        for action, ocp in self.ocps.items():
+            sel = same & np.isin(modes, [i for i, a in enumerate(self.mode_actions)
+                                         if a == action])
+            if np.any(sel):
+                warm[sel] = ocp.shift(warm[sel], dt)
         missing = ~np.all(np.isfinite(warm), axis=1)
-        warm[missing] = self.nominal_z[mode]
+        warm[missing] = self.nominal_z[modes[missing]]
         return warm
+
+    def _params(self, ocp, states, modes):
+        n = states.shape[0]
+        return np.hstack([states, self.targets[modes], self.w_p[modes, None],
+                          self.w_v[modes, None]]).reshape(n, ocp.np)
 
     def __call__(self, states, modes, memory, dt):
         """
@@ -133,12 +383,13 @@ class RecedingHorizonTransition:
         Returns
         -------
         x_next : numpy.ndarray, shape (N, 2 nq)
-            F(x_k, m_k+1), the planned state at ``dt``.
+            F(x_k, m_k+1), the planned state at ``dt`` (NaN rows for non-finite states).
         memory : dict
             Updated memory (a new dict; the input is not modified).
         info : dict
-            ``solves`` (number of particles solved), ``fallback_share`` (share whose
-            solve failed and followed an earlier plan), ``solve_ms``.
+            ``solves`` (particles), ``fallback_share`` (share solved by the exact
+            fallback), ``failed_share`` (share whose exact solve failed too),
+            ``solve_ms``.
 
         """
         start = time.perf_counter()
@@ -147,29 +398,41 @@ class RecedingHorizonTransition:
         n = states.shape[0]
         memory = self.initial_memory(n) if memory is None else {
             key: value.copy() for key, value in memory.items()}
-        x_next = np.empty_like(states)
-        fallbacks = 0
-        for mode in range(self.n_modes):
-            index = np.flatnonzero(modes == mode)
+        x_next = np.full_like(states, np.nan)
+        finite = np.all(np.isfinite(states), axis=1)
+        warm = self.warm_starts(memory, modes, dt)
+        fallbacks = failures = 0
+        for action, ocp in self.ocps.items():
+            mode_ids = [i for i, a in enumerate(self.mode_actions) if a == action]
+            index = np.flatnonzero(finite & np.isin(modes, mode_ids))
             if index.size == 0:
                 continue
-            x0 = states[index]
-            warm = self.warm_starts(memory, index, mode)
-            ocp = self.mode_ocps[mode]
-            z, success = ocp.solve_batch(x0, self.targets[mode], self.w_p[mode],
-                                         self.w_v[mode], warm)
-            z = np.asarray(z, dtype=float)
-            success = np.asarray(success, dtype=bool)
-            usable = success | np.all(np.isfinite(z), axis=1)
-            if not np.all(usable):
-                z = z.copy()
-                z[~usable] = warm[~usable]
-            fallbacks += int(np.count_nonzero(~success))
+            x0, m, w0 = states[index], modes[index], warm[index]
+            params = self._params(ocp, x0, m)
+            if self.fast_iterations > 0:
+                z, ok, _ = self.newton[action].solve(w0, params, self.fast_iterations,
+                                                     self.state_tol, x0=x0, dt=dt)
+            else:
+                z, ok = w0.copy(), np.zeros(index.size, dtype=bool)
+            redo = np.flatnonzero(~ok)
+            fallbacks += redo.size
+            for mode in np.unique(m[redo]):
+                sel = redo[m[redo] == mode]
+                start_z = np.where(np.all(np.isfinite(z[sel]), axis=1)[:, None], z[sel],
+                                   w0[sel])
+                z_exact, success = ocp.solve_batch(x0[sel], self.targets[mode],
+                                                   self.w_p[mode], self.w_v[mode], start_z)
+                z_exact = np.asarray(z_exact, dtype=float)
+                usable = success | np.all(np.isfinite(z_exact), axis=1)
+                z_exact[~usable] = w0[sel][~usable]
+                failures += int(np.count_nonzero(~np.asarray(success, dtype=bool)))
+                z[sel] = z_exact
             x_next[index] = ocp.state_at(x0, z, float(dt))
-            memory['z'][index, mode] = z
+            memory['z'][index, m] = z
             memory['origin'][index] = x0
-            memory['plan_mode'][index] = mode
+            memory['plan_mode'][index] = m
         info = {'solves': int(n), 'fallback_share': fallbacks / n if n else 0.0,
+                'failed_share': failures / n if n else 0.0,
                 'solve_ms': 1e3 * (time.perf_counter() - start)}
         self.last_info = info
         return x_next, memory, info
@@ -194,26 +457,24 @@ class RecedingHorizonTransition:
         numpy.ndarray, shape (n, 2 nq)
 
         """
+        ocp = self.mode_ocps[int(mode)]
         origin = np.asarray(origin, dtype=float)[None, :]
         z = np.asarray(z, dtype=float)[None, :]
-        ocp = self.mode_ocps[int(mode)]
         return np.stack([np.asarray(ocp.state_at(origin, z, float(t)))[0]
                          for t in np.atleast_1d(times)])
 
+    def plan_duration(self, z):
+        """
+        Return the planned duration tf (s) of decision vectors z = (q_f, qd_f, log tf).
 
-def nominal_duration(transition):
-    """
-    Longest nominal plan duration of the library (s), for path previews.
+        Parameters
+        ----------
+        z : array_like, shape (..., nz)
+            Decision vectors.
 
-    Parameters
-    ----------
-    transition : RecedingHorizonTransition
-        A built transition.
+        Returns
+        -------
+        numpy.ndarray
 
-    Returns
-    -------
-    float
-
-    """
-    finite = transition.nominal_tf[np.isfinite(transition.nominal_tf)]
-    return float(np.max(finite)) if finite.size else math.nan
+        """
+        return np.exp(np.asarray(z, dtype=float)[..., -1])
