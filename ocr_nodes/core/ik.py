@@ -20,10 +20,11 @@ angles. Singularities and ambiguities, and how they are resolved:
 * Gimbal lock of the z-y-x angles (cos thy < ``gimbal_tol``): thz is carried over from the
   previous frame and thx solved for.
 * Every posture has four angle sets: the two z-y-x Euler branches (thz + pi, pi - thy,
-  thx + pi) and the elbow mirror (R1 Ry(pi), -the). Frame by frame the set nearest to the
+  thx + pi) and the elbow mirror (R1 Ry(pi), -the). The mirror (a hyperextended elbow) is
+  only considered with ``hyperextension=True``. Frame by frame the set nearest to the
   previous frame (the first frame: nearest ``q_ref``) is chosen, and angles are unwrapped
   (shifted by multiples of 2 pi) for continuity, so a trajectory is continuous through
-  +-pi and through a straightening elbow.
+  +-pi (and, with ``hyperextension``, through a straightening elbow).
 
 Only directions are used, so the result does not depend on the tracked segment lengths;
 ``fk(ik(points))`` reproduces the points exactly when the segment lengths equal the model's.
@@ -127,7 +128,7 @@ def _fill_roll(rx, n_u, observed):
 
 
 def ik_arm3d(shoulder, elbow, hand, straight_tol=STRAIGHT_TOL, gimbal_tol=GIMBAL_TOL,
-             q_ref=Q_REF_3D):
+             q_ref=Q_REF_3D, hyperextension=False):
     """
     Joint angles of the 3D arm from shoulder, elbow and hand points (closed form).
 
@@ -143,6 +144,11 @@ def ik_arm3d(shoulder, elbow, hand, straight_tol=STRAIGHT_TOL, gimbal_tol=GIMBAL
         cos(thy) below which thz is carried over from the previous frame.
     q_ref : array_like, shape (4,)
         Posture the first frame's angles are chosen nearest to (default: hanging arm).
+    hyperextension : bool
+        Also consider the elbow-mirrored angle sets (the < 0), so that a trajectory may
+        pass through a straight elbow into negative angles. Off by default: a human elbow
+        does not hyperextend, and with tracker noise near a straight arm the mirrored set
+        is picked by chance.
 
     Returns
     -------
@@ -173,7 +179,8 @@ def ik_arm3d(shoulder, elbow, hand, straight_tol=STRAIGHT_TOL, gimbal_tol=GIMBAL
     rot = np.stack([rx, ry, rz], axis=-1)
     mirror = rot * np.array([-1.0, 1.0, -1.0])    # R1 Ry(pi): the elbow-mirrored posture
     cands = []
-    for r_mat, sign in ((rot, 1.0), (mirror, -1.0)):
+    families = ((rot, 1.0), (mirror, -1.0)) if hyperextension else ((rot, 1.0),)
+    for r_mat, sign in families:
         a, b, c = _euler_zyx(r_mat)
         cands.append((a, b, c, sign * the, r_mat))
     locked = np.hypot(rot[:, 0, 0], rot[:, 1, 0]) < gimbal_tol
@@ -271,3 +278,78 @@ def arm_angles(points, action, **kwargs):
     if action == 'punch':
         return ik_arm2d(points['shoulder'], points['elbow'], hand, **kwargs)
     raise ValueError(f"unknown action {action!r}; expected 'reach' or 'punch'")
+
+
+def _rot_zyx(q):
+    """R1 = Rz(thz) Ry(thy) Rx(thx) for q (T, >= 3), shape (T, 3, 3)."""
+    cz, sz = np.cos(q[:, 0]), np.sin(q[:, 0])
+    cy, sy = np.cos(q[:, 1]), np.sin(q[:, 1])
+    cx, sx = np.cos(q[:, 2]), np.sin(q[:, 2])
+    return np.stack([
+        np.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], axis=-1),
+        np.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], axis=-1),
+        np.stack([-sy, cy * sx, cy * cx], axis=-1)], axis=-2)
+
+
+def segment_directions_3d(q):
+    """
+    Upper-arm and forearm unit vectors of the 3D arm and their joint-angle Jacobians.
+
+    Parameters
+    ----------
+    q : array_like
+        (T, 4) angles (thz, thy, thx, the), eq. (A.1).
+
+    Returns
+    -------
+    n_u, n_f : numpy.ndarray
+        (T, 3) directions shoulder -> elbow and elbow -> hand (eq. (A.4) without lengths).
+    dn_u, dn_f : numpy.ndarray
+        (T, 3, 4) their derivatives with respect to q: column j is a_j x n for the joint
+        axes a_j (z, Rz y, Rz Ry x at the shoulder; R1 z at the elbow).
+
+    """
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    rot = _rot_zyx(q)
+    n_u = -rot[:, :, 1]
+    ce, se = np.cos(q[:, 3]), np.sin(q[:, 3])
+    n_f = se[:, None] * rot[:, :, 0] - ce[:, None] * rot[:, :, 1]
+    cz, sz = np.cos(q[:, 0]), np.sin(q[:, 0])
+    cy, sy = np.cos(q[:, 1]), np.sin(q[:, 1])
+    zero, one = np.zeros_like(cz), np.ones_like(cz)
+    axes = np.stack([np.stack([zero, zero, one], axis=-1),
+                     np.stack([-sz, cz, zero], axis=-1),
+                     np.stack([cz * cy, sz * cy, -sy], axis=-1),
+                     rot[:, :, 2]], axis=1)                         # (T, 4, 3)
+    dn_u = np.cross(axes[:, :3], n_u[:, None, :])                   # (T, 3, 3)
+    dn_u = np.concatenate([np.swapaxes(dn_u, 1, 2), np.zeros((q.shape[0], 3, 1))], axis=2)
+    dn_f = np.swapaxes(np.cross(axes, n_f[:, None, :]), 1, 2)       # (T, 3, 4)
+    return n_u, n_f, dn_u, dn_f
+
+
+def segment_directions_2d(q):
+    """
+    Upper-arm and forearm unit vectors of the planar arm, eq. (B.1), and their Jacobians.
+
+    Parameters
+    ----------
+    q : array_like
+        (T, 2) angles (th1, th2).
+
+    Returns
+    -------
+    n_u, n_f : numpy.ndarray
+        (T, 2) (x, z) directions shoulder -> elbow and elbow -> hand.
+    dn_u, dn_f : numpy.ndarray
+        (T, 2, 2) derivatives with respect to (th1, th2).
+
+    """
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    th1, phi = q[:, 0], q[:, 0] + q[:, 1]
+    n_u = np.stack([-np.cos(th1), -np.sin(th1)], axis=-1)
+    n_f = np.stack([-np.cos(phi), -np.sin(phi)], axis=-1)
+    d_u = np.stack([np.sin(th1), -np.cos(th1)], axis=-1)
+    d_f = np.stack([np.sin(phi), -np.cos(phi)], axis=-1)
+    dn_u = np.stack([d_u, np.zeros_like(d_u)], axis=-1)
+    dn_f = np.stack([d_f, d_f], axis=-1)
+    return n_u, n_f, dn_u, dn_f
