@@ -746,7 +746,10 @@ class CubicOCP:
 
         Final postures a fraction (1, 0.6, 0.25) of the way to an inverse-kinematics
         posture at the target, at rest, with durations 0.8 s and 0.5 s; for punching also
-        final postures at the target with forward hand velocities of 1.5 and 5 m/s.
+        final postures at the target with forward hand velocities of 1.5 and 5 m/s, and
+        swings: the arm hanging at the end with the fastest forward hand velocity the
+        velocity bound allows, in 0.3 s and in 0.8 s (the cubic then swings the arm back
+        first: a countermovement).
 
         Parameters
         ----------
@@ -779,6 +782,17 @@ class CubicOCP:
                 qd_f = np.linalg.lstsq(jac, v, rcond=None)[0]
                 guesses.append(self.clip(np.concatenate([q_goal, qd_f,
                                                          [np.log(DEFAULT_TF_GUESS)]])))
+            reach = float(self.arm.params.L1 + self.arm.params.L2)
+            below = np.zeros(self.nc)
+            below[-1] = -0.98 * reach
+            q_hang = self.inverse_kinematics(below, q0)
+            _, jac = self._f_fk_jac(q_hang)
+            v = np.zeros(self.nc)
+            v[0] = 1.0
+            qd_dir = np.linalg.lstsq(np.asarray(jac), v, rcond=None)[0]
+            qd_f = 0.95 * self.qd_bound * qd_dir / max(np.max(np.abs(qd_dir)), 1e-9)
+            for tf in (0.3, DEFAULT_TF_GUESS):
+                guesses.append(self.clip(np.concatenate([q_hang, qd_f, [np.log(tf)]])))
         return np.array(guesses)
 
     def shift(self, z, dt):
