@@ -15,8 +15,8 @@ C^3 between knots and C^2 overall) and d = 4 by default. The null space of the p
 the cubic polynomials, i.e. as lam -> infinity the fit tends to the least-squares
 cubic, the trajectory family of the forward solver (sec. 2.1.1); no boundary condition is
 imposed. lam is chosen per joint by generalised cross-validation (GCV) or, when the noise
-level is known, so that the residual variance RSS / (n - edf) matches it (discrepancy
-principle). Both are evaluated in closed form from one eigendecomposition
+level is known, as the smoothest fit whose residual sum of squares stays within one
+chi-square standard deviation of (n - edf) sigma^2 (discrepancy principle). Both are evaluated in closed form from one eigendecomposition
 (Demmler-Reinsch basis), so a fit costs well under a millisecond for typical segments.
 """
 from dataclasses import dataclass
@@ -205,9 +205,9 @@ def smooth(t, y, lam='gcv', noise_std=None, degree=DEGREE, penalty_order=PENALTY
                 raise ValueError("lam='noise' needs noise_std")
             sig2 = np.broadcast_to(np.asarray(noise_std, dtype=float) ** 2, (n_col,))
             # smoothest fit whose residuals are still consistent with the noise level:
-            # RSS <= (n - edf) sigma^2 + 2 sqrt(2 (n - edf)) sigma^2 (chi-square, 2 sd)
+            # RSS <= (n - edf) sigma^2 + sqrt(2 (n - edf)) sigma^2 (chi-square, one sd)
             dof = np.maximum(n - edf_grid, 1e-9)[:, None]
-            ok = rss_grid <= (dof + 2.0 * np.sqrt(2.0 * dof)) * sig2[None, :]
+            ok = rss_grid <= (dof + np.sqrt(2.0 * dof)) * sig2[None, :]
             lam_col = np.empty(n_col)
             for j in range(n_col):
                 good = np.flatnonzero(ok[:, j])
