@@ -21,6 +21,7 @@ target, number of grid points); a rerun skips the cells it finds. Cells are solv
 parallel worker processes, each of which builds its solver once per subject.
 """
 from dataclasses import asdict, dataclass, field
+import functools
 import hashlib
 import json
 import math
@@ -60,9 +61,10 @@ SOLVER_SOURCES = ('forward.py', 'costs.py', 'arm3d.py', 'arm2d.py', 'lagrangian.
                   'anthropometrics.py')
 
 
+@functools.lru_cache(maxsize=1)
 def solver_version():
     """
-    Hash of the sources of the forward solver and the arm models.
+    Hash of the sources of the forward solver and the arm models (computed once).
 
     Returns
     -------
@@ -158,6 +160,10 @@ class SweepSpec:
         Target hand position c, m.
     n_points : int
         Number of time grid points M of the transcription.
+    solver_tag : str
+        Version of the solver sources (default: :func:`solver_version` when the spec is
+        made; fixed then, so worker processes and a solver file edited during a run do
+        not change the cache keys).
 
     """
 
@@ -168,9 +174,12 @@ class SweepSpec:
     start: tuple
     target: tuple
     n_points: int = 101
+    solver_tag: str = ''
 
     def __post_init__(self):
         default_problem(self.action)  # validates the action
+        if not self.solver_tag:
+            object.__setattr__(self, 'solver_tag', solver_version())
         if not self.subjects:
             raise ValueError('a sweep needs at least one subject')
         nq = 4 if self.action == 'reach' else 2
@@ -184,12 +193,12 @@ class SweepSpec:
         Short hash of what changes the optimal trajectories (not the grid itself).
 
         Covers the action, start, target, number of grid points and the source of the
-        solver and models (:func:`solver_version`), so a changed solver is not mixed with
-        cached results of the old one.
+        solver and models (``solver_tag``), so a changed solver is not mixed with cached
+        results of the old one.
         """
         text = json.dumps([self.action, [round(v, 12) for v in self.start],
                            [round(v, 12) for v in self.target], int(self.n_points),
-                           solver_version()])
+                           self.solver_tag])
         return hashlib.sha1(text.encode()).hexdigest()[:12]
 
     def cells(self):
@@ -740,7 +749,7 @@ def cluster_map(spec, clustering, n_samples=25, duration_weight=1.0, n_init=10,
         'features': FEATURES_DESCRIPTION.format(n=n_samples, w=duration_weight, n_init=n_init,
                                                 seed=random_state),
         'n_points': int(spec.n_points),
-        'solver_version': solver_version(),
+        'solver_version': spec.solver_tag,
         'subjects': [{'height_m': float(h), 'mass_kg': float(m)} for h, m in spec.subjects],
         'labels_by_subject': clustering.labels.tolist(),
         'subject_agreement': clustering.subject_agreement,
@@ -783,7 +792,7 @@ def plot_cluster_map(cmap, path, records=None):
     markers = 'osD^vP*Xh<>p'
     colours = plt.get_cmap('tab10')
     panels = 3 if records else 2
-    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.6))
+    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 5.0))
     ax = axes[0]
     for c in range(int(cmap['k'])):
         ii, jj = np.nonzero(labels == c)
@@ -797,7 +806,8 @@ def plot_cluster_map(cmap, path, records=None):
     subject = cmap['subject']
     ax.set_title(f"{cmap['action']}: K-means, k = {cmap['k']} "
                  f"(H = {subject['height_m']} m, m = {subject['mass_kg']} kg)", fontsize=9)
-    ax.legend(fontsize=7, loc='best')
+    ax.legend(fontsize=7, loc='upper center', bbox_to_anchor=(0.5, -0.13), ncol=4,
+              frameon=False)
     ax.grid(alpha=0.3)
     ax = axes[1]
     curve = cmap.get('variance_curve', [])
@@ -805,7 +815,10 @@ def plot_cluster_map(cmap, path, records=None):
     ax.axhline(0.05, color='grey', ls='--', lw=0.8)
     ax.set_xlabel('number of clusters')
     ax.set_ylabel('normalised within-cluster variance')
-    ax.set_title('evaluation of clusters (cf. Fig. 2.7)', fontsize=9)
+    agreement = cmap.get('subject_agreement')
+    extra = '' if agreement is None else (f'\nsame label for all {len(cmap["subjects"])} '
+                                          f'subjects in {100 * agreement:.0f} % of cells')
+    ax.set_title('evaluation of clusters (cf. Fig. 2.7)' + extra, fontsize=9)
     ax.grid(alpha=0.3)
     if records:
         ax = axes[2]
