@@ -56,6 +56,8 @@ def add_arguments(parser):
     parser.add_argument('--tf-max', type=float, default=None,
                         help='upper bound on the final time, s (default 4)')
     parser.add_argument('--points', type=int, default=101, help='grid points M (default 101)')
+    parser.add_argument('--max-iter', type=int, default=100,
+                        help='Newton iterations per start (default 100)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.add_argument('--bag', default=None, help='write the motion to this new bag')
     parser.add_argument('--rate', type=float, default=30.0,
@@ -201,13 +203,14 @@ def run(args):
     w_p, w_v = 10.0 ** log_wp, 10.0 ** log_wv
     if args.method == 'cubic':
         ocp = CubicOCP(arm, action=args.action, M=args.points,
-                       tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max))
+                       tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max), max_iter=args.max_iter)
         sol = ocp.solve(start, target, w_p, w_v)
     else:
         cubic = CubicOCP(arm, action=args.action, M=args.points,
                          tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max))
         guess = cubic.solve(start, target, w_p, w_v)
-        ocp = TrapezoidalOCP(arm, action=args.action, M=args.points, tf_max=tf_max)
+        ocp = TrapezoidalOCP(arm, action=args.action, M=args.points, tf_max=tf_max,
+                             ipopt_options={'ipopt.max_iter': args.max_iter * 30})
         sol = ocp.solve(start, target, w_p, w_v, warm=guess)
     try:
         cluster = lookup_cluster(args.action, log_wp, log_wv)
