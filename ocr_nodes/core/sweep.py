@@ -760,11 +760,30 @@ def cluster_map(spec, clustering, n_samples=25, duration_weight=1.0, n_init=10,
     return out
 
 
+def _json_rows(value, indent):
+    """JSON of a value with nested lists of numbers kept one innermost row per line."""
+    if isinstance(value, list) and value and isinstance(value[0], list):
+        pad = ' ' * (indent + 1)
+        inner = f',\n{pad}'.join(_json_rows(v, indent + 1) for v in value)
+        return f'[\n{pad}{inner}\n{" " * indent}]'
+    return json.dumps(value)
+
+
 def write_cluster_map(path, cmap):
-    """Write a cluster map as JSON (one grid row per line, readable in a diff)."""
-    text = json.dumps(cmap, indent=1)
+    """
+    Write a cluster map as JSON, one key per line and one grid row per line.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output file.
+    cmap : dict
+        Cluster map (:func:`cluster_map`).
+
+    """
+    lines = [f' {json.dumps(key)}: {_json_rows(value, 1)}' for key, value in cmap.items()]
     with open(path, 'w', encoding='utf-8') as handle:
-        handle.write(text + '\n')
+        handle.write('{\n' + ',\n'.join(lines) + '\n}\n')
 
 
 def plot_cluster_map(cmap, path, records=None):
