@@ -198,3 +198,352 @@ def test_body_points_and_world_frame_round_trip():
     np.testing.assert_allclose(back['elbow'], arm.elbow(q[:, :4]), atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(pts['r_hand'] - pts['r_elbow'], axis=1),
                                arm.params.L2, atol=1e-12)
+
+
+# ---------------------------------------------------------------- with the optimal control
+REST = np.r_[0.0, 0.0, 0.5 * math.pi, 0.1, 0.0, 0.0, 0.0, 0.0]
+
+
+@pytest.fixture(scope='module')
+def library():
+    return load_library()
+
+
+@pytest.fixture(scope='module')
+def recognizer_parts(library):
+    """Arm (1.75 m, 70 kg) and its M = 21 problem, built once for the module."""
+    from ocr_nodes.core.recognizer import _build_arm, build_ocps
+    arm = _build_arm(library, 1.75, 70.0)
+    return arm, build_ocps(arm, library, horizon_points=21, tf_min_s=0.1)
+
+
+@pytest.fixture(scope='module')
+def transition(library, recognizer_parts):
+    from ocr_nodes.core.transition import RecedingHorizonTransition
+    return RecedingHorizonTransition(recognizer_parts[1], library, REST)
+
+
+def _particles(transition, n, seed):
+    """States along the nominal plans at random times, with noise, and their memory."""
+    rng = np.random.default_rng(seed)
+    ocp = transition.mode_ocps[0]
+    modes = rng.integers(0, 4, n)
+    times = rng.uniform(0.0, 1.0, n)
+    x = np.array([ocp.state_at(REST, transition.nominal_z[m], t) for m, t in zip(modes, times)])
+    x += rng.standard_normal(x.shape) * np.r_[[0.01] * 4, [0.1] * 4]
+    memory = transition.initial_memory(n)
+    z = transition.nominal_z[modes].copy()
+    z[:, -1] = np.log(np.maximum(np.exp(z[:, -1]) - times, 0.1))
+    memory['z'][np.arange(n), modes] = z
+    memory['plan_mode'][:] = modes
+    nxt = np.where(rng.random(n) < 0.8, modes, rng.integers(0, 4, n))
+    return x, nxt, memory
+
+
+def test_transition_is_the_planned_state_of_a_kkt_point(library, transition):
+    dt = 1.0 / 30.0
+    x, modes, memory = _particles(transition, 120, seed=0)
+    x_next, mem, info = transition(x, modes, memory, dt)
+    ocp = transition.mode_ocps[0]
+    assert info['solves'] == 120 and 0.0 <= info['fallback_share'] < 0.3
+    np.testing.assert_array_equal(mem['origin'], x)
+    np.testing.assert_array_equal(mem['plan_mode'], modes)
+    assert np.all(np.isnan(memory['origin']))  # the input memory is not modified
+    for i in range(0, 120, 7):
+        m = modes[i]
+        z = mem['z'][i, m]
+        np.testing.assert_allclose(x_next[i], ocp.state_at(x[i], z, dt), atol=1e-12)
+        prim = library.primitives[m]
+        # first-order optimality of eq. (4.3): small projected gradient relative to J
+        kkt = ocp.kkt_error(z, x[i], prim.target_array, prim.w_p, prim.w_v)
+        cost = ocp.objective(z, x[i], prim.target_array, prim.w_p, prim.w_v)
+        assert kkt < 2e-3 * max(1.0, cost)
+        # a full exact solve from there moves the state at dt by (far) less than 1e-3
+        z_exact, ok = ocp.solve_batch(x[i:i + 1], prim.target_array, prim.w_p, prim.w_v, z)
+        assert ok[0]
+        np.testing.assert_allclose(ocp.state_at(x[i], z_exact[0], dt), x_next[i], atol=1e-3)
+
+
+def test_transition_exact_only_equals_solve_batch(library, recognizer_parts):
+    from ocr_nodes.core.transition import RecedingHorizonTransition
+    exact = RecedingHorizonTransition(recognizer_parts[1], library, REST, fast_iterations=0)
+    x, modes, memory = _particles(exact, 24, seed=1)
+    dt = 1.0 / 7.0
+    x_next, mem, info = exact(x, modes, memory, dt)
+    assert info['fallback_share'] == 1.0
+    ocp = exact.mode_ocps[0]
+    warm = exact.warm_starts(memory, modes, dt)
+    for m in range(4):
+        idx = np.flatnonzero(modes == m)
+        z, _ = ocp.solve_batch(x[idx], library.targets[m], exact.w_p[m], exact.w_v[m],
+                               warm[idx])
+        np.testing.assert_allclose(x_next[idx], ocp.state_at(x[idx], z, dt), atol=1e-12)
+
+
+def test_warm_starts_shift_same_mode_plans(transition):
+    n = 3
+    memory = transition.initial_memory(n)
+    z = transition.nominal_z[[0, 1, 2]].copy()
+    memory['z'][np.arange(n), [0, 1, 2]] = z
+    memory['plan_mode'][:] = [0, 1, -1]
+    warm = transition.warm_starts(memory, np.array([0, 2, 3]), 0.05)
+    ocp = transition.mode_ocps[0]
+    np.testing.assert_allclose(warm[0], ocp.shift(z[0], 0.05))   # same mode: shifted
+    np.testing.assert_allclose(warm[1], transition.nominal_z[2])  # never solved: nominal
+    np.testing.assert_allclose(warm[2], transition.nominal_z[3])
+    # a non-finite state gives a NaN prediction (the filter gives it zero weight)
+    x = np.tile(REST, (2, 1))
+    x[1, 0] = np.nan
+    x_next, _, _ = transition(x, np.array([0, 0]), None, 0.05)
+    assert np.all(np.isfinite(x_next[0])) and np.all(np.isnan(x_next[1]))
+
+
+def test_noise_free_recognizer_follows_the_receding_horizon_rollout(library,
+                                                                    recognizer_parts):
+    """Noise off, one mode: the estimate is the deterministic rollout of eq. (4.4)."""
+    from dataclasses import replace as dc_replace
+
+    from ocr_nodes.core.primitives import PrimitiveLibrary
+    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    arm, ocps = recognizer_parts
+    one = dc_replace(library, primitives=library.primitives[:1])
+    assert isinstance(one, PrimitiveLibrary)
+    cfg = RecognizerConfig(n_particles=16, process_std_q=0.0, process_std_qd=0.0,
+                           init_std_qd=0.0, init_swivel_std=0.0, init_angle_std=0.0,
+                           gate_mahalanobis2=math.inf)
+    rec = Recognizer(one, cfg, np.random.default_rng(3), arm=arm, ocps=ocps)
+    y0 = arm.fk(REST[:4])
+    dt = 1.0 / 30.0
+    prim = one.primitives[0]
+    ocp = ocps['reach']
+    x = np.r_[sample_postures_3d(arm.params, y0, 1, np.random.default_rng(0), swivel_std=0.0)[0],
+              np.zeros(4)]
+    first = rec.step(0.0, y0)
+    assert first.initialised
+    np.testing.assert_allclose(first.state_estimate, x, atol=1e-12)
+    # reference: the transition F of eq. (4.4) applied to the single state, step by step
+    memory = None
+    for k in range(1, 16):
+        origin = x.copy()
+        warm = (rec.transition.nominal_z[0] if memory is None
+                else ocp.shift(memory['z'][0, 0], dt))
+        x_next, memory, _ = rec.transition(x[None, :], np.array([0]), memory, dt)
+        x = x_next[0]
+        out = rec.step(k * dt, arm.fk(x[:4]) + 0.01)
+        np.testing.assert_allclose(out.state_estimate, x, atol=1e-12)
+        assert out.probabilities.tolist() == [1.0]
+        assert out.ess == pytest.approx(16.0)
+        # F is an optimum of (4.3): a KKT point no worse than the exact solver's from the
+        # same warm start (the problem is not convex; the two may find different minima)
+        z = memory['z'][0, 0]
+        args = (origin, prim.target_array, prim.w_p, prim.w_v)
+        cost = ocp.objective(z, *args)
+        assert ocp.kkt_error(z, *args) < 2e-3 * max(1.0, cost)
+        exact = ocp.solve(*args, warm=warm)
+        assert exact.success and cost <= exact.cost + 1e-6
+    path = out.predicted_hand_path
+    assert path.shape == (cfg.path_points, 3)
+    # the predicted path ends near the primitive's target (w_p = 10^3.5: within 3 cm)
+    assert np.linalg.norm(path[-1] - prim.target_array) < 0.03
+
+
+def _simulated_clip(library, seconds, rate, seed, modes=(0, 2)):
+    """Simulate a short motion of a 1.82 m / 80 kg person: one reach per listed mode."""
+    from dataclasses import replace as dc_replace
+
+    from ocr_nodes.core.demo_data import (
+        PersonConfig, sample_stream, simulate_person, TrackerConfig)
+    from ocr_nodes.core.forward import CubicOCP
+    person = PersonConfig(duration_s=seconds, dwell_s=(seconds / len(modes),) * 2,
+                          weight_scatter_log10=0.0)
+    arm = Arm3D(arm_params(person.height_m, person.mass_kg))
+    ocp = CubicOCP(arm, 'reach', M=41)
+    lib = dc_replace(library, primitives=tuple(library.primitives[m] for m in modes))
+    motion = simulate_person(lib, person, np.random.default_rng(seed), ocp=ocp)
+    stream = sample_stream(motion, ocp, arm, TrackerConfig(rate_hz=rate, hand_dropout_prob=0.0,
+                                                           outlier_prob=0.0),
+                           np.random.default_rng(seed + 1))
+    truth = np.array([library.index(name) for name in stream.labels])
+    return stream, truth, arm
+
+
+def test_simulated_person_reaches_the_targets(library):
+    stream, truth, arm = _simulated_clip(library, 5.0, 30.0, seed=0)
+    assert set(truth.tolist()) == {0, 2}
+    switch = int(np.flatnonzero(np.diff(truth))[0]) + 1
+    # the person switches at 2.5 s; the first frame labelled with the new mode is the first
+    # one the new mode's control brought the arm to
+    assert abs(stream.times[switch] - (2.5 + 1.0 / 30.0)) < 1e-9
+    for end, mode in ((switch - 1, 0), (len(truth) - 1, 2)):
+        err = np.linalg.norm(stream.hand_body[end] - library.targets[mode])
+        assert err < 0.03
+        assert np.linalg.norm(stream.states[end, 4:]) < 0.2  # nearly at rest
+    np.testing.assert_allclose(stream.hand_body, arm.fk(stream.states[:, :4]), atol=1e-12)
+
+
+def test_recognizer_identifies_modes_of_a_simulated_clip(library, recognizer_parts):
+    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    stream, truth, arm = _simulated_clip(library, 6.0, 7.0, seed=2, modes=(1, 3, 0))
+    hand = stream.hand_body + 0.02 * np.random.default_rng(5).standard_normal(
+        stream.hand_body.shape)
+    rec = Recognizer(library, RecognizerConfig(n_particles=150, nominal_rate_hz=7.0),
+                     np.random.default_rng(0), arm=recognizer_parts[0],
+                     ocps=recognizer_parts[1])
+    results = rec.run(stream.times, hand)
+    maps = np.array([r.map_index for r in results])
+    sc = score(maps, truth, 4, window_frames=2)
+    assert sc['accuracy'] >= 0.85
+    assert sc['errors_far_from_switch'] <= 2
+    assert sc['undetected_switches'] == 0
+    for r in results:
+        assert r.probabilities.shape == (4,)
+        assert abs(r.probabilities.sum() - 1.0) < 1e-9
+        assert 1.0 <= r.ess <= 150.0 + 1e-9
+        assert r.state_estimate.shape == (8,) and np.all(np.isfinite(r.state_estimate))
+        assert 0.0 <= r.exact_fallback_share <= 1.0
+    assert all(np.isfinite(r.log_likelihood) for r in results)
+
+
+def arm_hand(arm, state):
+    return arm.fk(np.asarray(state)[:4])
+
+
+def test_recognizer_robustness_and_determinism(library, recognizer_parts):
+    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    stream, _, _ = _simulated_clip(library, 3.0, 7.0, seed=4, modes=(2,))
+    hand = stream.hand_body.copy()
+    times = stream.times
+    hand[5] = np.nan                      # a lost frame
+    hand[8] = hand[8] + [0.0, 0.0, 0.6]   # a tracker outlier
+    cfg = RecognizerConfig(n_particles=60, nominal_rate_hz=7.0, max_consecutive_rejections=3)
+
+    def run(seed):
+        rec = Recognizer(library, cfg, np.random.default_rng(seed), arm=recognizer_parts[0],
+                         ocps=recognizer_parts[1])
+        out = [rec.step(t, None if k == 3 else y) for k, (t, y) in enumerate(zip(times, hand))]
+        return rec, out
+
+    rec, a = run(11)
+    _, b = run(11)
+    for ra, rb in zip(a, b):
+        np.testing.assert_array_equal(ra.probabilities, rb.probabilities)
+        np.testing.assert_array_equal(ra.state_estimate, rb.state_estimate)
+    assert a[3].prediction_only and not a[3].rejected
+    assert a[5].prediction_only
+    assert a[8].rejected and a[8].prediction_only and not a[8].reinitialised
+    assert a[9].ess > 5.0 and not a[9].prediction_only
+    assert not any(r.reinitialised for r in a)
+    # a duplicate time stamp returns the last estimate, marked prediction-only
+    dup = rec.step(times[-1], hand[-1])
+    assert dup.prediction_only
+    np.testing.assert_array_equal(dup.probabilities, a[-1].probabilities)
+    # the track jumps ~0.5 m for good: after 3 rejections the filter re-initialises there
+    t = times[-1]
+    jumped = np.array([0.15, -0.1, -0.55])
+    assert np.linalg.norm(jumped - hand[-1]) > 0.4
+    flags = []
+    for k in range(1, 5):
+        r = rec.step(t + k / 7.0, jumped)
+        flags.append((r.rejected, r.reinitialised))
+    assert flags == [(True, False), (True, False), (False, True), (False, False)]
+    assert np.linalg.norm(arm_hand(recognizer_parts[0], r.state_estimate) - jumped) < 0.08
+    rec.reset()
+    first = rec.step(0.0, hand[0])
+    assert first.initialised
+
+
+# ---------------------------------------------------------------- command line
+SHIPPED_7HZ = str(__import__('pathlib').Path(__file__).resolve().parents[1] / 'bags'
+                  / 'demo_reach_7hz')
+
+
+def _cli(argv, capsys):
+    from ocr_nodes.cli import main
+    rc = main(argv)
+    return rc, capsys.readouterr()
+
+
+def test_make_demo_bags_writes_labelled_bags(tmp_path, capsys):
+    from ocr_nodes.core import bagio
+    out = tmp_path / 'bags'
+    argv = ['make-demo-bags', '--out', str(out), '--duration', '3', '--rates', '10',
+            '--seed', '3', '--json']
+    rc, cap = _cli(argv, capsys)
+    assert rc == 0
+    summary = __import__('json').loads(cap.out)
+    assert summary['bags'][0]['frames'] == 30 and summary['failed_plans'] == 0
+    track = bagio.read_skeleton_bag(str(out / 'demo_reach_10hz'))
+    assert len(track) == 30
+    assert set(track.joint_names) >= {'r_shoulder', 'r_elbow', 'r_wrist', 'r_hand',
+                                      'l_shoulder', 'neck', 'torso'}
+    times, modes = bagio.read_labels(str(out / 'demo_reach_10hz'))
+    assert len(modes) == 30 and set(modes) <= set(load_library().mode_names)
+    # the tracked limbs are the person's (1.82 m), up to the 1.5 cm tracker noise
+    from ocr_nodes.core.offline_recognition import track_observations
+    obs = track_observations(track)
+    assert abs(obs.height_m - 1.82) < 0.05
+    rc, cap = _cli(argv, capsys)
+    assert rc == 2 and 'exists' in cap.err
+
+
+def test_shipped_demo_bags_are_small_and_labelled():
+    from ocr_nodes.core import bagio
+    root = __import__('pathlib').Path(SHIPPED_7HZ).parent
+    for name, rate in (('demo_reach_30hz', 30.0), ('demo_reach_7hz', 7.0)):
+        path = root / name
+        size = sum(f.stat().st_size for f in path.iterdir())
+        assert size < 2e6
+        track = bagio.read_skeleton_bag(str(path))
+        assert 20.0 <= track.times[-1] <= 40.0
+        assert abs(np.median(np.diff(track.stamps)) - 1.0 / rate) < 1e-6
+        _, modes = bagio.read_labels(str(path))
+        assert len(set(modes)) == 4 and len(modes) == len(track)
+
+
+def test_recognize_command_json_and_report(tmp_path, capsys):
+    import json
+    rc, cap = _cli(['recognize', SHIPPED_7HZ, '--particles', '60', '--end', '7.5', '--json',
+                    '--output', str(tmp_path / 'r.json'), '--plot', str(tmp_path / 'p.png')],
+                   capsys)
+    assert rc == 0
+    result = json.loads(cap.out)
+    frames = result['frames']
+    n = result['n_frames']
+    assert result['modes'] == list(load_library().mode_names)
+    assert len(frames['t']) == len(frames['map']) == len(frames['truth']) == n
+    assert 45 <= n <= 55
+    probs = np.array(frames['probabilities'])
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(probs.argmax(axis=1), frames['map'])
+    acc = np.mean(np.array(frames['map']) == np.array(frames['truth']))
+    assert result['accuracy'] == pytest.approx(acc)
+    assert result['accuracy'] > 0.8
+    assert result['step_time_ms']['median'] > 0.0
+    assert abs(result['subject']['height_m'] - 1.82) < 0.05
+    assert (tmp_path / 'p.png').stat().st_size > 10000
+    rc, cap = _cli(['report-recognition', '--from-json', str(tmp_path / 'r.json'), '--out',
+                    str(tmp_path / 'report'), '--json'], capsys)
+    assert rc == 0
+    report = json.loads(cap.out)
+    assert report['bags'][0]['scores']['accuracy'] == pytest.approx(acc)
+    assert (tmp_path / 'report' / 'recognition_report.md').exists()
+    rc, cap = _cli(['recognize', str(tmp_path / 'nope')], capsys)
+    assert rc == 2 and 'nope' in cap.err
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('library: {modes: []}\n')
+    rc, cap = _cli(['recognize', SHIPPED_7HZ, '--primitives', str(bad)], capsys)
+    assert rc == 2 and 'non-empty' in cap.err
+
+
+def test_recognizer_benchmark_reports_step_times(capsys):
+    from argparse import Namespace
+
+    from ocr_nodes.bench.recognizer import run_benchmark
+    out = run_benchmark(Namespace(particles=[10, 30], rate=30.0, modes=4, seed=0, quick=True,
+                                  json=False))
+    text = capsys.readouterr().out
+    assert 'particles' in text and 'median ms' in text
+    assert set(out['particles']) == {'10', '30'}
+    for row in out['particles'].values():
+        assert row['median'] > 0.0 and row['p99'] >= row['median']
+    assert out['particles']['10']['ratio_to_baseline'] == pytest.approx(1.0)

@@ -154,14 +154,15 @@ def mode_schedule(n_modes, duration_s, dwell_s, rng):
     -------
     (numpy.ndarray, numpy.ndarray)
         Switch times (S,) starting with 0, and the mode entered at each (S,). Every mode
-        appears before any repeats when the duration allows (a shuffled cycle).
+        appears before any repeats when the duration allows (a shuffled cycle); no switch
+        happens later than ``duration_s - dwell_s[0]`` (the last segment is a full one).
 
     """
     times, modes = [], []
     t = 0.0
     order = list(rng.permutation(n_modes))
     previous = -1
-    while t < duration_s:
+    while t < duration_s and (not times or t <= duration_s - dwell_s[0]):
         if not order:
             order = list(rng.permutation(n_modes))
             if n_modes > 1 and order[0] == previous:
