@@ -258,6 +258,11 @@ def test_transition_is_the_planned_state_of_a_kkt_point(library, transition):
         kkt = ocp.kkt_error(z, x[i], prim.target_array, prim.w_p, prim.w_v)
         cost = ocp.objective(z, x[i], prim.target_array, prim.w_p, prim.w_v)
         assert kkt < 2e-3 * max(1.0, cost)
+        # the fast path's feasibility test agrees with the problem's own path constraints
+        c = ocp.path.constraints(z, x[i], *ocp.path_bounds_for(x[i]))
+        newton = transition.newton['reach']
+        assert newton.path_violation(z[None, :], x[i][None, :])[0] == pytest.approx(
+            max(0.0, -float(np.min(c))), abs=1e-12)
         # a full exact solve from there moves the state at dt by (far) less than 1e-3
         z_exact, ok = ocp.solve_batch(x[i:i + 1], prim.target_array, prim.w_p, prim.w_v, z)
         assert ok[0]

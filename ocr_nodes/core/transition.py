@@ -57,7 +57,13 @@ class BatchedNewton:
         self.ocp = ocp
         self.widths = tuple(sorted({int(c) for c in chunks}, reverse=True))
         self.nz = int(ocp.nz)
-        self.tau_lo, self.tau_hi = (math.log(ocp.tf_bounds[0]), math.log(ocp.tf_bounds[1]))
+        tf_box = (math.log(ocp.tf_bounds[0]), math.log(ocp.tf_bounds[1]))
+        self.lower = np.asarray(getattr(ocp, 'z_lower', None) if hasattr(ocp, 'z_lower')
+                                else np.r_[np.full(self.nz - 1, -np.inf), tf_box[0]],
+                                dtype=float)
+        self.upper = np.asarray(getattr(ocp, 'z_upper', None) if hasattr(ocp, 'z_upper')
+                                else np.r_[np.full(self.nz - 1, np.inf), tf_box[1]],
+                                dtype=float)
         self._derivatives = {w: ocp.f_derivatives.map(w) for w in self.widths}
         self._objective = {w: ocp.f_objective.map(w) for w in self.widths}
 
@@ -127,11 +133,51 @@ class BatchedNewton:
         return np.concatenate([np.asarray(o).ravel()[:k] for o, k in outs])
 
     def _project(self, z, g):
-        g = g.copy()
-        at_lo = (z[:, -1] <= self.tau_lo + 1e-12) & (g[:, -1] > 0)
-        at_hi = (z[:, -1] >= self.tau_hi - 1e-12) & (g[:, -1] < 0)
-        g[at_lo | at_hi, -1] = 0.0
-        return g
+        """Projected gradient: zero where z sits at a bound of its box and g points out."""
+        tol = 1e-12 * np.maximum(1.0, np.abs(z))
+        at_lo = (z <= self.lower + tol) & (g > 0.0)
+        at_hi = (z >= self.upper - tol) & (g < 0.0)
+        return np.where(at_lo | at_hi, 0.0, g)
+
+    def clip(self, z):
+        """Project decision vectors onto the box of z."""
+        return np.clip(z, self.lower, self.upper)
+
+    def path_violation(self, z, x0):
+        """
+        Largest violation of the problem's interior path bounds (0 when feasible).
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            ``max(0, -min c)`` over the constraints ``c >= 0`` of ``CubicOCP.path``
+            (joint-angle and joint-speed bounds at the interior grid points, relaxed to
+            contain the start state by ``CubicOCP.path_bounds_for``); zeros when the
+            problem has no path bounds.
+
+        """
+        path = getattr(self.ocp, 'path', None)
+        if path is None or not hasattr(self.ocp, 'path_bounds_for'):
+            return np.zeros(z.shape[0])
+        nq = (self.nz - 1) // 2
+        bounds = [self.ocp.path_bounds_for(row) for row in x0]
+        lo, hi, vmax = (np.array([b[k] for b in bounds], dtype=float)[:, None, :]
+                        for k in range(3))
+        tf = np.exp(z[:, -1])[:, None, None]
+        q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
+        d = z[:, None, :nq] - q0
+        qdf = z[:, None, nq:2 * nq]
+        q = q0 + path.h1[None] * d + tf * (qd0 * path.h2[None] + qdf * path.h3[None])
+        qd = path.dh1[None] * d / tf + qd0 * path.dh2[None] + qdf * path.dh3[None]
+        worst = np.min(np.stack([q - lo, hi - q, vmax - qd, vmax + qd]), axis=(0, 2, 3))
+        return np.maximum(0.0, -worst)
 
     def solve(self, z0, p, iterations=4, state_tol=1e-3, x0=None, dt=None, gtol=1e-8,
               max_backtracks=8):
@@ -169,8 +215,7 @@ class BatchedNewton:
             (problem-wise) spent.
 
         """
-        z = np.array(z0, dtype=float, copy=True)
-        z[:, -1] = np.clip(z[:, -1], self.tau_lo, self.tau_hi)
+        z = self.clip(np.array(z0, dtype=float, copy=True))
         n = z.shape[0]
         converged = np.zeros(n, dtype=bool)
         failed = np.zeros(n, dtype=bool)
@@ -195,12 +240,13 @@ class BatchedNewton:
                                           gp[keep])
             if active.size == 0:
                 break
-            fixed = (gp[:, -1] == 0.0) & (ga[:, -1] != 0.0)  # tf held at its bound
+            # variables held at a bound of the box drop out of the Newton system
+            fixed = (gp == 0.0) & (ga != 0.0)
             hs = 0.5 * (ha + np.swapaxes(ha, 1, 2))
-            hs[fixed, -1, :] = 0.0
-            hs[fixed, :, -1] = 0.0
-            hs[fixed, -1, -1] = 1.0
-            gp[fixed, -1] = 0.0
+            keep_mask = (~fixed).astype(float)
+            hs = hs * keep_mask[:, :, None] * keep_mask[:, None, :]
+            rows, cols = np.nonzero(fixed)
+            hs[rows, cols, cols] = 1.0
             eig, vec = np.linalg.eigh(hs)
             scale = np.maximum(np.max(np.abs(eig), axis=1), 1e-12)
             proj = np.einsum('nij,ni->nj', vec, gp)
@@ -214,9 +260,8 @@ class BatchedNewton:
                 modified = (np.maximum(np.abs(eig[idx]), 1e-10 * scale[idx, None])
                             + mu[idx, None])
                 d = -np.einsum('nij,nj->ni', vec[idx], proj[idx] / modified)
-                d[fixed[idx], -1] = 0.0
-                trial = za[idx] + d
-                trial[:, -1] = np.clip(trial[:, -1], self.tau_lo, self.tau_hi)
+                d[fixed[idx]] = 0.0
+                trial = self.clip(za[idx] + d)
                 step = trial - za[idx]
                 slope = np.sum(ga[idx] * step, axis=1)
                 j_trial = self.objective(trial, p[active[idx]])
@@ -250,7 +295,13 @@ class BatchedNewton:
                 j[active], g[active], h[active] = j_a, g_a, h_a
                 failed[active[~finite]] = True
                 active = active[finite]
-        return z, converged & ~failed, evaluations
+        ok = converged & ~failed
+        if np.any(ok) and x0 is not None:
+            # the fast path ignores the path bounds: accept only feasible solutions (an
+            # inactive bound has a zero multiplier, so they solve the bounded problem too)
+            idx = np.flatnonzero(ok)
+            ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
+        return z, ok, evaluations
 
 
 class RecedingHorizonTransition:
