@@ -7,7 +7,7 @@ rate with ``bag_player``, shows the posterior of each mode live in the terminal,
 ``fit_cost_weights`` on the first segment, prints the weights, writes PNG plots and a JSON
 summary to ``out/`` and shuts everything down.
 
-    python -m ocr_nodes.demo [--bag bags/demo_reach_30hz] [--particles 300] [--out out]
+    python -m ocr_nodes.demo [--bag bags/demo_reach_7hz] [--particles 200] [--out out]
 """
 import argparse
 import json
@@ -35,8 +35,8 @@ def script(name):
 def parse_args(argv):
     """Parse the demo's options."""
     p = argparse.ArgumentParser(prog='ocr-demo', description=__doc__.strip().splitlines()[0])
-    p.add_argument('--bag', default=str(ROOT / 'bags' / 'demo_reach_30hz'))
-    p.add_argument('--particles', type=int, default=300)
+    p.add_argument('--bag', default=str(ROOT / 'bags' / 'demo_reach_7hz'))
+    p.add_argument('--particles', type=int, default=200)
     p.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
     p.add_argument('--out', default=str(ROOT / 'out'))
     p.add_argument('--domain-id', type=int, default=None,
@@ -176,7 +176,7 @@ def run(args):
               f"(median step {summary['step_ms_median']:.1f} ms)")
         segs = segments(label_t, labels)
         mode, s0, s1 = segs[0]
-        target = library.primitives[library.index(mode)].target_array()
+        target = library.primitives[library.index(mode)].target_array
         req = FitCostWeights.Request(bag_path=bag.name, action='reach',
                                      start_time=float(s0), end_time=float(s1))
         req.target.x, req.target.y, req.target.z = (float(v) for v in target)
