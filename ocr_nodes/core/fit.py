@@ -223,12 +223,20 @@ def _single_thread():
 
 
 def _time_axis(track, sel):
+    """
+    Frame times: header stamps (measurement time) unless they agree with the bag times.
+
+    Absolute stamps as float seconds (~1.7e9 s) resolve only ~0.2 us; where they agree
+    with the (relative, nanosecond) bag times up to 10 us, the bag times are used.
+    """
     times = np.asarray(track.times, dtype=float)[sel]
     stamps = np.asarray(getattr(track, 'stamps', times), dtype=float)
     stamps = stamps[sel] if stamps.shape == np.asarray(track.times).shape else times
     if (stamps.size == times.size and np.all(np.isfinite(stamps))
             and np.all(np.diff(stamps) > 0.0) and np.any(stamps != 0.0)):
-        return stamps, stamps - times
+        rel = (stamps - stamps[0]) - (times - times[0])
+        if np.max(np.abs(rel)) > 1e-5:
+            return stamps, stamps - times
     return times, np.zeros_like(times)
 
 
@@ -290,11 +298,11 @@ def segment_angles(track, action, start=0.0, end=0.0, side='r', up=(0.0, 0.0, 1.
     except (ValueError, KeyError) as exc:
         raise FitError(f'cannot compute the body frame: {exc}') from None
     seg = {k: v[idx] for k, v in points.items()}
+    if np.any(np.isinf(np.asarray(track.positions, dtype=float)[idx])):
+        raise FitError('infinite joint positions in the segment')
     hand = np.where(np.all(np.isfinite(seg['hand']), axis=1)[:, None], seg['hand'],
                     seg['wrist'])
     arm_pts = np.stack([seg['shoulder'], seg['elbow'], hand], axis=1)     # (T, 3, 3)
-    if np.any(np.isinf(arm_pts)):
-        raise FitError('infinite joint positions in the segment')
     good = np.all(np.isfinite(arm_pts), axis=(1, 2))
     n_bad = int(np.count_nonzero(~good))
     if n_bad > max_missing * idx.size:
@@ -454,6 +462,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
             cfit = fit_cubic_directions(t, dirs, tf, init)
             est = cubic.estimate(cfit, target)
             extra['linear'] = {'log10_wp': est.log10_wp, 'log10_wv': est.log10_wv}
+            extra['active_bounds'] = list(est.extra.get('active_bounds', []))
             extra['cubic_rms'] = cfit.rms.tolist()
             if method == 'ml':
                 opts = dict(ml_options or {})

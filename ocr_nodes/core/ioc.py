@@ -62,8 +62,11 @@ LOG10_FLOOR = -6.0
 SE_LOG10_MAX = 0.25
 #: largest condition number (column-normalised) for the pair to be separable
 COND_MAX = 1e8
-#: a column whose effect is below this fraction of the right-hand side counts as zero
-NEGLIGIBLE = 1e-9
+#: a column whose effect at weight W_MAX is below this fraction of the right-hand side
+#: counts as zero (the weight cannot be identified)
+NEGLIGIBLE = 1e-8
+#: largest weight the linear estimators return (larger ones are clipped and flagged)
+W_MAX = 1e8
 
 
 @dataclass(frozen=True)
@@ -211,6 +214,14 @@ def ml_diagnostics(jacobian, residual, psi, at_bound):
     }
 
 
+def _drop_negligible(g, r):
+    """Zero the weight columns that no plausible weight (<= W_MAX) could make matter."""
+    col = np.linalg.norm(g, axis=0)
+    g = g.copy()
+    g[:, col * W_MAX <= NEGLIGIBLE * max(float(np.linalg.norm(r)), 1e-300)] = 0.0
+    return g
+
+
 def _log10(w):
     return float(math.log10(w)) if w > 0.0 else LOG10_FLOOR
 
@@ -239,10 +250,10 @@ def diagnostics(g, r, psi):
     col = np.linalg.norm(g, axis=0)
     sv = np.linalg.svd(g, compute_uv=False)
     rnorm = float(np.linalg.norm(r))
-    if np.all(col > 0.0):
+    if np.all(col > 0.0) and g.shape[1] <= m:
         svn = np.linalg.svd(g / col, compute_uv=False)
         cond = float(svn[0] / svn[-1]) if svn[-1] > 0.0 else math.inf
-    else:
+    else:                     # a vanishing column, or more unknowns than equations
         cond = math.inf
     res = g @ psi - r
     rss = float(res @ res)
@@ -256,9 +267,10 @@ def diagnostics(g, r, psi):
     se_log = np.where(psi > 0.0, se_w / (np.where(psi > 0.0, psi, 1.0) * math.log(10.0)),
                       math.inf)
     se_log = np.where(np.isfinite(se_log), se_log, math.inf)
-    effect = col * psi
-    at_bound = tuple(bool(v <= 0.0) for v in psi)
-    ident = tuple(bool(psi[j] > 0.0 and effect[j] > NEGLIGIBLE * max(rnorm, 1e-300)
+    # a column that even the largest plausible weight could not make matter
+    negligible = col * W_MAX <= NEGLIGIBLE * max(rnorm, 1e-300)
+    at_bound = tuple(bool(v <= 0.0 or v >= W_MAX) for v in psi[:2])
+    ident = tuple(bool(0.0 < psi[j] < W_MAX and not negligible[j]
                        and se_log[j] <= SE_LOG10_MAX and cond <= COND_MAX)
                   for j in range(2))
     return {
@@ -546,7 +558,7 @@ class KKTIOC:
         """
         t0 = time.perf_counter() if t0 is None else t0
         g, r, lam_of = self.reduce(system)
-        psi = nnls_small(g, r)
+        psi = np.minimum(nnls_small(_drop_negligible(g, r), r), W_MAX)
         res = self.block_residuals(system, psi, lam_of(psi))
         diag = diagnostics(g, r, psi)
         return _make_estimate(psi, res, diag, 'kkt', (time.perf_counter() - t0) * 1e3)
@@ -912,7 +924,71 @@ class CubicIOC:
         ev = self.evaluate(fit.q0, fit.qd0, fit.z, np.zeros(2), target)
         return ev['G'], -ev['grad_energy_z'], ev['energy'], ev['features']
 
-    def estimate(self, fit, target):
+    def active_constraints(self, fit, tol=1e-4):
+        """
+        Gradients of the forward solver's bounds that are active on a cubic.
+
+        The forward solver (:class:`ocr_nodes.core.forward.CubicOCP`) bounds the final
+        posture and joint velocities (a box on its decision vector), t_f, and the joint
+        angles and velocities at the interior grid points ("loose lower and upper bounds on
+        the value of state", sec. 2.1.1). A solution with an active bound is stationary only
+        up to that bound's multiplier.
+
+        Parameters
+        ----------
+        fit : CubicFit
+            The cubic.
+        tol : float
+            A constraint c >= 0 counts as active below this value (rad, rad/s, log s).
+
+        Returns
+        -------
+        numpy.ndarray
+            (2 nq + 1, n_active) columns -grad_z c_i of the active constraints (with their
+            multipliers mu_i >= 0 the stationarity reads G psi - sum mu_i grad c_i = -grad E).
+        list of str
+            Their descriptions.
+
+        """
+        ocp = self.forward_solver()
+        nq = self.arm.nq
+        b2, b3, tf = fit.z[:nq], fit.z[nq:2 * nq], fit.z[2 * nq]
+        q0, qd0 = fit.q0, fit.qd0
+        x0 = np.concatenate([q0, qd0])
+        lo_p, hi_p, vmax = ocp.path_bounds_for(x0)
+        s_all = ocp.s_grid
+        cols, names = [], []
+        for k, s in enumerate(s_all[1:], start=1):
+            final = k == len(s_all) - 1
+            lo, hi = (ocp.z_lower[:nq], ocp.z_upper[:nq]) if final else (lo_p, hi_p)
+            vlo = -ocp.z_upper[nq:2 * nq] if final else -vmax
+            vhi = ocp.z_upper[nq:2 * nq] if final else vmax
+            q = q0 + qd0 * tf * s + b2 * s ** 2 + b3 * s ** 3
+            qd = qd0 + (2.0 * b2 * s + 3.0 * b3 * s ** 2) / tf
+            for j in range(nq):
+                dq = np.zeros(2 * nq + 1)
+                dq[[j, nq + j, 2 * nq]] = (s ** 2, s ** 3, qd0[j] * s)
+                dv = np.zeros(2 * nq + 1)
+                dv[[j, nq + j, 2 * nq]] = (2.0 * s / tf, 3.0 * s ** 2 / tf,
+                                           -(2.0 * b2[j] * s + 3.0 * b3[j] * s ** 2) / tf ** 2)
+                for value, grad, label in ((q[j] - lo[j], dq, 'q >= lo'),
+                                           (hi[j] - q[j], -dq, 'q <= hi'),
+                                           (qd[j] - vlo[j], dv, 'qd >= -vmax'),
+                                           (vhi[j] - qd[j], -dv, 'qd <= vmax')):
+                    if value < tol:
+                        cols.append(-grad)
+                        names.append(f'{label}, joint {j}, s = {s:.2f}')
+        dt = np.zeros(2 * nq + 1)
+        dt[2 * nq] = 1.0
+        for value, grad, label in ((tf - ocp.tf_bounds[0], dt, 'tf >= tf_min'),
+                                   (ocp.tf_bounds[1] - tf, -dt, 'tf <= tf_max')):
+            if value < tol * tf:
+                cols.append(-grad)
+                names.append(label)
+        mat = np.stack(cols, axis=1) if cols else np.zeros((2 * nq + 1, 0))
+        return mat, names
+
+    def estimate(self, fit, target, bounds=True):
         """
         Estimate (w_p, w_v) from a cubic trajectory.
 
@@ -922,20 +998,44 @@ class CubicIOC:
             From :func:`fit_cubic` (or the forward solver's own start state and z).
         target : array_like
             Target hand position.
+        bounds : bool
+            Account for the forward solver's active bounds (:meth:`active_constraints`)
+            with non-negative multipliers.
 
         Returns
         -------
         IOCEstimate
             Weights and diagnostics; ``residuals`` is left empty here (see
-            :meth:`KKTIOC.residuals_at` for the thesis's blocks at this estimate).
+            :meth:`KKTIOC.residuals_at` for the thesis's blocks at this estimate);
+            ``extra['active_bounds']`` lists the active bounds used.
 
         """
         t0 = time.perf_counter()
         g, r, energy, h = self.system(fit, target)
-        psi = nnls_small(g, r)
-        diag = diagnostics(g, r, psi)
+        g = _drop_negligible(g, r)
+        active, names = self.active_constraints(fit) if bounds else (np.zeros((g.shape[0], 0)),
+                                                                     [])
+        g_aug = np.concatenate([g, active], axis=1)
+        if g_aug.shape[1] <= 6:
+            sol = nnls_small(g_aug, r)
+        else:
+            from scipy.optimize import nnls
+            sol = nnls(g_aug, r)[0]
+        psi = np.minimum(sol[:2], W_MAX)
+        diag = diagnostics(g, r - active @ sol[2:], psi)
+        if names:
+            # the weights are identifiable only if the bound multipliers do not take over
+            # their effect: judge on the augmented system
+            diag_aug = diagnostics(g_aug, r, sol)
+            diag['identifiable'] = tuple(a and b for a, b in zip(diag['identifiable'],
+                                                                 diag_aug['identifiable'][:2]))
+            diag['condition_number'] = max(diag['condition_number'],
+                                           diag_aug['condition_number'])
+            diag['relative_residual'] = diag_aug['relative_residual']
         return _make_estimate(psi, {}, diag, 'cubic', (time.perf_counter() - t0) * 1e3,
-                              extra={'energy': energy, 'features': h.tolist()})
+                              extra={'energy': energy, 'features': h.tolist(),
+                                     'active_bounds': names,
+                                     'multipliers': sol[2:].tolist()})
 
     def forward_solver(self):
         """Return the forward solver (:class:`ocr_nodes.core.forward.CubicOCP`), built once."""
