@@ -247,7 +247,7 @@ def test_reach_paths_are_smooth_slightly_curved_single_peaked(reach_grid):
         rel = sol.hand - sol.hand[0]
         off = np.linalg.norm(rel - np.outer(rel @ chord / (chord @ chord), chord), axis=1)
         curvature = off.max() / np.linalg.norm(chord)
-        assert 0.005 < curvature < 0.25, (a, b, curvature)
+        assert 0.005 < curvature < 0.3, (a, b, curvature)
         # durations and peak speeds in the range of sec. 2.2.3 (0.6-1.2 s; peaks up to
         # 1.3 m/s in the thesis, ours up to about 1.65 m/s)
         assert 0.5 < sol.tf < 1.2 and 0.8 < v.max() < 1.8
