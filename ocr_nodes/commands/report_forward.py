@@ -45,48 +45,90 @@ _T22 = {0: [-0.06, 5.30] + [None] * 9 + [5.54], 1: [-0.03, 5.28] + [None] * 9 + 
 THESIS_TABLE_2_1 = _T21
 THESIS_TABLE_2_2 = _T22
 
-NOTES = """\
-Notes: where the numbers differ from the thesis, and why
-* Method. Joint angles are cubics of t/tf with the start state fixed (sec. 2.1.1), in endpoint
-  form z = (q_f, qd_f, log tf); torques from the inverse dynamics, so (2.2) holds exactly and
-  (2.3) is evaluated on M = 101 points. One start of a damped projected Newton method with
-  the exact Hessian, several starts by default (the thesis: fmincon SQP from 20-40 random
-  starts). Loose state bounds (joint ranges, |qd| <= qd_bound at every grid point) by an
-  augmented Lagrangian; tf in [0.05, 4] s.
-* Reach, Fig. 2.2: scaled error at w_p = 1 is about 0.92 for every subject (thesis 0.8-0.9):
-  the w_p = 1 optimum is a tiny, quick movement (tf about 0.26 s) whose size depends on the
-  balance of gravity and energy; everything else (below 0.025 at w_p = 1e4, almost no w_v
-  dependence) agrees.
-* Reach, Fig. 2.3 and durations: final speed falls about tenfold per decade of w_v; at
-  w_v >= 100 and w_p >= 1e3 it is about 0.0018 m/s (thesis: below 0.002). Durations are
-  0.64-0.70 s once w_p >= 100 (thesis 0.6-1.2 s); peak speeds reach about 1.65 m/s (thesis
-  0.2-1.3 m/s; Uno et al.: 1.2-1.4 m/s for 70 cm reaches). The speed profiles are single
-  peaked but, as in the thesis, not bell-shaped (no muscle dynamics).
-* Punch, the low-w_v regime: our optimum reaches the target (errors as in Table 2.1) but keeps
-  a final forward velocity of about 1.0-1.3 m/s (thesis 0.03 m/s): without a penalty on the
-  final velocity the energy-optimal cubic whips the forearm through the target, the elbow
-  extending at the velocity bound. The thesis does not say what stopped its hand; its
-  solver's local minima or unreported bounds may.
-* Punch, moderate w_v: the thesis's countermovements at 0.5-1.75 m/s with small errors are not
-  reproduced as such. Our solutions go from reach-like motions (1.0-1.15 m/s) through a
-  narrow band of faster direct punches (about 2.4 m/s, error about 0.2) to the swing.
-* Punch, high w_v: the swinging countermovement (arm swung back about 0.3 m, then forward,
-  target abandoned) at 4.8-5.7 m/s. The switch to it happens at the same w_p-w_v diagonal as
-  in Tables 2.1-2.2 (within half a decade). Its plateau (5.5-5.7 m/s) is set by the joint
-  velocity bound, 5 rad/s for the punch: the thesis's plateau of 5.25-5.54 m/s for every w_p
-  is the signature of an active bound it does not specify, and 5 rad/s was chosen to match
-  it (the straight arm's fastest forward hand speed is then 1.145 x 5 m/s). Scaled errors of
-  the swing are 0.7-1.0 (thesis 1.05-1.52): our swing ends forward-up or near the bottom,
-  and at very high w_v it degenerates into a quick flick (tf near its lower bound) from the
-  hanging start.
-* Inertial parameters change the reach little (hand paths within a few cm, durations within
-  0.1 s), as in Fig. 2.9.
-* Trapezoidal transcription: IPOPT on (2.3)-(2.4) with free tf finds much cheaper solutions
-  of the discretised problem than the cubic: slow, gravity-driven (pendulum-like) motions
-  with tf at or near its upper bound and torques below 1 N m, unlike human reaching. With a
-  tight tf bound it is still cheaper than the cubic. The cubic family is a strong prior
-  (sec. 2.1.1), and it is what reproduces the thesis's trends.
-"""
+
+def notes(reach, punch, trans):
+    """
+    Return the notes on where the numbers differ from the thesis, with this run's figures.
+
+    Parameters
+    ----------
+    reach, punch : dict
+        Figures of :func:`reach_study` and :func:`punch_study`.
+    trans : list or None
+        Rows of :func:`transcription_study` (None when it was skipped).
+
+    Returns
+    -------
+    str
+        The notes.
+
+    """
+    e1 = reach['scaled_error_wp1_range']
+    tf = reach['tf_range_wp_ge_100']
+    peak = reach['peak_speed_range_wp_ge_100']
+    low = punch['reach_like_velocity_range'] or [float('nan')] * 2
+    swing = punch['swing_velocity_range'] or [float('nan')] * 2
+    back = punch['swing_backswing_range_m'] or [float('nan')] * 2
+    lines = [
+        'Notes: where the numbers differ from the thesis, and why (figures of this run)',
+        '* Method. Joint angles are cubics of t/tf with the start state fixed (sec. 2.1.1), in',
+        '  endpoint form z = (q_f, qd_f, log tf); torques from the inverse dynamics, so (2.2)',
+        '  holds exactly and (2.3) is evaluated on M = 101 points. Damped projected Newton with',
+        '  the exact Hessian from several starts (the thesis: fmincon SQP from 20-40 random',
+        '  starts). Loose state bounds (joint ranges; |qd| <= qd_bound at every grid point) by',
+        '  an augmented Lagrangian; tf in [0.05, 4] s.',
+        f'* Reach, Fig. 2.2: the scaled error at w_p = 1 is {e1[0]:.2f}-{e1[1]:.2f} (thesis',
+        '  0.8-0.9): the w_p = 1 optimum is a small, quick movement (tf about 0.26 s) whose size',
+        '  is set by gravity against energy. Below 0.025 at w_p = 1e4 '
+        f'({reach["scaled_error_wp1e4_max"]:.4f})',
+        '  and almost no w_v dependence, as in the thesis.',
+        '* Reach, Fig. 2.3: the final speed falls about tenfold per decade of w_v; at w_v >= 100',
+        f'  and w_p >= 1e3 it is <= {reach["final_speed_wp_ge_1e3_wv_ge_100_max"]:.4f} m/s '
+        '(thesis: below 0.002).',
+        f'  Durations {tf[0]:.2f}-{tf[1]:.2f} s for w_p >= 100 (thesis 0.6-1.2 s); peak speeds',
+        f'  {peak[0]:.2f}-{peak[1]:.2f} m/s (thesis 0.2-1.3 m/s; Uno et al. 1.2-1.4 m/s for',
+        '  70 cm). Speed profiles single peaked '
+        f'({reach["speed_peaks_wp_ge_100"]} peaks), like the thesis, not bell-shaped',
+        '  (no muscle dynamics). Hand paths curve by '
+        f'{reach["path_curvature_range"][0]:.2f}-{reach["path_curvature_range"][1]:.2f} of the',
+        '  chord: the hand rises in an arc from the hanging start.',
+        '* Inertial parameters change the reach little: hand paths within '
+        f'{100 * reach["inertial_path_spread_m"]:.1f} cm',
+        f'  of their mean, tf {reach["inertial_tf_range"][0]:.2f}-'
+        f'{reach["inertial_tf_range"][1]:.2f} s (Fig. 2.9).',
+        '* Punch, low w_v: our optimum reaches the target (errors as in Table 2.1) but keeps a',
+        f'  final forward velocity of {low[0]:.2f}-{low[1]:.2f} m/s (thesis 0.03 m/s): without a',
+        '  penalty on the final velocity the energy-optimal cubic whips the forearm through the',
+        '  target, the elbow extending at its velocity bound. The thesis does not say what',
+        '  stopped its hand (local minima of its solver, or unreported bounds).',
+        '* Punch, moderate w_v: the countermovements of the thesis at 0.5-1.75 m/s, small errors,',
+        '  are not reproduced: our solutions go from reach-like motions through a narrow band of',
+        '  faster direct punches (about 2.4 m/s, error about 0.2) to the swing.',
+        '* Punch, high w_v: the swinging countermovement (hand swung back '
+        f'{back[0]:.2f}-{back[1]:.2f} m, then',
+        f'  forward, target given up) at {swing[0]:.2f}-{swing[1]:.2f} m/s. It takes over at the '
+        'same w_p-w_v',
+        '  diagonal as in Tables 2.1-2.2 (within half a decade). Its plateau is set by the joint',
+        f'  velocity bound ({punch["qd_bound"]:g} rad/s for the punch): the plateau of the thesis',
+        '  5.25-5.54 m/s for every w_p, is the signature of an active bound it does not give; 5',
+        '  rad/s was',
+        '  chosen to match it (straight arm: 1.145 x 5 m/s). Our swing ends nearer the target',
+        '  (scaled errors up to 1.0; thesis 1.05-1.52), and at very high w_v from the hanging',
+        '  start it can degenerate into a quick flick with tf near its lower bound (F).',
+    ]
+    if trans:
+        cub, free, tight = trans[0], trans[1], trans[2]
+        lines += [
+            '* Full transcription (2.3)-(2.4) with IPOPT: with tf <= 4 s it reaches cost '
+            f'{free["cost"]:.3g} (cubic',
+            f'  {cub["cost"]:.3g}) with tf = {free["tf"]:.2f} s and |u| <= '
+            f'{free["max_abs_torque"]:.2f} N m: a slow, gravity-driven',
+            '  (pendulum-like) motion, unlike human reaching; with tf <= 1 s, started from the',
+            f'  cubic, cost {tight["cost"]:.3g}, tf = {tight["tf"]:.2f} s. The discrete problem',
+            '  has much cheaper solutions than the cubic family; the cubic is a strong prior',
+            '  (sec. 2.1.1), and it is what reproduces the trends of the thesis.',
+        ]
+    return '\n'.join(lines) + '\n'
 
 
 def add_arguments(parser):
@@ -261,6 +303,7 @@ def punch_study(quick, out):
               file=out)
     regimes = {k: _regime(s) for k, s in results.items()}
     swing = [s for k, s in results.items() if regimes[k] in 'SF']
+    backswing = [s for k, s in results.items() if regimes[k] == 'S']
     reach_like = [s for k, s in results.items() if regimes[k] == 'R']
     figures = {
         'cells': len(results), 'failures': failures,
@@ -269,9 +312,9 @@ def punch_study(quick, out):
         'swing_velocity_range': ([min(s.final_hand_velocity_x for s in swing),
                                   max(s.final_hand_velocity_x for s in swing)]
                                  if swing else None),
-        'swing_backswing_range_m': ([min(_countermovement(s) for s in swing),
-                                     max(_countermovement(s) for s in swing)]
-                                    if swing else None),
+        'swing_backswing_range_m': ([min(_countermovement(s) for s in backswing),
+                                     max(_countermovement(s) for s in backswing)]
+                                    if backswing else None),
         'reach_like_velocity_range': ([min(s.final_hand_velocity_x for s in reach_like),
                                        max(s.final_hand_velocity_x for s in reach_like)]
                                       if reach_like else None),
@@ -298,8 +341,8 @@ def transcription_study(out):
     free = TrapezoidalOCP(arm, action='reach', tf_max=4.0)
     rows.append(('trapezoidal, tf <= 4 s, from rest', free.solve(x0, c, 1e3, 1e2)))
     tight = TrapezoidalOCP(arm, action='reach', tf_max=1.0)
-    rows.append(('trapezoidal, tf <= 1 s, from the cubic', tight.solve(x0, c, 1e3, 1e2,
-                                                                         warm=cubic)))
+    bounded = tight.solve(x0, c, 1e3, 1e2, warm=cubic)
+    rows.append(('trapezoidal, tf <= 1 s, from the cubic', bounded))
     print('\nCUBIC vs FULL TRANSCRIPTION (reach, H = 1.75 m, w_p = 1e3, w_v = 1e2, M = 101)',
           file=out)
     print(f'  {"method":40} {"ok":>3} {"cost":>9} {"tf":>6} {"max|u|":>7} {"err":>6} '
@@ -324,7 +367,7 @@ def run(args):
     punch = punch_study(args.quick, out)
     trans = None if args.quick else transcription_study(out)
     if not args.no_notes:
-        print('\n' + NOTES, file=out)
+        print('\n' + notes(reach, punch, trans), file=out)
     figures = {'reach': reach, 'punch': punch, 'transcription': trans,
                'wall_s': time.perf_counter() - start}
     print(f'report-forward: {figures["wall_s"]:.1f} s', file=out)
