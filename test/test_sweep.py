@@ -7,9 +7,10 @@ different subject fall into the same cluster, and the parallel path.
 """
 import json
 import math
+import pathlib
 
 import numpy as np
-from ocr_nodes.core import sweep
+from ocr_nodes.core import clusters, sweep
 import pytest
 
 TINY_WP = (0.0, 3.0)
@@ -191,3 +192,25 @@ def test_continuation_passes_never_increase_cost(tiny_run, tmp_path):
                             solver_factory=_counting_factory, passes=3)
     assert _CALLS['solves'] == 0
     assert [r['cost'] for r in again.records] == [r['cost'] for r in polished.records]
+
+
+@pytest.mark.parametrize('action', ['reach', 'punch'])
+def test_shipped_cluster_maps(action):
+    path = pathlib.Path(__file__).resolve().parents[1] / 'config' / f'cluster_map_{action}.json'
+    cmap = json.loads(path.read_text())
+    assert cmap['action'] == action
+    labels = np.array(cmap['labels'])
+    assert labels.shape == (len(cmap['log_wp']), len(cmap['log_wv']))
+    assert labels.min() >= -1 and labels.max() < cmap['k']
+    assert set(range(cmap['k'])) <= set(np.unique(np.array(cmap['labels_by_subject'])))
+    assert cmap['subject'] == {'height_m': 1.75, 'mass_kg': 70.0}
+    start, target = sweep.default_problem(action)
+    assert cmap['start'] == pytest.approx(list(start)) and cmap['target'] == list(target)
+    assert len(cmap['variance_curve']) >= cmap['k']
+    # B's look-up reads the same cells
+    for i, a in enumerate(cmap['log_wp']):
+        for j, b in enumerate(cmap['log_wv']):
+            expected = None if labels[i, j] < 0 else int(labels[i, j])
+            assert clusters.lookup_cluster(action, a + 0.01, b - 0.01, path=str(path)) == expected
+    # no movement (w_p = 1) and the most accurate movements (largest w_p) differ
+    assert labels[0, 0] != labels[-1, 0]
