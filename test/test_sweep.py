@@ -194,8 +194,14 @@ def test_continuation_passes_never_increase_cost(tiny_run, tmp_path):
     assert [r['cost'] for r in again.records] == [r['cost'] for r in polished.records]
 
 
-@pytest.mark.parametrize('action', ['reach', 'punch'])
-def test_shipped_cluster_maps(action):
+@pytest.mark.parametrize('action, different', [
+    # reach: no movement (w_p = 1) vs the most accurate reach (largest w_p), sec. 2.2.3
+    ('reach', ((0, 0), (-1, 0))),
+    # punch: the underarm swing (largest w_v, w_p = 1) vs reach-like punches (low w_v,
+    # largest w_p), sec. 2.3 / Table 2.1
+    ('punch', ((0, -1), (-1, 0))),
+])
+def test_shipped_cluster_maps(action, different):
     path = pathlib.Path(__file__).resolve().parents[1] / 'config' / f'cluster_map_{action}.json'
     cmap = json.loads(path.read_text())
     assert cmap['action'] == action
@@ -212,5 +218,4 @@ def test_shipped_cluster_maps(action):
         for j, b in enumerate(cmap['log_wv']):
             expected = None if labels[i, j] < 0 else int(labels[i, j])
             assert clusters.lookup_cluster(action, a + 0.01, b - 0.01, path=str(path)) == expected
-    # no movement (w_p = 1) and the most accurate movements (largest w_p) differ
-    assert labels[0, 0] != labels[-1, 0]
+    assert labels[different[0]] != labels[different[1]]
