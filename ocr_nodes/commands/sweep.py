@@ -61,6 +61,10 @@ def add_arguments(parser):
     parser.add_argument('--map', default=None,
                         help='cluster map JSON to write (default OUT/cluster_map_ACTION.json)')
     parser.add_argument('--plot', default=None, help='PNG of the cluster map to write')
+    parser.add_argument('--solver-tag', default='',
+                        help='solver version of the cache to use (default: the current '
+                             'sources); lets a cache made by an earlier solver be '
+                             're-clustered and plotted without solving again')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     parser.add_argument('--json', action='store_true', help='print the summary as JSON')
 
@@ -90,7 +94,7 @@ def run(args):
     start, target = sweep.default_problem(args.action)
     spec = sweep.SweepSpec(action=args.action, log_wp=log_wp, log_wv=log_wv,
                            subjects=subjects, start=start, target=target,
-                           n_points=args.points)
+                           n_points=args.points, solver_tag=args.solver_tag)
     os.makedirs(args.out, exist_ok=True)
     cache = os.path.join(args.out, f'{args.action}_{spec.fingerprint}.jsonl')
     progress = None if args.quiet else sys.stderr
@@ -118,6 +122,7 @@ def run(args):
         'failed': n_failed,
         'jobs': result.jobs,
         'wall_s': round(result.wall_s, 2),
+        'solver_cpu_s': round(result.cpu_s, 1),
         'passes_run': 1 + max(r.get('pass', 0) for r in records),
         'improved_by_continuation': sum(1 for r in records if r.get('warm_from')),
         'solve_ms_median': float(np.median(solve_ms)),
@@ -130,8 +135,8 @@ def run(args):
     cmap = sweep.cluster_map(spec, clustering, n_samples=args.samples,
                              duration_weight=args.duration_weight,
                              extra={'sweep': {k: summary[k] for k in (
-                                 'cells', 'subjects', 'failed', 'solve_ms_median', 'wall_s',
-                                 'jobs', 'passes_run')},
+                                 'cells', 'subjects', 'failed', 'solve_ms_median',
+                                 'solver_cpu_s', 'passes_run')},
                                     'command': _command_line(args, log_wp, log_wv)})
     map_path = args.map or os.path.join(args.out, f'cluster_map_{args.action}.json')
     sweep.write_cluster_map(map_path, cmap)

@@ -438,6 +438,7 @@ class SweepRun:
     wall_s: float
     jobs: int
     solve_ms: list = field(default_factory=list)
+    cpu_s: float = 0.0
 
 
 def _neighbour_starts(spec, cells, records, n):
@@ -547,8 +548,13 @@ def run_sweep(spec, cache_path, jobs=1, resume=True, progress=sys.stderr,
             records = [cached[_pass_key(k, pass_index)] for k in keys]
             if pass_index > 0 and not any(r['improved'] for r in records):
                 break
+    # solver time behind the final records, all passes, also when they came from the cache
+    cpu_ms = sum(cached[_pass_key(k, p)].get('task_ms', cached[_pass_key(k, p)]['solve_ms'])
+                 for k in keys for p in range(max(1, int(passes)))
+                 if _pass_key(k, p) in cached)
     return SweepRun(spec=spec, records=records, solved=solved, reused=reused,
-                    wall_s=time.perf_counter() - start, jobs=used_jobs, solve_ms=solve_ms)
+                    wall_s=time.perf_counter() - start, jobs=used_jobs, solve_ms=solve_ms,
+                    cpu_s=1e-3 * cpu_ms)
 
 
 def _map_tasks(tasks, jobs, spec, solver_factory):
