@@ -362,3 +362,15 @@ def test_simulate_json_and_exit_status(capsys, tmp_path):
                                               - track.joint('r_shoulder')), axis=1),
                        params.L2, atol=1e-6)
     assert np.allclose(np.diff(track.times), 1.0 / 30.0, atol=1e-6)
+
+
+def test_random_starts_are_seeded_and_never_worse(reach_ocp):
+    default = reach_ocp.solve(HANG_3D, REACH_TARGET, 1e2, 10.0)
+    runs = [reach_ocp.solve(HANG_3D, REACH_TARGET, 1e2, 10.0, n_random=3,
+                            rng=np.random.default_rng(5)) for _ in range(2)]
+    assert all(r.success for r in runs)
+    assert runs[0].starts == default.starts + 3
+    assert np.array_equal(runs[0].z, runs[1].z)
+    assert runs[0].cost <= default.cost + 1e-9 * max(1.0, abs(default.cost))
+    with pytest.raises(ValueError):
+        reach_ocp.solve(HANG_3D, REACH_TARGET, 1e2, 10.0, n_random=2)

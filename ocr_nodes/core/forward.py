@@ -18,10 +18,13 @@ normalised time s = t/tf in [0, 1] that starts at the given state. It is written
 so the decision vector is z = (q_f, qd_f, log tf) with 2 nq + 1 entries (the final state and
 the log duration). States at the grid points follow analytically, the torques come from the
 inverse dynamics u_k = M(q_k) qdd_k + C(q_k, qd_k) qd_k + N(q_k) (eq. (A.17)/(B.3)), so the
-continuous dynamics (2.2) hold exactly and only tf is bounded (tf_min <= tf <= tf_max). The
-small unconstrained problem is solved by a damped Newton method with the exact Hessian
-(eigenvalue-modified, Levenberg-type damping, Armijo acceptance); tf is kept in its box by
-projection, so a solution satisfies the KKT conditions of the bound-constrained problem.
+continuous dynamics (2.2) hold exactly. As in sec. 2.1.1, loose bounds are imposed on the
+states: joint ranges and |qd| <= qd_bound, on z itself (final state, and tf_min <= tf <=
+tf_max) and at the interior grid points (:class:`PathBounds`). The small problem is solved by
+a damped projected Newton method with the exact Hessian (eigenvalue-modified,
+Levenberg-type damping, Armijo acceptance; variables at a bound of the box are held), inside
+an augmented-Lagrangian loop for the interior-point bounds that costs nothing while they are
+inactive. A converged solution satisfies the KKT conditions of the bounded problem.
 The endpoint form makes warm starts natural: after a time step dt the rest of a plan is the
 cubic with the same final state and tf - dt (:meth:`CubicOCP.shift`), which is what the
 receding-horizon solves of eq. (4.3) need.
@@ -525,13 +528,15 @@ class CubicOCP:
                                        [np.log(self.tf_bounds[1])]])
         self.max_iter = int(max_iter)
         self.gtol = float(gtol)
+        #: augmented-Lagrangian outer iterations, constraint tolerance (rad, rad/s) and
+        #: penalty parameter (initial, relative to max(1, |J|), and largest)
         self.max_outer = 12
-        #: projected-gradient level accepted when rounding stops further decrease
-        self.gtol_floor = 1e-5
-        self._trace = None
         self.ctol = 1e-5
         self.rho0 = 100.0
         self.rho_max = 1e9
+        #: projected-gradient level accepted when rounding stops any further decrease
+        self.gtol_floor = 1e-5
+        self.last_outer_iterations = 0
         self.s_grid = np.linspace(0.0, 1.0, self.M)
         self._energy_w = trapezoid_weights(self.M) / (2.0 * (self.M - 1))
         self.path = PathBounds(self.s_grid[1:-1], self.nq)
@@ -652,7 +657,9 @@ class CubicOCP:
 
         The infinity norm of the projected gradient: components of the gradient of J that
         push a variable sitting at a bound of the box on z further out are dropped (their
-        negatives are the bound multipliers).
+        negatives are the bound multipliers). Path-bound multipliers are not included: where
+        interior-point bounds are active, ``ForwardSolution.kkt_error`` (the projected
+        gradient of the Lagrangian) is the measure.
         """
         z = np.asarray(z, dtype=float)
         _, g, _ = self.derivatives(z, x0, target, w_p, w_v)
@@ -879,8 +886,6 @@ class CubicOCP:
             hf = h[np.ix_(free, free)]
             eig, vec = np.linalg.eigh(0.5 * (hf + hf.T))
             scale = max(float(np.max(np.abs(eig))), 1e-12)
-            if self._trace is not None:
-                self._trace.append((it, j, kkt, mu, eig[0], int(free.sum())))
             if kkt <= self.gtol * max(1.0, abs(j)):
                 if eig[0] < -1e-6 * scale:
                     return z, j, kkt, it - 1, 'saddle point (negative curvature)'
@@ -952,13 +957,13 @@ class CubicOCP:
         rho = self.rho0 * max(1.0, abs(float(self.f_objective(z, p))))
         iters = 0
         prev = np.inf
-        self.last_outer = 0
+        self.last_outer_iterations = 0
         for outer in range(1, self.max_outer + 1):
             def aug(zz, derivatives, lam=lam, rho=rho):
                 return self.path.augmentation(zz, x0, bounds, lam, rho, derivatives)
             z, _, kkt, it, status = self._minimise(z, p, max_iter, aug)
             iters += it
-            self.last_outer = outer
+            self.last_outer_iterations = outer
             if status != 'converged':
                 break
             c = self.path.constraints(z, x0, *bounds)
@@ -979,7 +984,33 @@ class CubicOCP:
         return z, float(self.f_objective(z, p)), kkt, iters, status, violation
 
     # ------------------------------------------------------------------ public solves
-    def solve(self, x0, target, w_p, w_v, warm=None, starts=None):
+    def random_starts(self, n, rng):
+        """
+        Random decision vectors (the thesis's random initialisations, sec. 2.1.1).
+
+        Parameters
+        ----------
+        n : int
+            Number of vectors.
+        rng : numpy.random.Generator
+            Source of randomness.
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, nz): final angles uniform within the joint bounds (within +-pi where a
+            bound is infinite), final velocities N(0, 1) rad/s clipped to the bound, tf
+            log-uniform in [0.3, 1.5] s.
+
+        """
+        lo = np.where(np.isfinite(self.z_lower[:self.nq]), self.z_lower[:self.nq], -np.pi)
+        hi = np.where(np.isfinite(self.z_upper[:self.nq]), self.z_upper[:self.nq], np.pi)
+        q_f = rng.uniform(lo, hi, size=(n, self.nq))
+        qd_f = rng.standard_normal((n, self.nq))
+        tau = rng.uniform(np.log(0.3), np.log(1.5), size=(n, 1))
+        return self.clip(np.concatenate([q_f, qd_f, tau], axis=1))
+
+    def solve(self, x0, target, w_p, w_v, warm=None, starts=None, n_random=0, rng=None):
         """
         Solve the forward problem from a start state.
 
@@ -995,6 +1026,11 @@ class CubicOCP:
             (nz,) decision vector to start from (only this start is used).
         starts : array_like, optional
             (n, nz) decision vectors to start from (default :meth:`initial_guesses`).
+        n_random : int
+            Extra random starts (:meth:`random_starts`), as the thesis's 20-40 random
+            initialisations; needs ``rng``.
+        rng : numpy.random.Generator, optional
+            Source of the random starts.
 
         Returns
         -------
@@ -1012,6 +1048,10 @@ class CubicOCP:
             candidates = np.atleast_2d(np.asarray(starts, dtype=float))
         else:
             candidates = self.initial_guesses(x0, target)
+        if n_random:
+            if rng is None:
+                raise ValueError('random starts need a numpy Generator (rng)')
+            candidates = np.concatenate([candidates, self.random_starts(int(n_random), rng)])
         best = None
         for z0 in candidates:
             z, j, kkt, iters, status, _ = self._solve_one(z0, p, self.max_iter)
