@@ -209,6 +209,8 @@ def test_path_bounds_hold_at_every_grid_point(punch_ocp):
     assert np.all(np.abs(sol.qd) <= vmax + 1e-5)
     # the velocity bound is active in the swing (it is what limits the final speed)
     assert np.max(np.abs(sol.qd)) > vmax[0] - 1e-3
+    # KKT of the bounded problem: projected gradient of the augmented Lagrangian
+    assert sol.kkt_error < 1e-5 * max(1.0, abs(sol.cost))
 
 
 # ---------------------------------------------------------------------------- chapter 2
