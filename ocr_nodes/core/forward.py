@@ -541,7 +541,7 @@ class CubicOCP:
         self._energy_w = trapezoid_weights(self.M) / (2.0 * (self.M - 1))
         self.path = PathBounds(self.s_grid[1:-1], self.nq)
         self.nc = int(arm.f_fk.size1_out(0))
-        self.np = 2 * self.nq + self.nc + 2
+        self.n_params = 2 * self.nq + self.nc + 2
         self.compiled = False
         self._build(use_compiler)
 
@@ -549,7 +549,7 @@ class CubicOCP:
     def _build(self, compile_mode):
         nq, nz = self.nq, self.nz
         z = ca.SX.sym('z', nz)
-        p = ca.SX.sym('p', self.np)
+        p = ca.SX.sym('p', self.n_params)
         x0 = p[:2 * nq]
         target = p[2 * nq:2 * nq + self.nc]
         w_p, w_v = p[2 * nq + self.nc], p[2 * nq + self.nc + 1]
@@ -582,7 +582,7 @@ class CubicOCP:
             self.compiled = True
             mapped = compiled.map('ocr_cubic_points', 'serial', self.M, [0, 1], [0, 1, 2])
             zm = ca.MX.sym('z', nz)
-            pm = ca.MX.sym('p', self.np)
+            pm = ca.MX.sym('p', self.n_params)
             e_sum, g_sum, h_sum = mapped(zm, pm[:2 * nq], ca.DM(self.s_grid).T,
                                          ca.DM(self._energy_w).T)
             ht, gt, hht = terminal(zm, pm)
