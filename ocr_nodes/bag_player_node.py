@@ -13,12 +13,11 @@ import importlib
 import sys
 import time
 
+from ocr_nodes.core import bagio
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-from ocr_nodes.core import bagio
 
 
 def message_class(msgtype):

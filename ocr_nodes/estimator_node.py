@@ -17,14 +17,13 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from ocr_msgs.srv import FitCostWeights
+from ocr_nodes import conversions
+from ocr_nodes.core import bagio
+from ocr_nodes.params import declare
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-
-from ocr_nodes import conversions
-from ocr_nodes.core import bagio
-from ocr_nodes.params import declare
 
 
 class EstimatorNode(Node):

@@ -23,6 +23,13 @@ import zlib
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from ocr_msgs.msg import ModePosterior, Skeleton3D
+from ocr_nodes import conversions
+from ocr_nodes.core.ingest import arm_joint_names, ArmIngest
+from ocr_nodes.core.primitives import default_library_path, load_library
+from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+from ocr_nodes.core.skeleton import FrameGate, GateConfig
+from ocr_nodes.params import declare
+from ocr_nodes.skeleton_ingest_node import topic_safe
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -30,14 +37,6 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
-
-from ocr_nodes import conversions
-from ocr_nodes.core.ingest import arm_joint_names, ArmIngest
-from ocr_nodes.core.primitives import default_library_path, load_library
-from ocr_nodes.core.recognizer import build_ocps, Recognizer, RecognizerConfig
-from ocr_nodes.core.skeleton import FrameGate, GateConfig
-from ocr_nodes.params import declare
-from ocr_nodes.skeleton_ingest_node import topic_safe
 
 
 class RecognizerNode(Node):

@@ -23,6 +23,10 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from ocr_msgs.msg import Skeleton3D
+from ocr_nodes import conversions
+from ocr_nodes.core.ingest import arm_joint_names, ArmIngest
+from ocr_nodes.core.skeleton import FrameGate, GateConfig, group_markers, parse_joint_map
+from ocr_nodes.params import declare
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -30,11 +34,6 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
-
-from ocr_nodes import conversions
-from ocr_nodes.core.ingest import arm_joint_names, ArmIngest
-from ocr_nodes.core.skeleton import FrameGate, GateConfig, group_markers, parse_joint_map
-from ocr_nodes.params import declare
 
 
 def topic_safe(body_id):
@@ -76,7 +75,8 @@ class SkeletonIngestNode(Node):
         self.joint_map = parse_joint_map([e for e in joint_map if e])
         s = self.side
         self.gate = FrameGate(GateConfig(
-            required=(f'{s}_shoulder', f'{s}_elbow', f'{s}_{hand}'), max_abs_coordinate_m=max_coord,
+            required=(f'{s}_shoulder', f'{s}_elbow', f'{s}_{hand}'),
+            max_abs_coordinate_m=max_coord,
             min_confidence=min_conf, min_interval_s=min_interval))
         self.ingest = ArmIngest(side=s, up=up)
         self.names = arm_joint_names(s)

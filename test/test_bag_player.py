@@ -2,11 +2,10 @@
 import subprocess
 import time
 
-import numpy as np
-import pytest
-
 from conftest import console_script
+import numpy as np
 from ocr_nodes.core import bagio
+import pytest
 
 pytestmark = pytest.mark.ros
 

@@ -2,9 +2,8 @@
 import pathlib
 
 import numpy as np
-import pytest
-
 from ocr_nodes.core import bagio
+import pytest
 
 MSG_DIR = pathlib.Path(__file__).resolve().parents[1] / 'msg_defs' / 'msg'
 

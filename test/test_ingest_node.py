@@ -2,12 +2,11 @@
 import subprocess
 import time
 
-import numpy as np
-import pytest
-
 from conftest import console_script
+import numpy as np
 from ocr_nodes.core.anthropometrics import arm_params
 from ocr_nodes.core.arm3d import Arm3D
+import pytest
 
 pytestmark = pytest.mark.ros
 
@@ -101,7 +100,7 @@ def test_joint_states_and_hand_from_skeletons(ingest, rclpy_context):
     deadline = time.monotonic() + 5
     final = {'rejected': '4', 'accepted': str(len(qs))}
     while time.monotonic() < deadline and not any(
-            final.items() <= dict((v.key, v.value) for v in d.status[0].values).items()
+            final.items() <= {v.key: v.value for v in d.status[0].values}.items()
             for d in diags if d.status[0].name.startswith('skeleton_ingest')):
         rclpy.spin_once(node, timeout_sec=0.05)
     node.destroy_node()
@@ -116,7 +115,7 @@ def test_joint_states_and_hand_from_skeletons(ingest, rclpy_context):
     assert hands[0].header.frame_id == '7/r_shoulder'
     qd = np.array([m.velocity for m in js])
     np.testing.assert_allclose(qd[2], (qs[2] - qs[1]) * 30, rtol=1e-6)
-    vals = [dict((v.key, v.value) for v in d.status[0].values) for d in diags
+    vals = [{v.key: v.value for v in d.status[0].values} for d in diags
             if d.status[0].name.startswith('skeleton_ingest')]
     last = vals[-1]
     assert last['accepted'] == str(len(qs)) and last['rejected'] == '4'

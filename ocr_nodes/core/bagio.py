@@ -284,8 +284,8 @@ def read_skeleton_bag(path, topic=None, body_id=None, start=0.0, end=0.0):
                     if name not in names:
                         names.append(name)
                 frame_id = msg.header.frame_id
-                rows.append({jn: (p.x, p.y, p.z) for jn, p in zip(msg.joint_names,
-                                                                 msg.positions)})
+                rows.append({jn: (p.x, p.y, p.z)
+                             for jn, p in zip(msg.joint_names, msg.positions)})
                 confs.append(dict(zip(msg.joint_names, msg.confidences))
                              if len(msg.confidences) else {})
                 times.append(t)
