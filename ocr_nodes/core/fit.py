@@ -29,8 +29,8 @@ import numpy as np
 
 from ocr_nodes.core.bodyframe import arm_points
 from ocr_nodes.core.ik import arm_angles
-from ocr_nodes.core.ioc import (CubicIOC, DEFAULT_METHOD, fit_cubic, fit_cubic_directions,
-                                KKTIOC, METHODS)
+from ocr_nodes.core.ioc import (canonical_cubic, CubicIOC, DEFAULT_METHOD, fit_cubic,
+                                fit_cubic_directions, KKTIOC, METHODS)
 from ocr_nodes.core.smoothing import smooth
 
 ACTIONS = ('reach', 'punch')
@@ -459,7 +459,9 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
             weights = (np.sin(q[:, 3]) ** 2 + 1e-3) if arm.nq == 4 else None
             init = fit_cubic(t, q, tf=tf, weights=weights)
             dirs = direction_observations(t, q, action, points=points, arm=arm)
-            cfit = fit_cubic_directions(t, dirs, tf, init)
+            from ocr_nodes.core.ik import Q_REF_2D, Q_REF_3D
+            cfit = canonical_cubic(fit_cubic_directions(t, dirs, tf, init),
+                                   Q_REF_3D if arm.nq == 4 else Q_REF_2D)
             est = cubic.estimate(cfit, target)
             extra['linear'] = {'log10_wp': est.log10_wp, 'log10_wv': est.log10_wv}
             extra['active_bounds'] = list(est.extra.get('active_bounds', []))

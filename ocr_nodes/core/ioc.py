@@ -679,6 +679,48 @@ def _coef_to_fit(coef, tf, rms):
                     z=np.concatenate([coef[2], coef[3], [tf]]), rms=rms)
 
 
+def canonical_cubic(fit, q_ref):
+    """
+    Describe the same motion with its start angles nearest to a reference posture.
+
+    Adds multiples of 2 pi to each joint's cubic and, for the 3D arm, picks the z-y-x
+    Euler branch (thz + pi, pi - thy, thx + pi) whose start is nearer ``q_ref``; both
+    describe the same positions, but the forward solver's joint bounds are absolute.
+
+    Parameters
+    ----------
+    fit : CubicFit
+        A cubic (start state and (b2, b3, t_f)).
+    q_ref : array_like
+        (nq,) reference posture (e.g. the arm hanging: (0, 0, pi/2, 0) or (pi/2, 0)).
+
+    Returns
+    -------
+    CubicFit
+        The equivalent cubic.
+
+    """
+    nq = fit.q0.shape[0]
+    q_ref = np.asarray(q_ref, dtype=float)
+    q0, qd0 = fit.q0.copy(), fit.qd0.copy()
+    b2, b3 = fit.z[:nq].copy(), fit.z[nq:2 * nq].copy()
+    if nq == 4:
+        alt = q0[:3] + np.array([math.pi, 0.0, math.pi])
+        alt[1] = math.pi - q0[1]
+
+        def dist(a):
+            d = np.angle(np.exp(1j * (a - q_ref[:3])))
+            return float(d @ d)
+
+        if dist(alt) < dist(q0[:3]):
+            q0[:3] = alt
+            qd0[1], b2[1], b3[1] = -qd0[1], -b2[1], -b3[1]
+    n_shift = nq - 1 if nq == 4 else nq       # the elbow angle of the 3D arm is not wrapped
+    k = np.round((q0[:n_shift] - q_ref[:n_shift]) / (2.0 * math.pi))
+    q0[:n_shift] -= 2.0 * math.pi * k
+    return CubicFit(q0=q0, qd0=qd0, z=np.concatenate([b2, b3, fit.z[2 * nq:]]), rms=fit.rms)
+
+
 def _dir_fun(nq):
     from ocr_nodes.core.ik import segment_directions_2d, segment_directions_3d
     return segment_directions_3d if nq == 4 else segment_directions_2d
@@ -1056,9 +1098,27 @@ class CubicIOC:
         _, v0, b2, b3, tf = cubic_coefficients(np.concatenate([q0, qd0]), zs, self.arm.nq)
         return np.concatenate([b2, b3, [float(tf)]])
 
+    def _scan(self, fit, target, grid_log10, forward, residual):
+        """Misfit of forward solutions on a coarse weight grid; best (theta, z) or None."""
+        best, z_prev = None, None
+        for i, lwv in enumerate(grid_log10[1]):
+            row = grid_log10[0] if i % 2 == 0 else grid_log10[0][::-1]   # snake order
+            for lwp in row:
+                theta = math.log(10.0) * np.array([lwp, lwv])
+                out = forward(fit.q0, fit.qd0, z_prev, theta)
+                if out is None:
+                    z_prev = None
+                    continue
+                z_prev = out[0]
+                r, _ = residual(fit.q0, fit.qd0, out[0], jac=False)
+                cost = float(r @ r)
+                if best is None or cost < best[2]:
+                    best = (theta, out[0], cost)
+        return None if best is None else best[:2]
+
     def refine(self, t, dirs, fit, target, psi0, max_iter=15, log10_bounds=(-3.0, 6.0),
                tol=1e-7, max_solves=60, max_time_s=1.0,
-               restarts=((3.0, 1.0), (1.5, 0.0), (2.0, 2.5), (4.0, 3.0))):
+               grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0))):
         """
         Maximum-likelihood weights: the optimal trajectory that best fits the tracked arm.
 
@@ -1077,8 +1137,9 @@ class CubicIOC:
         Levenberg-Marquardt fit. It starts from ``psi0`` (the linear estimate); for data on
         the optimal family that is already the solution. The optimal cubic cannot fit
         better than the unconstrained cubic ``fit``: when the solution misfits clearly more
-        (20 %), the search restarts from the log10 pairs ``restarts`` (cold forward solves)
-        and keeps the best.
+        (20 %), the misfit is scanned on the coarse weight grid ``grid_log10`` (forward
+        solves warm-started along the grid) and the local fit restarted from the best grid
+        point; the better of the two is kept.
 
         Parameters
         ----------
@@ -1103,8 +1164,8 @@ class CubicIOC:
             Budget of forward solves.
         max_time_s : float
             Wall-clock budget, s (checked before each forward solve).
-        restarts : sequence of (float, float)
-            Restart weights (log10).
+        grid_log10 : tuple of sequence
+            log10 w_p and log10 w_v values of the coarse scan.
 
         Returns
         -------
@@ -1172,7 +1233,8 @@ class CubicIOC:
             r = np.concatenate(res)
             return r, (np.concatenate(jacs) if jac else None)
 
-        def run(theta, z_guess):
+        def run(theta, z_guess, budget=None):
+            limit = max_solves if budget is None else solves[0] + budget
             q0, qd0 = fit.q0.copy(), fit.qd0.copy()
             out = forward(q0, qd0, z_guess, theta)
             if out is None and z_guess is not None:
@@ -1203,7 +1265,7 @@ class CubicIOC:
                 dscale = np.maximum(np.diag(jtj), 1e-12 * max(float(np.max(np.diag(jtj))),
                                                               1e-300))
                 accepted = False
-                while not exhausted() and mu <= 1e8:
+                while not exhausted() and solves[0] < limit and mu <= 1e8:
                     step = -np.linalg.solve(jtj + mu * np.diag(dscale), grad_p)
                     th_t = np.clip(theta + step[:2], lo, hi)
                     p_step = np.concatenate([th_t - theta, step[2:]])
@@ -1246,15 +1308,17 @@ class CubicIOC:
                                                            jac=False)[0] ** 2)))
         psi0 = np.asarray(psi0, dtype=float)
         start = np.where(psi0 > 0.0, psi0, np.array([1e2, 1e1]))
-        best = run(np.clip(np.log(start), lo, hi), fit.z.copy())
+        best = run(np.clip(np.log(start), lo, hi), fit.z.copy(), budget=max_solves // 3)
         n_restart = 0
-        for lwp, lwv in restarts:
-            if (best is not None and best['misfit'] <= 1.2 * floor + 1e-9) or exhausted():
-                break
-            n_restart += 1
-            cand = run(np.clip(math.log(10.0) * np.array([lwp, lwv]), lo, hi), None)
-            if cand is not None and (best is None or cand['misfit'] < best['misfit']):
-                best = cand
+        if best is None or best['misfit'] > 1.2 * floor + 1e-9:
+            # coarse scan of the weight grid (warm-started continuation along it) for a
+            # start in the right basin, then the local fit from the best grid point
+            scan = self._scan(fit, c, grid_log10, forward, residual)
+            n_restart = 1
+            if scan is not None:
+                cand = run(scan[0], scan[1])
+                if cand is not None and (best is None or cand['misfit'] < best['misfit']):
+                    best = cand
         if best is None:
             info = {'iterations': 0, 'solves': solves[0], 'restarts': n_restart,
                     'converged': False, 'failed': True, 'misfit_rms': math.nan,

@@ -1,0 +1,450 @@
+"""
+Validate inverse optimal control on simulated data (thesis Tables 3.1 and 3.6, Figs. 3.3/3.19).
+
+1. Noise-free tables: for the 10 reach weight pairs of Table 3.1 and the 11 punch pairs of
+   Table 3.6 the forward solver (CubicOCP, sec. 2.1.1) computes the optimal motion of the
+   default problem (``ocr sweep``'s start and target), which is sampled as a tracker would
+   (skeleton joints in a rotated, translated world frame, --rate Hz) and fitted through the
+   whole data path (body frame, IK, smoothing, torques, estimator) with each --methods
+   estimator. Printed: actual and estimated log10 weights (and the thesis's estimates),
+   the residual blocks of eqs. (3.3)-(3.6), clusters of truth and estimate on the shipped
+   cluster map, and per method the median |error| and the share in the right cluster.
+2. Where the thesis's bias comes from (reach): the thesis's KKT least squares on data of
+   the cubic parameterisation vs. on data of the trapezoidal transcription itself
+   (--trapezoidal, IPOPT, ~5 s per pair); and the sensitivity of each method to the segment
+   end (t_f from the data shifted by one 30 Hz frame).
+3. Noise study: --trials noisy trials per pair, subject (--subjects H:m), rate (--rates) and
+   noise level (--noise, metres per coordinate), default method: spread of the estimates
+   (median and 90th percentile |error|, share in the right cluster).
+
+--plot writes a PNG of the estimates over the cluster maps; --json prints every figure.
+
+Example: ocr report-ioc --plot out/ioc_report.png
+"""
+import json
+import math
+import sys
+import time
+
+import numpy as np
+
+#: Table 3.1 (reach): actual log10 (w_p, w_v) and the thesis's estimates
+TABLE_3_1 = [((0.5, 2.0), (0.207, 1.996)), ((0.0, 1.0), (0.000, 0.926)),
+             ((3.0, 0.0), (2.714, 0.000)), ((3.0, 2.0), (2.712, 1.352)),
+             ((1.0, 1.0), (0.703, 0.428)), ((2.0, 1.5), (1.675, 0.619)),
+             ((3.0, 0.5), (2.712, 0.612)), ((3.5, 3.0), (3.182, 1.948)),
+             ((2.0, 2.5), (1.675, 2.011)), ((3.0, 1.0), (2.712, 0.352))]
+#: Table 3.6 (punch)
+TABLE_3_6 = [((1.0, 1.0), (0.936, -0.344)), ((2.0, 0.5), (1.546, 0.300)),
+             ((2.0, 2.0), (1.500, 1.816)), ((3.0, -1.0), (2.673, -0.785)),
+             ((3.0, 0.0), (2.587, 0.091)), ((3.0, 0.5), (2.702, 0.403)),
+             ((4.0, 1.0), (3.437, 0.406)), ((4.0, 3.0), (3.827, 2.633)),
+             ((5.0, 0.0), (4.576, 0.077)), ((5.0, 1.0), (4.436, 0.396)),
+             ((6.0, 1.5), (5.016, 0.395))]
+TABLES = {'reach': TABLE_3_1, 'punch': TABLE_3_6}
+#: subjects of the shipped cluster maps / the thesis's punch simulations (sec. 2.3)
+MAP_SUBJECT = {'reach': (1.75, 70.0), 'punch': (1.65, 60.0)}
+JOINT_NAMES = ('r_shoulder', 'r_elbow', 'r_wrist', 'r_hand', 'l_shoulder', 'torso', 'neck')
+
+
+def add_arguments(parser):
+    """Declare the options of ``ocr report-ioc``."""
+    parser.add_argument('--actions', nargs='+', choices=('reach', 'punch'),
+                        default=['reach', 'punch'])
+    parser.add_argument('--methods', nargs='+', choices=('ml', 'cubic', 'kkt'),
+                        default=['ml', 'cubic', 'kkt'])
+    parser.add_argument('--rate', type=float, default=120.0,
+                        help='frame rate of the noise-free data, Hz (default 120)')
+    parser.add_argument('--trials', type=int, default=2,
+                        help='noisy trials per pair/subject/rate/noise (default 2; 0 = skip)')
+    parser.add_argument('--noise', nargs='+', type=float, default=[0.01, 0.02],
+                        help='tracker noise per coordinate, m (default 0.01 0.02)')
+    parser.add_argument('--rates', nargs='+', type=float, default=[30.0, 60.0, 120.0],
+                        help='frame rates of the noisy data, Hz (default 30 60 120)')
+    parser.add_argument('--subjects', nargs='+', default=['1.60:60', '1.75:70', '1.90:90'],
+                        help='subjects H:m of the noisy data (default 1.60:60 1.75:70 1.90:90)')
+    parser.add_argument('--noise-method', choices=('ml', 'cubic', 'kkt'), default='ml',
+                        help='estimator of the noise study (default ml)')
+    parser.add_argument('--trapezoidal', action='store_true',
+                        help='also fit data of the trapezoidal transcription (slow)')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--plot', default=None, help='write a PNG of the estimates')
+    parser.add_argument('--json', action='store_true', help='print all figures as JSON')
+
+
+# ----------------------------------------------------------------------------- data
+def solver_for(action, height, mass, cache={}):
+    """Forward solver and arm for an action and subject (cached per process)."""
+    key = (action, float(height), float(mass))
+    if key not in cache:
+        from ocr_nodes.core.fit import models
+        from ocr_nodes.core.forward import CubicOCP
+        arm = models(action, height, mass)[0]
+        cache[key] = (arm, CubicOCP(arm, action))
+    return cache[key]
+
+
+def simulate(action, log_wp, log_wv, height, mass):
+    """
+    Forward-optimal motion of the default problem as a cubic.
+
+    Returns
+    -------
+    tuple
+        (ForwardSolution, CubicFit, target (3,) in the body frame, arm).
+
+    """
+    from ocr_nodes.core.forward import cubic_coefficients
+    from ocr_nodes.core.ioc import CubicFit
+    from ocr_nodes.core.sweep import default_problem
+    arm, ocp = solver_for(action, height, mass)
+    x0, target = (np.asarray(v, dtype=float) for v in default_problem(action))
+    sol = ocp.solve(x0, target, 10.0 ** log_wp, 10.0 ** log_wv)
+    q0, v0, b2, b3, tf = cubic_coefficients(x0, sol.z, ocp.nq)
+    fit = CubicFit(q0=q0, qd0=v0 / tf, z=np.r_[b2, b3, tf], rms=np.zeros(ocp.nq))
+    target3 = target if target.size == 3 else np.array([target[0], 0.0, target[1]])
+    return sol, fit, target3, arm
+
+
+def skeleton_track(arm, fit, rate, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.4, 1.1),
+                   hold=0.3):
+    """
+    Tracker-like skeleton stream of a cubic motion.
+
+    Joints r_shoulder, r_elbow, r_wrist, r_hand (from the model's kinematics), l_shoulder,
+    torso, neck, rotated by ``yaw`` about the vertical and shifted, sampled at ``rate`` Hz
+    (plus the final instant), with Gaussian noise of ``noise`` m per coordinate.
+
+    Returns
+    -------
+    tuple
+        (SkeletonTrack, hold): the motion starts ``hold`` s into the track.
+
+    """
+    from ocr_nodes.core.bagio import SkeletonTrack
+    tf = fit.tf
+    t = np.arange(0.0, tf + 1e-9, 1.0 / rate)
+    if t[-1] < tf - 1e-9:
+        t = np.r_[t, tf]
+    q = fit.evaluate(t)[0]
+    pts = [arm.elbow(q), arm.wrist(q), arm.fk(q)]
+    if pts[0].shape[1] == 2:
+        pts = [np.stack([p[:, 0], np.zeros(len(t)), p[:, 1]], axis=1) for p in pts]
+    zero = np.zeros((len(t), 3))
+    joints = [zero, *pts, zero + [0.0, 0.36, 0.0], zero + [0.0, 0.18, -0.3],
+              zero + [0.0, 0.18, 0.08]]
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    world = np.stack(joints, axis=1) @ rot.T + np.asarray(shift)
+    if noise:
+        world = world + noise * rng.standard_normal(world.shape)
+    track = SkeletonTrack(times=t + hold, stamps=t + hold, joint_names=JOINT_NAMES,
+                          positions=world, confidences=np.full(world.shape[:2], np.nan),
+                          body_id='0', frame_id='world', topic='/skeleton')
+    return track, hold
+
+
+def _cluster(action, log_wp, log_wv):
+    from ocr_nodes.core.fit import _lookup_cluster
+    return _lookup_cluster(action, log_wp, log_wv)
+
+
+# ----------------------------------------------------------------------------- sections
+def table_section(action, methods, rate):
+    """Noise-free estimates for the thesis's table of an action."""
+    from ocr_nodes.core.fit import fit_track
+    height, mass = MAP_SUBJECT[action]
+    rows = []
+    for (lwp, lwv), thesis in TABLES[action]:
+        sol, fit, target, arm = simulate(action, lwp, lwv, height, mass)
+        row = {'actual': (lwp, lwv), 'thesis': thesis, 'solver_success': bool(sol.success),
+               'cluster_actual': _cluster(action, lwp, lwv), 'methods': {}}
+        if sol.success:
+            track, hold = skeleton_track(arm, fit, rate)
+            for m in methods:
+                res = fit_track(track, action, target, height, mass, start=hold,
+                                end=hold + fit.tf, method=m)
+                row['methods'][m] = {
+                    'log10_wp': res.log10_wp, 'log10_wv': res.log10_wv,
+                    'residuals': res.residuals, 'cluster': res.cluster,
+                    'wp_identifiable': res.wp_identifiable,
+                    'wv_identifiable': res.wv_identifiable, 'fit_ms': res.fit_ms,
+                    'active_bounds': len(res.extra.get('active_bounds', []))}
+        rows.append(row)
+    summary = {}
+    for m in methods:
+        errs_p = [abs(r['methods'][m]['log10_wp'] - r['actual'][0]) for r in rows
+                  if m in r['methods']]
+        errs_v = [abs(r['methods'][m]['log10_wv'] - r['actual'][1]) for r in rows
+                  if m in r['methods']]
+        same = [r['methods'][m]['cluster'] == r['cluster_actual'] for r in rows
+                if m in r['methods'] and r['cluster_actual'] is not None]
+        summary[m] = {'median_abs_err_log10_wp': float(np.median(errs_p)),
+                      'median_abs_err_log10_wv': float(np.median(errs_v)),
+                      'max_abs_err_log10_wp': float(np.max(errs_p)),
+                      'max_abs_err_log10_wv': float(np.max(errs_v)),
+                      'same_cluster': (int(sum(same)), len(same))}
+    thesis_p = [abs(r['thesis'][0] - r['actual'][0]) for r in rows]
+    thesis_v = [abs(r['thesis'][1] - r['actual'][1]) for r in rows]
+    summary['thesis'] = {'median_abs_err_log10_wp': float(np.median(thesis_p)),
+                         'median_abs_err_log10_wv': float(np.median(thesis_v)),
+                         'max_abs_err_log10_wp': float(np.max(thesis_p)),
+                         'max_abs_err_log10_wv': float(np.max(thesis_v))}
+    return {'rows': rows, 'summary': summary}
+
+
+def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
+    """KKT on cubic vs trapezoidal data, and the sensitivity to the segment end."""
+    from ocr_nodes.core.fit import fit_track, models
+    from ocr_nodes.core.forward import TrapezoidalOCP
+    from ocr_nodes.core.sweep import default_problem
+    height, mass = MAP_SUBJECT['reach']
+    arm, _, kkt = models('reach', height, mass)
+    x0 = np.asarray(default_problem('reach')[0], dtype=float)
+    out = []
+    for lwp, lwv in pairs:
+        sol, fit, target, _ = simulate('reach', lwp, lwv, height, mass)
+        row = {'actual': (lwp, lwv)}
+        x = np.concatenate([sol.q, sol.qd], axis=1)
+        est = kkt.estimate(x, sol.u, sol.tf, target)
+        row['kkt_on_cubic'] = (est.log10_wp, est.log10_wv, est.residuals)
+        if trapezoidal:
+            t0 = time.perf_counter()
+            trap = TrapezoidalOCP(arm, 'reach', tf_max=4.0).solve(
+                x0, target, 10.0 ** lwp, 10.0 ** lwv, warm=sol)
+            est = kkt.estimate(np.concatenate([trap.q, trap.qd], axis=1), trap.u, trap.tf,
+                               target)
+            row['kkt_on_trapezoidal'] = (est.log10_wp, est.log10_wv, est.residuals,
+                                         float(trap.tf), bool(trap.success),
+                                         time.perf_counter() - t0)
+        track, hold = skeleton_track(arm, fit, 30.0)
+        shifts = {}
+        for m in ('ml', 'cubic', 'kkt'):
+            vals = []
+            for dt in (-1.0 / 30.0, 0.0, 1.0 / 30.0):
+                res = fit_track(track, 'reach', target, height, mass, start=hold,
+                                end=hold + fit.tf + dt, method=m)
+                vals.append((res.log10_wp, res.log10_wv))
+            shifts[m] = vals
+        row['segment_end_shift'] = shifts
+        out.append(row)
+    return out
+
+
+def parse_subjects(items):
+    """'H:m' strings -> [(H, m)]."""
+    out = []
+    for item in items:
+        h, m = item.split(':')
+        out.append((float(h), float(m)))
+    return out
+
+
+def noise_section(action, trials, noises, rates, subjects, method, seed):
+    """Spread of the estimates with tracker noise, per noise level and rate."""
+    from ocr_nodes.core.fit import fit_track, FitError
+    rng = np.random.default_rng(seed)
+    cells = []
+    for (lwp, lwv), _ in TABLES[action]:
+        truth_cluster = _cluster(action, lwp, lwv)
+        for height, mass in subjects:
+            sol, fit, target, arm = simulate(action, lwp, lwv, height, mass)
+            if not sol.success:
+                continue
+            for noise in noises:
+                for rate in rates:
+                    for _ in range(trials):
+                        track, hold = skeleton_track(arm, fit, rate, noise, rng)
+                        cell = {'actual': (lwp, lwv), 'subject': (height, mass),
+                                'noise': noise, 'rate': rate, 'cluster_actual': truth_cluster}
+                        try:
+                            res = fit_track(track, action, target, height, mass, start=hold,
+                                            end=hold + fit.tf, method=method)
+                            cell.update({'log10_wp': res.log10_wp, 'log10_wv': res.log10_wv,
+                                         'cluster': res.cluster, 'fit_ms': res.fit_ms,
+                                         'success': res.success,
+                                         'wp_identifiable': res.wp_identifiable})
+                        except FitError as exc:
+                            cell.update({'success': False, 'error': str(exc)})
+                        cells.append(cell)
+    groups = {}
+    for noise in noises:
+        for rate in rates:
+            sel = [c for c in cells if c['noise'] == noise and c['rate'] == rate
+                   and c.get('success')]
+            if not sel:
+                continue
+            ep = np.array([abs(c['log10_wp'] - c['actual'][0]) for c in sel])
+            ev = np.array([abs(c['log10_wv'] - c['actual'][1]) for c in sel])
+            right = [c['cluster'] == c['cluster_actual'] for c in sel
+                     if c['cluster_actual'] is not None]
+            groups[f'{noise:g} m, {rate:g} Hz'] = {
+                'n': len(sel), 'failed': sum(1 for c in cells if c['noise'] == noise and
+                                             c['rate'] == rate and not c.get('success')),
+                'median_abs_err_log10_wp': float(np.median(ep)),
+                'p90_abs_err_log10_wp': float(np.percentile(ep, 90)),
+                'median_abs_err_log10_wv': float(np.median(ev)),
+                'p90_abs_err_log10_wv': float(np.percentile(ev, 90)),
+                'right_cluster': (int(sum(right)), len(right)),
+                'median_fit_ms': float(np.median([c['fit_ms'] for c in sel]))}
+    return {'cells': cells, 'groups': groups, 'method': method}
+
+
+# ----------------------------------------------------------------------------- output
+def _fmt(v, width=7, prec=3):
+    return f'{v:{width}.{prec}f}' if v is not None and math.isfinite(v) else ' ' * (
+        width - 3) + 'nan'
+
+
+def print_table(action, section, methods, out=sys.stdout):
+    """Print the noise-free table of an action."""
+    name = 'Table 3.1 (reach)' if action == 'reach' else 'Table 3.6 (punch)'
+    print(f'\n{name}: noise-free data of the forward solver, fitted through the tracker '
+          'path', file=out)
+    head = '  actual wp/wv   thesis wp/wv  cl |'
+    for m in methods:
+        head += f' {m:>5}: wp      wv   cl |'
+    print(head + '  residuals of the first method (state costate control terminal)',
+          file=out)
+    for r in section['rows']:
+        line = (f'  {_fmt(r["actual"][0], 5, 2)} {_fmt(r["actual"][1], 5, 2)}   '
+                f'{_fmt(r["thesis"][0], 6)} {_fmt(r["thesis"][1], 6)} '
+                f'{str(r["cluster_actual"]):>3} |')
+        for m in methods:
+            e = r['methods'].get(m)
+            if e is None:
+                line += '   (solver failed)       |'
+                continue
+            flag = '' if e['wp_identifiable'] and e['wv_identifiable'] else '*'
+            line += (f' {_fmt(e["log10_wp"], 7)} {_fmt(e["log10_wv"], 7)}{flag:1}'
+                     f'{str(e["cluster"]):>3} |')
+        if r['methods']:
+            res = r['methods'][methods[0]]['residuals']
+            keys = ('state', 'costate', 'control', 'terminal')
+            line += '  ' + ' '.join(f'{res[k]:.2e}' for k in keys)
+        print(line, file=out)
+    print('  (* = flagged not identifiable; cl = cluster on the shipped map)', file=out)
+    for m, s in section['summary'].items():
+        extra = ''
+        if 'same_cluster' in s:
+            extra = f', same cluster {s["same_cluster"][0]}/{s["same_cluster"][1]}'
+        print(f'  {m:>6}: median |err| log10 w_p {s["median_abs_err_log10_wp"]:.3f}, '
+              f'log10 w_v {s["median_abs_err_log10_wv"]:.3f} (max {s["max_abs_err_log10_wp"]:.3f}'
+              f', {s["max_abs_err_log10_wv"]:.3f}){extra}', file=out)
+
+
+def print_bias(rows, out=sys.stdout):
+    """Print the bias analysis."""
+    print("\nWhere the thesis's bias comes from (reach, KKT least squares of sec. 3.1):",
+          file=out)
+    for r in rows:
+        a = r['actual']
+        k = r['kkt_on_cubic']
+        print(f'  actual {a[0]:.2f}/{a[1]:.2f}: KKT on cubic-parameterised data '
+              f'{k[0]:.3f}/{k[1]:.3f} (costate residual {k[2]["costate"]:.2e})', file=out)
+        if 'kkt_on_trapezoidal' in r:
+            t = r['kkt_on_trapezoidal']
+            print(f'      KKT on trapezoidal-transcription data (IPOPT, tf {t[3]:.2f} s) '
+                  f'{t[0]:.4f}/{t[1]:.4f} (costate residual {t[2]["costate"]:.2e})',
+                  file=out)
+        for m, vals in r['segment_end_shift'].items():
+            print(f'      {m:>5}, segment end -1/0/+1 frame (30 Hz): ' + '  '.join(
+                f'{v[0]:.2f}/{v[1]:.2f}' for v in vals), file=out)
+
+
+def print_noise(action, section, out=sys.stdout):
+    """Print the noise study."""
+    print(f'\nNoise study ({action}, method {section["method"]}; subjects, all table '
+          'pairs):', file=out)
+    for key, g in section['groups'].items():
+        failed = f'; {g["failed"]} failed' if g['failed'] else ''
+        print(f'  {key:>14}: n {g["n"]:3d}  |err| log10 w_p median '
+              f'{g["median_abs_err_log10_wp"]:.2f} p90 {g["p90_abs_err_log10_wp"]:.2f};  '
+              f'w_v median {g["median_abs_err_log10_wv"]:.2f} p90 '
+              f'{g["p90_abs_err_log10_wv"]:.2f};  right cluster {g["right_cluster"][0]}/'
+              f'{g["right_cluster"][1]};  fit {g["median_fit_ms"]:.0f} ms{failed}', file=out)
+
+
+def plot(report, path):
+    """Estimates over the cluster maps (Figs. 3.3, 3.19; estimates as crosses)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    from ocr_nodes.core.clusters import load_cluster_map
+    actions = list(report['tables'])
+    fig, axes = plt.subplots(1, len(actions), figsize=(6.5 * len(actions), 5.5),
+                             squeeze=False)
+    markers = 'osD^v<>ph*'
+    for ax, action in zip(axes[0], actions):
+        loaded = load_cluster_map(action)
+        if loaded is not None:
+            gp, gv, labels = loaded
+            for lab in sorted(set(labels.ravel()) - {-1}):
+                ii, jj = np.nonzero(labels == lab)
+                ax.scatter(gv[jj], gp[ii], marker=markers[lab % len(markers)], s=22,
+                           facecolors='none', edgecolors=plt.cm.tab10(lab % 10), alpha=0.6,
+                           label=f'cluster {lab}')
+        noise = report.get('noise', {}).get(action)
+        if noise:
+            pts = np.array([(c['log10_wv'], c['log10_wp']) for c in noise['cells']
+                            if c.get('success')])
+            if pts.size:
+                ax.scatter(pts[:, 0], pts[:, 1], marker='.', s=12, c='0.35',
+                           label=f'noisy ({noise["method"]})')
+        rows = report['tables'][action]['rows']
+        act = np.array([r['actual'][::-1] for r in rows])
+        ax.scatter(act[:, 0], act[:, 1], s=140, facecolors='none', edgecolors='b',
+                   linewidths=1.5, label='actual')
+        for m, style in (('ml', 'rx'), ('cubic', 'm+'), ('kkt', 'g1')):
+            est = np.array([(r['methods'][m]['log10_wv'], r['methods'][m]['log10_wp'])
+                            for r in rows if m in r['methods']])
+            if est.size:
+                ax.plot(est[:, 0], est[:, 1], style, ms=9, mew=1.6, ls='none',
+                        label=f'estimate ({m})')
+        th = np.array([r['thesis'][::-1] for r in rows])
+        ax.plot(th[:, 0], th[:, 1], 'k^', ms=5, ls='none', label='thesis estimate')
+        lo_p = min(act[:, 1].min(), 0.0) - 0.5
+        hi_p = act[:, 1].max() + 0.5
+        ax.set_ylim(lo_p, hi_p)
+        ax.set_xlim(min(act[:, 0].min(), 0.0) - 1.0, act[:, 0].max() + 1.0)
+        ax.set_xlabel('log10 w_v')
+        ax.set_ylabel('log10 w_p')
+        ax.set_title(f'{action}: estimates over the cluster map')
+        ax.legend(fontsize=7, loc='lower right')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args):
+    """Run ``ocr report-ioc``; return the exit status."""
+    t0 = time.perf_counter()
+    report = {'tables': {}, 'noise': {}}
+    methods = list(dict.fromkeys(args.methods))
+    try:
+        subjects = parse_subjects(args.subjects)
+    except ValueError:
+        print('ocr report-ioc: --subjects takes H:m pairs, e.g. 1.75:70', file=sys.stderr)
+        return 2
+    out = sys.stderr if args.json else sys.stdout
+    for action in args.actions:
+        report['tables'][action] = table_section(action, methods, args.rate)
+        print_table(action, report['tables'][action], methods, out)
+    if 'reach' in args.actions:
+        report['bias'] = bias_section(args.trapezoidal)
+        print_bias(report['bias'], out)
+    if args.trials > 0:
+        for action in args.actions:
+            report['noise'][action] = noise_section(action, args.trials, args.noise,
+                                                    args.rates, subjects, args.noise_method,
+                                                    args.seed)
+            print_noise(action, report['noise'][action], out)
+    if args.plot:
+        plot(report, args.plot)
+        print(f'\nplot: {args.plot}', file=out)
+    report['wall_s'] = time.perf_counter() - t0
+    print(f'\nreport-ioc took {report["wall_s"]:.0f} s', file=out)
+    if args.json:
+        print(json.dumps(report, indent=1, default=lambda v: v.tolist() if hasattr(
+            v, 'tolist') else str(v)))
+    return 0
