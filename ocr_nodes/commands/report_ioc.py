@@ -163,7 +163,8 @@ def table_section(action, methods, rate):
             track, hold = skeleton_track(arm, fit, rate)
             for m in methods:
                 res = fit_track(track, action, target, height, mass, start=hold,
-                                end=hold + fit.tf, method=m)
+                                end=hold + fit.tf, method=m,
+                                ml_options={'global_check': True} if m == 'ml' else None)
                 row['methods'][m] = {
                     'log10_wp': res.log10_wp, 'log10_wv': res.log10_wv,
                     'residuals': res.residuals, 'cluster': res.cluster,

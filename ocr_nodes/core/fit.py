@@ -20,6 +20,7 @@ The data path of thesis sec. 3.2 for a skeleton stream:
 
 Models and estimators are built once per (action, H, m, M) and cached.
 """
+import dataclasses
 from dataclasses import dataclass, field
 import functools
 import math
@@ -475,7 +476,13 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
                 else:
                     diag = ml_diagnostics(info['jacobian'], info['residual'], psi,
                                           info['at_bound'])
+                    if info.get('globally_optimal') is False:
+                        diag['identifiable'] = (False, False)
                     est = _make_estimate(psi, {}, diag, 'ml', 0.0)
+                    if info.get('globally_optimal') is False:
+                        est = dataclasses.replace(est, message=est.message + (
+                            '; the fitted motion is only a local optimum of the forward '
+                            'problem at these weights'))
                     cfit = fit_ml
                 extra['ml'] = {k: v for k, v in info.items()
                                if k not in ('jacobian', 'residual')}
@@ -500,7 +507,6 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
 
 def _failed(est, message):
     """Copy of an estimate marked failed (the ML refinement found no solution)."""
-    import dataclasses
     return dataclasses.replace(est, success=False, message=message)
 
 

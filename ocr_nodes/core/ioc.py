@@ -743,7 +743,7 @@ def _direction_residuals(vand, coef, dirs, dfun, jac=True):
     return r, (np.concatenate(jacs) if jac else None)
 
 
-def fit_cubic_directions(t, dirs, tf, init, max_iter=30, tol=1e-10):
+def fit_cubic_directions(t, dirs, tf, init, max_iter=30, tol=1e-9):
     """
     Maximum-likelihood cubic from tracked segment directions (Levenberg-Marquardt).
 
@@ -792,8 +792,12 @@ def fit_cubic_directions(t, dirs, tf, init, max_iter=30, tol=1e-10):
 
     r, jmat = evaluate(coef)
     cost = float(r @ r)
+    # positions are in metres: a misfit at rounding level (1e-12 m) means an exact fit
+    floor = 1e-24 * max(r.size, 1)
     mu = 1e-6
     for _ in range(max_iter):
+        if cost <= floor:
+            break
         jtj = jmat.T @ jmat
         grad = jmat.T @ r
         scale = np.diag(jtj).copy()
@@ -994,32 +998,32 @@ class CubicIOC:
         """
         ocp = self.forward_solver()
         nq = self.arm.nq
+        nz = 2 * nq + 1
         b2, b3, tf = fit.z[:nq], fit.z[nq:2 * nq], fit.z[2 * nq]
         q0, qd0 = fit.q0, fit.qd0
-        x0 = np.concatenate([q0, qd0])
-        lo_p, hi_p, vmax = ocp.path_bounds_for(x0)
-        s_all = ocp.s_grid
+        lo_p, hi_p, vmax = ocp.path_bounds_for(np.concatenate([q0, qd0]))
+        s = ocp.s_grid[1:, None]                                       # (K, 1), k = 2..M
+        final = np.zeros((s.shape[0], 1), dtype=bool)
+        final[-1] = True
+        lo = np.where(final, ocp.z_lower[:nq], lo_p)
+        hi = np.where(final, ocp.z_upper[:nq], hi_p)
+        vhi = np.where(final, ocp.z_upper[nq:2 * nq], vmax)
+        q = q0 + qd0 * tf * s + b2 * s ** 2 + b3 * s ** 3              # (K, nq)
+        qd = qd0 + (2.0 * b2 * s + 3.0 * b3 * s ** 2) / tf
+        # gradients w.r.t. (b2_j, b3_j, tf) of q_j(s) and qd_j(s): (K, nq, 3)
+        dq = np.stack(np.broadcast_arrays(s ** 2, s ** 3, qd0 * s), axis=-1)
+        dv = np.stack(np.broadcast_arrays(2.0 * s / tf, 3.0 * s ** 2 / tf,
+                                          -(2.0 * b2 * s + 3.0 * b3 * s ** 2) / tf ** 2),
+                      axis=-1)
+        values = np.stack([q - lo, hi - q, qd + vhi, vhi - qd])       # (4, K, nq)
+        grads = np.stack([dq, -dq, dv, -dv])                           # (4, K, nq, 3)
+        labels = ('q >= lo', 'q <= hi', 'qd >= -vmax', 'qd <= vmax')
         cols, names = [], []
-        for k, s in enumerate(s_all[1:], start=1):
-            final = k == len(s_all) - 1
-            lo, hi = (ocp.z_lower[:nq], ocp.z_upper[:nq]) if final else (lo_p, hi_p)
-            vlo = -ocp.z_upper[nq:2 * nq] if final else -vmax
-            vhi = ocp.z_upper[nq:2 * nq] if final else vmax
-            q = q0 + qd0 * tf * s + b2 * s ** 2 + b3 * s ** 3
-            qd = qd0 + (2.0 * b2 * s + 3.0 * b3 * s ** 2) / tf
-            for j in range(nq):
-                dq = np.zeros(2 * nq + 1)
-                dq[[j, nq + j, 2 * nq]] = (s ** 2, s ** 3, qd0[j] * s)
-                dv = np.zeros(2 * nq + 1)
-                dv[[j, nq + j, 2 * nq]] = (2.0 * s / tf, 3.0 * s ** 2 / tf,
-                                           -(2.0 * b2[j] * s + 3.0 * b3[j] * s ** 2) / tf ** 2)
-                for value, grad, label in ((q[j] - lo[j], dq, 'q >= lo'),
-                                           (hi[j] - q[j], -dq, 'q <= hi'),
-                                           (qd[j] - vlo[j], dv, 'qd >= -vmax'),
-                                           (vhi[j] - qd[j], -dv, 'qd <= vmax')):
-                    if value < tol:
-                        cols.append(-grad)
-                        names.append(f'{label}, joint {j}, s = {s:.2f}')
+        for c_i, k, j in zip(*np.nonzero(values < tol)):
+            col = np.zeros(nz)
+            col[[j, nq + j, 2 * nq]] = -grads[c_i, k, j]
+            cols.append(col)
+            names.append(f'{labels[c_i]}, joint {j}, s = {float(s[k, 0]):.2f}')
         dt = np.zeros(2 * nq + 1)
         dt[2 * nq] = 1.0
         for value, grad, label in ((tf - ocp.tf_bounds[0], dt, 'tf >= tf_min'),
@@ -1118,7 +1122,7 @@ class CubicIOC:
 
     def refine(self, t, dirs, fit, target, psi0, max_iter=15, log10_bounds=(-3.0, 6.0),
                tol=1e-7, max_solves=60, max_time_s=1.0,
-               grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0))):
+               grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False):
         """
         Maximum-likelihood weights: the optimal trajectory that best fits the tracked arm.
 
@@ -1166,6 +1170,11 @@ class CubicIOC:
             Wall-clock budget, s (checked before each forward solve).
         grid_log10 : tuple of sequence
             log10 w_p and log10 w_v values of the coarse scan.
+        global_check : bool
+            Also solve the forward problem at the estimate from scratch (multi-start): the
+            fitted trajectory is only a local optimum for the estimated weights when the
+            global one costs less (``info['globally_optimal']`` False; the weights then do
+            not explain the motion as the forward model would produce it).
 
         Returns
         -------
@@ -1176,7 +1185,8 @@ class CubicIOC:
         info : dict
             'iterations', 'solves', 'restarts', 'converged', 'failed', 'misfit_rms' (m),
             'misfit_floor' (m, of ``fit``), 'at_bound' ('lower'/'upper'/'' per weight),
-            'jacobian' (d residual / d (theta, q0, qd0) at the solution), 'residual'.
+            'jacobian' (d residual / d (theta, q0, qd0) at the solution), 'residual',
+            'globally_optimal' (None without ``global_check``).
 
         """
         nq = self.arm.nq
@@ -1325,7 +1335,20 @@ class CubicIOC:
                     'misfit_floor': floor, 'at_bound': ('', '')}
             return fit, start, info
         theta = best['theta']
-        info = {'iterations': best['iterations'], 'solves': solves[0], 'restarts': n_restart,
+        globally_optimal = None
+        if global_check:
+            x0 = np.concatenate([best['q0'], best['qd0']])
+            psi_b = np.exp(theta)
+            try:
+                cold = ocp.solve(x0, c, psi_b[0], psi_b[1])
+                here = ocp.objective(self._to_solver_z(best['q0'], best['qd0'], best['z']),
+                                     x0, c, psi_b[0], psi_b[1])
+                globally_optimal = bool(not cold.success or
+                                        cold.cost >= here - 1e-6 * max(abs(here), 1.0))
+            except (ValueError, FloatingPointError):
+                globally_optimal = None
+        info = {'globally_optimal': globally_optimal,
+                'iterations': best['iterations'], 'solves': solves[0], 'restarts': n_restart,
                 'converged': best['converged'], 'failed': False,
                 'jacobian': best['jacobian'], 'residual': best['residual'],
                 'misfit_rms': best['misfit'], 'misfit_floor': floor,
