@@ -44,7 +44,6 @@ def run_benchmark(args):
 
     """
     from scipy.optimize import lsq_linear
-    from threadpoolctl import threadpool_limits
 
     from ocr_nodes.commands.report_ioc import MAP_SUBJECT, simulate, skeleton_track
     from ocr_nodes.core.bodyframe import arm_points
@@ -113,7 +112,7 @@ def run_benchmark(args):
     def dense_lstsq():
         return np.linalg.lstsq(dense, system.rhs, rcond=None)[0]
 
-    with threadpool_limits(limits=1):
+    with _single_thread():
         t_band, (psi, _) = _median_ms(banded, reps)
         t_bvls, x_bvls = _median_ms(dense_bvls, max(2, reps // 5))
         t_lstsq, x_lstsq = _median_ms(dense_lstsq, max(2, reps // 3))
