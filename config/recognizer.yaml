@@ -15,6 +15,7 @@ recognizer:
     max_bodies: 4              # bodies tracked at once by this process
     side: r                    # arm modelled: r or l
     body_timeout: 5.0          # s; a body unseen this long is dropped
+    min_interval: 0.01         # s; frames of a body closer than this are dropped as bursts
     input_queue_depth: 5       # skeleton subscription depth
     input_reliable: false      # true (with a large depth) to replay bags without loss
     diagnostics_period: 1.0    # s between /diagnostics messages

@@ -67,6 +67,8 @@ class RecognizerNode(Node):
         self.side = declare(self, 'side', 'r', 'arm modelled: "r" or "l"')
         self.body_timeout = declare(self, 'body_timeout', 5.0,
                                     'a body unseen this long is dropped (s)')
+        min_interval = declare(self, 'min_interval', 0.01,
+                               'frames of a body closer than this are dropped as bursts (s)')
         depth = declare(self, 'input_queue_depth', 5,
                         'skeleton subscription depth (large + input_reliable for replay)')
         reliable = declare(self, 'input_reliable', False,
@@ -86,7 +88,8 @@ class RecognizerNode(Node):
             f'{self.particles} particles; solvers built in '
             f'{time.perf_counter() - t0:.1f} s')
         s = self.side
-        self.gate = FrameGate(GateConfig(required=(f'{s}_shoulder', f'{s}_elbow', f'{s}_hand')))
+        self.gate = FrameGate(GateConfig(required=(f'{s}_shoulder', f'{s}_elbow', f'{s}_hand'),
+                                         min_interval_s=min_interval))
         self.ingest = ArmIngest(side=s)
         self.bodies = {}
         self.stats = {}
@@ -137,6 +140,12 @@ class RecognizerNode(Node):
         except ValueError as exc:
             self.gate.counts['step_refused'] += 1
             self.get_logger().warning(f'body {body_id!r}: {exc}', throttle_duration_sec=5.0)
+            return
+        except Exception as exc:  # a filter fault must not take the node (and all bodies) down
+            self.gate.counts['step_error'] += 1
+            self.get_logger().error(f'body {body_id!r}: filter step failed ({exc!r}); '
+                                    'the body is re-initialised', throttle_duration_sec=5.0)
+            rec.reset()
             return
         self.publish(body_id, stamp, rec, result)
 
