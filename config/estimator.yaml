@@ -4,6 +4,6 @@ estimator:
     bag_root: "."              # only bags under this directory may be read ("" = cwd)
     default_height: 1.75       # m; subject height when a request gives 0
     default_mass: 70.0         # kg; subject mass when a request gives 0
-    method: cubic              # cubic (consistent with the forward solver) or kkt (thesis)
+    method: ml                 # ml (best-fitting forward solution), cubic, or kkt (thesis)
     default_topic: ""          # Skeleton3D topic when a request gives none ("" = the only one)
     diagnostics_period: 1.0    # s between /diagnostics messages

@@ -38,9 +38,10 @@ class EstimatorNode(Node):
                                       'subject body height used when a request gives 0 (m)')
         self.default_mass = declare(self, 'default_mass', 70.0,
                                     'subject body mass used when a request gives 0 (kg)')
-        self.method = declare(self, 'method', 'cubic',
-                              'estimator: "cubic" (consistent with the forward '
-                              'parameterisation) or "kkt" (thesis eqs. 3.8-3.10)')
+        self.method = declare(self, 'method', 'ml',
+                              'estimator: "ml" (best-fitting forward-optimal trajectory), '
+                              '"cubic" (stationarity of the forward solver\'s cubic family) '
+                              'or "kkt" (thesis eqs. 3.8-3.10)')
         self.default_topic = declare(self, 'default_topic', '',
                                      'Skeleton3D topic used when a request gives none')
         self.diagnostics_period = declare(self, 'diagnostics_period', 1.0,

@@ -98,3 +98,33 @@ def test_ten_concurrent_calls_all_answered(client, estimator):
     results = _call_many(client, reqs)
     assert len(results) == 10 and not any(r.success for r in results)
     assert estimator.poll() is None
+
+
+def test_service_fit_equals_cli_fit_and_recovers_weights(bag_root, client, estimator,
+                                                         ros_env):
+    import json
+    root, _ = bag_root
+    target = ['0.35', '-0.1', '-0.25']
+    sim = subprocess.run([console_script('ocr'), 'simulate', 'reach', '--log-wp', '3',
+                          '--log-wv', '2', '--target', *target, '--bag', str(root / 'sim'),
+                          '--hold', '0', '--rate', '60'],
+                         env=ros_env, capture_output=True, text=True, timeout=300)
+    assert sim.returncode == 0, sim.stderr
+    cli = subprocess.run([console_script('ocr'), 'fit', str(root / 'sim'), '--action', 'reach',
+                          '--target', *target, '--json'],
+                         env=ros_env, capture_output=True, text=True, timeout=300)
+    assert cli.returncode == 0, cli.stderr
+    ref = json.loads(cli.stdout)
+    req = _request(bag_path='sim')
+    req.target.x, req.target.y, req.target.z = (float(v) for v in target)
+    (res,) = _call_many(client, [req])
+    assert res.success, res.message
+    assert res.log10_wp == pytest.approx(ref['log10_wp'], abs=1e-9)
+    assert res.log10_wv == pytest.approx(ref['log10_wv'], abs=1e-9)
+    assert res.cluster == (ref['cluster'] if ref['cluster'] is not None else -1)
+    assert res.residual_costate == pytest.approx(ref['residuals']['costate'], rel=1e-6,
+                                                 abs=1e-12)
+    from ocr_nodes.core.clusters import lookup_cluster
+    assert res.cluster == lookup_cluster('reach', 3.0, 2.0), (res.log10_wp, res.log10_wv)
+    assert abs(res.log10_wp - 3.0) < 0.3, (res.log10_wp, res.log10_wv)
+    assert res.frames > 20 and res.tf > 0.3
