@@ -78,8 +78,9 @@ class RecognizerConfig:
     horizon_points : int
         M, grid points of the free-final-time problem (4.3). 21 (not the 101 of ch. 2):
         the receding-horizon step only uses the plan's first ``dt``, and for the default
-        reaches the M = 21 plans match the M = 101 ones to about 1e-3 s in tf and 3e-3
-        in the state at 0.1 s, at a fifth of the cost.
+        reaches from rest the M = 21 plans match the M = 101 ones to 1e-3 s in tf and
+        5e-3 (rad, rad/s) in the state at 1/30, 1/7 and 0.3 s -- far below the process
+        noise -- at a fifth of the cost.
     tf_min_s : float
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
