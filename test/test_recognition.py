@@ -119,6 +119,9 @@ def test_metrics_on_a_hand_made_sequence():
     sc = score(pred, truth, 3, times=np.arange(15) / 10.0, window_frames=1)
     assert sc['errors'] == 3
     assert sc['errors_near_switch'] == 2 and sc['errors_far_from_switch'] == 1
+    assert sc['errors_at_start'] == 0 and sc['errors_elsewhere'] == 1
+    early = score(np.r_[1, pred[1:]], truth, 3, window_frames=1)
+    assert early['errors_at_start'] == 1 and early['errors_elsewhere'] == 1
     assert sc['accuracy_away_from_switches'] == pytest.approx(8 / 9)
     assert score(pred, truth, 3, window_frames=2)['errors_near_switch'] == 3
     assert sc['latency_frames_median'] == 1.0 and sc['latency_s_median'] == pytest.approx(0.1)

@@ -94,10 +94,10 @@ def summary_lines(result):
     if 'accuracy' in result:
         sc = result['scores']
         lines.append('accuracy %.1f %% (%d / %d frames); errors within %d frames of a switch '
-                     '%d, elsewhere %d' % (100 * sc['accuracy'], sc['frames'] - sc['errors'],
-                                           sc['frames'], sc['window_frames'],
-                                           sc['errors_near_switch'],
-                                           sc['errors_far_from_switch']))
+                     '%d, at the start %d, elsewhere %d'
+                     % (100 * sc['accuracy'], sc['frames'] - sc['errors'], sc['frames'],
+                        sc['window_frames'], sc['errors_near_switch'], sc['errors_at_start'],
+                        sc['errors_elsewhere']))
         if sc['switches']:
             lines.append('switches %d, detection latency median %s frames, max %s, '
                          'undetected %d' % (sc['switches'], sc['latency_frames_median'],

@@ -59,14 +59,16 @@ def _recognize(bag, library, args):
 
 def _markdown(rows, modes):
     lines = ['# Recognition report', '',
-             '| bag | frames | particles | accuracy | errors near switch | errors elsewhere '
-             '| switches | latency median / max (frames) | step ms median / p99 |',
-             '|---|---|---|---|---|---|---|---|---|']
+             '| bag | frames | particles | accuracy | errors near switch | errors at start '
+             '| errors elsewhere | switches | latency median / max (frames) '
+             '| step ms median / p99 |',
+             '|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         sc, st = r['scores'], r['step_time_ms']
-        lines.append('| %s | %d | %d | %.1f %% | %d | %d | %d | %s / %s | %s / %s |'
+        lines.append('| %s | %d | %d | %.1f %% | %d | %d | %d | %d | %s / %s | %s / %s |'
                      % (r['bag'], sc['frames'], r['particles'], 100 * sc['accuracy'],
-                        sc['errors_near_switch'], sc['errors_far_from_switch'], sc['switches'],
+                        sc['errors_near_switch'], sc['errors_at_start'],
+                        sc['errors_elsewhere'], sc['switches'],
                         sc['latency_frames_median'], sc['latency_frames_max'],
                         _fmt(st.get('median')), _fmt(st.get('p99'))))
     for r in rows:
@@ -130,15 +132,16 @@ def run(args):
         json.dump(report, sys.stdout)
         sys.stdout.write('\n')
         return 0
-    header = '%-28s %7s %9s %9s %9s %9s %15s %15s' % (
-        'bag', 'frames', 'accuracy', 'err<=%dfr' % args.window, 'err far', 'switches',
-        'latency med/max', 'step ms med/p99')
+    header = '%-20s %7s %9s %9s %9s %9s %9s %15s %15s' % (
+        'bag', 'frames', 'accuracy', 'err<=%dfr' % args.window, 'at start', 'elsewhere',
+        'switches', 'latency med/max', 'step ms med/p99')
     print(header)
     for r in rows:
         sc, st = r['scores'], r['step_time_ms']
-        print('%-28s %7d %8.1f%% %9d %9d %9d %15s %15s' % (
+        print('%-20s %7d %8.1f%% %9d %9d %9d %9d %15s %15s' % (
             os.path.basename(os.path.normpath(r['bag'])), sc['frames'], 100 * sc['accuracy'],
-            sc['errors_near_switch'], sc['errors_far_from_switch'], sc['switches'],
+            sc['errors_near_switch'], sc['errors_at_start'], sc['errors_elsewhere'],
+            sc['switches'],
             '%s/%s' % (sc['latency_frames_median'], sc['latency_frames_max']),
             '%s/%s' % (_fmt(st.get('median')), _fmt(st.get('p99')))))
     for r in rows:

@@ -147,10 +147,13 @@ def score(predicted, truth, n_modes, times=None, window_frames=2):
     -------
     dict
         ``accuracy``, ``frames``, ``errors``, ``errors_near_switch`` (within the window),
-        ``errors_far_from_switch``, ``accuracy_away_from_switches`` (frames farther than
-        the window), ``confusion`` (K x K list), ``switches``, ``latency_frames`` (list,
-        NaN = undetected), ``latency_frames_median``, ``latency_frames_max``,
-        ``undetected_switches`` and, with ``times``, ``latency_s_median``.
+        ``errors_far_from_switch`` (the rest), of which ``errors_at_start`` lie within the
+        window of the first frame (the filter starts without knowing the mode) and
+        ``errors_elsewhere`` do not, ``accuracy_away_from_switches`` (frames farther than
+        the window from a switch), ``confusion`` (K x K list), ``switches``,
+        ``latency_frames`` (list, None = undetected), ``latency_frames_median``,
+        ``latency_frames_max``, ``undetected_switches`` and, with ``times``,
+        ``latency_s_median`` and ``latency_s_max``.
 
     """
     predicted = np.asarray(predicted, dtype=int)
@@ -159,6 +162,7 @@ def score(predicted, truth, n_modes, times=None, window_frames=2):
     wrong = (predicted != truth) & labelled
     distance = frames_from_switch(np.where(labelled, truth, -1))
     near = distance <= window_frames
+    start = np.arange(truth.size) <= window_frames
     lat = switch_latencies(predicted, truth)
     detected = lat[np.isfinite(lat)]
     out = {
@@ -167,6 +171,8 @@ def score(predicted, truth, n_modes, times=None, window_frames=2):
         'errors': int(wrong.sum()),
         'errors_near_switch': int((wrong & near).sum()),
         'errors_far_from_switch': int((wrong & ~near).sum()),
+        'errors_at_start': int((wrong & ~near & start).sum()),
+        'errors_elsewhere': int((wrong & ~near & ~start).sum()),
         'accuracy_away_from_switches': accuracy(predicted[~near], truth[~near]),
         'window_frames': int(window_frames),
         'confusion': confusion_matrix(predicted, truth, n_modes).tolist(),
