@@ -1,9 +1,21 @@
 """ament_python package ocr_nodes (see package.xml)."""
 from glob import glob
+import os
 
 from setuptools import find_packages, setup
 
 package_name = 'ocr_nodes'
+
+
+def bag_files():
+    """Return data_files entries installing every bundled bag directory."""
+    entries = []
+    for root, _, files in os.walk('bags'):
+        if files:
+            entries.append((os.path.join('share', package_name, root),
+                            [os.path.join(root, f) for f in sorted(files)]))
+    return entries
+
 
 setup(
     name=package_name,
@@ -15,8 +27,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*')),
         ('share/' + package_name + '/launch', glob('launch/*.py')),
-        ('share/' + package_name + '/bags', glob('bags/**/*', recursive=True)),
-    ],
+    ] + bag_files(),
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='ocr_nodes maintainers',
