@@ -267,6 +267,8 @@ def noise_section(action, trials, noises, rates, subjects, method, seed):
                                          'wp_identifiable': res.wp_identifiable})
                         except FitError as exc:
                             cell.update({'success': False, 'error': str(exc)})
+                        except Exception as exc:  # a bug: record it, keep the study going
+                            cell.update({'success': False, 'error': repr(exc)})
                         cells.append(cell)
     groups = {}
     for noise in noises:
@@ -378,6 +380,8 @@ def plot(report, path):
     markers = 'osD^v<>ph*'
     for ax, action in zip(axes[0], actions):
         loaded = load_cluster_map(action)
+        rows = report['tables'][action]['rows']
+        act = np.array([r['actual'][::-1] for r in rows])
         if loaded is not None:
             gp, gv, labels = loaded
             for lab in sorted(set(labels.ravel()) - {-1}):
@@ -385,32 +389,42 @@ def plot(report, path):
                 ax.scatter(gv[jj], gp[ii], marker=markers[lab % len(markers)], s=22,
                            facecolors='none', edgecolors=plt.cm.tab10(lab % 10), alpha=0.6,
                            label=f'cluster {lab}')
+            x_lo, x_hi = float(gv.min()) - 0.75, float(gv.max()) + 0.25
+            y_lo, y_hi = float(gp.min()) - 0.75, float(gp.max()) + 0.25
+        else:
+            x_lo, x_hi = act[:, 0].min() - 1.0, act[:, 0].max() + 1.0
+            y_lo, y_hi = act[:, 1].min() - 1.0, act[:, 1].max() + 1.0
+
+        def clip(pts):
+            # estimates outside the map (e.g. a weight at its bound 0, log10 = -6) are
+            # drawn on the frame
+            return np.stack([np.clip(pts[:, 0], x_lo + 0.1, x_hi - 0.05),
+                             np.clip(pts[:, 1], y_lo + 0.1, y_hi - 0.05)], axis=1)
+
         noise = report.get('noise', {}).get(action)
         if noise:
             pts = np.array([(c['log10_wv'], c['log10_wp']) for c in noise['cells']
                             if c.get('success')])
             if pts.size:
-                ax.scatter(pts[:, 0], pts[:, 1], marker='.', s=12, c='0.35',
-                           label=f'noisy ({noise["method"]})')
-        rows = report['tables'][action]['rows']
-        act = np.array([r['actual'][::-1] for r in rows])
+                pts = clip(pts)
+                ax.scatter(pts[:, 0], pts[:, 1], marker='.', s=14, c='0.3', alpha=0.6,
+                           label=f'noisy trials ({noise["method"]})')
         ax.scatter(act[:, 0], act[:, 1], s=140, facecolors='none', edgecolors='b',
                    linewidths=1.5, label='actual')
         for m, style in (('ml', 'rx'), ('cubic', 'm+'), ('kkt', 'g1')):
             est = np.array([(r['methods'][m]['log10_wv'], r['methods'][m]['log10_wp'])
                             for r in rows if m in r['methods']])
             if est.size:
+                est = clip(est)
                 ax.plot(est[:, 0], est[:, 1], style, ms=9, mew=1.6, ls='none',
-                        label=f'estimate ({m})')
-        th = np.array([r['thesis'][::-1] for r in rows])
+                        label=f'estimate ({m}, noise-free)')
+        th = clip(np.array([r['thesis'][::-1] for r in rows]))
         ax.plot(th[:, 0], th[:, 1], 'k^', ms=5, ls='none', label='thesis estimate')
-        lo_p = min(act[:, 1].min(), 0.0) - 0.5
-        hi_p = act[:, 1].max() + 0.5
-        ax.set_ylim(lo_p, hi_p)
-        ax.set_xlim(min(act[:, 0].min(), 0.0) - 1.0, act[:, 0].max() + 1.0)
+        ax.set_xlim(x_lo, x_hi)
+        ax.set_ylim(y_lo, y_hi)
         ax.set_xlabel('log10 w_v')
         ax.set_ylabel('log10 w_p')
-        ax.set_title(f'{action}: estimates over the cluster map')
+        ax.set_title(f'{action}: estimates over the cluster map (frame = out of range)')
         ax.legend(fontsize=7, loc='lower right')
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -280,7 +280,7 @@ def diagnostics(g, r, psi):
         cov = rss / dof * np.linalg.inv(gram)
         se_w = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     except np.linalg.LinAlgError:
-        se_w = np.full(2, math.inf)
+        se_w = np.full(g.shape[1], math.inf)
     se_log = np.where(psi > 0.0, se_w / (np.where(psi > 0.0, psi, 1.0) * math.log(10.0)),
                       math.inf)
     se_log = np.where(np.isfinite(se_log), se_log, math.inf)
