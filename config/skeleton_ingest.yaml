@@ -11,4 +11,6 @@ skeleton_ingest:
     min_confidence: 0.1        # joints tracked with lower confidence are dropped
     min_interval: 0.0          # s; frames of one body closer than this are bursts, dropped
     body_timeout: 5.0          # s; a body unseen this long is forgotten
+    input_queue_depth: 5       # skeleton subscription depth
+    input_reliable: false      # true (with a large depth) to replay bags without loss
     diagnostics_period: 1.0    # s between /diagnostics messages

@@ -29,11 +29,10 @@ from ocr_nodes.core.primitives import default_library_path, load_library
 from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.skeleton import FrameGate, GateConfig
 from ocr_nodes.params import declare
-from ocr_nodes.skeleton_ingest_node import topic_safe
+from ocr_nodes.skeleton_ingest_node import input_qos, topic_safe
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -93,10 +92,8 @@ class RecognizerNode(Node):
         self.ingest = ArmIngest(side=s)
         self.bodies = {}
         self.stats = {}
-        qos = QoSProfile(
-            depth=int(depth), history=HistoryPolicy.KEEP_LAST,
-            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
-        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton, qos)
+        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton,
+                                 input_qos(depth, reliable))
         self.post_pub = self.create_publisher(ModePosterior, 'mode_posterior', 100)
         self.marker_pub = self.create_publisher(MarkerArray, 'recognizer/markers', 10)
         self.state_pubs = {}

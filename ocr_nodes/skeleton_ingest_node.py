@@ -30,10 +30,19 @@ from ocr_nodes.params import declare
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
+
+
+def input_qos(depth, reliable):
+    """Return the QoS of tracker input: sensor-data (best effort) or reliable for replay."""
+    if not reliable and depth == qos_profile_sensor_data.depth:
+        return qos_profile_sensor_data
+    return QoSProfile(depth=int(depth), history=HistoryPolicy.KEEP_LAST,
+                      reliability=(ReliabilityPolicy.RELIABLE if reliable
+                                   else ReliabilityPolicy.BEST_EFFORT))
 
 
 def topic_safe(body_id):
@@ -67,6 +76,11 @@ class SkeletonIngestNode(Node):
                                'frames of a body closer than this are dropped as bursts (s)')
         self.body_timeout = declare(self, 'body_timeout', 5.0,
                                     'a body unseen this long is forgotten (s)')
+        depth = declare(self, 'input_queue_depth', 5,
+                        'skeleton subscription depth (large + input_reliable for replay)')
+        reliable = declare(self, 'input_reliable', False,
+                           'reliable skeleton subscription (replay without loss) instead '
+                           'of best-effort sensor-data QoS')
         period = declare(self, 'diagnostics_period', 1.0, 'period of /diagnostics (s)')
         if self.side not in ('r', 'l'):
             raise ValueError(f'parameter side must be "r" or "l", not {self.side!r}')
@@ -83,7 +97,7 @@ class SkeletonIngestNode(Node):
         self.pubs = {}
         self.last_seen = {}
         self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton,
-                                 qos_profile_sensor_data)
+                                 input_qos(depth, reliable))
         if marker_topic:
             self.create_subscription(MarkerArray, marker_topic, self.on_markers,
                                      qos_profile_sensor_data)

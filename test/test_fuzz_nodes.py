@@ -105,7 +105,9 @@ class Session:
         from diagnostic_msgs.msg import DiagnosticArray
         from ocr_msgs.msg import ModePosterior, Skeleton3D
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        self.ingest = _start('skeleton_ingest', ['-p', 'diagnostics_period:=0.25'], env)
+        self.ingest = _start('skeleton_ingest', ['-p', 'diagnostics_period:=0.25', '-p',
+                                                 'input_reliable:=true', '-p',
+                                                 'input_queue_depth:=2000'], env)
         self.recognizer = _start('recognizer', RECOGNIZER_ARGS, env)
         self.node = rclpy.create_node(name)
         self.posts, self.diags = [], []
@@ -179,7 +181,7 @@ def test_junk_is_rejected_counted_and_never_moves_the_filter(ros_env, rclpy_cont
         np.testing.assert_allclose(got[key], ref[key], atol=1e-12, err_msg=str(key))
     n = N_CLEAN - 2
     for counts in (rec, ing):
-        assert int(counts['malformed']) == n, counts
+        assert int(counts['malformed']) == n, (rec, ing)
         assert int(counts['empty']) == n, counts
         assert int(counts['missing_joint']) >= 7 * n, counts      # bad coords, confidences
         assert int(counts['stale_stamp']) >= 2 * n, counts        # backwards, duplicate
@@ -187,7 +189,7 @@ def test_junk_is_rejected_counted_and_never_moves_the_filter(ros_env, rclpy_cont
         assert int(counts['implausible_joint']) >= n, counts
         assert int(counts['bad_confidence']) >= 2 * n, counts
     assert int(rec['burst']) == 5 * n, rec
-    assert int(ing['burst']) == 0      # the ingest node keeps every frame by default
+    assert 'burst' not in ing          # the ingest node keeps every frame by default
 
 
 def test_gap_of_seconds_and_killed_node_recover(ros_env, rclpy_context):
