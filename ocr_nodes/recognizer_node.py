@@ -18,13 +18,12 @@ Recognizer`); frames that arrive without a usable arm are prediction-only steps.
 """
 from collections import deque
 import time
-import zlib
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from ocr_msgs.msg import ModePosterior, Skeleton3D
 from ocr_nodes import conversions
-from ocr_nodes.core.ingest import arm_joint_names, ArmIngest
+from ocr_nodes.core.ingest import arm_joint_names, ArmIngest, body_seed
 from ocr_nodes.core.primitives import default_library_path, load_library
 from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.skeleton import FrameGate, GateConfig
@@ -105,7 +104,7 @@ class RecognizerNode(Node):
         if body_id not in self.bodies:
             if len(self.bodies) >= self.max_bodies:
                 return None
-            rng = np.random.default_rng(self.seed + zlib.crc32(body_id.encode()))
+            rng = np.random.default_rng(body_seed(self.seed, body_id))
             self.bodies[body_id] = Recognizer(self.library, self.config, rng,
                                               arm=self.arm, ocps=self.ocps)
             self.stats[body_id] = {'steps': 0, 'prediction_only': 0, 'reinitialised': 0,

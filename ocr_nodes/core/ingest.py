@@ -8,11 +8,22 @@ and joint velocities come from consecutive frames. The body frame is the thesis'
 3.2): x forward, y to the body's left, z up, origin at the shoulder of the modelled arm.
 """
 from dataclasses import dataclass
+import zlib
 
 import numpy as np
 
 from ocr_nodes.core.bodyframe import arm_points, body_frame
 from ocr_nodes.core.ik import ik_arm3d, Q_REF_3D
+
+
+def body_seed(seed, body_id):
+    """
+    Return the random seed of one body's filter: ``seed + crc32(body_id)``.
+
+    The recognizer node and ``ocr recognize`` both seed a body's filter with it, so the same
+    bag and seed give the same posteriors online and offline.
+    """
+    return int(seed) + zlib.crc32(str(body_id).encode())
 
 
 def arm_joint_names(side='r'):

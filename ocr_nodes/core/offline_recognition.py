@@ -15,6 +15,7 @@ import numpy as np
 from ocr_nodes.core.anthropometrics import (
     FOREARM_LENGTH_FRACTION, HAND_LENGTH_FRACTION, UPPER_ARM_LENGTH_FRACTION)
 from ocr_nodes.core.bodyframe import arm_points
+from ocr_nodes.core.ingest import body_seed, track_observations as online_observations
 from ocr_nodes.core.recognition_metrics import score
 from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
 
@@ -66,16 +67,16 @@ def track_observations(track, side='r'):
 
     """
     points, frame = arm_points(track, side=side)
-    stamps = np.asarray(track.stamps, dtype=float)
-    if not np.all(np.isfinite(stamps)) or np.any(np.diff(stamps) <= 0):
-        stamps = np.asarray(track.times, dtype=float)
+    # the observations themselves come from the online path (frame gate, per-frame body
+    # frame, IK), exactly what the recognizer node computes from the same messages
+    stamps, hand = online_observations(track, side=side)
     times = stamps - stamps[0]
     upper = np.linalg.norm(points['elbow'] - points['shoulder'], axis=1)
     lower = np.linalg.norm(points['hand'] - points['elbow'], axis=1)
     upper_m = float(np.nanmedian(upper)) if np.any(np.isfinite(upper)) else float('nan')
     lower_m = float(np.nanmedian(lower)) if np.any(np.isfinite(lower)) else float('nan')
     height = (upper_m + lower_m) / ARM_LENGTH_FRACTION
-    return TrackObservations(times=times, hand=points['hand'], upper_arm_m=upper_m,
+    return TrackObservations(times=times, hand=hand, upper_arm_m=upper_m,
                              lower_arm_m=lower_m, height_m=float(height),
                              frame_source=frame.source)
 
@@ -282,7 +283,8 @@ def recognize_track(track, library, config=None, rng=None, labels=None, seed=Non
     config : RecognizerConfig, optional
         Settings; its ``height_m`` (if set) overrides the track's limb lengths.
     rng : numpy.random.Generator, optional
-        Filter randomness (default ``default_rng(seed)``).
+        Filter randomness (default ``default_rng(body_seed(seed, track.body_id))``, as the
+        recognizer node seeds the same body).
     labels : (times, modes), optional
         Ground truth from :func:`ocr_nodes.core.bagio.read_labels`.
     seed : int, optional
@@ -304,7 +306,8 @@ def recognize_track(track, library, config=None, rng=None, labels=None, seed=Non
             and 1.0 < obs.height_m < 2.5):
         config = replace(config, height_m=round(float(obs.height_m), 3))
     if recognizer is None:
-        rng = np.random.default_rng(seed) if rng is None else rng
+        rng = (np.random.default_rng(body_seed(seed or 0, track.body_id))
+               if rng is None else rng)
         recognizer = Recognizer(library, config, rng)
     recognizer.reset()
     results = recognizer.run(obs.times, obs.hand)
