@@ -16,8 +16,9 @@ the cubic polynomials, i.e. as lam -> infinity the fit tends to the least-square
 cubic, the trajectory family of the forward solver (sec. 2.1.1); no boundary condition is
 imposed. lam is chosen per joint by generalised cross-validation (GCV) or, when the noise
 level is known, as the smoothest fit whose residual sum of squares stays within one
-chi-square standard deviation of (n - edf) sigma^2 (discrepancy principle). Both are evaluated in closed form from one eigendecomposition
-(Demmler-Reinsch basis), so a fit costs well under a millisecond for typical segments.
+chi-square standard deviation of (n - edf) sigma^2 (discrepancy principle). Both are
+evaluated in closed form from one eigendecomposition (Demmler-Reinsch basis), so a fit costs
+well under a millisecond for typical segments.
 """
 from dataclasses import dataclass
 
