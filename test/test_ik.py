@@ -1,7 +1,5 @@
 """Body frame, inverse kinematics and smoothing of the IOC data path (thesis sec. 3.2)."""
 import numpy as np
-import pytest
-
 from ocr_nodes.core.anthropometrics import arm_params
 from ocr_nodes.core.arm2d import Arm2D
 from ocr_nodes.core.arm3d import Arm3D
@@ -9,6 +7,7 @@ from ocr_nodes.core.bodyframe import arm_points, body_frame
 from ocr_nodes.core.ik import (ik_arm2d, ik_arm3d, segment_directions_2d,
                                segment_directions_3d, STRAIGHT_TOL)
 from ocr_nodes.core.smoothing import smooth
+import pytest
 
 
 @pytest.fixture(scope='module')
