@@ -1,18 +1,20 @@
 """
-Run the benchmarks: forward solver, inverse fit, recognizer (figures and ratios).
+Run the benchmarks: forward solver, inverse fit, recognizer (figures and ratios), soak.
 
 Each prints a table with a baseline measured in the same run; ``--json`` prints the figures
-as one JSON object instead (``all``: one object per benchmark).
+as one JSON object instead (``all``: one object per benchmark; ``all`` leaves out the
+10-minute ``soak``, which runs the nodes on a live 2-body stream).
 """
 import importlib
 import json
 
 BENCHMARKS = ('forward', 'ioc', 'recognizer')
+EXTRA = ('soak',)
 
 
 def add_arguments(parser):
     """Add the bench options."""
-    parser.add_argument('which', choices=BENCHMARKS + ('all',))
+    parser.add_argument('which', choices=BENCHMARKS + EXTRA + ('all',))
     parser.add_argument('--json', action='store_true', help='print figures as JSON')
     parser.add_argument('--quick', action='store_true', help='fewer repetitions')
     parser.add_argument('--particles', type=int, nargs='*', default=None,
@@ -20,6 +22,10 @@ def add_arguments(parser):
     parser.add_argument('--rate', type=float, default=30.0, help='recognizer: frame rate, Hz')
     parser.add_argument('--modes', type=int, default=4, help='recognizer: number of modes')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--duration', type=float, default=None,
+                        help='soak: seconds of stream (default 600; 60 with --quick)')
+    parser.add_argument('--sample-s', type=float, default=None,
+                        help='soak: seconds between RSS samples (default 10)')
 
 
 def run(args):

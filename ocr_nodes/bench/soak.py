@@ -1,0 +1,164 @@
+"""
+Soak benchmark: a 30 Hz, 2-body live stream into the running nodes for minutes.
+
+Starts ``skeleton_ingest`` and ``recognizer`` as processes (as ``ros2 run`` would), publishes
+the bundled 30 Hz demo motion for two bodies at 30 Hz with live time stamps (best-effort
+sensor-data QoS, as a tracker does), and samples every ``--sample-s`` seconds the resident
+set size of both processes and the recognizer's step times (from ``ModePosterior``). Prints
+RSS over time, its growth after the warm-up, step-time percentiles in the first and the last
+minute, and frames received versus published (the recognizer drops frames it cannot keep
+up with, as a live system must).
+
+    ocr bench soak [--duration 600] [--particles 50] [--json]
+"""
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def rss_mb(pid):
+    """Return the resident set size of a process in MiB (NaN if it is gone)."""
+    try:
+        with open(f'/proc/{pid}/status') as f:
+            for line in f:
+                if line.startswith('VmRSS:'):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float('nan')
+
+
+def _script(name):
+    venv = pathlib.Path(sys.executable).parent.parent
+    for p in (venv / 'lib' / 'ocr_nodes' / name, venv / 'bin' / name):
+        if p.exists():
+            return str(p)
+    raise FileNotFoundError(name)
+
+
+def _percentiles(values):
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return {'n': 0}
+    return {'n': int(v.size), 'median_ms': float(np.median(v)),
+            'p90_ms': float(np.percentile(v, 90)), 'p99_ms': float(np.percentile(v, 99))}
+
+
+def run_benchmark(args):
+    """Run the soak; print the figures; return them as a dict."""
+    import rclpy
+    from ocr_msgs.msg import ModePosterior, Skeleton3D
+    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.serialization import deserialize_message
+
+    from ocr_nodes.core import bagio
+
+    duration = float(getattr(args, 'duration', None) or (60.0 if args.quick else 600.0))
+    particles = (args.particles or [50])[0]
+    sample_s = float(getattr(args, 'sample_s', None) or 10.0)
+    rate = float(args.rate or 30.0)
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
+    env.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    bag = ROOT / 'bags' / 'demo_reach_30hz'
+    frames = [deserialize_message(raw, Skeleton3D)
+              for _, _, _, raw in bagio.iter_messages(bag, ['/skeleton'])]
+    procs = {
+        'skeleton_ingest': subprocess.Popen([_script('skeleton_ingest')], env=env,
+                                            stdout=subprocess.DEVNULL,
+                                            stderr=subprocess.DEVNULL),
+        'recognizer': subprocess.Popen([_script('recognizer'), '--ros-args', '-p',
+                                        f'particles:={particles}', '-p',
+                                        f'seed:={args.seed}'], env=env,
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+    }
+    rclpy.init()
+    node = rclpy.create_node('soak_driver')
+    posts = []
+    node.create_subscription(ModePosterior, 'mode_posterior',
+                             lambda m: posts.append((time.monotonic(), m.body_id,
+                                                     m.step_time_ms)), 1000)
+    pub = node.create_publisher(Skeleton3D, 'skeleton', qos_profile_sensor_data)
+    samples, published = [], 0
+    try:
+        deadline = time.monotonic() + 120
+        while (pub.get_subscription_count() < 2 or node.count_publishers('mode_posterior') < 1) \
+                and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        t0 = time.monotonic()
+        next_sample, k = t0, 0
+        while time.monotonic() - t0 < duration:
+            now = time.monotonic()
+            if now >= next_sample:
+                samples.append((now - t0, {n: rss_mb(p.pid) for n, p in procs.items()},
+                                len(posts)))
+                next_sample += sample_s
+                if not getattr(args, 'json', False):
+                    rs = samples[-1][1]
+                    print(f'  t={now - t0:6.0f} s  RSS ingest {rs["skeleton_ingest"]:7.1f} MiB'
+                          f'  recognizer {rs["recognizer"]:7.1f} MiB  posteriors {len(posts)}',
+                          file=sys.stderr)
+            stamp = node.get_clock().now().to_msg()
+            for body, shift in (('0', 0), ('1', len(frames) // 2)):
+                msg = frames[(k + shift) % len(frames)]
+                msg.header.stamp = stamp
+                msg.body_id = body
+                pub.publish(msg)
+                published += 1
+            k += 1
+            due = t0 + k / rate
+            while time.monotonic() < due:
+                rclpy.spin_once(node, timeout_sec=max(0.0, due - time.monotonic()))
+        end = time.monotonic() - t0
+        alive = {n: p.poll() is None for n, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs.values():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    warm = [s for s in samples if s[0] >= min(60.0, duration / 3)]
+    growth = {}
+    for name in procs:
+        if len(warm) >= 2:
+            first, last = warm[0][1][name], max(s[1][name] for s in warm)
+            growth[name] = 100.0 * (last - first) / first
+    window = min(60.0, duration / 3)
+    start_ms = [ms for t, _, ms in posts if t - posts[0][0] < window] if posts else []
+    end_ms = [ms for t, _, ms in posts if t > posts[0][0] + end - window] if posts else []
+    result = {
+        'duration_s': end, 'rate_hz': rate, 'bodies': 2, 'particles': particles,
+        'published': published, 'posteriors': len(posts),
+        'received_share': len(posts) / max(published, 1),
+        'rss_mb': [{'t_s': t, **rs} for t, rs, _ in samples],
+        'rss_growth_after_warmup_pct': growth,
+        'step_ms_first_window': _percentiles(start_ms),
+        'step_ms_last_window': _percentiles(end_ms),
+        'nodes_alive_at_end': alive,
+        'load_average': os.getloadavg(),
+    }
+    if not getattr(args, 'json', False):
+        print(f'soak: {end:.0f} s, 2 bodies at {rate:.0f} Hz, {particles} particles; '
+              f'{len(posts)} posteriors for {published} frames '
+              f'({100 * result["received_share"]:.0f} % stepped)')
+        for name, g in growth.items():
+            print(f'  RSS growth after warm-up, {name}: {g:+.2f} %')
+        for label, key in (('first', 'step_ms_first_window'), ('last', 'step_ms_last_window')):
+            st = result[key]
+            if st['n']:
+                print(f'  step time, {label} {window:.0f} s: median {st["median_ms"]:.1f} ms, '
+                      f'p90 {st["p90_ms"]:.1f} ms, p99 {st["p99_ms"]:.1f} ms (n = {st["n"]})')
+        print(f'  nodes alive at the end: {alive}; load average {result["load_average"]}')
+    return result
