@@ -37,6 +37,8 @@ import time
 
 import numpy as np
 
+from ocr_nodes.core.policy import BatchGradient, ChordNewton, modified_hessian
+
 
 class BatchedNewton:
     """
@@ -324,10 +326,20 @@ class RecedingHorizonTransition:
     state_tol : float
         Convergence threshold of the fast path: change of the planned state at ``dt`` made
         by the last Newton step (inf-norm; rad, rad/s).
+    chord_steps : int
+        Gradient evaluations of the chord tier (:class:`ocr_nodes.core.policy.ChordNewton`)
+        tried before the Newton iterations; 0 disables the tier (it is also off when
+        ``fast_iterations`` is 0).
+    chord_ztol : float
+        Largest accepted error estimate of a chord solution (inf-norm in z).
+    chord_state_tol : float
+        Largest accepted error estimate of the planned state at ``dt`` of a chord solution
+        (inf-norm; rad, rad/s).
 
     """
 
-    def __init__(self, ocp, library, reference_state, fast_iterations=8, state_tol=1e-3):
+    def __init__(self, ocp, library, reference_state, fast_iterations=8, state_tol=1e-3,
+                 chord_steps=5, chord_ztol=1e-3, chord_state_tol=1e-4):
         actions = sorted({p.action for p in library.primitives})
         self.ocps = dict(ocp) if isinstance(ocp, dict) else {a: ocp for a in actions}
         missing = [a for a in actions if a not in self.ocps]
@@ -345,6 +357,12 @@ class RecedingHorizonTransition:
         self.fast_iterations = int(fast_iterations)
         self.state_tol = float(state_tol)
         self.newton = {a: BatchedNewton(o) for a, o in self.ocps.items()}
+        self.chord_steps = int(chord_steps) if self.fast_iterations > 0 else 0
+        self.chord = {}
+        if self.chord_steps > 0:
+            for action, o in self.ocps.items():
+                self.chord[action] = ChordNewton(o, BatchGradient(o), ztol=chord_ztol,
+                                                 state_tol=chord_state_tol)
         nominal, nominal_tf, ok = [], [], []
         for i in range(self.n_modes):
             sol = self.mode_ocps[i].solve(self.reference_state, self.targets[i], self.w_p[i],
@@ -379,12 +397,15 @@ class RecedingHorizonTransition:
         dict
             ``z`` (n, K, nz): last decision vector per mode (NaN = never solved);
             ``origin`` (n, 2 nq): state the particle's latest plan started from (NaN
-            before the first step); ``plan_mode`` (n,): the mode of that plan (-1 before).
+            before the first step); ``plan_mode`` (n,): the mode of that plan (-1 before);
+            ``hess`` (n, nz, nz): positive definite Newton matrix of that plan, from an exact
+            Hessian of the lineage (NaN = none; the chord tier's H~).
 
         """
         return {'z': np.full((n, self.n_modes, self.nz), np.nan),
                 'origin': np.full((n, self.state_dim), np.nan),
-                'plan_mode': np.full(n, -1, dtype=int)}
+                'plan_mode': np.full(n, -1, dtype=int),
+                'hess': np.full((n, self.nz, self.nz), np.nan)}
 
     def warm_starts(self, memory, modes, dt):
         """
@@ -456,10 +477,12 @@ class RecedingHorizonTransition:
         n = states.shape[0]
         memory = self.initial_memory(n) if memory is None else {
             key: value.copy() for key, value in memory.items()}
+        if 'hess' not in memory:
+            memory['hess'] = np.full((n, self.nz, self.nz), np.nan)
         x_next = np.full_like(states, np.nan)
         finite = np.all(np.isfinite(states), axis=1)
         warm = self.warm_starts(memory, modes, dt)
-        fallbacks = failures = 0
+        fallbacks = failures = chord_count = borrowed = newton_count = refreshed = gradients = 0
         for action, ocp in self.ocps.items():
             mode_ids = [i for i, a in enumerate(self.mode_actions) if a == action]
             index = np.flatnonzero(finite & np.isin(modes, mode_ids))
@@ -467,11 +490,53 @@ class RecedingHorizonTransition:
                 continue
             x0, m, w0 = states[index], modes[index], warm[index]
             params = self._params(ocp, x0, m)
-            if self.fast_iterations > 0:
-                z, ok, _ = self.newton[action].solve(w0, params, self.fast_iterations,
-                                                     self.state_tol, x0=x0, dt=dt)
-            else:
-                z, ok = w0.copy(), np.zeros(index.size, dtype=bool)
+            z = w0.copy()
+            ok = np.zeros(index.size, dtype=bool)
+            hm = memory['hess'][index]
+            fresh = np.ones(index.size, dtype=bool)   # needs an exact Hessian at its plan
+            if self.chord_steps > 0:
+                chord = self.chord[action]
+                same = ((memory['plan_mode'][index] == m)
+                        & np.all(np.isfinite(hm), axis=(1, 2)))
+                ci = np.flatnonzero(same)
+                if ci.size:
+                    zc, okc, hc, _, ev = chord.solve(w0[ci], params[ci], hm[ci], x0[ci],
+                                                     dt, self.chord_steps)
+                    gradients += ev
+                    acc = ci[okc]
+                    z[acc] = zc[okc]
+                    hm[acc] = hc[okc]
+                    ok[acc] = True
+                    fresh[acc] = False
+                    chord_count += acc.size
+                # entering a mode, or a rejected chord: start from the plan and Newton
+                # matrix of the nearest particle solved in the same mode in this step
+                ei = np.flatnonzero(~ok)
+                if ei.size and np.any(ok):
+                    donor = self._nearest_donors(x0, m, ok, ei)
+                    has = donor >= 0
+                    if np.any(has):
+                        bi, dn = ei[has], donor[has]
+                        zb, okb, hb, _, ev = chord.solve(z[dn], params[bi], hm[dn], x0[bi],
+                                                         dt, self.chord_steps)
+                        gradients += ev
+                        acc = bi[okb]
+                        z[acc] = zb[okb]
+                        hm[acc] = hb[okb]
+                        ok[acc] = True
+                        fresh[acc] = False
+                        chord_count += acc.size
+                        borrowed += acc.size
+            todo = np.flatnonzero(~ok)
+            if todo.size and self.fast_iterations > 0:
+                zn, okn, _ = self.newton[action].solve(
+                    w0[todo], params[todo], self.fast_iterations, self.state_tol,
+                    x0=x0[todo], dt=dt)
+                z[todo] = zn
+                ok[todo] = okn
+                newton_count += int(np.count_nonzero(okn))
+            elif todo.size:
+                z[todo] = w0[todo]
             redo = np.flatnonzero(~ok)
             fallbacks += redo.size
             for mode in np.unique(m[redo]):
@@ -485,15 +550,54 @@ class RecedingHorizonTransition:
                 z_exact[~usable] = w0[sel][~usable]
                 failures += int(np.count_nonzero(~np.asarray(success, dtype=bool)))
                 z[sel] = z_exact
+            if self.chord_steps > 0:
+                ri = np.flatnonzero(fresh & np.all(np.isfinite(z), axis=1))
+                if ri.size:
+                    _, _, h = self.newton[action].derivatives(z[ri], params[ri])
+                    good = np.all(np.isfinite(h), axis=(1, 2))
+                    hm[ri[good]] = modified_hessian(h[good])
+                    hm[ri[~good]] = np.nan
+                    refreshed += ri.size
+                memory['hess'][index] = hm
             x_next[index] = ocp.state_at(x0, z, float(dt))
             memory['z'][index, m] = z
             memory['origin'][index] = x0
             memory['plan_mode'][index] = m
         info = {'solves': int(n), 'fallback_share': fallbacks / n if n else 0.0,
                 'failed_share': failures / n if n else 0.0,
+                'chord_share': chord_count / n if n else 0.0,
+                'borrowed_share': borrowed / n if n else 0.0,
+                'newton_share': newton_count / n if n else 0.0,
+                'hessian_refresh_share': refreshed / n if n else 0.0,
+                'gradients_per_solve': gradients / n if n else 0.0,
                 'solve_ms': 1e3 * (time.perf_counter() - start)}
         self.last_info = info
         return x_next, memory, info
+
+    def _nearest_donors(self, x0, modes, solved, index, max_donors=1024):
+        """
+        Nearest solved particle of the same mode for each particle of ``index``.
+
+        Distances use the joint angles (rad) and a tenth of the joint velocities (rad/s),
+        the ratio of the process noise of eq. (4.6); at most ``max_donors`` candidates per
+        mode (evenly strided). Returns the donor index per entry of ``index`` (-1: none).
+        """
+        nq = self.state_dim // 2
+        scale = np.r_[np.ones(nq), np.full(self.state_dim - nq, 0.1)]
+        donor = np.full(index.size, -1, dtype=int)
+        xs = x0 * scale
+        for mode in np.unique(modes[index]):
+            rows = np.flatnonzero(modes[index] == mode)
+            cand = np.flatnonzero(solved & (modes == mode))
+            if cand.size == 0:
+                continue
+            if cand.size > max_donors:
+                cand = cand[np.linspace(0, cand.size - 1, max_donors).astype(int)]
+            a, b = xs[index[rows]], xs[cand]
+            d2 = (np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :]
+                  - 2.0 * a @ b.T)
+            donor[rows] = cand[np.argmin(d2, axis=1)]
+        return donor
 
     def planned_states(self, mode, origin, z, times):
         """

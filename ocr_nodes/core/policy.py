@@ -1,0 +1,377 @@
+"""
+Real-time receding-horizon solves: chord-Newton steps with an inherited Hessian.
+
+The receding-horizon problem of eq. (4.3) is time-invariant, so each mode has a stationary
+policy u = pi_m(x): the solution z*(x0) of the cubic problem of sec. 2.1.1 (decision vector
+z = (q_f, qd_f, log tf), :class:`ocr_nodes.core.forward.CubicOCP`) depends smoothly on the
+start state. Between two observations a particle moves by the planned state at ``dt`` plus
+the process noise of eq. (4.6); its previous plan shifted by ``dt`` (``CubicOCP.shift``) is
+the optimal plan of the noise-free part, so the new solution is a small correction of it.
+
+Here that correction is computed by chord (simplified Newton) iterations
+
+    z_{j+1} = z_j - H~^-1 g(z_j),
+
+with g the exact gradient of the objective J of eq. (2.3) at the particle's own start state
+and H~ the (eigenvalue-modified, positive definite) Hessian of the particle's lineage,
+evaluated at the latest exactly converged plan and carried through resampling with the
+particle. A gradient costs about an eighth of a Hessian, and a stale H~ changes only the rate,
+not the fixed point: the iteration stops only where the projected gradient vanishes, i.e. at
+a KKT point of the box-constrained problem. Two gradient evaluations give two steps d0, d1,
+the observed contraction rate rho = |d1| / |d0| and the error estimate of the final iterate
+z2 = z1 + d1,
+
+    |z2 - z*| <= rho / (1 - rho) |d1|    (linear convergence at rate rho).
+
+A particle is accepted when rho is below ``rho_max`` and the estimate is below ``ztol``;
+otherwise the caller falls back to full Newton iterations with exact Hessians and, failing
+those, to the exact solver. Gradients of all particles are evaluated by one compiled CasADi
+function mapped over the batch (generated C, ``-O3``).
+"""
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+
+import casadi as ca
+import numpy as np
+
+from ocr_nodes.core.forward import cache_dir
+
+#: flags of the compiled batch gradients (the per-point code of forward.py uses -O1)
+FAST_FLAGS = ('-O3', '-fPIC', '-shared')
+
+
+def compile_fast(fun, directory=None, flags=FAST_FLAGS):
+    """
+    Compile a CasADi Function to C with optimisation flags (cached by source hash) and load it.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function to generate code for.
+    directory : str, optional
+        Cache directory (default ``forward.cache_dir()``).
+    flags : tuple of str
+        Compiler flags.
+
+    Returns
+    -------
+    casadi.Function or None
+        The compiled function, or None without a working C compiler.
+
+    """
+    compiler = os.environ.get('CC') or shutil.which('gcc') or shutil.which('cc')
+    if not compiler:
+        return None
+    name = fun.name()
+    gen = ca.CodeGenerator(name + '.c', {'with_header': False})
+    gen.add(fun)
+    source = gen.dump()
+    key = hashlib.sha1('\n'.join([source, ca.__version__, compiler, *flags])
+                       .encode()).hexdigest()[:20]
+    directory = directory or cache_dir()
+    library = os.path.join(directory, f'{name}_{key}.so')
+    try:
+        if not os.path.exists(library):
+            os.makedirs(directory, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=directory) as tmp:
+                src = os.path.join(tmp, name + '.c')
+                with open(src, 'w') as handle:
+                    handle.write(source)
+                out = os.path.join(tmp, name + '.so')
+                subprocess.run([compiler, *flags, src, '-o', out, '-lm'], check=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=300)
+                os.replace(out, library)
+        return ca.external(name, library)
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return None
+
+
+class BatchGradient:
+    """
+    Objective and gradient of many cubic problems in one mapped compiled call.
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        Problem whose SX objective ``f_objective(z, p)`` (eq. (2.3)) is differentiated.
+    widths : tuple of int
+        Widths of the mapped functions (built once); a batch is split into the widest maps
+        that fit, the rest padded to the narrowest.
+    use_compiler : bool
+        Compile the gradient to C (else CasADi's virtual machine).
+
+    """
+
+    def __init__(self, ocp, widths=(256, 64, 16, 4), use_compiler=True):
+        self.nz = int(ocp.nz)
+        self.n_params = int(ocp.n_params)
+        z = ca.SX.sym('z', self.nz)
+        p = ca.SX.sym('p', self.n_params)
+        objective = ocp.f_objective(z, p)
+        tag = '%s_%d_%d' % (ocp.action, ocp.M, ocp.nq)
+        fun = ca.Function('ocr_batch_grad_' + tag, [z, p],
+                          [objective, ca.gradient(objective, z)])
+        compiled = compile_fast(fun) if use_compiler else None
+        self.compiled = compiled is not None
+        base = compiled if compiled is not None else fun
+        self.widths = tuple(sorted({int(w) for w in widths}, reverse=True))
+        self._maps = {w: base.map(w) for w in self.widths}
+
+    def _plan(self, n):
+        plan, start = [], 0
+        for w in self.widths:
+            while n - start >= w:
+                plan.append((w, start, start + w))
+                start += w
+        if start < n:
+            plan.append((self.widths[-1], start, n))
+        return plan
+
+    def __call__(self, z, p):
+        """
+        Evaluate J and its gradient for a batch.
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        p : numpy.ndarray, shape (N, np)
+            Parameter rows (x0, c, w_p, w_v), as ``CubicOCP.params_vector``.
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray)
+            J (N,) and g (N, nz).
+
+        """
+        n = z.shape[0]
+        j = np.empty(n)
+        g = np.empty((n, self.nz))
+        for w, a, b in self._plan(n):
+            zc, pc = z[a:b], p[a:b]
+            if b - a < w:
+                zc = np.vstack([zc, np.repeat(zc[-1:], w - (b - a), axis=0)])
+                pc = np.vstack([pc, np.repeat(pc[-1:], w - (b - a), axis=0)])
+            jc, gc = self._maps[w](zc.T, pc.T)
+            j[a:b] = np.asarray(jc).ravel()[:b - a]
+            g[a:b] = np.asarray(gc).T[:b - a]
+        return j, g
+
+
+def modified_hessian(h, floor=1e-10):
+    """
+    Return positive definite versions of Hessians: eigenvalues replaced by their moduli.
+
+    Parameters
+    ----------
+    h : numpy.ndarray, shape (N, n, n)
+        Hessians (symmetrised here).
+    floor : float
+        Smallest eigenvalue kept, relative to the largest modulus.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N, n, n)
+        V max(|Lambda|, floor max|Lambda|) V^T, the matrix of the Newton steps of
+        ``CubicOCP._minimise`` without damping.
+
+    """
+    hs = 0.5 * (h + np.swapaxes(h, 1, 2))
+    eig, vec = np.linalg.eigh(hs)
+    scale = np.maximum(np.max(np.abs(eig), axis=1, keepdims=True), 1e-12)
+    lam = np.maximum(np.abs(eig), floor * scale)
+    return np.einsum('nij,nj,nkj->nik', vec, lam, vec)
+
+
+class ChordNewton:
+    """
+    Two chord-Newton steps per problem with an inherited Hessian and an error estimate.
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (box ``z_lower``, ``z_upper``; path bounds ``path``, ``qd_bound``).
+    gradient : BatchGradient
+        Batch gradient of the problem's objective.
+    rho_max : float
+        Largest accepted contraction rate |d1| / |d0|.
+    ztol : float
+        Largest accepted error estimate rho / (1 - rho) |d1| (inf-norm in z: rad, rad/s,
+        log s).
+    state_tol : float
+        Largest accepted error estimate of the planned state at ``dt`` (inf-norm; rad,
+        rad/s): the part of the plan the transition of eq. (4.4) applies.
+    kkt_tol : float
+        Largest accepted estimate rho |P g(z_j)| of the projected gradient after the last
+        step, relative to max(1, |J|) (the first-order optimality of eq. (4.3)).
+    max_first_step : float
+        Largest accepted first step |d0| (inf-norm); larger ones are not local corrections.
+
+    """
+
+    def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-4, kkt_tol=1e-4,
+                 max_first_step=0.5):
+        self.ocp = ocp
+        self.gradient = gradient
+        self.nz = int(ocp.nz)
+        self.nq = int(ocp.nq)
+        self.lower = np.asarray(ocp.z_lower, dtype=float)
+        self.upper = np.asarray(ocp.z_upper, dtype=float)
+        self.rho_max = float(rho_max)
+        self.ztol = float(ztol)
+        self.state_tol = float(state_tol)
+        self.kkt_tol = float(kkt_tol)
+        self.max_first_step = float(max_first_step)
+
+    def _step(self, z, g, hm):
+        """Projected chord step: variables at a bound with an outward gradient are held."""
+        tol = 1e-12 * np.maximum(1.0, np.abs(z))
+        fixed = (((z <= self.lower + tol) & (g > 0.0))
+                 | ((z >= self.upper - tol) & (g < 0.0)))
+        free = (~fixed).astype(float)
+        a = hm * free[:, :, None] * free[:, None, :]
+        idx = np.arange(self.nz)
+        a[:, idx, idx] += 1.0 - free
+        d = -np.linalg.solve(a, (g * free)[:, :, None])[:, :, 0]
+        trial = np.clip(z + d, self.lower, self.upper)
+        return trial, trial - z, g * free
+
+    def path_violation(self, z, x0):
+        """
+        Largest violation of the interior path bounds of ``CubicOCP`` (vectorised).
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            ``max(0, -min c)`` over the joint-angle and joint-speed bounds at the interior
+            grid points, relaxed to contain the start state as ``CubicOCP.path_bounds_for``.
+
+        """
+        ocp, nq = self.ocp, self.nq
+        path = ocp.path
+        q0, qd0 = x0[:, :nq], x0[:, nq:2 * nq]
+        lo = np.minimum(self.lower[:nq], q0 - 0.05)[:, None, :]
+        hi = np.maximum(self.upper[:nq], q0 + 0.05)[:, None, :]
+        vmax = np.maximum(ocp.qd_bound, np.abs(qd0) + 0.05)[:, None, :]
+        tf = np.exp(z[:, -1])[:, None, None]
+        d = z[:, None, :nq] - q0[:, None, :]
+        qdf = z[:, None, nq:2 * nq]
+        q = q0[:, None, :] + path.h1[None] * d + tf * (qd0[:, None, :] * path.h2[None]
+                                                       + qdf * path.h3[None])
+        qd = path.dh1[None] * d / tf + qd0[:, None, :] * path.dh2[None] + qdf * path.dh3[None]
+        worst = np.minimum(np.minimum(np.min(q - lo, axis=(1, 2)), np.min(hi - q, axis=(1, 2))),
+                           np.minimum(np.min(vmax - qd, axis=(1, 2)),
+                                      np.min(vmax + qd, axis=(1, 2))))
+        return np.maximum(0.0, -worst)
+
+    def _states(self, x0, z, dt):
+        return self.ocp.state_at(x0, z, float(dt))
+
+    def solve(self, z0, p, hm, x0, dt, steps=4):
+        """
+        Chord / quasi-Newton steps from ``z0`` for every problem, with the error estimate.
+
+        Each iteration evaluates the exact gradient g_j at z_j, updates the Newton matrix
+        by the BFGS formula with the secant pair (z_j - z_j-1, g_j - g_j-1) when its
+        curvature is positive, and steps d_j = -H~^-1 g_j (projected). From the second
+        iteration on, rho = |d_j| / |d_j-1| and the change of the planned state at ``dt``
+        made by d_j, scaled by rho / (1 - rho), estimate the remaining errors, and rho |P g_j|
+        the projected gradient after the step; a problem stops when the three estimates are
+        below their tolerances.
+
+        Parameters
+        ----------
+        z0 : numpy.ndarray, shape (N, nz)
+            Warm starts (the shifted previous plans).
+        p : numpy.ndarray, shape (N, np)
+            Parameter rows (x0, c, w_p, w_v).
+        hm : numpy.ndarray, shape (N, nz, nz)
+            Positive definite Newton matrices (:func:`modified_hessian`).
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states.
+        dt : float
+            Sampling interval (s): the state test is on the planned state at ``dt``.
+        steps : int
+            Gradient evaluations at most (at least 2).
+
+        Returns
+        -------
+        z : numpy.ndarray, shape (N, nz)
+            Final iterates.
+        ok : numpy.ndarray of bool, shape (N,)
+            Accepted: finite, contraction below ``rho_max``, error estimates below
+            ``ztol``, ``state_tol`` and ``kkt_tol``, first step below ``max_first_step``,
+            path bounds met.
+        hm : numpy.ndarray, shape (N, nz, nz)
+            Updated Newton matrices.
+        error : numpy.ndarray, shape (N,)
+            Error estimates of the planned state at ``dt`` (inf-norm; inf where none).
+        evaluations : int
+            Gradient evaluations spent (problem-wise).
+
+        """
+        z = np.clip(np.array(z0, dtype=float), self.lower, self.upper)
+        hm = np.array(hm, dtype=float)
+        n = z.shape[0]
+        ok = np.zeros(n, dtype=bool)
+        error = np.full(n, np.inf)
+        active = np.arange(n)
+        g_prev = z_prev = n_prev = None
+        evaluations = 0
+        for j in range(max(2, int(steps))):
+            if active.size == 0:
+                break
+            za, pa, ha = z[active], p[active], hm[active]
+            jv, g = self.gradient(za, pa)
+            evaluations += active.size
+            good = np.all(np.isfinite(g), axis=1)
+            if j > 0:
+                s_vec = za - z_prev
+                y_vec = g - g_prev
+                sy = np.sum(s_vec * y_vec, axis=1)
+                hs = np.einsum('nij,nj->ni', ha, s_vec)
+                shs = np.sum(s_vec * hs, axis=1)
+                upd = (good & (sy > 1e-10 * np.linalg.norm(s_vec, axis=1)
+                               * np.linalg.norm(y_vec, axis=1)) & (shs > 0.0))
+                if np.any(upd):
+                    ha[upd] += (y_vec[upd, :, None] * y_vec[upd, None, :] / sy[upd, None, None]
+                                - hs[upd, :, None] * hs[upd, None, :] / shs[upd, None, None])
+            z_new, d, gp = self._step(za, np.where(good[:, None], g, 0.0), ha)
+            norm = np.max(np.abs(d), axis=1)
+            keep = good & np.all(np.isfinite(z_new), axis=1) & np.all(np.isfinite(ha),
+                                                                      axis=(1, 2))
+            if j == 0:
+                keep &= norm <= self.max_first_step
+            else:
+                with np.errstate(divide='ignore', invalid='ignore'):
+                    rho = np.where(n_prev > 0.0, norm / n_prev,
+                                   np.where(norm > 0.0, np.inf, 0.0))
+                factor = np.where(rho < 1.0, rho / np.maximum(1.0 - rho, 1e-12), np.inf)
+                change = np.max(np.abs(self._states(x0[active], z_new, dt)
+                                       - self._states(x0[active], za, dt)), axis=1)
+                est = factor * change
+                kkt = rho * np.max(np.abs(gp), axis=1)
+                done = (keep & (rho <= self.rho_max) & (factor * norm <= self.ztol)
+                        & (est <= self.state_tol)
+                        & (kkt <= self.kkt_tol * np.maximum(1.0, np.abs(jv))))
+                error[active] = np.where(np.isfinite(est), est, np.inf)
+                ok[active[done]] = True
+            z[active] = np.where(keep[:, None], z_new, za)
+            hm[active] = ha
+            if j > 0:
+                keep &= ~done
+            active, g_prev, z_prev, n_prev = (active[keep], g[keep], za[keep], norm[keep])
+        idx = np.flatnonzero(ok)
+        if idx.size:
+            ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
+        return z, ok, hm, error, evaluations
