@@ -98,9 +98,12 @@ class EstimatorNode(Node):
             self.stats['last_fit_ms'] = out.fit_ms
             if not out.success:
                 self.stats['last_error'] = out.message
-        level = 'info' if out.success else 'warning'
-        getattr(self.get_logger(), level)(
-            f'fit {request.bag_path!r} [{request.action}]: {out.message}')
+        text = f'fit {request.bag_path!r} [{request.action}]: {out.message}'
+        # one call site per severity: rclpy refuses to change a call site's severity
+        if out.success:
+            self.get_logger().info(text)
+        else:
+            self.get_logger().warning(text)
         return out
 
     def publish_diagnostics(self):

@@ -24,6 +24,9 @@ def bag_root(tmp_path_factory):
     (root / 'corrupt').mkdir()
     (root / 'corrupt' / 'metadata.yaml').write_text('rosbag2_bagfile_information: [garbage')
     (root / 'empty').mkdir()
+    bagio.write_skeleton_bag(root / 'truncated', t, joints)
+    db = next((root / 'truncated').glob('*.db3'))
+    db.write_bytes(db.read_bytes()[:300])
     return root, outside
 
 
@@ -80,6 +83,7 @@ def _call_many(client, requests, timeout=120.0):
     ({'bag_path': 'missing'}, 'not found'),
     ({'bag_path': 'corrupt'}, 'cannot open'),
     ({'bag_path': 'empty'}, 'cannot open'),
+    ({'bag_path': 'truncated'}, 'corrupt|cannot open'),
     ({'bag_path': 'few', 'action': 'wave'}, 'unknown action'),
     ({'bag_path': 'few', 'topic': '/nope'}, 'not in bag'),
     ({'bag_path': 'labels_only', 'topic': '/skeleton/ground_truth'}, 'has type'),
@@ -91,13 +95,6 @@ def test_bad_requests_are_refused_with_a_reason(client, estimator, kw, why):
     assert not res.success
     assert re.search(why, res.message), res.message
     assert estimator.poll() is None, 'estimator died on a bad request'
-
-
-def test_ten_concurrent_calls_all_answered(client, estimator):
-    reqs = [_request(bag_path=p) for p in ['missing', 'few', 'escape', 'corrupt', 'empty'] * 2]
-    results = _call_many(client, reqs)
-    assert len(results) == 10 and not any(r.success for r in results)
-    assert estimator.poll() is None
 
 
 def test_service_fit_equals_cli_fit_and_recovers_weights(bag_root, client, estimator,
@@ -128,3 +125,19 @@ def test_service_fit_equals_cli_fit_and_recovers_weights(bag_root, client, estim
     assert res.cluster == lookup_cluster('reach', 3.0, 2.0), (res.log10_wp, res.log10_wv)
     assert abs(res.log10_wp - 3.0) < 0.3, (res.log10_wp, res.log10_wv)
     assert res.frames > 20 and res.tf > 0.3
+
+
+def test_ten_concurrent_calls_all_answered(bag_root, client, estimator):
+    # runs after the fit test above has written the simulated bag 'sim' into bag_root
+    root, _ = bag_root
+    assert (root / 'sim').is_dir()
+    good = _request(bag_path='sim')
+    good.target.x, good.target.y, good.target.z = 0.35, -0.1, -0.25
+    reqs = [good, _request(bag_path='missing'), good, _request(bag_path='escape'),
+            _request(bag_path='corrupt'), good, _request(bag_path='few'),
+            _request(bag_path='truncated'), good, _request(bag_path='empty')]
+    results = _call_many(client, reqs, timeout=300)
+    assert [r.success for r in results] == [r is good for r in reqs]
+    fits = [r for r in results if r.success]
+    assert len({(r.log10_wp, r.log10_wv) for r in fits}) == 1   # same bag, same answer
+    assert estimator.poll() is None
