@@ -20,9 +20,9 @@ from ocr_msgs.srv import FitCostWeights
 from ocr_nodes import conversions
 from ocr_nodes.core import bagio
 from ocr_nodes.params import declare
-import rclpy
+from ocr_nodes.runner import spin
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 
 
@@ -117,19 +117,9 @@ class EstimatorNode(Node):
 
 def main(args=None):
     """Entry point of ``ros2 run ocr_nodes estimator``."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = EstimatorNode()
-        executor = MultiThreadedExecutor(num_threads=4)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    # fits run in a reentrant group: several at once, never blocking other callbacks
+    spin(EstimatorNode, args=args,
+         executor_factory=lambda: MultiThreadedExecutor(num_threads=4))
 
 
 if __name__ == '__main__':

@@ -28,9 +28,8 @@ from ocr_nodes.core.primitives import default_library_path, load_library
 from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.skeleton import FrameGate, GateConfig
 from ocr_nodes.params import declare
+from ocr_nodes.runner import spin
 from ocr_nodes.skeleton_ingest_node import input_qos, topic_safe
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
@@ -220,17 +219,7 @@ class RecognizerNode(Node):
 
 def main(args=None):
     """Entry point of ``ros2 run ocr_nodes recognizer``."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = RecognizerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin(RecognizerNode, args=args)
 
 
 if __name__ == '__main__':

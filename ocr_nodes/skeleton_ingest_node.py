@@ -27,8 +27,7 @@ from ocr_nodes import conversions
 from ocr_nodes.core.ingest import arm_joint_names, ArmIngest
 from ocr_nodes.core.skeleton import FrameGate, GateConfig, group_markers, parse_joint_map
 from ocr_nodes.params import declare
-import rclpy
-from rclpy.executors import ExternalShutdownException
+from ocr_nodes.runner import spin
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -159,17 +158,7 @@ class SkeletonIngestNode(Node):
 
 def main(args=None):
     """Entry point of ``ros2 run ocr_nodes skeleton_ingest``."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SkeletonIngestNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin(SkeletonIngestNode, args=args)
 
 
 if __name__ == '__main__':
