@@ -1,13 +1,23 @@
 """
-Recognizer step time versus number of particles (thesis sec. 4.3 uses 1000 particles).
+Recognizer step time, fidelity of the fast receding-horizon solves, speed-up and scaling.
 
-Simulates a short stream of a person reaching between the library's primitives (the same
-receding-horizon model, sampled at ``--rate``), then runs the recognizer on it with each
-particle count and reports the median / p90 / p99 / max step time, the share of the frame
-interval it uses (real-time factor) and the ratio to the smallest particle count measured in
-the same run (the baseline).
+Simulates a stream of a person reaching between the library's primitives (the same
+receding-horizon model, sampled at ``--rate``) and runs the recognizer of thesis ch. 4 on it
+(sec. 4.3 uses 1000 particles). Reported, all measured in the same run:
+
+* per particle count: median / p90 / p99 / max step time, the share of the frame interval it
+  uses, the shares of the solve tiers (chord, Newton, exact fallback) of
+  :mod:`ocr_nodes.core.transition`, and the ratio to the smallest count (the baseline);
+* fidelity on a segment short enough for the exact filter (every receding-horizon solve of
+  eq. (4.3) by ``CubicOCP.solve_batch``): the torques the fast path applies over the first
+  ``dt`` against those of a converged solve from the same state (relative RMS), and the total
+  variation distance between the mode posteriors (eq. (4.11)) of the fast and the exact filter
+  run with the same seed on the same data; the speed-up of the fast filter over the exact one;
+* without ``--quick``, a scaling table: particles 100/1000/10000, modes 2/4/8 and horizon grid
+  sizes M = 11/21/41, with the growth exponent d log(time) / d log(size).
 """
 import math
+import os
 import time
 
 import numpy as np
@@ -39,7 +49,7 @@ def _stream(library, ocp, arm, rate_hz, frames, rng):
     duration = (frames + 1) / float(rate_hz)
     person = PersonConfig(height_m=arm.params.height, mass_kg=arm.params.mass,
                           duration_s=duration, control_rate_hz=max(rate_hz, 10.0),
-                          dwell_s=(0.5 * duration, 0.6 * duration))
+                          dwell_s=(min(0.5 * duration, 3.0), min(0.6 * duration, 3.6)))
     motion = simulate_person(library, person, rng, ocp=ocp)
     stream = sample_stream(motion, ocp, arm, TrackerConfig(rate_hz=rate_hz,
                                                            hand_dropout_prob=0.0,
@@ -48,64 +58,324 @@ def _stream(library, ocp, arm, rate_hz, frames, rng):
         stream.hand_body[:frames].shape)
 
 
+def plan_controls(ocp, arm, x0, z, dt, n_times=3):
+    """
+    Torques of planned trajectories over the first sampling interval, eq. (A.17).
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (cubic of sec. 2.1.1).
+    arm : Arm3D or Arm2D
+        Arm model (``f_id``).
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states.
+    z : numpy.ndarray, shape (N, nz)
+        Decision vectors.
+    dt : float
+        Sampling interval (s).
+    n_times : int
+        Times in [0, dt] at which the torque is evaluated.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n_times, N, nq)
+
+    """
+    from ocr_nodes.core.forward import cubic_coefficients
+    nq = int(ocp.nq)
+    n = z.shape[0]
+    q0, v0, b2, b3, tf = cubic_coefficients(x0, z, nq)
+    f_id = arm.f_id.map(n)
+    out = []
+    for t in np.linspace(0.0, float(dt), int(n_times)):
+        s = np.clip(t / tf, 0.0, 1.0)[:, None]
+        q = q0 + s * (v0 + s * (b2 + s * b3))
+        qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf[:, None]
+        qdd = (2.0 * b2 + 6.0 * s * b3) / tf[:, None] ** 2
+        out.append(np.asarray(f_id(q.T, qd.T, qdd.T)).T)
+    return np.stack(out)
+
+
+def _recognizer(library, arm, ocps, n, rate, seed, exact=False):
+    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    cfg = RecognizerConfig(n_particles=int(n), nominal_rate_hz=rate,
+                           fast_iterations=0 if exact else RecognizerConfig.fast_iterations)
+    return Recognizer(library, cfg, np.random.default_rng(seed), arm=arm, ocps=ocps)
+
+
+def _timed_run(rec, times, hand):
+    """Run a recognizer; step times and solver-tier shares of every step after the first."""
+    tiers = []
+    orig = rec.model.predict
+
+    def predict(states, modes, memory):
+        out = orig(states, modes, memory)
+        tiers.append(dict(out[2]))
+        return out
+
+    rec.model.predict = predict
+    results = rec.run(times, hand)
+    rec.model.predict = orig
+    return results, tiers
+
+
+def fidelity(library, arm, ocps, times, hand, n, rate, seed, samples_per_step=40):
+    """
+    Fast against exact filter on one segment: controls, posteriors and speed-up.
+
+    Parameters
+    ----------
+    library : PrimitiveLibrary
+        Modes.
+    arm : Arm3D or Arm2D
+        Arm model.
+    ocps : dict
+        action -> CubicOCP, shared by both filters.
+    times, hand : numpy.ndarray
+        Frame times (T,) and hand observations (T, 3).
+    n : int
+        Particles of both filters.
+    rate : float
+        Nominal frame rate (Hz).
+    seed : int
+        Seed of both filters' generators.
+    samples_per_step : int
+        Particles per step whose control is compared with a converged exact solve.
+
+    Returns
+    -------
+    dict
+        ``control_rel_rms`` (sqrt(sum |u_fast - u_exact|^2 / sum |u_exact|^2) over the
+        sampled particles and 3 times in [0, dt]), ``control_rel_max`` (largest
+        per-particle relative error), ``exact_resolve_success`` (share of the converged
+        re-solves that met the solver's tolerance), ``posterior_tv`` (largest total
+        variation distance between the two filters' mode posteriors over the segment),
+        ``posterior_tv_mean``, ``fast_median_ms``, ``exact_median_ms``,
+        ``speedup_vs_exact`` and ``frames``, ``particles``.
+
+    """
+    fast = _recognizer(library, arm, ocps, n, rate, seed)
+    records = []
+    orig = fast.model.predict
+
+    def predict(states, modes, memory):
+        out = orig(states, modes, memory)
+        idx = np.arange(states.shape[0])
+        records.append((np.array(states), np.array(modes), out[1]['z'][idx, modes].copy(),
+                        float(fast.model.dt)))
+        return out
+
+    fast.model.predict = predict
+    fast_results = fast.run(times, hand)
+    fast.model.predict = orig
+    exact = _recognizer(library, arm, ocps, n, rate, seed, exact=True)
+    exact_results = exact.run(times, hand)
+    tv = [0.5 * float(np.sum(np.abs(a.probabilities - b.probabilities)))
+          for a, b in zip(fast_results, exact_results)]
+    num = den = 0.0
+    worst = 0.0
+    solved = total = 0
+    for states, modes, z, dt in records:
+        ok_rows = np.flatnonzero(np.all(np.isfinite(states), axis=1)
+                                 & np.all(np.isfinite(z), axis=1))
+        pick = ok_rows[np.linspace(0, ok_rows.size - 1,
+                                   min(samples_per_step, ok_rows.size)).astype(int)]
+        for mode in np.unique(modes[pick]):
+            sel = pick[modes[pick] == mode]
+            ocp = fast.transition.mode_ocps[int(mode)]
+            z_exact, success = ocp.solve_batch(
+                states[sel], fast.transition.targets[mode], fast.transition.w_p[mode],
+                fast.transition.w_v[mode], z[sel])
+            solved += int(np.count_nonzero(success))
+            total += sel.size
+            good = np.asarray(success, dtype=bool)
+            if not np.any(good):
+                continue
+            u_fast = plan_controls(ocp, arm, states[sel][good], z[sel][good], dt)
+            u_exact = plan_controls(ocp, arm, states[sel][good], z_exact[good], dt)
+            err = np.sum((u_fast - u_exact) ** 2, axis=(0, 2))
+            ref = np.sum(u_exact ** 2, axis=(0, 2))
+            num += float(np.sum(err))
+            den += float(np.sum(ref))
+            worst = max(worst, float(np.max(np.sqrt(err / np.maximum(ref, 1e-300)))))
+    fast_ms = float(np.median([r.step_time_ms for r in fast_results[1:]]))
+    exact_ms = float(np.median([r.step_time_ms for r in exact_results[1:]]))
+    return {'particles': int(n), 'frames': int(len(times)),
+            'control_rel_rms': math.sqrt(num / den) if den > 0 else math.nan,
+            'control_rel_max': worst,
+            'exact_resolve_success': solved / total if total else math.nan,
+            'posterior_tv': float(np.max(tv)), 'posterior_tv_mean': float(np.mean(tv)),
+            'fast_median_ms': fast_ms, 'exact_median_ms': exact_ms,
+            'speedup_vs_exact': exact_ms / fast_ms if fast_ms > 0 else math.nan}
+
+
+def _row(rec, times, hand, rate):
+    from ocr_nodes.core.offline_recognition import timing_stats
+    results, tiers = _timed_run(rec, times, hand)
+    steps = [r.step_time_ms for r in results[1:]]
+    stats = timing_stats(steps)
+    stats['median_ms'], stats['p99_ms'] = stats['median'], stats['p99']
+    stats['first_step_ms'] = float(steps[0]) if steps else math.nan
+    stats['realtime_factor'] = (stats['median'] * 1e-3 * rate
+                                if stats['median'] is not None else math.nan)
+    stats['fallback_share_mean'] = float(np.mean([r.exact_fallback_share
+                                                  for r in results[1:]]))
+    for key in ('chord_share', 'newton_share', 'gradients_per_solve',
+                'hessian_refresh_share'):
+        values = [t[key] for t in tiers if key in t]
+        stats[key] = float(np.mean(values)) if values else math.nan
+    return stats
+
+
+def _growth(sizes, medians):
+    """Return the slope of log(median) against log(size) between the first and last sizes."""
+    if len(sizes) < 2 or not (medians[0] > 0 and medians[-1] > 0):
+        return math.nan
+    return math.log(medians[-1] / medians[0]) / math.log(sizes[-1] / sizes[0])
+
+
+def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
+            horizons=(11, 21, 41)):
+    """
+    Median step time against particles, modes and horizon grid size.
+
+    Parameters
+    ----------
+    seed : int
+        Seed of stream and filters.
+    rate : float
+        Frame rate (Hz).
+    frames : int
+        Frames per configuration.
+    particles, modes, horizons : tuple of int
+        Values scanned (the others held at 1000 particles, 4 modes, M = 21).
+
+    Returns
+    -------
+    dict
+        ``particles``, ``modes``, ``horizon_points``: lists of rows (size, median_ms,
+        p99_ms, fallback share) and the growth exponent of each.
+
+    """
+    from ocr_nodes.core.recognizer import _build_arm, build_ocps
+    out = {}
+    base_library = _library(4)
+    arm = _build_arm(base_library, base_library.subject.height_m, base_library.subject.mass_kg)
+    ocps21 = build_ocps(arm, base_library, horizon_points=21)
+    times, hand = _stream(base_library, ocps21['reach'], arm, rate, frames,
+                          np.random.default_rng(seed))
+
+    def measure(library, ocps, n):
+        rec = _recognizer(library, arm, ocps, n, rate, seed)
+        row = _row(rec, times, hand, rate)
+        return {'median_ms': row['median'], 'p99_ms': row['p99'],
+                'fallback_share': row['fallback_share_mean']}
+
+    scans = (('particles', particles, lambda v: (base_library, ocps21, v)),
+             ('modes', modes, lambda v: (_library(v), ocps21, 1000)),
+             ('horizon_points', horizons,
+              lambda v: (base_library, ocps21 if v == 21 else build_ocps(
+                  arm, base_library, horizon_points=v), 1000)))
+    for name, values, setup in scans:
+        rows = []
+        for v in values:
+            library, ocps, n = setup(v)
+            rows.append(dict(size=int(v), **measure(library, ocps, n)))
+        out[name] = {'rows': rows, 'growth_exponent': _growth(
+            [r['size'] for r in rows], [r['median_ms'] for r in rows])}
+    return out
+
+
 def run_benchmark(args):
     """
-    Measure recognizer step times; print a table unless ``args.json``.
+    Measure recognizer step times and fidelity; print a table unless ``args.json``.
 
     Parameters
     ----------
     args : argparse.Namespace
         ``particles`` (list of counts, default 100 1000), ``rate`` (Hz, default 30),
-        ``modes`` (default 4), ``seed``, ``quick`` (fewer frames), ``json``.
+        ``modes`` (default 4), ``seed``, ``quick`` (fewer frames, no scaling table),
+        ``json``.
 
     Returns
     -------
     dict
-        Per particle count: median/p90/p99/max step time (ms), real-time factor, ratio to
-        the baseline (smallest count); plus build time and frames.
+        Per particle count (``particles``): median/p90/p99/max step time (ms; also as
+        ``median_ms``, ``p99_ms``), real-time factor, solver-tier shares, ratio to the
+        baseline (smallest count); top level: ``median_ms``, ``p99_ms`` and
+        ``exact_fallback_share`` of the largest count, ``control_rel_rms``,
+        ``posterior_tv`` and ``speedup_vs_exact`` of the fidelity segment (``fidelity``),
+        the load average, and without ``quick`` the ``scaling`` table.
 
     """
-    from ocr_nodes.core.offline_recognition import timing_stats
-    from ocr_nodes.core.recognizer import build_ocps, Recognizer, RecognizerConfig, _build_arm
+    from ocr_nodes.core.recognizer import _build_arm, build_ocps
     counts = sorted(getattr(args, 'particles', None) or [100, 1000])
     rate = float(getattr(args, 'rate', 30.0) or 30.0)
     n_modes = int(getattr(args, 'modes', 4) or 4)
     seed = int(getattr(args, 'seed', 0) or 0)
     quick = bool(getattr(args, 'quick', False))
-    frames = 12 if quick else 40
+    frames = 12 if quick else 150
+    load_before = os.getloadavg()
     library = _library(n_modes)
     start = time.perf_counter()
     arm = _build_arm(library, library.subject.height_m, library.subject.mass_kg)
     ocps = build_ocps(arm, library)
+    _recognizer(library, arm, ocps, 1, rate, seed)   # compiles the batch gradients
     build_s = time.perf_counter() - start
     rng = np.random.default_rng(seed)
     times, hand = _stream(library, ocps[library.primitives[0].action], arm, rate, frames, rng)
     rows = {}
     for n in counts:
-        rec = Recognizer(library, RecognizerConfig(n_particles=int(n), nominal_rate_hz=rate),
-                         np.random.default_rng(seed), arm=arm, ocps=ocps)
-        results = rec.run(times, hand)
-        stats = timing_stats([r.step_time_ms for r in results[1:]])
-        stats['realtime_factor'] = (stats['median'] * 1e-3 * rate
-                                    if stats['median'] is not None else math.nan)
-        stats['fallback_share_mean'] = float(np.mean([r.exact_fallback_share
-                                                      for r in results[1:]]))
-        rows[int(n)] = stats
+        rows[int(n)] = _row(_recognizer(library, arm, ocps, n, rate, seed), times, hand, rate)
     base = rows[counts[0]]['median']
     for n in counts:
         rows[n]['ratio_to_baseline'] = rows[n]['median'] / base if base else math.nan
+    fid_n = min(int(counts[-1]), 30 if quick else 200)
+    fid_frames = 6 if quick else 12
+    fid = fidelity(library, arm, ocps, times[:fid_frames], hand[:fid_frames], fid_n, rate,
+                   seed, samples_per_step=10 if quick else 40)
+    top = rows[counts[-1]]
     out = {'rate_hz': rate, 'modes': n_modes, 'frames': int(len(times)),
            'build_s': build_s, 'baseline_particles': int(counts[0]),
-           'particles': {str(n): rows[n] for n in counts}}
+           'particles': {str(n): rows[n] for n in counts},
+           'median_ms': top['median'], 'p99_ms': top['p99'],
+           'exact_fallback_share': top['fallback_share_mean'],
+           'control_rel_rms': fid['control_rel_rms'], 'posterior_tv': fid['posterior_tv'],
+           'speedup_vs_exact': fid['speedup_vs_exact'], 'fidelity': fid}
+    if not quick:
+        out['scaling'] = scaling(seed, rate, 30)
+    out['load_average'] = {'before': list(load_before), 'after': list(os.getloadavg())}
     if not getattr(args, 'json', False):
-        print('recognizer: %d modes, %d frames at %g Hz (frame interval %.1f ms); solvers '
-              'built in %.1f s' % (n_modes, len(times), rate, 1e3 / rate, build_s))
-        print('%10s %10s %10s %10s %10s %12s %10s %10s' % (
-            'particles', 'median ms', 'p90 ms', 'p99 ms', 'max ms', 'x frame time',
-            'vs %d' % counts[0], 'fallback'))
-        for n in counts:
-            r = rows[n]
-            print('%10d %10.1f %10.1f %10.1f %10.1f %12.2f %10.2f %10.3f' % (
-                n, r['median'], r['p90'], r['p99'], r['max'], r['realtime_factor'],
-                r['ratio_to_baseline'], r['fallback_share_mean']))
+        _print(out, counts, rate, n_modes, build_s)
     return out
+
+
+def _print(out, counts, rate, n_modes, build_s):
+    rows = out['particles']
+    print('recognizer: %d modes, %d frames at %g Hz (frame interval %.1f ms); solvers '
+          'built in %.1f s; load average %.2f before, %.2f after' % (
+              n_modes, out['frames'], rate, 1e3 / rate, build_s,
+              out['load_average']['before'][0], out['load_average']['after'][0]))
+    print('%10s %10s %10s %10s %10s %12s %10s %9s %9s %9s %9s' % (
+        'particles', 'median ms', 'p90 ms', 'p99 ms', 'max ms', 'x frame time',
+        'vs %d' % counts[0], 'chord', 'newton', 'fallback', 'grad/sol'))
+    for n in counts:
+        r = rows[str(n)]
+        print('%10d %10.1f %10.1f %10.1f %10.1f %12.2f %10.2f %9.3f %9.3f %9.4f %9.2f' % (
+            n, r['median'], r['p90'], r['p99'], r['max'], r['realtime_factor'],
+            r['ratio_to_baseline'], r['chord_share'], r['newton_share'],
+            r['fallback_share_mean'], r['gradients_per_solve']))
+    f = out['fidelity']
+    print('fidelity (%d particles, %d frames, same seed and data): control rel. RMS %.2e '
+          '(max %.2e, exact re-solves converged %.3f); posterior TV max %.4f (mean %.4f); '
+          'step median fast %.1f ms, exact %.1f ms: speed-up %.1fx' % (
+              f['particles'], f['frames'], f['control_rel_rms'], f['control_rel_max'],
+              f['exact_resolve_success'], f['posterior_tv'], f['posterior_tv_mean'],
+              f['fast_median_ms'], f['exact_median_ms'], f['speedup_vs_exact']))
+    if 'scaling' in out:
+        for name, scan in out['scaling'].items():
+            print('scaling in %s (growth exponent %.2f):' % (name, scan['growth_exponent']))
+            for r in scan['rows']:
+                print('  %8d  median %8.1f ms  p99 %8.1f ms  fallback %.4f' % (
+                    r['size'], r['median_ms'], r['p99_ms'], r['fallback_share']))

@@ -30,6 +30,7 @@ function mapped over the batch (generated C, ``-O3``).
 """
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -39,8 +40,20 @@ import numpy as np
 
 from ocr_nodes.core.forward import cache_dir
 
-#: flags of the compiled batch gradients (the per-point code of forward.py uses -O1)
-FAST_FLAGS = ('-O3', '-fPIC', '-shared')
+#: flags of the compiled batch gradients (the per-point code of forward.py uses -O1);
+#: -march=native code is cached under a key that includes the CPU model
+FAST_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared')
+
+
+def _cpu_model():
+    try:
+        with open('/proc/cpuinfo') as handle:
+            for line in handle:
+                if line.startswith('model name') or line.startswith('flags'):
+                    return line.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def compile_fast(fun, directory=None, flags=FAST_FLAGS):
@@ -69,7 +82,7 @@ def compile_fast(fun, directory=None, flags=FAST_FLAGS):
     gen = ca.CodeGenerator(name + '.c', {'with_header': False})
     gen.add(fun)
     source = gen.dump()
-    key = hashlib.sha1('\n'.join([source, ca.__version__, compiler, *flags])
+    key = hashlib.sha1('\n'.join([source, ca.__version__, compiler, _cpu_model(), *flags])
                        .encode()).hexdigest()[:20]
     directory = directory or cache_dir()
     library = os.path.join(directory, f'{name}_{key}.so')
@@ -105,7 +118,7 @@ class BatchGradient:
 
     """
 
-    def __init__(self, ocp, widths=(256, 64, 16, 4), use_compiler=True):
+    def __init__(self, ocp, widths=(256, 32, 4), use_compiler=True):
         self.nz = int(ocp.nz)
         self.n_params = int(ocp.n_params)
         z = ca.SX.sym('z', self.nz)
@@ -114,11 +127,17 @@ class BatchGradient:
         tag = '%s_%d_%d' % (ocp.action, ocp.M, ocp.nq)
         fun = ca.Function('ocr_batch_grad_' + tag, [z, p],
                           [objective, ca.gradient(objective, z)])
-        compiled = compile_fast(fun) if use_compiler else None
-        self.compiled = compiled is not None
-        base = compiled if compiled is not None else fun
         self.widths = tuple(sorted({int(w) for w in widths}, reverse=True))
-        self._maps = {w: base.map(w) for w in self.widths}
+        self._maps = {}
+        self.compiled = bool(use_compiler)
+        for w in self.widths:
+            # the loop over the batch is generated C too (no per-problem dispatch)
+            mapped = fun.map(w, 'serial')
+            zs, ps = ca.MX.sym('z', self.nz, w), ca.MX.sym('p', self.n_params, w)
+            wrapped = ca.Function('%s_x%d' % (fun.name(), w), [zs, ps], mapped(zs, ps))
+            compiled = compile_fast(wrapped) if use_compiler else None
+            self.compiled = self.compiled and compiled is not None
+            self._maps[w] = compiled if compiled is not None else fun.map(w)
 
     def _plan(self, n):
         plan, start = [], 0
@@ -212,7 +231,7 @@ class ChordNewton:
 
     """
 
-    def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-4, kkt_tol=1e-4,
+    def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
                  max_first_step=0.5):
         self.ocp = ocp
         self.gradient = gradient
@@ -327,6 +346,7 @@ class ChordNewton:
         error = np.full(n, np.inf)
         active = np.arange(n)
         g_prev = z_prev = n_prev = None
+        x_cur = None   # planned states at dt of the current iterates of the active set
         evaluations = 0
         for j in range(max(2, int(steps))):
             if active.size == 0:
@@ -357,8 +377,8 @@ class ChordNewton:
                     rho = np.where(n_prev > 0.0, norm / n_prev,
                                    np.where(norm > 0.0, np.inf, 0.0))
                 factor = np.where(rho < 1.0, rho / np.maximum(1.0 - rho, 1e-12), np.inf)
-                change = np.max(np.abs(self._states(x0[active], z_new, dt)
-                                       - self._states(x0[active], za, dt)), axis=1)
+                x_new = self._states(x0[active], z_new, dt)
+                change = np.max(np.abs(x_new - x_cur), axis=1)
                 est = factor * change
                 kkt = rho * np.max(np.abs(gp), axis=1)
                 done = (keep & (rho <= self.rho_max) & (factor * norm <= self.ztol)
@@ -370,7 +390,10 @@ class ChordNewton:
             hm[active] = ha
             if j > 0:
                 keep &= ~done
+            if j == 0:
+                x_new = self._states(x0[active], z_new, dt)
             active, g_prev, z_prev, n_prev = (active[keep], g[keep], za[keep], norm[keep])
+            x_cur = x_new[keep]
         idx = np.flatnonzero(ok)
         if idx.size:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False

@@ -334,12 +334,18 @@ class RecedingHorizonTransition:
         Largest accepted error estimate of a chord solution (inf-norm in z).
     chord_state_tol : float
         Largest accepted error estimate of the planned state at ``dt`` of a chord solution
-        (inf-norm; rad, rad/s).
+        (inf-norm; rad, rad/s). Tight: the filter's resampling amplifies differences of
+        the predicted states, and at 1e-6 the mode posteriors of the fast filter follow the
+        exact filter's (see ``ocr bench recognizer``).
+    chord_kkt_tol : float
+        Largest accepted estimate of the projected gradient after a chord solution,
+        relative to max(1, |J|).
 
     """
 
     def __init__(self, ocp, library, reference_state, fast_iterations=8, state_tol=1e-3,
-                 chord_steps=5, chord_ztol=1e-3, chord_state_tol=1e-4):
+                 chord_steps=16, chord_ztol=1e-3, chord_state_tol=1e-6,
+                 chord_kkt_tol=1e-5):
         actions = sorted({p.action for p in library.primitives})
         self.ocps = dict(ocp) if isinstance(ocp, dict) else {a: ocp for a in actions}
         missing = [a for a in actions if a not in self.ocps]
@@ -362,7 +368,8 @@ class RecedingHorizonTransition:
         if self.chord_steps > 0:
             for action, o in self.ocps.items():
                 self.chord[action] = ChordNewton(o, BatchGradient(o), ztol=chord_ztol,
-                                                 state_tol=chord_state_tol)
+                                                 state_tol=chord_state_tol,
+                                                 kkt_tol=chord_kkt_tol)
         nominal, nominal_tf, ok = [], [], []
         for i in range(self.n_modes):
             sol = self.mode_ocps[i].solve(self.reference_state, self.targets[i], self.w_p[i],
@@ -483,6 +490,7 @@ class RecedingHorizonTransition:
         finite = np.all(np.isfinite(states), axis=1)
         warm = self.warm_starts(memory, modes, dt)
         fallbacks = failures = chord_count = borrowed = newton_count = refreshed = gradients = 0
+        rescued = 0
         for action, ocp in self.ocps.items():
             mode_ids = [i for i, a in enumerate(self.mode_actions) if a == action]
             index = np.flatnonzero(finite & np.isin(modes, mode_ids))
@@ -527,6 +535,23 @@ class RecedingHorizonTransition:
                         fresh[acc] = False
                         chord_count += acc.size
                         borrowed += acc.size
+                # still open: one exact Hessian at the warm start, then chord steps again
+                ti = np.flatnonzero(~ok)
+                if ti.size:
+                    _, _, h = self.newton[action].derivatives(w0[ti], params[ti])
+                    good = np.all(np.isfinite(h), axis=(1, 2))
+                    ti, h = ti[good], h[good]
+                    refreshed += ti.size
+                if ti.size:
+                    zt, okt, ht, _, ev = chord.solve(w0[ti], params[ti], modified_hessian(h),
+                                                     x0[ti], dt, self.chord_steps)
+                    gradients += ev
+                    acc = ti[okt]
+                    z[acc] = zt[okt]
+                    hm[acc] = ht[okt]
+                    ok[acc] = True
+                    fresh[acc] = False
+                    rescued += acc.size
             todo = np.flatnonzero(~ok)
             if todo.size and self.fast_iterations > 0:
                 zn, okn, _ = self.newton[action].solve(
@@ -567,6 +592,7 @@ class RecedingHorizonTransition:
                 'failed_share': failures / n if n else 0.0,
                 'chord_share': chord_count / n if n else 0.0,
                 'borrowed_share': borrowed / n if n else 0.0,
+                'rescued_share': rescued / n if n else 0.0,
                 'newton_share': newton_count / n if n else 0.0,
                 'hessian_refresh_share': refreshed / n if n else 0.0,
                 'gradients_per_solve': gradients / n if n else 0.0,
