@@ -1,0 +1,161 @@
+"""
+Tests of the real-time receding-horizon solves (chord tier of the transition, eq. (4.4)).
+
+Batch gradients against the problem's own derivatives, the modified Hessian against its
+definition, chord solutions against the exact solver from the same state, the vectorised
+path-bound check against the per-particle one, and the fast filter against the exact one
+(same seed, same data).
+"""
+import math
+
+import numpy as np
+from ocr_nodes.core.policy import BatchGradient, ChordNewton, modified_hessian
+from ocr_nodes.core.primitives import load_library
+import pytest
+
+REST = np.r_[0.0, 0.0, 0.5 * math.pi, 0.1, 0.0, 0.0, 0.0, 0.0]
+
+
+@pytest.fixture(scope='module')
+def library():
+    return load_library()
+
+
+@pytest.fixture(scope='module')
+def parts(library):
+    """Arm (1.75 m, 70 kg), its M = 21 problem and a transition with the chord tier."""
+    from ocr_nodes.core.recognizer import _build_arm, build_ocps
+    from ocr_nodes.core.transition import RecedingHorizonTransition
+    arm = _build_arm(library, 1.75, 70.0)
+    ocps = build_ocps(arm, library, horizon_points=21, tf_min_s=0.1)
+    return arm, ocps, RecedingHorizonTransition(ocps, library, REST)
+
+
+def _plans(transition, n, seed, noise=(0.01, 0.1)):
+    """States along the nominal plans at random times plus noise; rows of parameters."""
+    rng = np.random.default_rng(seed)
+    ocp = transition.mode_ocps[0]
+    modes = rng.integers(0, transition.n_modes, n)
+    times = rng.uniform(0.0, 0.8, n)
+    x = np.array([ocp.state_at(REST, transition.nominal_z[m], t) for m, t in zip(modes, times)])
+    x += rng.standard_normal(x.shape) * np.r_[[noise[0]] * 4, [noise[1]] * 4]
+    z = transition.nominal_z[modes].copy()
+    z[:, -1] = np.log(np.maximum(np.exp(z[:, -1]) - times, 0.1))
+    params = transition._params(ocp, x, modes)
+    return x, modes, z, params
+
+
+def test_batch_gradient_matches_the_problem_derivatives(parts):
+    _, ocps, transition = parts
+    ocp = ocps['reach']
+    x, _, z, params = _plans(transition, 37, seed=0)   # 37: maps of 32 and 4 plus padding
+    z = z + 0.02 * np.random.default_rng(1).standard_normal(z.shape)
+    grad = BatchGradient(ocp)
+    j, g = grad(z, params)
+    for i in range(z.shape[0]):
+        j_ref, g_ref, _ = ocp._derivatives(z[i], params[i])
+        assert j[i] == pytest.approx(j_ref, rel=1e-10, abs=1e-10)
+        np.testing.assert_allclose(g[i], g_ref, rtol=1e-8, atol=1e-8 * max(1.0, abs(j_ref)))
+
+
+def test_modified_hessian_replaces_eigenvalues_by_their_moduli():
+    rng = np.random.default_rng(2)
+    a = rng.standard_normal((5, 6, 6))
+    h = a + np.swapaxes(a, 1, 2)
+    hm = modified_hessian(h)
+    for k in range(5):
+        eig, vec = np.linalg.eigh(h[k])
+        np.testing.assert_allclose(np.linalg.eigvalsh(hm[k]), np.sort(np.abs(eig)),
+                                   rtol=1e-10, atol=1e-10)
+        # same eigenvectors: hm commutes with h
+        np.testing.assert_allclose(hm[k] @ h[k], h[k] @ hm[k], atol=1e-9)
+    pd = a @ np.swapaxes(a, 1, 2) + np.eye(6)
+    np.testing.assert_allclose(modified_hessian(pd), pd, rtol=1e-10, atol=1e-10)
+
+
+def test_chord_solutions_agree_with_the_exact_solver(library, parts):
+    _, ocps, transition = parts
+    ocp = ocps['reach']
+    dt = 1.0 / 30.0
+    x, modes, z, params = _plans(transition, 40, seed=3)
+    # converged plans from nearby states, their Hessians, then a fresh noise perturbation
+    z_ref = np.empty_like(z)
+    for m in np.unique(modes):
+        sel = modes == m
+        z_ref[sel], ok = ocp.solve_batch(x[sel], library.targets[m], transition.w_p[m],
+                                         transition.w_v[m], z[sel])
+        assert np.all(ok)
+    _, _, h = transition.newton['reach'].derivatives(z_ref, params)
+    x_new = x + np.random.default_rng(4).standard_normal(x.shape) * np.r_[[0.01] * 4,
+                                                                          [0.1] * 4]
+    p_new = transition._params(ocp, x_new, modes)
+    chord = transition.chord['reach']
+    z_c, ok, _, error, evaluations = chord.solve(z_ref, p_new, modified_hessian(h), x_new, dt,
+                                                 steps=16)
+    assert np.mean(ok) >= 0.8 and evaluations <= 16 * x.shape[0]
+    gaps = []
+    for i in np.flatnonzero(ok):
+        m = modes[i]
+        z_e, good = ocp.solve_batch(x_new[i:i + 1], library.targets[m], transition.w_p[m],
+                                    transition.w_v[m], z_c[i:i + 1])
+        assert good[0]
+        gap = np.max(np.abs(ocp.state_at(x_new[i], z_e[0], dt)
+                            - ocp.state_at(x_new[i], z_c[i], dt)))
+        # the estimate rho / (1 - rho) |change| is not a bound (BFGS steps converge faster
+        # than linearly, so rho varies; it was up to 10x optimistic here): the accepted
+        # states are within ten tolerances, and typically within one
+        assert error[i] <= chord.state_tol and gap <= 10.0 * chord.state_tol
+        gaps.append(gap)
+        assert ocp.kkt_error(z_c[i], x_new[i], library.targets[m], transition.w_p[m],
+                             transition.w_v[m]) < 1e-3 * max(1.0, ocp.objective(
+                                 z_c[i], x_new[i], library.targets[m], transition.w_p[m],
+                                 transition.w_v[m]))
+    assert np.median(gaps) <= chord.state_tol
+
+
+def test_vectorised_path_check_equals_the_per_particle_one(parts):
+    _, ocps, transition = parts
+    x, _, z, _ = _plans(transition, 25, seed=5, noise=(0.3, 3.0))
+    z = z + np.random.default_rng(6).standard_normal(z.shape) * 2.0
+    chord = ChordNewton(ocps['reach'], BatchGradient(ocps['reach']))
+    a = chord.path_violation(z, x)
+    b = transition.newton['reach'].path_violation(z, x)
+    assert np.any(a > 0.0)   # the perturbation violates some bounds
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_transition_uses_the_chord_tier_and_counts_its_fallbacks(library, parts):
+    _, ocps, transition = parts
+    ocp = ocps['reach']
+    dt = 1.0 / 30.0
+    x, modes, z, _ = _plans(transition, 60, seed=7)
+    memory = transition.initial_memory(60)
+    memory['z'][np.arange(60), modes] = z
+    memory['plan_mode'][:] = modes
+    x1, memory, info1 = transition(x, modes, memory, dt)
+    assert info1['chord_share'] == 0.0   # no Hessian in the memory yet
+    assert np.all(np.isfinite(memory['hess']))
+    x2 = x1 + np.random.default_rng(8).standard_normal(x1.shape) * np.r_[[0.01] * 4,
+                                                                          [0.1] * 4]
+    warm = transition.warm_starts(memory, modes, dt)
+    x_next, mem2, info2 = transition(x2, modes, memory, dt)
+    assert info2['chord_share'] >= 0.8
+    assert 0.0 <= info2['fallback_share'] <= 1.0 - info2['chord_share']
+    for m in np.unique(modes):
+        sel = np.flatnonzero(modes == m)
+        z_e, ok = ocp.solve_batch(x2[sel], library.targets[m], transition.w_p[m],
+                                  transition.w_v[m], warm[sel])
+        good = sel[ok]
+        np.testing.assert_allclose(x_next[good], ocp.state_at(x2[good], z_e[ok], dt),
+                                   atol=1e-5)
+
+
+def test_fast_filter_posteriors_follow_the_exact_filter(library, parts):
+    from ocr_nodes.bench.recognizer import _stream, fidelity
+    arm, ocps, _ = parts
+    times, hand = _stream(library, ocps['reach'], arm, 30.0, 7, np.random.default_rng(0))
+    out = fidelity(library, arm, ocps, times, hand, 40, 30.0, seed=1, samples_per_step=8)
+    assert out['exact_resolve_success'] == 1.0
+    assert out['control_rel_rms'] < 1e-2 and out['control_rel_max'] < 5e-2
+    assert out['posterior_tv'] <= 0.02
+    assert out['speedup_vs_exact'] > 1.0
