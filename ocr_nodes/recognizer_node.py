@@ -142,11 +142,11 @@ class RecognizerNode(Node):
                                     'the body is re-initialised', throttle_duration_sec=5.0)
             rec.reset()
             return
-        self.publish(body_id, stamp, rec, result)
+        self.publish(body_id, msg.header.stamp, rec, result)
 
     def publish(self, body_id, stamp, rec, result):
         """Publish the posterior, the state estimate and the RViz markers of one step."""
-        header = Header(stamp=conversions.seconds_to_stamp(stamp),
+        header = Header(stamp=stamp,  # the input's stamp, passed through exactly
                         frame_id=f'{body_id}/{self.side}_shoulder')
         self.post_pub.publish(conversions.mode_posterior(
             header, body_id, list(rec.mode_names), result, self.particles))

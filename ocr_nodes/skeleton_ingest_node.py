@@ -112,7 +112,8 @@ class SkeletonIngestNode(Node):
             self.get_logger().info(f'new body {body_id!r}: publishing on {ns}/')
         return self.pubs[body_id]
 
-    def process_frame(self, body_id, stamp, frame_id, names, positions, confidences=()):
+    def process_frame(self, body_id, stamp, frame_id, names, positions, confidences=(),
+                      stamp_msg=None):
         """Validate, process and publish one raw frame; never raises on bad input."""
         frame, _ = self.gate.accept(body_id, stamp, frame_id, names, positions, confidences)
         if frame is None:
@@ -123,14 +124,14 @@ class SkeletonIngestNode(Node):
             return
         self.last_seen[body_id] = time.monotonic()
         js_pub, hand_pub = self.publishers_for(body_id)
-        header = Header(stamp=conversions.seconds_to_stamp(frame.stamp),
+        header = Header(stamp=stamp_msg or conversions.seconds_to_stamp(frame.stamp),
                         frame_id=f'{body_id}/{self.side}_shoulder')
         js_pub.publish(conversions.joint_state(header, self.names, sample.q, sample.qd))
         hand_pub.publish(conversions.point_stamped(header, sample.hand))
 
     def on_skeleton(self, msg):
         """Handle one Skeleton3D message."""
-        self.process_frame(*conversions.skeleton_fields(msg))
+        self.process_frame(*conversions.skeleton_fields(msg), stamp_msg=msg.header.stamp)
 
     def on_markers(self, msg):
         """Handle a MarkerArray of skeleton joints (Azure Kinect body tracking style)."""

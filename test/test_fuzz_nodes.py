@@ -216,15 +216,24 @@ def test_gap_of_seconds_and_killed_node_recover(ros_env, rclpy_context):
         s.send(msgs[70:80], pause=0.05)
         assert s.ingest.poll() is None, 'ingest died with the recognizer'
         s.recognizer = _start('recognizer', RECOGNIZER_ARGS, ros_env)
-        s.spin_until(lambda: s.pub.get_subscription_count() >= 2, 60)
-        s.spin(1.0)
+        # the dead reader may still count as matched until its lease expires: feed frames
+        # one at a time until the new process answers, then the rest of the segment
         n0 = len(s.posts)
-        s.send(msgs[80:130])
-        s.spin_until(lambda: len(s.posts) >= n0 + 50, 90)
+        k = 80
+        deadline = time.monotonic() + 90
+        while len(s.posts) == n0 and time.monotonic() < deadline:
+            s.send([msgs[k]], pause=0.2)
+            k += 1
+        assert len(s.posts) > n0, 'restarted recognizer never answered'
+        s.send(msgs[k:k + 40])
+        s.spin_until(lambda: len(s.posts) >= n0 + 40, 90)
+        index = {(m.header.stamp.sec, m.header.stamp.nanosec): i for i, m in enumerate(msgs)}
         resumed = s.posts[n0:]
-        acc = np.mean([p.map_mode == truth[80 + k] for k, p in enumerate(resumed)][10:])
+        hits = [p.map_mode == truth[index[(p.header.stamp.sec, p.header.stamp.nanosec)]]
+                for p in resumed]
+        acc = np.mean(hits[10:])
         assert acc >= 0.8, acc
-        assert resumed[0].modes == names
+        assert list(resumed[0].modes) == names
     finally:
         codes = s.close()
     assert codes == (0, 0), codes

@@ -66,3 +66,10 @@ def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rcl
     np.testing.assert_allclose(online, ref, atol=1e-6)
     assert [p.map_index for p in posts] == frames['map']
     assert offline['accuracy'] > 0.8
+    from ocr_msgs.msg import Skeleton3D
+    from ocr_nodes.core import bagio
+    from rclpy.serialization import deserialize_message
+    stamps = [deserialize_message(raw, Skeleton3D).header.stamp
+              for _, _, _, raw in bagio.iter_messages(BAG, ['/skeleton'])]
+    assert [(p.header.stamp.sec, p.header.stamp.nanosec) for p in posts] == [
+        (s.sec, s.nanosec) for s in stamps]     # input stamps passed through exactly
