@@ -331,7 +331,7 @@ def run_benchmark(args):
     base = rows[counts[0]]['median']
     for n in counts:
         rows[n]['ratio_to_baseline'] = rows[n]['median'] / base if base else math.nan
-    fid_n = min(int(counts[-1]), 30 if quick else 200)
+    fid_n = min(int(counts[-1]), 30 if quick else 1000)
     fid_frames = 6 if quick else 12
     fid = fidelity(library, arm, ocps, times[:fid_frames], hand[:fid_frames], fid_n, rate,
                    seed, samples_per_step=10 if quick else 40)

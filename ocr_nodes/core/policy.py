@@ -140,13 +140,17 @@ class BatchGradient:
             self._maps[w] = compiled if compiled is not None else fun.map(w)
 
     def _plan(self, n):
+        """Split n problems into map calls: widest maps that fit, then padding <= 25 %."""
         plan, start = [], 0
-        for w in self.widths:
-            while n - start >= w:
-                plan.append((w, start, start + w))
-                start += w
-        if start < n:
-            plan.append((self.widths[-1], start, n))
+        while start < n:
+            rest = n - start
+            fits = [w for w in self.widths if w >= rest and w - rest <= max(0.25 * w, 4)]
+            if fits:
+                plan.append((min(fits), start, n))
+                break
+            w = max([w for w in self.widths if w <= rest] or [self.widths[-1]])
+            plan.append((w, start, min(n, start + w)))
+            start += w
         return plan
 
     def __call__(self, z, p):
@@ -232,7 +236,7 @@ class ChordNewton:
     """
 
     def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 max_first_step=0.5):
+                 max_first_step=2.0):
         self.ocp = ocp
         self.gradient = gradient
         self.nz = int(ocp.nz)

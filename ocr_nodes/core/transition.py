@@ -519,12 +519,14 @@ class RecedingHorizonTransition:
                     chord_count += acc.size
                 # entering a mode, or a rejected chord: start from the plan and Newton
                 # matrix of the nearest particle solved in the same mode in this step
+                rescue_start = w0.copy()
                 ei = np.flatnonzero(~ok)
                 if ei.size and np.any(ok):
                     donor = self._nearest_donors(x0, m, ok, ei)
                     has = donor >= 0
                     if np.any(has):
                         bi, dn = ei[has], donor[has]
+                        rescue_start[bi] = z[dn]
                         zb, okb, hb, _, ev = chord.solve(z[dn], params[bi], hm[dn], x0[bi],
                                                          dt, self.chord_steps)
                         gradients += ev
@@ -535,15 +537,17 @@ class RecedingHorizonTransition:
                         fresh[acc] = False
                         chord_count += acc.size
                         borrowed += acc.size
-                # still open: one exact Hessian at the warm start, then chord steps again
+                # still open: one exact Hessian at the warm start (the donor's plan where
+                # there is one), then chord steps again
                 ti = np.flatnonzero(~ok)
                 if ti.size:
-                    _, _, h = self.newton[action].derivatives(w0[ti], params[ti])
+                    _, _, h = self.newton[action].derivatives(rescue_start[ti], params[ti])
                     good = np.all(np.isfinite(h), axis=(1, 2))
                     ti, h = ti[good], h[good]
                     refreshed += ti.size
                 if ti.size:
-                    zt, okt, ht, _, ev = chord.solve(w0[ti], params[ti], modified_hessian(h),
+                    zt, okt, ht, _, ev = chord.solve(rescue_start[ti], params[ti],
+                                                     modified_hessian(h),
                                                      x0[ti], dt, self.chord_steps)
                     gradients += ev
                     acc = ti[okt]
