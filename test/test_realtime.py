@@ -86,8 +86,8 @@ def test_chord_solutions_agree_with_the_exact_solver(library, parts):
                                          transition.w_v[m], z[sel])
         assert np.all(ok)
     _, _, h = transition.newton['reach'].derivatives(z_ref, params)
-    x_new = x + np.random.default_rng(4).standard_normal(x.shape) * np.r_[[0.01] * 4,
-                                                                          [0.1] * 4]
+    noise_std = np.r_[[0.01] * 4, [0.1] * 4]
+    x_new = x + np.random.default_rng(4).standard_normal(x.shape) * noise_std
     p_new = transition._params(ocp, x_new, modes)
     chord = transition.chord['reach']
     z_c, ok, _, error, evaluations = chord.solve(z_ref, p_new, modified_hessian(h), x_new, dt,
@@ -135,8 +135,8 @@ def test_transition_uses_the_chord_tier_and_counts_its_fallbacks(library, parts)
     x1, memory, info1 = transition(x, modes, memory, dt)
     assert info1['chord_share'] == 0.0   # no Hessian in the memory yet
     assert np.all(np.isfinite(memory['hess']))
-    x2 = x1 + np.random.default_rng(8).standard_normal(x1.shape) * np.r_[[0.01] * 4,
-                                                                          [0.1] * 4]
+    noise_std = np.r_[[0.01] * 4, [0.1] * 4]
+    x2 = x1 + np.random.default_rng(8).standard_normal(x1.shape) * noise_std
     warm = transition.warm_starts(memory, modes, dt)
     x_next, mem2, info2 = transition(x2, modes, memory, dt)
     assert info2['chord_share'] >= 0.8
