@@ -144,8 +144,9 @@ class StepResult:
         Particles were re-drawn from this observation (all weights vanished or the track
         jumped).
     exact_fallback_share : float
-        Share of the receding-horizon solves of this step that failed and fell back to an
-        earlier plan (0..1).
+        Share of the receding-horizon solves of this step that the fast tiers (chord and
+        Newton, :mod:`ocr_nodes.core.transition`) did not accept and the exact solver
+        (``CubicOCP.solve_batch``) had to do (0..1).
     state_estimate : numpy.ndarray, shape (2 nq,)
         State estimate, eq. (4.10) (joint angles and velocities).
     predicted_hand_path : numpy.ndarray, shape (n, 3)

@@ -17,6 +17,16 @@ Solving, for all particles at once:
   mode starts from its lineage's last plan for that mode, or from the mode's nominal plan
   (one cold solve per mode from a reference posture, at construction). Because z is the
   final state and the duration, these are good starts from any nearby state;
+* chord tier (:class:`ocr_nodes.core.policy.ChordNewton`, the real-time path): a particle
+  whose lineage has a plan for the same mode and a Newton matrix H~ (the eigenvalue-modified
+  exact Hessian of an earlier converged plan, BFGS-updated by every later solve and carried
+  in the memory through resampling) takes chord / quasi-Newton steps z <- z - H~^-1 g(z) from
+  the shifted plan, with exact gradients of all particles in one compiled mapped call; it is
+  accepted when the error estimates of the planned state at ``dt`` (1e-6), of z (1e-3) and of
+  the projected gradient (1e-5 relative to J) are met. A particle entering a mode, or one
+  whose chord is rejected, starts from the plan and H~ of the nearest particle solved in that
+  mode in this step; if that fails too, from one fresh exact Hessian. Particles not accepted
+  go on to the Newton iterations below;
 * fast path (:class:`BatchedNewton`): a few iterations of the same projected damped Newton
   method as ``CubicOCP._minimise`` (exact Hessian, eigenvalue modification, Levenberg
   damping, Armijo acceptance, tf kept in its box), vectorised over the particles through
@@ -27,7 +37,7 @@ Solving, for all particles at once:
   evaluation failed) are solved by ``CubicOCP.solve_batch`` to its full tolerance. The share
   of particles that needed it is reported as ``fallback_share`` (``exact_fallback_share``
   of the recognizer). A failed exact solve keeps its last finite iterate, otherwise the
-  warm start.
+  warm start. Particles solved by the Newton or the exact tier get a fresh H~ at their plan.
 
 The memory (last z per mode, start state and mode of the latest plan) travels with each
 particle through resampling: the filter reorders it by ancestor.
