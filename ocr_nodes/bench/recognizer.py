@@ -105,7 +105,7 @@ def _recognizer(library, arm, ocps, n, rate, seed, exact=False):
 
 
 def _timed_run(rec, times, hand):
-    """Run a recognizer; step times and solver-tier shares of every step after the first."""
+    """Run a recognizer: results, solver-tier info and CPU time (ms) of every step."""
     tiers = []
     orig = rec.model.predict
 
@@ -115,9 +115,13 @@ def _timed_run(rec, times, hand):
         return out
 
     rec.model.predict = predict
-    results = rec.run(times, hand)
+    results, cpu_ms = [], []
+    for t, y in zip(times, np.asarray(hand, dtype=float)):
+        c0 = time.process_time()
+        results.append(rec.step(t, y))
+        cpu_ms.append(1e3 * (time.process_time() - c0))
     rec.model.predict = orig
-    return results, tiers
+    return results, tiers, cpu_ms
 
 
 def fidelity(library, arm, ocps, times, hand, n, rate, seed, samples_per_step=40):
@@ -212,10 +216,14 @@ def fidelity(library, arm, ocps, times, hand, n, rate, seed, samples_per_step=40
 
 def _row(rec, times, hand, rate):
     from ocr_nodes.core.offline_recognition import timing_stats
-    results, tiers = _timed_run(rec, times, hand)
+    results, tiers, cpu_ms = _timed_run(rec, times, hand)
     steps = [r.step_time_ms for r in results[1:]]
     stats = timing_stats(steps)
     stats['median_ms'], stats['p99_ms'] = stats['median'], stats['p99']
+    # CPU time of this process per step: the wall-clock figures include the time other
+    # processes on a shared machine hold the core
+    cpu = timing_stats(cpu_ms[1:])
+    stats['cpu_median_ms'], stats['cpu_p99_ms'] = cpu['median'], cpu['p99']
     stats['first_step_ms'] = float(steps[0]) if steps else math.nan
     stats['realtime_factor'] = (stats['median'] * 1e-3 * rate
                                 if stats['median'] is not None else math.nan)
@@ -270,6 +278,7 @@ def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
         rec = _recognizer(library, arm, ocps, n, rate, seed)
         row = _row(rec, times, hand, rate)
         return {'median_ms': row['median'], 'p99_ms': row['p99'],
+                'cpu_median_ms': row['cpu_median_ms'],
                 'fallback_share': row['fallback_share_mean']}
 
     scans = (('particles', particles, lambda v: (base_library, ocps21, v)),
@@ -303,7 +312,8 @@ def run_benchmark(args):
     dict
         Per particle count (``particles``): median/p90/p99/max step time (ms; also as
         ``median_ms``, ``p99_ms``), real-time factor, solver-tier shares, ratio to the
-        baseline (smallest count); top level: ``median_ms``, ``p99_ms`` and
+        baseline (smallest count), CPU time per step of this process (``cpu_median_ms``,
+        ``cpu_p99_ms``); top level: ``median_ms``, ``p99_ms`` and
         ``exact_fallback_share`` of the largest count, ``control_rel_rms``,
         ``posterior_tv`` and ``speedup_vs_exact`` of the fidelity segment (``fidelity``),
         the load average, and without ``quick`` the ``scaling`` table.
@@ -357,15 +367,16 @@ def _print(out, counts, rate, n_modes, build_s):
           'built in %.1f s; load average %.2f before, %.2f after' % (
               n_modes, out['frames'], rate, 1e3 / rate, build_s,
               out['load_average']['before'][0], out['load_average']['after'][0]))
-    print('%10s %10s %10s %10s %10s %12s %10s %9s %9s %9s %9s' % (
+    print('%10s %10s %10s %10s %10s %12s %10s %9s %9s %9s %9s %9s %9s' % (
         'particles', 'median ms', 'p90 ms', 'p99 ms', 'max ms', 'x frame time',
-        'vs %d' % counts[0], 'chord', 'newton', 'fallback', 'grad/sol'))
+        'vs %d' % counts[0], 'chord', 'newton', 'fallback', 'grad/sol', 'cpu med', 'cpu p99'))
     for n in counts:
         r = rows[str(n)]
-        print('%10d %10.1f %10.1f %10.1f %10.1f %12.2f %10.2f %9.3f %9.3f %9.4f %9.2f' % (
-            n, r['median'], r['p90'], r['p99'], r['max'], r['realtime_factor'],
-            r['ratio_to_baseline'], r['chord_share'], r['newton_share'],
-            r['fallback_share_mean'], r['gradients_per_solve']))
+        print('%10d %10.1f %10.1f %10.1f %10.1f %12.2f %10.2f %9.3f %9.3f %9.4f %9.2f %9.1f '
+              '%9.1f' % (n, r['median'], r['p90'], r['p99'], r['max'], r['realtime_factor'],
+                         r['ratio_to_baseline'], r['chord_share'], r['newton_share'],
+                         r['fallback_share_mean'], r['gradients_per_solve'],
+                         r['cpu_median_ms'], r['cpu_p99_ms']))
     f = out['fidelity']
     print('fidelity (%d particles, %d frames, same seed and data): control rel. RMS %.2e '
           '(max %.2e, exact re-solves converged %.3f); posterior TV max %.4f (mean %.4f); '
@@ -377,5 +388,6 @@ def _print(out, counts, rate, n_modes, build_s):
         for name, scan in out['scaling'].items():
             print('scaling in %s (growth exponent %.2f):' % (name, scan['growth_exponent']))
             for r in scan['rows']:
-                print('  %8d  median %8.1f ms  p99 %8.1f ms  fallback %.4f' % (
-                    r['size'], r['median_ms'], r['p99_ms'], r['fallback_share']))
+                print('  %8d  median %8.1f ms  p99 %8.1f ms  cpu median %8.1f ms  fallback '
+                      '%.4f' % (r['size'], r['median_ms'], r['p99_ms'], r['cpu_median_ms'],
+                                r['fallback_share']))
