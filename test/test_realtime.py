@@ -48,7 +48,7 @@ def _plans(transition, n, seed, noise=(0.01, 0.1)):
 def test_batch_gradient_matches_the_problem_derivatives(parts):
     _, ocps, transition = parts
     ocp = ocps['reach']
-    x, _, z, params = _plans(transition, 37, seed=0)   # 37: maps of 32 and 4 plus padding
+    x, _, z, params = _plans(transition, 37, seed=0)   # 37: one padded map
     z = z + 0.02 * np.random.default_rng(1).standard_normal(z.shape)
     grad = BatchGradient(ocp)
     j, g = grad(z, params)

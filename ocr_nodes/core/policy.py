@@ -112,13 +112,15 @@ class BatchGradient:
         Problem whose SX objective ``f_objective(z, p)`` (eq. (2.3)) is differentiated.
     widths : tuple of int
         Widths of the mapped functions (built once); a batch is split into the widest maps
-        that fit, the rest padded to the narrowest.
+        that fit, the rest padded. Each width is one compilation (about 3 s for the 3D arm
+        at M = 21, repeated for every new arm, i.e. subject height); one width of 64 costs
+        little padding.
     use_compiler : bool
         Compile the gradient to C (else CasADi's virtual machine).
 
     """
 
-    def __init__(self, ocp, widths=(256, 32, 4), use_compiler=True):
+    def __init__(self, ocp, widths=(64,), use_compiler=True):
         self.nz = int(ocp.nz)
         self.n_params = int(ocp.n_params)
         z = ca.SX.sym('z', self.nz)
