@@ -87,7 +87,10 @@ class RecognizerConfig:
         Newton systems well conditioned there.
     fast_iterations : int
         Batched Newton iterations per step before the exact per-particle fallback
-        (:mod:`ocr_nodes.core.transition`).
+        (:mod:`ocr_nodes.core.transition`; the Newton tier runs only for the particles the
+        chord tier did not accept). 20 rather than 8: at 7 Hz, 1000 particles, the exact
+        share drops from 4.3 % to 0.1 % of the solves and the median step from 229 to
+        155 ms (``ocr bench recognizer``); 0 = every solve exact.
     path_points : int
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
@@ -114,7 +117,7 @@ class RecognizerConfig:
     init_angle_std: float = 0.02
     horizon_points: int = 21
     tf_min_s: float = 0.1
-    fast_iterations: int = 8
+    fast_iterations: int = 20
     path_points: int = 20
     path_horizon_s: float = 1.5
 
