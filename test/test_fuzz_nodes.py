@@ -161,19 +161,23 @@ def _by_stamp(posts, body='0'):
 def test_junk_is_rejected_counted_and_never_moves_the_filter(ros_env, rclpy_context):
     clean = _clean_messages()
     a = Session(ros_env, 'fuzz_clean')
-    a.send(clean)
-    a.spin_until(lambda: len(a.posts) >= N_CLEAN, 90)
-    codes_a = a.close()
+    try:
+        a.send(clean)
+        a.spin_until(lambda: len(a.posts) >= N_CLEAN, 90)
+    finally:
+        codes_a = a.close()
     b = Session(ros_env, 'fuzz_dirty')
-    for k, m in enumerate(clean):
-        b.send([m])
-        if 0 < k < N_CLEAN - 1:
-            b.send(_junk(m, clean[k + 1]))
-    b.spin_until(lambda: len(_by_stamp(b.posts)) >= N_CLEAN, 90)
-    b.spin(0.6)
-    assert b.ingest.poll() is None and b.recognizer.poll() is None, 'a node died on junk'
-    rec, ing = b.counts('recognizer: frames'), b.counts('skeleton_ingest')
-    codes_b = b.close()
+    try:
+        for k, m in enumerate(clean):
+            b.send([m])
+            if 0 < k < N_CLEAN - 1:
+                b.send(_junk(m, clean[k + 1]))
+        b.spin_until(lambda: len(_by_stamp(b.posts)) >= N_CLEAN, 90)
+        b.spin(0.6)
+        assert b.ingest.poll() is None and b.recognizer.poll() is None, 'a node died on junk'
+        rec, ing = b.counts('recognizer: frames'), b.counts('skeleton_ingest')
+    finally:
+        codes_b = b.close()
     assert codes_a == (0, 0) and codes_b == (0, 0), (codes_a, codes_b)
     ref, got = _by_stamp(a.posts), _by_stamp(b.posts)
     assert set(ref) == set(got) and len(ref) == N_CLEAN

@@ -37,13 +37,13 @@ def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rcl
          '-p', f'seed:={SEED}', '-p', f'height:={HEIGHT}', '-p', 'input_reliable:=true',
          '-p', 'input_queue_depth:=5000'],
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    node = rclpy.create_node('e2e_listener')
-    posts = []
-    node.create_subscription(ModePosterior, 'mode_posterior', posts.append, 5000)
-    frames = offline['frames']
-    n_frames = len(frames['t'])
     player = None
     try:
+        node = rclpy.create_node('e2e_listener')
+        posts = []
+        node.create_subscription(ModePosterior, 'mode_posterior', posts.append, 5000)
+        frames = offline['frames']
+        n_frames = len(frames['t'])
         deadline = time.monotonic() + 60
         while node.count_publishers('mode_posterior') < 1 and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
@@ -56,9 +56,13 @@ def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rcl
             rclpy.spin_once(node, timeout_sec=0.05)
         assert player.wait(timeout=60) == 0
     finally:
-        node.destroy_node()
-        rec.send_signal(signal.SIGINT)
-        rec.wait(timeout=20)
+        for proc in (rec, player):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
     assert len(posts) == n_frames, f'{len(posts)} posteriors for {n_frames} frames'
     online = np.array([p.probabilities for p in posts])
     ref = np.array(frames['probabilities'])

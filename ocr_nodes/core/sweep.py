@@ -568,8 +568,10 @@ def _map_tasks(tasks, jobs, spec, solver_factory):
         for task in tasks:
             yield _worker_solve(task)
         return
-    method = 'fork' if 'fork' in multiprocessing.get_all_start_methods() else 'spawn'
-    ctx = multiprocessing.get_context(method)
+    # never plain fork: a process that already runs threads (DDS, BLAS, a ROS node in the
+    # same interpreter) can deadlock in a forked child; forkserver children start clean
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context('forkserver' if 'forkserver' in methods else 'spawn')
     with ctx.Pool(jobs, initializer=_worker_init, initargs=(spec, solver_factory)) as pool:
         yield from pool.imap_unordered(_worker_solve, tasks, chunksize=1)
 
