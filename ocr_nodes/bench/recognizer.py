@@ -97,10 +97,17 @@ def plan_controls(ocp, arm, x0, z, dt, n_times=3):
     return np.stack(out)
 
 
+#: chord steps of the fast filter measured here (``--chord-steps``; None = the default)
+_CHORD_STEPS = [None]
+
+
 def _recognizer(library, arm, ocps, n, rate, seed, exact=False):
     from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    chord = _CHORD_STEPS[0]
     cfg = RecognizerConfig(n_particles=int(n), nominal_rate_hz=rate,
-                           fast_iterations=0 if exact else RecognizerConfig.fast_iterations)
+                           fast_iterations=0 if exact else RecognizerConfig.fast_iterations,
+                           chord_steps=(RecognizerConfig.chord_steps if chord is None
+                                        else int(chord)))
     return Recognizer(library, cfg, np.random.default_rng(seed), arm=arm, ocps=ocps)
 
 
@@ -305,7 +312,8 @@ def run_benchmark(args):
     args : argparse.Namespace
         ``particles`` (list of counts, default 100 1000), ``rate`` (Hz, default 30),
         ``modes`` (default 4), ``seed``, ``quick`` (fewer frames, no scaling table),
-        ``json``.
+        ``json``, ``chord_steps`` (the chord tier of the transition; None = the recognizer's
+        default, which is off).
 
     Returns
     -------
@@ -319,6 +327,7 @@ def run_benchmark(args):
         the load average, and without ``quick`` the ``scaling`` table.
 
     """
+    _CHORD_STEPS[0] = getattr(args, 'chord_steps', None)
     from ocr_nodes.core.recognizer import _build_arm, build_ocps
     counts = sorted(getattr(args, 'particles', None) or [100, 1000])
     rate = float(getattr(args, 'rate', 30.0) or 30.0)

@@ -22,6 +22,9 @@ def add_arguments(parser):
     parser.add_argument('--rate', type=float, default=30.0, help='recognizer: frame rate, Hz')
     parser.add_argument('--modes', type=int, default=4, help='recognizer: number of modes')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--chord-steps', type=int, default=None,
+                        help='recognizer: chord (quasi-Newton) tier steps, 16 = on; '
+                             'default: the recognizer default (off)')
     parser.add_argument('--duration', type=float, default=None,
                         help='soak: seconds of stream (default 600; 60 with --quick)')
     parser.add_argument('--sample-s', type=float, default=None,

@@ -6,13 +6,19 @@ frame is processed as it arrives, with per-body memory so that joint angles stay
 (the inverse kinematics picks the angle set nearest the previous frame's, thesis appendix A)
 and joint velocities come from consecutive frames. The body frame is the thesis's (sec.
 3.2): x forward, y to the body's left, z up, origin at the shoulder of the modelled arm.
+
+The heading (the body's left, from the shoulder line) is low-pass filtered over time
+(exponential forgetting with time constant ``heading_time_constant_s``): a per-frame heading
+from two noisy shoulder points 0.35 m apart wobbles by degrees, which at arm's length is
+centimetres of extra observation noise; the thesis fixed the frame per recording (sec. 3.2),
+and ``ocr fit`` uses one heading per segment. The origin follows the shoulder every frame.
 """
 from dataclasses import dataclass
 import zlib
 
 import numpy as np
 
-from ocr_nodes.core.bodyframe import arm_points, body_frame
+from ocr_nodes.core.bodyframe import arm_points, body_frame, BodyFrame
 from ocr_nodes.core.ik import ik_arm3d, Q_REF_3D
 
 
@@ -81,17 +87,39 @@ class ArmIngest:
         'r' or 'l': the arm modelled
     up
         the tracker frame's upward vertical
+    heading_time_constant_s
+        time constant of the heading filter (s); 0 = a new heading every frame
 
     """
 
-    def __init__(self, side='r', up=(0.0, 0.0, 1.0)):
+    def __init__(self, side='r', up=(0.0, 0.0, 1.0), heading_time_constant_s=2.0):
         self.side = side
         self.up = tuple(float(u) for u in up)
+        self.heading_tau = float(heading_time_constant_s)
         self.previous = {}
+        self.heading = {}
+
+    def _filtered_frame(self, body_id, stamp, bf):
+        """Blend this frame's heading into the body's filtered heading; return the frame."""
+        rot = bf.rotation[0]
+        left, up = rot[1], rot[2]
+        prev = self.heading.get(body_id)
+        if prev is not None and self.heading_tau > 0 and stamp > prev[0]:
+            a = np.exp(-(stamp - prev[0]) / self.heading_tau)
+            blend = a * prev[1] + (1.0 - a) * left
+            blend -= np.dot(blend, up) * up
+            norm = np.linalg.norm(blend)
+            if norm > 1e-9:
+                left = blend / norm
+        self.heading[body_id] = (stamp, left)
+        rotation = np.stack([np.cross(left, up), left, up])
+        return BodyFrame(rotation=rotation[None], origin=bf.origin, source=bf.source,
+                         side=bf.side)
 
     def forget(self, body_id):
         """Drop a body's memory (it left the scene)."""
         self.previous.pop(body_id, None)
+        self.heading.pop(body_id, None)
 
     def process(self, frame):
         """
@@ -105,7 +133,8 @@ class ArmIngest:
         if not frame.has(f'{s}_shoulder', f'{s}_elbow', hand_name):
             return None
         joints = {n: np.asarray(p, dtype=float)[None, :] for n, p in frame.joints.items()}
-        bf = body_frame(joints, side=s, up=self.up, per_frame=True)
+        bf = self._filtered_frame(frame.body_id, frame.stamp,
+                                  body_frame(joints, side=s, up=self.up, per_frame=True))
         pts, _ = arm_points(joints, side=s, frame=bf)
         elbow, hand = pts['elbow'][0], pts[hand_name.split('_', 1)[1]][0]
         prev = self.previous.get(frame.body_id)

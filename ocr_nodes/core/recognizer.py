@@ -91,6 +91,13 @@ class RecognizerConfig:
         chord tier did not accept). 20 rather than 8: at 7 Hz, 1000 particles, the exact
         share drops from 4.3 % to 0.1 % of the solves and the median step from 229 to
         155 ms (``ocr bench recognizer``); 0 = every solve exact.
+    chord_steps : int
+        Quasi-Newton (chord) steps of the fastest tier of the transition; 0 (default) turns
+        that tier off. It is 3-4x faster and agrees with exact solves over a few frames
+        (``ocr bench recognizer``: posterior TV <= 0.006), but over whole 30 s streams with
+        1000 particles its small differences were amplified by resampling into tracking
+        losses (frame accuracy 80-87 % against 96 % without it, seeds 0 and 1 on
+        bags/demo_reach_30hz), so it stays opt-in until that is understood.
     path_points : int
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
@@ -118,6 +125,7 @@ class RecognizerConfig:
     horizon_points: int = 21
     tf_min_s: float = 0.1
     fast_iterations: int = 20
+    chord_steps: int = 0
     path_points: int = 20
     path_horizon_s: float = 1.5
 
@@ -423,7 +431,8 @@ class Recognizer:
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
         self.transition = RecedingHorizonTransition(self.ocps, library, reference,
-                                                    fast_iterations=cfg.fast_iterations)
+                                                    fast_iterations=cfg.fast_iterations,
+                                                    chord_steps=cfg.chord_steps)
         tau = cfg.mean_dwell_steps or library.mean_dwell_steps
         self.model = ArmSwitchingModel(self.arm, self.transition,
                                        library.switching_matrix(tau), cfg)
