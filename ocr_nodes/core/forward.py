@@ -277,7 +277,7 @@ def cache_dir():
     return path
 
 
-def compile_function(fun, directory=None, compiler=None):
+def compile_function(fun, directory=None, compiler=None, flags=None, key_extra=''):
     """
     Compile a CasADi Function to a shared library (cached by source hash) and load it.
 
@@ -289,6 +289,10 @@ def compile_function(fun, directory=None, compiler=None):
         Cache directory (default :func:`cache_dir`).
     compiler : str, optional
         C compiler executable (default ``$CC`` or ``gcc``/``cc`` found on PATH).
+    flags : tuple of str, optional
+        Compiler flags (default ``COMPILER_FLAGS``).
+    key_extra : str, optional
+        Extra text for the cache key (e.g. the CPU model for ``-march=native`` builds).
 
     Returns
     -------
@@ -300,12 +304,13 @@ def compile_function(fun, directory=None, compiler=None):
     compiler = compiler or os.environ.get('CC') or shutil.which('gcc') or shutil.which('cc')
     if not compiler:
         return None
+    flags = COMPILER_FLAGS if flags is None else tuple(flags)
     name = fun.name()
     gen = ca.CodeGenerator(name + '.c', {'with_header': False})
     gen.add(fun)
     source = gen.dump()
-    key = hashlib.sha1('\n'.join([source, ca.__version__, compiler, *COMPILER_FLAGS])
-                       .encode()).hexdigest()[:20]
+    parts = [source, ca.__version__, compiler, *([key_extra] if key_extra else []), *flags]
+    key = hashlib.sha1('\n'.join(parts).encode()).hexdigest()[:20]
     directory = directory or cache_dir()
     library = os.path.join(directory, f'{name}_{key}.so')
     try:
@@ -316,7 +321,7 @@ def compile_function(fun, directory=None, compiler=None):
                 with open(src, 'w') as handle:
                     handle.write(source)
                 out = os.path.join(tmp, name + '.so')
-                subprocess.run([compiler, *COMPILER_FLAGS, src, '-o', out, '-lm'], check=True,
+                subprocess.run([compiler, *flags, src, '-o', out, '-lm'], check=True,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=300)
                 os.replace(out, library)
         return ca.external(name, library)

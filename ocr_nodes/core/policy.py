@@ -28,17 +28,12 @@ otherwise the caller falls back to full Newton iterations with exact Hessians an
 those, to the exact solver. Gradients of all particles are evaluated by one compiled CasADi
 function mapped over the batch (generated C, ``-O3``).
 """
-import hashlib
-import os
 import platform
-import shutil
-import subprocess
-import tempfile
 
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.forward import cache_dir
+from ocr_nodes.core.forward import compile_function
 
 #: flags of the compiled batch gradients (the per-point code of forward.py uses -O1);
 #: -march=native code is cached under a key that includes the CPU model
@@ -60,6 +55,9 @@ def compile_fast(fun, directory=None, flags=FAST_FLAGS):
     """
     Compile a CasADi Function to C with optimisation flags (cached by source hash) and load it.
 
+    :func:`ocr_nodes.core.forward.compile_function` with ``flags`` and the CPU model in the
+    cache key (``-march=native`` code must not be reused on another processor).
+
     Parameters
     ----------
     fun : casadi.Function
@@ -75,31 +73,7 @@ def compile_fast(fun, directory=None, flags=FAST_FLAGS):
         The compiled function, or None without a working C compiler.
 
     """
-    compiler = os.environ.get('CC') or shutil.which('gcc') or shutil.which('cc')
-    if not compiler:
-        return None
-    name = fun.name()
-    gen = ca.CodeGenerator(name + '.c', {'with_header': False})
-    gen.add(fun)
-    source = gen.dump()
-    key = hashlib.sha1('\n'.join([source, ca.__version__, compiler, _cpu_model(), *flags])
-                       .encode()).hexdigest()[:20]
-    directory = directory or cache_dir()
-    library = os.path.join(directory, f'{name}_{key}.so')
-    try:
-        if not os.path.exists(library):
-            os.makedirs(directory, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=directory) as tmp:
-                src = os.path.join(tmp, name + '.c')
-                with open(src, 'w') as handle:
-                    handle.write(source)
-                out = os.path.join(tmp, name + '.so')
-                subprocess.run([compiler, *flags, src, '-o', out, '-lm'], check=True,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=300)
-                os.replace(out, library)
-        return ca.external(name, library)
-    except (OSError, subprocess.SubprocessError, RuntimeError):
-        return None
+    return compile_function(fun, directory=directory, flags=flags, key_extra=_cpu_model())
 
 
 class BatchGradient:
