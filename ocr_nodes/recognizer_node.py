@@ -66,11 +66,6 @@ class RecognizerNode(Node):
                                     'a body unseen this long is dropped (s)')
         min_interval = declare(self, 'min_interval', 0.01,
                                'frames of a body closer than this are dropped as bursts (s)')
-        depth = declare(self, 'input_queue_depth', 5,
-                        'skeleton subscription depth (large + input_reliable for replay)')
-        reliable = declare(self, 'input_reliable', False,
-                           'reliable skeleton subscription (replay without loss) instead '
-                           'of best-effort sensor-data QoS')
         period = declare(self, 'diagnostics_period', 1.0, 'period of /diagnostics (s)')
         self.library = load_library(path or default_library_path())
         self.config = RecognizerConfig(
@@ -90,8 +85,7 @@ class RecognizerNode(Node):
         self.ingest = ArmIngest(side=s)
         self.bodies = {}
         self.stats = {}
-        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton,
-                                 input_qos(depth, reliable))
+        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton, input_qos(self))
         self.post_pub = self.create_publisher(ModePosterior, 'mode_posterior', 100)
         self.marker_pub = self.create_publisher(MarkerArray, 'recognizer/markers', 10)
         self.state_pubs = {}

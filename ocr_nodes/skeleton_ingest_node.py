@@ -35,8 +35,18 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 
-def input_qos(depth, reliable):
-    """Return the QoS of tracker input: sensor-data (best effort) or reliable for replay."""
+def input_qos(node):
+    """
+    Declare the input QoS parameters and return the QoS of the tracker input.
+
+    Sensor-data QoS (best effort, depth 5) for live streams; ``input_reliable`` with a large
+    ``input_queue_depth`` replays bags without loss.
+    """
+    depth = declare(node, 'input_queue_depth', 5,
+                    'skeleton subscription depth (large + input_reliable for replay)')
+    reliable = declare(node, 'input_reliable', False,
+                       'reliable skeleton subscription (replay without loss) instead '
+                       'of best-effort sensor-data QoS')
     if not reliable and depth == qos_profile_sensor_data.depth:
         return qos_profile_sensor_data
     return QoSProfile(depth=int(depth), history=HistoryPolicy.KEEP_LAST,
@@ -75,11 +85,6 @@ class SkeletonIngestNode(Node):
                                'frames of a body closer than this are dropped as bursts (s)')
         self.body_timeout = declare(self, 'body_timeout', 5.0,
                                     'a body unseen this long is forgotten (s)')
-        depth = declare(self, 'input_queue_depth', 5,
-                        'skeleton subscription depth (large + input_reliable for replay)')
-        reliable = declare(self, 'input_reliable', False,
-                           'reliable skeleton subscription (replay without loss) instead '
-                           'of best-effort sensor-data QoS')
         period = declare(self, 'diagnostics_period', 1.0, 'period of /diagnostics (s)')
         if self.side not in ('r', 'l'):
             raise ValueError(f'parameter side must be "r" or "l", not {self.side!r}')
@@ -95,8 +100,7 @@ class SkeletonIngestNode(Node):
         self.names = arm_joint_names(s)
         self.pubs = {}
         self.last_seen = {}
-        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton,
-                                 input_qos(depth, reliable))
+        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton, input_qos(self))
         if marker_topic:
             self.create_subscription(MarkerArray, marker_topic, self.on_markers,
                                      qos_profile_sensor_data)
