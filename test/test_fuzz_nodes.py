@@ -166,21 +166,23 @@ def test_junk_is_rejected_counted_and_never_moves_the_filter(ros_env, rclpy_cont
         a.spin_until(lambda: len(a.posts) >= N_CLEAN, 90)
     finally:
         codes_a = a.close()
+    ref = _by_stamp(a.posts)     # frames the filter updated on (outliers in the bag are not)
+    assert len(ref) >= N_CLEAN - 3
     b = Session(ros_env, 'fuzz_dirty')
     try:
         for k, m in enumerate(clean):
             b.send([m])
             if 0 < k < N_CLEAN - 1:
                 b.send(_junk(m, clean[k + 1]))
-        b.spin_until(lambda: len(_by_stamp(b.posts)) >= N_CLEAN, 90)
+        b.spin_until(lambda: len(_by_stamp(b.posts)) >= len(ref), 90)
         b.spin(0.6)
         assert b.ingest.poll() is None and b.recognizer.poll() is None, 'a node died on junk'
         rec, ing = b.counts('recognizer: frames'), b.counts('skeleton_ingest')
     finally:
         codes_b = b.close()
     assert codes_a == (0, 0) and codes_b == (0, 0), (codes_a, codes_b)
-    ref, got = _by_stamp(a.posts), _by_stamp(b.posts)
-    assert set(ref) == set(got) and len(ref) == N_CLEAN
+    got = _by_stamp(b.posts)
+    assert set(ref) == set(got)
     for key in ref:
         np.testing.assert_allclose(got[key], ref[key], atol=1e-12, err_msg=str(key))
     n = N_CLEAN - 2
