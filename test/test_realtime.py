@@ -117,11 +117,16 @@ def test_vectorised_path_check_equals_the_per_particle_one(parts):
     _, ocps, transition = parts
     x, _, z, _ = _plans(transition, 25, seed=5, noise=(0.3, 3.0))
     z = z + np.random.default_rng(6).standard_normal(z.shape) * 2.0
-    chord = ChordNewton(ocps['reach'], BatchGradient(ocps['reach']))
+    ocp = ocps['reach']
+    chord = ChordNewton(ocp, BatchGradient(ocp))
     a = chord.path_violation(z, x)
-    b = transition.newton['reach'].path_violation(z, x)
+    # reference: the problem's own constraints, one particle at a time
+    b = np.array([max(0.0, -float(np.min(ocp.path.constraints(zi, xi,
+                                                              *ocp.path_bounds_for(xi)))))
+                  for zi, xi in zip(z, x)])
     assert np.any(a > 0.0)   # the perturbation violates some bounds
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(transition.newton['reach'].path_violation(z, x), a)
 
 
 def test_transition_uses_the_chord_tier_and_counts_its_fallbacks(library, parts):

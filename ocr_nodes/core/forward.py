@@ -927,17 +927,19 @@ class CubicOCP:
         Parameters
         ----------
         x0 : numpy.ndarray
-            (2 nq,) start state.
+            (2 nq,) start state, or (N, 2 nq) start states.
 
         Returns
         -------
         tuple
-            (lo, hi, vmax), each (nq,): the joint bounds widened by 0.05 rad beyond a start
-            angle outside them, and qd_bound widened beyond a faster start velocity.
+            (lo, hi, vmax), each (nq,) (or (N, nq)): the joint bounds widened by 0.05 rad
+            beyond a start angle outside them, and qd_bound widened beyond a faster start
+            velocity.
 
         """
         nq = self.nq
-        q0, qd0 = x0[:nq], x0[nq:2 * nq]
+        x0 = np.asarray(x0, dtype=float)
+        q0, qd0 = x0[..., :nq], x0[..., nq:2 * nq]
         lo = np.minimum(self.z_lower[:nq], q0 - 0.05)
         hi = np.maximum(self.z_upper[:nq], q0 + 0.05)
         vmax = np.maximum(self.qd_bound, np.abs(qd0) + 0.05)

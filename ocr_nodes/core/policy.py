@@ -76,6 +76,42 @@ def compile_fast(fun, directory=None, flags=FAST_FLAGS):
     return compile_function(fun, directory=directory, flags=flags, key_extra=_cpu_model())
 
 
+def path_violation(ocp, z, x0):
+    """
+    Largest violation of a problem's interior path bounds, for many plans at once.
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (its ``path`` basis and ``path_bounds_for``).
+    z : numpy.ndarray, shape (N, nz)
+        Decision vectors.
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+        ``max(0, -min c)`` over the constraints ``c >= 0`` of ``CubicOCP.path`` (joint-angle
+        and joint-speed bounds at the interior grid points, relaxed to contain the start
+        state by ``CubicOCP.path_bounds_for``); zeros when the problem has no path bounds.
+
+    """
+    path = getattr(ocp, 'path', None)
+    if path is None or not hasattr(ocp, 'path_bounds_for'):
+        return np.zeros(z.shape[0])
+    nq = (z.shape[1] - 1) // 2
+    lo, hi, vmax = (b[:, None, :] for b in ocp.path_bounds_for(x0))
+    tf = np.exp(z[:, -1])[:, None, None]
+    q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
+    d = z[:, None, :nq] - q0
+    qdf = z[:, None, nq:2 * nq]
+    q = q0 + path.h1[None] * d + tf * (qd0 * path.h2[None] + qdf * path.h3[None])
+    qd = path.dh1[None] * d / tf + qd0 * path.dh2[None] + qdf * path.dh3[None]
+    worst = np.min(np.stack([q - lo, hi - q, vmax - qd, vmax + qd]), axis=(0, 2, 3))
+    return np.maximum(0.0, -worst)
+
+
 class BatchGradient:
     """
     Objective and gradient of many cubic problems in one mapped compiled call.
@@ -239,39 +275,8 @@ class ChordNewton:
         return trial, trial - z, g * free
 
     def path_violation(self, z, x0):
-        """
-        Largest violation of the interior path bounds of ``CubicOCP`` (vectorised).
-
-        Parameters
-        ----------
-        z : numpy.ndarray, shape (N, nz)
-            Decision vectors.
-        x0 : numpy.ndarray, shape (N, 2 nq)
-            Start states.
-
-        Returns
-        -------
-        numpy.ndarray, shape (N,)
-            ``max(0, -min c)`` over the joint-angle and joint-speed bounds at the interior
-            grid points, relaxed to contain the start state as ``CubicOCP.path_bounds_for``.
-
-        """
-        ocp, nq = self.ocp, self.nq
-        path = ocp.path
-        q0, qd0 = x0[:, :nq], x0[:, nq:2 * nq]
-        lo = np.minimum(self.lower[:nq], q0 - 0.05)[:, None, :]
-        hi = np.maximum(self.upper[:nq], q0 + 0.05)[:, None, :]
-        vmax = np.maximum(ocp.qd_bound, np.abs(qd0) + 0.05)[:, None, :]
-        tf = np.exp(z[:, -1])[:, None, None]
-        d = z[:, None, :nq] - q0[:, None, :]
-        qdf = z[:, None, nq:2 * nq]
-        q = q0[:, None, :] + path.h1[None] * d + tf * (qd0[:, None, :] * path.h2[None]
-                                                       + qdf * path.h3[None])
-        qd = path.dh1[None] * d / tf + qd0[:, None, :] * path.dh2[None] + qdf * path.dh3[None]
-        worst = np.minimum(np.minimum(np.min(q - lo, axis=(1, 2)), np.min(hi - q, axis=(1, 2))),
-                           np.minimum(np.min(vmax - qd, axis=(1, 2)),
-                                      np.min(vmax + qd, axis=(1, 2))))
-        return np.maximum(0.0, -worst)
+        """Largest violation of the interior path bounds (see :func:`path_violation`)."""
+        return path_violation(self.ocp, z, x0)
 
     def _states(self, x0, z, dt):
         return self.ocp.state_at(x0, z, float(dt))

@@ -47,7 +47,7 @@ import time
 
 import numpy as np
 
-from ocr_nodes.core.policy import BatchGradient, ChordNewton, modified_hessian
+from ocr_nodes.core.policy import BatchGradient, ChordNewton, modified_hessian, path_violation
 
 
 class BatchedNewton:
@@ -156,40 +156,8 @@ class BatchedNewton:
         return np.clip(z, self.lower, self.upper)
 
     def path_violation(self, z, x0):
-        """
-        Largest violation of the problem's interior path bounds (0 when feasible).
-
-        Parameters
-        ----------
-        z : numpy.ndarray, shape (N, nz)
-            Decision vectors.
-        x0 : numpy.ndarray, shape (N, 2 nq)
-            Start states.
-
-        Returns
-        -------
-        numpy.ndarray, shape (N,)
-            ``max(0, -min c)`` over the constraints ``c >= 0`` of ``CubicOCP.path``
-            (joint-angle and joint-speed bounds at the interior grid points, relaxed to
-            contain the start state by ``CubicOCP.path_bounds_for``); zeros when the
-            problem has no path bounds.
-
-        """
-        path = getattr(self.ocp, 'path', None)
-        if path is None or not hasattr(self.ocp, 'path_bounds_for'):
-            return np.zeros(z.shape[0])
-        nq = (self.nz - 1) // 2
-        bounds = [self.ocp.path_bounds_for(row) for row in x0]
-        lo, hi, vmax = (np.array([b[k] for b in bounds], dtype=float)[:, None, :]
-                        for k in range(3))
-        tf = np.exp(z[:, -1])[:, None, None]
-        q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
-        d = z[:, None, :nq] - q0
-        qdf = z[:, None, nq:2 * nq]
-        q = q0 + path.h1[None] * d + tf * (qd0 * path.h2[None] + qdf * path.h3[None])
-        qd = path.dh1[None] * d / tf + qd0 * path.dh2[None] + qdf * path.dh3[None]
-        worst = np.min(np.stack([q - lo, hi - q, vmax - qd, vmax + qd]), axis=(0, 2, 3))
-        return np.maximum(0.0, -worst)
+        """Largest violation of the interior path bounds (see :func:`policy.path_violation`)."""
+        return path_violation(self.ocp, z, x0)
 
     def solve(self, z0, p, iterations=4, state_tol=1e-3, x0=None, dt=None, gtol=1e-8,
               max_backtracks=8):
