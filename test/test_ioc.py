@@ -183,6 +183,27 @@ def test_ml_method_noise_free_equals_truth_and_noisy_recovers_wp(reach):
     assert abs(noisy.log10_wp - 3.0) < 0.6          # spread at 1 cm noise: see report-ioc
 
 
+def test_ml_punch_refits_on_the_branch_the_forward_model_predicts(punch):
+    # Table 3.6's (10^4, 10^3): the optimal punch ends with both joint velocities at -qd_max;
+    # the linear estimate (and the local fit from it) explains the same motion to < 1 um
+    # with weights (~10^2.5, 10^1.5) at which that motion is only a local optimum (the
+    # forward model predicts the +qd_max branch there). The global check must catch that
+    # and refit on the predicted branch.
+    arm, ocp, _ = punch
+    sol, fit, target = forward_cubic(ocp, 'punch', 4.0, 3.0)
+    assert np.all(sol.z[2:4] < 0.0)
+    track, hold = track_of(arm, fit, rate=60.0)
+    target3 = [target[0], 0.0, target[1]]
+    common = {'start': hold, 'end': hold + fit.tf, 'method': 'ml'}
+    local = fit_track(track, 'punch', target3, *PUNCH_SUBJECT, **common,
+                      ml_options={'global_check': False})
+    assert abs(local.log10_wp - 4.0) > 0.5            # the wrong branch
+    res = fit_track(track, 'punch', target3, *PUNCH_SUBJECT, **common)   # checked default
+    assert res.extra['ml']['globally_optimal'] is True
+    assert res.extra['ml']['restarts'] >= 1
+    assert abs(res.log10_wp - 4.0) < 0.02 and abs(res.log10_wv - 3.0) < 0.02
+
+
 def test_identifiability_flag_when_the_hand_ends_on_the_target(reach):
     arm, ocp, _ = reach
     sol, fit, _ = forward_cubic(ocp, 'reach', 3.0, 2.0)

@@ -411,7 +411,11 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
         Body-frame arm points of the frames (direction observations for the cubic fits);
         without them the directions are computed from ``q``.
     ml_options : dict, optional
-        Keyword arguments of :meth:`ocr_nodes.core.ioc.CubicIOC.refine`.
+        Keyword arguments of :meth:`ocr_nodes.core.ioc.CubicIOC.refine`. By default
+        ``global_check`` is on for the punch (its terminal joint velocities sit at their
+        bounds, on either side, so its forward problem has competing local optima: Table 3.6's
+        (10^4, 10^3) is fitted on the wrong branch without the check) and off for the reach
+        (one optimum over Table 3.1; the check's multi-start solve would cost ~20 ms).
 
     Returns
     -------
@@ -468,7 +472,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
             extra['active_bounds'] = list(est.extra.get('active_bounds', []))
             extra['cubic_rms'] = cfit.rms.tolist()
             if method == 'ml':
-                opts = dict(ml_options or {})
+                opts = {'global_check': action == 'punch', **(ml_options or {})}
                 fit_ml, psi, info = cubic.refine(t, dirs, cfit, target, [est.w_p, est.w_v],
                                                  **opts)
                 if info['failed']:

@@ -1048,6 +1048,30 @@ class CubicOCP:
 
         """
         t_start = time.perf_counter()
+        z, _, ok, status, iters, kkt, n_starts = self.solve_z(x0, target, w_p, w_v, warm,
+                                                              starts, n_random, rng)
+        solve_ms = 1e3 * (time.perf_counter() - t_start)
+        return self.solution(x0, target, w_p, w_v, z, success=ok, message=status,
+                             solve_ms=solve_ms, iterations=iters, kkt=kkt, starts=n_starts)
+
+    def solve_z(self, x0, target, w_p, w_v, warm=None, starts=None, n_random=0, rng=None):
+        """
+        Solve as :meth:`solve` but return only the decision vector and the solver report.
+
+        For callers that solve many times and need z only (the inverse fit of ch. 3): no
+        grid trajectory, hand path or cost terms are built.
+
+        Parameters
+        ----------
+        x0, target, w_p, w_v, warm, starts, n_random, rng
+            As for :meth:`solve`.
+
+        Returns
+        -------
+        tuple
+            (z (nz,), J, success, message, iterations, kkt, starts).
+
+        """
         p = self.params_vector(x0, target, w_p, w_v)
         if warm is not None:
             candidates = np.asarray(warm, dtype=float).reshape(1, self.nz)
@@ -1067,11 +1091,7 @@ class CubicOCP:
             if best is None or key < best[0]:
                 best = (key, z, j, kkt, iters, status)
         _, z, j, kkt, iters, status = best
-        ok = status == 'converged'
-        solve_ms = 1e3 * (time.perf_counter() - t_start)
-        return self.solution(x0, target, w_p, w_v, z, success=ok, message=status,
-                             solve_ms=solve_ms, iterations=iters, kkt=kkt,
-                             starts=len(candidates))
+        return z, j, status == 'converged', status, iters, kkt, len(candidates)
 
     def solve_batch(self, X0, target, w_p, w_v, warm=None, max_iter=None):
         """

@@ -1107,6 +1107,30 @@ class CubicIOC:
             self._ocp = CubicOCP(self.arm, self.action, M=self.n_points)
         return self._ocp
 
+    def _cold_solve(self, x0, target, w_p, w_v):
+        """
+        Multi-start forward solve, its starts run on a coarse grid, polished on the fine one.
+
+        The solver's starting guesses are solved on the 21-point grid of the recognizer
+        (a fifth of the work; the competing local optima of the punch are the same there),
+        the best converged one is then solved warm on this estimator's grid.
+
+        Returns
+        -------
+        tuple
+            (z in the solver's form, J, success).
+
+        """
+        if getattr(self, '_coarse', None) is None:
+            from ocr_nodes.core.forward import CubicOCP
+            fine = self.forward_solver()
+            self._coarse = (fine if self.n_points <= 21 else
+                            CubicOCP(self.arm, self.action, M=21, tf_bounds=fine.tf_bounds))
+        z, _, ok = self._coarse.solve_z(x0, target, w_p, w_v)[:3]
+        if not ok:
+            return z, math.nan, False
+        return self.forward_solver().solve_z(x0, target, w_p, w_v, warm=z)[:3]
+
     def _to_solver_z(self, q0, qd0, z):
         """(b2, b3, t_f) -> the solver's endpoint form (q_f, qd_f, log t_f)."""
         nq = self.arm.nq
@@ -1119,14 +1143,20 @@ class CubicIOC:
         _, v0, b2, b3, tf = cubic_coefficients(np.concatenate([q0, qd0]), zs, self.arm.nq)
         return np.concatenate([b2, b3, [float(tf)]])
 
-    def _scan(self, fit, target, grid_log10, forward, residual):
-        """Misfit of forward solutions on a coarse weight grid; best (theta, z) or None."""
+    def _scan(self, fit, target, grid_log10, forward, residual, cold=False):
+        """
+        Misfit of forward solutions on a coarse weight grid; best (theta, z) or None.
+
+        The forward solves are warm-started along the grid (continuation, one branch of
+        solutions), or with ``cold`` solved from the solver's own starting guesses at every
+        grid point (its best local optimum: the motion the forward model predicts).
+        """
         best, z_prev = None, None
         for i, lwv in enumerate(grid_log10[1]):
             row = grid_log10[0] if i % 2 == 0 else grid_log10[0][::-1]   # snake order
             for lwp in row:
                 theta = math.log(10.0) * np.array([lwp, lwv])
-                out = forward(fit.q0, fit.qd0, z_prev, theta)
+                out = forward(fit.q0, fit.qd0, None if cold else z_prev, theta)
                 if out is None:
                     z_prev = None
                     continue
@@ -1137,9 +1167,29 @@ class CubicIOC:
                     best = (theta, out[0], cost)
         return None if best is None else best[:2]
 
+    def _globally_optimal(self, cand, target):
+        """
+        Whether a fitted trajectory is the forward model's best solution at its weights.
+
+        The forward problem is solved from the solver's own starting guesses (multi-start)
+        at the candidate's weights and start state; the fitted trajectory is globally
+        optimal when no start converges to a lower cost. None when the check failed.
+        """
+        ocp = self.forward_solver()
+        x0 = np.concatenate([cand['q0'], cand['qd0']])
+        psi = np.exp(cand['theta'])
+        try:
+            _, j_cold, ok = self._cold_solve(x0, target, psi[0], psi[1])
+            here = ocp.objective(self._to_solver_z(cand['q0'], cand['qd0'], cand['z']),
+                                 x0, target, psi[0], psi[1])
+        except (ValueError, FloatingPointError):
+            return None
+        return bool(not ok or j_cold >= here - 1e-6 * max(abs(here), 1.0))
+
     def refine(self, t, dirs, fit, target, psi0, max_iter=15, log10_bounds=(-3.0, 6.0),
                tol=1e-7, max_solves=60, max_time_s=1.0,
-               grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False):
+               grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False,
+               global_max_time_s=10.0):
         """
         Maximum-likelihood weights: the optimal trajectory that best fits the tracked arm.
 
@@ -1190,8 +1240,13 @@ class CubicIOC:
         global_check : bool
             Also solve the forward problem at the estimate from scratch (multi-start): the
             fitted trajectory is only a local optimum for the estimated weights when the
-            global one costs less (``info['globally_optimal']`` False; the weights then do
-            not explain the motion as the forward model would produce it).
+            global one costs less (the weights then do not explain the motion as the forward
+            model would produce it). The fit is then restarted from the best point of the
+            weight grid scanned with cold-started forward solves (the model's own
+            predictions) and the restart's result is kept when it passes the same check;
+            ``info['globally_optimal']`` reports the check of the returned estimate.
+        global_max_time_s : float
+            Wall-clock budget of that restart, s (a cold punch solve costs 0.1-0.3 s).
 
         Returns
         -------
@@ -1213,13 +1268,13 @@ class CubicIOC:
         t = np.asarray(t, dtype=float)
         lo, hi = (math.log(10.0) * b for b in log10_bounds)
         solves = [0]
-        t_end = time.perf_counter() + float(max_time_s)
+        budget = [max_solves, time.perf_counter() + float(max_time_s)]   # solves, deadline
 
         def exhausted():
-            return solves[0] >= max_solves or time.perf_counter() > t_end
+            return solves[0] >= budget[0] or time.perf_counter() > budget[1]
 
         def forward(q0_, qd0_, z_guess, th_):
-            """Forward solution (my z) and derivatives at it, or None."""
+            """Forward solution (my z) and a function of its derivatives, or None."""
             if exhausted():
                 return None
             solves[0] += 1
@@ -1227,15 +1282,16 @@ class CubicIOC:
             psi_ = np.exp(th_)
             try:
                 warm = None if z_guess is None else self._to_solver_z(q0_, qd0_, z_guess)
-                if warm is not None and not np.all(np.isfinite(warm)):
-                    warm = None
-                sol = ocp.solve(x0, c, psi_[0], psi_[1], warm=warm)
+                if warm is not None and np.all(np.isfinite(warm)):
+                    zs, _, success = ocp.solve_z(x0, c, psi_[0], psi_[1], warm=warm)[:3]
+                else:
+                    zs, _, success = self._cold_solve(x0, c, psi_[0], psi_[1])
             except (ValueError, FloatingPointError):
                 return None
-            if not sol.success:
+            if not success:
                 return None
-            z_ = self._from_solver_z(q0_, qd0_, np.asarray(sol.z, dtype=float))
-            return z_, self.evaluate(q0_, qd0_, z_, psi_, c)
+            z_ = self._from_solver_z(q0_, qd0_, np.asarray(zs, dtype=float))
+            return z_, lambda: self.evaluate(q0_, qd0_, z_, psi_, c)
 
         def residual(q0_, qd0_, z_, jac=True):
             tf_ = z_[-1]
@@ -1260,15 +1316,15 @@ class CubicIOC:
             r = np.concatenate(res)
             return r, (np.concatenate(jacs) if jac else None)
 
-        def run(theta, z_guess, budget=None):
-            limit = max_solves if budget is None else solves[0] + budget
+        def run(theta, z_guess, share=None):
+            limit = budget[0] if share is None else solves[0] + share
             q0, qd0 = fit.q0.copy(), fit.qd0.copy()
             out = forward(q0, qd0, z_guess, theta)
             if out is None and z_guess is not None:
                 out = forward(q0, qd0, None, theta)
             if out is None:
                 return None
-            z, ev = out
+            z, ev = out[0], out[1]()
             r, jr = residual(q0, qd0, z)
             cost = float(r @ r)
             mu, it, converged = 1e-3, 0, False
@@ -1313,7 +1369,7 @@ class CubicIOC:
                     break
                 rel = (cost - cost_t) / max(cost, 1e-300)
                 theta, q0, qd0 = th_t, q0_t, qd0_t
-                z, ev = out
+                z, ev = out[0], out[1]()
                 r, jr = residual(q0, qd0, z)
                 cost = cost_t
                 mu = max(mu / 10.0, 1e-9)
@@ -1335,7 +1391,7 @@ class CubicIOC:
                                                            jac=False)[0] ** 2)))
         psi0 = np.asarray(psi0, dtype=float)
         start = np.where(psi0 > 0.0, psi0, np.array([1e2, 1e1]))
-        best = run(np.clip(np.log(start), lo, hi), fit.z.copy(), budget=max_solves // 3)
+        best = run(np.clip(np.log(start), lo, hi), fit.z.copy(), share=max_solves // 3)
         n_restart = 0
         if best is None or best['misfit'] > 1.2 * floor + 1e-9:
             # coarse scan of the weight grid (warm-started continuation along it) for a
@@ -1346,24 +1402,29 @@ class CubicIOC:
                 cand = run(scan[0], scan[1])
                 if cand is not None and (best is None or cand['misfit'] < best['misfit']):
                     best = cand
+        globally_optimal = None
+        if best is not None and global_check:
+            globally_optimal = self._globally_optimal(best, c)
+            if globally_optimal is False:
+                # the fit followed a branch of local optima that the forward model does
+                # not predict at these weights: restart from the best grid point of the
+                # forward model's own (cold-started) solutions, with a budget of its own
+                n_grid = len(grid_log10[0]) * len(grid_log10[1])
+                budget[0] = solves[0] + n_grid + max_solves
+                budget[1] = time.perf_counter() + float(global_max_time_s)
+                n_restart += 1
+                scan = self._scan(fit, c, grid_log10, forward, residual, cold=True)
+                cand = None if scan is None else run(scan[0], scan[1])
+                if cand is not None:
+                    cand_global = self._globally_optimal(cand, c)
+                    if cand_global is not False:
+                        best, globally_optimal = cand, cand_global
         if best is None:
             info = {'iterations': 0, 'solves': solves[0], 'restarts': n_restart,
                     'converged': False, 'failed': True, 'misfit_rms': math.nan,
-                    'misfit_floor': floor, 'at_bound': ('', '')}
+                    'misfit_floor': floor, 'at_bound': ('', ''), 'globally_optimal': None}
             return fit, start, info
         theta = best['theta']
-        globally_optimal = None
-        if global_check:
-            x0 = np.concatenate([best['q0'], best['qd0']])
-            psi_b = np.exp(theta)
-            try:
-                cold = ocp.solve(x0, c, psi_b[0], psi_b[1])
-                here = ocp.objective(self._to_solver_z(best['q0'], best['qd0'], best['z']),
-                                     x0, c, psi_b[0], psi_b[1])
-                globally_optimal = bool(not cold.success or
-                                        cold.cost >= here - 1e-6 * max(abs(here), 1.0))
-            except (ValueError, FloatingPointError):
-                globally_optimal = None
         info = {'globally_optimal': globally_optimal,
                 'iterations': best['iterations'], 'solves': solves[0], 'restarts': n_restart,
                 'converged': best['converged'], 'failed': False,
