@@ -12,6 +12,11 @@ library:
   # mode-switching Markov chain, eq. (4.2): S_ii = 1 - 1/tau
   switching:
     mean_dwell_steps: 10   # tau, mean sampling steps spent in a mode (sec. 4.3: 10)
+    # the rate tau's steps are counted at: the thesis's 7 fps tele-immersion stream, so the
+    # mean dwell is 10 / 7 = 1.43 s at any frame rate and for irregular or dropped frames
+    # (over an interval dt the chain is eq. (4.2)'s matrix to the power dt * 7).
+    # 0 = count the frames of the incoming stream (tau = 10 frames at 30 Hz is 0.33 s).
+    step_rate_hz: 7.0
   # one entry per mode, in mode-index order (mode 1 of the thesis first)
   #   action: reach = eq. (2.7) (punch = eq. (2.8), planar arm only)
   #   target_m: hand target c relative to the right shoulder, body frame

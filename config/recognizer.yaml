@@ -7,7 +7,7 @@ recognizer:
     obs_std: 0.025             # m; hand observation noise per axis (Sigma_n = obs_std^2 I)
     process_std_q: 0.05        # rad/sqrt(s); joint-angle process noise (Sigma_w)
     process_std_qd: 0.6        # rad/s/sqrt(s); joint-velocity process noise (Sigma_w)
-    mean_dwell_steps: 0.0      # tau of eq. (4.2) in steps; 0 = the library's value (10)
+    mean_dwell_steps: 0.0      # tau of eq. (4.2), steps at the library's step_rate_hz; 0 = library (10)
     height: 0.0                # m; subject height; 0 = library default
     mass: 0.0                  # kg; subject mass; 0 = library default (70 kg, sec. 4.3)
     nominal_rate: 30.0         # Hz; frame rate assumed for a body's first step

@@ -52,7 +52,7 @@ class RecognizerNode(Node):
         std_qd = declare(self, 'process_std_qd', 0.6,
                          'joint-velocity process noise sigma_qd (rad/s per sqrt(s))')
         tau = declare(self, 'mean_dwell_steps', 0.0,
-                      'tau of eq. (4.2) in sampling steps; 0 = the library value')
+                      'tau of eq. (4.2), steps at the library step_rate_hz; 0 = library value')
         height = declare(self, 'height', 0.0, 'subject body height (m); 0 = library default')
         mass = declare(self, 'mass', 0.0, 'subject body mass (kg); 0 = library default')
         rate = declare(self, 'nominal_rate', 30.0,

@@ -49,6 +49,33 @@ def test_switching_matrix_eq_4_2():
         switching_matrix(3, 1.0)
 
 
+def test_switching_over_an_interval_is_the_matrix_power_of_eq_4_2():
+    from scipy.linalg import fractional_matrix_power
+    lib = load_library()
+    assert lib.step_rate_hz == 7.0           # tau counts the thesis's 7 fps frames
+    one = lib.switching_matrix()
+    np.testing.assert_allclose(lib.switching_matrix(dt=1.0 / 7.0), one, atol=1e-15)
+    for dt in (1.0 / 30.0, 0.05, 0.4):
+        p = lib.switching_matrix(dt=dt)
+        np.testing.assert_allclose(p, fractional_matrix_power(one, 7.0 * dt), atol=1e-12)
+        np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-15)
+    # intervals compose (Chapman-Kolmogorov): dropped frames do not change the prior
+    np.testing.assert_allclose(lib.switching_matrix(dt=0.02) @ lib.switching_matrix(dt=0.05),
+                               lib.switching_matrix(dt=0.07), atol=1e-15)
+    # mean dwell at 30 Hz: 1 / (1 - S_ii) frames ~ the thesis's 10 / 7 s
+    stay = lib.switching_matrix(dt=1.0 / 30.0)[0, 0]
+    assert 38.0 < 1.0 / (1.0 - stay) < 43.0
+    # without a step rate, tau counts the stream's frames whatever dt
+    per_frame = library_from_dict({'library': {**library_to_dict(lib)['library'],
+                                               'switching': {'mean_dwell_steps': 10}}})
+    np.testing.assert_allclose(per_frame.switching_matrix(dt=1.0 / 30.0), one)
+    with pytest.raises(ValueError, match='too short'):
+        switching_matrix(4, 1.2, steps=0.5)
+    with pytest.raises(PrimitiveLibraryError, match='step_rate_hz'):
+        library_from_dict({'library': {**library_to_dict(lib)['library'], 'switching': {
+            'mean_dwell_steps': 10, 'step_rate_hz': -1.0}}})
+
+
 def _lib_dict():
     return library_to_dict(load_library())
 

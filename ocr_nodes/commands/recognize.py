@@ -37,7 +37,8 @@ def add_arguments(parser):
     parser.add_argument('--obs-std', type=float, default=None,
                         help='hand observation noise per axis (m)')
     parser.add_argument('--tau', type=float, default=None,
-                        help='mean dwell time in steps, eq. (4.2) (default: the library value)')
+                        help='mean dwell time tau of eq. (4.2), in steps of the library step '
+                        'rate step_rate_hz (default: the library value, 10 steps at 7 Hz)')
 
 
 def _config(args):

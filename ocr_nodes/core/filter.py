@@ -33,8 +33,8 @@ re-initialised from the observation by the model's ``sample_initial``.
 
 The filter knows nothing about arms: it works with any model object that has
 
-``n_modes``, ``state_dim``, ``switching_matrix() -> (K, K)``, ``process_noise_chol() ->
-(nx, nx)`` (a Cholesky factor of Sigma_w, asked at every step), ``predict(states (N, nx),
+``n_modes``, ``state_dim``, ``switching_matrix() -> (K, K)`` and ``process_noise_chol() ->
+(nx, nx)`` (a Cholesky factor of Sigma_w; both asked at every step), ``predict(states (N, nx),
 modes (N,), memory) -> (x_hat (N, nx), memory, info dict)``, ``observe(states (N, nx)) ->
 (N, ny)`` and ``sample_initial(n, rng, y) -> (states, modes, memory)``. ``memory`` is
 ``None``, an array with leading dimension N, or a tuple/dict of such arrays (e.g. warm
@@ -487,14 +487,19 @@ class IMMAuxiliaryParticleFilter:
         self.noise = noise
         self.config = config
         self.rng = rng
-        self._transition = np.asarray(model.switching_matrix(), dtype=float)
-        k = int(model.n_modes)
-        if self._transition.shape != (k, k):
-            raise ValueError('switching matrix has shape %s, expected (%d, %d)'
-                             % (self._transition.shape, k, k))
-        if not np.allclose(self._transition.sum(axis=1), 1.0, atol=1e-9):
-            raise ValueError('switching matrix rows must sum to 1')
+        self._switching()
         self.reset()
+
+    def _switching(self):
+        """Return the model's mode transition matrix for this step, checked."""
+        matrix = np.asarray(self.model.switching_matrix(), dtype=float)
+        k = int(self.model.n_modes)
+        if matrix.shape != (k, k):
+            raise ValueError('switching matrix has shape %s, expected (%d, %d)'
+                             % (matrix.shape, k, k))
+        if not np.allclose(matrix.sum(axis=1), 1.0, atol=1e-9):
+            raise ValueError('switching matrix rows must sum to 1')
+        return matrix
 
     # ---------------------------------------------------------------- state access
     @property
@@ -619,7 +624,7 @@ class IMMAuxiliaryParticleFilter:
             return self._result(log_lik, False, initialised=True)
         y = None if missing else np.asarray(y, dtype=float).reshape(-1)
         # prediction stage: mode sampling (4.5) and conditional expected state (4.12)
-        m_hat = sample_modes(self.modes, self._transition, self.rng)
+        m_hat = sample_modes(self.modes, self._switching(), self.rng)
         x_hat, memory, info = self.model.predict(self.states, m_hat, self.memory)
         x_hat = np.asarray(x_hat, dtype=float)
         rejected = False

@@ -10,7 +10,13 @@ the body mass at 70 kg, sec. 4.3) and the mode-switching Markov chain of eq. (4.
     P(m_k = i | m_k-1 = i) = S_ii = 1 - 1/tau,
     P(m_k = i | m_k-1 = j) = (1 - S_jj) / (N - 1),   j != i,
 
-with ``tau`` the mean time spent in a mode, in sampling steps (10 in sec. 4.3).
+with ``tau`` the mean time spent in a mode, in sampling steps (10 in sec. 4.3). A library may
+say which rate those steps are counted at (``step_rate_hz``; the shipped library: the
+thesis's 7 fps): the chain is then the same mean dwell in seconds at any frame rate and for
+any (also irregular) interval dt between frames: the transition matrix over dt is the
+matrix power S^(dt * step_rate_hz) of eq. (4.2)'s, so that intervals compose
+(Chapman-Kolmogorov) and dt = 1 / step_rate_hz gives eq. (4.2) exactly. Without it tau counts
+the frames of the incoming stream, whatever their rate.
 
 Libraries are YAML files (see ``config/primitives.yaml``); :func:`load_library` validates
 them and raises :class:`PrimitiveLibraryError` naming the file and the offending key.
@@ -98,6 +104,8 @@ class PrimitiveLibrary:
         Default subject model.
     mean_dwell_steps : float
         tau of eq. (4.2): mean number of sampling steps spent in a mode (> 1).
+    step_rate_hz : float
+        Rate at which tau's steps are counted (0 = the frames of the incoming stream).
     source : str
         File the library was read from ('' when built from a dict).
 
@@ -108,6 +116,7 @@ class PrimitiveLibrary:
     primitives: tuple
     subject: SubjectDefaults = SubjectDefaults()
     mean_dwell_steps: float = 10.0
+    step_rate_hz: float = 0.0
     source: str = ''
 
     @property
@@ -141,7 +150,7 @@ class PrimitiveLibrary:
             raise KeyError('unknown mode %r (library has %s)'
                            % (name, ', '.join(self.mode_names))) from None
 
-    def switching_matrix(self, mean_dwell_steps=None):
+    def switching_matrix(self, mean_dwell_steps=None, dt=None):
         """
         Row-stochastic mode transition matrix of eq. (4.2).
 
@@ -149,6 +158,9 @@ class PrimitiveLibrary:
         ----------
         mean_dwell_steps : float, optional
             tau; defaults to the library's value.
+        dt : float, optional
+            Interval since the previous frame, s: with the library's ``step_rate_hz`` the
+            matrix is eq. (4.2)'s to the power dt * step_rate_hz; ignored without it.
 
         Returns
         -------
@@ -159,12 +171,15 @@ class PrimitiveLibrary:
 
         """
         tau = self.mean_dwell_steps if mean_dwell_steps is None else float(mean_dwell_steps)
-        return switching_matrix(self.n_modes, tau)
+        steps = 1.0
+        if self.step_rate_hz > 0.0 and dt is not None:
+            steps = float(dt) * self.step_rate_hz
+        return switching_matrix(self.n_modes, tau, steps)
 
 
-def switching_matrix(n_modes, mean_dwell_steps):
+def switching_matrix(n_modes, mean_dwell_steps, steps=1.0):
     """
-    Mode transition matrix of eq. (4.2) with S_ii = 1 - 1/tau.
+    Mode transition matrix of eq. (4.2) with S_ii = 1 - 1/tau, over ``steps`` steps.
 
     Parameters
     ----------
@@ -172,11 +187,23 @@ def switching_matrix(n_modes, mean_dwell_steps):
         Number of modes N >= 1.
     mean_dwell_steps : float
         tau > 1 (steps). With one mode the matrix is [[1]].
+    steps : float
+        Length of the interval in steps (> 0, need not be whole): the matrix power P^steps
+        of the one-step matrix P = a I + b (J - I), a = 1 - 1/tau, b = (1 - a) / (N - 1).
+        Its eigenvalues are 1 (the uniform vector) and r = a - b, so in closed form
+        P^s = J / N + r^s (I - J / N); a fractional power needs r > 0, i.e.
+        tau > N / (N - 1).
 
     Returns
     -------
     numpy.ndarray
         (N, N) row-stochastic matrix, ``P[j, i] = P(m_k = i | m_k-1 = j)``.
+
+    Raises
+    ------
+    ValueError
+        For N < 1, tau <= 1, a non-positive interval, or a fractional interval with
+        tau <= N / (N - 1).
 
     """
     n_modes = int(n_modes)
@@ -185,9 +212,18 @@ def switching_matrix(n_modes, mean_dwell_steps):
     tau = float(mean_dwell_steps)
     if not tau > 1.0 or not math.isfinite(tau):
         raise ValueError('mean_dwell_steps (tau) must be a finite number > 1, got %r' % tau)
+    steps = float(steps)
+    if not steps > 0.0 or not math.isfinite(steps):
+        raise ValueError('the interval must be a positive number of steps, got %r' % steps)
     if n_modes == 1:
         return np.ones((1, 1))
     stay = 1.0 - 1.0 / tau
+    if steps != 1.0:
+        rate = stay - (1.0 - stay) / (n_modes - 1)      # the non-unit eigenvalue r
+        if not rate > 0.0:
+            raise ValueError('tau = %g is too short for a fractional interval with %d modes '
+                             '(need tau > %g)' % (tau, n_modes, n_modes / (n_modes - 1.0)))
+        stay = 1.0 / n_modes + (1.0 - 1.0 / n_modes) * rate ** steps
     matrix = np.full((n_modes, n_modes), (1.0 - stay) / (n_modes - 1))
     np.fill_diagonal(matrix, stay)
     return matrix
@@ -279,8 +315,8 @@ def library_from_dict(data, source=''):
     ----------
     data : dict
         ``{'library': {'name', 'arm', 'subject': {'height_m', 'mass_kg'},
-        'switching': {'mean_dwell_steps'}, 'modes': [{'name', 'action', 'target_m',
-        'w_p' | 'log10_w_p', 'w_v' | 'log10_w_v'}, ...]}}``.
+        'switching': {'mean_dwell_steps', 'step_rate_hz'}, 'modes': [{'name', 'action',
+        'target_m', 'w_p' | 'log10_w_p', 'w_v' | 'log10_w_v'}, ...]}}``.
     source : str
         Where the data came from, used in error messages.
 
@@ -316,12 +352,18 @@ def library_from_dict(data, source=''):
     switching = lib.get('switching', {}) or {}
     if not isinstance(switching, dict):
         raise PrimitiveLibraryError('%s: library.switching must be a mapping' % prefix)
-    _check_keys(switching, ('mean_dwell_steps',), prefix + ': library.switching')
+    _check_keys(switching, ('mean_dwell_steps', 'step_rate_hz'),
+                prefix + ': library.switching')
     tau = _number(switching.get('mean_dwell_steps', 10.0),
                   prefix + ': library.switching.mean_dwell_steps')
     if tau <= 1.0:
         raise PrimitiveLibraryError('%s: library.switching.mean_dwell_steps must be > 1 '
                                     '(S_ii = 1 - 1/tau, eq. (4.2)), got %g' % (prefix, tau))
+    step_rate = _number(switching.get('step_rate_hz', 0.0),
+                        prefix + ': library.switching.step_rate_hz')
+    if step_rate < 0.0:
+        raise PrimitiveLibraryError('%s: library.switching.step_rate_hz must be >= 0 (0 = '
+                                    'the frames of the stream), got %g' % (prefix, step_rate))
     modes = lib.get('modes')
     if not isinstance(modes, list) or not modes:
         raise PrimitiveLibraryError('%s: library.modes must be a non-empty list' % prefix)
@@ -362,7 +404,8 @@ def library_from_dict(data, source=''):
                                     % (prefix, ', '.join(duplicates)))
     return PrimitiveLibrary(name=name, arm=arm, primitives=tuple(primitives),
                             subject=SubjectDefaults(height_m=height, mass_kg=mass),
-                            mean_dwell_steps=tau, source=str(source))
+                            mean_dwell_steps=tau, step_rate_hz=step_rate,
+                            source=str(source))
 
 
 def library_to_dict(library):
@@ -383,7 +426,8 @@ def library_to_dict(library):
         'name': library.name,
         'arm': library.arm,
         'subject': {'height_m': library.subject.height_m, 'mass_kg': library.subject.mass_kg},
-        'switching': {'mean_dwell_steps': library.mean_dwell_steps},
+        'switching': {'mean_dwell_steps': library.mean_dwell_steps,
+                      'step_rate_hz': library.step_rate_hz},
         'modes': [{'name': p.name, 'action': p.action, 'target_m': list(p.target),
                    'log10_w_p': math.log10(p.w_p), 'log10_w_v': math.log10(p.w_v)}
                   for p in library.primitives],

@@ -310,8 +310,9 @@ class ArmSwitchingModel:
         Arm model (numpy ``fk`` for g).
     transition : RecedingHorizonTransition
         F(x, m) of eq. (4.4).
-    switching : numpy.ndarray, shape (K, K)
-        Row-stochastic mode transition matrix (eq. (4.2)).
+    switching : callable
+        ``switching(dt) -> (K, K)`` row-stochastic mode transition matrix of eq. (4.2) for
+        an interval dt (s) between frames.
     config : RecognizerConfig
         Noise and initialisation settings.
 
@@ -324,14 +325,17 @@ class ArmSwitchingModel:
         self.nq = int(arm.nq)
         self.state_dim = 2 * self.nq
         self.n_modes = int(transition.n_modes)
-        self._switching = np.asarray(switching, dtype=float)
+        self._switching = switching
+        self._switching_cache = (None, None)
         self.dt = 1.0 / float(config.nominal_rate_hz)
         self._noise_std = np.r_[np.full(self.nq, float(config.process_std_q)),
                                 np.full(self.nq, float(config.process_std_qd))]
 
     def switching_matrix(self):
-        """Return P[j, i] = P(m_k+1 = i | m_k = j), eq. (4.2)."""
-        return self._switching
+        """Return P[j, i] = P(m_k+1 = i | m_k = j), eq. (4.2), for the current interval dt."""
+        if self._switching_cache[0] != self.dt:
+            self._switching_cache = (self.dt, np.asarray(self._switching(self.dt), dtype=float))
+        return self._switching_cache[1]
 
     def process_noise_chol(self):
         """Return the Cholesky factor of Sigma_w = diag(sigma^2) dt, eq. (4.6)."""
@@ -434,8 +438,9 @@ class Recognizer:
                                                     fast_iterations=cfg.fast_iterations,
                                                     chord_steps=cfg.chord_steps)
         tau = cfg.mean_dwell_steps or library.mean_dwell_steps
-        self.model = ArmSwitchingModel(self.arm, self.transition,
-                                       library.switching_matrix(tau), cfg)
+        self.model = ArmSwitchingModel(
+            self.arm, self.transition,
+            lambda dt: library.switching_matrix(tau, dt), cfg)
         obs_dim = 3 if self.arm.nq == 4 else 2
         noise = ObservationNoise.isotropic(cfg.obs_std_m, obs_dim, kind=cfg.likelihood,
                                            outlier_prob=cfg.outlier_prob,
