@@ -1187,7 +1187,7 @@ class CubicIOC:
         return bool(not ok or j_cold >= here - 1e-6 * max(abs(here), 1.0))
 
     def refine(self, t, dirs, fit, target, psi0, max_iter=15, log10_bounds=(-3.0, 6.0),
-               tol=1e-7, max_solves=60, max_time_s=1.0,
+               tol=None, max_solves=60, max_time_s=1.0,
                grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False,
                global_max_time_s=10.0):
         """
@@ -1229,8 +1229,12 @@ class CubicIOC:
         log10_bounds : tuple of float
             Box for log10 w; a weight at the upper bound is reported as such (the trajectory
             no longer changes with it: e.g. any large w_v stops the hand).
-        tol : float
-            Relative decrease of the misfit at which to stop.
+        tol : float, optional
+            Relative decrease of the misfit (sum of squares) at which to stop. Default: the
+            decrease worth 1 % of one residual variance, 0.01 / (n - p) for n residuals and
+            p = 2 + 2 nq parameters (Delta chi^2 < 0.01: the estimate moves by ~0.1 of its
+            standard error at most), which also holds for noise-free data, where the
+            misfit falls by orders of magnitude per iteration until it reaches rounding.
         max_solves : int
             Budget of forward solves.
         max_time_s : float
@@ -1328,6 +1332,7 @@ class CubicIOC:
             r, jr = residual(q0, qd0, z)
             cost = float(r @ r)
             mu, it, converged = 1e-3, 0, False
+            rel_tol = (0.01 / max(r.size - 2 - 2 * nq, 1)) if tol is None else float(tol)
 
             def outer_jacobian(ev_, theta_, jr_):
                 hzz = ev_['hess'][2 * nq:, 2 * nq:]
@@ -1373,7 +1378,7 @@ class CubicIOC:
                 r, jr = residual(q0, qd0, z)
                 cost = cost_t
                 mu = max(mu / 10.0, 1e-9)
-                if rel < tol or cost < 1e-24:
+                if rel < rel_tol or cost < 1e-24:
                     converged = True
                     break
             misfit = float(np.sqrt(np.mean(r ** 2))) if r.size else 0.0
