@@ -131,5 +131,6 @@ def run_benchmark(args):
     default_ms = figures['fit_ms'][cases[0][0]]['ml']
     print(f'\ngoal: a single M = 101 fit <= 50 ms; default method (ml) on noise-free data '
           f'{default_ms:.1f} ms, cubic {figures["fit_ms"][cases[0][0]]["cubic"]:.1f} ms, '
-          f'ml with 1 cm noise {figures["fit_ms"][cases[1][0]]["ml"]:.1f} ms')
+          f'ml with 1 cm noise {figures["fit_ms"][cases[1][0]]["ml"]:.1f} ms; punch ml '
+          f'(incl. its multi-start global check) {figures["fit_ms"][cases[2][0]]["ml"]:.1f} ms')
     return figures
