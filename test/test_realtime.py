@@ -164,3 +164,71 @@ def test_fast_filter_posteriors_follow_the_exact_filter(library, parts):
     assert out['control_rel_rms'] < 1e-2 and out['control_rel_max'] < 5e-2
     assert out['posterior_tv'] <= 0.02
     assert out['speedup_vs_exact'] > 1.0
+
+
+def _corner_plan(transition, x, mode):
+    """
+    Plan with the final joint angles in the corner of their box, the rest optimised.
+
+    With the gradient pointing out of the box in all four angles this is a KKT point of the
+    box-constrained problem, a local optimum far above the global one.
+    """
+    newton = transition.newton['reach']
+    ocp = newton.ocp
+    p = transition._params(ocp, x[None], np.array([mode]))
+    z = np.r_[ocp.z_upper[0], ocp.z_lower[1], ocp.z_upper[2], ocp.z_upper[3], [0.0] * 5]
+    free = slice(4, 9)
+    for _ in range(40):
+        _, g, h = newton.derivatives(z[None], p)
+        d = -np.linalg.solve(h[0][free, free], g[0][free])
+        d *= min(1.0, 0.5 / np.max(np.abs(d)))
+        z[free] = np.clip(z[free] + d, ocp.z_lower[free], ocp.z_upper[free])
+    j, g, h = newton.derivatives(z[None], p)
+    return z, j[0], g[0], h[0]
+
+
+def test_chord_solutions_uphill_of_the_warm_start_are_rejected(library, parts):
+    # On bags/demo_reach_30hz (1000 particles, seed 0) the chord tier accepted plans with
+    # all four final joint angles at their bounds, J 300 .. 1200 above the particle's own
+    # warm start: undamped chord steps (no line search) jump into the corner of the joint
+    # box, where the projected iteration has a fixed point. The donor path then spread
+    # them to the particles entering the mode (80.6 % frame accuracy against 95.9 % without
+    # the chord tier).
+    _, ocps, transition = parts
+    ocp = ocps['reach']
+    dt = 1.0 / 30.0
+    mode = 2
+    target, w_p, w_v = library.targets[mode], transition.w_p[mode], transition.w_v[mode]
+    x = ocp.state_at(REST, transition.nominal_z[mode], 0.1)
+    z_c, j_c, g_c, h_c = _corner_plan(transition, x, mode)
+    assert g_c[0] < 0.0 and g_c[1] > 0.0 and g_c[2] < 0.0 and g_c[3] < 0.0
+    assert np.max(np.abs(g_c[4:])) < 1e-8
+    offset = 1e-3 * np.r_[1.0, -1.0, 1.0, 1.0, 10.0, 10.0, -10.0, 10.0]
+    states = np.stack([x + offset, x - offset])
+    z_min, ok = ocp.solve_batch(states[1:], target, w_p, w_v, transition.nominal_z[mode][None])
+    j_min = ocp.objective(z_min[0], states[1], target, w_p, w_v)
+    j_warm = ocp.objective(transition.nominal_z[mode], states[1], target, w_p, w_v)
+    assert ok[0] and j_c > j_warm + 100.0
+    # from the corner, the chord map converges to the corner of a nearby state; it is
+    # accepted only against its own start, not against a lower warm start
+    chord = transition.chord['reach']
+    p1 = transition._params(ocp, states[1:], np.array([mode]))
+    hm = modified_hessian(h_c[None])
+    _, accepted, _, _, _ = chord.solve(z_c[None], p1, hm, states[1:], dt, steps=16)
+    _, capped, _, _, _ = chord.solve(z_c[None], p1, hm, states[1:], dt, steps=16,
+                                     j_max=np.array([j_warm]))
+    assert accepted[0] and not capped[0]
+    # particle 0's lineage planned the corner (shifted by dt it is the corner again);
+    # particle 1, in a nearby state, enters the mode and borrows particle 0's plan
+    memory = transition.initial_memory(2)
+    memory['z'][0, mode] = z_c
+    memory['z'][0, mode, -1] = math.log(math.exp(z_c[-1]) + dt)
+    memory['plan_mode'][0] = mode
+    memory['hess'][0] = hm[0]
+    memory['plan_mode'][1] = 0
+    x_next, memory, info = transition(states, np.array([mode, mode]), memory, dt)
+    assert info['chord_share'] >= 0.5
+    # particle 1 gets what the Newton tier gets from its own warm start
+    j_1 = ocp.objective(memory['z'][1, mode], states[1], target, w_p, w_v)
+    assert j_1 == pytest.approx(j_min, rel=1e-6)
+    np.testing.assert_allclose(x_next[1], ocp.state_at(states[1], z_min[0], dt), atol=1e-5)

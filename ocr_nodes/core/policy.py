@@ -23,10 +23,12 @@ z2 = z1 + d1,
 
     |z2 - z*| <= rho / (1 - rho) |d1|    (linear convergence at rate rho).
 
-A particle is accepted when rho is below ``rho_max`` and the estimate is below ``ztol``;
-otherwise the caller falls back to full Newton iterations with exact Hessians and, failing
-those, to the exact solver. Gradients of all particles are evaluated by one compiled CasADi
-function mapped over the batch (generated C, ``-O3``).
+A particle is accepted when rho is below ``rho_max`` and the estimate is below ``ztol``,
+and J has not risen above its value at the warm start (the descent test: undamped steps can
+jump to another KKT point, such as the corner of the joint box, that a descent method from
+the same start never reaches); otherwise the caller falls back to full Newton iterations
+with exact Hessians and, failing those, to the exact solver. Gradients of all particles are
+evaluated by one compiled CasADi function mapped over the batch (generated C, ``-O3``).
 """
 import platform
 
@@ -244,11 +246,14 @@ class ChordNewton:
         step, relative to max(1, |J|) (the first-order optimality of eq. (4.3)).
     max_first_step : float
         Largest accepted first step |d0| (inf-norm); larger ones are not local corrections.
+    descent_tol : float
+        Largest accepted increase of J over the start's (or ``j_max``), relative to
+        max(1, |J|): the descent test that rejects other, worse KKT points.
 
     """
 
     def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 max_first_step=2.0):
+                 max_first_step=2.0, descent_tol=1e-9):
         self.ocp = ocp
         self.gradient = gradient
         self.nz = int(ocp.nz)
@@ -260,6 +265,7 @@ class ChordNewton:
         self.state_tol = float(state_tol)
         self.kkt_tol = float(kkt_tol)
         self.max_first_step = float(max_first_step)
+        self.descent_tol = float(descent_tol)
 
     def _step(self, z, g, hm):
         """Projected chord step: variables at a bound with an outward gradient are held."""
@@ -281,7 +287,7 @@ class ChordNewton:
     def _states(self, x0, z, dt):
         return self.ocp.state_at(x0, z, float(dt))
 
-    def solve(self, z0, p, hm, x0, dt, steps=4):
+    def solve(self, z0, p, hm, x0, dt, steps=4, j_max=None):
         """
         Chord / quasi-Newton steps from ``z0`` for every problem, with the error estimate.
 
@@ -291,7 +297,15 @@ class ChordNewton:
         iteration on, rho = |d_j| / |d_j-1| and the change of the planned state at ``dt``
         made by d_j, scaled by rho / (1 - rho), estimate the remaining errors, and rho |P g_j|
         the projected gradient after the step; a problem stops when the three estimates are
-        below their tolerances.
+        below their tolerances. Without a line search the iteration may climb: a full step
+        clipped to the box can land near another KKT point of the box-constrained problem
+        (on the demo bags: all four final joint angles at their bounds, J hundreds above
+        the warm start's), to which the projected iteration then converges, and the three
+        local estimates cannot tell it from the optimum the Newton tier, a descent method,
+        reaches. A solution is therefore accepted only if it is no worse than the start the
+        Newton tier would descend from: J(z_j) <= ``j_max`` (the objective at ``z0``
+        unless given), J at the last evaluated iterate (the final step d_j, a descent
+        direction of H~, lowers J further to second order).
 
         Parameters
         ----------
@@ -307,6 +321,9 @@ class ChordNewton:
             Sampling interval (s): the state test is on the planned state at ``dt``.
         steps : int
             Gradient evaluations at most (at least 2).
+        j_max : numpy.ndarray, shape (N,), optional
+            Largest accepted objective per problem (default: J at ``z0``); pass J at the
+            particle's own warm start when ``z0`` is borrowed from another particle.
 
         Returns
         -------
@@ -315,7 +332,7 @@ class ChordNewton:
         ok : numpy.ndarray of bool, shape (N,)
             Accepted: finite, contraction below ``rho_max``, error estimates below
             ``ztol``, ``state_tol`` and ``kkt_tol``, first step below ``max_first_step``,
-            path bounds met.
+            objective at most ``j_max`` (descent), path bounds met.
         hm : numpy.ndarray, shape (N, nz, nz)
             Updated Newton matrices.
         error : numpy.ndarray, shape (N,)
@@ -329,6 +346,7 @@ class ChordNewton:
         n = z.shape[0]
         ok = np.zeros(n, dtype=bool)
         error = np.full(n, np.inf)
+        j_cap = None if j_max is None else np.asarray(j_max, dtype=float).copy()
         active = np.arange(n)
         g_prev = z_prev = n_prev = None
         x_cur = None   # planned states at dt of the current iterates of the active set
@@ -340,6 +358,8 @@ class ChordNewton:
             jv, g = self.gradient(za, pa)
             evaluations += active.size
             good = np.all(np.isfinite(g), axis=1)
+            if j == 0 and j_cap is None:
+                j_cap = np.where(np.isfinite(jv), jv, -np.inf)
             if j > 0:
                 s_vec = za - z_prev
                 y_vec = g - g_prev
@@ -369,8 +389,12 @@ class ChordNewton:
                 done = (keep & (rho <= self.rho_max) & (factor * norm <= self.ztol)
                         & (est <= self.state_tol)
                         & (kkt <= self.kkt_tol * np.maximum(1.0, np.abs(jv))))
+                # converged, but uphill of the start: another KKT point than the Newton
+                # tier's (J(z_j + d_j) <= J(z_j) to second order)
+                cap = j_cap[active]
+                climbed = ~(jv <= cap + self.descent_tol * np.maximum(1.0, np.abs(cap)))
                 error[active] = np.where(np.isfinite(est), est, np.inf)
-                ok[active[done]] = True
+                ok[active[done & ~climbed]] = True
             z[active] = np.where(keep[:, None], z_new, za)
             hm[active] = ha
             if j > 0:

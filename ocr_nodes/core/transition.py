@@ -23,10 +23,14 @@ Solving, for all particles at once:
   in the memory through resampling) takes chord / quasi-Newton steps z <- z - H~^-1 g(z) from
   the shifted plan, with exact gradients of all particles in one compiled mapped call; it is
   accepted when the error estimates of the planned state at ``dt`` (1e-6), of z (1e-3) and of
-  the projected gradient (1e-5 relative to J) are met. A particle entering a mode, or one
+  the projected gradient (1e-5 relative to J) are met and J is not above its value at the
+  particle's own warm start (the descent test: the steps have no line search and can jump
+  to another KKT point, e.g. the corner of the joint box, that the Newton tier, a descent
+  method from the same warm start, never reaches). A particle entering a mode, or one
   whose chord is rejected, starts from the plan and H~ of the nearest particle solved in that
-  mode in this step; if that fails too, from one fresh exact Hessian. Particles not accepted
-  go on to the Newton iterations below;
+  mode in this step; if that fails too, from one fresh exact Hessian; both under the same
+  descent test against its own warm start. Particles not accepted go on to the Newton
+  iterations below;
 * fast path (:class:`BatchedNewton`): a few iterations of the same projected damped Newton
   method as ``CubicOCP._minimise`` (exact Hessian, eigenvalue modification, Levenberg
   damping, Armijo acceptance, tf kept in its box), vectorised over the particles through
@@ -499,6 +503,12 @@ class RecedingHorizonTransition:
                 # matrix of the nearest particle solved in the same mode in this step
                 rescue_start = w0.copy()
                 ei = np.flatnonzero(~ok)
+                # a borrowed start must not lead above the particle's own warm start, where
+                # the Newton tier would start its descent (saddles, worse optima)
+                j_own = np.full(index.size, np.inf)
+                if ei.size:
+                    j_own[ei] = chord.gradient(w0[ei], params[ei])[0]
+                    gradients += ei.size
                 if ei.size and np.any(ok):
                     donor = self._nearest_donors(x0, m, ok, ei)
                     has = donor >= 0
@@ -506,7 +516,7 @@ class RecedingHorizonTransition:
                         bi, dn = ei[has], donor[has]
                         rescue_start[bi] = z[dn]
                         zb, okb, hb, _, ev = chord.solve(z[dn], params[bi], hm[dn], x0[bi],
-                                                         dt, self.chord_steps)
+                                                         dt, self.chord_steps, j_own[bi])
                         gradients += ev
                         acc = bi[okb]
                         z[acc] = zb[okb]
@@ -525,8 +535,8 @@ class RecedingHorizonTransition:
                     refreshed += ti.size
                 if ti.size:
                     zt, okt, ht, _, ev = chord.solve(rescue_start[ti], params[ti],
-                                                     modified_hessian(h),
-                                                     x0[ti], dt, self.chord_steps)
+                                                     modified_hessian(h), x0[ti], dt,
+                                                     self.chord_steps, j_own[ti])
                     gradients += ev
                     acc = ti[okt]
                     z[acc] = zt[okt]
