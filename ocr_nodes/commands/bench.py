@@ -23,8 +23,8 @@ def add_arguments(parser):
     parser.add_argument('--modes', type=int, default=4, help='recognizer: number of modes')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--chord-steps', type=int, default=None,
-                        help='recognizer: chord (quasi-Newton) tier steps, 16 = on; '
-                             'default: the recognizer default (off)')
+                        help='recognizer: chord (quasi-Newton) tier steps, 0 = off; '
+                             'default: the recognizer default (16)')
     parser.add_argument('--duration', type=float, default=None,
                         help='soak: seconds of stream (default 600; 60 with --quick)')
     parser.add_argument('--sample-s', type=float, default=None,

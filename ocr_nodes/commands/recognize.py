@@ -38,6 +38,9 @@ def add_arguments(parser):
                         help='hand observation noise per axis (m)')
     parser.add_argument('--tau', type=float, default=None,
                         help='mean dwell time in steps, eq. (4.2) (default: the library value)')
+    parser.add_argument('--chord-steps', type=int, default=None,
+                        help='chord (quasi-Newton) tier steps of the transition, 0 = off '
+                             '(default: the recognizer default, 16)')
 
 
 def _config(args):
@@ -54,6 +57,8 @@ def _config(args):
         changes['obs_std_m'] = float(args.obs_std)
     if args.tau:
         changes['mean_dwell_steps'] = float(args.tau)
+    if getattr(args, 'chord_steps', None) is not None:
+        changes['chord_steps'] = int(args.chord_steps)
     return replace(cfg, **changes)
 
 

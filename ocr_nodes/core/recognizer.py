@@ -92,12 +92,13 @@ class RecognizerConfig:
         share drops from 4.3 % to 0.1 % of the solves and the median step from 229 to
         155 ms (``ocr bench recognizer``); 0 = every solve exact.
     chord_steps : int
-        Quasi-Newton (chord) steps of the fastest tier of the transition; 0 (default) turns
-        that tier off. It is 3-4x faster and agrees with exact solves over a few frames
-        (``ocr bench recognizer``: posterior TV <= 0.006), but over whole 30 s streams with
-        1000 particles its small differences were amplified by resampling into tracking
-        losses (frame accuracy 80-87 % against 96 % without it, seeds 0 and 1 on
-        bags/demo_reach_30hz), so it stays opt-in until that is understood.
+        Quasi-Newton (chord) steps of the fastest tier of the transition (default 16); 0
+        turns that tier off. With its descent test (a chord solution must not be above the
+        objective of the particle's own warm start) the whole-stream frame accuracy equals
+        the filter's without the tier (``ocr recognize --particles 1000``, seeds 0 and 1:
+        95.9 / 96.1 % on bags/demo_reach_30hz, 96.2 / 97.1 % on bags/demo_reach_7hz) at a
+        fraction of the step time; without that test it had accepted far worse KKT points
+        (all final joint angles at their bounds) and lost track (80.6 %).
     path_points : int
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
@@ -125,7 +126,7 @@ class RecognizerConfig:
     horizon_points: int = 21
     tf_min_s: float = 0.1
     fast_iterations: int = 20
-    chord_steps: int = 0
+    chord_steps: int = 16
     path_points: int = 20
     path_horizon_s: float = 1.5
 
