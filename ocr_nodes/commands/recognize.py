@@ -39,6 +39,9 @@ def add_arguments(parser):
     parser.add_argument('--tau', type=float, default=None,
                         help='mean dwell time tau of eq. (4.2), in steps of the library step '
                         'rate step_rate_hz (default: the library value, 10 steps at 7 Hz)')
+    parser.add_argument('--chord-steps', type=int, default=None,
+                        help='chord (quasi-Newton) tier steps of the transition, 0 = off '
+                             '(default: the recognizer default, 16)')
 
 
 def _config(args):
@@ -55,6 +58,8 @@ def _config(args):
         changes['obs_std_m'] = float(args.obs_std)
     if args.tau:
         changes['mean_dwell_steps'] = float(args.tau)
+    if getattr(args, 'chord_steps', None) is not None:
+        changes['chord_steps'] = int(args.chord_steps)
     return replace(cfg, **changes)
 
 
