@@ -129,10 +129,13 @@ class BatchGradient:
         little padding.
     use_compiler : bool
         Compile the gradient to C (else CasADi's virtual machine).
+    buffered : bool
+        Call the maps through ``casadi.Function.buffer`` on preallocated arrays (no
+        numpy <-> DM conversion; not re-entrant: one call at a time per instance).
 
     """
 
-    def __init__(self, ocp, widths=(64,), use_compiler=True):
+    def __init__(self, ocp, widths=(64,), use_compiler=True, buffered=True):
         self.nz = int(ocp.nz)
         self.n_params = int(ocp.n_params)
         z = ca.SX.sym('z', self.nz)
@@ -152,6 +155,20 @@ class BatchGradient:
             compiled = compile_fast(wrapped) if use_compiler else None
             self.compiled = self.compiled and compiled is not None
             self._maps[w] = compiled if compiled is not None else fun.map(w)
+        # zero-copy calls (Function.buffer; the converting call costs ~55 ns per element):
+        # row-major (w, rows) arrays are the column-major (rows, w) matrices CasADi reads
+        self._buffers = None
+        if buffered and hasattr(ca.Function, 'buffer'):
+            self._buffers = {}
+            for w, f in self._maps.items():
+                zb, pb = np.zeros((w, self.nz)), np.zeros((w, self.n_params))
+                jb, gb = np.zeros(w), np.zeros((w, self.nz))
+                buf, trigger = f.buffer()
+                for k, arr in enumerate((zb, pb)):
+                    buf.set_arg(k, memoryview(arr))
+                for k, arr in enumerate((jb, gb)):
+                    buf.set_res(k, memoryview(arr))
+                self._buffers[w] = (zb, pb, jb, gb, trigger, buf)
 
     def _plan(self, n):
         """Split n problems into map calls: widest maps that fit, then padding <= 25 %."""
@@ -187,6 +204,14 @@ class BatchGradient:
         n = z.shape[0]
         j = np.empty(n)
         g = np.empty((n, self.nz))
+        if self._buffers is not None:
+            for w, a, b in self._plan(n):
+                zb, pb, jb, gb, trigger, _ = self._buffers[w]
+                zb[:b - a], pb[:b - a] = z[a:b], p[a:b]
+                zb[b - a:], pb[b - a:] = z[b - 1], p[b - 1]
+                trigger()
+                j[a:b], g[a:b] = jb[:b - a], gb[:b - a]
+            return j, g
         for w, a, b in self._plan(n):
             zc, pc = z[a:b], p[a:b]
             if b - a < w:
@@ -249,11 +274,16 @@ class ChordNewton:
     descent_tol : float
         Largest accepted increase of J over the start's (or ``j_max``), relative to
         max(1, |J|): the descent test that rejects other, worse KKT points.
+    fused : bool
+        Run the step logic of each iteration as one compiled, mapped call
+        (:class:`ChordStep`, built once per number of joints) instead of numpy; falls
+        back to numpy without a C compiler. Same iterates up to rounding of the linear
+        solve (about 1e-14), same acceptance tests.
 
     """
 
     def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 max_first_step=2.0, descent_tol=1e-9):
+                 max_first_step=2.0, descent_tol=1e-9, fused=True):
         self.ocp = ocp
         self.gradient = gradient
         self.nz = int(ocp.nz)
@@ -266,6 +296,10 @@ class ChordNewton:
         self.kkt_tol = float(kkt_tol)
         self.max_first_step = float(max_first_step)
         self.descent_tol = float(descent_tol)
+        self.fused = None
+        if fused:
+            step = _chord_step(self.nq)
+            self.fused = step if step.compiled else None
 
     def _step(self, z, g, hm):
         """Projected chord step: variables at a bound with an outward gradient are held."""
@@ -341,6 +375,37 @@ class ChordNewton:
             Gradient evaluations spent (problem-wise).
 
         """
+        if self.fused is not None:
+            return self._solve_fused(z0, p, hm, x0, dt, steps, j_max)
+        return self.solve_numpy(z0, p, hm, x0, dt, steps, j_max)
+
+    def solve_numpy(self, z0, p, hm, x0, dt, steps=4, j_max=None):
+        """
+        Run :meth:`solve` with the step logic in numpy (the reference implementation).
+
+        Parameters
+        ----------
+        z0 : numpy.ndarray, shape (N, nz)
+            Warm starts.
+        p : numpy.ndarray, shape (N, np)
+            Parameter rows.
+        hm : numpy.ndarray, shape (N, nz, nz)
+            Newton matrices.
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states.
+        dt : float
+            Sampling interval (s).
+        steps : int
+            Gradient evaluations at most.
+        j_max : numpy.ndarray, shape (N,), optional
+            Largest accepted objective per problem.
+
+        Returns
+        -------
+        tuple
+            As :meth:`solve`.
+
+        """
         z = np.clip(np.array(z0, dtype=float), self.lower, self.upper)
         hm = np.array(hm, dtype=float)
         n = z.shape[0]
@@ -407,3 +472,345 @@ class ChordNewton:
         if idx.size:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
         return z, ok, hm, error, evaluations
+
+    def _solve_fused(self, z0, p, hm, x0, dt, steps, j_max):
+        """Run :meth:`solve` with one compiled :class:`ChordStep` call per iteration."""
+        step = self.fused
+        inp, nz = step.inp, self.nz
+        z = np.clip(np.array(z0, dtype=float), self.lower, self.upper)
+        hm = np.array(hm, dtype=float)
+        n = z.shape[0]
+        ok = np.zeros(n, dtype=bool)
+        error = np.full(n, np.inf)
+        j_cap = None if j_max is None else np.asarray(j_max, dtype=float).copy()
+        const = np.r_[self.lower, self.upper, float(dt), 1.0, self.rho_max, self.ztol,
+                      self.state_tol, self.kkt_tol, self.max_first_step, self.descent_tol]
+        first = 2 * nz + 1
+        cur = np.zeros((n, step.n_in))
+        cur[:, inp['z']] = z
+        cur[:, inp['h']] = hm.reshape(n, -1)
+        cur[:, inp['x0']] = x0
+        active = np.arange(n)
+        n_fin = nz + nz * nz   # z and h lead the layout: one finiteness test
+        keep_at, done_at, descent_at, est_at = (step.out[k].start
+                                                for k in ('keep', 'done', 'descent', 'est'))
+        evaluations = 0
+        for j in range(max(2, int(steps))):
+            if active.size == 0:
+                break
+            jv, g = self.gradient(cur[:, inp['z']], p[active])
+            evaluations += active.size
+            good = np.all(np.isfinite(g), axis=1)
+            if j == 0 and j_cap is None:
+                j_cap = np.where(np.isfinite(jv), jv, -np.inf)
+            cur[:, inp['g']] = np.where(good[:, None], g, 0.0)
+            cur[:, inp['j'].start] = jv
+            cur[:, inp['g_bad'].start] = ~good
+            cur[:, inp['j_nan'].start] = np.isnan(jv)
+            cur[:, inp['cap'].start] = j_cap[active]
+            const[first] = 1.0 if j == 0 else 0.0
+            out = step(cur, const)
+            keep = (out[:, keep_at] > 0.5) & np.all(np.isfinite(out[:, :n_fin]), axis=1)
+            if j > 0:
+                done = keep & (out[:, done_at] > 0.5)
+                est = out[:, est_at]
+                error[active] = np.where(np.isfinite(est), est, np.inf)
+                ok[active[done & (out[:, descent_at] > 0.5)]] = True
+                go = keep & ~done
+            else:
+                go = keep
+            # leaving: z stays at z_j where the step was rejected, H~ as updated
+            gone = ~go
+            if np.any(gone):
+                idx = active[gone]
+                z[idx] = np.where(keep[gone, None], out[gone, inp['z']], cur[gone, inp['z']])
+                hm[idx] = out[gone, inp['h']].reshape(-1, nz, nz)
+            active, cur = active[go], out[go, :step.n_in]
+        if active.size:
+            z[active] = cur[:, inp['z']]
+            hm[active] = cur[:, inp['h']].reshape(-1, nz, nz)
+        idx = np.flatnonzero(ok)
+        if idx.size:
+            ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
+        return z, ok, hm, error, evaluations
+
+
+def _cholesky_solve(a, b):
+    """
+    Solve a x = b for a symmetric positive definite SX matrix by Cholesky factors.
+
+    About n^3 / 6 operations written out (a tenth of the symbolic QR of ``casadi.solve``);
+    the chord matrices are positive definite (:func:`modified_hessian`, BFGS updates with
+    positive curvature, unit rows of the variables held at a bound).
+
+    Parameters
+    ----------
+    a : casadi.SX, shape (n, n)
+        Symmetric positive definite matrix (its lower triangle is used).
+    b : casadi.SX, shape (n, 1)
+        Right-hand side.
+
+    Returns
+    -------
+    casadi.SX, shape (n, 1)
+
+    """
+    n = a.shape[0]
+    low = [[None] * n for _ in range(n)]
+    for j in range(n):
+        acc = a[j, j]
+        for k in range(j):
+            acc = acc - low[j][k] * low[j][k]
+        low[j][j] = ca.sqrt(acc)
+        for i in range(j + 1, n):
+            acc = a[i, j]
+            for k in range(j):
+                acc = acc - low[i][k] * low[j][k]
+            low[i][j] = acc / low[j][j]
+    y = [None] * n
+    for i in range(n):
+        acc = b[i]
+        for k in range(i):
+            acc = acc - low[i][k] * y[k]
+        y[i] = acc / low[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc = acc - low[k][i] * x[k]
+        x[i] = acc / low[i][i]
+    return ca.vertcat(*x)
+
+
+_CHORD_STEPS = {}
+
+
+def _chord_step(nq):
+    """Return the shared :class:`ChordStep` of ``nq`` joints (built and compiled once)."""
+    if nq not in _CHORD_STEPS:
+        _CHORD_STEPS[nq] = ChordStep(nq)
+    return _CHORD_STEPS[nq]
+
+
+def _chord_step_layout(nz, nq):
+    """Rows of the packed input and output columns of the fused chord step."""
+    n_x = 2 * nq
+    inputs = (('z', nz), ('h', nz * nz), ('g', nz), ('j', 1), ('g_bad', 1), ('j_nan', 1),
+              ('z_prev', nz), ('g_prev', nz), ('n_prev', 1), ('x_cur', n_x), ('x0', n_x),
+              ('cap', 1))
+    outputs = inputs + (('keep', 1), ('done', 1), ('descent', 1), ('est', 1))
+
+    def offsets(rows):
+        out, start = {}, 0
+        for name, size in rows:
+            out[name] = slice(start, start + size)
+            start += size
+        return out, start
+    return offsets(inputs), offsets(outputs)
+
+
+class ChordStep:
+    """
+    One iteration of :meth:`ChordNewton.solve` after the gradient, compiled and mapped.
+
+    Per problem, with the gradient g_j and J_j at z_j already evaluated: the BFGS update of
+    H~ with the secant pair (z_j - z_j-1, g_j - g_j-1) where its curvature is positive, the
+    projected chord step d_j = -H~^-1 P g_j clipped to the box of z, the planned state at
+    ``dt`` of z_j + d_j (eq. (4.4), the cubic of sec. 2.1.1), the contraction rate
+    rho = |d_j| / |d_j-1|, the error estimates rho / (1 - rho) |d_j| and
+    rho / (1 - rho) |x(z_j + d_j) - x(z_j)|, the projected-gradient estimate rho |P g_j|
+    relative to max(1, |J|) (eq. (4.3)) and the descent test J_j <= J_max. The arithmetic is
+    that of the numpy iteration, in generated C: the function depends on the number of
+    joints only (not on the arm or the costs), so it is compiled once per nq and cached
+    (:func:`compile_fast`). Inputs are the packed columns of ``layout``; the finiteness
+    tests stay in the caller (generated C has no isfinite).
+
+    Parameters
+    ----------
+    nq : int
+        Number of joints (nz = 2 nq + 1).
+    widths : tuple of int
+        Widths of the mapped (serial) functions; a batch is split into the widest that
+        fit, the rest padded to the narrowest.
+    use_compiler : bool
+        Compile to C (else CasADi's virtual machine).
+
+    """
+
+    def __init__(self, nq, widths=(256, 64, 16, 4), use_compiler=True):
+        self.nq = int(nq)
+        self.nz = 2 * self.nq + 1
+        nz, nq = self.nz, self.nq
+        (self.inp, self.n_in), (self.out, self.n_out) = _chord_step_layout(nz, nq)
+        col = ca.SX.sym('col', self.n_in)
+        # constants: box, dt, first iteration flag, rho_max, ztol, state_tol, kkt_tol,
+        # max_first_step, descent_tol
+        const = ca.SX.sym('const', 2 * nz + 8)
+        lo, hi = const[:nz], const[nz:2 * nz]
+        dt, first, rho_max, ztol, state_tol, kkt_tol, max_first, descent_tol = (
+            const[2 * nz + k] for k in range(8))
+        v = {name: col[sl] for name, sl in self.inp.items()}
+        # h is packed row-major (numpy), CasADi reshapes column-major
+        z, g, jv, h = v['z'], v['g'], v['j'][0], ca.reshape(v['h'], nz, nz).T
+        good = 1 - v['g_bad'][0]   # the caller zeroes a non-finite gradient
+        # BFGS update (eq. of ChordNewton.solve), skipped on the first iteration
+        s_vec = z - v['z_prev']
+        y_vec = g - v['g_prev']
+        sy = ca.dot(s_vec, y_vec)
+        hs = ca.mtimes(h, s_vec)
+        shs = ca.dot(s_vec, hs)
+        upd = ca.logic_and(ca.logic_and(ca.logic_and(1 - first, good),
+                                        sy > 1e-10 * ca.norm_2(s_vec) * ca.norm_2(y_vec)),
+                           shs > 0.0)
+        h_new = ca.if_else(upd, h + (ca.mtimes(y_vec, y_vec.T) / sy
+                                     - ca.mtimes(hs, hs.T) / shs), h)
+        # projected step (ChordNewton._step)
+        tol = 1e-12 * ca.fmax(1.0, ca.fabs(z))
+        fixed = ca.logic_or(ca.logic_and(z <= lo + tol, g > 0.0),
+                            ca.logic_and(z >= hi - tol, g < 0.0))
+        free = 1 - fixed
+        a = h_new * ca.mtimes(free, free.T) + ca.diag(1 - free)
+        gp = g * free
+        d = -_cholesky_solve(a, gp)
+        trial = ca.fmin(ca.fmax(z + d, lo), hi)
+        d = trial - z
+        norm = ca.mmax(ca.fabs(d))
+        keep = ca.if_else(first, norm <= max_first, 1)
+        rho = ca.if_else(v['n_prev'][0] > 0.0, norm / v['n_prev'][0],
+                         ca.if_else(norm > 0.0, ca.inf, 0.0))
+        factor = ca.if_else(rho < 1.0, rho / ca.fmax(1.0 - rho, 1e-12), ca.inf)
+        x_new = self._state_at(v['x0'], trial, dt)
+        change = ca.mmax(ca.fabs(x_new - v['x_cur']))
+        est = factor * change
+        kkt = rho * ca.mmax(ca.fabs(gp))
+        done = ca.logic_and(ca.logic_and(ca.logic_and(rho <= rho_max, factor * norm <= ztol),
+                                         est <= state_tol),
+                            kkt <= kkt_tol * ca.fmax(1.0, ca.fabs(jv)))
+        done = ca.logic_and(ca.logic_and(1 - first, done), 1 - v['j_nan'][0])
+        cap = v['cap'][0]
+        descent = jv <= cap + descent_tol * ca.fmax(1.0, ca.fabs(cap))
+        # the next iteration's column (same layout), then the flags
+        out = ca.vertcat(trial, ca.vec(h_new.T), g, v['j'], v['g_bad'], v['j_nan'], z, g,
+                         norm, x_new, v['x0'], v['cap'], ca.logic_and(keep, good), done,
+                         descent, est)
+        fun = ca.Function('ocr_chord_step_%d' % nq, [col, const], [out])
+        self.function = fun
+        self.widths = tuple(sorted({int(w) for w in widths}, reverse=True))
+        self._maps = {}
+        self.compiled = bool(use_compiler)
+        for w in self.widths:
+            mapped = fun.map(w, 'serial')
+            cols, cst = ca.MX.sym('col', self.n_in, w), ca.MX.sym('const', 2 * nz + 8)
+            wrapped = ca.Function('%s_x%d' % (fun.name(), w), [cols, cst],
+                                  [mapped(cols, ca.repmat(cst, 1, w))])
+            compiled = compile_fast(wrapped) if use_compiler else None
+            self.compiled = self.compiled and compiled is not None
+            self._maps[w] = _Buffered(compiled if compiled is not None else wrapped,
+                                      (self.n_in, 2 * nz + 8), self.n_out, w)
+
+    def _state_at(self, x0, z, dt):
+        """Planned state at dt (``CubicOCP.state_at``, clipped to tf) in SX."""
+        nq = self.nq
+        tf = ca.exp(z[-1])
+        q0, qd0 = x0[:nq], x0[nq:]
+        v0 = qd0 * tf
+        v1 = z[nq:2 * nq] * tf
+        dq = z[:nq] - q0
+        b2 = 3.0 * dq - 2.0 * v0 - v1
+        b3 = -2.0 * dq + v0 + v1
+        s = ca.fmin(ca.fmax(dt / tf, 0.0), 1.0)
+        q = q0 + s * (v0 + s * (b2 + s * b3))
+        qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf
+        return ca.vertcat(q, qd)
+
+    def _plan(self, n):
+        """Split n problems into map calls: widest maps first, the rest padded."""
+        plan, start = [], 0
+        for w in self.widths:
+            while n - start >= w:
+                plan.append((w, start, start + w))
+                start += w
+        if start < n:
+            plan.append((self.widths[-1], start, n))
+        return plan
+
+    def __call__(self, cols, const):
+        """
+        Run the step on packed problem rows.
+
+        Parameters
+        ----------
+        cols : numpy.ndarray, shape (N, n_in)
+            One row per problem, laid out as ``self.inp``.
+        const : numpy.ndarray, shape (2 nz + 8,)
+            Box (lower, upper), dt, first-iteration flag (1.0 or 0.0), rho_max, ztol,
+            state_tol, kkt_tol, max_first_step, descent_tol.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n_out)
+            One row per problem, laid out as ``self.out``.
+
+        """
+        n = cols.shape[0]
+        out = np.empty((n, self.n_out))
+        for w, a, b in self._plan(n):
+            out[a:b] = self._maps[w](cols[a:b], const)
+        return out
+
+
+class _Buffered:
+    """
+    Zero-copy calls of a mapped CasADi function through ``Function.buffer``.
+
+    The converting call (numpy -> DM -> numpy) costs about 55 ns per element; here the
+    inputs are copied into preallocated arrays that the function reads in place (a
+    row-major (w, rows) array is the column-major (rows, w) matrix CasADi expects). Not
+    re-entrant: one call at a time per instance.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function of a (rows, w) matrix and a constant column, returning (n_out, w).
+    rows : tuple of int
+        Rows of the mapped input and of the constant input.
+    n_out : int
+        Rows of the output.
+    width : int
+        Columns (problems) per call.
+
+    """
+
+    def __init__(self, fun, rows, n_out, width):
+        self.width = int(width)
+        self.cols = np.zeros((self.width, rows[0]))
+        self.const = np.zeros(rows[1])
+        self.res = np.zeros((self.width, n_out))
+        self.buffer, self.trigger = fun.buffer()
+        self.buffer.set_arg(0, memoryview(self.cols))
+        self.buffer.set_arg(1, memoryview(self.const))
+        self.buffer.set_res(0, memoryview(self.res))
+
+    def __call__(self, cols, const):
+        """
+        Evaluate for up to ``width`` problems (the rest padded with the last row).
+
+        Parameters
+        ----------
+        cols : numpy.ndarray, shape (n, rows)
+            Problem rows, n <= width.
+        const : numpy.ndarray, shape (n_const,)
+            Constant input.
+
+        Returns
+        -------
+        numpy.ndarray, shape (n, n_out)
+            A copy of the output rows.
+
+        """
+        n = cols.shape[0]
+        self.cols[:n] = cols
+        self.cols[n:] = cols[-1]
+        self.const[:] = const
+        self.trigger()
+        return self.res[:n].copy()
