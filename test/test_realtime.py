@@ -232,3 +232,65 @@ def test_chord_solutions_uphill_of_the_warm_start_are_rejected(library, parts):
     j_1 = ocp.objective(memory['z'][1, mode], states[1], target, w_p, w_v)
     assert j_1 == pytest.approx(j_min, rel=1e-6)
     np.testing.assert_allclose(x_next[1], ocp.state_at(states[1], z_min[0], dt), atol=1e-5)
+
+
+def _recorded_chord_calls(library, n_particles=300, n_steps=12):
+    """Record the chord solves of the last step of a seeded recognizer on the demo bag."""
+    import pathlib
+    from ocr_nodes.core.bagio import read_skeleton_bag
+    from ocr_nodes.core.offline_recognition import track_observations
+    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    bag = pathlib.Path(__file__).resolve().parents[1] / 'bags' / 'demo_reach_30hz'
+    obs = track_observations(read_skeleton_bag(str(bag)))
+    config = RecognizerConfig(n_particles=n_particles, height_m=round(float(obs.height_m), 3))
+    rec = Recognizer(library, config, np.random.default_rng(0))
+    calls = []
+    for action, chord in rec.transition.chord.items():
+        def record(*args, chord=chord, solve=chord.solve, **kwargs):
+            calls.append((chord, args, kwargs))
+            return solve(*args, **kwargs)
+        chord.solve = record
+    for i in range(n_steps):
+        calls.clear()
+        rec.step(obs.times[i], obs.hand[i])
+    for chord in rec.transition.chord.values():
+        del chord.solve   # the class's method again
+    return calls
+
+
+def test_fused_chord_step_reproduces_the_numpy_iteration(library, parts):
+    # the compiled step (ChordStep) against the numpy reference on the batches of a real
+    # recognizer step (seeded): same accepted particles, same iterates up to the rounding
+    # of the linear solve (Cholesky in C against LAPACK's LU), same evaluation count
+    calls = _recorded_chord_calls(library)
+    assert calls and all(chord.fused is not None for chord, _, _ in calls)
+    accepted = 0
+    for chord, args, kwargs in calls:
+        z_f, ok_f, h_f, err_f, ev_f = chord.solve(*args, **kwargs)
+        z_n, ok_n, h_n, err_n, ev_n = chord.solve_numpy(*args, **kwargs)
+        np.testing.assert_array_equal(ok_f, ok_n)
+        assert ev_f == ev_n
+        np.testing.assert_allclose(z_f, z_n, rtol=0.0, atol=1e-9)
+        np.testing.assert_allclose(z_f[ok_f], z_n[ok_n], rtol=0.0, atol=1e-12)
+        # the BFGS update of the last, tiny secant pair (|s| ~ 1e-8) carries the rounding
+        # of the iterates into H~ at ~1e-6 relative; H~ sets only the rate of later solves
+        scale = np.max(np.abs(h_n), axis=(1, 2), keepdims=True)
+        assert np.all(np.abs(h_f - h_n) <= 1e-5 * scale)
+        np.testing.assert_array_equal(np.isfinite(err_f), np.isfinite(err_n))
+        fin = np.isfinite(err_n) & ok_n
+        np.testing.assert_allclose(err_f[fin], err_n[fin], rtol=1e-6, atol=1e-12)
+        accepted += int(np.count_nonzero(ok_f))
+    assert accepted >= 200
+
+
+def test_buffered_gradient_equals_the_converting_call(parts):
+    _, ocps, transition = parts
+    x, _, z, params = _plans(transition, 70, seed=8)   # one full map and one padded
+    buffered = BatchGradient(ocps['reach'])
+    plain = BatchGradient(ocps['reach'], buffered=False)
+    assert buffered._buffers is not None and plain._buffers is None
+    for rows in (slice(0, 70), slice(3, 9), slice(5, 6)):
+        j_b, g_b = buffered(z[rows], params[rows])
+        j_p, g_p = plain(z[rows], params[rows])
+        np.testing.assert_array_equal(j_b, j_p)
+        np.testing.assert_array_equal(g_b, g_p)

@@ -298,7 +298,9 @@ class ChordNewton:
         self.descent_tol = float(descent_tol)
         self.fused = None
         if fused:
-            step = _chord_step(self.nq)
+            # one instance per solver (its call buffers are not shared); the C code is
+            # compiled once per nq and cached on disk
+            step = ChordStep(self.nq)
             self.fused = step if step.compiled else None
 
     def _step(self, z, g, hm):
@@ -580,16 +582,6 @@ def _cholesky_solve(a, b):
             acc = acc - low[k][i] * x[k]
         x[i] = acc / low[i][i]
     return ca.vertcat(*x)
-
-
-_CHORD_STEPS = {}
-
-
-def _chord_step(nq):
-    """Return the shared :class:`ChordStep` of ``nq`` joints (built and compiled once)."""
-    if nq not in _CHORD_STEPS:
-        _CHORD_STEPS[nq] = ChordStep(nq)
-    return _CHORD_STEPS[nq]
 
 
 def _chord_step_layout(nz, nq):
