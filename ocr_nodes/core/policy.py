@@ -28,7 +28,11 @@ and J has not risen above its value at the warm start (the descent test: undampe
 jump to another KKT point, such as the corner of the joint box, that a descent method from
 the same start never reaches); otherwise the caller falls back to full Newton iterations
 with exact Hessians and, failing those, to the exact solver. Gradients of all particles are
-evaluated by one compiled CasADi function mapped over the batch (generated C, ``-O3``).
+evaluated by one compiled CasADi function mapped over the batch (generated C, ``-O3``), and
+the rest of each iteration (BFGS update, projected step, planned state at ``dt`` and the
+estimates above) by a second one (:class:`ChordStep`, independent of the arm, compiled once
+per number of joints); both are called through ``casadi.Function.buffer`` on preallocated
+arrays, since converting numpy arrays to and from ``DM`` costs about 55 ns per number.
 """
 import platform
 
