@@ -264,7 +264,7 @@ def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
     frames : int
         Frames per configuration.
     particles, modes, horizons : tuple of int
-        Values scanned (the others held at 1000 particles, 4 modes, M = 21).
+        Values scanned (the others held at 1000 particles, 4 modes and the default M).
 
     Returns
     -------
@@ -273,12 +273,12 @@ def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
         p99_ms, fallback share) and the growth exponent of each.
 
     """
-    from ocr_nodes.core.recognizer import _build_arm, build_ocps
+    from ocr_nodes.core.recognizer import _build_arm, build_ocps, DEFAULT_HORIZON_POINTS
     out = {}
     base_library = _library(4)
     arm = _build_arm(base_library, base_library.subject.height_m, base_library.subject.mass_kg)
-    ocps21 = build_ocps(arm, base_library, horizon_points=21)
-    times, hand = _stream(base_library, ocps21['reach'], arm, rate, frames,
+    ocps_default = build_ocps(arm, base_library)
+    times, hand = _stream(base_library, ocps_default['reach'], arm, rate, frames,
                           np.random.default_rng(seed))
 
     def measure(library, ocps, n):
@@ -288,11 +288,11 @@ def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
                 'cpu_median_ms': row['cpu_median_ms'],
                 'fallback_share': row['fallback_share_mean']}
 
-    scans = (('particles', particles, lambda v: (base_library, ocps21, v)),
-             ('modes', modes, lambda v: (_library(v), ocps21, 1000)),
+    scans = (('particles', particles, lambda v: (base_library, ocps_default, v)),
+             ('modes', modes, lambda v: (_library(v), ocps_default, 1000)),
              ('horizon_points', horizons,
-              lambda v: (base_library, ocps21 if v == 21 else build_ocps(
-                  arm, base_library, horizon_points=v), 1000)))
+              lambda v: (base_library, ocps_default if v == DEFAULT_HORIZON_POINTS
+                         else build_ocps(arm, base_library, horizon_points=v), 1000)))
     for name, values, setup in scans:
         rows = []
         for v in values:

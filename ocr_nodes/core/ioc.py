@@ -1111,7 +1111,7 @@ class CubicIOC:
         """
         Multi-start forward solve, its starts run on a coarse grid, polished on the fine one.
 
-        The solver's starting guesses are solved on the 21-point grid of the recognizer
+        The solver's starting guesses are solved on a 21-point grid
         (a fifth of the work; the competing local optima of the punch are the same there),
         the best converged one is then solved warm on this estimator's grid.
 

@@ -35,6 +35,10 @@ REST_Q_3D = (0.0, 0.0, 0.5 * math.pi, 0.1)
 REST_Q_2D = (0.5 * math.pi, 0.1)
 
 
+#: grid points M of the receding-horizon problem (4.3) (see RecognizerConfig.horizon_points)
+DEFAULT_HORIZON_POINTS = 11
+
+
 @dataclass(frozen=True)
 class RecognizerConfig:
     """
@@ -76,11 +80,15 @@ class RecognizerConfig:
     init_angle_std : float
         Extra joint-angle spread at initialisation, rad.
     horizon_points : int
-        M, grid points of the free-final-time problem (4.3). 21 (not the 101 of ch. 2):
-        the receding-horizon step only uses the plan's first ``dt``, and for the default
-        reaches from rest the M = 21 plans match the M = 101 ones to 1e-3 s in tf and
-        5e-3 (rad, rad/s) in the state at 1/30, 1/7 and 0.3 s -- far below the process
-        noise -- at a fifth of the cost.
+        M, grid points of the free-final-time problem (4.3). 11 (not the 101 of ch. 2):
+        the receding-horizon step only uses the plan's first ``dt``; over 40 random start
+        states and the four default primitives the state at dt of the M = 11 plans differs
+        from the M = 101 ones by 7e-5 rad / 3.9e-3 rad/s (median; p90 2e-4 / 1.1e-2) at
+        dt = 1/30 s and 1.1e-3 / 1.4e-2 (p90 3e-3 / 3.6e-2) at 1/7 s, 10-30 times below
+        the process noise of one step (sigma_qd sqrt(dt) = 0.11 / 0.23 rad/s); M = 21
+        is about 3 times closer at twice the cost. On the demo bags (1000 particles,
+        seeds 0 and 1) the frame accuracy is the same with M = 11 and 21 (within one or
+        two frames of 900).
     tf_min_s : float
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
@@ -123,7 +131,7 @@ class RecognizerConfig:
     init_std_qd: float = 0.3
     init_swivel_std: float = 0.35
     init_angle_std: float = 0.02
-    horizon_points: int = 21
+    horizon_points: int = DEFAULT_HORIZON_POINTS
     tf_min_s: float = 0.1
     fast_iterations: int = 20
     chord_steps: int = 16
@@ -372,7 +380,8 @@ def _build_arm(library, height_m, mass_kg):
     return Arm2D(params)
 
 
-def build_ocps(arm, library, horizon_points=21, tf_min_s=0.1, tf_max_s=4.0):
+def build_ocps(arm, library, horizon_points=DEFAULT_HORIZON_POINTS, tf_min_s=0.1,
+               tf_max_s=4.0):
     """
     Build the forward optimal control problems of a library's actions (once).
 
