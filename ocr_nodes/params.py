@@ -2,7 +2,7 @@
 from rcl_interfaces.msg import ParameterDescriptor
 
 
-def declare(node, name, default, description, read_only=False):
+def declare(node, name, default, description, read_only=False, any_type=False):
     """
     Declare one parameter with a descriptor and return its value.
 
@@ -18,7 +18,11 @@ def declare(node, name, default, description, read_only=False):
         what it is, with its unit
     read_only
         whether it may change after start-up
+    any_type
+        accept a value of any type (e.g. ``-p body_id:=0``, an integer on the command
+        line, for a string parameter); the caller converts it
 
     """
-    desc = ParameterDescriptor(description=description, read_only=read_only)
+    desc = ParameterDescriptor(description=description, read_only=read_only,
+                               dynamic_typing=bool(any_type))
     return node.declare_parameter(name, default, desc).value

@@ -57,9 +57,11 @@ class RecognizerNode(Node):
         mass = declare(self, 'mass', 0.0, 'subject body mass (kg); 0 = library default')
         rate = declare(self, 'nominal_rate', 30.0,
                        'frame rate assumed for the first step of a body (Hz)')
-        self.body_filter = declare(self, 'body_id', '',
-                                   'only this body (one recognizer process per body); '
-                                   'empty = every body on the topic')
+        self.body_filter = str(declare(self, 'body_id', '',
+                                       'only this body (one recognizer process per body); '
+                                       'empty = every body on the topic; numbers are '
+                                       'taken as the id text (body_id:=0 is "0")',
+                                       any_type=True))
         self.max_bodies = declare(self, 'max_bodies', 4, 'bodies tracked at once')
         self.side = declare(self, 'side', 'r', 'arm modelled: "r" or "l"')
         self.body_timeout = declare(self, 'body_timeout', 5.0,

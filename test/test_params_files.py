@@ -46,3 +46,18 @@ def test_params_file_matches_declared_parameters(name, tmp_path):
             node.destroy_node()
     finally:
         rclpy.try_shutdown()
+
+
+def test_numeric_body_id_on_the_command_line_is_the_id_text():
+    # `ros2 run ocr_nodes recognizer --ros-args -p body_id:=0` gives an integer parameter
+    import rclpy
+    from ocr_nodes.recognizer_node import RecognizerNode
+    rclpy.init(args=['--ros-args', '-p', 'body_id:=0', '-p', 'particles:=20'])
+    try:
+        node = RecognizerNode()
+        try:
+            assert node.body_filter == '0'
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()

@@ -7,9 +7,11 @@ sensor-data QoS, as a tracker does), and samples every ``--sample-s`` seconds th
 set size of both processes and the recognizer's step times (from ``ModePosterior``). Prints
 RSS over time, its growth after the warm-up, step-time percentiles in the first and the last
 minute, and frames received versus published (the recognizer drops frames it cannot keep
-up with, as a live system must).
+up with, as a live system must). With ``--per-body`` each body gets its own recognizer
+process (namespace ``/body<id>``, parameter ``body_id``), as the ROS graph runs them across
+cores or machines.
 
-    ocr bench soak [--duration 600] [--particles 50] [--json]
+    ocr bench soak [--duration 600] [--particles 50] [--per-body] [--json]
 """
 import os
 import pathlib
@@ -70,15 +72,22 @@ def run_benchmark(args):
     bag = ROOT / 'bags' / 'demo_reach_30hz'
     frames = [deserialize_message(raw, Skeleton3D)
               for _, _, _, raw in bagio.iter_messages(bag, ['/skeleton'])]
-    procs = {
-        'skeleton_ingest': subprocess.Popen([_script('skeleton_ingest')], env=env,
-                                            stdout=subprocess.DEVNULL,
-                                            stderr=subprocess.DEVNULL),
-        'recognizer': subprocess.Popen([_script('recognizer'), '--ros-args', '-p',
-                                        f'particles:={particles}', '-p',
-                                        f'seed:={args.seed}'], env=env,
-                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
-    }
+    per_body = bool(getattr(args, 'per_body', False))
+    common = ['-p', f'particles:={particles}', '-p', f'seed:={args.seed}']
+    if per_body:    # one namespaced process per body, sharing the input and output topics
+        recognizers = {f'recognizer_{b}': [
+            '-r', f'__ns:=/body{b}', '-r', 'skeleton:=/skeleton', '-r',
+            'mode_posterior:=/mode_posterior', '-p', f'body_id:={b}', *common]
+            for b in ('0', '1')}
+    else:
+        recognizers = {'recognizer': common}
+    procs = {'skeleton_ingest': subprocess.Popen([_script('skeleton_ingest')], env=env,
+                                                 stdout=subprocess.DEVNULL,
+                                                 stderr=subprocess.DEVNULL)}
+    for name, ros_args in recognizers.items():
+        procs[name] = subprocess.Popen([_script('recognizer'), '--ros-args', *ros_args],
+                                       env=env, stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.DEVNULL)
     rclpy.init()
     node = rclpy.create_node('soak_driver')
     posts = []
@@ -89,7 +98,8 @@ def run_benchmark(args):
     samples, published = [], 0
     try:
         deadline = time.monotonic() + 120
-        while (pub.get_subscription_count() < 2 or node.count_publishers('mode_posterior') < 1) \
+        while (pub.get_subscription_count() < len(procs)
+               or node.count_publishers('mode_posterior') < len(recognizers)) \
                 and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
         t0 = time.monotonic()
@@ -102,9 +112,9 @@ def run_benchmark(args):
                 next_sample += sample_s
                 if not getattr(args, 'json', False):
                     rs = samples[-1][1]
-                    print(f'  t={now - t0:6.0f} s  RSS ingest {rs["skeleton_ingest"]:7.1f} MiB'
-                          f'  recognizer {rs["recognizer"]:7.1f} MiB  posteriors {len(posts)}',
-                          file=sys.stderr)
+                    print(f'  t={now - t0:6.0f} s  RSS ' + '  '.join(
+                        f'{n} {v:7.1f} MiB' for n, v in rs.items())
+                        + f'  posteriors {len(posts)}', file=sys.stderr)
             stamp = node.get_clock().now().to_msg()
             for body, shift in (('0', 0), ('1', len(frames) // 2)):
                 msg = frames[(k + shift) % len(frames)]
@@ -140,6 +150,7 @@ def run_benchmark(args):
     end_ms = [ms for t, _, ms in posts if t > posts[0][0] + end - window] if posts else []
     result = {
         'duration_s': end, 'rate_hz': rate, 'bodies': 2, 'particles': particles,
+        'recognizer_processes': len(recognizers),
         'published': published, 'posteriors': len(posts),
         'received_share': len(posts) / max(published, 1),
         'rss_mb': [{'t_s': t, **rs} for t, rs, _ in samples],
@@ -150,7 +161,8 @@ def run_benchmark(args):
         'load_average': os.getloadavg(),
     }
     if not getattr(args, 'json', False):
-        print(f'soak: {end:.0f} s, 2 bodies at {rate:.0f} Hz, {particles} particles; '
+        print(f'soak: {end:.0f} s, 2 bodies at {rate:.0f} Hz, {particles} particles, '
+              f'{len(recognizers)} recognizer process(es); '
               f'{len(posts)} posteriors for {published} frames '
               f'({100 * result["received_share"]:.0f} % stepped)')
         for name, g in growth.items():

@@ -29,6 +29,8 @@ def add_arguments(parser):
                         help='soak: seconds of stream (default 600; 60 with --quick)')
     parser.add_argument('--sample-s', type=float, default=None,
                         help='soak: seconds between RSS samples (default 10)')
+    parser.add_argument('--per-body', action='store_true',
+                        help='soak: one recognizer process per body (namespaced)')
 
 
 def run(args):
