@@ -40,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from ocr_nodes.core.forward import compile_function
+from ocr_nodes.core.lagrangian import cholesky_solve
 
 #: flags of the compiled batch gradients (the per-point code of forward.py uses -O1);
 #: -march=native code is cached under a key that includes the CPU model
@@ -80,6 +81,33 @@ def compile_fast(fun, directory=None, flags=FAST_FLAGS):
 
     """
     return compile_function(fun, directory=directory, flags=flags, key_extra=_cpu_model())
+
+
+def chunk_plan(widths, n):
+    """
+    Split n problems into calls of mapped functions: widest maps first, the rest padded.
+
+    Parameters
+    ----------
+    widths : tuple of int
+        Map widths, in decreasing order.
+    n : int
+        Number of problems.
+
+    Returns
+    -------
+    list of tuple
+        (width, start, stop) per call; the last call may hold fewer than ``width``.
+
+    """
+    plan, start = [], 0
+    for w in widths:
+        while n - start >= w:
+            plan.append((w, start, start + w))
+            start += w
+    if start < n:
+        plan.append((widths[-1], start, n))
+    return plan
 
 
 def path_violation(ocp, z, x0):
@@ -541,53 +569,6 @@ class ChordNewton:
         return z, ok, hm, error, evaluations
 
 
-def _cholesky_solve(a, b):
-    """
-    Solve a x = b for a symmetric positive definite SX matrix by Cholesky factors.
-
-    About n^3 / 6 operations written out (a tenth of the symbolic QR of ``casadi.solve``);
-    the chord matrices are positive definite (:func:`modified_hessian`, BFGS updates with
-    positive curvature, unit rows of the variables held at a bound).
-
-    Parameters
-    ----------
-    a : casadi.SX, shape (n, n)
-        Symmetric positive definite matrix (its lower triangle is used).
-    b : casadi.SX, shape (n, 1)
-        Right-hand side.
-
-    Returns
-    -------
-    casadi.SX, shape (n, 1)
-
-    """
-    n = a.shape[0]
-    low = [[None] * n for _ in range(n)]
-    for j in range(n):
-        acc = a[j, j]
-        for k in range(j):
-            acc = acc - low[j][k] * low[j][k]
-        low[j][j] = ca.sqrt(acc)
-        for i in range(j + 1, n):
-            acc = a[i, j]
-            for k in range(j):
-                acc = acc - low[i][k] * low[j][k]
-            low[i][j] = acc / low[j][j]
-    y = [None] * n
-    for i in range(n):
-        acc = b[i]
-        for k in range(i):
-            acc = acc - low[i][k] * y[k]
-        y[i] = acc / low[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        acc = y[i]
-        for k in range(i + 1, n):
-            acc = acc - low[k][i] * x[k]
-        x[i] = acc / low[i][i]
-    return ca.vertcat(*x)
-
-
 def _chord_step_layout(nz, nq):
     """Rows of the packed input and output columns of the fused chord step."""
     n_x = 2 * nq
@@ -667,7 +648,7 @@ class ChordStep:
         free = 1 - fixed
         a = h_new * ca.mtimes(free, free.T) + ca.diag(1 - free)
         gp = g * free
-        d = -_cholesky_solve(a, gp)
+        d = -cholesky_solve(a, gp)
         trial = ca.fmin(ca.fmax(z + d, lo), hi)
         d = trial - z
         norm = ca.mmax(ca.fabs(d))
@@ -719,17 +700,6 @@ class ChordStep:
         qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf
         return ca.vertcat(q, qd)
 
-    def _plan(self, n):
-        """Split n problems into map calls: widest maps first, the rest padded."""
-        plan, start = [], 0
-        for w in self.widths:
-            while n - start >= w:
-                plan.append((w, start, start + w))
-                start += w
-        if start < n:
-            plan.append((self.widths[-1], start, n))
-        return plan
-
     def __call__(self, cols, const):
         """
         Run the step on packed problem rows.
@@ -750,7 +720,7 @@ class ChordStep:
         """
         n = cols.shape[0]
         out = np.empty((n, self.n_out))
-        for w, a, b in self._plan(n):
+        for w, a, b in chunk_plan(self.widths, n):
             out[a:b] = self._maps[w](cols[a:b], const)
         return out
 

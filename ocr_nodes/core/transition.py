@@ -51,7 +51,8 @@ import time
 
 import numpy as np
 
-from ocr_nodes.core.policy import BatchGradient, ChordNewton, modified_hessian, path_violation
+from ocr_nodes.core.policy import (BatchGradient, ChordNewton, chunk_plan, modified_hessian,
+                                   path_violation)
 
 
 class BatchedNewton:
@@ -83,21 +84,10 @@ class BatchedNewton:
         self._derivatives = {w: ocp.f_derivatives.map(w) for w in self.widths}
         self._objective = {w: ocp.f_objective.map(w) for w in self.widths}
 
-    def _plan(self, n):
-        """Split n problems into map calls: widest maps first, the rest padded."""
-        plan, start = [], 0
-        for w in self.widths:
-            while n - start >= w:
-                plan.append((w, start, start + w))
-                start += w
-        if start < n:
-            plan.append((self.widths[-1], start, n))
-        return plan
-
     def _chunks(self, funs, z, p):
         n = z.shape[0]
         outs = []
-        for w, a, b in self._plan(n):
+        for w, a, b in chunk_plan(self.widths, n):
             zc, pc = z[a:b], p[a:b]
             if b - a < w:
                 zc = np.vstack([zc, np.repeat(zc[-1:], w - (b - a), axis=0)])
@@ -486,19 +476,25 @@ class RecedingHorizonTransition:
             fresh = np.ones(index.size, dtype=bool)   # needs an exact Hessian at its plan
             if self.chord_steps > 0:
                 chord = self.chord[action]
-                same = ((memory['plan_mode'][index] == m)
-                        & np.all(np.isfinite(hm), axis=(1, 2)))
-                ci = np.flatnonzero(same)
-                if ci.size:
-                    zc, okc, hc, _, ev = chord.solve(w0[ci], params[ci], hm[ci], x0[ci],
-                                                     dt, self.chord_steps)
-                    gradients += ev
-                    acc = ci[okc]
+
+                def chord_try(rows, start, hess, j_max=None):
+                    """Chord steps for ``rows``; take the accepted ones; (count, gradients)."""
+                    zc, okc, hc, _, ev = chord.solve(start, params[rows], hess, x0[rows], dt,
+                                                     self.chord_steps, j_max)
+                    acc = rows[okc]
                     z[acc] = zc[okc]
                     hm[acc] = hc[okc]
                     ok[acc] = True
                     fresh[acc] = False
-                    chord_count += acc.size
+                    return acc.size, ev
+
+                same = ((memory['plan_mode'][index] == m)
+                        & np.all(np.isfinite(hm), axis=(1, 2)))
+                ci = np.flatnonzero(same)
+                if ci.size:
+                    n_acc, ev = chord_try(ci, w0[ci], hm[ci])
+                    gradients += ev
+                    chord_count += n_acc
                 # entering a mode, or a rejected chord: start from the plan and Newton
                 # matrix of the nearest particle solved in the same mode in this step
                 rescue_start = w0.copy()
@@ -515,16 +511,10 @@ class RecedingHorizonTransition:
                     if np.any(has):
                         bi, dn = ei[has], donor[has]
                         rescue_start[bi] = z[dn]
-                        zb, okb, hb, _, ev = chord.solve(z[dn], params[bi], hm[dn], x0[bi],
-                                                         dt, self.chord_steps, j_own[bi])
+                        n_acc, ev = chord_try(bi, z[dn], hm[dn], j_own[bi])
                         gradients += ev
-                        acc = bi[okb]
-                        z[acc] = zb[okb]
-                        hm[acc] = hb[okb]
-                        ok[acc] = True
-                        fresh[acc] = False
-                        chord_count += acc.size
-                        borrowed += acc.size
+                        chord_count += n_acc
+                        borrowed += n_acc
                 # still open: one exact Hessian at the warm start (the donor's plan where
                 # there is one), then chord steps again
                 ti = np.flatnonzero(~ok)
@@ -534,16 +524,9 @@ class RecedingHorizonTransition:
                     ti, h = ti[good], h[good]
                     refreshed += ti.size
                 if ti.size:
-                    zt, okt, ht, _, ev = chord.solve(rescue_start[ti], params[ti],
-                                                     modified_hessian(h), x0[ti], dt,
-                                                     self.chord_steps, j_own[ti])
+                    n_acc, ev = chord_try(ti, rescue_start[ti], modified_hessian(h), j_own[ti])
                     gradients += ev
-                    acc = ti[okt]
-                    z[acc] = zt[okt]
-                    hm[acc] = ht[okt]
-                    ok[acc] = True
-                    fresh[acc] = False
-                    rescued += acc.size
+                    rescued += n_acc
             todo = np.flatnonzero(~ok)
             if todo.size and self.fast_iterations > 0:
                 zn, okn, _ = self.newton[action].solve(
