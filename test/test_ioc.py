@@ -5,9 +5,11 @@ Data come from the project's forward solvers (CubicOCP: the cubic parameterisati
 sec. 2.1.1; TrapezoidalOCP: the full transcription (2.3)-(2.4)), sampled as a tracker would
 (skeleton joints in a rotated, translated world frame) and fitted through the whole path.
 """
+import dataclasses
 import json
 
 import numpy as np
+from ocr_nodes.commands.report_ioc import skeleton_track
 from ocr_nodes.core.anthropometrics import arm_params
 from ocr_nodes.core.bagio import SkeletonTrack, write_skeleton_bag
 from ocr_nodes.core.fit import fit_angles, fit_track, FitError, models
@@ -45,29 +47,10 @@ def forward_cubic(ocp, action, log_wp, log_wv):
     return sol, fit, target
 
 
-def track_of(arm, fit, rate=60.0, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.4, 1.1),
-             hold=0.3):
-    """Skeleton track of a cubic motion: joints in a rotated/translated world frame."""
-    tf = fit.tf
-    t = np.arange(0.0, tf + 1e-9, 1.0 / rate)
-    if t[-1] < tf - 1e-9:
-        t = np.r_[t, tf]
-    q = fit.evaluate(t)[0]
-    pts = [arm.elbow(q), arm.wrist(q), arm.fk(q)]
-    if pts[0].shape[1] == 2:                        # planar arm: (x, z) -> (x, 0, z)
-        pts = [np.stack([p[:, 0], np.zeros(len(t)), p[:, 1]], axis=1) for p in pts]
-    zero = np.zeros((len(t), 3))
-    joints = [zero, *pts, zero + [0.0, 0.36, 0.0], zero + [0.0, 0.18, -0.3],
-              zero + [0.0, 0.18, 0.08]]
-    c, s = np.cos(yaw), np.sin(yaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    world = np.stack(joints, axis=1) @ rot.T + np.asarray(shift)
-    if noise:
-        world = world + noise * rng.standard_normal(world.shape)
-    names = ('r_shoulder', 'r_elbow', 'r_wrist', 'r_hand', 'l_shoulder', 'torso', 'neck')
-    return SkeletonTrack(times=t + hold, stamps=t + hold + 50.0, joint_names=names,
-                         positions=world, confidences=np.full(world.shape[:2], np.nan),
-                         body_id='0', frame_id='world', topic='/skeleton'), hold
+def track_of(arm, fit, rate=60.0, noise=0.0, rng=None):
+    """Skeleton track of a cubic motion (report-ioc's tracker), stamps 50 s after the times."""
+    track, hold = skeleton_track(arm, fit, rate, noise, rng)
+    return dataclasses.replace(track, stamps=track.stamps + 50.0), hold
 
 
 # ----------------------------------------------------------------------------- torques
