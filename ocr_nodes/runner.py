@@ -1,4 +1,7 @@
 """The Jazzy ``main()`` idiom of every node, written once."""
+import os
+import sys
+
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
@@ -17,11 +20,22 @@ def spin(node_factory, args=None, executor_factory=None):
         callable returning the executor to spin in, called after ``rclpy.init``
         (None = the default single-threaded executor)
 
+    Raises
+    ------
+    SystemExit
+        Status 2 when the node rejects its configuration (a ``ValueError`` while it is
+        built, e.g. ``-p particles:=0``): the message goes to stderr, without a traceback.
+
     """
     rclpy.init(args=args)
     node = None
     try:
-        node = node_factory()
+        try:
+            node = node_factory()
+        except ValueError as exc:
+            print('%s: invalid configuration: %s' % (os.path.basename(sys.argv[0]), exc),
+                  file=sys.stderr)
+            raise SystemExit(2) from None
         if executor_factory is None:
             rclpy.spin(node)
         else:

@@ -61,3 +61,17 @@ def test_numeric_body_id_on_the_command_line_is_the_id_text():
             node.destroy_node()
     finally:
         rclpy.try_shutdown()
+
+
+@pytest.mark.parametrize('override, message', [
+    ('mean_dwell_steps:=0.5', 'mean_dwell_steps (tau) must be a finite number > 1'),
+    ('particles:=0', 'n_particles must be >= 1')])
+def test_node_with_an_invalid_parameter_exits_with_a_message(override, message, ros_env):
+    import subprocess
+
+    from conftest import console_script
+    proc = subprocess.run([console_script('recognizer'), '--ros-args', '-p', override],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert 'recognizer: invalid configuration: ' + message in proc.stderr
+    assert 'Traceback' not in proc.stderr

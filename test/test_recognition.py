@@ -582,3 +582,15 @@ def test_recognizer_benchmark_reports_step_times(capsys):
     for row in out['particles'].values():
         assert row['median'] > 0.0 and row['p99'] >= row['median']
     assert out['particles']['10']['ratio_to_baseline'] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize('option, value, message', [
+    ('--tau', '0.5', 'must be > 1'), ('--particles', '0', 'must be >= 1'),
+    ('--obs-std', '0', 'must be > 0'), ('--chord-steps', '-1', 'must be >= 0')])
+def test_recognize_command_rejects_bad_settings_with_a_message(option, value, message,
+                                                               capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        _cli(['recognize', SHIPPED_7HZ, option, value], capsys)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert option in err and message in err

@@ -8,10 +8,24 @@ summary (or --json: modes, per-frame t, probabilities and MAP mode, step-time st
 and, when the bag has a ground-truth ModeLabel topic, per-frame truth and the accuracy);
 --plot draws the posterior per mode over time like Figs. 4.3-4.4.
 """
+import argparse
 import json
 import sys
 
 import numpy as np
+
+
+def _number(kind, above=None, at_least=None):
+    """Argparse type: a number of ``kind`` above (or at least) a bound, else a clear error."""
+    def convert(text):
+        value = kind(text)
+        low = above is not None and not value > above
+        if low or (at_least is not None and not value >= at_least):
+            raise argparse.ArgumentTypeError(
+                'must be %s %g, got %s' % ('>' if above is not None else '>=',
+                                           above if above is not None else at_least, text))
+        return value
+    return convert
 
 
 def add_arguments(parser):
@@ -19,7 +33,8 @@ def add_arguments(parser):
     parser.add_argument('bag', help='bag directory (sqlite3 or mcap)')
     parser.add_argument('--primitives', default=None,
                         help='primitive library YAML (default: config/primitives.yaml)')
-    parser.add_argument('--particles', type=int, default=1000, help='particles (default 1000)')
+    parser.add_argument('--particles', type=_number(int, at_least=1), default=1000,
+                        help='particles (default 1000)')
     parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     parser.add_argument('--json', action='store_true', help='print the result as JSON')
     parser.add_argument('--output', default=None, help='also write the JSON to this file')
@@ -34,12 +49,12 @@ def add_arguments(parser):
                         help='subject height (m); default: from the tracked arm length')
     parser.add_argument('--mass', type=float, default=None,
                         help='subject mass (kg); default: the library value (70 kg)')
-    parser.add_argument('--obs-std', type=float, default=None,
+    parser.add_argument('--obs-std', type=_number(float, above=0.0), default=None,
                         help='hand observation noise per axis (m)')
-    parser.add_argument('--tau', type=float, default=None,
+    parser.add_argument('--tau', type=_number(float, above=1.0), default=None,
                         help='mean dwell time tau of eq. (4.2), in steps of the library step '
                         'rate step_rate_hz (default: the library value, 10 steps at 7 Hz)')
-    parser.add_argument('--chord-steps', type=int, default=None,
+    parser.add_argument('--chord-steps', type=_number(int, at_least=0), default=None,
                         help='chord (quasi-Newton) tier steps of the transition, 0 = off '
                              '(default: the recognizer default, 16)')
 
