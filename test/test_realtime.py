@@ -138,7 +138,8 @@ def test_transition_uses_the_chord_tier_and_counts_its_fallbacks(library, parts)
     memory['z'][np.arange(60), modes] = z
     memory['plan_mode'][:] = modes
     x1, memory, info1 = transition(x, modes, memory, dt)
-    assert info1['chord_share'] == 0.0   # no Hessian in the memory yet
+    # no Hessian in the memory yet: chord steps only from the representatives' plans
+    assert info1['chord_share'] == info1['borrowed_share'] and info1['newton_share'] > 0.0
     assert np.all(np.isfinite(memory['hess']))
     noise_std = np.r_[[0.01] * 4, [0.1] * 4]
     x2 = x1 + np.random.default_rng(8).standard_normal(x1.shape) * noise_std
@@ -294,3 +295,78 @@ def test_buffered_gradient_equals_the_converting_call(parts):
         j_p, g_p = plain(z[rows], params[rows])
         np.testing.assert_array_equal(j_b, j_p)
         np.testing.assert_array_equal(g_b, g_p)
+
+
+def test_a_chord_that_cannot_meet_its_cap_stops_early(library, parts):
+    # give_up: J more than max(1, |cap|) above the cap after a step is another basin, not a
+    # late convergence; the particle is left to the next tier after two gradients (a cap
+    # of -1 gives up at any J > 0)
+    _, ocps, transition = parts
+    x, modes, z, params = _plans(transition, 12, seed=9)
+    _, _, h = transition.newton['reach'].derivatives(z, params)
+    chord = transition.chord['reach']
+    j0 = chord.gradient(z, params)[0]
+    assert np.all(j0 > 0.0)
+    _, ok, _, _, evaluations = chord.solve(z, params, modified_hessian(h), x, 1.0 / 30.0,
+                                           steps=16, j_max=np.full(12, -1.0))
+    assert not np.any(ok) and evaluations <= 2 * 12
+    _, ok_n, _, _, ev_n = chord.solve_numpy(z, params, modified_hessian(h), x, 1.0 / 30.0,
+                                            steps=16, j_max=np.full(12, -1.0))
+    assert not np.any(ok_n) and ev_n == evaluations
+
+
+def test_representatives_are_farthest_points_and_owners_the_nearest(parts):
+    _, _, transition = parts
+    rng = np.random.default_rng(10)
+    x = rng.standard_normal((90, 8)) * np.r_[[0.1] * 4, [1.0] * 4]
+    modes = rng.integers(0, 3, 90)
+    index = np.flatnonzero(rng.random(90) < 0.8)
+    reps, owner = transition._representatives(x, modes, index, 10)
+    assert np.all(owner[np.setdiff1d(np.arange(90), index)] == -1)
+    scale = np.r_[[1.0] * 4, [0.1] * 4]
+    for mode in np.unique(modes[index]):
+        rows = index[modes[index] == mode]
+        mine = reps[modes[reps] == mode]
+        assert mine.size == math.ceil(rows.size / 10) and np.all(np.isin(mine, rows))
+        d = np.sum(((x[rows, None, :] - x[None, mine, :]) * scale) ** 2, axis=2)
+        np.testing.assert_array_equal(owner[rows], mine[np.argmin(d, axis=1)])
+        # farthest-point order: each representative was the farthest from those before it
+        for k in range(1, mine.size):
+            dk = np.min(np.sum(((x[rows, None, :] - x[None, mine[:k], :]) * scale) ** 2,
+                               axis=2), axis=1)
+            assert np.sum(((x[mine[k]] - x[mine[:k]]) * scale) ** 2, axis=1).min() == \
+                pytest.approx(dk.max())
+
+
+def test_particles_entering_a_mode_far_from_its_plans_go_through_representatives(
+        library, parts):
+    # 40 particles enter mode 1 from mode 0, far from the mode's nominal plan and with no
+    # particle solved in mode 1: three representatives (one per 16) go through the Newton
+    # tier (8 iterations here, which leave them within ~3e-5 of the optimum but short of its
+    # test), all 40 then converge by chord steps from their representative's iterate
+    _, ocps, transition = parts
+    ocp = ocps['reach']
+    dt = 1.0 / 7.0
+    mode = 1
+    rng = np.random.default_rng(11)
+    x_b = ocp.state_at(REST, transition.nominal_z[0], 0.3)
+    states = x_b + rng.standard_normal((40, 8)) * np.r_[[0.01] * 4, [0.1] * 4]
+    memory = transition.initial_memory(40)
+    memory['plan_mode'][:] = 0
+    modes = np.full(40, mode)
+    x_next, memory, info = transition(states, modes, memory, dt)
+    assert info['hessian_refresh_share'] == pytest.approx(3 / 40)
+    assert info['borrowed_share'] == 1.0 and info['fallback_share'] == 0.0
+    assert info['gradients_per_solve'] <= 8.0
+    z_e, ok = ocp.solve_batch(states, library.targets[mode], transition.w_p[mode],
+                              transition.w_v[mode], transition.nominal_z[modes])
+    assert np.all(ok)
+    np.testing.assert_allclose(x_next, ocp.state_at(states, z_e, dt), atol=1e-5)
+    # without the representatives the same particles need the Newton tier or the exact one
+    from ocr_nodes.core.transition import RecedingHorizonTransition
+    plain = RecedingHorizonTransition(ocps, library, REST, cluster_size=0)
+    memory = plain.initial_memory(40)
+    memory['plan_mode'][:] = 0
+    _, _, info_plain = plain(states, modes, memory, dt)
+    assert info_plain['borrowed_share'] == 0.0
+    assert info_plain['newton_share'] + info_plain['fallback_share'] >= 0.5

@@ -365,7 +365,10 @@ def test_noise_free_recognizer_follows_the_receding_horizon_rollout(library,
         x_next, memory, _ = rec.transition(x[None, :], np.array([0]), memory, dt)
         x = x_next[0]
         out = rec.step(k * dt, arm.fk(x[:4]) + 0.01)
-        np.testing.assert_allclose(out.state_estimate, x, atol=1e-12)
+        # the same optimum to the solvers' tolerances, not bit for bit: the 16 identical
+        # particles are solved through one representative (transition._representatives)
+        # and chord steps from its plan, the single state by the Newton tier
+        np.testing.assert_allclose(out.state_estimate, x, atol=1e-5)
         assert out.probabilities.tolist() == [1.0]
         assert out.ess == pytest.approx(16.0)
         # F is an optimum of (4.3): a KKT point no worse than the exact solver's from the

@@ -306,6 +306,12 @@ class ChordNewton:
     descent_tol : float
         Largest accepted increase of J over the start's (or ``j_max``), relative to
         max(1, |J|): the descent test that rejects other, worse KKT points.
+    give_up : float
+        A problem whose iterate (after the first step) has J more than ``give_up``
+        max(1, |J_max|) above its cap is stopped and left to the next tier: undamped steps
+        that climbed that far (e.g. late in a reach at 7 Hz, where the plan's tf is below
+        dt and tf sits at its bound) do not come back below the cap, and running them to
+        ``steps`` gradients cost a quarter of the chord tier's time on such frames.
     fused : bool
         Run the step logic of each iteration as one compiled, mapped call
         (:class:`ChordStep`, built once per number of joints) instead of numpy; falls
@@ -315,7 +321,7 @@ class ChordNewton:
     """
 
     def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 max_first_step=2.0, descent_tol=1e-9, fused=True):
+                 max_first_step=2.0, descent_tol=1e-9, give_up=1.0, fused=True):
         self.ocp = ocp
         self.gradient = gradient
         self.nz = int(ocp.nz)
@@ -328,6 +334,7 @@ class ChordNewton:
         self.kkt_tol = float(kkt_tol)
         self.max_first_step = float(max_first_step)
         self.descent_tol = float(descent_tol)
+        self.give_up = float(give_up)
         self.fused = None
         if fused:
             # one instance per solver (its call buffers are not shared); the C code is
@@ -351,6 +358,10 @@ class ChordNewton:
     def path_violation(self, z, x0):
         """Largest violation of the interior path bounds (see :func:`path_violation`)."""
         return path_violation(self.ocp, z, x0)
+
+    def _gave_up(self, jv, cap):
+        """Flag iterates more than ``give_up`` max(1, |cap|) above the cap (another basin)."""
+        return jv > cap + self.give_up * np.maximum(1.0, np.abs(cap))
 
     def _states(self, x0, z, dt):
         return self.ocp.state_at(x0, z, float(dt))
@@ -498,6 +509,7 @@ class ChordNewton:
             hm[active] = ha
             if j > 0:
                 keep &= ~done
+                keep &= ~self._gave_up(jv, j_cap[active])
             if j == 0:
                 x_new = self._states(x0[active], z_new, dt)
             active, g_prev, z_prev, n_prev = (active[keep], g[keep], za[keep], norm[keep])
@@ -550,7 +562,7 @@ class ChordNewton:
                 est = out[:, est_at]
                 error[active] = np.where(np.isfinite(est), est, np.inf)
                 ok[active[done & (out[:, descent_at] > 0.5)]] = True
-                go = keep & ~done
+                go = keep & ~done & ~self._gave_up(jv, j_cap[active])
             else:
                 go = keep
             # leaving: z stays at z_j where the step was rejected, H~ as updated
