@@ -30,6 +30,20 @@ def add_arguments(parser):
                         help='frames around a switch counted as boundary (default 2)')
     parser.add_argument('--out', default='out/recognition', help='report directory')
     parser.add_argument('--json', action='store_true', help='print the report as JSON')
+    oracle = parser.add_argument_group(
+        'switch information', 'instead of scoring bags: how soon an oracle that knows the '
+        "arm state, the switch instant and every mode's model could tell each switch of the "
+        'demo person (ocr_nodes.core.switch_oracle), at each rate')
+    oracle.add_argument('--switch-information', action='store_true',
+                        help='run the oracle on the demo person instead of scoring bags')
+    oracle.add_argument('--rates', type=float, nargs='+', default=[30.0, 7.0],
+                        help='frame rates (default 30 7)')
+    oracle.add_argument('--demo-seed', type=int, default=7,
+                        help='seed of the simulated person (default 7, as make-demo-bags)')
+    oracle.add_argument('--noise', type=float, default=0.015,
+                        help='tracker noise per joint and axis, m (default 0.015)')
+    oracle.add_argument('--draws', type=int, default=4000,
+                        help='Monte Carlo draws of the noise per switch (default 4000)')
 
 
 def _score_result(result, window):
@@ -86,11 +100,94 @@ def _fmt(value):
     return '-' if value is None else '%.1f' % value
 
 
+def switch_information_report(library, args):
+    """
+    Oracle error probabilities after each switch of the demo person, per frame rate.
+
+    Parameters
+    ----------
+    library : PrimitiveLibrary
+        The primitives (3D arm).
+    args : argparse.Namespace
+        ``rates``, ``demo_seed``, ``noise``, ``draws``, ``window``.
+
+    Returns
+    -------
+    dict
+        ``rates``: per rate the switches (:func:`switch_oracle.switch_information`) and
+        ``expected_late_switches``, the expected number of switches (the start included)
+        whose MAP the oracle still gets wrong ``window`` + 1 frames after, and
+        ``p_all_within_window``, the probability that it gets none wrong there.
+
+    """
+    from ocr_nodes.core.anthropometrics import arm_params
+    from ocr_nodes.core.arm3d import Arm3D
+    from ocr_nodes.core.demo_data import PersonConfig, simulate_person
+    from ocr_nodes.core.forward import CubicOCP
+    from ocr_nodes.core.switch_oracle import switch_information
+    person = PersonConfig()
+    arm = Arm3D(arm_params(person.height_m, person.mass_kg))
+    ocp = CubicOCP(arm, action=library.primitives[0].action, M=person.horizon_points)
+    motion = simulate_person(library, person, np.random.default_rng(args.demo_seed), ocp=ocp)
+    late = int(args.window) + 1
+    out = {'seed': int(args.demo_seed), 'noise_std_m': float(args.noise),
+           'window_frames': int(args.window), 'rates': {}}
+    for rate in args.rates:
+        rows = switch_information(library, motion, ocp, arm, float(rate), float(args.noise),
+                                  frames=late + 3, draws=int(args.draws),
+                                  rng=np.random.default_rng(args.demo_seed))
+        p_late = [r['error'][late] if len(r['error']) > late else 0.0 for r in rows]
+        out['rates'][str(float(rate))] = {
+            'switches': rows, 'expected_late_switches': float(np.sum(p_late)),
+            'p_all_within_window': float(np.prod(1.0 - np.asarray(p_late)))}
+    return out
+
+
+def _print_switch_information(report, modes):
+    late = report['window_frames'] + 1
+    print('oracle: knows the arm state, the switch instant and the model of every mode; '
+          'tracker noise %.3f m per joint (demo person, seed %d)'
+          % (report['noise_std_m'], report['seed']))
+    for rate, block in report['rates'].items():
+        print('\n%g Hz: P(oracle MAP wrong) k frames after the switch (frame 0 = the switch)'
+              % float(rate))
+        print('%6s %-38s %-18s %s' % ('frame', 'switch', 'closest other', 'k = 0 1 2 3 ...'))
+        for r in block['switches']:
+            old = modes[r['old']] if r['old'] >= 0 else '(start)'
+            print('%6d %-38s %-18s %s' % (r['frame'], '%s -> %s' % (old, modes[r['new']]),
+                                          modes[r['closest']],
+                                          ' '.join('%.3f' % e for e in r['error'])))
+        print('expected switches still wrong %d frames after: %.2f; P(all errors within %d '
+              'frames) = %.2f' % (late, block['expected_late_switches'], late - 1,
+                                  block['p_all_within_window']))
+
+
 def run(args):
     """Run ``ocr report-recognition``; returns the exit status."""
     from ocr_nodes.core import bagio
     from ocr_nodes.core.primitives import load_library, PrimitiveLibraryError
     os.makedirs(args.out, exist_ok=True)
+    if getattr(args, 'switch_information', False):
+        try:
+            library = load_library(args.primitives)
+        except PrimitiveLibraryError as exc:
+            print('ocr report-recognition: %s' % exc, file=sys.stderr)
+            return 2
+        if library.arm != '3d' or args.noise < 0.0 or args.draws < 1 or not all(
+                r > 0.0 for r in args.rates):
+            print('ocr report-recognition: --switch-information needs a 3d-arm library, '
+                  '--noise >= 0, --draws >= 1 and positive --rates', file=sys.stderr)
+            return 2
+        report = switch_information_report(library, args)
+        with open(os.path.join(args.out, 'switch_information.json'), 'w',
+                  encoding='utf-8') as stream:
+            json.dump(report, stream, indent=1)
+        if args.json:
+            json.dump(report, sys.stdout)
+            sys.stdout.write('\n')
+        else:
+            _print_switch_information(report, library.mode_names)
+        return 0
     results = []
     if args.from_json:
         for path in args.from_json:
