@@ -127,6 +127,10 @@ def test_vectorised_path_check_equals_the_per_particle_one(parts):
     assert np.any(a > 0.0)   # the perturbation violates some bounds
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(transition.newton['reach'].path_violation(z, x), a)
+    # the compiled check (PathCheck, used when a C compiler is there) against the numpy one
+    from ocr_nodes.core.policy import path_violation_numpy
+    assert getattr(ocp, '_ocr_path_check').compiled
+    np.testing.assert_allclose(a, path_violation_numpy(ocp, z, x), rtol=1e-12, atol=1e-12)
 
 
 def test_transition_uses_the_chord_tier_and_counts_its_fallbacks(library, parts):

@@ -134,6 +134,34 @@ def path_violation(ocp, z, x0):
     path = getattr(ocp, 'path', None)
     if path is None or not hasattr(ocp, 'path_bounds_for'):
         return np.zeros(z.shape[0])
+    check = getattr(ocp, '_ocr_path_check', None)
+    if check is None:
+        check = PathCheck(ocp)
+        ocp._ocr_path_check = check   # one compiled check per problem, built once
+    if check.compiled:
+        return check(z, x0)
+    return path_violation_numpy(ocp, z, x0)
+
+
+def path_violation_numpy(ocp, z, x0):
+    """
+    Run :func:`path_violation` in numpy (the reference of :class:`PathCheck`).
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (with path bounds).
+    z : numpy.ndarray, shape (N, nz)
+        Decision vectors.
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+
+    """
+    path = ocp.path
     nq = (z.shape[1] - 1) // 2
     lo, hi, vmax = (b[:, None, :] for b in ocp.path_bounds_for(x0))
     tf = np.exp(z[:, -1])[:, None, None]
@@ -579,6 +607,81 @@ class ChordNewton:
         if idx.size:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
         return z, ok, hm, error, evaluations
+
+
+class PathCheck:
+    """
+    :func:`path_violation` as one compiled function mapped over plans (zero-copy calls).
+
+    The interior-point states of the cubic (``CubicOCP.path``), the bounds relaxed to
+    contain the start state (``CubicOCP.path_bounds_for``) and the largest violation, in
+    generated C: about a tenth of the numpy version's cost, which was as large as a
+    gradient of the problem per accepted plan.
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (``path``, ``z_lower``, ``z_upper``, ``qd_bound``).
+    width : int
+        Plans per call of the mapped function.
+
+    """
+
+    def __init__(self, ocp, width=256):
+        path, nq = ocp.path, int(ocp.nq)
+        nz = 2 * nq + 1
+        col = ca.SX.sym('col', nz + 2 * nq)
+        const = ca.SX.sym('const', 3 * nq)
+        z, x0 = col[:nz], col[nz:]
+        box_lo, box_hi, vbound = const[:nq], const[nq:2 * nq], const[2 * nq:]
+        q0, qd0 = x0[:nq], x0[nq:]
+        lo = ca.fmin(box_lo, q0 - 0.05)
+        hi = ca.fmax(box_hi, q0 + 0.05)
+        vmax = ca.fmax(vbound, ca.fabs(qd0) + 0.05)
+        tf = ca.exp(z[-1])
+        d, qdf = z[:nq] - q0, z[nq:2 * nq]
+        worst = ca.inf
+        for k in range(path.h1.shape[0]):
+            q = q0 + path.h1[k, 0] * d + tf * (qd0 * path.h2[k, 0] + qdf * path.h3[k, 0])
+            qd = path.dh1[k, 0] * d / tf + qd0 * path.dh2[k, 0] + qdf * path.dh3[k, 0]
+            worst = ca.fmin(worst, ca.mmin(ca.vertcat(q - lo, hi - q, vmax - qd, vmax + qd)))
+        fun = ca.Function('ocr_path_check_%s_%d_%d' % (ocp.action, ocp.M, nq), [col, const],
+                          [ca.fmax(0.0, -worst)])
+        self.width = int(width)
+        mapped = fun.map(self.width, 'serial')
+        cols, cst = ca.MX.sym('col', nz + 2 * nq, self.width), ca.MX.sym('const', 3 * nq)
+        wrapped = ca.Function('%s_x%d' % (fun.name(), self.width), [cols, cst],
+                              [mapped(cols, ca.repmat(cst, 1, self.width))])
+        compiled = compile_fast(wrapped)
+        self.compiled = compiled is not None
+        self.const = np.r_[np.asarray(ocp.z_lower, dtype=float)[:nq],
+                           np.asarray(ocp.z_upper, dtype=float)[:nq],
+                           np.broadcast_to(np.asarray(ocp.qd_bound, dtype=float), (nq,))]
+        self._call = (_Buffered(compiled, (nz + 2 * nq, 3 * nq), 1, self.width)
+                      if self.compiled else None)
+
+    def __call__(self, z, x0):
+        """
+        Largest violation per plan (as :func:`path_violation`).
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+
+        """
+        rows = np.hstack([z, x0])
+        out = np.empty(rows.shape[0])
+        for a in range(0, rows.shape[0], self.width):
+            b = min(rows.shape[0], a + self.width)
+            out[a:b] = self._call(rows[a:b], self.const)[:, 0]
+        return out
 
 
 def _chord_step_layout(nz, nq):
