@@ -152,6 +152,34 @@ def test_unconverged_solve_reports_failure():
     assert not ok[0] and np.all(np.isfinite(z))
 
 
+def test_gauss_quadrature_integrates_the_energy_of_a_cubic(reach_ocp):
+    # eq. (2.3)'s energy 1/2 int |u|^2 dt of one plan against a 20001-point trapezoid of
+    # the same torques (error ~1e-9): Gauss-Legendre converges exponentially (6 points
+    # 3.6e-5 relative, better than the thesis's 101 trapezoid points; 11 points 2.5e-8),
+    # 11 trapezoid points are 5.7e-3 off
+    arm = reach_ocp.arm
+    sol = reach_ocp.solve(HANG_3D, REACH_TARGET, 1e3, 1e2)
+    fine = reach_ocp.trajectory(HANG_3D, sol.z, n_points=20001)
+    u2 = np.sum(fine['u'] ** 2, axis=1)
+    reference = 0.5 * fine['tf'] * np.sum(trapezoid_weights(20001) * u2) / 20000.0
+    error = {}
+    for m, rule in ((6, 'gauss'), (11, 'gauss'), (11, 'trapezoid'), (101, 'trapezoid')):
+        ocp = CubicOCP(arm, action='reach', M=m, quadrature=rule)
+        p = ocp.params_vector(HANG_3D, REACH_TARGET, 1e3, 1e2)
+        error[m, rule] = abs(float(ocp.f_terms(sol.z, p)[2]) / reference - 1.0)
+    assert error[6, 'gauss'] < 1e-4 and error[11, 'gauss'] < 1e-7
+    assert error[6, 'gauss'] < error[101, 'trapezoid'] < 1e-4
+    assert error[11, 'trapezoid'] > 100.0 * error[6, 'gauss']
+    gauss = CubicOCP(arm, action='reach', M=6, quadrature='gauss')
+    # a solution reports its problem's own cost
+    g = gauss.solve(HANG_3D, REACH_TARGET, 1e3, 1e2)
+    assert g.success and g.cost == pytest.approx(
+        gauss.objective(g.z, HANG_3D, REACH_TARGET, 1e3, 1e2), rel=1e-12)
+    assert np.max(np.abs(g.z - sol.z)) < 1e-3
+    with pytest.raises(ValueError, match='quadrature'):
+        CubicOCP(arm, action='reach', M=6, quadrature='simpson')
+
+
 def test_invalid_problem_data_is_rejected(reach_ocp):
     with pytest.raises(ValueError):
         reach_ocp.solve(HANG_3D[:4], REACH_TARGET, 1.0, 1.0)

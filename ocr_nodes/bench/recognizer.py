@@ -14,7 +14,7 @@ receding-horizon model, sampled at ``--rate``) and runs the recognizer of thesis
   variation distance between the mode posteriors (eq. (4.11)) of the fast and the exact filter
   run with the same seed on the same data; the speed-up of the fast filter over the exact one;
 * without ``--quick``, a scaling table: particles 100/1000/10000, modes 2/4/8 and horizon grid
-  sizes M = 11/21/41, with the growth exponent d log(time) / d log(size).
+  sizes M = 4/6/11 (Gauss points), with the growth exponent d log(time) / d log(size).
 """
 import math
 import os
@@ -251,7 +251,7 @@ def _growth(sizes, medians):
 
 
 def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
-            horizons=(11, 21, 41)):
+            horizons=(4, 6, 11)):
     """
     Median step time against particles, modes and horizon grid size.
 

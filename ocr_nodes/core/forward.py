@@ -478,6 +478,12 @@ class CubicOCP:
         'reach' (eq. (2.7)) or 'punch' (eq. (2.8)).
     M : int
         Number of grid points of eq. (2.3) (101 in the thesis).
+    quadrature : str
+        'trapezoid' (the thesis's rule on M uniform points, default) or 'gauss': the
+        energy integral of eq. (2.3) by M-point Gauss-Legendre quadrature (exact for
+        polynomials of degree 2M - 1; for the smooth torques of a cubic path, 6 points are
+        closer to the 101-point trapezoid than 11 trapezoid points), the path bounds at
+        the same M interior nodes.
     tf_bounds : tuple of float
         Bounds (tf_min, tf_max) on the final time, s.
     joint_bounds : tuple of array_like, optional
@@ -505,9 +511,12 @@ class CubicOCP:
 
     def __init__(self, arm, action='reach', M=101, tf_bounds=DEFAULT_TF_BOUNDS,
                  joint_bounds=None, qd_bound=None, use_compiler='auto',
-                 max_iter=100, gtol=1e-8):
+                 max_iter=100, gtol=1e-8, quadrature='trapezoid'):
         if M < 3:
             raise ValueError('M must be at least 3')
+        if quadrature not in ('trapezoid', 'gauss'):
+            raise ValueError("quadrature must be 'trapezoid' or 'gauss', not %r" % (quadrature,))
+        self.quadrature = quadrature
         if not 0.0 < tf_bounds[0] < tf_bounds[1]:
             raise ValueError('tf bounds must satisfy 0 < tf_min < tf_max')
         self.arm = arm
@@ -542,9 +551,16 @@ class CubicOCP:
         #: projected-gradient level accepted when rounding stops any further decrease
         self.gtol_floor = 1e-5
         self.last_outer_iterations = 0
-        self.s_grid = np.linspace(0.0, 1.0, self.M)
-        self._energy_w = trapezoid_weights(self.M) / (2.0 * (self.M - 1))
-        self.path = PathBounds(self.s_grid[1:-1], self.nq)
+        if quadrature == 'gauss':
+            nodes, weights = np.polynomial.legendre.leggauss(self.M)
+            self.s_grid = 0.5 * (nodes + 1.0)
+            # the same normalisation as the trapezoid's (eq. (2.3): 1/2 int |u|^2 dt)
+            self._energy_w = 0.25 * weights
+            self.path = PathBounds(self.s_grid, self.nq)
+        else:
+            self.s_grid = np.linspace(0.0, 1.0, self.M)
+            self._energy_w = trapezoid_weights(self.M) / (2.0 * (self.M - 1))
+            self.path = PathBounds(self.s_grid[1:-1], self.nq)
         self.nc = int(arm.f_fk.size1_out(0))
         self.n_params = 2 * self.nq + self.nc + 2
         self.compiled = False
@@ -959,7 +975,7 @@ class CubicOCP:
         """
         x0 = p[:2 * self.nq]
         bounds = self.path_bounds_for(x0)
-        lam = np.zeros((4, self.M - 2, self.nq))
+        lam = np.zeros((4, self.path.h1.shape[0], self.nq))
         z = self.clip(np.asarray(z0, dtype=float))
         rho = self.rho0 * max(1.0, abs(float(self.f_objective(z, p))))
         iters = 0
@@ -1227,7 +1243,12 @@ class CubicOCP:
         hand_vel = self.arm.hand_velocity(traj['q'], traj['qd'])
         cost_fn = self.cost_cls(w_p=float(w_p), w_v=float(w_v))
         x_f = np.concatenate([traj['q'][-1], traj['qd'][-1]])
-        terms = cost_fn.terms(self.arm, x_f, target, traj['u'], traj['tf'])
+        if self.quadrature == 'gauss':   # the problem's own quadrature, not the grid's
+            values = self.f_terms(z, self.params_vector(x0, target, w_p, w_v))
+            names = ('position', 'velocity', 'energy')
+            terms = {name: float(v) for name, v in zip(names, values)}
+        else:
+            terms = cost_fn.terms(self.arm, x_f, target, traj['u'], traj['tf'])
         cost = float(sum(terms.values()))
         finite = bool(np.isfinite(cost) and np.all(np.isfinite(traj['u'])))
         if success and not finite:

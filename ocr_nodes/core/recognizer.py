@@ -36,7 +36,9 @@ REST_Q_2D = (0.5 * math.pi, 0.1)
 
 
 #: grid points M of the receding-horizon problem (4.3) (see RecognizerConfig.horizon_points)
-DEFAULT_HORIZON_POINTS = 11
+DEFAULT_HORIZON_POINTS = 6
+#: quadrature of its energy integral (see RecognizerConfig.quadrature)
+DEFAULT_QUADRATURE = 'gauss'
 
 
 @dataclass(frozen=True)
@@ -80,15 +82,18 @@ class RecognizerConfig:
     init_angle_std : float
         Extra joint-angle spread at initialisation, rad.
     horizon_points : int
-        M, grid points of the free-final-time problem (4.3). 11 (not the 101 of ch. 2):
-        the receding-horizon step only uses the plan's first ``dt``; over 40 random start
-        states and the four default primitives the state at dt of the M = 11 plans differs
-        from the M = 101 ones by 7e-5 rad / 3.9e-3 rad/s (median; p90 2e-4 / 1.1e-2) at
-        dt = 1/30 s and 1.1e-3 / 1.4e-2 (p90 3e-3 / 3.6e-2) at 1/7 s, 10-30 times below
-        the process noise of one step (sigma_qd sqrt(dt) = 0.11 / 0.23 rad/s); M = 21
-        is about 3 times closer at twice the cost. On the demo bags (1000 particles,
-        seeds 0 and 1) the frame accuracy is the same with M = 11 and 21 (within one or
-        two frames of 900).
+        M, points of the energy quadrature of the free-final-time problem (4.3): 6 (not the
+        101 of ch. 2), with ``quadrature`` 'gauss'. The receding-horizon step only uses the
+        plan's first ``dt``; over 60 start states along the four default primitives' plans
+        (noise 0.02 rad, 0.3 rad/s) the state at dt of these plans differs from the M = 101
+        trapezoid ones by 7e-5 rad/s (median; p90 7.6e-4, max 2.6e-3) at dt = 1/30 s and
+        1.1e-4 rad/s (p90 2.7e-3, max 9.5e-3) at 1/7 s, 100-1000 times below the process
+        noise of one step (sigma_qd sqrt(dt) = 0.11 / 0.23 rad/s); 11 trapezoid points
+        (the default until 2026-12-13) were 50-100 times further (median 5.9e-3 / 1.1e-2
+        rad/s) at 1.7 times the cost of a gradient.
+    quadrature : str
+        'gauss' (Gauss-Legendre nodes and weights, the path bounds at the same nodes) or
+        'trapezoid' (the thesis's rule on M uniform points); see ``CubicOCP``.
     tf_min_s : float
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
@@ -132,6 +137,7 @@ class RecognizerConfig:
     init_swivel_std: float = 0.35
     init_angle_std: float = 0.02
     horizon_points: int = DEFAULT_HORIZON_POINTS
+    quadrature: str = DEFAULT_QUADRATURE
     tf_min_s: float = 0.1
     fast_iterations: int = 20
     chord_steps: int = 16
@@ -381,7 +387,7 @@ def _build_arm(library, height_m, mass_kg):
 
 
 def build_ocps(arm, library, horizon_points=DEFAULT_HORIZON_POINTS, tf_min_s=0.1,
-               tf_max_s=4.0):
+               tf_max_s=4.0, quadrature=DEFAULT_QUADRATURE):
     """
     Build the forward optimal control problems of a library's actions (once).
 
@@ -395,6 +401,8 @@ def build_ocps(arm, library, horizon_points=DEFAULT_HORIZON_POINTS, tf_min_s=0.1
         M of eq. (4.3).
     tf_min_s, tf_max_s : float
         Bounds of the planned duration tf (s).
+    quadrature : str
+        Quadrature of the energy integral ('gauss' or 'trapezoid', see ``CubicOCP``).
 
     Returns
     -------
@@ -404,7 +412,8 @@ def build_ocps(arm, library, horizon_points=DEFAULT_HORIZON_POINTS, tf_min_s=0.1
     """
     from ocr_nodes.core.forward import CubicOCP
     return {action: CubicOCP(arm, action=action, M=int(horizon_points),
-                             tf_bounds=(float(tf_min_s), float(tf_max_s)))
+                             tf_bounds=(float(tf_min_s), float(tf_max_s)),
+                             quadrature=quadrature)
             for action in sorted({p.action for p in library.primitives})}
 
 
@@ -440,7 +449,8 @@ class Recognizer:
         self.height_m = float(cfg.height_m or library.subject.height_m)
         self.mass_kg = float(cfg.mass_kg or library.subject.mass_kg)
         self.arm = _build_arm(library, self.height_m, self.mass_kg) if arm is None else arm
-        self.ocps = (build_ocps(self.arm, library, cfg.horizon_points, cfg.tf_min_s)
+        self.ocps = (build_ocps(self.arm, library, cfg.horizon_points, cfg.tf_min_s,
+                                quadrature=cfg.quadrature)
                      if ocps is None else ocps)
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
