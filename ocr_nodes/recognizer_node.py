@@ -23,6 +23,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from ocr_msgs.msg import ModePosterior, Skeleton3D
 from ocr_nodes import conversions
+from ocr_nodes.core.blas import limit_process
 from ocr_nodes.core.ingest import arm_joint_names, ArmIngest, body_seed
 from ocr_nodes.core.primitives import default_library_path, load_library
 from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
@@ -215,6 +216,7 @@ class RecognizerNode(Node):
 
 def main(args=None):
     """Entry point of ``ros2 run ocr_nodes recognizer``."""
+    limit_process()   # one core per recognizer: no BLAS threads on the second
     spin(RecognizerNode, args=args)
 
 

@@ -328,7 +328,9 @@ def run_benchmark(args):
 
     """
     _CHORD_STEPS[0] = getattr(args, 'chord_steps', None)
+    from ocr_nodes.core.blas import limit_process
     from ocr_nodes.core.recognizer import _build_arm, build_ocps
+    limit_process()   # one core, as the recognizer node (the CPU columns show it)
     counts = sorted(getattr(args, 'particles', None) or [100, 1000])
     rate = float(getattr(args, 'rate', 30.0) or 30.0)
     n_modes = int(getattr(args, 'modes', 4) or 4)

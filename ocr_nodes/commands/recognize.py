@@ -130,8 +130,10 @@ def summary_lines(result):
 def run(args):
     """Run ``ocr recognize``; returns the exit status."""
     from ocr_nodes.core import bagio
+    from ocr_nodes.core.blas import limit_process
     from ocr_nodes.core.offline_recognition import plot_run, recognize_track
     from ocr_nodes.core.primitives import load_library, PrimitiveLibraryError
+    limit_process()   # the filter is sized for one core, as the recognizer node
     try:
         library = load_library(args.primitives)
     except PrimitiveLibraryError as exc:

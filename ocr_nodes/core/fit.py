@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 
+from ocr_nodes.core.blas import single_thread
 from ocr_nodes.core.bodyframe import arm_points
 from ocr_nodes.core.ik import arm_angles
 from ocr_nodes.core.ioc import (canonical_cubic, CubicIOC, DEFAULT_METHOD, fit_cubic,
@@ -42,11 +43,6 @@ MAX_MISSING = 0.2
 DEFAULT_HEIGHT = 1.75
 DEFAULT_MASS = 70.0
 N_POINTS = 101
-
-try:
-    from threadpoolctl import ThreadpoolController
-except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
-    ThreadpoolController = None
 
 
 class FitError(ValueError):
@@ -208,19 +204,6 @@ def _lookup_cluster(action, log_wp, log_wv):
         return lookup_cluster(action, log_wp, log_wv)
     except (OSError, ValueError, KeyError):
         return None
-
-
-_CONTROLLER = []
-
-
-def _single_thread():
-    """Context limiting BLAS to one thread (tiny matrices: threads only cost time)."""
-    if ThreadpoolController is None:
-        import contextlib
-        return contextlib.nullcontext()
-    if not _CONTROLLER:
-        _CONTROLLER.append(ThreadpoolController())
-    return _CONTROLLER[0].limit(limits=1, user_api='blas')
 
 
 def _time_axis(track, sel):
@@ -441,7 +424,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
         raise FitError(f'target must be 3 finite numbers (body frame, m), got {target}')
     if not (math.isfinite(tf) and tf > 0.0):
         raise FitError(f'segment duration must be positive, got {tf}')
-    with _single_thread():
+    with single_thread():
         try:
             spline = smooth(t, q, lam=smoothing, noise_std=noise_std)
         except ValueError as exc:
@@ -576,7 +559,7 @@ def fit_track(track, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, s
         raise FitError(f'unknown method {method!r}; expected one of {list(METHODS)}')
     models(action, height, mass, n_points)      # validate + build before timing
     t_start = time.perf_counter()
-    with _single_thread():
+    with single_thread():
         t, q, tf, info = segment_angles(track, action, start, end, side=side, up=up,
                                         max_missing=max_missing)
     result = fit_angles(t, q, tf, action, target, height=height, mass=mass, method=method,
