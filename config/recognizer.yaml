@@ -14,7 +14,7 @@ recognizer:
     body_id: ""                # only this body (one recognizer per body); "" = all bodies
     max_bodies: 4              # bodies tracked at once by this process
     side: r                    # arm modelled: r or l
-    body_timeout: 5.0          # s; a body unseen this long is dropped
+    body_timeout: 5.0          # s; a body unseen this long (while the node runs) is dropped
     min_interval: 0.01         # s; frames of a body closer than this are dropped as bursts
     input_queue_depth: 5       # skeleton subscription depth
     input_reliable: false      # true (with a large depth) to replay bags without loss

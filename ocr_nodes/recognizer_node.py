@@ -93,6 +93,8 @@ class RecognizerNode(Node):
         self.marker_pub = self.create_publisher(MarkerArray, 'recognizer/markers', 10)
         self.state_pubs = {}
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.period = float(period)
+        self.last_housekeeping = time.monotonic()
         self.create_timer(period, self.housekeeping)
 
     def recognizer_for(self, body_id):
@@ -187,8 +189,20 @@ class RecognizerNode(Node):
         return arr
 
     def housekeeping(self):
-        """Drop bodies that left; publish per-body step statistics on /diagnostics."""
+        """
+        Drop bodies that left; publish per-body step statistics on /diagnostics.
+
+        ``body_timeout`` counts the time this node ran: a run of this timer more than a
+        period late means the process (or the machine) stalled, and frames that arrived
+        meanwhile may still wait in the queue, so the stall is not held against the bodies
+        (before, a stall of over 5 s dropped and re-initialised every body on resume).
+        """
         now = time.monotonic()
+        stalled = now - self.last_housekeeping - self.period
+        self.last_housekeeping = now
+        if stalled > self.period:
+            for st in self.stats.values():
+                st['seen'] += stalled
         for body_id in list(self.bodies):
             if now - self.stats[body_id]['seen'] > self.body_timeout:
                 del self.bodies[body_id], self.stats[body_id]

@@ -243,3 +243,29 @@ def test_gap_of_seconds_and_killed_node_recover(ros_env, rclpy_context):
     finally:
         codes = s.close()
     assert codes == (0, 0), codes
+
+
+def test_a_stalled_process_keeps_its_bodies(rclpy_context):
+    # body_timeout counts the time the node ran: after a stall (SIGSTOP, swap, a busy
+    # machine) the frames that arrived meanwhile wait in the queue, and dropping the body
+    # then re-initialised its filter (an earlier demo run lost 4 points of accuracy so)
+    from ocr_nodes.recognizer_node import RecognizerNode
+    from rclpy.parameter import Parameter
+    node = RecognizerNode(parameter_overrides=[
+        Parameter('particles', value=40), Parameter('body_timeout', value=1.0),
+        Parameter('diagnostics_period', value=0.25)])
+    try:
+        for msg in _clean_messages()[:3]:
+            node.on_skeleton(msg)
+        assert list(node.bodies) == ['0'] and node.stats['0']['steps'] == 3
+        # the process stood still for 3 s (no timer, no callbacks): kept
+        node.last_housekeeping -= 3.0
+        node.stats['0']['seen'] -= 3.0
+        node.housekeeping()
+        assert list(node.bodies) == ['0'] and node.stats['0']['steps'] == 3
+        # the node ran, the body sent nothing for 3 s: it left
+        node.stats['0']['seen'] -= 3.0
+        node.housekeeping()
+        assert node.bodies == {} and node.stats == {}
+    finally:
+        node.destroy_node()
