@@ -180,6 +180,34 @@ def test_gauss_quadrature_integrates_the_energy_of_a_cubic(reach_ocp):
         CubicOCP(arm, action='reach', M=6, quadrature='simpson')
 
 
+def test_compiled_path_term_equals_the_numpy_one(reach_ocp):
+    # the PHR term of the path bounds (value, gradient, Hessian) of the augmented-Lagrangian
+    # solver: compiled for few interior points, numpy for the 99 of M = 101
+    rng = np.random.default_rng(12)
+    x0 = np.r_[0.0, 0.0, 1.5, 0.1, 1.0, -2.0, 0.5, 0.3]
+    for ocp in (CubicOCP(reach_ocp.arm, action='reach', M=6, quadrature='gauss'),
+                CubicOCP(reach_ocp.arm, action='reach', M=21)):
+        path = ocp.path
+        assert path._compiled_augmentation() is not None
+        bounds = ocp.path_bounds_for(x0)
+        k = path.h1.shape[0]
+        active = 0
+        for _ in range(10):
+            z = np.r_[rng.normal(0.0, 1.5, 4), rng.normal(0.0, 3.0, 4),
+                      np.log(rng.uniform(0.1, 1.0))]
+            lam = np.abs(rng.normal(0.0, 1.0, (4, k, 4))) * (rng.random((4, k, 4)) < 0.3)
+            rho = 10.0 ** rng.uniform(1.0, 4.0)
+            v, g, h = path.augmentation(z, x0, bounds, lam, rho)
+            v_n, g_n, h_n = path.augmentation_numpy(z, x0, bounds, lam, rho)
+            assert v == pytest.approx(v_n, rel=1e-12, abs=1e-12)
+            np.testing.assert_allclose(g, g_n, rtol=1e-12, atol=1e-10)
+            np.testing.assert_allclose(h, h_n, rtol=1e-12, atol=1e-9)
+            assert path.augmentation(z, x0, bounds, lam, rho, derivatives=False) == v
+            active += int(np.any(h_n != 0.0))
+        assert active >= 5
+    assert reach_ocp.path._compiled_augmentation() is None   # 99 points: numpy
+
+
 def test_invalid_problem_data_is_rejected(reach_ocp):
     with pytest.raises(ValueError):
         reach_ocp.solve(HANG_3D[:4], REACH_TARGET, 1.0, 1.0)

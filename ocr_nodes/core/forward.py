@@ -393,9 +393,101 @@ class PathBounds:
         q, qd = self.states(z, x0)
         return np.stack([q - lo, hi - q, vmax - qd, vmax + qd])
 
+    #: largest number of interior points with a compiled PHR term (its C code grows with
+    #: the points: 0.5 s to compile for 6, 14 s for the 99 of M = 101, where numpy is kept)
+    COMPILED_MAX_POINTS = 24
+
+    def _compiled_augmentation(self):
+        """
+        Return the PHR term with its gradient and Hessian as one compiled call (or None).
+
+        Built on the first call for up to ``COMPILED_MAX_POINTS`` interior points
+        (generated C, cached on disk by source hash), called through
+        ``casadi.Function.buffer`` on one packed input and output array: ~5 us against the
+        ~150 us of the numpy version's small array operations, which were half the time of
+        an augmented-Lagrangian solve (the recognizer's exact fallback).
+        """
+        if not hasattr(self, '_aug_call'):
+            self._aug_call = None
+            nq, k = self.nq, self.h1.shape[0]
+            if k <= self.COMPILED_MAX_POINTS:
+                nz = 2 * nq + 1
+                n_in = nz + 2 * nq + 4 * k * nq + 1 + 3 * nq
+                col = ca.SX.sym('col', n_in)
+                z, x0 = col[:nz], col[nz:nz + 2 * nq]
+                lam = col[nz + 2 * nq:nz + 2 * nq + 4 * k * nq]
+                rest = col[nz + 2 * nq + 4 * k * nq:]
+                rho = rest[0]
+                lo, hi, vmax = (rest[1 + i * nq:1 + (i + 1) * nq] for i in range(3))
+                tf = ca.exp(z[-1])
+                q0, qd0, d, qdf = x0[:nq], x0[nq:], z[:nq] - x0[:nq], z[nq:2 * nq]
+                rows = [[], [], [], []]
+                for i in range(k):
+                    q = q0 + self.h1[i, 0] * d + tf * (qd0 * self.h2[i, 0] + qdf * self.h3[i, 0])
+                    qd = self.dh1[i, 0] * d / tf + qd0 * self.dh2[i, 0] + qdf * self.dh3[i, 0]
+                    for r, c in zip(rows, (q - lo, hi - q, vmax - qd, vmax + qd)):
+                        r.append(c)
+                # the (4, K, nq) C-order layout of the multipliers
+                c = ca.vertcat(*[ca.vertcat(*r) for r in rows])
+                r = ca.fmax(0.0, lam - rho * c)
+                value = (ca.sumsqr(r) - ca.sumsqr(lam)) / (2.0 * rho)
+                out = ca.vertcat(value, ca.densify(ca.gradient(value, z)),
+                                 ca.vec(ca.densify(ca.hessian(value, z)[0])))
+                fun = compile_function(ca.Function('ocr_path_phr_%d_%d' % (k, nq), [col],
+                                                   [out]))
+                if fun is not None and hasattr(ca.Function, 'buffer'):
+                    inp, res = np.zeros(n_in), np.zeros(1 + nz + nz * nz)
+                    buf, trigger = fun.buffer()
+                    buf.set_arg(0, memoryview(inp))
+                    buf.set_res(0, memoryview(res))
+                    self._aug_call = (inp, res, trigger, buf)
+        return self._aug_call
+
     def augmentation(self, z, x0, bounds, lam, rho, derivatives=True):
         """
         PHR term value (and gradient, Hessian with respect to z).
+
+        The compiled version (:meth:`_compiled_augmentation`) where there is one, else
+        :meth:`augmentation_numpy`; the tests compare the two.
+
+        Parameters
+        ----------
+        z, x0 : numpy.ndarray
+            Decision vector and start state.
+        bounds : tuple
+            (lo (nq,), hi (nq,), vmax (nq,)).
+        lam : numpy.ndarray
+            (4, K, nq) multipliers.
+        rho : float
+            Penalty parameter.
+        derivatives : bool
+            Also return the gradient (nz,) and Hessian (nz, nz).
+
+        Returns
+        -------
+        float or tuple
+            Value, or (value, gradient, Hessian).
+
+        """
+        call = self._compiled_augmentation()
+        if call is None:
+            return self.augmentation_numpy(z, x0, bounds, lam, rho, derivatives)
+        inp, res, trigger, _ = call
+        nq = self.nq
+        nz = 2 * nq + 1
+        a = nz + 2 * nq
+        b = a + lam.size
+        inp[:nz], inp[nz:a], inp[a:b], inp[b] = z, x0, np.ravel(lam), rho
+        for k, bound in enumerate(bounds):
+            inp[b + 1 + k * nq:b + 1 + (k + 1) * nq] = bound
+        trigger()
+        if not derivatives:
+            return float(res[0])
+        return float(res[0]), res[1:1 + nz].copy(), res[1 + nz:].reshape(nz, nz).copy()
+
+    def augmentation_numpy(self, z, x0, bounds, lam, rho, derivatives=True):
+        """
+        PHR term value (and gradient, Hessian with respect to z), in numpy.
 
         Parameters
         ----------
