@@ -584,7 +584,9 @@ class ChordNewton:
             cur[:, inp['cap'].start] = j_cap[active]
             const[first] = 1.0 if j == 0 else 0.0
             out = step(cur, const)
-            keep = (out[:, keep_at] > 0.5) & np.all(np.isfinite(out[:, :n_fin]), axis=1)
+            # one finiteness test of z and H~ per row: a sum is non-finite iff an entry is
+            # (or the entries are beyond 1e308, which no plan has)
+            keep = (out[:, keep_at] > 0.5) & np.isfinite(np.sum(out[:, :n_fin], axis=1))
             if j > 0:
                 done = keep & (out[:, done_at] > 0.5)
                 est = out[:, est_at]
@@ -599,7 +601,10 @@ class ChordNewton:
                 idx = active[gone]
                 z[idx] = np.where(keep[gone, None], out[gone, inp['z']], cur[gone, inp['z']])
                 hm[idx] = out[gone, inp['h']].reshape(-1, nz, nz)
-            active, cur = active[go], out[go, :step.n_in]
+            if np.all(go):   # nobody left: no copy of the rows
+                cur = out[:, :step.n_in]
+            else:
+                active, cur = active[go], out[go, :step.n_in]
         if active.size:
             z[active] = cur[:, inp['z']]
             hm[active] = cur[:, inp['h']].reshape(-1, nz, nz)
@@ -836,7 +841,7 @@ class ChordStep:
         n = cols.shape[0]
         out = np.empty((n, self.n_out))
         for w, a, b in chunk_plan(self.widths, n):
-            out[a:b] = self._maps[w](cols[a:b], const)
+            self._maps[w](cols[a:b], const, out=out[a:b])
         return out
 
 
@@ -872,7 +877,7 @@ class _Buffered:
         self.buffer.set_arg(1, memoryview(self.const))
         self.buffer.set_res(0, memoryview(self.res))
 
-    def __call__(self, cols, const):
+    def __call__(self, cols, const, out=None):
         """
         Evaluate for up to ``width`` problems (the rest padded with the last row).
 
@@ -882,11 +887,13 @@ class _Buffered:
             Problem rows, n <= width.
         const : numpy.ndarray, shape (n_const,)
             Constant input.
+        out : numpy.ndarray, shape (n, n_out), optional
+            Where to write the output rows (saves a copy).
 
         Returns
         -------
         numpy.ndarray, shape (n, n_out)
-            A copy of the output rows.
+            The output rows (``out``, or a copy).
 
         """
         n = cols.shape[0]
@@ -894,4 +901,7 @@ class _Buffered:
         self.cols[n:] = cols[-1]
         self.const[:] = const
         self.trigger()
-        return self.res[:n].copy()
+        if out is None:
+            return self.res[:n].copy()
+        out[...] = self.res[:n]
+        return out
