@@ -374,3 +374,21 @@ def test_particles_entering_a_mode_far_from_its_plans_go_through_representatives
     _, _, info_plain = plain(states, modes, memory, dt)
     assert info_plain['borrowed_share'] == 0.0
     assert info_plain['newton_share'] + info_plain['fallback_share'] >= 0.5
+
+
+def test_recognizer_entry_points_use_one_blas_thread():
+    # one core per recognizer: the node, ocr recognize and the benchmark limit BLAS
+    import subprocess
+    import sys
+    code = ('import threadpoolctl\n'
+            'from ocr_nodes.core.blas import limit_process\n'
+            'before = {i["internal_api"]: i["num_threads"] for i in '
+            'threadpoolctl.threadpool_info() if i["user_api"] == "blas"}\n'
+            'assert limit_process() and limit_process()\n'
+            'after = [i["num_threads"] for i in threadpoolctl.threadpool_info() '
+            'if i["user_api"] == "blas"]\n'
+            'print(before, after)\n'
+            'assert after and all(n == 1 for n in after)\n')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr

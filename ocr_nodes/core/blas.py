@@ -54,6 +54,7 @@ def limit_process():
 
     """
     if not _PROCESS_LIMIT:
+        import numpy  # noqa: F401  (threadpoolctl limits the BLAS libraries loaded now)
         controller = _controller()
         if controller is None:
             return False
