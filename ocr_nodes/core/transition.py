@@ -552,8 +552,8 @@ class RecedingHorizonTransition:
                         _, _, h = self.newton[action].derivatives(zr[usable],
                                                                   params[reps[usable]])
                         refreshed += usable.size
-                        usable = usable[np.all(np.isfinite(h), axis=(1, 2))]
-                        h = h[np.all(np.isfinite(h), axis=(1, 2))]
+                        finite_h = np.all(np.isfinite(h), axis=(1, 2))
+                        usable, h = usable[finite_h], h[finite_h]
                         source = reps[usable]
                         z_rep, h_rep = zr[usable], modified_hessian(h)
                         solved = okr[usable]
@@ -562,11 +562,12 @@ class RecedingHorizonTransition:
                         ok[source[solved]] = True
                         fresh[source[solved]] = False
                         newton_count += int(np.count_nonzero(solved))
-                        members = np.flatnonzero(~ok)
-                        members = members[np.isin(owner[members], source)]
+                        slot = np.full(index.size, -1)   # row of each source in z_rep
+                        slot[source] = np.arange(source.size)
+                        k = np.where(owner >= 0, slot[np.maximum(owner, 0)], -1)
+                        members = np.flatnonzero(~ok & (k >= 0))
                         if members.size:
-                            k = np.searchsorted(source, owner[members], sorter=np.argsort(source))
-                            k = np.argsort(source)[k]
+                            k = k[members]
                             rescue_start[members] = z_rep[k]
                             n_acc, ev = chord_try(members, z_rep[k], h_rep[k], j_own[members])
                             gradients += ev
