@@ -331,6 +331,11 @@ class ChordNewton:
         step, relative to max(1, |J|) (the first-order optimality of eq. (4.3)).
     max_first_step : float
         Largest accepted first step |d0| (inf-norm); larger ones are not local corrections.
+        0.5 (was 2.0): at the end of a reach at 7 Hz (tf near its bound, below dt, joint
+        speeds ~2 rad/s) the first step of most particles jumps by ~1 rad in a final angle
+        and the iteration then climbs; stopped at once, they go to the donor tier, which
+        solves them. 5000 particles at 7 Hz: step p99 208-219 -> 190-199 ms, median the
+        same (0.3 stops too many: median 139 ms).
     descent_tol : float
         Largest accepted increase of J over the start's (or ``j_max``), relative to
         max(1, |J|): the descent test that rejects other, worse KKT points.
@@ -349,7 +354,7 @@ class ChordNewton:
     """
 
     def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 max_first_step=2.0, descent_tol=1e-9, give_up=1.0, fused=True):
+                 max_first_step=0.5, descent_tol=1e-9, give_up=1.0, fused=True):
         self.ocp = ocp
         self.gradient = gradient
         self.nz = int(ocp.nz)
