@@ -357,13 +357,18 @@ def run_benchmark(args):
     fid = fidelity(library, arm, ocps, times[:fid_frames], hand[:fid_frames], fid_n, rate,
                    seed, samples_per_step=10 if quick else 40)
     top = rows[counts[-1]]
+    interval_ms = 1e3 / rate
+    # the 30 Hz targets (33 / 50 ms) are one and 1.5 frame intervals: keeping up with the stream
+    realtime = {'frame_interval_ms': interval_ms,
+                'median_within_interval': bool(top['median'] <= interval_ms),
+                'p99_within_1_5_intervals': bool(top['p99'] <= 1.5 * interval_ms)}
     out = {'rate_hz': rate, 'modes': n_modes, 'frames': int(len(times)),
            'build_s': build_s, 'baseline_particles': int(counts[0]),
            'particles': {str(n): rows[n] for n in counts},
            'median_ms': top['median'], 'p99_ms': top['p99'],
            'exact_fallback_share': top['fallback_share_mean'],
            'control_rel_rms': fid['control_rel_rms'], 'posterior_tv': fid['posterior_tv'],
-           'speedup_vs_exact': fid['speedup_vs_exact'], 'fidelity': fid}
+           'speedup_vs_exact': fid['speedup_vs_exact'], 'fidelity': fid, 'realtime': realtime}
     if not quick:
         out['scaling'] = scaling(seed, rate, 30)
     out['load_average'] = {'before': list(load_before), 'after': list(os.getloadavg())}
@@ -388,6 +393,13 @@ def _print(out, counts, rate, n_modes, build_s):
                          r['ratio_to_baseline'], r['chord_share'], r['newton_share'],
                          r['fallback_share_mean'], r['gradients_per_solve'],
                          r['cpu_median_ms'], r['cpu_p99_ms']))
+    rt, top = out['realtime'], rows[str(counts[-1])]
+    print('real time, %d particles at %g Hz: median %.1f ms %s the %.1f ms frame interval, '
+          'p99 %.1f ms %s 1.5 intervals (%.1f ms)' % (
+              counts[-1], rate, top['median'], 'within' if rt['median_within_interval']
+              else 'NOT within', rt['frame_interval_ms'], top['p99'],
+              'within' if rt['p99_within_1_5_intervals'] else 'NOT within',
+              1.5 * rt['frame_interval_ms']))
     f = out['fidelity']
     print('fidelity (%d particles, %d frames, same seed and data): control rel. RMS %.2e '
           '(max %.2e, exact re-solves converged %.3f); posterior TV max %.4f (mean %.4f); '
