@@ -393,6 +393,19 @@ class PathBounds:
         q, qd = self.states(z, x0)
         return np.stack([q - lo, hi - q, vmax - qd, vmax + qd])
 
+    def constraints_sx(self, z, x0, lo, hi, vmax):
+        """Return :meth:`constraints` in CasADi SX: one column, the (4, K, nq) in C order."""
+        nq = self.nq
+        tf = ca.exp(z[-1])
+        q0, qd0, d, qdf = x0[:nq], x0[nq:2 * nq], z[:nq] - x0[:nq], z[nq:2 * nq]
+        rows = [[], [], [], []]
+        for i in range(self.h1.shape[0]):
+            q = q0 + self.h1[i, 0] * d + tf * (qd0 * self.h2[i, 0] + qdf * self.h3[i, 0])
+            qd = self.dh1[i, 0] * d / tf + qd0 * self.dh2[i, 0] + qdf * self.dh3[i, 0]
+            for r, c in zip(rows, (q - lo, hi - q, vmax - qd, vmax + qd)):
+                r.append(c)
+        return ca.vertcat(*[ca.vertcat(*r) for r in rows])
+
     #: largest number of interior points with a compiled PHR term (its C code grows with
     #: the points: 0.5 s to compile for 6, 14 s for the 99 of M = 101, where numpy is kept)
     COMPILED_MAX_POINTS = 24
@@ -419,16 +432,8 @@ class PathBounds:
                 rest = col[nz + 2 * nq + 4 * k * nq:]
                 rho = rest[0]
                 lo, hi, vmax = (rest[1 + i * nq:1 + (i + 1) * nq] for i in range(3))
-                tf = ca.exp(z[-1])
-                q0, qd0, d, qdf = x0[:nq], x0[nq:], z[:nq] - x0[:nq], z[nq:2 * nq]
-                rows = [[], [], [], []]
-                for i in range(k):
-                    q = q0 + self.h1[i, 0] * d + tf * (qd0 * self.h2[i, 0] + qdf * self.h3[i, 0])
-                    qd = self.dh1[i, 0] * d / tf + qd0 * self.dh2[i, 0] + qdf * self.dh3[i, 0]
-                    for r, c in zip(rows, (q - lo, hi - q, vmax - qd, vmax + qd)):
-                        r.append(c)
                 # the (4, K, nq) C-order layout of the multipliers
-                c = ca.vertcat(*[ca.vertcat(*r) for r in rows])
+                c = self.constraints_sx(z, x0, lo, hi, vmax)
                 r = ca.fmax(0.0, lam - rho * c)
                 value = (ca.sumsqr(r) - ca.sumsqr(lam)) / (2.0 * rho)
                 out = ca.vertcat(value, ca.densify(ca.gradient(value, z)),

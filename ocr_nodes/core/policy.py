@@ -648,13 +648,7 @@ class PathCheck:
         lo = ca.fmin(box_lo, q0 - 0.05)
         hi = ca.fmax(box_hi, q0 + 0.05)
         vmax = ca.fmax(vbound, ca.fabs(qd0) + 0.05)
-        tf = ca.exp(z[-1])
-        d, qdf = z[:nq] - q0, z[nq:2 * nq]
-        worst = ca.inf
-        for k in range(path.h1.shape[0]):
-            q = q0 + path.h1[k, 0] * d + tf * (qd0 * path.h2[k, 0] + qdf * path.h3[k, 0])
-            qd = path.dh1[k, 0] * d / tf + qd0 * path.dh2[k, 0] + qdf * path.dh3[k, 0]
-            worst = ca.fmin(worst, ca.mmin(ca.vertcat(q - lo, hi - q, vmax - qd, vmax + qd)))
+        worst = ca.mmin(path.constraints_sx(z, x0, lo, hi, vmax))
         fun = ca.Function('ocr_path_check_%s_%d_%d' % (ocp.action, ocp.M, nq), [col, const],
                           [ca.fmax(0.0, -worst)])
         self.width = int(width)

@@ -57,19 +57,20 @@ def rollout(library, ocp, x0, t0, mode, times, control_rate_hz):
     times = np.asarray(times, dtype=float)
     dt = 1.0 / float(control_rate_hz)
     x = np.asarray(x0, dtype=float).copy()
-    t, warm = float(t0), None
+    t, plan, warm = float(t0), None, None
     out = np.empty((times.size, x.size))
     for k, tk in enumerate(times):
         if tk < t0 - 1e-9:
             raise ValueError('rollout: sample time %.3f s before the start %.3f s' % (tk, t0))
         while True:
-            sol = ocp.solve(x, prim.target_array, prim.w_p, prim.w_v, warm=warm)
-            warm = np.asarray(sol.z, dtype=float)
+            if plan is None:   # one solve per re-planning instant
+                sol = ocp.solve(x, prim.target_array, prim.w_p, prim.w_v, warm=warm)
+                plan = warm = np.asarray(sol.z, dtype=float)
             if tk <= t + dt + 1e-9:
                 break
-            x = np.asarray(ocp.state_at(x[None, :], warm[None, :], dt), dtype=float)[0]
-            t += dt
-        out[k] = np.asarray(ocp.state_at(x[None, :], warm[None, :], tk - t), dtype=float)[0]
+            x = np.asarray(ocp.state_at(x[None, :], plan[None, :], dt), dtype=float)[0]
+            t, plan = t + dt, None
+        out[k] = np.asarray(ocp.state_at(x[None, :], plan[None, :], tk - t), dtype=float)[0]
     return out
 
 

@@ -344,6 +344,10 @@ class RecedingHorizonTransition:
         self.fast_iterations = int(fast_iterations)
         self.state_tol = float(state_tol)
         self.cluster_size = int(cluster_size)
+        # metric of the donor and representative searches: joint angles (rad) and a tenth of
+        # the joint velocities (rad/s), the ratio of the process noise of eq. (4.6)
+        nq = self.state_dim // 2
+        self._donor_scale = np.r_[np.ones(nq), np.full(self.state_dim - nq, 0.1)]
         self.newton = {a: BatchedNewton(o) for a, o in self.ocps.items()}
         self.chord_steps = int(chord_steps) if self.fast_iterations > 0 else 0
         self.chord = {}
@@ -660,8 +664,7 @@ class RecedingHorizonTransition:
             representative (-1 outside ``index``).
 
         """
-        nq = self.state_dim // 2
-        scale = np.r_[np.ones(nq), np.full(self.state_dim - nq, 0.1)]
+        scale = self._donor_scale
         owner = np.full(x0.shape[0], -1, dtype=int)
         reps = []
         for mode in np.unique(modes[index]):
@@ -693,10 +696,8 @@ class RecedingHorizonTransition:
         the ratio of the process noise of eq. (4.6); at most ``max_donors`` candidates per
         mode (evenly strided). Returns the donor index per entry of ``index`` (-1: none).
         """
-        nq = self.state_dim // 2
-        scale = np.r_[np.ones(nq), np.full(self.state_dim - nq, 0.1)]
         donor = np.full(index.size, -1, dtype=int)
-        xs = x0 * scale
+        xs = x0 * self._donor_scale
         for mode in np.unique(modes[index]):
             rows = np.flatnonzero(modes[index] == mode)
             cand = np.flatnonzero(solved & (modes == mode))
