@@ -130,6 +130,17 @@ def test_compiled_derivatives_match_the_virtual_machine(reach_ocp):
     assert a[0] == pytest.approx(b[0], rel=1e-12)
     assert np.allclose(a[1], b[1], rtol=1e-10, atol=1e-12)
     assert np.allclose(a[2], b[2], rtol=1e-10, atol=1e-10)
+    assert reach_ocp.objective(z, x0, REACH_TARGET, 1e3, 10.0) == pytest.approx(
+        vm.objective(z, x0, REACH_TARGET, 1e3, 10.0), rel=1e-12)
+    # the batch evaluations are the single ones, row by row
+    zs, xs = z + 0.05 * rng.standard_normal((3, 9)), x0 + 0.05 * rng.standard_normal((3, 8))
+    p = np.stack([reach_ocp.params_vector(x, REACH_TARGET, 1e3, 10.0) for x in xs])
+    j, g, h = reach_ocp.derivatives_rows(zs, p)
+    for i in range(3):
+        ji, gi, hi = vm.derivatives(zs[i], xs[i], REACH_TARGET, 1e3, 10.0)
+        assert j[i] == pytest.approx(ji, rel=1e-12) and np.allclose(g[i], gi, atol=1e-9)
+        assert np.allclose(h[i], hi, rtol=1e-10, atol=1e-9)
+    assert np.allclose(reach_ocp.objective_rows(zs, p), j, rtol=1e-12)
 
 
 def test_warm_start_gives_the_same_answer(reach_ocp):
@@ -255,6 +266,32 @@ def test_solve_batch_from_perturbed_states(reach_ocp):
         assert single.success and np.allclose(single.z, Z[i], atol=1e-7)
         assert reach_ocp.kkt_error(Z[i], X[i], REACH_TARGET, 1e3, 1e2) < 1e-5 * max(
             1.0, single.cost)
+
+
+def test_batched_exact_solves_are_the_single_solves(punch_ocp):
+    # rows with a path bound active and inactive, and one from a poor start: every row
+    # follows its own iteration (own multipliers, penalty, damping), so a batch gives each
+    # row's result alone
+    sol = punch_ocp.solve(HANG_2D, PUNCH_TARGET, 1e4, 10.0 ** 2.5)
+    rng = np.random.default_rng(5)
+    X = HANG_2D + np.r_[0.02, 0.02, 0.2, 0.2] * rng.standard_normal((5, 4))
+    wp = np.array([1e4, 1e4, 1e4, 10.0, 1e4])
+    warm = np.tile(sol.z, (5, 1))
+    warm[4] = punch_ocp.z_upper - 1e-3
+    Z, ok = punch_ocp.solve_batch(X, PUNCH_TARGET, wp, 10.0 ** 2.5, warm=warm)
+    assert ok.all()
+    for i in range(5):
+        zi, oki = punch_ocp.solve_batch(X[i:i + 1], PUNCH_TARGET, wp[i], 10.0 ** 2.5,
+                                        warm=warm[i:i + 1])
+        assert oki[0] and np.allclose(zi[0], Z[i], rtol=0.0, atol=1e-12)
+    lo, hi, vmax = punch_ocp.path_bounds_for(X)
+    c = punch_ocp.path.constraints_rows(Z, X, lo, hi, vmax)
+    for i in range(5):
+        assert np.allclose(c[i], punch_ocp.path.constraints(Z[i], X[i], lo[i], hi[i], vmax[i]))
+    assert np.min(c) > -1e-5
+    # a bound is active in some rows and not in others: the multipliers differ by row
+    margin = np.min(c, axis=(1, 2, 3))
+    assert np.any(margin < 1e-6) and np.any(margin > 1e-2)
 
 
 def test_path_bounds_hold_at_every_grid_point(punch_ocp):

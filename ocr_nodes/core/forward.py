@@ -30,9 +30,13 @@ cubic with the same final state and tf - dt (:meth:`CubicOCP.shift`), which is w
 receding-horizon solves of eq. (4.3) need.
 
 The per-grid-point energy term (with its gradient and Hessian in z) is one small CasADi
-function, compiled to C once per arm (cached on disk under ``$OCR_CACHE_DIR`` or
-``~/.cache/ocr_nodes``) and mapped over the grid with a summing reduction; without a C
-compiler the same derivatives are evaluated by CasADi's virtual machine (about 5x slower).
+function, mapped over the grid with a summing reduction and added to the terminal term; the
+whole derivative graph, and the objective, are generated as C once per arm (``-O3``, cached
+on disk under ``$OCR_CACHE_DIR`` or ``~/.cache/ocr_nodes``) and called on preallocated
+arrays (:class:`BufferedFunction`): 9 and 1 us a call for the 3D arm at 6 Gauss points,
+against 48 and 31 us through CasADi's converting call of the mapped, interpreted graph
+(the exact solver's Newton iterations are mostly these calls). Without a C compiler the
+same derivatives are evaluated by CasADi's virtual machine.
 
 ``TrapezoidalOCP``: the full transcription of eqs. (2.3)-(2.4), NLP variables
 (x_1..x_M, u_1..u_M, tf), trapezoidal defects, solved by IPOPT. Without a tight bound on tf it
@@ -43,9 +47,11 @@ it is useful as a check of the cubic solutions (started from them) and for bench
 from dataclasses import dataclass, field
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
 
 import casadi as ca
@@ -70,6 +76,9 @@ DEFAULT_JOINT_BOUNDS = {
 DEFAULT_QD_BOUND = {'reach': 20.0, 'punch': 5.0}
 DEFAULT_TF_GUESS = 0.8
 COMPILER_FLAGS = ('-O1', '-fPIC', '-shared')
+#: flags of the compiled derivatives and batch maps (:func:`compile_fast`); -march=native
+#: code is cached under a key that includes the CPU model
+FAST_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared')
 
 
 # ---------------------------------------------------------------------------- solution
@@ -329,6 +338,109 @@ def compile_function(fun, directory=None, compiler=None, flags=None, key_extra='
         return None
 
 
+def _cpu_model():
+    try:
+        with open('/proc/cpuinfo') as handle:
+            for line in handle:
+                if line.startswith('model name') or line.startswith('flags'):
+                    return line.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def compile_fast(fun, directory=None, flags=FAST_FLAGS):
+    """
+    Compile a CasADi Function to C with optimisation flags (cached by source hash) and load it.
+
+    :func:`compile_function` with ``flags`` and the CPU model in the cache key
+    (``-march=native`` code must not be reused on another processor).
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function to generate code for.
+    directory : str, optional
+        Cache directory (default :func:`cache_dir`).
+    flags : tuple of str
+        Compiler flags.
+
+    Returns
+    -------
+    casadi.Function or None
+        The compiled function, or None without a working C compiler.
+
+    """
+    return compile_function(fun, directory=directory, flags=flags, key_extra=_cpu_model())
+
+
+class BufferedFunction:
+    """
+    Numeric calls of a CasADi Function on preallocated arrays (``Function.buffer``).
+
+    CasADi's converting call (numpy -> DM -> numpy) costs ~30 us for the few numbers of one
+    cubic problem, more than the compiled derivatives themselves; here the inputs are copied
+    into arrays the function reads in place. One set of arrays per thread (the estimator
+    node's executor runs service callbacks on several). All inputs and outputs must be dense.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        The function (compiled, or any other).
+
+    """
+
+    def __init__(self, fun):
+        for i in range(fun.n_in()):
+            if fun.nnz_in(i) != fun.numel_in(i):
+                raise ValueError('input %d of %s is sparse' % (i, fun.name()))
+        for i in range(fun.n_out()):
+            if fun.nnz_out(i) != fun.numel_out(i):
+                raise ValueError('output %d of %s is sparse' % (i, fun.name()))
+        self.fun = fun
+        self._local = threading.local()
+
+    def _arrays(self):
+        arrays = getattr(self._local, 'arrays', None)
+        if arrays is None:
+            fun = self.fun
+            ins = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+            outs = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+            buf, trigger = fun.buffer()
+            for i, a in enumerate(ins):
+                buf.set_arg(i, memoryview(a))
+            for i, a in enumerate(outs):
+                buf.set_res(i, memoryview(a))
+            arrays = self._local.arrays = (ins, outs, trigger, buf)
+        return arrays
+
+    def __call__(self, *args):
+        """
+        Evaluate on flat (column-major) copies of ``args``.
+
+        Parameters
+        ----------
+        *args : array_like
+            One per input, with its number of entries.
+
+        Returns
+        -------
+        list of numpy.ndarray
+            The flat outputs (column-major), overwritten by this thread's next call.
+
+        """
+        ins, outs, trigger, _ = self._arrays()
+        for a, x in zip(ins, args):
+            a[:] = np.ravel(x, order='F')
+        trigger()
+        return outs
+
+
+def buffered(fun):
+    """Return :class:`BufferedFunction` of ``fun``, or None if this CasADi has no buffers."""
+    return BufferedFunction(fun) if hasattr(ca.Function, 'buffer') else None
+
+
 def _as_rows(a, n, width, name):
     """Broadcast an argument to (n, width) rows."""
     a = np.asarray(a, dtype=float)
@@ -393,6 +505,33 @@ class PathBounds:
         q, qd = self.states(z, x0)
         return np.stack([q - lo, hi - q, vmax - qd, vmax + qd])
 
+    def constraints_rows(self, z, x0, lo, hi, vmax):
+        """
+        Return :meth:`constraints` of many problems, shape (N, 4, K, nq).
+
+        Parameters
+        ----------
+        z : numpy.ndarray
+            (N, nz) decision vectors.
+        x0 : numpy.ndarray
+            (N, 2 nq) start states.
+        lo, hi, vmax : numpy.ndarray
+            (N, nq) bounds (:meth:`CubicOCP.path_bounds_for`).
+
+        Returns
+        -------
+        numpy.ndarray
+
+        """
+        nq = self.nq
+        tf = np.exp(z[:, -1])[:, None, None]
+        q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
+        d, qdf = z[:, None, :nq] - q0, z[:, None, nq:2 * nq]
+        q = q0 + self.h1 * d + tf * (qd0 * self.h2 + qdf * self.h3)
+        qd = self.dh1 * d / tf + qd0 * self.dh2 + qdf * self.dh3
+        lo, hi, vmax = lo[:, None, :], hi[:, None, :], vmax[:, None, :]
+        return np.stack([q - lo, hi - q, vmax - qd, vmax + qd], axis=1)
+
     def constraints_sx(self, z, x0, lo, hi, vmax):
         """Return :meth:`constraints` in CasADi SX: one column, the (4, K, nq) in C order."""
         nq = self.nq
@@ -440,12 +579,8 @@ class PathBounds:
                                  ca.vec(ca.densify(ca.hessian(value, z)[0])))
                 fun = compile_function(ca.Function('ocr_path_phr_%d_%d' % (k, nq), [col],
                                                    [out]))
-                if fun is not None and hasattr(ca.Function, 'buffer'):
-                    inp, res = np.zeros(n_in), np.zeros(1 + nz + nz * nz)
-                    buf, trigger = fun.buffer()
-                    buf.set_arg(0, memoryview(inp))
-                    buf.set_res(0, memoryview(res))
-                    self._aug_call = (inp, res, trigger, buf)
+                if fun is not None:
+                    self._aug_call = buffered(fun)
         return self._aug_call
 
     def augmentation(self, z, x0, bounds, lam, rho, derivatives=True):
@@ -477,15 +612,9 @@ class PathBounds:
         call = self._compiled_augmentation()
         if call is None:
             return self.augmentation_numpy(z, x0, bounds, lam, rho, derivatives)
-        inp, res, trigger, _ = call
         nq = self.nq
         nz = 2 * nq + 1
-        a = nz + 2 * nq
-        b = a + lam.size
-        inp[:nz], inp[nz:a], inp[a:b], inp[b] = z, x0, np.ravel(lam), rho
-        for k, bound in enumerate(bounds):
-            inp[b + 1 + k * nq:b + 1 + (k + 1) * nq] = bound
-        trigger()
+        res = call(np.concatenate([z, x0, np.ravel(lam), [rho], *bounds]))[0]
         if not derivatives:
             return float(res[0])
         return float(res[0]), res[1:1 + nz].copy(), res[1 + nz:].reshape(nz, nz).copy()
@@ -602,7 +731,7 @@ class CubicOCP:
     nz : int
         Length of the decision vector z = (q_f, qd_f, log tf), 2 nq + 1.
     compiled : bool
-        Whether the compiled per-point derivatives are in use.
+        Whether the compiled derivatives and objective are in use.
 
     """
 
@@ -647,7 +776,6 @@ class CubicOCP:
         self.rho_max = 1e9
         #: projected-gradient level accepted when rounding stops any further decrease
         self.gtol_floor = 1e-5
-        self.last_outer_iterations = 0
         if quadrature == 'gauss':
             nodes, weights = np.polynomial.legendre.leggauss(self.M)
             self.s_grid = 0.5 * (nodes + 1.0)
@@ -680,7 +808,7 @@ class CubicOCP:
         q, qd, qdd, tf = _cubic_sym(x0, z, s, nq)
         e_k = wk * tf * ca.sumsqr(self.arm.f_id(q, qd, qdd))
         point = ca.Function('ocr_cubic_point', [z, x0, s, wk],
-                            [e_k, ca.gradient(e_k, z), ca.hessian(e_k, z)[0]])
+                            [e_k, ca.gradient(e_k, z), ca.densify(ca.hessian(e_k, z)[0])])
         # the whole objective as one SX graph (objective-only evaluations, VM fallback)
         energy = 0
         for k in range(self.M):
@@ -690,26 +818,30 @@ class CubicOCP:
         self.f_terms = ca.Function('cubic_terms', [z, p], [w_p * phi[0], w_v * phi[1], energy],
                                    ['z', 'p'], ['position', 'velocity', 'energy'])
         terminal = ca.Function('cubic_terminal', [z, p],
-                               [h, ca.gradient(h, z), ca.hessian(h, z)[0]])
-        compiled = None
-        if compile_mode:
-            compiled = compile_function(point)
-            if compiled is None and compile_mode is True:
-                raise RuntimeError('could not compile the per-point derivatives (no C compiler?)')
-        if compiled is not None:
-            self.compiled = True
-            mapped = compiled.map('ocr_cubic_points', 'serial', self.M, [0, 1], [0, 1, 2])
-            zm = ca.MX.sym('z', nz)
-            pm = ca.MX.sym('p', self.n_params)
-            e_sum, g_sum, h_sum = mapped(zm, pm[:2 * nq], ca.DM(self.s_grid).T,
-                                         ca.DM(self._energy_w).T)
-            ht, gt, hht = terminal(zm, pm)
-            self.f_derivatives = ca.Function('cubic_derivatives', [zm, pm],
+                               [h, ca.gradient(h, z), ca.densify(ca.hessian(h, z)[0])])
+        # derivatives: the per-point function mapped over the grid (a loop in the generated
+        # C, so its size does not grow with M) plus the terminal term
+        mapped = point.map('ocr_cubic_points', 'serial', self.M, [0, 1], [0, 1, 2])
+        zm = ca.MX.sym('z', nz)
+        pm = ca.MX.sym('p', self.n_params)
+        e_sum, g_sum, h_sum = mapped(zm, pm[:2 * nq], ca.DM(self.s_grid).T,
+                                     ca.DM(self._energy_w).T)
+        ht, gt, hht = terminal(zm, pm)
+        #: (J, g, H) of (z, p) as a graph of SX functions, for mapped and compiled copies
+        self.derivatives_graph = ca.Function('ocr_cubic_derivatives', [zm, pm],
                                              [e_sum + ht, g_sum + gt, h_sum + hht])
-        else:
-            self.f_derivatives = ca.Function(
-                'cubic_derivatives', [z, p],
-                [objective, ca.gradient(objective, z), ca.hessian(objective, z)[0]])
+        self.f_derivatives = self.derivatives_graph
+        self._objective_call = self._derivatives_call = None
+        if compile_mode:
+            derivatives = compile_fast(self.derivatives_graph)
+            value = compile_fast(ca.Function('ocr_cubic_objective', [z, p], [objective]))
+            if (derivatives is None or value is None) and compile_mode is True:
+                raise RuntimeError('could not compile the derivatives (no C compiler?)')
+            if derivatives is not None and value is not None:
+                self.compiled = True
+                self.f_derivatives = derivatives
+                self._derivatives_call = buffered(derivatives)
+                self._objective_call = buffered(value)
         qs = ca.SX.sym('q', nq)
         self._f_fk_jac = ca.Function('fk_jac', [qs], [self.arm.f_fk(qs),
                                                       ca.jacobian(self.arm.f_fk(qs), qs)])
@@ -749,8 +881,8 @@ class CubicOCP:
     # ------------------------------------------------------------------ evaluation
     def objective(self, z, x0, target, w_p, w_v):
         """Objective J(z) of eq. (2.3) for a decision vector (float)."""
-        return float(self.f_objective(np.asarray(z, dtype=float),
-                                      self.params_vector(x0, target, w_p, w_v)))
+        return self._objective(np.asarray(z, dtype=float),
+                               self.params_vector(x0, target, w_p, w_v))
 
     def derivatives(self, z, x0, target, w_p, w_v):
         """
@@ -766,8 +898,57 @@ class CubicOCP:
                                  self.params_vector(x0, target, w_p, w_v))
 
     def _derivatives(self, z, p):
+        if self._derivatives_call is not None:
+            j, g, h = self._derivatives_call(z, p)
+            return float(j[0]), g.copy(), h.reshape(self.nz, self.nz).T.copy()
         j, g, h = self.f_derivatives(z, p)
         return float(j), np.asarray(g).ravel(), np.asarray(h)
+
+    def _objective(self, z, p):
+        if self._objective_call is not None:
+            return float(self._objective_call(z, p)[0][0])
+        return float(self.f_objective(z, p))
+
+    def derivatives_rows(self, z, p):
+        """
+        Objectives, gradients and Hessians of many problems, one compiled call each.
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        p : numpy.ndarray, shape (N, n_params)
+            Parameter rows (:meth:`params_vector`).
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray, numpy.ndarray)
+            J (N,), g (N, nz), H (N, nz, nz).
+
+        """
+        n = z.shape[0]
+        j, g, h = np.empty(n), np.empty((n, self.nz)), np.empty((n, self.nz, self.nz))
+        for i in range(n):
+            j[i], g[i], h[i] = self._derivatives(z[i], p[i])
+        return j, g, h
+
+    def objective_rows(self, z, p):
+        """
+        Objectives of many problems (see :meth:`derivatives_rows`).
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        p : numpy.ndarray, shape (N, n_params)
+            Parameter rows.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+
+        """
+        return np.array([self._objective(z[i], p[i]) for i in range(z.shape[0])], dtype=float)
 
     def kkt_error(self, z, x0, target, w_p, w_v):
         """
@@ -946,92 +1127,209 @@ class CubicOCP:
         return self.clip(z)
 
     # ------------------------------------------------------------------ Newton solver
-    def _minimise(self, z, p, max_iter, aug=None):
+    def _minimise_rows(self, z, p, max_iter, aug=None):
         """
-        Projected damped Newton on J(z) (+ an augmentation term) over the box on z.
+        Projected damped Newton on J(z) (+ an augmentation term) over the box on z, per row.
 
         Variables at a bound whose gradient points outwards are held fixed (Bertsekas'
         projected Newton); the step on the free variables uses the exact Hessian with its
         eigenvalues replaced by their absolute values (floored), plus a Levenberg damping
         mu raised on rejected steps; trial points are projected onto the box and accepted
-        by an Armijo test.
+        by an Armijo test. Each row is its own problem and follows its own iteration; the
+        rows are only evaluated together (numpy on the batch, one compiled call per row).
 
         Parameters
         ----------
         z : numpy.ndarray
-            (nz,) starting point (projected onto the box).
+            (N, nz) starting points (projected onto the box).
         p : numpy.ndarray
-            Parameter vector (:meth:`params_vector`).
+            (N, n_params) parameter rows (:meth:`params_vector`).
         max_iter : int
             Iteration limit.
         aug : callable, optional
-            ``aug(z, derivatives)`` -> value or (value, gradient, Hessian), added to J
-            (the path-bound term of :class:`PathBounds`).
+            ``aug(rows, z, derivatives)`` -> values (n,) or (values, gradients (n, nz),
+            Hessians (n, nz, nz)) for the problems ``rows`` (indices into the N) at the
+            points ``z`` (n, nz), added to J (the path-bound term of :class:`PathBounds`).
 
         Returns
         -------
         tuple
-            (z, objective, kkt, iterations, status); status 'converged' when the projected
-            gradient is below ``gtol * max(1, |J|)`` and the reduced Hessian has no
-            negative curvature.
+            (z (N, nz), kkt (N,), iterations (N,), status (N,) of str); status
+            'converged' when the projected gradient is below ``gtol * max(1, |J|)`` and
+            the reduced Hessian has no negative curvature.
 
         """
-        def evaluate(zz):
-            j, g, h = self._derivatives(zz, p)
-            if aug is not None:
-                ja, ga, ha = aug(zz, True)
-                j, g, h = j + ja, g + ga, h + ha
-            return j, g, h
+        n, nz = z.shape[0], self.nz
 
-        def value(zz):
-            j = float(self.f_objective(zz, p))
-            return j + aug(zz, False) if aug is not None else j
+        def evaluate(rows, zz):
+            if rows.size == 0:
+                return (np.zeros(0), np.zeros((0, nz)), np.zeros((0, nz, nz)),
+                        np.zeros(0, dtype=bool))
+            j, g, h = self.derivatives_rows(zz, p[rows])
+            if aug is not None:
+                ja, ga, ha = aug(rows, zz, True)
+                j, g, h = j + ja, g + ga, h + ha
+            finite = (np.isfinite(j) & np.all(np.isfinite(g), axis=1)
+                      & np.all(np.isfinite(h), axis=(1, 2)))
+            return j, g, h, finite
+
+        def value(rows, zz):
+            j = self.objective_rows(zz, p[rows])
+            return j + aug(rows, zz, False) if aug is not None else j
 
         z = self.clip(np.array(z, dtype=float, copy=True))
-        try:
-            j, g, h = evaluate(z)
-        except RuntimeError as exc:
-            return z, np.nan, np.inf, 0, f'evaluation failed: {exc}'
-        if not (np.isfinite(j) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
-            return z, j, np.inf, 0, 'non-finite objective at the initial guess'
-        mu = 0.0
+        kkt = np.full(n, np.inf)
+        iters = np.zeros(n, dtype=int)
+        status = np.full(n, f'iteration limit ({max_iter}) reached', dtype=object)
+        rows = np.arange(n)
+        j, g, h, finite = evaluate(rows, z)
+        status[~finite] = 'non-finite objective at the initial guess'
+        active = rows[finite]
+        j, g, h = j[finite], g[finite], h[finite]
+        mu = np.zeros(active.size)
         for it in range(1, max_iter + 1):
-            gp = self._project(z, g)
-            kkt = float(np.max(np.abs(gp)))
+            if active.size == 0:
+                break
+            za = z[active]
+            gp = self._project(za, g)
+            kkt[active] = np.max(np.abs(gp), axis=1)
+            iters[active] = it - 1
             free = (gp != 0.0) | (g == 0.0)
-            if not np.any(free):
-                return z, j, kkt, it - 1, 'converged'
-            hf = h[np.ix_(free, free)]
-            eig, vec = np.linalg.eigh(0.5 * (hf + hf.T))
-            scale = max(float(np.max(np.abs(eig))), 1e-12)
-            if kkt <= self.gtol * max(1.0, abs(j)):
-                if eig[0] < -1e-6 * scale:
-                    return z, j, kkt, it - 1, 'saddle point (negative curvature)'
-                return z, j, kkt, it - 1, 'converged'
-            while True:
-                modified = np.maximum(np.abs(eig), 1e-10 * scale) + mu
-                d = np.zeros(self.nz)
-                d[free] = -vec @ ((vec.T @ gp[free]) / modified)
-                trial = self.clip(z + d)
-                step = trial - z
-                slope = float(g @ step)
-                predicted = -(slope + 0.5 * float(step @ h @ step))
-                j_trial = value(trial)
-                if np.isfinite(j_trial) and j_trial < j + 1e-4 * min(slope, 0.0):
-                    break
-                if abs(predicted) <= 1e-13 * max(1.0, abs(j)) or mu > 1e10 * scale:
-                    # no decrease is resolvable in floating point any more
-                    if kkt <= self.gtol_floor * max(1.0, abs(j)):
-                        return z, j, kkt, it, 'converged'
-                    return z, j, kkt, it, 'line search failed'
-                mu = max(4.0 * mu, 1e-4 * scale)
-            z = trial
-            j, g, h = evaluate(z)
-            if not (np.isfinite(j) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
-                return z, j, np.inf, it, 'non-finite objective'
-            mu = 0.0 if mu < 1e-6 * scale else mu / 8.0
-        kkt = float(np.max(np.abs(self._project(z, g))))
-        return z, j, kkt, max_iter, f'iteration limit ({max_iter}) reached'
+            # the free block: fixed rows and columns zeroed (their eigenvalues are 0, which
+            # changes neither the scale nor the negative-curvature test)
+            mask = free.astype(float)
+            hf = 0.5 * (h + np.swapaxes(h, 1, 2)) * mask[:, :, None] * mask[:, None, :]
+            eig, vec = np.linalg.eigh(hf)
+            scale = np.maximum(np.max(np.abs(eig), axis=1), 1e-12)
+            small = kkt[active] <= self.gtol * np.maximum(1.0, np.abs(j))
+            saddle = small & (eig[:, 0] < -1e-6 * scale)
+            stop = ~np.any(free, axis=1) | small
+            status[active[stop]] = 'converged'
+            status[active[saddle]] = 'saddle point (negative curvature)'
+            go = ~stop
+            active, za, j, g, h, gp, free = (active[go], za[go], j[go], g[go], h[go], gp[go],
+                                             free[go])
+            eig, vec, scale, mu = eig[go], vec[go], scale[go], mu[go]
+            proj = np.einsum('nij,ni->nj', vec, gp)
+            trial_z = za.copy()
+            pending = np.ones(active.size, dtype=bool)
+            ended = np.zeros(active.size, dtype=bool)   # left the iteration (no step)
+            while np.any(pending):
+                k = np.flatnonzero(pending)
+                modified = np.maximum(np.abs(eig[k]), 1e-10 * scale[k, None]) + mu[k, None]
+                d = -np.einsum('nij,nj->ni', vec[k], proj[k] / modified)
+                d[~free[k]] = 0.0
+                trial = self.clip(za[k] + d)
+                step = trial - za[k]
+                slope = np.sum(g[k] * step, axis=1)
+                predicted = -(slope + 0.5 * np.einsum('ni,nij,nj->n', step, h[k], step))
+                j_trial = value(active[k], trial)
+                ok = np.isfinite(j_trial) & (j_trial < j[k] + 1e-4 * np.minimum(slope, 0.0))
+                trial_z[k[ok]] = trial[ok]
+                pending[k[ok]] = False
+                k, predicted = k[~ok], predicted[~ok]
+                # no decrease is resolvable in floating point any more
+                stuck = ((np.abs(predicted) <= 1e-13 * np.maximum(1.0, np.abs(j[k])))
+                         | (mu[k] > 1e10 * scale[k]))
+                done = k[stuck]
+                flat = kkt[active[done]] <= self.gtol_floor * np.maximum(1.0, np.abs(j[done]))
+                status[active[done]] = np.where(flat, 'converged', 'line search failed')
+                iters[active[done]] = it
+                pending[done] = False
+                ended[done] = True
+                grow = k[~stuck]
+                mu[grow] = np.maximum(4.0 * mu[grow], 1e-4 * scale[grow])
+            moved = ~ended
+            active, mu, scale = active[moved], mu[moved], scale[moved]
+            z[active] = trial_z[moved]
+            iters[active] = it
+            j, g, h, finite = evaluate(active, z[active])
+            status[active[~finite]] = 'non-finite objective'
+            kkt[active[~finite]] = np.inf
+            active, j, g, h = active[finite], j[finite], g[finite], h[finite]
+            mu, scale = mu[finite], scale[finite]
+            mu = np.where(mu < 1e-6 * scale, 0.0, mu / 8.0)
+        if active.size:
+            kkt[active] = np.max(np.abs(self._project(z[active], g)), axis=1)
+            iters[active] = max_iter
+        return z, kkt, iters, status
+
+    def _solve_rows(self, z0, p, max_iter):
+        """
+        Augmented-Lagrangian outer loop around :meth:`_minimise_rows` for the path bounds.
+
+        Every row is its own problem with its own multipliers and penalty parameter (the
+        PHR method: multipliers updated after each converged inner solve, the penalty
+        multiplied by 10 when the violation has not fallen to a quarter); only the
+        evaluations are batched.
+
+        Parameters
+        ----------
+        z0 : numpy.ndarray
+            (N, nz) starting points.
+        p : numpy.ndarray
+            (N, n_params) parameter rows.
+        max_iter : int
+            Newton iterations per inner solve.
+
+        Returns
+        -------
+        tuple
+            (z (N, nz), J (N,), kkt (N,), iterations (N,), status (N,) of str,
+            violation (N,)); J is the objective of eq. (2.3) without the augmentation, kkt
+            the projected gradient of the Lagrangian and violation the largest bound
+            violation on the grid (rad or rad/s).
+
+        """
+        nq = self.nq
+        p = np.atleast_2d(np.asarray(p, dtype=float))
+        n = p.shape[0]
+        x0 = p[:, :2 * nq]
+        bounds = self.path_bounds_for(x0)
+        lam = np.zeros((n, 4, self.path.h1.shape[0], nq))
+        z = self.clip(np.array(z0, dtype=float).reshape(n, self.nz))
+        rho = self.rho0 * np.maximum(1.0, np.abs(self.objective_rows(z, p)))
+        iters = np.zeros(n, dtype=int)
+        kkt = np.full(n, np.inf)
+        status = np.full(n, f'path bounds not met after {self.max_outer} outer iterations',
+                         dtype=object)
+        prev = np.full(n, np.inf)
+        open_ = np.arange(n)
+        for _ in range(self.max_outer):
+            if open_.size == 0:
+                break
+
+            def aug(rows, zz, derivatives, sub=open_):
+                out = [self.path.augmentation(zz[i], x0[r], [b[r] for b in bounds], lam[r],
+                                              rho[r], derivatives)
+                       for i, r in enumerate(sub[rows])]
+                if not derivatives:
+                    return np.array(out, dtype=float)
+                return tuple(np.array(a) for a in zip(*out))
+
+            zo, kkt[open_], it, st = self._minimise_rows(z[open_], p[open_], max_iter, aug)
+            z[open_] = zo
+            iters[open_] += it
+            status[open_] = st
+            open_ = open_[st == 'converged']
+            if open_.size == 0:
+                break
+            c = self.path.constraints_rows(z[open_], x0[open_], *(b[open_] for b in bounds))
+            violation = np.maximum(0.0, -np.min(c, axis=(1, 2, 3)))
+            measure = np.max(np.abs(np.minimum(c, lam[open_] / rho[open_, None, None, None])),
+                             axis=(1, 2, 3))
+            lam[open_] = np.maximum(0.0, lam[open_] - rho[open_, None, None, None] * c)
+            met = measure <= self.ctol
+            grow = ~met & (violation > 0.25 * prev[open_]) & (rho[open_] < self.rho_max)
+            rho[open_[grow]] *= 10.0
+            prev[open_] = violation
+            open_ = open_[~met]
+        status[open_] = f'path bounds not met after {self.max_outer} outer iterations'
+        c = self.path.constraints_rows(z, x0, *bounds)
+        violation = np.maximum(0.0, -np.min(c, axis=(1, 2, 3)))
+        for i in np.flatnonzero((status == 'converged') & (violation > self.ctol)):
+            status[i] = f'path bounds violated by {violation[i]:.2e}'
+        return z, self.objective_rows(z, p), kkt, iters, status, violation
 
     def path_bounds_for(self, x0):
         """
@@ -1057,51 +1355,6 @@ class CubicOCP:
         hi = np.maximum(self.z_upper[:nq], q0 + 0.05)
         vmax = np.maximum(self.qd_bound, np.abs(qd0) + 0.05)
         return lo, hi, vmax
-
-    def _solve_one(self, z0, p, max_iter):
-        """
-        Augmented-Lagrangian outer loop around :meth:`_minimise` for the path bounds.
-
-        Returns
-        -------
-        tuple
-            (z, J, kkt, iterations, status, violation); J is the objective of eq. (2.3)
-            without the augmentation, kkt the projected gradient of the Lagrangian and
-            violation the largest bound violation on the grid (rad or rad/s).
-
-        """
-        x0 = p[:2 * self.nq]
-        bounds = self.path_bounds_for(x0)
-        lam = np.zeros((4, self.path.h1.shape[0], self.nq))
-        z = self.clip(np.asarray(z0, dtype=float))
-        rho = self.rho0 * max(1.0, abs(float(self.f_objective(z, p))))
-        iters = 0
-        prev = np.inf
-        self.last_outer_iterations = 0
-        for outer in range(1, self.max_outer + 1):
-            def aug(zz, derivatives, lam=lam, rho=rho):
-                return self.path.augmentation(zz, x0, bounds, lam, rho, derivatives)
-            z, _, kkt, it, status = self._minimise(z, p, max_iter, aug)
-            iters += it
-            self.last_outer_iterations = outer
-            if status != 'converged':
-                break
-            c = self.path.constraints(z, x0, *bounds)
-            violation = float(max(0.0, -np.min(c)))
-            measure = float(np.max(np.abs(np.minimum(c, lam / rho))))
-            lam = np.maximum(0.0, lam - rho * c)
-            if measure <= self.ctol:
-                break
-            if violation > 0.25 * prev and rho < self.rho_max:
-                rho *= 10.0
-            prev = violation
-        else:
-            status = f'path bounds not met after {self.max_outer} outer iterations'
-        c = self.path.constraints(z, x0, *bounds)
-        violation = float(max(0.0, -np.min(c)))
-        if status == 'converged' and violation > self.ctol:
-            status = f'path bounds violated by {violation:.2e}'
-        return z, float(self.f_objective(z, p)), kkt, iters, status, violation
 
     # ------------------------------------------------------------------ public solves
     def random_starts(self, n, rng):
@@ -1196,15 +1449,16 @@ class CubicOCP:
             if rng is None:
                 raise ValueError('random starts need a numpy Generator (rng)')
             candidates = np.concatenate([candidates, self.random_starts(int(n_random), rng)])
+        zs, js, kkts, iters, statuses, _ = self._solve_rows(
+            candidates, np.repeat(p[None, :], len(candidates), axis=0), self.max_iter)
         best = None
-        for z0 in candidates:
-            z, j, kkt, iters, status, _ = self._solve_one(z0, p, self.max_iter)
-            ok = status == 'converged'
-            key = (not ok, j if np.isfinite(j) else np.inf)
+        for i in range(len(candidates)):
+            key = (statuses[i] != 'converged', js[i] if np.isfinite(js[i]) else np.inf)
             if best is None or key < best[0]:
-                best = (key, z, j, kkt, iters, status)
-        _, z, j, kkt, iters, status = best
-        return z, j, status == 'converged', status, iters, kkt, len(candidates)
+                best = (key, i)
+        i = best[1]
+        return (zs[i], float(js[i]), statuses[i] == 'converged', statuses[i], int(iters[i]),
+                float(kkts[i]), len(candidates))
 
     def solve_batch(self, X0, target, w_p, w_v, warm=None, max_iter=None):
         """
@@ -1241,23 +1495,24 @@ class CubicOCP:
             warm = np.full((n, self.nz), np.nan)
         warm = _as_rows(warm, n, self.nz, 'warm')
         max_iter = self.max_iter if max_iter is None else int(max_iter)
-        Z = np.empty((n, self.nz))
-        success = np.zeros(n, dtype=bool)
-        for i in range(n):
-            p = self.params_vector(X0[i], targets[i], wp[i], wv[i])
-            z0 = warm[i]
-            if not np.all(np.isfinite(z0)):
-                z0 = self.initial_guesses(X0[i], targets[i])[0]
-            z, j, _, _, status, _ = self._solve_one(z0, p, max_iter)
-            if status != 'converged' and np.all(np.isfinite(warm[i])):
-                # one cold retry from the standard guess
-                z2, j2, _, _, status2, _ = self._solve_one(
-                    self.initial_guesses(X0[i], targets[i])[0], p, max_iter)
-                if status2 == 'converged' or (np.isfinite(j2) and not np.isfinite(j)):
-                    z, j, status = z2, j2, status2
-            Z[i] = z
-            success[i] = status == 'converged'
-        return Z, success
+        if n == 0:
+            return np.zeros((0, self.nz)), np.zeros(0, dtype=bool)
+        P = np.stack([self.params_vector(X0[i], targets[i], wp[i], wv[i]) for i in range(n)])
+        has_warm = np.all(np.isfinite(warm), axis=1)
+        Z0 = warm.copy()
+        for i in np.flatnonzero(~has_warm):
+            Z0[i] = self.initial_guesses(X0[i], targets[i])[0]
+        Z, J, _, _, status, _ = self._solve_rows(Z0, P, max_iter)
+        success = status == 'converged'
+        retry = np.flatnonzero(~success & has_warm)
+        if retry.size:
+            # one cold retry from the standard guess
+            cold = np.stack([self.initial_guesses(X0[i], targets[i])[0] for i in retry])
+            Z2, J2, _, _, status2, _ = self._solve_rows(cold, P[retry], max_iter)
+            take = (status2 == 'converged') | (np.isfinite(J2) & ~np.isfinite(J[retry]))
+            Z[retry[take]] = Z2[take]
+            success[retry[take]] = status2[take] == 'converged'
+        return Z, success.astype(bool)
 
     def state_at(self, x0, z, t):
         """

@@ -34,53 +34,11 @@ estimates above) by a second one (:class:`ChordStep`, independent of the arm, co
 per number of joints); both are called through ``casadi.Function.buffer`` on preallocated
 arrays, since converting numpy arrays to and from ``DM`` costs about 55 ns per number.
 """
-import platform
-
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.forward import compile_function
+from ocr_nodes.core.forward import compile_fast
 from ocr_nodes.core.lagrangian import cholesky_solve
-
-#: flags of the compiled batch gradients (the per-point code of forward.py uses -O1);
-#: -march=native code is cached under a key that includes the CPU model
-FAST_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared')
-
-
-def _cpu_model():
-    try:
-        with open('/proc/cpuinfo') as handle:
-            for line in handle:
-                if line.startswith('model name') or line.startswith('flags'):
-                    return line.strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def compile_fast(fun, directory=None, flags=FAST_FLAGS):
-    """
-    Compile a CasADi Function to C with optimisation flags (cached by source hash) and load it.
-
-    :func:`ocr_nodes.core.forward.compile_function` with ``flags`` and the CPU model in the
-    cache key (``-march=native`` code must not be reused on another processor).
-
-    Parameters
-    ----------
-    fun : casadi.Function
-        Function to generate code for.
-    directory : str, optional
-        Cache directory (default ``forward.cache_dir()``).
-    flags : tuple of str
-        Compiler flags.
-
-    Returns
-    -------
-    casadi.Function or None
-        The compiled function, or None without a working C compiler.
-
-    """
-    return compile_function(fun, directory=directory, flags=flags, key_extra=_cpu_model())
 
 
 def chunk_plan(widths, n):
@@ -298,7 +256,7 @@ def modified_hessian(h, floor=1e-10):
     -------
     numpy.ndarray, shape (N, n, n)
         V max(|Lambda|, floor max|Lambda|) V^T, the matrix of the Newton steps of
-        ``CubicOCP._minimise`` without damping.
+        ``CubicOCP._minimise_rows`` without damping.
 
     """
     hs = 0.5 * (h + np.swapaxes(h, 1, 2))

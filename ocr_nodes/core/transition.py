@@ -38,9 +38,9 @@ Solving, for all particles at once:
   warm start. All under the same descent test against the particle's own warm start.
   Particles not accepted go on to the Newton iterations below;
 * fast path (:class:`BatchedNewton`): a few iterations of the same projected damped Newton
-  method as ``CubicOCP._minimise`` (exact Hessian, eigenvalue modification, Levenberg
-  damping, Armijo acceptance, tf kept in its box), vectorised over the particles through
-  CasADi ``map`` of the problem's compiled objective/derivative functions; a particle has
+  method as ``CubicOCP._minimise_rows`` (exact Hessian, eigenvalue modification, Levenberg
+  damping, Armijo acceptance, tf kept in its box), vectorised over the particles (one
+  compiled derivative call per particle, ``CubicOCP.derivatives_rows``); a particle has
   converged when its projected gradient meets the solver's tolerance or its last Newton step
   moved the planned state at ``dt`` by less than ``state_tol``;
 * exact fallback: particles that have not converged within ``fast_iterations`` (or whose
@@ -57,7 +57,7 @@ import time
 
 import numpy as np
 
-from ocr_nodes.core.policy import (BatchGradient, ChordNewton, chunk_plan, modified_hessian,
+from ocr_nodes.core.policy import (BatchGradient, ChordNewton, modified_hessian,
                                    path_violation)
 
 
@@ -68,38 +68,17 @@ class BatchedNewton:
     Parameters
     ----------
     ocp : CubicOCP
-        Problem whose ``f_derivatives(z, p) -> (J, g, H)`` and ``f_objective(z, p) -> J``
-        are mapped over the batch; ``p = (x0, c, w_p, w_v)`` per problem.
-    chunks : tuple of int
-        Widths of the CasADi maps (built once); a batch is split into the widest maps that
-        fit, the rest padded to the narrowest.
+        Problem whose ``derivatives_rows(z, p) -> (J, g, H)`` and ``objective_rows(z, p)
+        -> J`` evaluate the batch (one compiled call per problem, ~10 us: the Newton tier
+        holds a few dozen particles per step); ``p = (x0, c, w_p, w_v)`` per problem.
 
     """
 
-    def __init__(self, ocp, chunks=(64, 16, 4)):
+    def __init__(self, ocp):
         self.ocp = ocp
-        self.widths = tuple(sorted({int(c) for c in chunks}, reverse=True))
         self.nz = int(ocp.nz)
-        tf_box = (math.log(ocp.tf_bounds[0]), math.log(ocp.tf_bounds[1]))
-        self.lower = np.asarray(getattr(ocp, 'z_lower', None) if hasattr(ocp, 'z_lower')
-                                else np.r_[np.full(self.nz - 1, -np.inf), tf_box[0]],
-                                dtype=float)
-        self.upper = np.asarray(getattr(ocp, 'z_upper', None) if hasattr(ocp, 'z_upper')
-                                else np.r_[np.full(self.nz - 1, np.inf), tf_box[1]],
-                                dtype=float)
-        self._derivatives = {w: ocp.f_derivatives.map(w) for w in self.widths}
-        self._objective = {w: ocp.f_objective.map(w) for w in self.widths}
-
-    def _chunks(self, funs, z, p):
-        n = z.shape[0]
-        outs = []
-        for w, a, b in chunk_plan(self.widths, n):
-            zc, pc = z[a:b], p[a:b]
-            if b - a < w:
-                zc = np.vstack([zc, np.repeat(zc[-1:], w - (b - a), axis=0)])
-                pc = np.vstack([pc, np.repeat(pc[-1:], w - (b - a), axis=0)])
-            outs.append((funs[w](zc.T, pc.T), b - a))
-        return outs, n
+        self.lower = np.asarray(ocp.z_lower, dtype=float)
+        self.upper = np.asarray(ocp.z_upper, dtype=float)
 
     def derivatives(self, z, p):
         """
@@ -118,12 +97,7 @@ class BatchedNewton:
             J (N,), g (N, nz), H (N, nz, nz).
 
         """
-        outs, n = self._chunks(self._derivatives, z, p)
-        j = np.concatenate([np.asarray(o[0]).ravel()[:k] for o, k in outs])
-        g = np.concatenate([np.asarray(o[1]).T[:k] for o, k in outs])
-        h = np.concatenate([np.asarray(o[2]).reshape(self.nz, -1, self.nz).transpose(1, 0, 2)[:k]
-                            for o, k in outs])
-        return j, g, h
+        return self.ocp.derivatives_rows(z, p)
 
     def objective(self, z, p):
         """
@@ -141,8 +115,7 @@ class BatchedNewton:
         numpy.ndarray, shape (N,)
 
         """
-        outs, n = self._chunks(self._objective, z, p)
-        return np.concatenate([np.asarray(o).ravel()[:k] for o, k in outs])
+        return self.ocp.objective_rows(z, p)
 
     def _project(self, z, g):
         """Projected gradient: zero where z sits at a bound of its box and g points out."""
@@ -293,7 +266,7 @@ class RecedingHorizonTransition:
     ocp : CubicOCP or dict
         Forward optimal control problem built once for the arm (3D or planar), providing
         ``solve``, ``solve_batch``, ``state_at``, ``shift``, ``params_vector`` and the
-        compiled ``f_derivatives`` / ``f_objective``; or a dict action -> CubicOCP when the
+        compiled ``derivatives_rows`` / ``objective_rows``; or a dict action -> CubicOCP when the
         library mixes actions (reach, punch).
     library : PrimitiveLibrary
         The modes (targets ``c`` and weights ``w_p``, ``w_v`` of eq. (2.7)).
