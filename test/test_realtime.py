@@ -264,9 +264,10 @@ def _recorded_chord_calls(library, n_particles=300, n_steps=12):
 
 
 def test_fused_chord_step_reproduces_the_numpy_iteration(library, parts):
-    # the compiled step (ChordStep) against the numpy reference on the batches of a real
-    # recognizer step (seeded): same accepted particles, same iterates up to the rounding
-    # of the linear solve (Cholesky in C against LAPACK's LU), same evaluation count
+    # the iteration in generated C (ChordDriver: gradient, ChordStep, acceptance rules)
+    # against the numpy reference on the batches of a real recognizer step (seeded): same
+    # accepted particles, same iterates up to the rounding of the linear solve (Cholesky in
+    # C against LAPACK's LU), same evaluation count
     calls = _recorded_chord_calls(library)
     assert calls and all(chord.fused is not None for chord, _, _ in calls)
     accepted = 0

@@ -310,14 +310,46 @@ def compile_function(fun, directory=None, compiler=None, flags=None, key_extra='
         or compilation failed (the caller keeps the interpreted function).
 
     """
+    gen = ca.CodeGenerator(fun.name() + '.c', {'with_header': False})
+    gen.add(fun)
+    library = compile_source(fun.name(), gen.dump(), compiler, flags, key_extra, directory)
+    if library is None:
+        return None
+    try:
+        return ca.external(fun.name(), library)
+    except RuntimeError:
+        return None
+
+
+def compile_source(name, source, compiler=None, flags=None, key_extra='', directory=None):
+    """
+    Compile C source to a shared library, cached by a hash of source, compiler and flags.
+
+    Parameters
+    ----------
+    name : str
+        Stem of the library's file name.
+    source : str
+        C source.
+    compiler : str, optional
+        C compiler executable (default ``$CC`` or ``gcc``/``cc`` found on PATH).
+    flags : tuple of str, optional
+        Compiler flags (default ``COMPILER_FLAGS``).
+    key_extra : str, optional
+        Extra text for the cache key (e.g. the CPU model for ``-march=native`` builds).
+    directory : str, optional
+        Cache directory (default :func:`cache_dir`).
+
+    Returns
+    -------
+    str or None
+        Path of the library, or None when no compiler is available or compilation failed.
+
+    """
     compiler = compiler or os.environ.get('CC') or shutil.which('gcc') or shutil.which('cc')
     if not compiler:
         return None
     flags = COMPILER_FLAGS if flags is None else tuple(flags)
-    name = fun.name()
-    gen = ca.CodeGenerator(name + '.c', {'with_header': False})
-    gen.add(fun)
-    source = gen.dump()
     parts = [source, ca.__version__, compiler, *([key_extra] if key_extra else []), *flags]
     key = hashlib.sha1('\n'.join(parts).encode()).hexdigest()[:20]
     directory = directory or cache_dir()
@@ -333,9 +365,9 @@ def compile_function(fun, directory=None, compiler=None, flags=None, key_extra='
                 subprocess.run([compiler, *flags, src, '-o', out, '-lm'], check=True,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=300)
                 os.replace(out, library)
-        return ca.external(name, library)
-    except (OSError, subprocess.SubprocessError, RuntimeError):
+    except (OSError, subprocess.SubprocessError):
         return None
+    return library
 
 
 def _cpu_model():

@@ -27,17 +27,21 @@ A particle is accepted when rho is below ``rho_max`` and the estimate is below `
 and J has not risen above its value at the warm start (the descent test: undamped steps can
 jump to another KKT point, such as the corner of the joint box, that a descent method from
 the same start never reaches); otherwise the caller falls back to full Newton iterations
-with exact Hessians and, failing those, to the exact solver. Gradients of all particles are
-evaluated by one compiled CasADi function mapped over the batch (generated C, ``-O3``), and
-the rest of each iteration (BFGS update, projected step, planned state at ``dt`` and the
-estimates above) by a second one (:class:`ChordStep`, independent of the arm, compiled once
-per number of joints); both are called through ``casadi.Function.buffer`` on preallocated
-arrays, since converting numpy arrays to and from ``DM`` costs about 55 ns per number.
+with exact Hessians and, failing those, to the exact solver. The whole iteration of every
+particle runs in generated C (:class:`ChordDriver`, ``-O3``, one call per batch): the
+gradient (CasADi code of the arm's objective), the rest of the iteration (BFGS update,
+projected step, planned state at ``dt`` and the estimates above: :class:`ChordStep`) and
+the acceptance rules, with :meth:`ChordNewton.solve_numpy` as the numpy reference. Batch
+gradients alone (:class:`BatchGradient`) are one compiled mapped call, through
+``casadi.Function.buffer`` on preallocated arrays, since converting numpy arrays to and
+from ``DM`` costs about 55 ns per number.
 """
+import ctypes
+
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.forward import compile_fast
+from ocr_nodes.core.forward import _cpu_model, compile_fast, compile_source, FAST_FLAGS
 from ocr_nodes.core.lagrangian import cholesky_solve
 
 
@@ -162,6 +166,8 @@ class BatchGradient:
         tag = '%s_%d_%d' % (ocp.action, ocp.M, ocp.nq)
         fun = ca.Function('ocr_batch_grad_' + tag, [z, p],
                           [objective, ca.gradient(objective, z)])
+        #: (z, p) -> (J, g) of one problem (SX), for :class:`ChordDriver`
+        self.function = fun
         self.widths = tuple(sorted({int(w) for w in widths}, reverse=True))
         self._maps = {}
         self.compiled = bool(use_compiler)
@@ -304,10 +310,11 @@ class ChordNewton:
         dt and tf sits at its bound) do not come back below the cap, and running them to
         ``steps`` gradients cost a quarter of the chord tier's time on such frames.
     fused : bool
-        Run the step logic of each iteration as one compiled, mapped call
-        (:class:`ChordStep`, built once per number of joints) instead of numpy; falls
-        back to numpy without a C compiler. Same iterates up to rounding of the linear
-        solve (about 1e-14), same acceptance tests.
+        Run the whole iteration of every problem in generated C (:class:`ChordDriver`:
+        the gradient, the step logic of :class:`ChordStep` and the acceptance tests, one
+        call per batch) instead of numpy; falls back to numpy without a C compiler. Same
+        iterates up to rounding of the linear solve (about 1e-14), same acceptance
+        tests.
 
     """
 
@@ -327,11 +334,10 @@ class ChordNewton:
         self.descent_tol = float(descent_tol)
         self.give_up = float(give_up)
         self.fused = None
-        if fused:
-            # one instance per solver (its call buffers are not shared); the C code is
-            # compiled once per nq and cached on disk
-            step = ChordStep(self.nq)
-            self.fused = step if step.compiled else None
+        if fused and getattr(gradient, 'function', None) is not None:
+            # generated C, compiled once per arm and cached on disk (None: no compiler)
+            driver = ChordDriver(gradient.function, ChordStep(self.nq), int(ocp.n_params))
+            self.fused = driver if driver.compiled else None
 
     def _step(self, z, g, hm):
         """Projected chord step: variables at a bound with an outward gradient are held."""
@@ -511,70 +517,25 @@ class ChordNewton:
         return z, ok, hm, error, evaluations
 
     def _solve_fused(self, z0, p, hm, x0, dt, steps, j_max):
-        """Run :meth:`solve` with one compiled :class:`ChordStep` call per iteration."""
-        step = self.fused
-        inp, nz = step.inp, self.nz
+        """Run :meth:`solve` in one :class:`ChordDriver` call."""
+        driver = self.fused
+        inp, nz = driver.step.inp, self.nz
         z = np.clip(np.array(z0, dtype=float), self.lower, self.upper)
-        hm = np.array(hm, dtype=float)
         n = z.shape[0]
-        ok = np.zeros(n, dtype=bool)
-        error = np.full(n, np.inf)
-        j_cap = None if j_max is None else np.asarray(j_max, dtype=float).copy()
+        rows = np.zeros((n, driver.step.n_in))
+        rows[:, inp['z']] = z
+        rows[:, inp['h']] = np.asarray(hm, dtype=float).reshape(n, -1)
+        rows[:, inp['x0']] = x0
+        if j_max is not None:
+            rows[:, inp['cap'].start] = j_max
         const = np.r_[self.lower, self.upper, float(dt), 1.0, self.rho_max, self.ztol,
                       self.state_tol, self.kkt_tol, self.max_first_step, self.descent_tol]
-        first = 2 * nz + 1
-        cur = np.zeros((n, step.n_in))
-        cur[:, inp['z']] = z
-        cur[:, inp['h']] = hm.reshape(n, -1)
-        cur[:, inp['x0']] = x0
-        active = np.arange(n)
-        n_fin = nz + nz * nz   # z and h lead the layout: one finiteness test
-        keep_at, done_at, descent_at, est_at = (step.out[k].start
-                                                for k in ('keep', 'done', 'descent', 'est'))
-        evaluations = 0
-        for j in range(max(2, int(steps))):
-            if active.size == 0:
-                break
-            jv, g = self.gradient(cur[:, inp['z']], p[active])
-            evaluations += active.size
-            good = np.all(np.isfinite(g), axis=1)
-            if j == 0 and j_cap is None:
-                j_cap = np.where(np.isfinite(jv), jv, -np.inf)
-            cur[:, inp['g']] = np.where(good[:, None], g, 0.0)
-            cur[:, inp['j'].start] = jv
-            cur[:, inp['g_bad'].start] = ~good
-            cur[:, inp['j_nan'].start] = np.isnan(jv)
-            cur[:, inp['cap'].start] = j_cap[active]
-            const[first] = 1.0 if j == 0 else 0.0
-            out = step(cur, const)
-            # one finiteness test of z and H~ per row: a sum is non-finite iff an entry is
-            # (or the entries are beyond 1e308, which no plan has)
-            keep = (out[:, keep_at] > 0.5) & np.isfinite(np.sum(out[:, :n_fin], axis=1))
-            if j > 0:
-                done = keep & (out[:, done_at] > 0.5)
-                est = out[:, est_at]
-                error[active] = np.where(np.isfinite(est), est, np.inf)
-                ok[active[done & (out[:, descent_at] > 0.5)]] = True
-                go = keep & ~done & ~self._gave_up(jv, j_cap[active])
-            else:
-                go = keep
-            # leaving: z stays at z_j where the step was rejected, H~ as updated
-            gone = ~go
-            if np.any(gone):
-                idx = active[gone]
-                z[idx] = np.where(keep[gone, None], out[gone, inp['z']], cur[gone, inp['z']])
-                hm[idx] = out[gone, inp['h']].reshape(-1, nz, nz)
-            if np.all(go):   # nobody left: no copy of the rows
-                cur = out[:, :step.n_in]
-            else:
-                active, cur = active[go], out[go, :step.n_in]
-        if active.size:
-            z[active] = cur[:, inp['z']]
-            hm[active] = cur[:, inp['h']].reshape(-1, nz, nz)
+        z, h, ok, error, evaluations = driver(rows, p, const, max(2, int(steps)),
+                                              self.give_up, j_max is not None)
         idx = np.flatnonzero(ok)
         if idx.size:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
-        return z, ok, hm, error, evaluations
+        return z, ok, h.reshape(n, nz, nz), error, evaluations
 
 
 class PathCheck:
@@ -665,7 +626,7 @@ def _chord_step_layout(nz, nq):
 
 class ChordStep:
     """
-    One iteration of :meth:`ChordNewton.solve` after the gradient, compiled and mapped.
+    One iteration of :meth:`ChordNewton.solve` after the gradient, as a CasADi function.
 
     Per problem, with the gradient g_j and J_j at z_j already evaluated: the BFGS update of
     H~ with the secant pair (z_j - z_j-1, g_j - g_j-1) where its curvature is positive, the
@@ -674,24 +635,18 @@ class ChordStep:
     rho = |d_j| / |d_j-1|, the error estimates rho / (1 - rho) |d_j| and
     rho / (1 - rho) |x(z_j + d_j) - x(z_j)|, the projected-gradient estimate rho |P g_j|
     relative to max(1, |J|) (eq. (4.3)) and the descent test J_j <= J_max. The arithmetic is
-    that of the numpy iteration, in generated C: the function depends on the number of
-    joints only (not on the arm or the costs), so it is compiled once per nq and cached
-    (:func:`compile_fast`). Inputs are the packed columns of ``layout``; the finiteness
-    tests stay in the caller (generated C has no isfinite).
+    that of the numpy iteration; ``function`` maps the packed column of ``inp`` and the
+    constants to the packed column of ``out`` (the next iteration's column, then the
+    flags) and depends on the number of joints only. :class:`ChordDriver` generates C for it.
 
     Parameters
     ----------
     nq : int
         Number of joints (nz = 2 nq + 1).
-    widths : tuple of int
-        Widths of the mapped (serial) functions; a batch is split into the widest that
-        fit, the rest padded to the narrowest.
-    use_compiler : bool
-        Compile to C (else CasADi's virtual machine).
 
     """
 
-    def __init__(self, nq, widths=(256, 64, 16, 4), use_compiler=True):
+    def __init__(self, nq):
         self.nq = int(nq)
         self.nz = 2 * self.nq + 1
         nz, nq = self.nz, self.nq
@@ -747,20 +702,7 @@ class ChordStep:
         out = ca.vertcat(trial, ca.vec(h_new.T), g, v['j'], v['g_bad'], v['j_nan'], z, g,
                          norm, x_new, v['x0'], v['cap'], ca.logic_and(keep, good), done,
                          descent, est)
-        fun = ca.Function('ocr_chord_step_%d' % nq, [col, const], [out])
-        self.function = fun
-        self.widths = tuple(sorted({int(w) for w in widths}, reverse=True))
-        self._maps = {}
-        self.compiled = bool(use_compiler)
-        for w in self.widths:
-            mapped = fun.map(w, 'serial')
-            cols, cst = ca.MX.sym('col', self.n_in, w), ca.MX.sym('const', 2 * nz + 8)
-            wrapped = ca.Function('%s_x%d' % (fun.name(), w), [cols, cst],
-                                  [mapped(cols, ca.repmat(cst, 1, w))])
-            compiled = compile_fast(wrapped) if use_compiler else None
-            self.compiled = self.compiled and compiled is not None
-            self._maps[w] = _Buffered(compiled if compiled is not None else wrapped,
-                                      (self.n_in, 2 * nz + 8), self.n_out, w)
+        self.function = ca.Function('ocr_chord_step_%d' % nq, [col, const], [out])
 
     def _state_at(self, x0, z, dt):
         """Planned state at dt (``CubicOCP.state_at``, clipped to tf) in SX."""
@@ -777,29 +719,185 @@ class ChordStep:
         qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf
         return ca.vertcat(q, qd)
 
-    def __call__(self, cols, const):
+
+_DRIVER_C = r"""
+/* ChordNewton.solve, per problem: gradient, ChordStep, acceptance (policy.ChordDriver) */
+#include <stdlib.h>
+#include <string.h>
+
+CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
+                                         const casadi_real *p, casadi_real *rows,
+                                         const casadi_real *cnst_in, casadi_real give_up,
+                                         casadi_int has_cap, casadi_real *z_out,
+                                         casadi_real *h_out, casadi_real *info) {
+  casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, j, k;
+  casadi_real out[N_OUT], cnst[N_CONST], g[NZ], jv;
+  GRAD_WORK(&sz_arg, &sz_res, &sz_iw, &sz_w);
+  STEP_WORK(&a2, &r2, &iw2, &w2);
+  if (a2 > sz_arg) sz_arg = a2;
+  if (r2 > sz_res) sz_res = r2;
+  if (iw2 > sz_iw) sz_iw = iw2;
+  if (w2 > sz_w) sz_w = w2;
+  const casadi_real **arg = malloc(sizeof(*arg) * (sz_arg + 2));
+  casadi_real **res = malloc(sizeof(*res) * (sz_res + 2));
+  casadi_int *iw = malloc(sizeof(*iw) * (sz_iw + 1));
+  casadi_real *w = malloc(sizeof(*w) * (sz_w + 1));
+  if (!arg || !res || !iw || !w) {
+    free(arg); free(res); free(iw); free(w);
+    return 1;
+  }
+  memcpy(cnst, cnst_in, sizeof(cnst));
+  for (i = 0; i < n; ++i) {
+    casadi_real *col = rows + i * N_IN;
+    const casadi_real *pi = p + i * NP;
+    casadi_real cap = col[CAP], err = INFINITY;
+    int ok = 0, go = 1, keep = 0;
+    casadi_int evals = 0;
+    for (j = 0; j < steps && go; ++j) {
+      arg[0] = col + Z; arg[1] = pi; res[0] = &jv; res[1] = g;
+      if (GRAD(arg, res, iw, w, 0)) {
+        jv = NAN;
+        for (k = 0; k < NZ; ++k) g[k] = NAN;
+      }
+      ++evals;
+      int good = 1;
+      for (k = 0; k < NZ; ++k) good = good && isfinite(g[k]);
+      if (j == 0 && !has_cap) cap = isfinite(jv) ? jv : -INFINITY;
+      for (k = 0; k < NZ; ++k) col[G + k] = good ? g[k] : 0.0;
+      col[J] = jv; col[G_BAD] = !good; col[J_NAN] = isnan(jv); col[CAP] = cap;
+      cnst[FIRST] = j == 0 ? 1.0 : 0.0;
+      arg[0] = col; arg[1] = cnst; res[0] = out;
+      STEP(arg, res, iw, w, 0);
+      /* one finiteness test of z and H~: a sum is non-finite iff an entry is */
+      casadi_real sum = 0.0;
+      for (k = 0; k < N_FIN; ++k) sum += out[k];
+      keep = out[KEEP] > 0.5 && isfinite(sum);
+      if (j > 0) {
+        int done = keep && out[DONE] > 0.5;
+        err = isfinite(out[EST]) ? out[EST] : INFINITY;
+        if (done && out[DESCENT] > 0.5) ok = 1;
+        go = keep && !done && !(jv > cap + give_up * fmax(1.0, fabs(cap)));
+      } else {
+        go = keep;
+      }
+      if (go) memcpy(col, out, sizeof(casadi_real) * N_IN);
+    }
+    /* leaving: z_j+1 where the step was kept, else z_j; H~ as updated */
+    const casadi_real *zs = (go || keep) ? (go ? col + Z : out + Z) : col + Z;
+    const casadi_real *hs = go ? col + H : out + H;
+    memcpy(z_out + i * NZ, zs, sizeof(casadi_real) * NZ);
+    memcpy(h_out + i * NZ * NZ, hs, sizeof(casadi_real) * NZ * NZ);
+    info[3 * i] = ok;
+    info[3 * i + 1] = err;
+    info[3 * i + 2] = (casadi_real) evals;
+  }
+  free(arg); free(res); free(iw); free(w);
+  return 0;
+}
+"""
+
+
+class ChordDriver:
+    """
+    The whole chord iteration of :meth:`ChordNewton.solve` in generated C, one call a batch.
+
+    The C code of the problem's gradient (:attr:`BatchGradient.function`) and of the step
+    (:attr:`ChordStep.function`) is generated into one file with a small hand-written loop:
+    per problem, up to ``steps`` times, evaluate J and g at z_j, run the step, and apply
+    the acceptance and stopping rules of :meth:`ChordNewton.solve_numpy`. Each problem's
+    packed column stays in place through its iterations (the batched numpy/C alternation
+    copied ~140 numbers a problem in and out of every compiled call and re-indexed the
+    active set each iteration: 11.9 us a problem at 5000 particles, 7 Hz, against ~6 here).
+    Compiled once per arm (the gradient depends on it) with ``FAST_FLAGS``, cached on disk,
+    called through ctypes (which releases the GIL; the call allocates its own work arrays).
+
+    Parameters
+    ----------
+    gradient : casadi.Function
+        (z, p) -> (J, g) of one problem (SX).
+    step : ChordStep
+        The step function and its packed layout.
+    n_params : int
+        Length of a parameter row.
+
+    """
+
+    def __init__(self, gradient, step, n_params):
+        self.step = step
+        self.nz = step.nz
+        self.n_params = int(n_params)
+        inp, out = step.inp, step.out
+        defines = {'GRAD': gradient.name(), 'STEP': step.function.name(),
+                   'GRAD_WORK': gradient.name() + '_work',
+                   'STEP_WORK': step.function.name() + '_work',
+                   'N_IN': step.n_in, 'N_OUT': step.n_out, 'NZ': self.nz, 'NP': self.n_params,
+                   'N_CONST': step.function.nnz_in(1), 'FIRST': 2 * self.nz + 1,
+                   'N_FIN': self.nz + self.nz * self.nz,
+                   'Z': inp['z'].start, 'H': inp['h'].start, 'G': inp['g'].start,
+                   'J': inp['j'].start, 'G_BAD': inp['g_bad'].start,
+                   'J_NAN': inp['j_nan'].start, 'CAP': inp['cap'].start,
+                   'KEEP': out['keep'].start, 'DONE': out['done'].start,
+                   'DESCENT': out['descent'].start, 'EST': out['est'].start}
+        gen = ca.CodeGenerator('ocr_chord.c', {'with_header': False})
+        gen.add(gradient)
+        gen.add(step.function)
+        source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
+                  + _DRIVER_C)
+        library = compile_source('ocr_chord_' + gradient.name(), source, flags=FAST_FLAGS,
+                                 key_extra=_cpu_model())
+        self._fun = None
+        try:
+            self._lib = ctypes.CDLL(library) if library is not None else None
+        except OSError:
+            self._lib = None
+        self.compiled = self._lib is not None
+        if self.compiled:
+            fun = self._lib.ocr_chord_solve
+            ptr = ctypes.POINTER(ctypes.c_double)
+            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr,
+                            ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr]
+            fun.restype = ctypes.c_int
+            self._fun = fun
+
+    def __call__(self, rows, p, const, steps, give_up, has_cap):
         """
-        Run the step on packed problem rows.
+        Run the iteration on packed problem columns.
 
         Parameters
         ----------
-        cols : numpy.ndarray, shape (N, n_in)
-            One row per problem, laid out as ``self.inp``.
-        const : numpy.ndarray, shape (2 nz + 8,)
-            Box (lower, upper), dt, first-iteration flag (1.0 or 0.0), rho_max, ztol,
-            state_tol, kkt_tol, max_first_step, descent_tol.
+        rows : numpy.ndarray, shape (N, n_in)
+            One packed column per problem (``ChordStep.inp``: z, H~, x0 and, with
+            ``has_cap``, the cap set; the rest zero); overwritten.
+        p : numpy.ndarray, shape (N, n_params)
+            Parameter rows.
+        const : numpy.ndarray
+            Constants of :class:`ChordStep` (box, dt, first-iteration flag, tolerances).
+        steps : int
+            Gradient evaluations at most.
+        give_up : float
+            ``ChordNewton.give_up``.
+        has_cap : bool
+            Whether ``rows`` carry the caps (else J at the start).
 
         Returns
         -------
-        numpy.ndarray, shape (N, n_out)
-            One row per problem, laid out as ``self.out``.
+        tuple
+            z (N, nz), H~ (N, nz * nz), ok (N,) bool, error estimates (N,) and the
+            number of gradient evaluations.
 
         """
-        n = cols.shape[0]
-        out = np.empty((n, self.n_out))
-        for w, a, b in chunk_plan(self.widths, n):
-            self._maps[w](cols[a:b], const, out=out[a:b])
-        return out
+        n = rows.shape[0]
+        rows = np.ascontiguousarray(rows, dtype=float)
+        p = np.ascontiguousarray(p, dtype=float)
+        const = np.ascontiguousarray(const, dtype=float)
+        z, h, info = np.empty((n, self.nz)), np.empty((n, self.nz * self.nz)), np.empty((n, 3))
+        ptr = ctypes.POINTER(ctypes.c_double)
+        if n and self._fun(n, int(steps), p.ctypes.data_as(ptr), rows.ctypes.data_as(ptr),
+                           const.ctypes.data_as(ptr), float(give_up), int(bool(has_cap)),
+                           z.ctypes.data_as(ptr), h.ctypes.data_as(ptr),
+                           info.ctypes.data_as(ptr)):
+            raise MemoryError('the chord driver could not allocate its work arrays')
+        return z, h, info[:, 0] > 0.5, info[:, 1], int(info[:, 2].sum())
 
 
 class _Buffered:
