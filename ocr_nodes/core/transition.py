@@ -346,6 +346,10 @@ class RecedingHorizonTransition:
         self.nominal_z = np.stack(nominal)
         self.nominal_tf = np.array(nominal_tf)
         self.nominal_success = np.array(ok)
+        for i in range(self.n_modes):
+            # builds (or loads) each problem's compiled path check now, not in the first step
+            path_violation(self.mode_ocps[i], self.nominal_z[i:i + 1],
+                           self.reference_state[None, :])
         self.nz = self.nominal_z.shape[1]
         self.last_info = {}
 
