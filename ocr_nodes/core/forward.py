@@ -862,11 +862,17 @@ class CubicOCP:
         #: (J, g, H) of (z, p) as a graph of SX functions, for mapped and compiled copies
         self.derivatives_graph = ca.Function('ocr_cubic_derivatives', [zm, pm],
                                              [e_sum + ht, g_sum + gt, h_sum + hht])
+        # the objective alone the same way (its C stays small for M = 101 too)
+        point_value = ca.Function('ocr_cubic_point_value', [z, x0, s, wk], [e_k])
+        e_val = point_value.map('ocr_cubic_point_values', 'serial', self.M, [0, 1], [0])(
+            zm, pm[:2 * nq], ca.DM(self.s_grid).T, ca.DM(self._energy_w).T)
+        value_graph = ca.Function('ocr_cubic_objective', [zm, pm],
+                                  [e_val + ca.Function('h', [z, p], [h])(zm, pm)])
         self.f_derivatives = self.derivatives_graph
         self._objective_call = self._derivatives_call = None
         if compile_mode:
             derivatives = compile_fast(self.derivatives_graph)
-            value = compile_fast(ca.Function('ocr_cubic_objective', [z, p], [objective]))
+            value = compile_fast(value_graph)
             if (derivatives is None or value is None) and compile_mode is True:
                 raise RuntimeError('could not compile the derivatives (no C compiler?)')
             if derivatives is not None and value is not None:
