@@ -265,3 +265,15 @@ def test_arm_params_defaults_used_for_missing_subject(reach):
                     end=hold + fit.tf, method='cubic')
     assert arm.params == arm_params(*REACH_SUBJECT)
     assert abs(res.log10_wp - 2.0) < 2e-3
+
+
+def test_ioc_benchmark_runs_and_reports_its_figures(capsys):
+    # `ocr bench ioc` had no test and broke on a renamed helper; the quick run (~5 s)
+    from argparse import Namespace
+
+    from ocr_nodes.bench.ioc import run_benchmark
+    out = run_benchmark(Namespace(quick=True, seed=0, json=False))
+    assert 'goal: a single M = 101 fit' in capsys.readouterr().out
+    assert out['fit_ms'] and all(ms > 0.0 for row in out['fit_ms'].values()
+                                 for ms in row.values())
+    assert out['least_squares_ms']

@@ -47,7 +47,8 @@ def run_benchmark(args):
 
     from ocr_nodes.commands.report_ioc import MAP_SUBJECT, simulate, skeleton_track
     from ocr_nodes.core.bodyframe import arm_points
-    from ocr_nodes.core.fit import _single_thread, fit_track, models, segment_angles
+    from ocr_nodes.core.blas import single_thread
+    from ocr_nodes.core.fit import fit_track, models, segment_angles
     from ocr_nodes.core.ioc import KKTIOC, nnls_small
     from ocr_nodes.core.smoothing import smooth
 
@@ -81,7 +82,7 @@ def run_benchmark(args):
     # steps of the data path (noise-free reach case)
     name, action, track, hold, fit, target, h, m, sol = cases[0]
     arm, cubic, kkt = models(action, h, m)
-    with _single_thread():
+    with single_thread():
         steps = {
             'body frame + IK': _median_ms(lambda: segment_angles(
                 track, action, hold, hold + fit.tf), reps)[0],
@@ -112,7 +113,7 @@ def run_benchmark(args):
     def dense_lstsq():
         return np.linalg.lstsq(dense, system.rhs, rcond=None)[0]
 
-    with _single_thread():
+    with single_thread():
         t_band, (psi, _) = _median_ms(banded, reps)
         t_bvls, x_bvls = _median_ms(dense_bvls, max(2, reps // 5))
         t_lstsq, x_lstsq = _median_ms(dense_lstsq, max(2, reps // 3))
