@@ -45,33 +45,6 @@ from ocr_nodes.core.forward import _cpu_model, compile_fast, compile_source, FAS
 from ocr_nodes.core.lagrangian import cholesky_solve
 
 
-def chunk_plan(widths, n):
-    """
-    Split n problems into calls of mapped functions: widest maps first, the rest padded.
-
-    Parameters
-    ----------
-    widths : tuple of int
-        Map widths, in decreasing order.
-    n : int
-        Number of problems.
-
-    Returns
-    -------
-    list of tuple
-        (width, start, stop) per call; the last call may hold fewer than ``width``.
-
-    """
-    plan, start = [], 0
-    for w in widths:
-        while n - start >= w:
-            plan.append((w, start, start + w))
-            start += w
-    if start < n:
-        plan.append((widths[-1], start, n))
-    return plan
-
-
 def path_violation(ocp, z, x0):
     """
     Largest violation of a problem's interior path bounds, for many plans at once.
@@ -807,7 +780,7 @@ class ChordDriver:
     the acceptance and stopping rules of :meth:`ChordNewton.solve_numpy`. Each problem's
     packed column stays in place through its iterations (the batched numpy/C alternation
     copied ~140 numbers a problem in and out of every compiled call and re-indexed the
-    active set each iteration: 11.9 us a problem at 5000 particles, 7 Hz, against ~6 here).
+    active set each iteration: 11.9 us a problem at 5000 particles, 7 Hz, against ~7 here).
     Compiled once per arm (the gradient depends on it) with ``FAST_FLAGS``, cached on disk,
     called through ctypes (which releases the GIL; the call allocates its own work arrays).
 
@@ -932,7 +905,7 @@ class _Buffered:
         self.buffer.set_arg(1, memoryview(self.const))
         self.buffer.set_res(0, memoryview(self.res))
 
-    def __call__(self, cols, const, out=None):
+    def __call__(self, cols, const):
         """
         Evaluate for up to ``width`` problems (the rest padded with the last row).
 
@@ -942,13 +915,11 @@ class _Buffered:
             Problem rows, n <= width.
         const : numpy.ndarray, shape (n_const,)
             Constant input.
-        out : numpy.ndarray, shape (n, n_out), optional
-            Where to write the output rows (saves a copy).
 
         Returns
         -------
         numpy.ndarray, shape (n, n_out)
-            The output rows (``out``, or a copy).
+            The output rows (a copy).
 
         """
         n = cols.shape[0]
@@ -956,7 +927,4 @@ class _Buffered:
         self.cols[n:] = cols[-1]
         self.const[:] = const
         self.trigger()
-        if out is None:
-            return self.res[:n].copy()
-        out[...] = self.res[:n]
-        return out
+        return self.res[:n].copy()
