@@ -269,3 +269,18 @@ def test_a_stalled_process_keeps_its_bodies(rclpy_context):
         assert node.bodies == {} and node.stats == {}
     finally:
         node.destroy_node()
+
+
+def test_soak_runs_one_recognizer_process_per_body():
+    # the multi-body benchmark itself (ocr bench soak --per-body --bodies 3), briefly: every
+    # body gets its own namespaced recognizer, each publishes posteriors for its body only
+    from argparse import Namespace
+
+    from ocr_nodes.bench.soak import run_benchmark
+    out = run_benchmark(Namespace(duration=6.0, quick=True, particles=[30], sample_s=2.0,
+                                  rate=30.0, seed=0, bodies=3, per_body=True, json=True))
+    assert out['bodies'] == 3 and out['recognizer_processes'] == 3
+    assert all(out['nodes_alive_at_end'].values())
+    counts = out['posteriors_per_body']
+    assert set(counts) == {'0', '1', '2'} and all(c > 30 for c in counts.values())
+    assert sum(counts.values()) == out['posteriors'] <= out['published']

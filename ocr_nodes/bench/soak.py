@@ -1,8 +1,9 @@
 """
-Soak benchmark: a 30 Hz, 2-body live stream into the running nodes for minutes.
+Soak benchmark: a 30 Hz live stream of several bodies into the running nodes for minutes.
 
 Starts ``skeleton_ingest`` and ``recognizer`` as processes (as ``ros2 run`` would), publishes
-the bundled 30 Hz demo motion for two bodies at 30 Hz with live time stamps (best-effort
+the bundled 30 Hz demo motion for ``--bodies`` bodies (default 2; each its own phase of the
+motion) at 30 Hz with live time stamps (best-effort
 sensor-data QoS, as a tracker does), and samples every ``--sample-s`` seconds the resident
 set size of both processes and the recognizer's step times (from ``ModePosterior``). Prints
 RSS over time, its growth after the warm-up, step-time percentiles in the first and the last
@@ -11,7 +12,7 @@ up with, as a live system must). With ``--per-body`` each body gets its own reco
 process (namespace ``/body<id>``, parameter ``body_id``), as the ROS graph runs them across
 cores or machines.
 
-    ocr bench soak [--duration 600] [--particles 50] [--per-body] [--json]
+    ocr bench soak [--duration 600] [--particles 50] [--bodies 2] [--per-body] [--json]
 """
 import os
 import pathlib
@@ -72,13 +73,15 @@ def run_benchmark(args):
     bag = ROOT / 'bags' / 'demo_reach_30hz'
     frames = [deserialize_message(raw, Skeleton3D)
               for _, _, _, raw in bagio.iter_messages(bag, ['/skeleton'])]
+    n_bodies = int(getattr(args, 'bodies', None) or 2)
+    bodies = [(str(b), b * len(frames) // n_bodies) for b in range(n_bodies)]
     per_body = bool(getattr(args, 'per_body', False))
     common = ['-p', f'particles:={particles}', '-p', f'seed:={args.seed}']
     if per_body:    # one namespaced process per body, sharing the input and output topics
         recognizers = {f'recognizer_{b}': [
             '-r', f'__ns:=/body{b}', '-r', 'skeleton:=/skeleton', '-r',
             'mode_posterior:=/mode_posterior', '-p', f'body_id:={b}', *common]
-            for b in ('0', '1')}
+            for b, _ in bodies}
     else:
         recognizers = {'recognizer': common}
     procs = {'skeleton_ingest': subprocess.Popen([_script('skeleton_ingest')], env=env,
@@ -116,7 +119,7 @@ def run_benchmark(args):
                         f'{n} {v:7.1f} MiB' for n, v in rs.items())
                         + f'  posteriors {len(posts)}', file=sys.stderr)
             stamp = node.get_clock().now().to_msg()
-            for body, shift in (('0', 0), ('1', len(frames) // 2)):
+            for body, shift in bodies:
                 msg = frames[(k + shift) % len(frames)]
                 msg.header.stamp = stamp
                 msg.body_id = body
@@ -149,9 +152,11 @@ def run_benchmark(args):
     start_ms = [ms for t, _, ms in posts if t - posts[0][0] < window] if posts else []
     end_ms = [ms for t, _, ms in posts if t > posts[0][0] + end - window] if posts else []
     result = {
-        'duration_s': end, 'rate_hz': rate, 'bodies': 2, 'particles': particles,
+        'duration_s': end, 'rate_hz': rate, 'bodies': n_bodies, 'particles': particles,
         'recognizer_processes': len(recognizers),
         'published': published, 'posteriors': len(posts),
+        'posteriors_per_body': {b: sum(1 for _, body, _ in posts if body == b)
+                                for b, _ in bodies},
         'received_share': len(posts) / max(published, 1),
         'rss_mb': [{'t_s': t, **rs} for t, rs, _ in samples],
         'rss_growth_after_warmup_pct': growth,
@@ -161,7 +166,7 @@ def run_benchmark(args):
         'load_average': os.getloadavg(),
     }
     if not getattr(args, 'json', False):
-        print(f'soak: {end:.0f} s, 2 bodies at {rate:.0f} Hz, {particles} particles, '
+        print(f'soak: {end:.0f} s, {n_bodies} bodies at {rate:.0f} Hz, {particles} particles, '
               f'{len(recognizers)} recognizer process(es); '
               f'{len(posts)} posteriors for {published} frames '
               f'({100 * result["received_share"]:.0f} % stepped)')

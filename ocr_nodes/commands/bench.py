@@ -8,6 +8,8 @@ as one JSON object instead (``all``: one object per benchmark; ``all`` leaves ou
 import importlib
 import json
 
+from ocr_nodes.commands.recognize import _number
+
 BENCHMARKS = ('forward', 'ioc', 'recognizer')
 EXTRA = ('soak',)
 
@@ -29,6 +31,8 @@ def add_arguments(parser):
                         help='soak: seconds of stream (default 600; 60 with --quick)')
     parser.add_argument('--sample-s', type=float, default=None,
                         help='soak: seconds between RSS samples (default 10)')
+    parser.add_argument('--bodies', type=_number(int, at_least=1), default=2,
+                        help='soak: number of bodies in the stream (default 2)')
     parser.add_argument('--per-body', action='store_true',
                         help='soak: one recognizer process per body (namespaced)')
 
