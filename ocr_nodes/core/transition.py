@@ -21,9 +21,10 @@ Solving, for all particles at once:
   whose lineage has a plan for the same mode and a Newton matrix H~ (the eigenvalue-modified
   exact Hessian of an earlier converged plan, BFGS-updated by every later solve and carried
   in the memory through resampling) takes chord / quasi-Newton steps z <- z - H~^-1 g(z) from
-  the shifted plan, with exact gradients of all particles in one compiled mapped call; it is
-  accepted when the error estimates of the planned state at ``dt`` (1e-6), of z (1e-3) and of
-  the projected gradient (1e-5 relative to J) are met and J is not above its value at the
+  the shifted plan, all iterations of all particles in one call of generated C
+  (:class:`ocr_nodes.core.policy.ChordDriver`, exact gradients); it is accepted when the
+  error estimates of the planned state at ``dt`` (1e-6), of z (1e-3) and of the projected
+  gradient (1e-5 relative to J) are met and J is not above its value at the
   particle's own warm start (the descent test: the steps have no line search and can jump
   to another KKT point, e.g. the corner of the joint box, that the Newton tier, a descent
   method from the same warm start, never reaches). A particle entering a mode, or one
