@@ -34,8 +34,10 @@ def parse_args(argv):
     p.add_argument('--topics', nargs='*', default=None, help='only these topics (default all)')
     p.add_argument('--remap', nargs='*', default=[], metavar='FROM:=TO',
                    help='publish topic FROM under the name TO')
-    p.add_argument('--wait-for-subscribers', type=int, default=0, metavar='N',
-                   help='wait until every topic has at least N subscribers before playing')
+    p.add_argument('--wait-for-subscribers', nargs='+', default=['0'], metavar='N',
+                   help='wait until every topic has at least N subscribers before playing; '
+                        'or TOPIC=N entries, one per topic that needs them (e.g. '
+                        '/skeleton=2 when two nodes read it)')
     p.add_argument('--wait-timeout', type=float, default=30.0,
                    help='seconds to wait for subscribers before playing anyway')
     p.add_argument('--start-delay', type=float, default=0.0, help='seconds before playing')
@@ -43,7 +45,28 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if args.rate <= 0:
         p.error('--rate must be positive')
+    try:
+        args.wait_for_subscribers = _subscriber_counts(args.wait_for_subscribers)
+    except ValueError as exc:
+        p.error(f'--wait-for-subscribers: {exc}')
     return args
+
+
+def _subscriber_counts(entries):
+    """Parse ``N`` (every topic) or ``TOPIC=N`` entries into {topic or None: N}."""
+    if len(entries) == 1 and '=' not in entries[0]:
+        counts = {None: entries[0]}
+    else:
+        if any('=' not in e for e in entries):
+            raise ValueError('give one count N, or TOPIC=N entries')
+        counts = dict(e.rsplit('=', 1) for e in entries)
+    try:
+        counts = {t: int(n) for t, n in counts.items()}
+    except ValueError:
+        raise ValueError('counts must be integers') from None
+    if any(n < 0 for n in counts.values()):
+        raise ValueError('counts must be >= 0')
+    return counts
 
 
 class BagPlayer(Node):
@@ -58,6 +81,10 @@ class BagPlayer(Node):
             if missing:
                 raise bagio.BagError(f'topics {missing} not in bag (has {sorted(topics)})')
             topics = {t: topics[t] for t in args.topics}
+        unknown = sorted(t for t in args.wait_for_subscribers if t is not None and t not in topics)
+        if unknown:
+            raise bagio.BagError(f'--wait-for-subscribers: topic(s) {", ".join(unknown)} are not '
+                                 f'in the bag')
         remap = dict(r.split(':=', 1) for r in args.remap)
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.pubs = {t: self.create_publisher(message_class(ty), remap.get(t, t), qos)
@@ -66,12 +93,14 @@ class BagPlayer(Node):
 
     def wait_for_subscribers(self):
         """Block until each publisher has enough subscribers (or the timeout passes)."""
-        need, deadline = self.args.wait_for_subscribers, time.monotonic() + self.args.wait_timeout
-        while need and time.monotonic() < deadline:
-            if all(p.get_subscription_count() >= need for p in self.pubs.values()):
+        counts = self.args.wait_for_subscribers
+        need = {t: counts.get(t, counts.get(None, 0)) for t in self.pubs}
+        deadline = time.monotonic() + self.args.wait_timeout
+        while any(need.values()) and time.monotonic() < deadline:
+            if all(self.pubs[t].get_subscription_count() >= n for t, n in need.items()):
                 return True
             rclpy.spin_once(self, timeout_sec=0.05)
-        return not need
+        return not any(need.values())
 
     def play_once(self):
         """Publish the whole bag once at the recorded rate; return messages published."""

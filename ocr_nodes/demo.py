@@ -154,13 +154,20 @@ def run(args):
         if time.monotonic() >= deadline:
             raise RuntimeError('nodes did not come up within 120 s')
         time.sleep(0.5)
+        # the ingest node and the recognizer both read /skeleton: play when both are matched
+        # (with one, the other missed the first frames when its discovery was slower)
         procs.start('bag_player', [str(bag), '--rate', str(args.rate),
-                                   '--wait-for-subscribers', '1'])
+                                   '--wait-for-subscribers', '/skeleton=2'])
         t_play = time.monotonic()
         last_line = 0.0
         deadline = t_play + track.times[-1] / args.rate + 90
+        last_post, n_seen = time.monotonic(), 0
         while len(posts) < len(track) and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
+            if len(posts) != n_seen:
+                last_post, n_seen = time.monotonic(), len(posts)
+            elif 'bag_player' not in procs.alive() and time.monotonic() - last_post > 10.0:
+                break   # the bag is played and nothing came for 10 s: frames were lost
             if not args.no_live and posts and time.monotonic() - last_line > 0.1:
                 p = posts[-1]
                 gt = truth[min(len(posts), len(truth)) - 1].mode if truth else ''

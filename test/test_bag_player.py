@@ -54,3 +54,61 @@ def test_player_reports_a_missing_bag(tmp_path, ros_env):
                           env=ros_env, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert 'bag not found' in proc.stderr
+
+
+def test_player_waits_for_the_subscribers_each_topic_needs(tmp_path, ros_env, rclpy_context):
+    # two readers of /skeleton (as the ingest node and the recognizer in the demo): with
+    # /skeleton=2 the player starts only when both are matched, so neither misses a frame
+    import rclpy
+    from ocr_msgs.msg import Skeleton3D
+
+    T = 10
+    t = np.arange(T) / 30.0
+    bagio.write_skeleton_bag(tmp_path / 'bag', t, {'r_shoulder': np.zeros((T, 3)),
+                                                   'r_hand': np.c_[t, t, t]},
+                             labels=['a'] * T)
+    node = rclpy.create_node('player_wait_test')
+    first, second = [], []
+    node.create_subscription(Skeleton3D, '/skeleton', first.append, 100)
+    proc = subprocess.Popen([console_script('bag_player'), str(tmp_path / 'bag'),
+                             '--wait-for-subscribers', '/skeleton=2', '--wait-timeout', '60'],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        end = time.monotonic() + 3.0   # one reader only: nothing is played
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        assert first == [] and proc.poll() is None
+        node.create_subscription(Skeleton3D, '/skeleton', second.append, 100)
+        deadline = time.monotonic() + 30
+        while (len(first) < T or len(second) < T) and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        out = proc.communicate(timeout=20)[0]
+    finally:
+        proc.kill()
+        node.destroy_node()
+    assert proc.returncode == 0, out
+    assert len(first) == T and len(second) == T, out
+
+
+@pytest.mark.parametrize('argv, message', [
+    (['--wait-for-subscribers', '/skeleton=two'], 'counts must be integers'),
+    (['--wait-for-subscribers', '2', '/skeleton=1'], 'give one count N, or TOPIC=N'),
+    (['--wait-for-subscribers', '/skeleton=-1'], 'counts must be >= 0')])
+def test_player_rejects_bad_subscriber_counts(argv, message, capsys):
+    from ocr_nodes.bag_player_node import parse_args
+    with pytest.raises(SystemExit) as exit_info:
+        parse_args(['some_bag', *argv])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_player_reports_a_wait_topic_that_is_not_in_the_bag(tmp_path, ros_env):
+    T = 3
+    bagio.write_skeleton_bag(tmp_path / 'bag', np.arange(T) / 30.0,
+                             {'r_shoulder': np.zeros((T, 3)), 'r_hand': np.zeros((T, 3))})
+    proc = subprocess.run([console_script('bag_player'), str(tmp_path / 'bag'),
+                           '--wait-for-subscribers', '/skeletn=1'],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert '/skeletn' in proc.stderr and 'not in the bag' in proc.stderr
