@@ -7,6 +7,7 @@ sec. 2.1.1; TrapezoidalOCP: the full transcription (2.3)-(2.4)), sampled as a tr
 """
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 from ocr_nodes.commands.report_ioc import skeleton_track
@@ -277,3 +278,32 @@ def test_ioc_benchmark_runs_and_reports_its_figures(capsys):
     assert out['fit_ms'] and all(ms > 0.0 for row in out['fit_ms'].values()
                                  for ms in row.values())
     assert out['least_squares_ms']
+
+
+def test_the_fit_budget_does_not_pay_for_building_solvers(monkeypatch):
+    # the 'ml' refinement has a wall-clock budget (1 s); it once built (compiled) its
+    # 21-point solver inside it, and with an empty compile cache the demo's fit stopped
+    # after 21 of its 60 forward solves with other weights. Solvers that take 1.2 s to
+    # build must not change the fit.
+    import time as _time
+
+    from ocr_nodes.core import bagio, fit as fit_module, forward
+    from ocr_nodes.core.primitives import default_library_path, load_library
+    bag = pathlib.Path(__file__).resolve().parents[1] / 'bags' / 'demo_reach_7hz'
+    track = bagio.read_skeleton_bag(bag)
+    target = load_library(default_library_path()).primitives[0].target_array
+    kwargs = {'start': 0.0, 'end': 3.29, 'height': 1.71, 'mass': 70.0}
+    fit_module._models.cache_clear()
+    reference = fit_track(track, 'reach', target, **kwargs)
+
+    class SlowToBuild(forward.CubicOCP):
+        def __init__(self, *args, **kw):
+            _time.sleep(1.2)
+            super().__init__(*args, **kw)
+
+    monkeypatch.setattr(forward, 'CubicOCP', SlowToBuild)
+    fit_module._models.cache_clear()
+    slow = fit_track(track, 'reach', target, **kwargs)
+    fit_module._models.cache_clear()
+    assert (slow.log10_wp, slow.log10_wv) == pytest.approx(
+        (reference.log10_wp, reference.log10_wv), abs=1e-9)

@@ -1107,6 +1107,15 @@ class CubicIOC:
             self._ocp = CubicOCP(self.arm, self.action, M=self.n_points)
         return self._ocp
 
+    def coarse_solver(self):
+        """Return the 21-point forward problem of :meth:`_cold_solve` (built once)."""
+        if getattr(self, '_coarse', None) is None:
+            from ocr_nodes.core.forward import CubicOCP
+            fine = self.forward_solver()
+            self._coarse = (fine if self.n_points <= 21 else
+                            CubicOCP(self.arm, self.action, M=21, tf_bounds=fine.tf_bounds))
+        return self._coarse
+
     def _cold_solve(self, x0, target, w_p, w_v):
         """
         Multi-start forward solve, its starts run on a coarse grid, polished on the fine one.
@@ -1121,12 +1130,7 @@ class CubicIOC:
             (z in the solver's form, J, success).
 
         """
-        if getattr(self, '_coarse', None) is None:
-            from ocr_nodes.core.forward import CubicOCP
-            fine = self.forward_solver()
-            self._coarse = (fine if self.n_points <= 21 else
-                            CubicOCP(self.arm, self.action, M=21, tf_bounds=fine.tf_bounds))
-        z, _, ok = self._coarse.solve_z(x0, target, w_p, w_v)[:3]
+        z, _, ok = self.coarse_solver().solve_z(x0, target, w_p, w_v)[:3]
         if not ok:
             return z, math.nan, False
         return self.forward_solver().solve_z(x0, target, w_p, w_v, warm=z)[:3]
@@ -1268,6 +1272,7 @@ class CubicIOC:
         nq = self.arm.nq
         c = _cart_target(self.arm, target)
         ocp = self.forward_solver()
+        self.coarse_solver()   # built (compiled) before the clock of the budget starts
         dfun = _dir_fun(nq)
         t = np.asarray(t, dtype=float)
         lo, hi = (math.log(10.0) * b for b in log10_bounds)
