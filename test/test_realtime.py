@@ -85,7 +85,7 @@ def test_chord_solutions_agree_with_the_exact_solver(library, parts):
         z_ref[sel], ok = ocp.solve_batch(x[sel], library.targets[m], transition.w_p[m],
                                          transition.w_v[m], z[sel])
         assert np.all(ok)
-    _, _, h = transition.newton['reach'].derivatives(z_ref, params)
+    _, _, h = transition.ocps['reach'].derivatives_rows(z_ref, params)
     noise_std = np.r_[[0.01] * 4, [0.1] * 4]
     x_new = x + np.random.default_rng(4).standard_normal(x.shape) * noise_std
     p_new = transition._params(ocp, x_new, modes)
@@ -178,17 +178,16 @@ def _corner_plan(transition, x, mode):
     With the gradient pointing out of the box in all four angles this is a KKT point of the
     box-constrained problem, a local optimum far above the global one.
     """
-    newton = transition.newton['reach']
-    ocp = newton.ocp
+    ocp = transition.ocps['reach']
     p = transition._params(ocp, x[None], np.array([mode]))
     z = np.r_[ocp.z_upper[0], ocp.z_lower[1], ocp.z_upper[2], ocp.z_upper[3], [0.0] * 5]
     free = slice(4, 9)
     for _ in range(40):
-        _, g, h = newton.derivatives(z[None], p)
+        _, g, h = ocp.derivatives_rows(z[None], p)
         d = -np.linalg.solve(h[0][free, free], g[0][free])
         d *= min(1.0, 0.5 / np.max(np.abs(d)))
         z[free] = np.clip(z[free] + d, ocp.z_lower[free], ocp.z_upper[free])
-    j, g, h = newton.derivatives(z[None], p)
+    j, g, h = ocp.derivatives_rows(z[None], p)
     return z, j[0], g[0], h[0]
 
 
@@ -308,7 +307,7 @@ def test_a_chord_that_cannot_meet_its_cap_stops_early(library, parts):
     # of -1 gives up at any J > 0)
     _, ocps, transition = parts
     x, modes, z, params = _plans(transition, 12, seed=9)
-    _, _, h = transition.newton['reach'].derivatives(z, params)
+    _, _, h = transition.ocps['reach'].derivatives_rows(z, params)
     chord = transition.chord['reach']
     j0 = chord.gradient(z, params)[0]
     assert np.all(j0 > 0.0)

@@ -81,43 +81,6 @@ class BatchedNewton:
         self.lower = np.asarray(ocp.z_lower, dtype=float)
         self.upper = np.asarray(ocp.z_upper, dtype=float)
 
-    def derivatives(self, z, p):
-        """
-        Objective, gradients and Hessians of a batch.
-
-        Parameters
-        ----------
-        z : numpy.ndarray, shape (N, nz)
-            Decision vectors.
-        p : numpy.ndarray, shape (N, np)
-            Parameter vectors (``CubicOCP.params_vector`` rows).
-
-        Returns
-        -------
-        (numpy.ndarray, numpy.ndarray, numpy.ndarray)
-            J (N,), g (N, nz), H (N, nz, nz).
-
-        """
-        return self.ocp.derivatives_rows(z, p)
-
-    def objective(self, z, p):
-        """
-        Objective of a batch.
-
-        Parameters
-        ----------
-        z : numpy.ndarray, shape (N, nz)
-            Decision vectors.
-        p : numpy.ndarray, shape (N, np)
-            Parameter vectors.
-
-        Returns
-        -------
-        numpy.ndarray, shape (N,)
-
-        """
-        return self.ocp.objective_rows(z, p)
-
     def _project(self, z, g):
         """Projected gradient: zero where z sits at a bound of its box and g points out."""
         tol = 1e-12 * np.maximum(1.0, np.abs(z))
@@ -176,7 +139,7 @@ class BatchedNewton:
         if n == 0:
             return z, converged, 0
         use_state = x0 is not None and dt is not None
-        j, g, h = self.derivatives(z, p)
+        j, g, h = self.ocp.derivatives_rows(z, p)
         evaluations = n
         bad = ~(np.isfinite(j) & np.all(np.isfinite(g), axis=1)
                 & np.all(np.isfinite(h), axis=(1, 2)))
@@ -218,7 +181,7 @@ class BatchedNewton:
                 trial = self.clip(za[idx] + d)
                 step = trial - za[idx]
                 slope = np.sum(ga[idx] * step, axis=1)
-                j_trial = self.objective(trial, p[active[idx]])
+                j_trial = self.ocp.objective_rows(trial, p[active[idx]])
                 tiny = np.max(np.abs(step), axis=1) < 1e-14
                 ok = (np.isfinite(j_trial) & (j_trial <= ja[idx] + 1e-4 * np.minimum(slope, 0.0))
                       & ((j_trial < ja[idx]) | tiny))
@@ -242,7 +205,7 @@ class BatchedNewton:
             converged[moved[done]] = True
             active = moved[~done]
             if active.size and it + 1 < int(iterations):
-                j_a, g_a, h_a = self.derivatives(z[active], p[active])
+                j_a, g_a, h_a = self.ocp.derivatives_rows(z[active], p[active])
                 evaluations += active.size
                 finite = (np.isfinite(j_a) & np.all(np.isfinite(g_a), axis=1)
                           & np.all(np.isfinite(h_a), axis=(1, 2)))
@@ -531,8 +494,7 @@ class RecedingHorizonTransition:
                     # when the Newton tier stopped short of its test) wherever it is finite
                     usable = np.flatnonzero(np.all(np.isfinite(zr), axis=1))
                     if usable.size:
-                        _, _, h = self.newton[action].derivatives(zr[usable],
-                                                                  params[reps[usable]])
+                        _, _, h = ocp.derivatives_rows(zr[usable], params[reps[usable]])
                         refreshed += usable.size
                         finite_h = np.all(np.isfinite(h), axis=(1, 2))
                         usable, h = usable[finite_h], h[finite_h]
@@ -559,7 +521,7 @@ class RecedingHorizonTransition:
                 # there is one), then chord steps again
                 ti = np.flatnonzero(~ok)
                 if ti.size:
-                    _, _, h = self.newton[action].derivatives(rescue_start[ti], params[ti])
+                    _, _, h = ocp.derivatives_rows(rescue_start[ti], params[ti])
                     good = np.all(np.isfinite(h), axis=(1, 2))
                     ti, h = ti[good], h[good]
                     refreshed += ti.size
@@ -593,7 +555,7 @@ class RecedingHorizonTransition:
             if self.chord_steps > 0:
                 ri = np.flatnonzero(fresh & np.all(np.isfinite(z), axis=1))
                 if ri.size:
-                    _, _, h = self.newton[action].derivatives(z[ri], params[ri])
+                    _, _, h = ocp.derivatives_rows(z[ri], params[ri])
                     good = np.all(np.isfinite(h), axis=(1, 2))
                     hm[ri[good]] = modified_hessian(h[good])
                     hm[ri[~good]] = np.nan
