@@ -406,6 +406,29 @@ def compile_fast(fun, directory=None, flags=FAST_FLAGS):
     return compile_function(fun, directory=directory, flags=flags, key_extra=_cpu_model())
 
 
+def compile_fast_source(name, source, directory=None):
+    """
+    Compile C source as :func:`compile_fast` compiles a Function (flags, CPU-model key).
+
+    Parameters
+    ----------
+    name : str
+        Stem of the library's file name.
+    source : str
+        C source.
+    directory : str, optional
+        Cache directory (default :func:`cache_dir`).
+
+    Returns
+    -------
+    str or None
+        Path of the library, or None without a working C compiler.
+
+    """
+    return compile_source(name, source, flags=FAST_FLAGS, key_extra=_cpu_model(),
+                          directory=directory)
+
+
 class BufferedFunction:
     """
     Numeric calls of a CasADi Function on preallocated arrays (``Function.buffer``).

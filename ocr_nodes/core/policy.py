@@ -41,7 +41,7 @@ import ctypes
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.forward import _cpu_model, compile_fast, compile_source, FAST_FLAGS
+from ocr_nodes.core.forward import compile_fast, compile_fast_source
 from ocr_nodes.core.lagrangian import cholesky_solve
 
 
@@ -781,8 +781,9 @@ class ChordDriver:
     packed column stays in place through its iterations (the batched numpy/C alternation
     copied ~140 numbers a problem in and out of every compiled call and re-indexed the
     active set each iteration: 11.9 us a problem at 5000 particles, 7 Hz, against ~7 here).
-    Compiled once per arm (the gradient depends on it) with ``FAST_FLAGS``, cached on disk,
-    called through ctypes (which releases the GIL; the call allocates its own work arrays).
+    Compiled once per arm (the gradient depends on it) with the flags of
+    :func:`compile_fast`, cached on disk, called through ctypes (which releases the GIL;
+    the call allocates its own work arrays).
 
     Parameters
     ----------
@@ -816,8 +817,7 @@ class ChordDriver:
         gen.add(step.function)
         source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
                   + _DRIVER_C)
-        library = compile_source('ocr_chord_' + gradient.name(), source, flags=FAST_FLAGS,
-                                 key_extra=_cpu_model())
+        library = compile_fast_source('ocr_chord_' + gradient.name(), source)
         self._fun = None
         try:
             self._lib = ctypes.CDLL(library) if library is not None else None
