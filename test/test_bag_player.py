@@ -10,6 +10,20 @@ import pytest
 pytestmark = pytest.mark.ros
 
 
+def _player(bag, env, *args):
+    """Start ``bag_player`` on a bag, its output captured."""
+    return subprocess.Popen([console_script('bag_player'), str(bag), *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _spin_until(node, done, timeout):
+    """Spin ``node`` until ``done()`` or ``timeout`` seconds."""
+    import rclpy
+    deadline = time.monotonic() + timeout
+    while not done() and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+
+
 def test_player_publishes_every_message_at_recorded_rate(tmp_path, ros_env, rclpy_context):
     import rclpy
     from ocr_msgs.msg import ModeLabel, Skeleton3D
@@ -27,15 +41,10 @@ def test_player_publishes_every_message_at_recorded_rate(tmp_path, ros_env, rclp
                              lambda m: got.append((time.monotonic(), m)),
                              qos_profile_sensor_data)
     node.create_subscription(ModeLabel, '/truth', got_labels.append, 100)
-    proc = subprocess.Popen([console_script('bag_player'), str(tmp_path / 'bag'),
-                             '--wait-for-subscribers', '1',
-                             '--remap', '/skeleton/ground_truth:=/truth'],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = _player(tmp_path / 'bag', ros_env, '--wait-for-subscribers', '1',
+                   '--remap', '/skeleton/ground_truth:=/truth')
     try:
-        deadline = time.monotonic() + 30
-        while (len(got) < T or len(got_labels) < T) and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.05)
+        _spin_until(node, lambda: len(got) >= T and len(got_labels) >= T, 30)
         out = proc.communicate(timeout=20)[0]
     finally:
         proc.kill()
@@ -70,19 +79,13 @@ def test_player_waits_for_the_subscribers_each_topic_needs(tmp_path, ros_env, rc
     node = rclpy.create_node('player_wait_test')
     first, second = [], []
     node.create_subscription(Skeleton3D, '/skeleton', first.append, 100)
-    proc = subprocess.Popen([console_script('bag_player'), str(tmp_path / 'bag'),
-                             '--wait-for-subscribers', '/skeleton=2', '--wait-timeout', '60'],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = _player(tmp_path / 'bag', ros_env, '--wait-for-subscribers', '/skeleton=2',
+                   '--wait-timeout', '60')
     try:
-        end = time.monotonic() + 3.0   # one reader only: nothing is played
-        while time.monotonic() < end:
-            rclpy.spin_once(node, timeout_sec=0.05)
+        _spin_until(node, lambda: False, 3.0)   # one reader only: nothing is played
         assert first == [] and proc.poll() is None
         node.create_subscription(Skeleton3D, '/skeleton', second.append, 100)
-        deadline = time.monotonic() + 30
-        while (len(first) < T or len(second) < T) and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.05)
+        _spin_until(node, lambda: len(first) >= T and len(second) >= T, 30)
         out = proc.communicate(timeout=20)[0]
     finally:
         proc.kill()
