@@ -10,7 +10,7 @@ setup:
 	@bash scripts/setup_env.sh
 
 demo: setup
-	@$(PY) -m ocr_nodes.demo
+	@$(PY) -m ocr_nodes.ros.demo
 
 test: setup
 	@$(PY) -m pytest -q test

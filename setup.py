@@ -37,10 +37,10 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'skeleton_ingest = ocr_nodes.skeleton_ingest_node:main',
-            'recognizer = ocr_nodes.recognizer_node:main',
-            'estimator = ocr_nodes.estimator_node:main',
-            'bag_player = ocr_nodes.bag_player_node:main',
+            'skeleton_ingest = ocr_nodes.ros.skeleton_ingest_node:main',
+            'recognizer = ocr_nodes.ros.recognizer_node:main',
+            'estimator = ocr_nodes.ros.estimator_node:main',
+            'bag_player = ocr_nodes.ros.bag_player_node:main',
             'ocr = ocr_nodes.cli:main',
         ],
     },

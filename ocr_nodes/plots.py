@@ -8,8 +8,7 @@ import json
 import pathlib
 
 import numpy as np
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from ocr_nodes.core.files.resources import shipped_file
 
 
 def _plt():
@@ -73,7 +72,7 @@ def plot_weights_on_map(path, fit, action='reach'):
     """Plot the fitted weights (and the library's) over the shipped cluster map."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 5))
-    map_file = ROOT / 'config' / f'cluster_map_{action}.json'
+    map_file = pathlib.Path(shipped_file('config', f'cluster_map_{action}.json'))
     if map_file.is_file():
         cmap = json.loads(map_file.read_text())
         wp, wv = np.asarray(cmap['log_wp']), np.asarray(cmap['log_wv'])

@@ -11,10 +11,11 @@ import time
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.anthropometrics import arm_params, ArmParams, default_params
-from ocr_nodes.core.arm2d import Arm2D
-from ocr_nodes.core.arm3d import Arm3D
-from ocr_nodes.core.pinocchio_model import build_model_2d, build_model_3d, urdf_3d, write_urdf
+from ocr_nodes.core.model.anthropometrics import arm_params, ArmParams, default_params
+from ocr_nodes.core.model.arm2d import Arm2D
+from ocr_nodes.core.model.arm3d import Arm3D
+from ocr_nodes.core.model.pinocchio_reference import (build_model_2d, build_model_3d, urdf_3d,
+                                                      write_urdf)
 import pinocchio as pin
 import pytest
 

@@ -4,7 +4,7 @@ import time
 
 from conftest import console_script
 import numpy as np
-from ocr_nodes.core import bagio
+from ocr_nodes.core.files import bags
 import pytest
 
 pytestmark = pytest.mark.ros
@@ -25,15 +25,15 @@ def _spin_until(node, done, timeout):
 
 
 def test_player_publishes_every_message_at_recorded_rate(tmp_path, ros_env, rclpy_context):
-    import rclpy
     from ocr_msgs.msg import ModeLabel, Skeleton3D
+    import rclpy
     from rclpy.qos import qos_profile_sensor_data
 
     T, rate = 30, 30.0
     t = np.arange(T) / rate
     joints = {'r_shoulder': np.zeros((T, 3)), 'r_hand': np.c_[t, -t, 2 * t]}
     labels = ['a' if k < 15 else 'b' for k in range(T)]
-    bagio.write_skeleton_bag(tmp_path / 'bag', t, joints, labels=labels, storage='mcap')
+    bags.write_skeleton_bag(tmp_path / 'bag', t, joints, labels=labels, storage='mcap')
 
     node = rclpy.create_node('player_test')
     got, got_labels = [], []
@@ -68,14 +68,14 @@ def test_player_reports_a_missing_bag(tmp_path, ros_env):
 def test_player_waits_for_the_subscribers_each_topic_needs(tmp_path, ros_env, rclpy_context):
     # two readers of /skeleton (as the ingest node and the recognizer in the demo): with
     # /skeleton=2 the player starts only when both are matched, so neither misses a frame
-    import rclpy
     from ocr_msgs.msg import Skeleton3D
+    import rclpy
 
     T = 10
     t = np.arange(T) / 30.0
-    bagio.write_skeleton_bag(tmp_path / 'bag', t, {'r_shoulder': np.zeros((T, 3)),
-                                                   'r_hand': np.c_[t, t, t]},
-                             labels=['a'] * T)
+    bags.write_skeleton_bag(tmp_path / 'bag', t, {'r_shoulder': np.zeros((T, 3)),
+                                                  'r_hand': np.c_[t, t, t]},
+                            labels=['a'] * T)
     node = rclpy.create_node('player_wait_test')
     first, second = [], []
     node.create_subscription(Skeleton3D, '/skeleton', first.append, 100)
@@ -99,7 +99,7 @@ def test_player_waits_for_the_subscribers_each_topic_needs(tmp_path, ros_env, rc
     (['--wait-for-subscribers', '2', '/skeleton=1'], 'give one count N, or TOPIC=N'),
     (['--wait-for-subscribers', '/skeleton=-1'], 'counts must be >= 0')])
 def test_player_rejects_bad_subscriber_counts(argv, message, capsys):
-    from ocr_nodes.bag_player_node import parse_args
+    from ocr_nodes.ros.bag_player_node import parse_args
     with pytest.raises(SystemExit) as exit_info:
         parse_args(['some_bag', *argv])
     assert exit_info.value.code == 2
@@ -108,8 +108,8 @@ def test_player_rejects_bad_subscriber_counts(argv, message, capsys):
 
 def test_player_reports_a_wait_topic_that_is_not_in_the_bag(tmp_path, ros_env):
     T = 3
-    bagio.write_skeleton_bag(tmp_path / 'bag', np.arange(T) / 30.0,
-                             {'r_shoulder': np.zeros((T, 3)), 'r_hand': np.zeros((T, 3))})
+    bags.write_skeleton_bag(tmp_path / 'bag', np.arange(T) / 30.0,
+                            {'r_shoulder': np.zeros((T, 3)), 'r_hand': np.zeros((T, 3))})
     proc = subprocess.run([console_script('bag_player'), str(tmp_path / 'bag'),
                            '--wait-for-subscribers', '/skeletn=1'],
                           env=ros_env, capture_output=True, text=True, timeout=60)

@@ -2,7 +2,7 @@
 import pathlib
 
 import numpy as np
-from ocr_nodes.core import bagio
+from ocr_nodes.core.files import bags
 import pytest
 
 MSG_DIR = pathlib.Path(__file__).resolve().parents[1] / 'msg_defs' / 'msg'
@@ -20,9 +20,9 @@ def _track(T=40, seed=0):
 
 
 def test_definitions_come_from_msg_files():
-    assert bagio.msg_definition_dir() == MSG_DIR
-    store = bagio.typestore()
-    fields = [f[0] for f in store.fielddefs[bagio.SKELETON_TYPE][1]]
+    assert bags.msg_definition_dir() == MSG_DIR
+    store = bags.typestore()
+    fields = [f[0] for f in store.fielddefs[bags.SKELETON_TYPE][1]]
     text = (MSG_DIR / 'Skeleton3D.msg').read_text()
     declared = [ln.split()[1] for ln in text.splitlines() if ln.strip() and ln[0] != '#']
     assert fields == declared
@@ -32,11 +32,11 @@ def test_definitions_come_from_msg_files():
 def test_round_trip_equal(tmp_path, storage):
     t, joints, conf, labels = _track()
     path = tmp_path / f'bag_{storage}'
-    bagio.write_skeleton_bag(path, t, joints, body_id='bob', frame_id='mocap',
-                             storage=storage, labels=labels, confidences=conf)
+    bags.write_skeleton_bag(path, t, joints, body_id='bob', frame_id='mocap',
+                            storage=storage, labels=labels, confidences=conf)
     suffix = {'sqlite3': '.db3', 'mcap': '.mcap'}[storage]
     assert any(p.suffix == suffix for p in path.iterdir())
-    tr = bagio.read_skeleton_bag(path)
+    tr = bags.read_skeleton_bag(path)
     assert tr.body_id == 'bob' and tr.frame_id == 'mocap' and tr.topic == '/skeleton'
     assert tr.joint_names == ('r_shoulder', 'r_elbow', 'r_hand')
     np.testing.assert_allclose(tr.times, t, atol=1e-9)
@@ -46,51 +46,51 @@ def test_round_trip_equal(tmp_path, storage):
         present = np.isfinite(joints[name][:, 0])
         np.testing.assert_allclose(tr.confidences[present, j],
                                    conf[name][present].astype(np.float32))
-    lt, modes = bagio.read_labels(path)
+    lt, modes = bags.read_labels(path)
     assert modes == labels
     np.testing.assert_allclose(lt, t, atol=1e-9)
 
 
 def test_segment_and_body_selection(tmp_path):
     t, joints, _, _ = _track()
-    bagio.write_skeleton_bag(tmp_path / 'b', t, joints)
-    seg = bagio.read_skeleton_bag(tmp_path / 'b', start=t[10], end=t[20])
+    bags.write_skeleton_bag(tmp_path / 'b', t, joints)
+    seg = bags.read_skeleton_bag(tmp_path / 'b', start=t[10], end=t[20])
     np.testing.assert_allclose(seg.times, t[10:21], atol=1e-9)
-    with pytest.raises(bagio.BagError, match='body'):
-        bagio.read_skeleton_bag(tmp_path / 'b', body_id='nobody')
-    with pytest.raises(bagio.BagError, match='no Skeleton3D frames'):
-        bagio.read_skeleton_bag(tmp_path / 'b', start=1e3, end=2e3)
+    with pytest.raises(bags.BagError, match='body'):
+        bags.read_skeleton_bag(tmp_path / 'b', body_id='nobody')
+    with pytest.raises(bags.BagError, match='no Skeleton3D frames'):
+        bags.read_skeleton_bag(tmp_path / 'b', start=1e3, end=2e3)
 
 
 def test_bad_bags_give_clear_errors(tmp_path):
-    with pytest.raises(bagio.BagError, match='not found'):
-        bagio.read_skeleton_bag(tmp_path / 'missing')
+    with pytest.raises(bags.BagError, match='not found'):
+        bags.read_skeleton_bag(tmp_path / 'missing')
     (tmp_path / 'empty').mkdir()
-    with pytest.raises(bagio.BagError, match='cannot open'):
-        bagio.read_skeleton_bag(tmp_path / 'empty')
+    with pytest.raises(bags.BagError, match='cannot open'):
+        bags.read_skeleton_bag(tmp_path / 'empty')
     t, joints, _, labels = _track()
-    bagio.write_skeleton_bag(tmp_path / 'ok', t, joints, labels=labels)
-    with pytest.raises(bagio.BagError, match='not in bag'):
-        bagio.read_skeleton_bag(tmp_path / 'ok', topic='/other')
-    with pytest.raises(bagio.BagError, match='has type'):
-        bagio.read_skeleton_bag(tmp_path / 'ok', topic='/skeleton/ground_truth')
+    bags.write_skeleton_bag(tmp_path / 'ok', t, joints, labels=labels)
+    with pytest.raises(bags.BagError, match='not in bag'):
+        bags.read_skeleton_bag(tmp_path / 'ok', topic='/other')
+    with pytest.raises(bags.BagError, match='has type'):
+        bags.read_skeleton_bag(tmp_path / 'ok', topic='/skeleton/ground_truth')
     db = next((tmp_path / 'ok').glob('*.db3'))
     db.write_bytes(db.read_bytes()[:200])     # truncated file
-    with pytest.raises(bagio.BagError):
-        bagio.read_skeleton_bag(tmp_path / 'ok')
+    with pytest.raises(bags.BagError):
+        bags.read_skeleton_bag(tmp_path / 'ok')
 
 
 def test_resolve_inside_refuses_escapes(tmp_path):
     root = tmp_path / 'root'
     (root / 'bags' / 'a').mkdir(parents=True)
     (tmp_path / 'secret').mkdir()
-    assert bagio.resolve_inside(root, 'bags/a') == (root / 'bags' / 'a').resolve()
-    assert bagio.resolve_inside(root, str(root / 'bags' / 'a')) == (root / 'bags/a').resolve()
+    assert bags.resolve_inside(root, 'bags/a') == (root / 'bags' / 'a').resolve()
+    assert bags.resolve_inside(root, str(root / 'bags' / 'a')) == (root / 'bags/a').resolve()
     (root / 'link').symlink_to(tmp_path / 'secret')
     (root / 'inner').symlink_to(root / 'bags')
-    assert bagio.resolve_inside(root, 'inner/a') == (root / 'bags' / 'a').resolve()
+    assert bags.resolve_inside(root, 'inner/a') == (root / 'bags' / 'a').resolve()
     for bad, why in [('', 'empty'), ('bags/../../secret', r'\.\.'),
                      (str(tmp_path / 'secret'), 'outside'), ('link', 'outside'),
                      ('/etc/passwd', 'outside')]:
-        with pytest.raises(bagio.BagError, match=why):
-            bagio.resolve_inside(root, bad)
+        with pytest.raises(bags.BagError, match=why):
+            bags.resolve_inside(root, bad)

@@ -7,7 +7,8 @@ CORE = pathlib.Path(__file__).resolve().parents[1] / 'ocr_nodes' / 'core'
 
 
 def test_importing_every_core_module_loads_no_ros():
-    modules = sorted(p.stem for p in CORE.glob('*.py') if p.stem != '__init__')
+    modules = sorted('.'.join(p.relative_to(CORE).with_suffix('').parts)
+                     for p in CORE.rglob('*.py') if p.stem != '__init__')
     code = (
         'import importlib, sys\n'
         f'for m in {modules!r}:\n'
@@ -20,4 +21,4 @@ def test_importing_every_core_module_loads_no_ros():
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == '', f'core loaded ROS modules: {out.stdout}'
-    assert 'bagio' in modules
+    assert 'files.bags' in modules and 'recognition.recognizer' in modules

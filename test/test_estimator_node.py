@@ -4,7 +4,7 @@ import time
 
 from conftest import console_script
 import numpy as np
-from ocr_nodes.core import bagio
+from ocr_nodes.core.files import bags
 import pytest
 
 pytestmark = pytest.mark.ros
@@ -17,14 +17,14 @@ def bag_root(tmp_path_factory):
     t = np.arange(60) / 30.0
     joints = {'r_shoulder': np.zeros((60, 3)), 'r_elbow': np.zeros((60, 3)),
               'r_hand': np.zeros((60, 3))}
-    bagio.write_skeleton_bag(outside / 'secret', t, joints)
+    bags.write_skeleton_bag(outside / 'secret', t, joints)
     (root / 'escape').symlink_to(outside / 'secret')
-    bagio.write_skeleton_bag(root / 'few', t[:3], {k: v[:3] for k, v in joints.items()})
-    bagio.write_skeleton_bag(root / 'labels_only', t, joints, labels=['a'] * 60)
+    bags.write_skeleton_bag(root / 'few', t[:3], {k: v[:3] for k, v in joints.items()})
+    bags.write_skeleton_bag(root / 'labels_only', t, joints, labels=['a'] * 60)
     (root / 'corrupt').mkdir()
     (root / 'corrupt' / 'metadata.yaml').write_text('rosbag2_bagfile_information: [garbage')
     (root / 'empty').mkdir()
-    bagio.write_skeleton_bag(root / 'truncated', t, joints)
+    bags.write_skeleton_bag(root / 'truncated', t, joints)
     db = next((root / 'truncated').glob('*.db3'))
     db.write_bytes(db.read_bytes()[:300])
     return root, outside
@@ -43,8 +43,8 @@ def estimator(bag_root, ros_env):
 
 @pytest.fixture(scope='module')
 def client(estimator):
-    import rclpy
     from ocr_msgs.srv import FitCostWeights
+    import rclpy
     rclpy.init()
     node = rclpy.create_node('estimator_test')
     cli = node.create_client(FitCostWeights, 'fit_cost_weights')
@@ -121,7 +121,7 @@ def test_service_fit_equals_cli_fit_and_recovers_weights(bag_root, client, estim
     assert res.cluster == (ref['cluster'] if ref['cluster'] is not None else -1)
     assert res.residual_costate == pytest.approx(ref['residuals']['costate'], rel=1e-6,
                                                  abs=1e-12)
-    from ocr_nodes.core.clusters import lookup_cluster
+    from ocr_nodes.core.ocp.clusters import lookup_cluster
     assert res.cluster == lookup_cluster('reach', 3.0, 2.0), (res.log10_wp, res.log10_wv)
     assert abs(res.log10_wp - 3.0) < 0.3, (res.log10_wp, res.log10_wv)
     assert res.frames > 20 and res.tf > 0.3

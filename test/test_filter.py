@@ -1,5 +1,7 @@
 """
-Tests of the generic IMM auxiliary particle filter (ocr_nodes.core.filter), no arm model.
+Tests of the generic IMM auxiliary particle filter, without an arm model.
+
+The filter of ocr_nodes.core.recognition.filter on small linear-Gaussian models.
 
 References: a Kalman filter (closed form) for a linear-Gaussian model, an exact grid filter
 for a scalar two-mode switching model, and closed forms for the noise-free case and for the
@@ -8,11 +10,12 @@ resampling schemes.
 import math
 
 import numpy as np
-from ocr_nodes.core.filter import (
-    effective_sample_size, FilterConfig, IMMAuxiliaryParticleFilter, multinomial_resample,
-    normalise_log_weights, ObservationNoise, resample, sample_modes, stratified_resample,
-    systematic_resample, take_memory)
-from ocr_nodes.core.primitives import switching_matrix
+from ocr_nodes.core.recognition.filter import (effective_sample_size, FilterConfig,
+                                               IMMAuxiliaryParticleFilter, multinomial_resample,
+                                               normalise_log_weights, ObservationNoise, resample,
+                                               sample_modes, stratified_resample,
+                                               systematic_resample, take_memory)
+from ocr_nodes.core.recognition.primitives import switching_matrix
 import pytest
 from scipy import stats
 

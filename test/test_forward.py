@@ -3,12 +3,12 @@ import argparse
 import json
 
 import numpy as np
-from ocr_nodes.core.anthropometrics import arm_params
-from ocr_nodes.core.arm2d import Arm2D
-from ocr_nodes.core.arm3d import Arm3D
-from ocr_nodes.core.clusters import lookup_cluster
-from ocr_nodes.core.costs import energy_term, PunchCost, ReachCost, trapezoid_weights
-from ocr_nodes.core.forward import CubicOCP, TrapezoidalOCP
+from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.model.arm2d import Arm2D
+from ocr_nodes.core.model.arm3d import Arm3D
+from ocr_nodes.core.ocp.clusters import lookup_cluster
+from ocr_nodes.core.ocp.costs import energy_term, PunchCost, ReachCost, trapezoid_weights
+from ocr_nodes.core.ocp.cubic import CubicOCP, TrapezoidalOCP
 import pytest
 
 HANG_3D = np.array([0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -447,7 +447,7 @@ def test_simulate_json_and_exit_status(capsys, tmp_path):
     assert json.loads(capsys.readouterr().out)['success'] is False
     bag = tmp_path / 'reach_bag'
     assert _simulate(['punch', '--bag', str(bag), '--rate', '30', '--hold', '0.2']) == 0
-    from ocr_nodes.core.bagio import read_skeleton_bag
+    from ocr_nodes.core.files.bags import read_skeleton_bag
     track = read_skeleton_bag(str(bag))
     assert {'r_shoulder', 'r_elbow', 'r_wrist', 'r_hand', 'l_shoulder'} <= set(
         track.joint_names)

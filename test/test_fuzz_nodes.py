@@ -14,7 +14,7 @@ import time
 
 from conftest import console_script
 import numpy as np
-from ocr_nodes.core import bagio
+from ocr_nodes.core.files import bags
 import pytest
 
 pytestmark = pytest.mark.ros
@@ -44,7 +44,7 @@ def _clean_messages():
     from ocr_msgs.msg import Skeleton3D
     from rclpy.serialization import deserialize_message
     msgs = []
-    for topic, _, _, raw in bagio.iter_messages(BAG, ['/skeleton']):
+    for topic, _, _, raw in bags.iter_messages(BAG, ['/skeleton']):
         msgs.append(deserialize_message(raw, Skeleton3D))
         if len(msgs) == N_CLEAN:
             break
@@ -101,9 +101,9 @@ class Session:
     """One pair of fresh ingest + recognizer processes and a test node."""
 
     def __init__(self, env, name):
-        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from ocr_msgs.msg import ModePosterior, Skeleton3D
+        import rclpy
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         self.ingest = _start('skeleton_ingest', ['-p', 'diagnostics_period:=0.25', '-p',
                                                  'input_reliable:=true', '-p',
@@ -199,15 +199,15 @@ def test_junk_is_rejected_counted_and_never_moves_the_filter(ros_env, rclpy_cont
 
 
 def test_gap_of_seconds_and_killed_node_recover(ros_env, rclpy_context):
-    from ocr_nodes.core.primitives import default_library_path, load_library
-    from rclpy.serialization import deserialize_message
     from ocr_msgs.msg import ModeLabel
+    from ocr_nodes.core.recognition.primitives import default_library_path, load_library
+    from rclpy.serialization import deserialize_message
     names = list(load_library(default_library_path()).mode_names)
     truth = [deserialize_message(raw, ModeLabel).mode
-             for _, _, _, raw in bagio.iter_messages(BAG, ['/skeleton/ground_truth'])]
+             for _, _, _, raw in bags.iter_messages(BAG, ['/skeleton/ground_truth'])]
     from ocr_msgs.msg import Skeleton3D
     msgs = [deserialize_message(raw, Skeleton3D)
-            for _, _, _, raw in bagio.iter_messages(BAG, ['/skeleton'])]
+            for _, _, _, raw in bags.iter_messages(BAG, ['/skeleton'])]
     s = Session(ros_env, 'fuzz_faults')
     try:
         s.send(msgs[:20])
@@ -249,7 +249,7 @@ def test_a_stalled_process_keeps_its_bodies(rclpy_context):
     # body_timeout counts the time the node ran: after a stall (SIGSTOP, swap, a busy
     # machine) the frames that arrived meanwhile wait in the queue, and dropping the body
     # then re-initialised its filter (an earlier demo run lost 4 points of accuracy so)
-    from ocr_nodes.recognizer_node import RecognizerNode
+    from ocr_nodes.ros.recognizer_node import RecognizerNode
     from rclpy.parameter import Parameter
     node = RecognizerNode(parameter_overrides=[
         Parameter('particles', value=40), Parameter('body_timeout', value=1.0),

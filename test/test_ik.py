@@ -1,12 +1,12 @@
 """Body frame, inverse kinematics and smoothing of the IOC data path (thesis sec. 3.2)."""
 import numpy as np
-from ocr_nodes.core.anthropometrics import arm_params
-from ocr_nodes.core.arm2d import Arm2D
-from ocr_nodes.core.arm3d import Arm3D
-from ocr_nodes.core.bodyframe import arm_points, body_frame
-from ocr_nodes.core.ik import (ik_arm2d, ik_arm3d, segment_directions_2d,
-                               segment_directions_3d, STRAIGHT_TOL)
-from ocr_nodes.core.smoothing import smooth
+from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.model.arm2d import Arm2D
+from ocr_nodes.core.model.arm3d import Arm3D
+from ocr_nodes.core.tracking.bodyframe import arm_points, body_frame
+from ocr_nodes.core.tracking.ik import (ik_arm2d, ik_arm3d, segment_directions_2d,
+                                        segment_directions_3d, STRAIGHT_TOL)
+from ocr_nodes.core.tracking.smoothing import smooth
 import pytest
 
 

@@ -4,8 +4,8 @@ import time
 
 from conftest import console_script
 import numpy as np
-from ocr_nodes.core.anthropometrics import arm_params
-from ocr_nodes.core.arm3d import Arm3D
+from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.model.arm3d import Arm3D
 import pytest
 
 pytestmark = pytest.mark.ros
@@ -65,10 +65,10 @@ def _skeleton(arm, q, t, body='7', bad=None):
 
 
 def test_joint_states_and_hand_from_skeletons(ingest, rclpy_context):
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PointStamped
     from ocr_msgs.msg import Skeleton3D
+    import rclpy
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import JointState
 

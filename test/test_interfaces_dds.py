@@ -33,9 +33,9 @@ def test_environment_is_loopback_only():
 
 
 def test_skeleton_and_posterior_cross_processes(peer, rclpy_context):
-    import rclpy
     from geometry_msgs.msg import Point
     from ocr_msgs.msg import ModePosterior, Skeleton3D
+    import rclpy
     from rclpy.qos import qos_profile_sensor_data
 
     node = rclpy.create_node('interface_test')
@@ -71,8 +71,8 @@ def test_skeleton_and_posterior_cross_processes(peer, rclpy_context):
 
 
 def test_fit_cost_weights_service_call_returns(peer, rclpy_context):
-    import rclpy
     from ocr_msgs.srv import FitCostWeights
+    import rclpy
 
     node = rclpy.create_node('interface_client')
     try:

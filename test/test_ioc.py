@@ -11,13 +11,13 @@ import pathlib
 
 import numpy as np
 from ocr_nodes.commands.report_ioc import skeleton_track
-from ocr_nodes.core.anthropometrics import arm_params
-from ocr_nodes.core.bagio import SkeletonTrack, write_skeleton_bag
-from ocr_nodes.core.fit import fit_angles, fit_track, FitError, models
-from ocr_nodes.core.forward import cubic_coefficients, CubicOCP, TrapezoidalOCP
-from ocr_nodes.core.ioc import CubicFit, diagnostics, KKTIOC, nnls_small
-from ocr_nodes.core.pinocchio_model import build_model_2d, build_model_3d
-from ocr_nodes.core.sweep import default_problem
+from ocr_nodes.core.files.bags import SkeletonTrack, write_skeleton_bag
+from ocr_nodes.core.ioc.estimators import CubicFit, diagnostics, KKTIOC, nnls_small
+from ocr_nodes.core.ioc.fit import fit_angles, fit_track, FitError, models
+from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.model.pinocchio_reference import build_model_2d, build_model_3d
+from ocr_nodes.core.ocp.cubic import cubic_coefficients, CubicOCP, TrapezoidalOCP
+from ocr_nodes.core.ocp.sweep import default_problem
 import pinocchio as pin
 import pytest
 from scipy.optimize import lsq_linear, nnls
@@ -287,10 +287,12 @@ def test_the_fit_budget_does_not_pay_for_building_solvers(monkeypatch):
     # build must not change the fit.
     import time as _time
 
-    from ocr_nodes.core import bagio, fit as fit_module, forward
-    from ocr_nodes.core.primitives import default_library_path, load_library
+    from ocr_nodes.core.files import bags
+    from ocr_nodes.core.ioc import fit as fit_module
+    from ocr_nodes.core.ocp import cubic as forward
+    from ocr_nodes.core.recognition.primitives import default_library_path, load_library
     bag = pathlib.Path(__file__).resolve().parents[1] / 'bags' / 'demo_reach_7hz'
-    track = bagio.read_skeleton_bag(bag)
+    track = bags.read_skeleton_bag(bag)
     target = load_library(default_library_path()).primitives[0].target_array
     kwargs = {'start': 0.0, 'end': 3.29, 'height': 1.71, 'mass': 70.0}
     fit_module._models.cache_clear()

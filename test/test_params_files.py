@@ -11,12 +11,12 @@ pytestmark = pytest.mark.ros
 
 def _node_class(name):
     if name == 'estimator':
-        from ocr_nodes.estimator_node import EstimatorNode
+        from ocr_nodes.ros.estimator_node import EstimatorNode
         return EstimatorNode
     if name == 'skeleton_ingest':
-        from ocr_nodes.skeleton_ingest_node import SkeletonIngestNode
+        from ocr_nodes.ros.skeleton_ingest_node import SkeletonIngestNode
         return SkeletonIngestNode
-    from ocr_nodes.recognizer_node import RecognizerNode
+    from ocr_nodes.ros.recognizer_node import RecognizerNode
     return RecognizerNode
 
 
@@ -50,8 +50,8 @@ def test_params_file_matches_declared_parameters(name, tmp_path):
 
 def test_numeric_body_id_on_the_command_line_is_the_id_text():
     # `ros2 run ocr_nodes recognizer --ros-args -p body_id:=0` gives an integer parameter
+    from ocr_nodes.ros.recognizer_node import RecognizerNode
     import rclpy
-    from ocr_nodes.recognizer_node import RecognizerNode
     rclpy.init(args=['--ros-args', '-p', 'body_id:=0', '-p', 'particles:=20'])
     try:
         node = RecognizerNode()

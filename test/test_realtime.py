@@ -9,8 +9,8 @@ path-bound check against the per-particle one, and the fast filter against the e
 import math
 
 import numpy as np
-from ocr_nodes.core.policy import BatchGradient, ChordNewton, modified_hessian
-from ocr_nodes.core.primitives import load_library
+from ocr_nodes.core.recognition.chord import BatchGradient, ChordNewton, modified_hessian
+from ocr_nodes.core.recognition.primitives import load_library
 import pytest
 
 REST = np.r_[0.0, 0.0, 0.5 * math.pi, 0.1, 0.0, 0.0, 0.0, 0.0]
@@ -24,8 +24,8 @@ def library():
 @pytest.fixture(scope='module')
 def parts(library):
     """Arm (1.75 m, 70 kg), its M = 21 problem and a transition with the chord tier."""
-    from ocr_nodes.core.recognizer import _build_arm, build_ocps
-    from ocr_nodes.core.transition import RecedingHorizonTransition
+    from ocr_nodes.core.recognition.recognizer import _build_arm, build_ocps
+    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
     arm = _build_arm(library, 1.75, 70.0)
     ocps = build_ocps(arm, library, horizon_points=21, tf_min_s=0.1)
     return arm, ocps, RecedingHorizonTransition(ocps, library, REST)
@@ -128,7 +128,7 @@ def test_vectorised_path_check_equals_the_per_particle_one(parts):
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(transition.newton['reach'].path_violation(z, x), a)
     # the compiled check (PathCheck, used when a C compiler is there) against the numpy one
-    from ocr_nodes.core.policy import path_violation_numpy
+    from ocr_nodes.core.recognition.chord import path_violation_numpy
     assert getattr(ocp, '_ocr_path_check').compiled
     np.testing.assert_allclose(a, path_violation_numpy(ocp, z, x), rtol=1e-12, atol=1e-12)
 
@@ -240,10 +240,10 @@ def test_chord_solutions_uphill_of_the_warm_start_are_rejected(library, parts):
 
 def _recorded_chord_calls(library, n_particles=300, n_steps=12):
     """Record the chord solves of the last step of a seeded recognizer on the demo bag."""
+    from ocr_nodes.core.files.bags import read_skeleton_bag
+    from ocr_nodes.core.recognition.offline import track_observations
+    from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     import pathlib
-    from ocr_nodes.core.bagio import read_skeleton_bag
-    from ocr_nodes.core.offline_recognition import track_observations
-    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
     bag = pathlib.Path(__file__).resolve().parents[1] / 'bags' / 'demo_reach_30hz'
     obs = track_observations(read_skeleton_bag(str(bag)))
     config = RecognizerConfig(n_particles=n_particles, height_m=round(float(obs.height_m), 3))
@@ -367,7 +367,7 @@ def test_particles_entering_a_mode_far_from_its_plans_go_through_representatives
     assert np.all(ok)
     np.testing.assert_allclose(x_next, ocp.state_at(states, z_e, dt), atol=1e-5)
     # without the representatives the same particles need the Newton tier or the exact one
-    from ocr_nodes.core.transition import RecedingHorizonTransition
+    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
     plain = RecedingHorizonTransition(ocps, library, REST, cluster_size=0)
     memory = plain.initial_memory(40)
     memory['plan_mode'][:] = 0

@@ -7,15 +7,16 @@ recognizer and demo data.
 import math
 
 import numpy as np
-from ocr_nodes.core.anthropometrics import arm_params
-from ocr_nodes.core.arm3d import Arm3D
-from ocr_nodes.core.demo_data import body_points, mode_schedule, world_transform
-from ocr_nodes.core.offline_recognition import align_labels
-from ocr_nodes.core.primitives import (
-    library_from_dict, library_to_dict, load_library, PrimitiveLibraryError, switching_matrix)
-from ocr_nodes.core.recognition_metrics import (
-    accuracy, confusion_matrix, frames_from_switch, score, switch_latencies)
-from ocr_nodes.core.recognizer import sample_postures_2d, sample_postures_3d
+from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.model.arm3d import Arm3D
+from ocr_nodes.core.recognition.metrics import (accuracy, confusion_matrix, frames_from_switch,
+                                                score, switch_latencies)
+from ocr_nodes.core.recognition.offline import align_labels
+from ocr_nodes.core.recognition.primitives import (library_from_dict, library_to_dict,
+                                                   load_library, PrimitiveLibraryError,
+                                                   switching_matrix)
+from ocr_nodes.core.recognition.recognizer import sample_postures_2d, sample_postures_3d
+from ocr_nodes.core.sim.demo_data import body_points, mode_schedule, world_transform
 import pytest
 import yaml
 
@@ -198,7 +199,7 @@ def test_posture_samples_clip_unreachable_points_and_planar_branch():
     q = sample_postures_3d(params, far, 10, np.random.default_rng(0))
     reach = np.linalg.norm(arm.fk(q), axis=1)
     assert np.all(reach < params.L1 + params.L2) and np.all(reach > params.L1 + params.L2 - 0.01)
-    from ocr_nodes.core.arm2d import Arm2D
+    from ocr_nodes.core.model.arm2d import Arm2D
     arm2 = Arm2D(params)
     q2 = sample_postures_2d(params, (0.35, -0.30), 5, np.random.default_rng(0))
     np.testing.assert_allclose(arm2.fk(q2), np.tile([0.35, -0.30], (5, 1)), atol=1e-9)
@@ -215,7 +216,7 @@ def test_mode_schedule_switches_to_a_different_mode():
 
 
 def test_body_points_and_world_frame_round_trip():
-    from ocr_nodes.core.bodyframe import arm_points
+    from ocr_nodes.core.tracking.bodyframe import arm_points
     arm = Arm3D(arm_params(1.82, 80.0))
     q = np.array([[0.0, 0.0, 0.5 * math.pi, 0.1, 0, 0, 0, 0],
                   [0.3, -0.5, 1.0, 1.2, 0, 0, 0, 0]])
@@ -242,14 +243,14 @@ def library():
 @pytest.fixture(scope='module')
 def recognizer_parts(library):
     """Arm (1.75 m, 70 kg) and its M = 21 problem, built once for the module."""
-    from ocr_nodes.core.recognizer import _build_arm, build_ocps
+    from ocr_nodes.core.recognition.recognizer import _build_arm, build_ocps
     arm = _build_arm(library, 1.75, 70.0)
     return arm, build_ocps(arm, library, horizon_points=21, tf_min_s=0.1)
 
 
 @pytest.fixture(scope='module')
 def transition(library, recognizer_parts):
-    from ocr_nodes.core.transition import RecedingHorizonTransition
+    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
     return RecedingHorizonTransition(recognizer_parts[1], library, REST)
 
 
@@ -300,7 +301,7 @@ def test_transition_is_the_planned_state_of_a_kkt_point(library, transition):
 
 
 def test_transition_exact_only_equals_solve_batch(library, recognizer_parts):
-    from ocr_nodes.core.transition import RecedingHorizonTransition
+    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
     exact = RecedingHorizonTransition(recognizer_parts[1], library, REST, fast_iterations=0)
     x, modes, memory = _particles(exact, 24, seed=1)
     dt = 1.0 / 7.0
@@ -338,8 +339,8 @@ def test_noise_free_recognizer_follows_the_receding_horizon_rollout(library,
     """Noise off, one mode: the estimate is the deterministic rollout of eq. (4.4)."""
     from dataclasses import replace as dc_replace
 
-    from ocr_nodes.core.primitives import PrimitiveLibrary
-    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    from ocr_nodes.core.recognition.primitives import PrimitiveLibrary
+    from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     arm, ocps = recognizer_parts
     one = dc_replace(library, primitives=library.primitives[:1])
     assert isinstance(one, PrimitiveLibrary)
@@ -389,9 +390,9 @@ def _simulated_clip(library, seconds, rate, seed, modes=(0, 2)):
     """Simulate a short motion of a 1.82 m / 80 kg person: one reach per listed mode."""
     from dataclasses import replace as dc_replace
 
-    from ocr_nodes.core.demo_data import (
-        PersonConfig, sample_stream, simulate_person, TrackerConfig)
-    from ocr_nodes.core.forward import CubicOCP
+    from ocr_nodes.core.ocp.cubic import CubicOCP
+    from ocr_nodes.core.sim.demo_data import (PersonConfig, sample_stream, simulate_person,
+                                              TrackerConfig)
     person = PersonConfig(duration_s=seconds, dwell_s=(seconds / len(modes),) * 2,
                           weight_scatter_log10=0.0)
     arm = Arm3D(arm_params(person.height_m, person.mass_kg))
@@ -420,7 +421,7 @@ def test_simulated_person_reaches_the_targets(library):
 
 
 def test_recognizer_identifies_modes_of_a_simulated_clip(library, recognizer_parts):
-    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     stream, truth, arm = _simulated_clip(library, 6.0, 7.0, seed=2, modes=(1, 3, 0))
     hand = stream.hand_body + 0.02 * np.random.default_rng(5).standard_normal(
         stream.hand_body.shape)
@@ -447,7 +448,7 @@ def arm_hand(arm, state):
 
 
 def test_recognizer_robustness_and_determinism(library, recognizer_parts):
-    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     stream, _, _ = _simulated_clip(library, 3.0, 7.0, seed=4, modes=(2,))
     hand = stream.hand_body.copy()
     times = stream.times
@@ -502,7 +503,7 @@ def _cli(argv, capsys):
 
 
 def test_make_demo_bags_writes_labelled_bags(tmp_path, capsys):
-    from ocr_nodes.core import bagio
+    from ocr_nodes.core.files import bags
     out = tmp_path / 'bags'
     argv = ['make-demo-bags', '--out', str(out), '--duration', '3', '--rates', '10',
             '--seed', '3', '--json']
@@ -510,14 +511,14 @@ def test_make_demo_bags_writes_labelled_bags(tmp_path, capsys):
     assert rc == 0
     summary = __import__('json').loads(cap.out)
     assert summary['bags'][0]['frames'] == 30 and summary['failed_plans'] == 0
-    track = bagio.read_skeleton_bag(str(out / 'demo_reach_10hz'))
+    track = bags.read_skeleton_bag(str(out / 'demo_reach_10hz'))
     assert len(track) == 30
     assert set(track.joint_names) >= {'r_shoulder', 'r_elbow', 'r_wrist', 'r_hand',
                                       'l_shoulder', 'neck', 'torso'}
-    times, modes = bagio.read_labels(str(out / 'demo_reach_10hz'))
+    times, modes = bags.read_labels(str(out / 'demo_reach_10hz'))
     assert len(modes) == 30 and set(modes) <= set(load_library().mode_names)
     # the tracked limbs are the person's (1.82 m), up to the 1.5 cm tracker noise
-    from ocr_nodes.core.offline_recognition import track_observations
+    from ocr_nodes.core.recognition.offline import track_observations
     obs = track_observations(track)
     assert abs(obs.height_m - 1.82) < 0.05
     rc, cap = _cli(argv, capsys)
@@ -525,16 +526,16 @@ def test_make_demo_bags_writes_labelled_bags(tmp_path, capsys):
 
 
 def test_shipped_demo_bags_are_small_and_labelled():
-    from ocr_nodes.core import bagio
+    from ocr_nodes.core.files import bags
     root = __import__('pathlib').Path(SHIPPED_7HZ).parent
     for name, rate in (('demo_reach_30hz', 30.0), ('demo_reach_7hz', 7.0)):
         path = root / name
         size = sum(f.stat().st_size for f in path.iterdir())
         assert size < 2e6
-        track = bagio.read_skeleton_bag(str(path))
+        track = bags.read_skeleton_bag(str(path))
         assert 20.0 <= track.times[-1] <= 40.0
         assert abs(np.median(np.diff(track.stamps)) - 1.0 / rate) < 1e-6
-        _, modes = bagio.read_labels(str(path))
+        _, modes = bags.read_labels(str(path))
         assert len(set(modes)) == 4 and len(modes) == len(track)
 
 

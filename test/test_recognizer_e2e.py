@@ -30,8 +30,8 @@ def offline(ros_env):
 
 
 def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rclpy_context):
-    import rclpy
     from ocr_msgs.msg import ModePosterior
+    import rclpy
     rec = subprocess.Popen(
         [console_script('recognizer'), '--ros-args', '-p', f'particles:={PARTICLES}',
          '-p', f'seed:={SEED}', '-p', f'height:={HEIGHT}', '-p', 'input_reliable:=true',
@@ -71,9 +71,9 @@ def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rcl
     assert [p.map_index for p in posts] == frames['map']
     assert offline['accuracy'] > 0.8
     from ocr_msgs.msg import Skeleton3D
-    from ocr_nodes.core import bagio
+    from ocr_nodes.core.files import bags
     from rclpy.serialization import deserialize_message
     stamps = [deserialize_message(raw, Skeleton3D).header.stamp
-              for _, _, _, raw in bagio.iter_messages(BAG, ['/skeleton'])]
+              for _, _, _, raw in bags.iter_messages(BAG, ['/skeleton'])]
     assert [(p.header.stamp.sec, p.header.stamp.nanosec) for p in posts] == [
         (s.sec, s.nanosec) for s in stamps]     # input stamps passed through exactly

@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from ocr_nodes.core.skeleton import FrameGate, GateConfig
+from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
 
 NAMES = ['r_shoulder', 'r_elbow', 'r_hand', 'l_shoulder']
 POS = [(0.0, 0.0, 1.4), (0.0, -0.3, 1.2), (0.2, -0.3, 1.0), (0.0, 0.35, 1.4)]
@@ -57,7 +57,7 @@ def test_optional_joints_are_dropped_not_the_frame():
 
 
 def test_marker_grouping_and_joint_map():
-    from ocr_nodes.core.skeleton import group_markers, parse_joint_map
+    from ocr_nodes.core.tracking.skeleton import group_markers, parse_joint_map
     jm = parse_joint_map([])
     assert jm[12] == 'r_shoulder' and jm[15] == 'r_hand' and jm[5] == 'l_shoulder'
     assert parse_joint_map(['3:r_hand', '4: r_elbow']) == {3: 'r_hand', 4: 'r_elbow'}

@@ -10,7 +10,7 @@ import math
 import pathlib
 
 import numpy as np
-from ocr_nodes.core import clusters, sweep
+from ocr_nodes.core.ocp import clusters, sweep
 import pytest
 
 TINY_WP = (0.0, 3.0)

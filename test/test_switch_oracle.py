@@ -1,5 +1,5 @@
 """
-Tests of the switch-information oracle (ocr_nodes.core.switch_oracle).
+Tests of the switch-information oracle (ocr_nodes.core.sim.switch_oracle).
 
 The Monte Carlo error rate against the closed form for two Gaussian hypotheses, the rollout
 against the person simulation it copies, and the oracle on a short simulated motion.
@@ -9,12 +9,12 @@ import subprocess
 import sys
 
 import numpy as np
-from ocr_nodes.core.anthropometrics import arm_params
-from ocr_nodes.core.arm3d import Arm3D
-from ocr_nodes.core.demo_data import PersonConfig, sample_motion, simulate_person
-from ocr_nodes.core.forward import CubicOCP
-from ocr_nodes.core.primitives import load_library
-from ocr_nodes.core.switch_oracle import map_error_rates, rollout, switch_information
+from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.model.arm3d import Arm3D
+from ocr_nodes.core.ocp.cubic import CubicOCP
+from ocr_nodes.core.recognition.primitives import load_library
+from ocr_nodes.core.sim.demo_data import PersonConfig, sample_motion, simulate_person
+from ocr_nodes.core.sim.switch_oracle import map_error_rates, rollout, switch_information
 import pytest
 
 

@@ -3,7 +3,7 @@ Benchmark of the forward solver against a plain CasADi Opti + IPOPT transcriptio
 
 The same reach (3D arm) and punch (planar arm) problems are solved, in one run, by
 
-(a) the project's :class:`ocr_nodes.core.forward.CubicOCP` (cubic joint angles, sec. 2.1.1):
+(a) the project's :class:`ocr_nodes.core.ocp.cubic.CubicOCP` (cubic joint angles, sec. 2.1.1):
     one start from the standard guess (the "single solve"), the default multi-start solve,
     and a warm-started receding-horizon batch (``solve_batch``, eq. (4.3)) from perturbed
     states along a plan;
@@ -26,11 +26,11 @@ import time
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.anthropometrics import arm_params
-from ocr_nodes.core.arm2d import Arm2D
-from ocr_nodes.core.arm3d import Arm3D
-from ocr_nodes.core.costs import cost_class, trapezoid_weights
-from ocr_nodes.core.forward import CubicOCP, DEFAULT_TF_BOUNDS
+from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.model.arm2d import Arm2D
+from ocr_nodes.core.model.arm3d import Arm3D
+from ocr_nodes.core.ocp.costs import cost_class, trapezoid_weights
+from ocr_nodes.core.ocp.cubic import CubicOCP, DEFAULT_TF_BOUNDS
 
 REACH_START = (0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0)
 PUNCH_START = (np.pi / 2, 0.0, 0.0, 0.0)

@@ -46,11 +46,11 @@ def run_benchmark(args):
     from scipy.optimize import lsq_linear
 
     from ocr_nodes.commands.report_ioc import MAP_SUBJECT, simulate, skeleton_track
-    from ocr_nodes.core.bodyframe import arm_points
     from ocr_nodes.core.blas import single_thread
-    from ocr_nodes.core.fit import fit_track, models, segment_angles
-    from ocr_nodes.core.ioc import KKTIOC, nnls_small
-    from ocr_nodes.core.smoothing import smooth
+    from ocr_nodes.core.ioc.estimators import KKTIOC, nnls_small
+    from ocr_nodes.core.ioc.fit import fit_track, models, segment_angles
+    from ocr_nodes.core.tracking.bodyframe import arm_points
+    from ocr_nodes.core.tracking.smoothing import smooth
 
     quick = bool(getattr(args, 'quick', False))
     reps = 3 if quick else 15

@@ -7,7 +7,7 @@ receding-horizon model, sampled at ``--rate``) and runs the recognizer of thesis
 
 * per particle count: median / p90 / p99 / max step time, the share of the frame interval it
   uses, the shares of the solve tiers (chord, Newton, exact fallback) of
-  :mod:`ocr_nodes.core.transition`, and the ratio to the smallest count (the baseline);
+  :mod:`ocr_nodes.core.recognition.transition`, and the ratio to the smallest count (the baseline);
 * fidelity on a segment short enough for the exact filter (every receding-horizon solve of
   eq. (4.3) by ``CubicOCP.solve_batch``): the torques the fast path applies over the first
   ``dt`` against those of a converged solve from the same state (relative RMS), and the total
@@ -26,7 +26,7 @@ import numpy as np
 def _library(n_modes):
     from dataclasses import replace
 
-    from ocr_nodes.core.primitives import load_library
+    from ocr_nodes.core.recognition.primitives import load_library
     library = load_library()
     prims = list(library.primitives)
     if n_modes <= len(prims):
@@ -44,8 +44,8 @@ def _library(n_modes):
 
 
 def _stream(library, ocp, arm, rate_hz, frames, rng):
-    from ocr_nodes.core.demo_data import (
-        PersonConfig, sample_stream, simulate_person, TrackerConfig)
+    from ocr_nodes.core.sim.demo_data import (PersonConfig, sample_stream, simulate_person,
+                                              TrackerConfig)
     duration = (frames + 1) / float(rate_hz)
     person = PersonConfig(height_m=arm.params.height, mass_kg=arm.params.mass,
                           duration_s=duration, control_rate_hz=max(rate_hz, 10.0),
@@ -82,7 +82,7 @@ def plan_controls(ocp, arm, x0, z, dt, n_times=3):
     numpy.ndarray, shape (n_times, N, nq)
 
     """
-    from ocr_nodes.core.forward import cubic_coefficients
+    from ocr_nodes.core.ocp.cubic import cubic_coefficients
     nq = int(ocp.nq)
     n = z.shape[0]
     q0, v0, b2, b3, tf = cubic_coefficients(x0, z, nq)
@@ -102,7 +102,7 @@ _CHORD_STEPS = [None]
 
 
 def _recognizer(library, arm, ocps, n, rate, seed, exact=False):
-    from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+    from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     chord = _CHORD_STEPS[0]
     cfg = RecognizerConfig(n_particles=int(n), nominal_rate_hz=rate,
                            fast_iterations=0 if exact else RecognizerConfig.fast_iterations,
@@ -222,7 +222,7 @@ def fidelity(library, arm, ocps, times, hand, n, rate, seed, samples_per_step=40
 
 
 def _row(rec, times, hand, rate):
-    from ocr_nodes.core.offline_recognition import timing_stats
+    from ocr_nodes.core.recognition.offline import timing_stats
     results, tiers, cpu_ms = _timed_run(rec, times, hand)
     steps = [r.step_time_ms for r in results[1:]]
     stats = timing_stats(steps)
@@ -273,7 +273,8 @@ def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
         p99_ms, fallback share) and the growth exponent of each.
 
     """
-    from ocr_nodes.core.recognizer import _build_arm, build_ocps, DEFAULT_HORIZON_POINTS
+    from ocr_nodes.core.recognition.recognizer import (_build_arm, build_ocps,
+                                                       DEFAULT_HORIZON_POINTS)
     out = {}
     base_library = _library(4)
     arm = _build_arm(base_library, base_library.subject.height_m, base_library.subject.mass_kg)
@@ -329,7 +330,7 @@ def run_benchmark(args):
     """
     _CHORD_STEPS[0] = getattr(args, 'chord_steps', None)
     from ocr_nodes.core.blas import limit_process
-    from ocr_nodes.core.recognizer import _build_arm, build_ocps
+    from ocr_nodes.core.recognition.recognizer import _build_arm, build_ocps
     limit_process()   # one core, as the recognizer node (the CPU columns show it)
     counts = sorted(getattr(args, 'particles', None) or [100, 1000])
     rate = float(getattr(args, 'rate', 30.0) or 30.0)

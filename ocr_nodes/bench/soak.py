@@ -22,8 +22,7 @@ import sys
 import time
 
 import numpy as np
-
-ROOT = pathlib.Path(__file__).resolve().parents[2]
+from ocr_nodes.core.files.resources import shipped_file
 
 
 def rss_mb(pid):
@@ -56,12 +55,12 @@ def _percentiles(values):
 
 def run_benchmark(args):
     """Run the soak; print the figures; return them as a dict."""
-    import rclpy
     from ocr_msgs.msg import ModePosterior, Skeleton3D
+    import rclpy
     from rclpy.qos import qos_profile_sensor_data
     from rclpy.serialization import deserialize_message
 
-    from ocr_nodes.core import bagio
+    from ocr_nodes.core.files import bags
 
     duration = float(getattr(args, 'duration', None) or (60.0 if args.quick else 600.0))
     particles = (args.particles or [50])[0]
@@ -70,9 +69,9 @@ def run_benchmark(args):
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
     env.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
-    bag = ROOT / 'bags' / 'demo_reach_30hz'
+    bag = pathlib.Path(shipped_file('bags', 'demo_reach_30hz'))
     frames = [deserialize_message(raw, Skeleton3D)
-              for _, _, _, raw in bagio.iter_messages(bag, ['/skeleton'])]
+              for _, _, _, raw in bags.iter_messages(bag, ['/skeleton'])]
     n_bodies = int(getattr(args, 'bodies', None) or 2)
     bodies = [(str(b), b * len(frames) // n_bodies) for b in range(n_bodies)]
     per_body = bool(getattr(args, 'per_body', False))

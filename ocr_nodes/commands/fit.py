@@ -1,7 +1,7 @@
 """
 Fit the cost weights (w_p, w_v) of one recorded action in a bag (inverse optimal control).
 
-Reads a Skeleton3D stream (ocr_nodes.core.bagio), takes the segment [--start, --end] (seconds
+Reads a Skeleton3D stream (ocr_nodes.core.files.bags), takes the segment [--start, --end] (seconds
 from the bag start; both 0 = the whole bag), computes the body frame at the shoulder, the
 joint angles (3D arm of appendix A for reach, planar arm of appendix B for punch),
 smooths them, computes torques by inverse dynamics and estimates the weights of eq. (3.11)
@@ -58,8 +58,8 @@ def _target(values, action):
 
 def run(args):
     """Run ``ocr fit``; return the exit status."""
-    from ocr_nodes.core.bagio import BagError, read_skeleton_bag
-    from ocr_nodes.core.fit import fit_track, FitError
+    from ocr_nodes.core.files.bags import BagError, read_skeleton_bag
+    from ocr_nodes.core.ioc.fit import fit_track, FitError
     try:
         target = _target(args.target, args.action)
         track = read_skeleton_bag(args.bag, topic=args.topic or None,

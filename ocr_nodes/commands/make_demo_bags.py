@@ -41,12 +41,12 @@ def run(args):
     """Run ``ocr make-demo-bags``; returns the exit status."""
     import numpy as np
 
-    from ocr_nodes.core.anthropometrics import arm_params
-    from ocr_nodes.core.arm3d import Arm3D
-    from ocr_nodes.core.demo_data import (
-        PersonConfig, sample_stream, simulate_person, TrackerConfig, write_stream_bag)
-    from ocr_nodes.core.forward import CubicOCP
-    from ocr_nodes.core.primitives import load_library, PrimitiveLibraryError
+    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.model.arm3d import Arm3D
+    from ocr_nodes.core.ocp.cubic import CubicOCP
+    from ocr_nodes.core.recognition.primitives import load_library, PrimitiveLibraryError
+    from ocr_nodes.core.sim.demo_data import (PersonConfig, sample_stream, simulate_person,
+                                              TrackerConfig, write_stream_bag)
     try:
         library = load_library(args.primitives)
     except PrimitiveLibraryError as exc:

@@ -62,7 +62,7 @@ def add_arguments(parser):
 def _config(args):
     from dataclasses import replace
 
-    from ocr_nodes.core.recognizer import RecognizerConfig
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     cfg = RecognizerConfig(n_particles=int(args.particles))
     changes = {}
     if args.height:
@@ -129,10 +129,10 @@ def summary_lines(result):
 
 def run(args):
     """Run ``ocr recognize``; returns the exit status."""
-    from ocr_nodes.core import bagio
     from ocr_nodes.core.blas import limit_process
-    from ocr_nodes.core.offline_recognition import plot_run, recognize_track
-    from ocr_nodes.core.primitives import load_library, PrimitiveLibraryError
+    from ocr_nodes.core.files import bags
+    from ocr_nodes.core.recognition.offline import plot_run, recognize_track
+    from ocr_nodes.core.recognition.primitives import load_library, PrimitiveLibraryError
     limit_process()   # the filter is sized for one core, as the recognizer node
     try:
         library = load_library(args.primitives)
@@ -140,14 +140,14 @@ def run(args):
         print('ocr recognize: %s' % exc, file=sys.stderr)
         return 2
     try:
-        track = bagio.read_skeleton_bag(args.bag, topic=args.topic, body_id=args.body_id,
-                                        start=args.start, end=args.end)
-    except bagio.BagError as exc:
+        track = bags.read_skeleton_bag(args.bag, topic=args.topic, body_id=args.body_id,
+                                       start=args.start, end=args.end)
+    except bags.BagError as exc:
         print('ocr recognize: %s' % exc, file=sys.stderr)
         return 2
     try:
-        labels = bagio.read_labels(args.bag, body_id=track.body_id)
-    except bagio.BagError:
+        labels = bags.read_labels(args.bag, body_id=track.body_id)
+    except bags.BagError:
         labels = None
     if labels is not None and len(labels[0]) == 0:
         labels = None

@@ -167,9 +167,9 @@ def _curvature(sol):
 
 def reach_study(quick, out):
     """Solve the reach grid for the subjects; print Figs. 2.2/2.3 tables; return figures."""
-    from ocr_nodes.core.anthropometrics import arm_params
-    from ocr_nodes.core.arm3d import Arm3D
-    from ocr_nodes.core.forward import CubicOCP
+    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.model.arm3d import Arm3D
+    from ocr_nodes.core.ocp.cubic import CubicOCP
 
     log_wp = (0, 1, 2, 3, 4)
     log_wv = (0, 1, 2, 3)
@@ -259,9 +259,9 @@ def _regime(sol):
 
 def punch_study(quick, out):
     """Solve the punch grid; print Tables 2.1/2.2 next to the thesis; return figures."""
-    from ocr_nodes.core.anthropometrics import arm_params
-    from ocr_nodes.core.arm2d import Arm2D
-    from ocr_nodes.core.forward import CubicOCP
+    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.model.arm2d import Arm2D
+    from ocr_nodes.core.ocp.cubic import CubicOCP
 
     log_wp = (0, 2, 4, 6) if quick else tuple(range(7))
     log_wv = (-1.0, 0.0, 1.0, 2.0, 3.0, 4.5, 6.0) if quick else PUNCH_LOG_WV
@@ -329,9 +329,9 @@ def punch_study(quick, out):
 
 def transcription_study(out):
     """Compare the cubic solution with IPOPT on the full transcription (2.3)-(2.4)."""
-    from ocr_nodes.core.anthropometrics import arm_params
-    from ocr_nodes.core.arm3d import Arm3D
-    from ocr_nodes.core.forward import CubicOCP, TrapezoidalOCP
+    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.model.arm3d import Arm3D
+    from ocr_nodes.core.ocp.cubic import CubicOCP, TrapezoidalOCP
 
     arm = Arm3D(arm_params(*REACH_SUBJECTS[0]))
     x0 = np.array(REACH_START)

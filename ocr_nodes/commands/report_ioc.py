@@ -77,8 +77,8 @@ def solver_for(action, height, mass, cache={}):
     """Forward solver and arm for an action and subject (cached per process)."""
     key = (action, float(height), float(mass))
     if key not in cache:
-        from ocr_nodes.core.fit import models
-        from ocr_nodes.core.forward import CubicOCP
+        from ocr_nodes.core.ioc.fit import models
+        from ocr_nodes.core.ocp.cubic import CubicOCP
         arm = models(action, height, mass)[0]
         cache[key] = (arm, CubicOCP(arm, action))
     return cache[key]
@@ -94,9 +94,9 @@ def simulate(action, log_wp, log_wv, height, mass):
         (ForwardSolution, CubicFit, target (3,) in the body frame, arm).
 
     """
-    from ocr_nodes.core.forward import cubic_coefficients
-    from ocr_nodes.core.ioc import CubicFit
-    from ocr_nodes.core.sweep import default_problem
+    from ocr_nodes.core.ioc.estimators import CubicFit
+    from ocr_nodes.core.ocp.cubic import cubic_coefficients
+    from ocr_nodes.core.ocp.sweep import default_problem
     arm, ocp = solver_for(action, height, mass)
     x0, target = (np.asarray(v, dtype=float) for v in default_problem(action))
     sol = ocp.solve(x0, target, 10.0 ** log_wp, 10.0 ** log_wv)
@@ -121,7 +121,7 @@ def skeleton_track(arm, fit, rate, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.
         (SkeletonTrack, hold): the motion starts ``hold`` s into the track.
 
     """
-    from ocr_nodes.core.bagio import SkeletonTrack
+    from ocr_nodes.core.files.bags import SkeletonTrack
     tf = fit.tf
     t = np.arange(0.0, tf + 1e-9, 1.0 / rate)
     if t[-1] < tf - 1e-9:
@@ -145,14 +145,14 @@ def skeleton_track(arm, fit, rate, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.
 
 
 def _cluster(action, log_wp, log_wv):
-    from ocr_nodes.core.fit import _lookup_cluster
+    from ocr_nodes.core.ioc.fit import _lookup_cluster
     return _lookup_cluster(action, log_wp, log_wv)
 
 
 # ----------------------------------------------------------------------------- sections
 def table_section(action, methods, rate):
     """Noise-free estimates for the thesis's table of an action."""
-    from ocr_nodes.core.fit import fit_track
+    from ocr_nodes.core.ioc.fit import fit_track
     height, mass = MAP_SUBJECT[action]
     rows = []
     for (lwp, lwv), thesis in TABLES[action]:
@@ -196,9 +196,9 @@ def table_section(action, methods, rate):
 
 def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
     """KKT on cubic vs trapezoidal data, and the sensitivity to the segment end."""
-    from ocr_nodes.core.fit import fit_track, models
-    from ocr_nodes.core.forward import TrapezoidalOCP
-    from ocr_nodes.core.sweep import default_problem
+    from ocr_nodes.core.ioc.fit import fit_track, models
+    from ocr_nodes.core.ocp.cubic import TrapezoidalOCP
+    from ocr_nodes.core.ocp.sweep import default_problem
     height, mass = MAP_SUBJECT['reach']
     arm, _, kkt = models('reach', height, mass)
     x0 = np.asarray(default_problem('reach')[0], dtype=float)
@@ -243,7 +243,7 @@ def parse_subjects(items):
 
 def noise_section(action, trials, noises, rates, subjects, method, seed):
     """Spread of the estimates with tracker noise, per noise level and rate."""
-    from ocr_nodes.core.fit import fit_track, FitError
+    from ocr_nodes.core.ioc.fit import fit_track, FitError
     rng = np.random.default_rng(seed)
     cells = []
     for (lwp, lwv), _ in TABLES[action]:
@@ -373,7 +373,7 @@ def plot(report, path):
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    from ocr_nodes.core.clusters import load_cluster_map
+    from ocr_nodes.core.ocp.clusters import load_cluster_map
     actions = list(report['tables'])
     fig, axes = plt.subplots(1, len(actions), figsize=(6.5 * len(actions), 5.5),
                              squeeze=False)

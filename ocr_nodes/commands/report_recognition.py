@@ -33,7 +33,7 @@ def add_arguments(parser):
     oracle = parser.add_argument_group(
         'switch information', 'instead of scoring bags: how soon an oracle that knows the '
         "arm state, the switch instant and every mode's model could tell each switch of the "
-        'demo person (ocr_nodes.core.switch_oracle), at each rate')
+        'demo person (ocr_nodes.core.sim.switch_oracle), at each rate')
     oracle.add_argument('--switch-information', action='store_true',
                         help='run the oracle on the demo person instead of scoring bags')
     oracle.add_argument('--rates', type=float, nargs='+', default=[30.0, 7.0],
@@ -47,7 +47,7 @@ def add_arguments(parser):
 
 
 def _score_result(result, window):
-    from ocr_nodes.core.recognition_metrics import score
+    from ocr_nodes.core.recognition.metrics import score
     frames = result['frames']
     if 'truth' not in frames:
         return None
@@ -56,11 +56,11 @@ def _score_result(result, window):
 
 
 def _recognize(bag, library, args):
-    from ocr_nodes.core import bagio
-    from ocr_nodes.core.offline_recognition import plot_run, recognize_track
-    from ocr_nodes.core.recognizer import RecognizerConfig
-    track = bagio.read_skeleton_bag(bag)
-    labels = bagio.read_labels(bag, body_id=track.body_id)
+    from ocr_nodes.core.files import bags
+    from ocr_nodes.core.recognition.offline import plot_run, recognize_track
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+    track = bags.read_skeleton_bag(bag)
+    labels = bags.read_labels(bag, body_id=track.body_id)
     run_ = recognize_track(track, library, RecognizerConfig(n_particles=args.particles),
                            labels=labels, seed=args.seed)
     name = os.path.basename(os.path.normpath(bag))
@@ -120,11 +120,11 @@ def switch_information_report(library, args):
         ``p_all_within_window``, the probability that it gets none wrong there.
 
     """
-    from ocr_nodes.core.anthropometrics import arm_params
-    from ocr_nodes.core.arm3d import Arm3D
-    from ocr_nodes.core.demo_data import PersonConfig, simulate_person
-    from ocr_nodes.core.forward import CubicOCP
-    from ocr_nodes.core.switch_oracle import switch_information
+    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.model.arm3d import Arm3D
+    from ocr_nodes.core.ocp.cubic import CubicOCP
+    from ocr_nodes.core.sim.demo_data import PersonConfig, simulate_person
+    from ocr_nodes.core.sim.switch_oracle import switch_information
     person = PersonConfig()
     arm = Arm3D(arm_params(person.height_m, person.mass_kg))
     ocp = CubicOCP(arm, action=library.primitives[0].action, M=person.horizon_points)
@@ -164,8 +164,8 @@ def _print_switch_information(report, modes):
 
 def run(args):
     """Run ``ocr report-recognition``; returns the exit status."""
-    from ocr_nodes.core import bagio
-    from ocr_nodes.core.primitives import load_library, PrimitiveLibraryError
+    from ocr_nodes.core.files import bags
+    from ocr_nodes.core.recognition.primitives import load_library, PrimitiveLibraryError
     os.makedirs(args.out, exist_ok=True)
     if getattr(args, 'switch_information', False):
         try:
@@ -202,7 +202,7 @@ def run(args):
         for bag in args.bags or DEFAULT_BAGS:
             try:
                 results.append(_recognize(bag, library, args))
-            except bagio.BagError as exc:
+            except bags.BagError as exc:
                 print('ocr report-recognition: %s' % exc, file=sys.stderr)
                 return 2
     rows = []

@@ -71,7 +71,7 @@ def add_arguments(parser):
 
 def _problem(args):
     """Resolve the subject, start state, target and weights of the arguments."""
-    from ocr_nodes.core.sweep import default_problem
+    from ocr_nodes.core.ocp.sweep import default_problem
 
     action = args.action
     height, mass = DEFAULT_SUBJECT[action]
@@ -118,12 +118,12 @@ def skeleton_joints(arm, q):
     -------
     dict
         Joint name -> (T, 3) positions: r_shoulder, r_elbow, r_wrist, r_hand and the fixed
-        l_shoulder, neck and torso points of :mod:`ocr_nodes.core.demo_data` (x forward,
+        l_shoulder, neck and torso points of :mod:`ocr_nodes.core.sim.demo_data` (x forward,
         y left, z up).
 
     """
-    from ocr_nodes.core.demo_data import (NECK_HEIGHT_FRACTION, SHOULDER_WIDTH_FRACTION,
-                                          TORSO_DEPTH_FRACTION)
+    from ocr_nodes.core.sim.demo_data import (NECK_HEIGHT_FRACTION, SHOULDER_WIDTH_FRACTION,
+                                              TORSO_DEPTH_FRACTION)
 
     n = q.shape[0]
 
@@ -183,9 +183,9 @@ def sample_motion(ocp, sol, rate_hz, hold_s):
 
 def run(args):
     """Solve, print and optionally record the motion; returns the exit code."""
-    from ocr_nodes.core.anthropometrics import arm_params
-    from ocr_nodes.core.clusters import ClusterMapError, lookup_cluster
-    from ocr_nodes.core.forward import CubicOCP, DEFAULT_TF_BOUNDS, TrapezoidalOCP
+    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.ocp.clusters import ClusterMapError, lookup_cluster
+    from ocr_nodes.core.ocp.cubic import CubicOCP, DEFAULT_TF_BOUNDS, TrapezoidalOCP
 
     try:
         height, mass, start, target, log_wp, log_wv = _problem(args)
@@ -194,10 +194,10 @@ def run(args):
         print(f'ocr simulate: {exc}', file=sys.stderr)
         return 2
     if args.action == 'reach':
-        from ocr_nodes.core.arm3d import Arm3D
+        from ocr_nodes.core.model.arm3d import Arm3D
         arm = Arm3D(params)
     else:
-        from ocr_nodes.core.arm2d import Arm2D
+        from ocr_nodes.core.model.arm2d import Arm2D
         arm = Arm2D(params)
     tf_max = args.tf_max if args.tf_max is not None else DEFAULT_TF_BOUNDS[1]
     w_p, w_v = 10.0 ** log_wp, 10.0 ** log_wv
@@ -239,7 +239,7 @@ def run(args):
         joints = skeleton_joints(arm, q)
         shoulder_height = 0.818 * height  # Winter (1990): shoulder at 0.818 H
         joints = {name: p + np.array([0.0, 0.0, shoulder_height]) for name, p in joints.items()}
-        from ocr_nodes.core.bagio import write_skeleton_bag
+        from ocr_nodes.core.files.bags import write_skeleton_bag
         try:
             write_skeleton_bag(args.bag, times, joints, frame_id='world', topic=args.topic,
                                storage=args.storage, labels=[args.action] * len(times))

@@ -85,7 +85,7 @@ def _command_line(args, log_wp, log_wv):
 
 def run(args):
     """Run the sweep, cluster it and write the map (and plot); returns the exit code."""
-    from ocr_nodes.core import sweep
+    from ocr_nodes.core.ocp import sweep
 
     defaults = DEFAULTS[args.action]
     log_wp = sweep.grid_axis(*(args.log_wp or defaults['log_wp']))

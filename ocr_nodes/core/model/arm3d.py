@@ -25,7 +25,7 @@ pinocchio. Use ``f_id_map(n)`` to evaluate many time nodes in one call.
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.lagrangian import lagrangian_bias, make_functions, mass_matrix
+from ocr_nodes.core.model.lagrangian import lagrangian_bias, make_functions, mass_matrix
 
 
 def _rx(c, s, v):
@@ -63,7 +63,7 @@ class Arm3D:
     ----------
     params : ArmParams
         Link lengths, CoM locations, masses and inertia tensors
-        (:func:`ocr_nodes.core.anthropometrics.arm_params`).
+        (:func:`ocr_nodes.core.model.anthropometrics.arm_params`).
 
     Attributes
     ----------

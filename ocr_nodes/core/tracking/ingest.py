@@ -1,7 +1,7 @@
 """
 Online ingest of validated skeleton frames: body frame, arm angles, shoulder-relative hand.
 
-The offline path (:mod:`ocr_nodes.core.fit`) processes a whole segment at once; online, each
+The offline path (:mod:`ocr_nodes.core.ioc.fit`) processes a whole segment at once; online, each
 frame is processed as it arrives, with per-body memory so that joint angles stay continuous
 (the inverse kinematics picks the angle set nearest the previous frame's, thesis appendix A)
 and joint velocities come from consecutive frames. The body frame is the thesis's (sec.
@@ -18,8 +18,8 @@ import zlib
 
 import numpy as np
 
-from ocr_nodes.core.bodyframe import arm_points, body_frame, BodyFrame
-from ocr_nodes.core.ik import ik_arm3d, Q_REF_3D
+from ocr_nodes.core.tracking.bodyframe import arm_points, body_frame, BodyFrame
+from ocr_nodes.core.tracking.ik import ik_arm3d, Q_REF_3D
 
 
 def body_seed(seed, body_id):
@@ -79,7 +79,7 @@ class ArmSample:
 
 class ArmIngest:
     """
-    Per-body online processing of :class:`ocr_nodes.core.skeleton.SkeletonFrame` objects.
+    Per-body online processing of :class:`ocr_nodes.core.tracking.skeleton.SkeletonFrame` objects.
 
     Parameters
     ----------
@@ -165,12 +165,12 @@ def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
     Parameters
     ----------
     track
-        :class:`ocr_nodes.core.bagio.SkeletonTrack`
+        :class:`ocr_nodes.core.files.bags.SkeletonTrack`
     side
         arm modelled, 'r' or 'l'
     gate
-        a :class:`ocr_nodes.core.skeleton.FrameGate` (default: requires shoulder, elbow and
-        hand of ``side``)
+        a :class:`~ocr_nodes.core.tracking.skeleton.FrameGate` (default: requires shoulder,
+        elbow and hand of ``side``)
     up
         tracker vertical
 
@@ -181,7 +181,7 @@ def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
         rejected or the ingest could not process (prediction-only steps)
 
     """
-    from ocr_nodes.core.skeleton import FrameGate, GateConfig
+    from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
     if gate is None:
         gate = FrameGate(GateConfig(required=(f'{side}_shoulder', f'{side}_elbow',
                                               f'{side}_hand')))

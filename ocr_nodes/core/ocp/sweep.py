@@ -57,8 +57,8 @@ FEATURES_DESCRIPTION = (
     'solver failed')
 
 
-SOLVER_SOURCES = ('forward.py', 'costs.py', 'arm3d.py', 'arm2d.py', 'lagrangian.py',
-                  'anthropometrics.py')
+SOLVER_SOURCES = ('ocp/cubic.py', 'ocp/costs.py', 'model/arm3d.py', 'model/arm2d.py',
+                  'model/lagrangian.py', 'model/anthropometrics.py')
 
 
 @functools.lru_cache(maxsize=1)
@@ -73,7 +73,7 @@ def solver_version():
 
     """
     digest = hashlib.sha1()
-    here = os.path.dirname(os.path.abspath(__file__))
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     for name in SOLVER_SOURCES:
         path = os.path.join(here, name)
         digest.update(name.encode())
@@ -224,14 +224,14 @@ class SweepSpec:
 
 def _default_solver_factory(action, height, mass, n_points):
     """Build the forward solver of one subject (imports the solver lazily)."""
-    from ocr_nodes.core.anthropometrics import arm_params
-    from ocr_nodes.core.forward import CubicOCP
+    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.ocp.cubic import CubicOCP
     params = arm_params(height, mass)
     if action == 'reach':
-        from ocr_nodes.core.arm3d import Arm3D
+        from ocr_nodes.core.model.arm3d import Arm3D
         arm = Arm3D(params)
     else:
-        from ocr_nodes.core.arm2d import Arm2D
+        from ocr_nodes.core.model.arm2d import Arm2D
         arm = Arm2D(params)
     return CubicOCP(arm, action=action, M=n_points)
 
@@ -244,7 +244,7 @@ def solve_cell(solver, spec, cell, warm=None):
     ----------
     solver : object
         Built forward solver with ``solve(x0, target, w_p, w_v, warm=None)`` returning a
-        ForwardSolution (:class:`ocr_nodes.core.forward.CubicOCP`).
+        ForwardSolution (:class:`ocr_nodes.core.ocp.cubic.CubicOCP`).
     spec : SweepSpec
         The sweep.
     cell : SweepCell
@@ -614,12 +614,12 @@ def trajectory_features(record, start_hand, target, n_samples=25, duration_weigh
 
 def start_hand_position(action, height, mass, start):
     """Hand position of the start state for a subject (3D arm for reach, planar for punch)."""
-    from ocr_nodes.core.anthropometrics import arm_params
+    from ocr_nodes.core.model.anthropometrics import arm_params
     params = arm_params(height, mass)
     if action == 'reach':
-        from ocr_nodes.core.arm3d import Arm3D
+        from ocr_nodes.core.model.arm3d import Arm3D
         return Arm3D(params).fk(np.asarray(start[:4], dtype=float))
-    from ocr_nodes.core.arm2d import Arm2D
+    from ocr_nodes.core.model.arm2d import Arm2D
     return Arm2D(params).fk(np.asarray(start[:2], dtype=float))
 
 

@@ -6,7 +6,7 @@ to infer from it which primitive the person follows. An oracle that knows more t
 filter can, namely the person's arm state and the instant of each switch and the
 receding-horizon model of every mode (eq. (4.3), the person's own problem), still has to
 tell the new mode from the others by the reported hand positions. For each switch of a
-simulated motion (:func:`ocr_nodes.core.demo_data.simulate_person`) the hand path under
+simulated motion (:func:`ocr_nodes.core.sim.demo_data.simulate_person`) the hand path under
 every mode is re-simulated from the state at the switch (re-planned at the person's rate,
 the primitive's weights), and the oracle's posterior over "the new mode is a" combines the
 prior of eq. (4.2) for the frame interval with the Gaussian likelihoods of the frames seen
@@ -20,14 +20,14 @@ import math
 
 import numpy as np
 
-from ocr_nodes.core.demo_data import sample_motion
+from ocr_nodes.core.sim.demo_data import sample_motion
 
 
 def rollout(library, ocp, x0, t0, mode, times, control_rate_hz):
     """
     States of the person's receding-horizon model in one mode from a given state.
 
-    The loop of :func:`ocr_nodes.core.demo_data.simulate_person` with the primitive's
+    The loop of :func:`ocr_nodes.core.sim.demo_data.simulate_person` with the primitive's
     weights: re-plan every 1 / ``control_rate_hz`` from the current state, follow the plan
     in between.
 
@@ -122,7 +122,7 @@ def switch_information(library, motion, ocp, arm, rate_hz, noise_std_m, frames=5
     library : PrimitiveLibrary
         The primitives the person switches between.
     motion : PersonMotion
-        The person's motion (:func:`ocr_nodes.core.demo_data.simulate_person`).
+        The person's motion (:func:`ocr_nodes.core.sim.demo_data.simulate_person`).
     ocp : CubicOCP
         The person's forward problem.
     arm : Arm3D

@@ -1,23 +1,24 @@
 """
 Offline recognition of a recorded skeleton track (thesis sec. 4.3 set-up).
 
-From a :class:`~ocr_nodes.core.bagio.SkeletonTrack`: the body frame and the shoulder-relative
-hand (sec. 3.2, :mod:`ocr_nodes.core.bodyframe`), the limb lengths measured on the track
+From a :class:`~ocr_nodes.core.files.bags.SkeletonTrack`: the body frame and the shoulder-relative
+hand (sec. 3.2, :mod:`ocr_nodes.core.tracking.bodyframe`), the limb lengths measured on the track
 (the thesis builds the observation function g from the tracker's limb lengths), a subject
 height from them through Winter's fractions (L1 + L2 = 0.44 H), then the same
-:class:`~ocr_nodes.core.recognizer.Recognizer` as online, frame by frame. With a ground-truth
-stream the per-frame truth and the scores of :mod:`ocr_nodes.core.recognition_metrics`.
+:class:`~ocr_nodes.core.recognition.recognizer.Recognizer` as online, frame by frame. With a
+ground-truth stream the per-frame truth and the scores of
+:mod:`ocr_nodes.core.recognition.metrics`.
 """
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ocr_nodes.core.anthropometrics import (
-    FOREARM_LENGTH_FRACTION, HAND_LENGTH_FRACTION, UPPER_ARM_LENGTH_FRACTION)
-from ocr_nodes.core.bodyframe import arm_points
-from ocr_nodes.core.ingest import body_seed, track_observations as online_observations
-from ocr_nodes.core.recognition_metrics import score
-from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
+from ocr_nodes.core.model.anthropometrics import (FOREARM_LENGTH_FRACTION, HAND_LENGTH_FRACTION,
+                                                  UPPER_ARM_LENGTH_FRACTION)
+from ocr_nodes.core.recognition.metrics import score
+from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
+from ocr_nodes.core.tracking.bodyframe import arm_points
+from ocr_nodes.core.tracking.ingest import body_seed, track_observations as online_observations
 
 ARM_LENGTH_FRACTION = UPPER_ARM_LENGTH_FRACTION + FOREARM_LENGTH_FRACTION + HAND_LENGTH_FRACTION
 
@@ -57,7 +58,7 @@ def track_observations(track, side='r'):
     Parameters
     ----------
     track : SkeletonTrack
-        Track read by :func:`ocr_nodes.core.bagio.read_skeleton_bag`.
+        Track read by :func:`ocr_nodes.core.files.bags.read_skeleton_bag`.
     side : {'r', 'l'}
         Arm to use.
 
@@ -286,7 +287,7 @@ def recognize_track(track, library, config=None, rng=None, labels=None, seed=Non
         Filter randomness (default ``default_rng(body_seed(seed, track.body_id))``, as the
         recognizer node seeds the same body).
     labels : (times, modes), optional
-        Ground truth from :func:`ocr_nodes.core.bagio.read_labels`.
+        Ground truth from :func:`ocr_nodes.core.files.bags.read_labels`.
     seed : int, optional
         Recorded in the result (and used when ``rng`` is None).
     use_track_lengths : bool

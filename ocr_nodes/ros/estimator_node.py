@@ -3,7 +3,7 @@ Estimator node: fits cost-function weights of recorded actions (thesis ch. 3) as
 
 Service ``fit_cost_weights`` (ocr_msgs/srv/FitCostWeights): reads a rosbag2 (sqlite3 or
 mcap) under ``bag_root`` with rosbags, selects the segment, runs inverse optimal control
-(:func:`ocr_nodes.core.fit.fit_track`) and answers with the weights, the residuals of the
+(:func:`ocr_nodes.core.ioc.fit.fit_track`) and answers with the weights, the residuals of the
 optimality conditions and the cluster of the estimate. Requests are served in a reentrant
 callback group on a multi-threaded executor, so a fit never blocks other callbacks or
 other requests; a bad request gets ``success=false`` and a message saying what is wrong,
@@ -17,10 +17,10 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from ocr_msgs.srv import FitCostWeights
-from ocr_nodes import conversions
-from ocr_nodes.core import bagio
-from ocr_nodes.params import declare
-from ocr_nodes.runner import spin
+from ocr_nodes.core.files import bags
+from ocr_nodes.ros import conversions
+from ocr_nodes.ros.params import declare
+from ocr_nodes.ros.runner import spin
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -60,15 +60,15 @@ class EstimatorNode(Node):
         """Run one fit; return a FitCostWeights.Response (never raises)."""
         t0 = time.perf_counter()
         try:
-            from ocr_nodes.core.fit import fit_track, FitError
+            from ocr_nodes.core.ioc.fit import fit_track, FitError
         except ImportError as exc:  # a broken install, reported instead of crashing
             return conversions.fit_failure(f'estimator unavailable: {exc}')
         try:
-            path = bagio.resolve_inside(self.bag_root, request.bag_path)
+            path = bags.resolve_inside(self.bag_root, request.bag_path)
             action = request.action.strip().lower()
             if action not in ('reach', 'punch'):
                 raise FitError(f'unknown action {request.action!r} (use "reach" or "punch")')
-            track = bagio.read_skeleton_bag(
+            track = bags.read_skeleton_bag(
                 path, topic=request.topic or self.default_topic or None,
                 body_id=request.body_id or None)
             result = fit_track(
@@ -77,7 +77,7 @@ class EstimatorNode(Node):
                 height=request.height or self.default_height,
                 mass=request.mass or self.default_mass,
                 start=request.start_time, end=request.end_time, method=self.method)
-        except (bagio.BagError, FitError, ValueError) as exc:
+        except (bags.BagError, FitError, ValueError) as exc:
             return conversions.fit_failure(str(exc))
         except Exception as exc:  # never let a request take the node down
             self.get_logger().error(f'fit failed unexpectedly: {exc!r}')

@@ -17,7 +17,7 @@ I_1, I_2 are the transverse moments of the cylinders about their CoM (``I[0][0]`
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.lagrangian import lagrangian_bias, make_functions, mass_matrix
+from ocr_nodes.core.model.lagrangian import lagrangian_bias, make_functions, mass_matrix
 
 
 class Arm2D:

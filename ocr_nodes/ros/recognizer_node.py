@@ -3,9 +3,10 @@ Recognizer node: online posteriors over cost-function primitives, one filter per
 
 Subscribes ``skeleton`` (ocr_msgs/Skeleton3D). Each frame is validated and reduced to the
 hand position relative to the shoulder in the body frame (the same online path as
-``skeleton_ingest``, :mod:`ocr_nodes.core.ingest`), which is the observation y_k of the
-IMM-style auxiliary particle filter of thesis sec. 4.2 (:class:`ocr_nodes.core.recognizer.
-Recognizer`); frames that arrive without a usable arm are prediction-only steps. Publishes
+``skeleton_ingest``, :mod:`ocr_nodes.core.tracking.ingest`), which is the observation y_k of the
+IMM-style auxiliary particle filter of thesis sec. 4.2
+(:class:`ocr_nodes.core.recognition.recognizer.Recognizer`); frames that arrive without a usable
+arm are prediction-only steps. Publishes
 
 * ``mode_posterior`` (ocr_msgs/ModePosterior, reliable): every observation of every body;
 * ``humans/bodies/<body_id>/estimated_joint_states`` (sensor_msgs/JointState): the state
@@ -22,15 +23,15 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from ocr_msgs.msg import ModePosterior, Skeleton3D
-from ocr_nodes import conversions
 from ocr_nodes.core.blas import limit_process
-from ocr_nodes.core.ingest import arm_joint_names, ArmIngest, body_seed
-from ocr_nodes.core.primitives import default_library_path, load_library
-from ocr_nodes.core.recognizer import Recognizer, RecognizerConfig
-from ocr_nodes.core.skeleton import FrameGate, GateConfig
-from ocr_nodes.params import declare
-from ocr_nodes.runner import spin
-from ocr_nodes.skeleton_ingest_node import input_qos, topic_safe
+from ocr_nodes.core.recognition.primitives import default_library_path, load_library
+from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
+from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest, body_seed
+from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
+from ocr_nodes.ros import conversions
+from ocr_nodes.ros.params import declare
+from ocr_nodes.ros.runner import spin
+from ocr_nodes.ros.skeleton_ingest_node import input_qos, topic_safe
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header

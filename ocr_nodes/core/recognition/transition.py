@@ -6,7 +6,7 @@ optimal control problem of eq. (4.3) is solved for the i-th primitive's cost ``J
 reaching cost of eq. (2.7) with the primitive's target and weights) starting from ``x_k``;
 the optimal control is applied over the sampling interval ``dt`` and the rest of the plan is
 discarded. With the cubic-polynomial transcription of sec. 2.1.1
-(:class:`ocr_nodes.core.forward.CubicOCP`, decision vector z = (q_f, qd_f, log tf)) the
+(:class:`ocr_nodes.core.ocp.cubic.CubicOCP`, decision vector z = (q_f, qd_f, log tf)) the
 dynamics hold by construction, so applying the optimal control for ``dt`` is evaluating the
 planned trajectory at ``t = dt`` (``CubicOCP.state_at``, clipped to the planned tf).
 
@@ -17,12 +17,12 @@ Solving, for all particles at once:
   mode starts from its lineage's last plan for that mode, or from the mode's nominal plan
   (one cold solve per mode from a reference posture, at construction). Because z is the
   final state and the duration, these are good starts from any nearby state;
-* chord tier (:class:`ocr_nodes.core.policy.ChordNewton`, the real-time path): a particle
-  whose lineage has a plan for the same mode and a Newton matrix H~ (the eigenvalue-modified
-  exact Hessian of an earlier converged plan, BFGS-updated by every later solve and carried
-  in the memory through resampling) takes chord / quasi-Newton steps z <- z - H~^-1 g(z) from
-  the shifted plan, all iterations of all particles in one call of generated C
-  (:class:`ocr_nodes.core.policy.ChordDriver`, exact gradients); it is accepted when the
+* chord tier (:class:`~ocr_nodes.core.recognition.chord.ChordNewton`, the real-time path): a
+  particle whose lineage has a plan for the same mode and a Newton matrix H~ (the
+  eigenvalue-modified exact Hessian of an earlier converged plan, BFGS-updated by every later solve
+  and carried in the memory through resampling) takes chord / quasi-Newton steps z <- z - H~^-1
+  g(z) from the shifted plan, all iterations of all particles in one call of generated C
+  (:class:`ocr_nodes.core.recognition.chord.ChordDriver`, exact gradients); it is accepted when the
   error estimates of the planned state at ``dt`` (1e-6), of z (1e-3) and of the projected
   gradient (1e-5 relative to J) are met and J is not above its value at the
   particle's own warm start (the descent test: the steps have no line search and can jump
@@ -58,8 +58,8 @@ import time
 
 import numpy as np
 
-from ocr_nodes.core.policy import (BatchGradient, ChordNewton, modified_hessian,
-                                   path_violation)
+from ocr_nodes.core.recognition.chord import (BatchGradient, ChordNewton, modified_hessian,
+                                              path_violation)
 
 
 class BatchedNewton:
@@ -242,9 +242,9 @@ class RecedingHorizonTransition:
         Convergence threshold of the fast path: change of the planned state at ``dt`` made
         by the last Newton step (inf-norm; rad, rad/s).
     chord_steps : int
-        Gradient evaluations of the chord tier (:class:`ocr_nodes.core.policy.ChordNewton`)
-        tried before the Newton iterations; 0 disables the tier (it is also off when
-        ``fast_iterations`` is 0).
+        Gradient evaluations of the chord tier
+        (:class:`~ocr_nodes.core.recognition.chord.ChordNewton`) tried before the Newton
+        iterations; 0 disables the tier (it is also off when ``fast_iterations`` is 0).
     chord_ztol : float
         Largest accepted error estimate of a chord solution (inf-norm in z).
     chord_state_tol : float

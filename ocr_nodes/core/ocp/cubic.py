@@ -57,7 +57,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.costs import cost_class, energy_term, trapezoid_weights
+from ocr_nodes.core.ocp.costs import cost_class, energy_term, trapezoid_weights
 
 DEFAULT_TF_BOUNDS = (0.05, 4.0)
 #: loose joint-angle bounds (rad) on the final posture, by number of joints: 3D arm

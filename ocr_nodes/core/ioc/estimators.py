@@ -67,7 +67,7 @@ import time
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.costs import cost_class, trapezoid_weights
+from ocr_nodes.core.ocp.costs import cost_class, trapezoid_weights
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
@@ -739,7 +739,7 @@ def canonical_cubic(fit, q_ref):
 
 
 def _dir_fun(nq):
-    from ocr_nodes.core.ik import segment_directions_2d, segment_directions_3d
+    from ocr_nodes.core.tracking.ik import segment_directions_2d, segment_directions_3d
     return segment_directions_3d if nq == 4 else segment_directions_2d
 
 
@@ -797,7 +797,7 @@ def fit_cubic_directions(t, dirs, tf, init, max_iter=30, tol=1e-9):
         The refined cubic; ``rms`` holds the RMS position misfit (m) per segment term.
 
     """
-    from ocr_nodes.core.ik import segment_directions_2d, segment_directions_3d
+    from ocr_nodes.core.tracking.ik import segment_directions_2d, segment_directions_3d
     t = np.asarray(t, dtype=float)
     nq = init.q0.shape[0]
     dfun = segment_directions_3d if nq == 4 else segment_directions_2d
@@ -900,7 +900,7 @@ class CubicIOC:
         compiled = None
         if compile_mode:
             try:
-                from ocr_nodes.core.forward import compile_function
+                from ocr_nodes.core.ocp.cubic import compile_function
             except ImportError:           # pragma: no cover - forward.py ships with core
                 compile_function = None
             if compile_function is not None:
@@ -991,7 +991,7 @@ class CubicIOC:
         """
         Gradients of the forward solver's bounds that are active on a cubic.
 
-        The forward solver (:class:`ocr_nodes.core.forward.CubicOCP`) bounds the final
+        The forward solver (:class:`ocr_nodes.core.ocp.cubic.CubicOCP`) bounds the final
         posture and joint velocities (a box on its decision vector), t_f, and the joint
         angles and velocities at the interior grid points ("loose lower and upper bounds on
         the value of state", sec. 2.1.1). A solution with an active bound is stationary only
@@ -1101,16 +1101,16 @@ class CubicIOC:
                                      'multipliers': sol[2:].tolist()})
 
     def forward_solver(self):
-        """Return the forward solver (:class:`ocr_nodes.core.forward.CubicOCP`), built once."""
+        """Return the forward solver (:class:`ocr_nodes.core.ocp.cubic.CubicOCP`), built once."""
         if getattr(self, '_ocp', None) is None:
-            from ocr_nodes.core.forward import CubicOCP
+            from ocr_nodes.core.ocp.cubic import CubicOCP
             self._ocp = CubicOCP(self.arm, self.action, M=self.n_points)
         return self._ocp
 
     def coarse_solver(self):
         """Return the 21-point forward problem of :meth:`_cold_solve` (built once)."""
         if getattr(self, '_coarse', None) is None:
-            from ocr_nodes.core.forward import CubicOCP
+            from ocr_nodes.core.ocp.cubic import CubicOCP
             fine = self.forward_solver()
             self._coarse = (fine if self.n_points <= 21 else
                             CubicOCP(self.arm, self.action, M=21, tf_bounds=fine.tf_bounds))
@@ -1143,7 +1143,7 @@ class CubicIOC:
                                [math.log(tf)]])
 
     def _from_solver_z(self, q0, qd0, zs):
-        from ocr_nodes.core.forward import cubic_coefficients
+        from ocr_nodes.core.ocp.cubic import cubic_coefficients
         _, v0, b2, b3, tf = cubic_coefficients(np.concatenate([q0, qd0]), zs, self.arm.nq)
         return np.concatenate([b2, b3, [float(tf)]])
 

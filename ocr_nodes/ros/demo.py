@@ -7,7 +7,7 @@ rate with ``bag_player``, shows the posterior of each mode live in the terminal,
 ``fit_cost_weights`` on the first segment, prints the weights, writes PNG plots and a JSON
 summary to ``out/`` and shuts everything down.
 
-    python -m ocr_nodes.demo [--bag bags/demo_reach_7hz] [--particles 200] [--out out]
+    python -m ocr_nodes.ros.demo [--bag bags/demo_reach_7hz] [--particles 200] [--out out]
 """
 import argparse
 import json
@@ -19,8 +19,7 @@ import sys
 import time
 
 import numpy as np
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from ocr_nodes.core.files.resources import shipped_file, SOURCE_ROOT
 
 
 def script(name):
@@ -35,10 +34,10 @@ def script(name):
 def parse_args(argv):
     """Parse the demo's options."""
     p = argparse.ArgumentParser(prog='ocr-demo', description=__doc__.strip().splitlines()[0])
-    p.add_argument('--bag', default=str(ROOT / 'bags' / 'demo_reach_7hz'))
+    p.add_argument('--bag', default=shipped_file('bags', 'demo_reach_7hz'))
     p.add_argument('--particles', type=int, default=200)
     p.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
-    p.add_argument('--out', default=str(ROOT / 'out'))
+    p.add_argument('--out', default=str(SOURCE_ROOT / 'out'))
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS domain (default: derived from the process id)')
     p.add_argument('--no-live', action='store_true', help='no live terminal bars')
@@ -99,13 +98,13 @@ def segments(times, labels):
 
 def run(args):
     """Run the demo; return the process exit code."""
-    import rclpy
     from ocr_msgs.msg import ModeLabel, ModePosterior
     from ocr_msgs.srv import FitCostWeights
+    import rclpy
     from sensor_msgs.msg import JointState
 
-    from ocr_nodes.core import bagio
-    from ocr_nodes.core.primitives import default_library_path, load_library
+    from ocr_nodes.core.files import bags
+    from ocr_nodes.core.recognition.primitives import default_library_path, load_library
 
     bag = pathlib.Path(args.bag).resolve()
     if not bag.exists():
@@ -114,8 +113,8 @@ def run(args):
     out = pathlib.Path(args.out)
     (out / 'logs').mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
-    track = bagio.read_skeleton_bag(bag)
-    label_t, labels = bagio.read_labels(bag)
+    track = bags.read_skeleton_bag(bag)
+    label_t, labels = bags.read_labels(bag)
     library = load_library(default_library_path())
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1',
                ROS_DOMAIN_ID=str(args.domain_id if args.domain_id is not None
@@ -134,7 +133,7 @@ def run(args):
     node.create_subscription(ModePosterior, 'mode_posterior', posts.append, 5000)
     node.create_subscription(ModeLabel, '/skeleton/ground_truth', truth.append, 5000)
     body = track.body_id
-    from ocr_nodes.skeleton_ingest_node import topic_safe
+    from ocr_nodes.ros.skeleton_ingest_node import topic_safe
     ns = f'humans/bodies/{topic_safe(body)}'
     node.create_subscription(JointState, f'{ns}/joint_states', ingest_js.append, 5000)
     node.create_subscription(JointState, f'{ns}/estimated_joint_states', est_js.append, 5000)
@@ -220,7 +219,7 @@ def run(args):
 
 def recognition_summary(posts, track, label_t, labels, library):
     """Frame accuracy of the received posteriors against the bag's ground truth."""
-    from ocr_nodes.conversions import stamp_to_seconds
+    from ocr_nodes.ros.conversions import stamp_to_seconds
     names = list(library.mode_names)
     stamp_of = {round(float(s), 6): k for k, s in enumerate(track.stamps)}
     pred = np.full(len(track), -1)
@@ -253,7 +252,7 @@ def fit_summary(res, mode, s0, s1, prim):
 
 
 def main(argv=None):
-    """Entry point: ``python -m ocr_nodes.demo``."""
+    """Entry point: ``python -m ocr_nodes.ros.demo``."""
     return run(parse_args(sys.argv[1:] if argv is None else argv))
 
 

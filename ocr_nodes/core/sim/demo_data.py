@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from ocr_nodes.core.anthropometrics import arm_params
+from ocr_nodes.core.model.anthropometrics import arm_params
 
 JOINT_NAMES = ('r_shoulder', 'r_elbow', 'r_wrist', 'r_hand', 'l_shoulder', 'neck', 'torso')
 #: biacromial (shoulder) width as a fraction of body height
@@ -196,8 +196,8 @@ def simulate_person(library, person, rng, ocp=None):
 
     """
     if ocp is None:
-        from ocr_nodes.core.arm3d import Arm3D
-        from ocr_nodes.core.forward import CubicOCP
+        from ocr_nodes.core.model.arm3d import Arm3D
+        from ocr_nodes.core.ocp.cubic import CubicOCP
         ocp = CubicOCP(Arm3D(arm_params(person.height_m, person.mass_kg)),
                        action=library.primitives[0].action, M=int(person.horizon_points))
     switch_times, switch_modes = mode_schedule(library.n_modes, person.duration_s,
@@ -437,7 +437,7 @@ def write_stream_bag(path, stream, storage='sqlite3', body_id='0'):
         Body id of the messages.
 
     """
-    from ocr_nodes.core.bagio import write_skeleton_bag
+    from ocr_nodes.core.files.bags import write_skeleton_bag
     write_skeleton_bag(str(path), stream.times, stream.joints, body_id=body_id,
                        frame_id='world', topic='/skeleton', storage=storage,
                        labels=list(stream.labels))

@@ -222,7 +222,7 @@ def track_joints(track):
     Parameters
     ----------
     track : SkeletonTrack
-        Track from :func:`ocr_nodes.core.bagio.read_skeleton_bag`.
+        Track from :func:`ocr_nodes.core.files.bags.read_skeleton_bag`.
 
     Returns
     -------

@@ -26,6 +26,7 @@ import math
 import os
 
 import numpy as np
+from ocr_nodes.core.files.resources import shipped_file
 import yaml
 
 ACTIONS = ('reach', 'punch')
@@ -235,16 +236,7 @@ def default_library_path():
 
     Looks next to the source tree first, then in the installed share directory.
     """
-    here = os.path.dirname(os.path.abspath(__file__))
-    candidate = os.path.normpath(os.path.join(here, '..', '..', 'config', 'primitives.yaml'))
-    if os.path.isfile(candidate):
-        return candidate
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        return os.path.join(get_package_share_directory('ocr_nodes'), 'config',
-                            'primitives.yaml')
-    except Exception:  # noqa: B902 - any lookup failure means "not installed"
-        return candidate
+    return shipped_file('config', 'primitives.yaml')
 
 
 def load_library(path=None):

@@ -2,12 +2,14 @@
 Online recognition of cost-function primitives from the hand trajectory, thesis ch. 4.
 
 :class:`Recognizer` runs the IMM-style auxiliary particle filter of sec. 4.2
-(:mod:`ocr_nodes.core.filter`) on the hybrid model of eqs. (4.5)-(4.7):
+(:mod:`ocr_nodes.core.recognition.filter`) on the hybrid model of eqs. (4.5)-(4.7):
 
-* modes: the primitives of a :class:`~ocr_nodes.core.primitives.PrimitiveLibrary`, switching
-  by the Markov chain of eq. (4.2);
+* modes: the primitives of a
+  :class:`~ocr_nodes.core.recognition.primitives.PrimitiveLibrary`, switching by the Markov
+  chain of eq. (4.2);
 * state x = (q, qd) of the arm of appendix A (or B), evolving by the receding-horizon
-  transition x_k+1 = F(x_k, m_k+1) of eq. (4.4) (:mod:`ocr_nodes.core.transition`) plus
+  transition x_k+1 = F(x_k, m_k+1) of eq. (4.4)
+  (:mod:`ocr_nodes.core.recognition.transition`) plus
   Gaussian noise Sigma_w (eq. (4.6)); Sigma_w = diag(sigma_q^2, sigma_qd^2) * dt, i.e. the
   configured standard deviations are per square root of a second;
 * observation y = g(x) + n, eq. (4.1): g is the forward kinematics e(q) of eq. (A.5), the
@@ -26,9 +28,10 @@ import time
 
 import numpy as np
 
-from ocr_nodes.core.anthropometrics import arm_params
-from ocr_nodes.core.filter import FilterConfig, IMMAuxiliaryParticleFilter, ObservationNoise
-from ocr_nodes.core.transition import RecedingHorizonTransition
+from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.recognition.filter import (FilterConfig, IMMAuxiliaryParticleFilter,
+                                               ObservationNoise)
+from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
 
 #: hanging arm, elbow slightly flexed: the posture the nominal plans start from
 REST_Q_3D = (0.0, 0.0, 0.5 * math.pi, 0.1)
@@ -100,9 +103,9 @@ class RecognizerConfig:
         Newton systems well conditioned there.
     fast_iterations : int
         Batched Newton iterations per step before the exact per-particle fallback
-        (:mod:`ocr_nodes.core.transition`; the Newton tier runs only for the particles the
-        chord tier did not accept). 20 rather than 8: at 7 Hz, 1000 particles, the exact
-        share drops from 4.3 % to 0.1 % of the solves and the median step from 229 to
+        (:mod:`ocr_nodes.core.recognition.transition`; the Newton tier runs only for the
+        particles the chord tier did not accept). 20 rather than 8: at 7 Hz, 1000 particles,
+        the exact share drops from 4.3 % to 0.1 % of the solves and the median step from 229 to
         155 ms (``ocr bench recognizer``); 0 = every solve exact.
     chord_steps : int
         Quasi-Newton (chord) steps of the fastest tier of the transition (default 16); 0
@@ -171,7 +174,7 @@ class StepResult:
         jumped).
     exact_fallback_share : float
         Share of the receding-horizon solves of this step that the fast tiers (chord and
-        Newton, :mod:`ocr_nodes.core.transition`) did not accept and the exact solver
+        Newton, :mod:`ocr_nodes.core.recognition.transition`) did not accept and the exact solver
         (``CubicOCP.solve_batch``) had to do (0..1).
     state_estimate : numpy.ndarray, shape (2 nq,)
         State estimate, eq. (4.10) (joint angles and velocities).
@@ -380,9 +383,9 @@ class ArmSwitchingModel:
 def _build_arm(library, height_m, mass_kg):
     params = arm_params(height_m, mass_kg)
     if library.arm == '3d':
-        from ocr_nodes.core.arm3d import Arm3D
+        from ocr_nodes.core.model.arm3d import Arm3D
         return Arm3D(params)
-    from ocr_nodes.core.arm2d import Arm2D
+    from ocr_nodes.core.model.arm2d import Arm2D
     return Arm2D(params)
 
 
@@ -410,7 +413,7 @@ def build_ocps(arm, library, horizon_points=DEFAULT_HORIZON_POINTS, tf_min_s=0.1
         action -> CubicOCP.
 
     """
-    from ocr_nodes.core.forward import CubicOCP
+    from ocr_nodes.core.ocp.cubic import CubicOCP
     return {action: CubicOCP(arm, action=action, M=int(horizon_points),
                              tf_bounds=(float(tf_min_s), float(tf_max_s)),
                              quadrature=quadrature)

@@ -13,7 +13,7 @@ import importlib
 import sys
 import time
 
-from ocr_nodes.core import bagio
+from ocr_nodes.core.files import bags
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -75,16 +75,16 @@ class BagPlayer(Node):
     def __init__(self, args):
         super().__init__('bag_player')
         self.args = args
-        topics = bagio.bag_topics(args.bag)
+        topics = bags.bag_topics(args.bag)
         if args.topics:
             missing = sorted(set(args.topics) - set(topics))
             if missing:
-                raise bagio.BagError(f'topics {missing} not in bag (has {sorted(topics)})')
+                raise bags.BagError(f'topics {missing} not in bag (has {sorted(topics)})')
             topics = {t: topics[t] for t in args.topics}
         unknown = sorted(t for t in args.wait_for_subscribers if t is not None and t not in topics)
         if unknown:
-            raise bagio.BagError(f'--wait-for-subscribers: topic(s) {", ".join(unknown)} are not '
-                                 f'in the bag')
+            raise bags.BagError(f'--wait-for-subscribers: topic(s) {", ".join(unknown)} are not '
+                                f'in the bag')
         remap = dict(r.split(':=', 1) for r in args.remap)
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.pubs = {t: self.create_publisher(message_class(ty), remap.get(t, t), qos)
@@ -105,7 +105,7 @@ class BagPlayer(Node):
     def play_once(self):
         """Publish the whole bag once at the recorded rate; return messages published."""
         t_wall0, t_bag0, count = None, None, 0
-        for topic, _, ns, raw in bagio.iter_messages(self.args.bag, list(self.pubs)):
+        for topic, _, ns, raw in bags.iter_messages(self.args.bag, list(self.pubs)):
             if t_wall0 is None:
                 t_wall0, t_bag0 = time.monotonic(), ns
             due = t_wall0 + (ns - t_bag0) * 1e-9 / self.args.rate
@@ -137,7 +137,7 @@ def main(argv=None):
             if not args.loop or not rclpy.ok():
                 break
         time.sleep(0.5)   # let the last reliable messages drain before the node goes
-    except bagio.BagError as exc:
+    except bags.BagError as exc:
         print(f'bag_player: {exc}', file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -3,7 +3,7 @@ Real-time receding-horizon solves: chord-Newton steps with an inherited Hessian.
 
 The receding-horizon problem of eq. (4.3) is time-invariant, so each mode has a stationary
 policy u = pi_m(x): the solution z*(x0) of the cubic problem of sec. 2.1.1 (decision vector
-z = (q_f, qd_f, log tf), :class:`ocr_nodes.core.forward.CubicOCP`) depends smoothly on the
+z = (q_f, qd_f, log tf), :class:`ocr_nodes.core.ocp.cubic.CubicOCP`) depends smoothly on the
 start state. Between two observations a particle moves by the planned state at ``dt`` plus
 the process noise of eq. (4.6); its previous plan shifted by ``dt`` (``CubicOCP.shift``) is
 the optimal plan of the noise-free part, so the new solution is a small correction of it.
@@ -41,8 +41,8 @@ import ctypes
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.forward import compile_fast, compile_fast_source
-from ocr_nodes.core.lagrangian import cholesky_solve
+from ocr_nodes.core.model.lagrangian import cholesky_solve
+from ocr_nodes.core.ocp.cubic import compile_fast, compile_fast_source
 
 
 def path_violation(ocp, z, x0):

@@ -15,9 +15,7 @@ import json
 import os
 
 import numpy as np
-
-_PACKAGE_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(
-    os.path.abspath(__file__)))), 'config')
+from ocr_nodes.core.files.resources import shipped_candidates
 
 
 class ClusterMapError(ValueError):
@@ -45,13 +43,7 @@ def map_paths(action):
     env = os.environ.get('OCR_CLUSTER_MAP_DIR')
     if env:
         paths.append(os.path.join(env, name))
-    paths.append(os.path.join(_PACKAGE_CONFIG, name))
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        paths.append(os.path.join(get_package_share_directory('ocr_nodes'), 'config', name))
-    except Exception:  # ament index not available or package not installed
-        pass
-    return paths
+    return paths + shipped_candidates('config', name)
 
 
 @functools.lru_cache(maxsize=16)

@@ -6,10 +6,11 @@ The data path of thesis sec. 3.2 for a skeleton stream:
 1. segment: frames whose bag time lies in [start, end] (both 0 = the whole track); the
    segment bounds give t_f (t_f = end - start when they are given, else first to last
    frame); the time axis is the header stamps when they are usable, else the bag times;
-2. body frame at the shoulder (x forward, y left, z up; :mod:`ocr_nodes.core.bodyframe`);
-3. joint angles by closed-form inverse kinematics (:mod:`ocr_nodes.core.ik`): the 3D arm of
-   appendix A for reaching, the planar arm of appendix B for punching (eq. (3.12));
-4. smoothing and differentiation (:mod:`ocr_nodes.core.smoothing`) evaluated on the
+2. body frame at the shoulder (x forward, y left, z up;
+   :mod:`ocr_nodes.core.tracking.bodyframe`);
+3. joint angles by closed-form inverse kinematics (:mod:`ocr_nodes.core.tracking.ik`): the
+   3D arm of appendix A for reaching, the planar arm of appendix B for punching (eq. (3.12));
+4. smoothing and differentiation (:mod:`ocr_nodes.core.tracking.smoothing`) evaluated on the
    M-point grid of eq. (3.1), torques by inverse dynamics (eq. (A.17) / (B.3));
 5. estimation (:mod:`ocr_nodes.core.ioc`): ``method='cubic'`` (default) projects the
    segment onto the forward solver's cubic family and solves its stationarity conditions;
@@ -29,11 +30,11 @@ import time
 import numpy as np
 
 from ocr_nodes.core.blas import single_thread
-from ocr_nodes.core.bodyframe import arm_points
-from ocr_nodes.core.ik import arm_angles
-from ocr_nodes.core.ioc import (canonical_cubic, CubicIOC, DEFAULT_METHOD, fit_cubic,
-                                fit_cubic_directions, KKTIOC, METHODS)
-from ocr_nodes.core.smoothing import smooth
+from ocr_nodes.core.ioc.estimators import (canonical_cubic, CubicIOC, DEFAULT_METHOD, fit_cubic,
+                                           fit_cubic_directions, KKTIOC, METHODS)
+from ocr_nodes.core.tracking.bodyframe import arm_points
+from ocr_nodes.core.tracking.ik import arm_angles
+from ocr_nodes.core.tracking.smoothing import smooth
 
 ACTIONS = ('reach', 'punch')
 #: fewest frames a segment may have (a cubic per joint has 4 coefficients)
@@ -64,7 +65,7 @@ class FitResult:
     condition_number : float
         Of the column-normalised reduced weight system.
     wp_identifiable, wv_identifiable : bool
-        Identifiability flags (:func:`ocr_nodes.core.ioc.diagnostics`).
+        Identifiability flags (:func:`ocr_nodes.core.ioc.estimators.diagnostics`).
     cluster : int or None
         Cluster of the estimate on the shipped map (None without a map).
     tf : float
@@ -160,13 +161,13 @@ class FitResult:
 
 @functools.lru_cache(maxsize=16)
 def _models(action, height, mass, n_points):
-    from ocr_nodes.core.anthropometrics import arm_params
+    from ocr_nodes.core.model.anthropometrics import arm_params
     params = arm_params(height, mass)
     if action == 'reach':
-        from ocr_nodes.core.arm3d import Arm3D
+        from ocr_nodes.core.model.arm3d import Arm3D
         arm = Arm3D(params)
     else:
-        from ocr_nodes.core.arm2d import Arm2D
+        from ocr_nodes.core.model.arm2d import Arm2D
         arm = Arm2D(params)
     return arm, CubicIOC(arm, action, n_points), KKTIOC(arm, action, n_points)
 
@@ -197,7 +198,7 @@ def models(action, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, n_points=N_POINTS):
 
 def _lookup_cluster(action, log_wp, log_wv):
     try:
-        from ocr_nodes.core.clusters import lookup_cluster
+        from ocr_nodes.core.ocp.clusters import lookup_cluster
     except ImportError:
         return None
     try:
@@ -232,7 +233,7 @@ def segment_angles(track, action, start=0.0, end=0.0, side='r', up=(0.0, 0.0, 1.
     Parameters
     ----------
     track : SkeletonTrack
-        Track read by :func:`ocr_nodes.core.bagio.read_skeleton_bag`.
+        Track read by :func:`ocr_nodes.core.files.bags.read_skeleton_bag`.
     action : {'reach', 'punch'}
         3D arm (reach) or planar arm (punch).
     start, end : float
@@ -339,7 +340,7 @@ def direction_observations(t, q, action, points=None, arm=None):
         ``(unit vectors (T, d), length (m), 'upper' | 'fore')``.
 
     """
-    from ocr_nodes.core.ik import segment_directions_2d, segment_directions_3d
+    from ocr_nodes.core.tracking.ik import segment_directions_2d, segment_directions_3d
     if points is None:
         fun = segment_directions_3d if action == 'reach' else segment_directions_2d
         n_u, n_f, _, _ = fun(q)
@@ -387,14 +388,14 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
     n_points : int
         Grid size M.
     smoothing : {'gcv', 'noise'} or float
-        Smoothing parameter rule (:func:`ocr_nodes.core.smoothing.smooth`).
+        Smoothing parameter rule (:func:`ocr_nodes.core.tracking.smoothing.smooth`).
     noise_std : float, optional
         Joint-angle noise level (rad) for ``smoothing='noise'``.
     points : dict, optional
         Body-frame arm points of the frames (direction observations for the cubic fits);
         without them the directions are computed from ``q``.
     ml_options : dict, optional
-        Keyword arguments of :meth:`ocr_nodes.core.ioc.CubicIOC.refine`. By default
+        Keyword arguments of :meth:`ocr_nodes.core.ioc.estimators.CubicIOC.refine`. By default
         ``global_check`` is on for the punch (its terminal joint velocities sit at their
         bounds, on either side, so its forward problem has competing local optima: Table 3.6's
         (10^4, 10^3) is fitted on the wrong branch without the check) and off for the reach
@@ -406,7 +407,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
         With ``fit_ms`` covering this step only.
 
     """
-    from ocr_nodes.core.ioc import ml_diagnostics, _make_estimate
+    from ocr_nodes.core.ioc.estimators import _make_estimate, ml_diagnostics
     t_start = time.perf_counter()
     if method not in METHODS:
         raise FitError(f'unknown method {method!r}; expected one of {list(METHODS)}')
@@ -447,7 +448,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
             weights = (np.sin(q[:, 3]) ** 2 + 1e-3) if arm.nq == 4 else None
             init = fit_cubic(t, q, tf=tf, weights=weights)
             dirs = direction_observations(t, q, action, points=points, arm=arm)
-            from ocr_nodes.core.ik import Q_REF_2D, Q_REF_3D
+            from ocr_nodes.core.tracking.ik import Q_REF_2D, Q_REF_3D
             cfit = canonical_cubic(fit_cubic_directions(t, dirs, tf, init),
                                    Q_REF_3D if arm.nq == 4 else Q_REF_2D)
             est = cubic.estimate(cfit, target)
@@ -507,7 +508,7 @@ def fit_track(track, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, s
     Parameters
     ----------
     track : SkeletonTrack
-        From :func:`ocr_nodes.core.bagio.read_skeleton_bag` (joints r_shoulder, r_elbow,
+        From :func:`ocr_nodes.core.files.bags.read_skeleton_bag` (joints r_shoulder, r_elbow,
         r_hand or r_wrist; l_shoulder/neck/torso for the heading).
     action : {'reach', 'punch'}
         Reach (3D arm, eq. (3.11)) or punch (planar arm, eq. (3.12)).
@@ -536,7 +537,7 @@ def fit_track(track, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, s
     max_missing : float
         Largest share of frames allowed to miss an arm joint.
     ml_options : dict, optional
-        Options of the 'ml' refinement (:meth:`ocr_nodes.core.ioc.CubicIOC.refine`).
+        Options of the 'ml' refinement (:meth:`ocr_nodes.core.ioc.estimators.CubicIOC.refine`).
 
     Returns
     -------

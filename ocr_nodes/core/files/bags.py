@@ -14,6 +14,7 @@ import pathlib
 import sys
 
 import numpy as np
+from ocr_nodes.core.files.resources import SOURCE_ROOT
 
 SKELETON_TYPE = 'ocr_msgs/msg/Skeleton3D'
 LABEL_TYPE = 'ocr_msgs/msg/ModeLabel'
@@ -85,8 +86,7 @@ def msg_definition_dir():
     prefix of ``AMENT_PREFIX_PATH`` and the running interpreter's prefix
     (``share/ocr_msgs/msg``).
     """
-    here = pathlib.Path(__file__).resolve().parents[2] / 'msg_defs' / 'msg'
-    candidates = [here]
+    candidates = [SOURCE_ROOT / 'msg_defs' / 'msg']
     prefixes = os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) + [sys.prefix]
     candidates += [pathlib.Path(p) / 'share' / 'ocr_msgs' / 'msg' for p in prefixes if p]
     for c in candidates:

@@ -253,7 +253,7 @@ def arm_angles(points, action, **kwargs):
     ----------
     points : dict
         'shoulder', 'elbow', 'hand' (and optionally 'wrist') -> (T, 3) body-frame points
-        (:func:`ocr_nodes.core.bodyframe.arm_points`). Where the hand is missing the wrist
+        (:func:`ocr_nodes.core.tracking.bodyframe.arm_points`). Where the hand is missing the wrist
         gives the forearm direction.
     action : {'reach', 'punch'}
         Selects :func:`ik_arm3d` or :func:`ik_arm2d`.

@@ -3,7 +3,7 @@ Skeleton ingest node: 3D skeleton tracks in, arm joint states and hand positions
 
 Subscribes ``skeleton`` (ocr_msgs/Skeleton3D, sensor-data QoS) and, when ``marker_topic``
 is set, an Azure-Kinect style ``visualization_msgs/MarkerArray`` of skeleton joints. Every
-frame is validated (:class:`ocr_nodes.core.skeleton.FrameGate`), put into the body frame
+frame is validated (:class:`ocr_nodes.core.tracking.skeleton.FrameGate`), put into the body frame
 (x forward, y left, z up, origin at the shoulder; thesis sec. 3.2) and converted by
 inverse kinematics to the 4 joint angles of the 3D arm (appendix A). For each body it
 publishes
@@ -23,11 +23,11 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from ocr_msgs.msg import Skeleton3D
-from ocr_nodes import conversions
-from ocr_nodes.core.ingest import arm_joint_names, ArmIngest
-from ocr_nodes.core.skeleton import FrameGate, GateConfig, group_markers, parse_joint_map
-from ocr_nodes.params import declare
-from ocr_nodes.runner import spin
+from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest
+from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig, group_markers, parse_joint_map
+from ocr_nodes.ros import conversions
+from ocr_nodes.ros.params import declare
+from ocr_nodes.ros.runner import spin
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState

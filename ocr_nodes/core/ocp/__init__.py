@@ -1,0 +1,1 @@
+"""Forward optimal control (thesis ch. 2): costs, the cubic problem, its solvers, sweeps."""

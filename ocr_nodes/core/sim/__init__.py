@@ -1,0 +1,1 @@
+"""Simulated people and trackers (demo bags, synthetic tracks) and the switch oracle."""
