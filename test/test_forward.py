@@ -8,7 +8,9 @@ from ocr_nodes.core.model.arm2d import Arm2D
 from ocr_nodes.core.model.arm3d import Arm3D
 from ocr_nodes.core.ocp.clusters import lookup_cluster
 from ocr_nodes.core.ocp.costs import energy_term, PunchCost, ReachCost, trapezoid_weights
-from ocr_nodes.core.ocp.cubic import CubicOCP, TrapezoidalOCP
+from ocr_nodes.core.ocp.cubic import CubicOCP
+from ocr_nodes.core.ocp.starts import initial_guesses
+from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
 import pytest
 
 HANG_3D = np.array([0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -123,7 +125,7 @@ def test_compiled_derivatives_match_the_virtual_machine(reach_ocp):
         pytest.skip('no C compiler: the virtual-machine path is the only one')
     vm = CubicOCP(reach_ocp.arm, action='reach', use_compiler=False)
     rng = np.random.default_rng(3)
-    z = reach_ocp.initial_guesses(HANG_3D, REACH_TARGET)[0] + 0.1 * rng.standard_normal(9)
+    z = initial_guesses(reach_ocp, HANG_3D, REACH_TARGET)[0] + 0.1 * rng.standard_normal(9)
     x0 = HANG_3D + 0.1 * rng.standard_normal(8)
     a = reach_ocp.derivatives(z, x0, REACH_TARGET, 1e3, 10.0)
     b = vm.derivatives(z, x0, REACH_TARGET, 1e3, 10.0)

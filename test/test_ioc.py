@@ -12,12 +12,15 @@ import pathlib
 import numpy as np
 from ocr_nodes.commands.report_ioc import skeleton_track
 from ocr_nodes.core.files.bags import SkeletonTrack, write_skeleton_bag
-from ocr_nodes.core.ioc.estimators import CubicFit, diagnostics, KKTIOC, nnls_small
+from ocr_nodes.core.ioc.cubic_fit import CubicFit
+from ocr_nodes.core.ioc.diagnostics import diagnostics, nnls_small
 from ocr_nodes.core.ioc.fit import fit_angles, fit_track, FitError, models
+from ocr_nodes.core.ioc.kkt import KKTIOC
 from ocr_nodes.core.model.anthropometrics import arm_params
 from ocr_nodes.core.model.pinocchio_reference import build_model_2d, build_model_3d
-from ocr_nodes.core.ocp.cubic import cubic_coefficients, CubicOCP, TrapezoidalOCP
+from ocr_nodes.core.ocp.cubic import cubic_coefficients, CubicOCP
 from ocr_nodes.core.ocp.sweep import default_problem
+from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
 import pinocchio as pin
 import pytest
 from scipy.optimize import lsq_linear, nnls

@@ -9,8 +9,8 @@ path-bound check against the per-particle one, and the fast filter against the e
 import math
 
 import numpy as np
-from ocr_nodes.core.recognition.chord import BatchGradient, ChordNewton, modified_hessian
 from ocr_nodes.core.recognition.primitives import load_library
+from ocr_nodes.core.recognition.tiers.chord import BatchGradient, ChordNewton, modified_hessian
 import pytest
 
 REST = np.r_[0.0, 0.0, 0.5 * math.pi, 0.1, 0.0, 0.0, 0.0, 0.0]
@@ -128,7 +128,7 @@ def test_vectorised_path_check_equals_the_per_particle_one(parts):
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(transition.newton['reach'].path_violation(z, x), a)
     # the compiled check (PathCheck, used when a C compiler is there) against the numpy one
-    from ocr_nodes.core.recognition.chord import path_violation_numpy
+    from ocr_nodes.core.ocp.path_bounds import path_violation_numpy
     assert getattr(ocp, '_ocr_path_check').compiled
     np.testing.assert_allclose(a, path_violation_numpy(ocp, z, x), rtol=1e-12, atol=1e-12)
 

@@ -69,7 +69,7 @@ def test_trajectory_features_closed_form():
     s = (t / 0.8) ** 2
     record = {'t': t.tolist(), 'hand': (start + np.outer(0.5 * s, target - start)).tolist(),
               'tf': 0.8}
-    feats = sweep.trajectory_features(record, start, target, n_samples=5, duration_weight=2.0)
+    feats = clusters.trajectory_features(record, start, target, n_samples=5, duration_weight=2.0)
     tau = np.linspace(0.0, 1.0, 5)
     unit = (target - start) / np.linalg.norm(target - start)
     expected = np.outer(0.5 * tau ** 2, unit)
@@ -91,7 +91,7 @@ def test_tiny_sweep_solves_and_is_physical(tiny_run):
     assert all(r['success'] for r in run.records), [r['message'] for r in run.records]
     target = np.array(spec.target)
     for rec, cell in zip(run.records, spec.cells()):
-        start_hand = sweep.start_hand_position('reach', cell.height, cell.mass, spec.start)
+        start_hand = clusters.start_hand_position('reach', cell.height, cell.mass, spec.start)
         hand = np.array(rec['hand'])
         np.testing.assert_allclose(hand[0], start_hand, atol=1e-6)
         scaled_error = np.linalg.norm(hand[-1] - target) / np.linalg.norm(target - start_hand)
@@ -131,7 +131,7 @@ def test_resume_skips_done_cells(tiny_run, tmp_path):
 
 def test_cluster_labels_shape_and_subject_invariance(tiny_run, tmp_path):
     spec, _, run = tiny_run
-    clustering = sweep.cluster_sweep(run, spec, k=2, k_max=4)
+    clustering = clusters.cluster_sweep(run, spec, k=2, k_max=4)
     assert clustering.labels.shape == (2, 2, 2)
     assert set(np.unique(clustering.labels)) == {0, 1}
     # same weights, different subject: same cluster (thesis sec. 2.2.3)
@@ -143,16 +143,16 @@ def test_cluster_labels_shape_and_subject_invariance(tiny_run, tmp_path):
     curve = clustering.variance_curve
     assert curve[0] == pytest.approx(1.0)
     assert all(b <= a + 1e-12 for a, b in zip(curve, curve[1:]))
-    cmap = sweep.cluster_map(spec, clustering)
+    cmap = clusters.cluster_map(spec, clustering)
     assert np.array(cmap['labels']).shape == (len(TINY_WP), len(TINY_WV))
     for key in ('action', 'log_wp', 'log_wv', 'labels', 'k', 'subject', 'target', 'start',
                 'features'):
         assert key in cmap
     path = tmp_path / 'map.json'
-    sweep.write_cluster_map(path, cmap)
+    clusters.write_cluster_map(path, cmap)
     assert json.loads(path.read_text())['labels'] == cmap['labels']
     png = tmp_path / 'map.png'
-    sweep.plot_cluster_map(cmap, png, records=run.records[:4])
+    clusters.plot_cluster_map(cmap, png, records=run.records[:4])
     assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
 
 

@@ -47,8 +47,9 @@ def run_benchmark(args):
 
     from ocr_nodes.commands.report_ioc import MAP_SUBJECT, simulate, skeleton_track
     from ocr_nodes.core.blas import single_thread
-    from ocr_nodes.core.ioc.estimators import KKTIOC, nnls_small
+    from ocr_nodes.core.ioc.diagnostics import nnls_small
     from ocr_nodes.core.ioc.fit import fit_track, models, segment_angles
+    from ocr_nodes.core.ioc.kkt import KKTIOC
     from ocr_nodes.core.tracking.bodyframe import arm_points
     from ocr_nodes.core.tracking.smoothing import smooth
 

@@ -331,7 +331,8 @@ def transcription_study(out):
     """Compare the cubic solution with IPOPT on the full transcription (2.3)-(2.4)."""
     from ocr_nodes.core.model.anthropometrics import arm_params
     from ocr_nodes.core.model.arm3d import Arm3D
-    from ocr_nodes.core.ocp.cubic import CubicOCP, TrapezoidalOCP
+    from ocr_nodes.core.ocp.cubic import CubicOCP
+    from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
 
     arm = Arm3D(arm_params(*REACH_SUBJECTS[0]))
     x0 = np.array(REACH_START)

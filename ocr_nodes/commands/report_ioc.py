@@ -94,7 +94,7 @@ def simulate(action, log_wp, log_wv, height, mass):
         (ForwardSolution, CubicFit, target (3,) in the body frame, arm).
 
     """
-    from ocr_nodes.core.ioc.estimators import CubicFit
+    from ocr_nodes.core.ioc.cubic_fit import CubicFit
     from ocr_nodes.core.ocp.cubic import cubic_coefficients
     from ocr_nodes.core.ocp.sweep import default_problem
     arm, ocp = solver_for(action, height, mass)
@@ -197,8 +197,8 @@ def table_section(action, methods, rate):
 def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
     """KKT on cubic vs trapezoidal data, and the sensitivity to the segment end."""
     from ocr_nodes.core.ioc.fit import fit_track, models
-    from ocr_nodes.core.ocp.cubic import TrapezoidalOCP
     from ocr_nodes.core.ocp.sweep import default_problem
+    from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
     height, mass = MAP_SUBJECT['reach']
     arm, _, kkt = models('reach', height, mass)
     x0 = np.asarray(default_problem('reach')[0], dtype=float)

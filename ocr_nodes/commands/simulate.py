@@ -185,7 +185,8 @@ def run(args):
     """Solve, print and optionally record the motion; returns the exit code."""
     from ocr_nodes.core.model.anthropometrics import arm_params
     from ocr_nodes.core.ocp.clusters import ClusterMapError, lookup_cluster
-    from ocr_nodes.core.ocp.cubic import CubicOCP, DEFAULT_TF_BOUNDS, TrapezoidalOCP
+    from ocr_nodes.core.ocp.cubic import CubicOCP, DEFAULT_TF_BOUNDS
+    from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
 
     try:
         height, mass, start, target, log_wp, log_wv = _problem(args)

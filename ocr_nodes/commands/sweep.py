@@ -85,7 +85,7 @@ def _command_line(args, log_wp, log_wv):
 
 def run(args):
     """Run the sweep, cluster it and write the map (and plot); returns the exit code."""
-    from ocr_nodes.core.ocp import sweep
+    from ocr_nodes.core.ocp import clusters, sweep
 
     defaults = DEFAULTS[args.action]
     log_wp = sweep.grid_axis(*(args.log_wp or defaults['log_wp']))
@@ -105,9 +105,9 @@ def run(args):
     k_arg = args.k or defaults['k']
     k_fixed = None if k_arg == 'auto' else int(k_arg)
     try:
-        clustering = sweep.cluster_sweep(result, spec, k=k_fixed, k_max=args.k_max,
-                                         n_samples=args.samples,
-                                         duration_weight=args.duration_weight)
+        clustering = clusters.cluster_sweep(result, spec, k=k_fixed, k_max=args.k_max,
+                                            n_samples=args.samples,
+                                            duration_weight=args.duration_weight)
     except ValueError as exc:
         print(f'ocr sweep: cannot cluster: {exc} (cache kept in {cache})', file=sys.stderr)
         return 1
@@ -132,18 +132,18 @@ def run(args):
         'subject_agreement': clustering.subject_agreement,
         'cache': cache,
     }
-    cmap = sweep.cluster_map(spec, clustering, n_samples=args.samples,
-                             duration_weight=args.duration_weight,
-                             extra={'sweep': {k: summary[k] for k in (
-                                 'cells', 'subjects', 'failed', 'solve_ms_median',
-                                 'solver_cpu_s', 'passes_run')},
-                                    'command': _command_line(args, log_wp, log_wv)})
+    cmap = clusters.cluster_map(spec, clustering, n_samples=args.samples,
+                                duration_weight=args.duration_weight,
+                                extra={'sweep': {k: summary[k] for k in (
+                                    'cells', 'subjects', 'failed', 'solve_ms_median',
+                                    'solver_cpu_s', 'passes_run')},
+                                       'command': _command_line(args, log_wp, log_wv)})
     map_path = args.map or os.path.join(args.out, f'cluster_map_{args.action}.json')
-    sweep.write_cluster_map(map_path, cmap)
+    clusters.write_cluster_map(map_path, cmap)
     summary['map'] = map_path
     if args.plot:
         per_subject = len(log_wp) * len(log_wv)
-        sweep.plot_cluster_map(cmap, args.plot, records=records[:per_subject])
+        clusters.plot_cluster_map(cmap, args.plot, records=records[:per_subject])
         summary['plot'] = args.plot
     if args.json:
         print(json.dumps(summary, indent=1))

@@ -28,15 +28,19 @@ import math
 import time
 
 import numpy as np
-
 from ocr_nodes.core.blas import single_thread
-from ocr_nodes.core.ioc.estimators import (canonical_cubic, CubicIOC, DEFAULT_METHOD, fit_cubic,
-                                           fit_cubic_directions, KKTIOC, METHODS)
+from ocr_nodes.core.ioc.cubic import CubicIOC
+from ocr_nodes.core.ioc.cubic_fit import canonical_cubic, fit_cubic, fit_cubic_directions
+from ocr_nodes.core.ioc.kkt import KKTIOC
 from ocr_nodes.core.tracking.bodyframe import arm_points
 from ocr_nodes.core.tracking.ik import arm_angles
 from ocr_nodes.core.tracking.smoothing import smooth
 
+
 ACTIONS = ('reach', 'punch')
+#: estimators (:mod:`ocr_nodes.core.ioc`): maximum likelihood, cubic stationarity, KKT
+METHODS = ('ml', 'cubic', 'kkt')
+DEFAULT_METHOD = 'ml'
 #: fewest frames a segment may have (a cubic per joint has 4 coefficients)
 MIN_FRAMES = 6
 #: largest share of frames that may miss an arm joint (they are dropped)
@@ -65,7 +69,7 @@ class FitResult:
     condition_number : float
         Of the column-normalised reduced weight system.
     wp_identifiable, wv_identifiable : bool
-        Identifiability flags (:func:`ocr_nodes.core.ioc.estimators.diagnostics`).
+        Identifiability flags (:func:`ocr_nodes.core.ioc.diagnostics.diagnostics`).
     cluster : int or None
         Cluster of the estimate on the shipped map (None without a map).
     tf : float
@@ -395,7 +399,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
         Body-frame arm points of the frames (direction observations for the cubic fits);
         without them the directions are computed from ``q``.
     ml_options : dict, optional
-        Keyword arguments of :meth:`ocr_nodes.core.ioc.estimators.CubicIOC.refine`. By default
+        Keyword arguments of :meth:`ocr_nodes.core.ioc.cubic.CubicIOC.refine`. By default
         ``global_check`` is on for the punch (its terminal joint velocities sit at their
         bounds, on either side, so its forward problem has competing local optima: Table 3.6's
         (10^4, 10^3) is fitted on the wrong branch without the check) and off for the reach
@@ -407,7 +411,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
         With ``fit_ms`` covering this step only.
 
     """
-    from ocr_nodes.core.ioc.estimators import _make_estimate, ml_diagnostics
+    from ocr_nodes.core.ioc.diagnostics import make_estimate, ml_diagnostics
     t_start = time.perf_counter()
     if method not in METHODS:
         raise FitError(f'unknown method {method!r}; expected one of {list(METHODS)}')
@@ -466,7 +470,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
                                           info['at_bound'])
                     if info.get('globally_optimal') is False:
                         diag['identifiable'] = (False, False)
-                    est = _make_estimate(psi, {}, diag, 'ml', 0.0)
+                    est = make_estimate(psi, {}, diag, 'ml', 0.0)
                     if info.get('globally_optimal') is False:
                         est = dataclasses.replace(est, message=est.message + (
                             '; the fitted motion is only a local optimum of the forward '
@@ -537,7 +541,7 @@ def fit_track(track, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, s
     max_missing : float
         Largest share of frames allowed to miss an arm joint.
     ml_options : dict, optional
-        Options of the 'ml' refinement (:meth:`ocr_nodes.core.ioc.estimators.CubicIOC.refine`).
+        Options of the 'ml' refinement (:meth:`ocr_nodes.core.ioc.cubic.CubicIOC.refine`).
 
     Returns
     -------

@@ -32,10 +32,18 @@ import time
 
 import numpy as np
 
+
 REACH_LOG_WP = (0.0, 4.0)
+
+
 REACH_LOG_WV = (0.0, 3.0)
+
+
 PUNCH_LOG_WP = (0.0, 6.0)
+
+
 PUNCH_LOG_WV = (-1.0, 6.0)
+
 
 # Default problems. Reach (3D arm, q = thz, thy, thx, the): from the arm hanging at rest
 # at the side (an equilibrium, so that "no movement" costs nothing, as for w_p < 1 in
@@ -45,16 +53,15 @@ PUNCH_LOG_WV = (-1.0, 6.0)
 # horizontal, i.e. 10 degrees forward of vertical, elbow flexed 140 degrees, hand at the chin)
 # to a target straight ahead at shoulder height.
 DEFAULT_REACH_START = (0.0, 0.0, math.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0)
-DEFAULT_REACH_TARGET = (0.35, -0.1, -0.25)
-DEFAULT_PUNCH_START = (math.radians(100.0), math.radians(140.0), 0.0, 0.0)
-DEFAULT_PUNCH_TARGET = (0.6, 0.0)
 
-FEATURES_DESCRIPTION = (
-    'hand displacement from the start, divided by the initial hand-target distance, at {n} '
-    'equally spaced points of normalised time t/tf (flattened), then {w} * tf (s); K-means '
-    '(scikit-learn, n_init={n_init}, random_state={seed}) on all successful cells of all '
-    'subjects; labels ordered by the mean log10 w_p, then log10 w_v, of their members; -1 = '
-    'solver failed')
+
+DEFAULT_REACH_TARGET = (0.35, -0.1, -0.25)
+
+
+DEFAULT_PUNCH_START = (math.radians(100.0), math.radians(140.0), 0.0, 0.0)
+
+
+DEFAULT_PUNCH_TARGET = (0.6, 0.0)
 
 
 SOLVER_SOURCES = ('ocp/cubic.py', 'ocp/costs.py', 'model/arm3d.py', 'model/arm2d.py',
@@ -574,296 +581,3 @@ def _map_tasks(tasks, jobs, spec, solver_factory):
     ctx = multiprocessing.get_context('forkserver' if 'forkserver' in methods else 'spawn')
     with ctx.Pool(jobs, initializer=_worker_init, initargs=(spec, solver_factory)) as pool:
         yield from pool.imap_unordered(_worker_solve, tasks, chunksize=1)
-
-
-# ---------------------------------------------------------------------- features, K-means
-def trajectory_features(record, start_hand, target, n_samples=25, duration_weight=1.0):
-    """
-    Feature vector of one optimal trajectory (see the module docstring).
-
-    Parameters
-    ----------
-    record : dict
-        Cache record with ``t`` (M,), ``hand`` (M, d) and ``tf``.
-    start_hand : array_like
-        Hand position at t = 0, (d,) m.
-    target : array_like
-        Target hand position, (d,) m.
-    n_samples : int
-        Points of normalised time.
-    duration_weight : float
-        Weight of the duration tf (1/s).
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(n_samples * d + 1,)`` features.
-
-    """
-    t = np.asarray(record['t'], dtype=float)
-    hand = np.asarray(record['hand'], dtype=float)
-    start_hand = np.asarray(start_hand, dtype=float)
-    scale = float(np.linalg.norm(np.asarray(target, dtype=float) - start_hand))
-    tf = float(record['tf'])
-    tau = np.linspace(0.0, 1.0, n_samples)
-    s = t / tf
-    disp = (hand - start_hand) / scale
-    sampled = np.stack([np.interp(tau, s, disp[:, d]) for d in range(disp.shape[1])], axis=-1)
-    return np.concatenate([sampled.ravel(), [duration_weight * tf]])
-
-
-def start_hand_position(action, height, mass, start):
-    """Hand position of the start state for a subject (3D arm for reach, planar for punch)."""
-    from ocr_nodes.core.model.anthropometrics import arm_params
-    params = arm_params(height, mass)
-    if action == 'reach':
-        from ocr_nodes.core.model.arm3d import Arm3D
-        return Arm3D(params).fk(np.asarray(start[:4], dtype=float))
-    from ocr_nodes.core.model.arm2d import Arm2D
-    return Arm2D(params).fk(np.asarray(start[:2], dtype=float))
-
-
-@dataclass(frozen=True)
-class Clustering:
-    """
-    K-means result over all successful cells of a sweep.
-
-    Attributes
-    ----------
-    labels : numpy.ndarray
-        (n_subjects, n_wp, n_wv) int labels, -1 where the solver failed.
-    k : int
-        Number of clusters.
-    variance_curve : tuple of float
-        Normalised within-cluster variance for 1..k_max clusters (Fig. 2.7).
-    subject_agreement : float
-        Fraction of weight cells (solved for every subject) where all subjects share the
-        label of the first subject.
-    features : numpy.ndarray
-        (n_ok, n_features) features of the successful cells.
-
-    """
-
-    labels: np.ndarray
-    k: int
-    variance_curve: tuple
-    subject_agreement: float
-    features: np.ndarray
-
-
-def cluster_sweep(run_or_records, spec, k=None, k_max=10, n_samples=25, duration_weight=1.0,
-                  random_state=0, n_init=10, threshold=0.05):
-    """
-    Cluster the optimal trajectories of a sweep with K-means (sec. 2.2.3).
-
-    Parameters
-    ----------
-    run_or_records : SweepRun or list of dict
-        Records in the order of ``spec.cells()``.
-    spec : SweepSpec
-        The sweep.
-    k : int or None
-        Number of clusters; None = the fewest clusters whose normalised within-cluster
-        variance is below ``threshold`` (the thesis's criterion, Fig. 2.7).
-    k_max : int
-        Largest number of clusters of the variance curve.
-    n_samples, duration_weight : int, float
-        Feature definition, :func:`trajectory_features`.
-    random_state, n_init : int
-        scikit-learn KMeans settings (fixed: the result is reproducible).
-    threshold : float
-        Variance fraction for the automatic choice of k.
-
-    Returns
-    -------
-    Clustering
-        Labels on the grid of every subject and the variance curve.
-
-    """
-    from sklearn.cluster import KMeans
-    records = getattr(run_or_records, 'records', run_or_records)
-    cells = spec.cells()
-    if len(records) != len(cells):
-        raise ValueError('records do not match the cells of the sweep')
-    starts = {(h, m): start_hand_position(spec.action, h, m, spec.start)
-              for h, m in spec.subjects}
-    ok = [n for n, r in enumerate(records) if r['success']]
-    if len(ok) < (k or 1):
-        raise ValueError(f'only {len(ok)} successful cells for k = {k} clusters')
-    feats = np.array([trajectory_features(records[n], starts[(cells[n].height,
-                                                              cells[n].mass)],
-                                          spec.target, n_samples, duration_weight)
-                      for n in ok])
-    total = float(np.sum((feats - feats.mean(axis=0)) ** 2))
-    curve = []
-    for kk in range(1, min(k_max, len(ok)) + 1):
-        km = KMeans(n_clusters=kk, random_state=random_state, n_init=n_init).fit(feats)
-        curve.append(float(km.inertia_) / total if total > 0 else 0.0)
-    if k is None:
-        k = next((kk for kk, v in enumerate(curve, start=1) if v < threshold), len(curve))
-    km = KMeans(n_clusters=k, random_state=random_state, n_init=n_init).fit(feats)
-    raw = km.labels_
-    # canonical order: by mean log10 w_p, then mean log10 w_v of the members
-    order = sorted(range(k), key=lambda c: (
-        np.mean([cells[ok[n]].log_wp for n in np.flatnonzero(raw == c)]),
-        np.mean([cells[ok[n]].log_wv for n in np.flatnonzero(raw == c)])))
-    relabel = {old: new for new, old in enumerate(order)}
-    shape = (len(spec.subjects), len(spec.log_wp), len(spec.log_wv))
-    labels = -np.ones(shape, dtype=int)
-    subject_index = {(float(h), float(m)): s for s, (h, m) in enumerate(spec.subjects)}
-    for n, lab in zip(ok, raw):
-        c = cells[n]
-        labels[subject_index[(c.height, c.mass)], c.i, c.j] = relabel[int(lab)]
-    solved_all = np.all(labels >= 0, axis=0)
-    same = np.all(labels == labels[:1], axis=0) & solved_all
-    agreement = float(same.sum() / solved_all.sum()) if solved_all.any() else float('nan')
-    return Clustering(labels=labels, k=k, variance_curve=tuple(curve),
-                      subject_agreement=agreement, features=feats)
-
-
-def cluster_map(spec, clustering, n_samples=25, duration_weight=1.0, n_init=10,
-                random_state=0, extra=None):
-    """
-    JSON-serialisable cluster map of the first subject of the sweep.
-
-    Parameters
-    ----------
-    spec : SweepSpec
-        The sweep.
-    clustering : Clustering
-        Result of :func:`cluster_sweep`.
-    n_samples, duration_weight, n_init, random_state : int, float
-        Settings used, for the description.
-    extra : dict, optional
-        More entries (timings, command line).
-
-    Returns
-    -------
-    dict
-        ``{"action", "log_wp", "log_wv", "labels" (len(log_wp) x len(log_wv)), "k",
-        "subject", "target", "start", "features", ...}``.
-
-    """
-    height, mass = spec.subjects[0]
-    out = {
-        'action': spec.action,
-        'log_wp': list(spec.log_wp),
-        'log_wv': list(spec.log_wv),
-        'labels': clustering.labels[0].tolist(),
-        'k': int(clustering.k),
-        'subject': {'height_m': float(height), 'mass_kg': float(mass)},
-        'target': list(spec.target),
-        'start': list(spec.start),
-        'features': FEATURES_DESCRIPTION.format(n=n_samples, w=duration_weight, n_init=n_init,
-                                                seed=random_state),
-        'n_points': int(spec.n_points),
-        'solver_version': spec.solver_tag,
-        'subjects': [{'height_m': float(h), 'mass_kg': float(m)} for h, m in spec.subjects],
-        'labels_by_subject': clustering.labels.tolist(),
-        'subject_agreement': clustering.subject_agreement,
-        'variance_curve': list(clustering.variance_curve),
-    }
-    if extra:
-        out.update(extra)
-    return out
-
-
-def _json_rows(value, indent):
-    """JSON of a value with nested lists of numbers kept one innermost row per line."""
-    if isinstance(value, list) and value and isinstance(value[0], list):
-        pad = ' ' * (indent + 1)
-        inner = f',\n{pad}'.join(_json_rows(v, indent + 1) for v in value)
-        return f'[\n{pad}{inner}\n{" " * indent}]'
-    return json.dumps(value)
-
-
-def write_cluster_map(path, cmap):
-    """
-    Write a cluster map as JSON, one key per line and one grid row per line.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Output file.
-    cmap : dict
-        Cluster map (:func:`cluster_map`).
-
-    """
-    lines = [f' {json.dumps(key)}: {_json_rows(value, 1)}' for key, value in cmap.items()]
-    with open(path, 'w', encoding='utf-8') as handle:
-        handle.write('{\n' + ',\n'.join(lines) + '\n}\n')
-
-
-def plot_cluster_map(cmap, path, records=None):
-    """
-    Plot the cluster map (Figs. 2.6 / 2.14) and the variance curve (Fig. 2.7) to a PNG.
-
-    Parameters
-    ----------
-    cmap : dict
-        Cluster map (:func:`cluster_map`).
-    path : str or os.PathLike
-        Output PNG.
-    records : list of dict, optional
-        Records of the map subject in grid order; when given, a third panel shows the
-        hand paths coloured by cluster.
-
-    """
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    labels = np.asarray(cmap['labels'])
-    log_wp = np.asarray(cmap['log_wp'])
-    log_wv = np.asarray(cmap['log_wv'])
-    markers = 'osD^vP*Xh<>p'
-    colours = plt.get_cmap('tab10')
-    panels = 3 if records else 2
-    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 5.0))
-    ax = axes[0]
-    for c in range(int(cmap['k'])):
-        ii, jj = np.nonzero(labels == c)
-        ax.scatter(log_wp[ii], log_wv[jj], marker=markers[c % len(markers)],
-                   color=colours(c % 10), s=55, label=f'cluster {c}')
-    ii, jj = np.nonzero(labels < 0)
-    if len(ii):
-        ax.scatter(log_wp[ii], log_wv[jj], marker='x', color='k', s=40, label='failed')
-    ax.set_xlabel('log10 w_p')
-    ax.set_ylabel('log10 w_v')
-    subject = cmap['subject']
-    ax.set_title(f"{cmap['action']}: K-means, k = {cmap['k']} "
-                 f"(H = {subject['height_m']} m, m = {subject['mass_kg']} kg)", fontsize=9)
-    ax.legend(fontsize=7, loc='upper center', bbox_to_anchor=(0.5, -0.13), ncol=4,
-              frameon=False)
-    ax.grid(alpha=0.3)
-    ax = axes[1]
-    curve = cmap.get('variance_curve', [])
-    ax.plot(np.arange(1, len(curve) + 1), curve, 'o-k')
-    ax.axhline(0.05, color='grey', ls='--', lw=0.8)
-    ax.set_xlabel('number of clusters')
-    ax.set_ylabel('normalised within-cluster variance')
-    agreement = cmap.get('subject_agreement')
-    extra = '' if agreement is None else (f'\nsame label for all {len(cmap["subjects"])} '
-                                          f'subjects in {100 * agreement:.0f} % of cells')
-    ax.set_title('evaluation of clusters (cf. Fig. 2.7)' + extra, fontsize=9)
-    ax.grid(alpha=0.3)
-    if records:
-        ax = axes[2]
-        flat = labels.ravel()
-        for rec, lab in zip(records, flat):
-            if lab < 0 or not rec['hand']:
-                continue
-            hand = np.asarray(rec['hand'])
-            xy = (hand[:, 0], hand[:, 2]) if hand.shape[1] == 3 else (hand[:, 0], hand[:, 1])
-            ax.plot(*xy, color=colours(int(lab) % 10), lw=0.8, alpha=0.8)
-        target = cmap['target']
-        tx, tz = (target[0], target[2]) if len(target) == 3 else (target[0], target[1])
-        ax.plot(tx, tz, 'o', ms=10, mfc='lightgrey', mec='k')
-        ax.set_xlabel('x (m)')
-        ax.set_ylabel('z (m)')
-        ax.set_aspect('equal', adjustable='datalim')
-        ax.set_title('optimal hand paths (x-z), by cluster', fontsize=9)
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -17,27 +17,26 @@ Solving, for all particles at once:
   mode starts from its lineage's last plan for that mode, or from the mode's nominal plan
   (one cold solve per mode from a reference posture, at construction). Because z is the
   final state and the duration, these are good starts from any nearby state;
-* chord tier (:class:`~ocr_nodes.core.recognition.chord.ChordNewton`, the real-time path): a
+* chord tier (:class:`~ocr_nodes.core.recognition.tiers.chord.ChordNewton`, the real-time path): a
   particle whose lineage has a plan for the same mode and a Newton matrix H~ (the
   eigenvalue-modified exact Hessian of an earlier converged plan, BFGS-updated by every later solve
   and carried in the memory through resampling) takes chord / quasi-Newton steps z <- z - H~^-1
   g(z) from the shifted plan, all iterations of all particles in one call of generated C
-  (:class:`ocr_nodes.core.recognition.chord.ChordDriver`, exact gradients); it is accepted when the
-  error estimates of the planned state at ``dt`` (1e-6), of z (1e-3) and of the projected
-  gradient (1e-5 relative to J) are met and J is not above its value at the
-  particle's own warm start (the descent test: the steps have no line search and can jump
-  to another KKT point, e.g. the corner of the joint box, that the Newton tier, a descent
-  method from the same warm start, never reaches). A particle entering a mode, or one
-  whose chord is rejected, starts from the plan and H~ of the nearest particle solved in that
-  mode in this step. Those still open are far from every particle solved in the mode
-  (typically they enter it from another mode's part of the state cloud): per mode, one in
-  ``cluster_size`` of them, chosen by farthest-point sampling (:meth:`_representatives`), is
-  solved by the Newton tier below from the better of its own and the borrowed start, and
-  the others take chord steps from their nearest representative's plan and exact Hessian
-  (at 7 Hz, 5000 particles, this halved the particles left to the Newton tier's costly
-  iterations and cut the median step by a quarter). Last, one fresh exact Hessian at the
-  warm start. All under the same descent test against the particle's own warm start.
-  Particles not accepted go on to the Newton iterations below;
+  (:class:`~ocr_nodes.core.recognition.tiers.chord.ChordDriver`, exact gradients); it is accepted
+  when the error estimates of the planned state at ``dt`` (1e-6), of z (1e-3) and of the projected
+  gradient (1e-5 relative to J) are met and J is not above its value at the particle's own warm
+  start (the descent test: the steps have no line search and can jump to another KKT point, e.g.
+  the corner of the joint box, that the Newton tier, a descent method from the same warm start,
+  never reaches). A particle entering a mode, or one whose chord is rejected, starts from the plan
+  and H~ of the nearest particle solved in that mode in this step. Those still open are far from
+  every particle solved in the mode (typically they enter it from another mode's part of the state
+  cloud): per mode, one in ``cluster_size`` of them, chosen by farthest-point sampling
+  (:meth:`_representatives`), is solved by the Newton tier below from the better of its own and the
+  borrowed start, and the others take chord steps from their nearest representative's plan and
+  exact Hessian (at 7 Hz, 5000 particles, this halved the particles left to the Newton tier's
+  costly iterations and cut the median step by a quarter). Last, one fresh exact Hessian at the
+  warm start. All under the same descent test against the particle's own warm start. Particles not
+  accepted go on to the Newton iterations below;
 * fast path (:class:`BatchedNewton`): a few iterations of the same projected damped Newton
   method as ``CubicOCP._minimise_rows`` (exact Hessian, eigenvalue modification, Levenberg
   damping, Armijo acceptance, tf kept in its box), vectorised over the particles (one
@@ -57,168 +56,9 @@ import math
 import time
 
 import numpy as np
-
-from ocr_nodes.core.recognition.chord import (BatchGradient, ChordNewton, modified_hessian,
-                                              path_violation)
-
-
-class BatchedNewton:
-    """
-    Projected damped Newton iterations on many cubic problems at once (the fast path).
-
-    Parameters
-    ----------
-    ocp : CubicOCP
-        Problem whose ``derivatives_rows(z, p) -> (J, g, H)`` and ``objective_rows(z, p)
-        -> J`` evaluate the batch (one compiled call per problem, ~10 us: the Newton tier
-        holds a few dozen particles per step); ``p = (x0, c, w_p, w_v)`` per problem.
-
-    """
-
-    def __init__(self, ocp):
-        self.ocp = ocp
-        self.nz = int(ocp.nz)
-        self.lower = np.asarray(ocp.z_lower, dtype=float)
-        self.upper = np.asarray(ocp.z_upper, dtype=float)
-
-    def _project(self, z, g):
-        """Projected gradient: zero where z sits at a bound of its box and g points out."""
-        tol = 1e-12 * np.maximum(1.0, np.abs(z))
-        at_lo = (z <= self.lower + tol) & (g > 0.0)
-        at_hi = (z >= self.upper - tol) & (g < 0.0)
-        return np.where(at_lo | at_hi, 0.0, g)
-
-    def clip(self, z):
-        """Project decision vectors onto the box of z."""
-        return np.clip(z, self.lower, self.upper)
-
-    def path_violation(self, z, x0):
-        """Largest violation of the interior path bounds (see :func:`policy.path_violation`)."""
-        return path_violation(self.ocp, z, x0)
-
-    def solve(self, z0, p, iterations=4, state_tol=1e-3, x0=None, dt=None, gtol=1e-8,
-              max_backtracks=8):
-        """
-        Run up to ``iterations`` Newton iterations from ``z0`` on every problem.
-
-        Parameters
-        ----------
-        z0 : numpy.ndarray, shape (N, nz)
-            Warm starts (finite).
-        p : numpy.ndarray, shape (N, np)
-            Parameter vectors.
-        iterations : int
-            Newton iterations at most.
-        state_tol : float
-            With ``x0`` and ``dt``: a problem has converged when its last Newton step
-            changed the planned state at ``dt`` (the only part of the plan the transition
-            uses) by less than this (inf-norm, rad and rad/s); Newton's quadratic
-            convergence leaves the remaining change far smaller. Without them the same
-            test is applied to the step in z.
-        x0 : numpy.ndarray, shape (N, 2 nq), optional
-            Start states (for the state test).
-        dt : float, optional
-            Sampling interval (for the state test).
-        gtol : float
-            Also converged when the projected gradient is below ``gtol * max(1, |J|)``
-            (the criterion of ``CubicOCP``).
-        max_backtracks : int
-            Damping increases tried per iteration before giving up on a problem.
-
-        Returns
-        -------
-        (numpy.ndarray, numpy.ndarray, int)
-            z (N, nz), converged (N,) bool and the number of derivative evaluations
-            (problem-wise) spent.
-
-        """
-        z = self.clip(np.array(z0, dtype=float, copy=True))
-        n = z.shape[0]
-        converged = np.zeros(n, dtype=bool)
-        failed = np.zeros(n, dtype=bool)
-        if n == 0:
-            return z, converged, 0
-        use_state = x0 is not None and dt is not None
-        j, g, h = self.ocp.derivatives_rows(z, p)
-        evaluations = n
-        bad = ~(np.isfinite(j) & np.all(np.isfinite(g), axis=1)
-                & np.all(np.isfinite(h), axis=(1, 2)))
-        failed |= bad
-        active = np.flatnonzero(~failed)
-        for it in range(int(iterations)):
-            if active.size == 0:
-                break
-            za, ja, ga, ha = z[active], j[active], g[active], h[active]
-            gp = self._project(za, ga)
-            small = np.max(np.abs(gp), axis=1) <= gtol * np.maximum(1.0, np.abs(ja))
-            converged[active[small]] = True
-            keep = ~small
-            active, za, ja, ga, ha, gp = (active[keep], za[keep], ja[keep], ga[keep], ha[keep],
-                                          gp[keep])
-            if active.size == 0:
-                break
-            # variables held at a bound of the box drop out of the Newton system
-            fixed = (gp == 0.0) & (ga != 0.0)
-            hs = 0.5 * (ha + np.swapaxes(ha, 1, 2))
-            keep_mask = (~fixed).astype(float)
-            hs = hs * keep_mask[:, :, None] * keep_mask[:, None, :]
-            rows, cols = np.nonzero(fixed)
-            hs[rows, cols, cols] = 1.0
-            eig, vec = np.linalg.eigh(hs)
-            scale = np.maximum(np.max(np.abs(eig), axis=1), 1e-12)
-            proj = np.einsum('nij,ni->nj', vec, gp)
-            mu = np.zeros(active.size)
-            pending = np.ones(active.size, dtype=bool)
-            trial_z = za.copy()
-            for _ in range(int(max_backtracks)):
-                idx = np.flatnonzero(pending)
-                if idx.size == 0:
-                    break
-                modified = (np.maximum(np.abs(eig[idx]), 1e-10 * scale[idx, None])
-                            + mu[idx, None])
-                d = -np.einsum('nij,nj->ni', vec[idx], proj[idx] / modified)
-                d[fixed[idx]] = 0.0
-                trial = self.clip(za[idx] + d)
-                step = trial - za[idx]
-                slope = np.sum(ga[idx] * step, axis=1)
-                j_trial = self.ocp.objective_rows(trial, p[active[idx]])
-                tiny = np.max(np.abs(step), axis=1) < 1e-14
-                ok = (np.isfinite(j_trial) & (j_trial <= ja[idx] + 1e-4 * np.minimum(slope, 0.0))
-                      & ((j_trial < ja[idx]) | tiny))
-                acc = idx[ok]
-                trial_z[acc] = trial[ok]
-                pending[acc] = False
-                rej = idx[~ok]
-                mu[rej] = np.maximum(4.0 * mu[rej], 1e-4 * scale[rej])
-            failed[active[pending]] = True
-            moved = active[~pending]
-            new_z, old_z = trial_z[~pending], za[~pending]
-            if use_state:
-                x_new = self.ocp.state_at(x0[moved], new_z, float(dt))
-                x_old = self.ocp.state_at(x0[moved], old_z, float(dt))
-                change = np.max(np.abs(x_new - x_old), axis=1)
-            else:
-                change = np.max(np.abs(new_z - old_z), axis=1)
-            z[moved] = new_z
-            # only an undamped Newton step is near quadratic convergence
-            done = (change < state_tol) & (mu[~pending] == 0.0)
-            converged[moved[done]] = True
-            active = moved[~done]
-            if active.size and it + 1 < int(iterations):
-                j_a, g_a, h_a = self.ocp.derivatives_rows(z[active], p[active])
-                evaluations += active.size
-                finite = (np.isfinite(j_a) & np.all(np.isfinite(g_a), axis=1)
-                          & np.all(np.isfinite(h_a), axis=(1, 2)))
-                j[active], g[active], h[active] = j_a, g_a, h_a
-                failed[active[~finite]] = True
-                active = active[finite]
-        ok = converged & ~failed
-        if np.any(ok) and x0 is not None:
-            # the fast path ignores the path bounds: accept only feasible solutions (an
-            # inactive bound has a zero multiplier, so they solve the bounded problem too)
-            idx = np.flatnonzero(ok)
-            ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
-        return z, ok, evaluations
+from ocr_nodes.core.ocp.path_bounds import path_violation
+from ocr_nodes.core.recognition.tiers.chord import BatchGradient, ChordNewton, modified_hessian
+from ocr_nodes.core.recognition.tiers.newton import BatchedNewton
 
 
 class RecedingHorizonTransition:
@@ -243,7 +83,7 @@ class RecedingHorizonTransition:
         by the last Newton step (inf-norm; rad, rad/s).
     chord_steps : int
         Gradient evaluations of the chord tier
-        (:class:`~ocr_nodes.core.recognition.chord.ChordNewton`) tried before the Newton
+        (:class:`~ocr_nodes.core.recognition.tiers.chord.ChordNewton`) tried before the Newton
         iterations; 0 disables the tier (it is also off when ``fast_iterations`` is 0).
     chord_ztol : float
         Largest accepted error estimate of a chord solution (inf-norm in z).

@@ -1,0 +1,306 @@
+"""
+CasADi functions as compiled C: code generation, the on-disk compile cache, zero-copy calls.
+
+:func:`compile_function` generates C for a CasADi Function, compiles it with the system C
+compiler and loads it (``casadi.external``), cached on disk by a hash of the source,
+compiler and flags (``$OCR_CACHE_DIR`` or ``~/.cache/ocr_nodes``); :func:`compile_fast`
+does so with ``-O3 -march=native`` and the CPU model in the cache key. Without a compiler
+the callers keep CasADi's virtual machine. :class:`BufferedFunction` calls a function on
+preallocated numpy arrays (``casadi.Function.buffer``), which avoids the ~30 us of the
+converting call for small problems.
+"""
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+
+import casadi as ca
+import numpy as np
+
+
+COMPILER_FLAGS = ('-O1', '-fPIC', '-shared')
+
+
+#: flags of the compiled derivatives and batch maps (:func:`compile_fast`); -march=native
+#: code is cached under a key that includes the CPU model
+FAST_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared')
+
+
+def cache_dir():
+    """Directory of compiled CasADi code: ``$OCR_CACHE_DIR`` or ``~/.cache/ocr_nodes``."""
+    path = os.environ.get('OCR_CACHE_DIR')
+    if not path:
+        base = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'),
+                                                                '.cache')
+        path = os.path.join(base, 'ocr_nodes')
+    return path
+
+
+def compile_function(fun, directory=None, compiler=None, flags=None, key_extra=''):
+    """
+    Compile a CasADi Function to a shared library (cached by source hash) and load it.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function to generate C code for.
+    directory : str, optional
+        Cache directory (default :func:`cache_dir`).
+    compiler : str, optional
+        C compiler executable (default ``$CC`` or ``gcc``/``cc`` found on PATH).
+    flags : tuple of str, optional
+        Compiler flags (default ``COMPILER_FLAGS``).
+    key_extra : str, optional
+        Extra text for the cache key (e.g. the CPU model for ``-march=native`` builds).
+
+    Returns
+    -------
+    casadi.Function or None
+        The compiled function (``casadi.external``), or None when no compiler is available
+        or compilation failed (the caller keeps the interpreted function).
+
+    """
+    gen = ca.CodeGenerator(fun.name() + '.c', {'with_header': False})
+    gen.add(fun)
+    library = compile_source(fun.name(), gen.dump(), compiler, flags, key_extra, directory)
+    if library is None:
+        return None
+    try:
+        return ca.external(fun.name(), library)
+    except RuntimeError:
+        return None
+
+
+def compile_source(name, source, compiler=None, flags=None, key_extra='', directory=None):
+    """
+    Compile C source to a shared library, cached by a hash of source, compiler and flags.
+
+    Parameters
+    ----------
+    name : str
+        Stem of the library's file name.
+    source : str
+        C source.
+    compiler : str, optional
+        C compiler executable (default ``$CC`` or ``gcc``/``cc`` found on PATH).
+    flags : tuple of str, optional
+        Compiler flags (default ``COMPILER_FLAGS``).
+    key_extra : str, optional
+        Extra text for the cache key (e.g. the CPU model for ``-march=native`` builds).
+    directory : str, optional
+        Cache directory (default :func:`cache_dir`).
+
+    Returns
+    -------
+    str or None
+        Path of the library, or None when no compiler is available or compilation failed.
+
+    """
+    compiler = compiler or os.environ.get('CC') or shutil.which('gcc') or shutil.which('cc')
+    if not compiler:
+        return None
+    flags = COMPILER_FLAGS if flags is None else tuple(flags)
+    parts = [source, ca.__version__, compiler, *([key_extra] if key_extra else []), *flags]
+    key = hashlib.sha1('\n'.join(parts).encode()).hexdigest()[:20]
+    directory = directory or cache_dir()
+    library = os.path.join(directory, f'{name}_{key}.so')
+    try:
+        if not os.path.exists(library):
+            os.makedirs(directory, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=directory) as tmp:
+                src = os.path.join(tmp, name + '.c')
+                with open(src, 'w') as handle:
+                    handle.write(source)
+                out = os.path.join(tmp, name + '.so')
+                subprocess.run([compiler, *flags, src, '-o', out, '-lm'], check=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=300)
+                os.replace(out, library)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return library
+
+
+def _cpu_model():
+    try:
+        with open('/proc/cpuinfo') as handle:
+            for line in handle:
+                if line.startswith('model name') or line.startswith('flags'):
+                    return line.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def compile_fast(fun, directory=None, flags=FAST_FLAGS):
+    """
+    Compile a CasADi Function to C with optimisation flags (cached by source hash) and load it.
+
+    :func:`compile_function` with ``flags`` and the CPU model in the cache key
+    (``-march=native`` code must not be reused on another processor).
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function to generate code for.
+    directory : str, optional
+        Cache directory (default :func:`cache_dir`).
+    flags : tuple of str
+        Compiler flags.
+
+    Returns
+    -------
+    casadi.Function or None
+        The compiled function, or None without a working C compiler.
+
+    """
+    return compile_function(fun, directory=directory, flags=flags, key_extra=_cpu_model())
+
+
+def compile_fast_source(name, source, directory=None):
+    """
+    Compile C source as :func:`compile_fast` compiles a Function (flags, CPU-model key).
+
+    Parameters
+    ----------
+    name : str
+        Stem of the library's file name.
+    source : str
+        C source.
+    directory : str, optional
+        Cache directory (default :func:`cache_dir`).
+
+    Returns
+    -------
+    str or None
+        Path of the library, or None without a working C compiler.
+
+    """
+    return compile_source(name, source, flags=FAST_FLAGS, key_extra=_cpu_model(),
+                          directory=directory)
+
+
+class BufferedFunction:
+    """
+    Numeric calls of a CasADi Function on preallocated arrays (``Function.buffer``).
+
+    CasADi's converting call (numpy -> DM -> numpy) costs ~30 us for the few numbers of one
+    cubic problem, more than the compiled derivatives themselves; here the inputs are copied
+    into arrays the function reads in place. One set of arrays per thread (the estimator
+    node's executor runs service callbacks on several). All inputs and outputs must be dense.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        The function (compiled, or any other).
+
+    """
+
+    def __init__(self, fun):
+        for i in range(fun.n_in()):
+            if fun.nnz_in(i) != fun.numel_in(i):
+                raise ValueError('input %d of %s is sparse' % (i, fun.name()))
+        for i in range(fun.n_out()):
+            if fun.nnz_out(i) != fun.numel_out(i):
+                raise ValueError('output %d of %s is sparse' % (i, fun.name()))
+        self.fun = fun
+        self._local = threading.local()
+
+    def _arrays(self):
+        arrays = getattr(self._local, 'arrays', None)
+        if arrays is None:
+            fun = self.fun
+            ins = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+            outs = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+            buf, trigger = fun.buffer()
+            for i, a in enumerate(ins):
+                buf.set_arg(i, memoryview(a))
+            for i, a in enumerate(outs):
+                buf.set_res(i, memoryview(a))
+            arrays = self._local.arrays = (ins, outs, trigger, buf)
+        return arrays
+
+    def __call__(self, *args):
+        """
+        Evaluate on flat (column-major) copies of ``args``.
+
+        Parameters
+        ----------
+        *args : array_like
+            One per input, with its number of entries.
+
+        Returns
+        -------
+        list of numpy.ndarray
+            The flat outputs (column-major), overwritten by this thread's next call.
+
+        """
+        ins, outs, trigger, _ = self._arrays()
+        for a, x in zip(ins, args):
+            a[:] = np.ravel(x, order='F')
+        trigger()
+        return outs
+
+
+def buffered(fun):
+    """Return :class:`BufferedFunction` of ``fun``, or None if this CasADi has no buffers."""
+    return BufferedFunction(fun) if hasattr(ca.Function, 'buffer') else None
+
+
+class _Buffered:
+    """
+    Zero-copy calls of a mapped CasADi function through ``Function.buffer``.
+
+    The converting call (numpy -> DM -> numpy) costs about 55 ns per element; here the
+    inputs are copied into preallocated arrays that the function reads in place (a
+    row-major (w, rows) array is the column-major (rows, w) matrix CasADi expects). Not
+    re-entrant: one call at a time per instance.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function of a (rows, w) matrix and a constant column, returning (n_out, w).
+    rows : tuple of int
+        Rows of the mapped input and of the constant input.
+    n_out : int
+        Rows of the output.
+    width : int
+        Columns (problems) per call.
+
+    """
+
+    def __init__(self, fun, rows, n_out, width):
+        self.width = int(width)
+        self.cols = np.zeros((self.width, rows[0]))
+        self.const = np.zeros(rows[1])
+        self.res = np.zeros((self.width, n_out))
+        self.buffer, self.trigger = fun.buffer()
+        self.buffer.set_arg(0, memoryview(self.cols))
+        self.buffer.set_arg(1, memoryview(self.const))
+        self.buffer.set_res(0, memoryview(self.res))
+
+    def __call__(self, cols, const):
+        """
+        Evaluate for up to ``width`` problems (the rest padded with the last row).
+
+        Parameters
+        ----------
+        cols : numpy.ndarray, shape (n, rows)
+            Problem rows, n <= width.
+        const : numpy.ndarray, shape (n_const,)
+            Constant input.
+
+        Returns
+        -------
+        numpy.ndarray, shape (n, n_out)
+            The output rows (a copy).
+
+        """
+        n = cols.shape[0]
+        self.cols[:n] = cols
+        self.cols[n:] = cols[-1]
+        self.const[:] = const
+        self.trigger()
+        return self.res[:n].copy()

@@ -1,0 +1,378 @@
+"""
+Loose state bounds at the interior grid points of the cubic problem (sec. 2.1.1).
+
+:class:`PathBounds` writes them in closed form in z and adds them to the objective by an
+augmented Lagrangian (the exact solver's); :func:`path_violation` checks many plans at once
+(compiled, :class:`PathCheck`), which the recognizer's fast tiers use to accept only
+feasible plans.
+"""
+import casadi as ca
+import numpy as np
+from ocr_nodes.core.codegen import _Buffered, buffered, compile_fast, compile_function
+
+
+class PathBounds:
+    """
+    Loose bounds on the states at the interior grid points, by an augmented Lagrangian.
+
+    Constraints c >= 0 at the grid points k = 2..M-1 (the endpoint is bounded through the
+    box on z): q_lo <= q_k <= q_hi and |qd_k| <= qd_max (sec. 2.1.1: "loose lower and upper
+    bounds on the value of state"). With the endpoint-form cubic written as
+
+        q(s) = q0 + h1(s) D + tf (qd0 h2(s) + qd_f h3(s)),
+        h1 = 3 s^2 - 2 s^3,  h2 = s - 2 s^2 + s^3,  h3 = s^3 - s^2,
+
+    each constraint depends on three entries of z (q_f,j, qd_f,j, log tf), so values,
+    gradients and Hessians are cheap closed forms (numpy). The Powell-Hestenes-Rockafellar
+    term psi(c) = (max(0, lam - rho c)^2 - lam^2) / (2 rho) is added to J; it is zero for
+    inactive constraints with zero multiplier, so unconstrained solutions cost nothing extra.
+    Multipliers follow lam <- max(0, lam - rho c) between inner Newton solves.
+
+    Parameters
+    ----------
+    s_interior : numpy.ndarray
+        (K,) normalised times of the interior grid points.
+    nq : int
+        Number of joints.
+
+    """
+
+    def __init__(self, s_interior, nq):
+        s = np.asarray(s_interior, dtype=float)[:, None]
+        self.nq = int(nq)
+        self.h1 = 3.0 * s ** 2 - 2.0 * s ** 3
+        self.h2 = s - 2.0 * s ** 2 + s ** 3
+        self.h3 = s ** 3 - s ** 2
+        self.dh1 = 6.0 * s - 6.0 * s ** 2
+        self.dh2 = 1.0 - 4.0 * s + 3.0 * s ** 2
+        self.dh3 = 3.0 * s ** 2 - 2.0 * s
+
+    def states(self, z, x0):
+        """Interior-point joint angles and velocities (K, nq) of a decision vector."""
+        nq = self.nq
+        tf = np.exp(z[-1])
+        q0, qd0 = x0[:nq], x0[nq:2 * nq]
+        d = z[:nq] - q0
+        qdf = z[nq:2 * nq]
+        q = q0 + self.h1 * d + tf * (qd0 * self.h2 + qdf * self.h3)
+        qd = self.dh1 * d / tf + qd0 * self.dh2 + qdf * self.dh3
+        return q, qd
+
+    def constraints(self, z, x0, lo, hi, vmax):
+        """Constraint values (4, K, nq): q - lo, hi - q, vmax - qd, vmax + qd (>= 0)."""
+        q, qd = self.states(z, x0)
+        return np.stack([q - lo, hi - q, vmax - qd, vmax + qd])
+
+    def constraints_rows(self, z, x0, lo, hi, vmax):
+        """
+        Return :meth:`constraints` of many problems, shape (N, 4, K, nq).
+
+        Parameters
+        ----------
+        z : numpy.ndarray
+            (N, nz) decision vectors.
+        x0 : numpy.ndarray
+            (N, 2 nq) start states.
+        lo, hi, vmax : numpy.ndarray
+            (N, nq) bounds (:meth:`CubicOCP.path_bounds_for`).
+
+        Returns
+        -------
+        numpy.ndarray
+
+        """
+        nq = self.nq
+        tf = np.exp(z[:, -1])[:, None, None]
+        q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
+        d, qdf = z[:, None, :nq] - q0, z[:, None, nq:2 * nq]
+        q = q0 + self.h1 * d + tf * (qd0 * self.h2 + qdf * self.h3)
+        qd = self.dh1 * d / tf + qd0 * self.dh2 + qdf * self.dh3
+        lo, hi, vmax = lo[:, None, :], hi[:, None, :], vmax[:, None, :]
+        return np.stack([q - lo, hi - q, vmax - qd, vmax + qd], axis=1)
+
+    def constraints_sx(self, z, x0, lo, hi, vmax):
+        """Return :meth:`constraints` in CasADi SX: one column, the (4, K, nq) in C order."""
+        nq = self.nq
+        tf = ca.exp(z[-1])
+        q0, qd0, d, qdf = x0[:nq], x0[nq:2 * nq], z[:nq] - x0[:nq], z[nq:2 * nq]
+        rows = [[], [], [], []]
+        for i in range(self.h1.shape[0]):
+            q = q0 + self.h1[i, 0] * d + tf * (qd0 * self.h2[i, 0] + qdf * self.h3[i, 0])
+            qd = self.dh1[i, 0] * d / tf + qd0 * self.dh2[i, 0] + qdf * self.dh3[i, 0]
+            for r, c in zip(rows, (q - lo, hi - q, vmax - qd, vmax + qd)):
+                r.append(c)
+        return ca.vertcat(*[ca.vertcat(*r) for r in rows])
+
+    #: largest number of interior points with a compiled PHR term (its C code grows with
+    #: the points: 0.5 s to compile for 6, 14 s for the 99 of M = 101, where numpy is kept)
+    COMPILED_MAX_POINTS = 24
+
+    def _compiled_augmentation(self):
+        """
+        Return the PHR term with its gradient and Hessian as one compiled call (or None).
+
+        Built on the first call for up to ``COMPILED_MAX_POINTS`` interior points
+        (generated C, cached on disk by source hash), called through
+        ``casadi.Function.buffer`` on one packed input and output array: ~5 us against the
+        ~150 us of the numpy version's small array operations, which were half the time of
+        an augmented-Lagrangian solve (the recognizer's exact fallback).
+        """
+        if not hasattr(self, '_aug_call'):
+            self._aug_call = None
+            nq, k = self.nq, self.h1.shape[0]
+            if k <= self.COMPILED_MAX_POINTS:
+                nz = 2 * nq + 1
+                n_in = nz + 2 * nq + 4 * k * nq + 1 + 3 * nq
+                col = ca.SX.sym('col', n_in)
+                z, x0 = col[:nz], col[nz:nz + 2 * nq]
+                lam = col[nz + 2 * nq:nz + 2 * nq + 4 * k * nq]
+                rest = col[nz + 2 * nq + 4 * k * nq:]
+                rho = rest[0]
+                lo, hi, vmax = (rest[1 + i * nq:1 + (i + 1) * nq] for i in range(3))
+                # the (4, K, nq) C-order layout of the multipliers
+                c = self.constraints_sx(z, x0, lo, hi, vmax)
+                r = ca.fmax(0.0, lam - rho * c)
+                value = (ca.sumsqr(r) - ca.sumsqr(lam)) / (2.0 * rho)
+                out = ca.vertcat(value, ca.densify(ca.gradient(value, z)),
+                                 ca.vec(ca.densify(ca.hessian(value, z)[0])))
+                fun = compile_function(ca.Function('ocr_path_phr_%d_%d' % (k, nq), [col],
+                                                   [out]))
+                if fun is not None:
+                    self._aug_call = buffered(fun)
+        return self._aug_call
+
+    def augmentation(self, z, x0, bounds, lam, rho, derivatives=True):
+        """
+        PHR term value (and gradient, Hessian with respect to z).
+
+        The compiled version (:meth:`_compiled_augmentation`) where there is one, else
+        :meth:`augmentation_numpy`; the tests compare the two.
+
+        Parameters
+        ----------
+        z, x0 : numpy.ndarray
+            Decision vector and start state.
+        bounds : tuple
+            (lo (nq,), hi (nq,), vmax (nq,)).
+        lam : numpy.ndarray
+            (4, K, nq) multipliers.
+        rho : float
+            Penalty parameter.
+        derivatives : bool
+            Also return the gradient (nz,) and Hessian (nz, nz).
+
+        Returns
+        -------
+        float or tuple
+            Value, or (value, gradient, Hessian).
+
+        """
+        call = self._compiled_augmentation()
+        if call is None:
+            return self.augmentation_numpy(z, x0, bounds, lam, rho, derivatives)
+        nq = self.nq
+        nz = 2 * nq + 1
+        res = call(np.concatenate([z, x0, np.ravel(lam), [rho], *bounds]))[0]
+        if not derivatives:
+            return float(res[0])
+        return float(res[0]), res[1:1 + nz].copy(), res[1 + nz:].reshape(nz, nz).copy()
+
+    def augmentation_numpy(self, z, x0, bounds, lam, rho, derivatives=True):
+        """
+        PHR term value (and gradient, Hessian with respect to z), in numpy.
+
+        Parameters
+        ----------
+        z, x0 : numpy.ndarray
+            Decision vector and start state.
+        bounds : tuple
+            (lo (nq,), hi (nq,), vmax (nq,)).
+        lam : numpy.ndarray
+            (4, K, nq) multipliers.
+        rho : float
+            Penalty parameter.
+        derivatives : bool
+            Also return the gradient (nz,) and Hessian (nz, nz).
+
+        Returns
+        -------
+        float or tuple
+            Value, or (value, gradient, Hessian).
+
+        """
+        c = self.constraints(z, x0, *bounds)
+        r = np.maximum(0.0, lam - rho * c)
+        value = float(np.sum(r ** 2 - lam ** 2) / (2.0 * rho))
+        if not derivatives:
+            return value
+        nq = self.nq
+        nz = 2 * nq + 1
+        grad = np.zeros(nz)
+        hess = np.zeros((nz, nz))
+        if not np.any(r > 0.0):
+            return value, grad, hess
+        tf = np.exp(z[-1])
+        q0, qd0 = x0[:nq], x0[nq:2 * nq]
+        d = z[:nq] - q0
+        qdf = z[nq:2 * nq]
+        # d psi / d q and d psi / d qd per point and joint, and the Gauss-Newton weights
+        gq = r[1] - r[0]
+        gv = r[2] - r[3]
+        wq = rho * ((r[0] > 0.0).astype(float) + (r[1] > 0.0))
+        wv = rho * ((r[2] > 0.0).astype(float) + (r[3] > 0.0))
+        # gradients of q_j and qd_j with respect to (q_f,j, qd_f,j, log tf), (K, nq, 3)
+        dq = np.stack(np.broadcast_arrays(self.h1, tf * self.h3,
+                                          tf * (qd0 * self.h2 + qdf * self.h3)), axis=-1)
+        dv = np.stack(np.broadcast_arrays(self.dh1 / tf, self.dh3, -self.dh1 * d / tf), axis=-1)
+        g3 = np.einsum('kj,kja->ja', gq, dq) + np.einsum('kj,kja->ja', gv, dv)
+        h3 = (np.einsum('kj,kja,kjb->jab', wq, dq, dq)
+              + np.einsum('kj,kja,kjb->jab', wv, dv, dv))
+        # second derivatives of q_j: (qd_f, tau) = tf h3, (tau, tau) = dq[..., 2];
+        # of qd_j: (q_f, tau) = -dh1 / tf, (tau, tau) = dh1 D / tf
+        cross_q = np.einsum('kj,kj->j', gq, np.broadcast_to(tf * self.h3, gq.shape))
+        tt_q = np.einsum('kj,kj->j', gq, dq[..., 2])
+        cross_v = np.einsum('kj,kj->j', gv, np.broadcast_to(-self.dh1 / tf, gv.shape))
+        tt_v = np.einsum('kj,kj->j', gv, self.dh1 * d / tf)
+        h3[:, 1, 2] += cross_q
+        h3[:, 2, 1] += cross_q
+        h3[:, 0, 2] += cross_v
+        h3[:, 2, 0] += cross_v
+        h3[:, 2, 2] += tt_q + tt_v
+        for j in range(nq):
+            idx = (j, nq + j, 2 * nq)
+            grad[list(idx)] += g3[j]
+            hess[np.ix_(idx, idx)] += h3[j]
+        return value, grad, hess
+
+
+def path_violation(ocp, z, x0):
+    """
+    Largest violation of a problem's interior path bounds, for many plans at once.
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (its ``path`` basis and ``path_bounds_for``).
+    z : numpy.ndarray, shape (N, nz)
+        Decision vectors.
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+        ``max(0, -min c)`` over the constraints ``c >= 0`` of ``CubicOCP.path`` (joint-angle
+        and joint-speed bounds at the interior grid points, relaxed to contain the start
+        state by ``CubicOCP.path_bounds_for``); zeros when the problem has no path bounds.
+
+    """
+    path = getattr(ocp, 'path', None)
+    if path is None or not hasattr(ocp, 'path_bounds_for'):
+        return np.zeros(z.shape[0])
+    check = getattr(ocp, '_ocr_path_check', None)
+    if check is None:
+        check = PathCheck(ocp)
+        ocp._ocr_path_check = check   # one compiled check per problem, built once
+    if check.compiled:
+        return check(z, x0)
+    return path_violation_numpy(ocp, z, x0)
+
+
+def path_violation_numpy(ocp, z, x0):
+    """
+    Run :func:`path_violation` in numpy (the reference of :class:`PathCheck`).
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (with path bounds).
+    z : numpy.ndarray, shape (N, nz)
+        Decision vectors.
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+
+    """
+    path = ocp.path
+    nq = (z.shape[1] - 1) // 2
+    lo, hi, vmax = (b[:, None, :] for b in ocp.path_bounds_for(x0))
+    tf = np.exp(z[:, -1])[:, None, None]
+    q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
+    d = z[:, None, :nq] - q0
+    qdf = z[:, None, nq:2 * nq]
+    q = q0 + path.h1[None] * d + tf * (qd0 * path.h2[None] + qdf * path.h3[None])
+    qd = path.dh1[None] * d / tf + qd0 * path.dh2[None] + qdf * path.dh3[None]
+    worst = np.min(np.stack([q - lo, hi - q, vmax - qd, vmax + qd]), axis=(0, 2, 3))
+    return np.maximum(0.0, -worst)
+
+
+class PathCheck:
+    """
+    :func:`path_violation` as one compiled function mapped over plans (zero-copy calls).
+
+    The interior-point states of the cubic (``CubicOCP.path``), the bounds relaxed to
+    contain the start state (``CubicOCP.path_bounds_for``) and the largest violation, in
+    generated C: about a tenth of the numpy version's cost, which was as large as a
+    gradient of the problem per accepted plan.
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (``path``, ``z_lower``, ``z_upper``, ``qd_bound``).
+    width : int
+        Plans per call of the mapped function.
+
+    """
+
+    def __init__(self, ocp, width=256):
+        path, nq = ocp.path, int(ocp.nq)
+        nz = 2 * nq + 1
+        col = ca.SX.sym('col', nz + 2 * nq)
+        const = ca.SX.sym('const', 3 * nq)
+        z, x0 = col[:nz], col[nz:]
+        box_lo, box_hi, vbound = const[:nq], const[nq:2 * nq], const[2 * nq:]
+        q0, qd0 = x0[:nq], x0[nq:]
+        lo = ca.fmin(box_lo, q0 - 0.05)
+        hi = ca.fmax(box_hi, q0 + 0.05)
+        vmax = ca.fmax(vbound, ca.fabs(qd0) + 0.05)
+        worst = ca.mmin(path.constraints_sx(z, x0, lo, hi, vmax))
+        fun = ca.Function('ocr_path_check_%s_%d_%d' % (ocp.action, ocp.M, nq), [col, const],
+                          [ca.fmax(0.0, -worst)])
+        self.width = int(width)
+        mapped = fun.map(self.width, 'serial')
+        cols, cst = ca.MX.sym('col', nz + 2 * nq, self.width), ca.MX.sym('const', 3 * nq)
+        wrapped = ca.Function('%s_x%d' % (fun.name(), self.width), [cols, cst],
+                              [mapped(cols, ca.repmat(cst, 1, self.width))])
+        compiled = compile_fast(wrapped)
+        self.compiled = compiled is not None
+        self.const = np.r_[np.asarray(ocp.z_lower, dtype=float)[:nq],
+                           np.asarray(ocp.z_upper, dtype=float)[:nq],
+                           np.broadcast_to(np.asarray(ocp.qd_bound, dtype=float), (nq,))]
+        self._call = (_Buffered(compiled, (nz + 2 * nq, 3 * nq), 1, self.width)
+                      if self.compiled else None)
+
+    def __call__(self, z, x0):
+        """
+        Largest violation per plan (as :func:`path_violation`).
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nz)
+            Decision vectors.
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+
+        """
+        rows = np.hstack([z, x0])
+        out = np.empty(rows.shape[0])
+        for a in range(0, rows.shape[0], self.width):
+            b = min(rows.shape[0], a + self.width)
+            out[a:b] = self._call(rows[a:b], self.const)[:, 0]
+        return out
