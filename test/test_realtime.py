@@ -24,9 +24,10 @@ def library():
 @pytest.fixture(scope='module')
 def parts(library):
     """Arm (1.75 m, 70 kg), its M = 21 problem and a transition with the chord tier."""
-    from ocr_nodes.core.recognition.recognizer import _build_arm, build_ocps
+    from ocr_nodes.core.model.arms import arm_model
+    from ocr_nodes.core.recognition.recognizer import build_ocps
     from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
-    arm = _build_arm(library, 1.75, 70.0)
+    arm = arm_model(library.arm, 1.75, 70.0)
     ocps = build_ocps(arm, library, horizon_points=21, tf_min_s=0.1)
     return arm, ocps, RecedingHorizonTransition(ocps, library, REST)
 

@@ -243,8 +243,9 @@ def library():
 @pytest.fixture(scope='module')
 def recognizer_parts(library):
     """Arm (1.75 m, 70 kg) and its M = 21 problem, built once for the module."""
-    from ocr_nodes.core.recognition.recognizer import _build_arm, build_ocps
-    arm = _build_arm(library, 1.75, 70.0)
+    from ocr_nodes.core.model.arms import arm_model
+    from ocr_nodes.core.recognition.recognizer import build_ocps
+    arm = arm_model(library.arm, 1.75, 70.0)
     return arm, build_ocps(arm, library, horizon_points=21, tf_min_s=0.1)
 
 

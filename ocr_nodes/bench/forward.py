@@ -30,6 +30,7 @@ from ocr_nodes.core.model.anthropometrics import arm_params
 from ocr_nodes.core.model.arm2d import Arm2D
 from ocr_nodes.core.model.arm3d import Arm3D
 from ocr_nodes.core.ocp.costs import cost_class, trapezoid_weights
+from ocr_nodes.core.ocp.costs import weights_from_log10
 from ocr_nodes.core.ocp.cubic import CubicOCP, DEFAULT_TF_BOUNDS
 from ocr_nodes.core.ocp.starts import initial_guesses
 
@@ -146,7 +147,7 @@ def run_benchmark(args):
         ocp = ocps[action]
         x0 = np.asarray(start, dtype=float)
         c = np.asarray(target, dtype=float)
-        w_p, w_v = 10.0 ** log_wp, 10.0 ** log_wv
+        w_p, w_v = weights_from_log10(log_wp, log_wv)
         first = initial_guesses(ocp, x0, c)[:1]
         singles = [ocp.solve(x0, c, w_p, w_v, starts=first) for _ in range(repeats)]
         multi = ocp.solve(x0, c, w_p, w_v)

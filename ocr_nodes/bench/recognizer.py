@@ -273,11 +273,11 @@ def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
         p99_ms, fallback share) and the growth exponent of each.
 
     """
-    from ocr_nodes.core.recognition.recognizer import (_build_arm, build_ocps,
-                                                       DEFAULT_HORIZON_POINTS)
+    from ocr_nodes.core.model.arms import arm_model
+    from ocr_nodes.core.recognition.recognizer import build_ocps, DEFAULT_HORIZON_POINTS
     out = {}
     base_library = _library(4)
-    arm = _build_arm(base_library, base_library.subject.height_m, base_library.subject.mass_kg)
+    arm = arm_model(base_library.arm, base_library.subject.height_m, base_library.subject.mass_kg)
     ocps_default = build_ocps(arm, base_library)
     times, hand = _stream(base_library, ocps_default['reach'], arm, rate, frames,
                           np.random.default_rng(seed))
@@ -330,7 +330,8 @@ def run_benchmark(args):
     """
     _CHORD_STEPS[0] = getattr(args, 'chord_steps', None)
     from ocr_nodes.core.blas import limit_process
-    from ocr_nodes.core.recognition.recognizer import _build_arm, build_ocps
+    from ocr_nodes.core.model.arms import arm_model
+    from ocr_nodes.core.recognition.recognizer import build_ocps
     limit_process()   # one core, as the recognizer node (the CPU columns show it)
     counts = sorted(getattr(args, 'particles', None) or [100, 1000])
     rate = float(getattr(args, 'rate', 30.0) or 30.0)
@@ -341,7 +342,7 @@ def run_benchmark(args):
     load_before = os.getloadavg()
     library = _library(n_modes)
     start = time.perf_counter()
-    arm = _build_arm(library, library.subject.height_m, library.subject.mass_kg)
+    arm = arm_model(library.arm, library.subject.height_m, library.subject.mass_kg)
     ocps = build_ocps(arm, library)
     _recognizer(library, arm, ocps, 1, rate, seed)   # compiles the batch gradients
     build_s = time.perf_counter() - start

@@ -169,6 +169,7 @@ def reach_study(quick, out):
     """Solve the reach grid for the subjects; print Figs. 2.2/2.3 tables; return figures."""
     from ocr_nodes.core.model.anthropometrics import arm_params
     from ocr_nodes.core.model.arm3d import Arm3D
+    from ocr_nodes.core.ocp.costs import weights_from_log10
     from ocr_nodes.core.ocp.cubic import CubicOCP
 
     log_wp = (0, 1, 2, 3, 4)
@@ -182,7 +183,7 @@ def reach_study(quick, out):
         ocp = CubicOCP(Arm3D(arm_params(height, mass)), action='reach')
         for a in log_wp:
             for b in log_wv:
-                sol = ocp.solve(x0, c, 10.0 ** a, 10.0 ** b)
+                sol = ocp.solve(x0, c, *weights_from_log10(a, b))
                 failures += not sol.success
                 results[(height, mass, a, b)] = sol
     main = subjects[0]
@@ -261,6 +262,7 @@ def punch_study(quick, out):
     """Solve the punch grid; print Tables 2.1/2.2 next to the thesis; return figures."""
     from ocr_nodes.core.model.anthropometrics import arm_params
     from ocr_nodes.core.model.arm2d import Arm2D
+    from ocr_nodes.core.ocp.costs import weights_from_log10
     from ocr_nodes.core.ocp.cubic import CubicOCP
 
     log_wp = (0, 2, 4, 6) if quick else tuple(range(7))
@@ -268,7 +270,7 @@ def punch_study(quick, out):
     ocp = CubicOCP(Arm2D(arm_params(*PUNCH_SUBJECT)), action='punch')
     x0 = np.array(PUNCH_START)
     c = np.array(PUNCH_TARGET)
-    results = {(a, b): ocp.solve(x0, c, 10.0 ** a, 10.0 ** b) for a in log_wp for b in log_wv}
+    results = {(a, b): ocp.solve(x0, c, *weights_from_log10(a, b)) for a in log_wp for b in log_wv}
     failures = sum(not s.success for s in results.values())
     print(f'\nPUNCH (eq. (2.8), planar arm, H = {PUNCH_SUBJECT[0]} m, m = {PUNCH_SUBJECT[1]} '
           f'kg): start hanging at rest, target {PUNCH_TARGET} m; |qd| <= {ocp.qd_bound} rad/s',

@@ -95,11 +95,12 @@ def simulate(action, log_wp, log_wv, height, mass):
 
     """
     from ocr_nodes.core.ioc.cubic_fit import CubicFit
+    from ocr_nodes.core.ocp.costs import weights_from_log10
     from ocr_nodes.core.ocp.cubic import cubic_coefficients
     from ocr_nodes.core.ocp.sweep import default_problem
     arm, ocp = solver_for(action, height, mass)
     x0, target = (np.asarray(v, dtype=float) for v in default_problem(action))
-    sol = ocp.solve(x0, target, 10.0 ** log_wp, 10.0 ** log_wv)
+    sol = ocp.solve(x0, target, *weights_from_log10(log_wp, log_wv))
     q0, v0, b2, b3, tf = cubic_coefficients(x0, sol.z, ocp.nq)
     fit = CubicFit(q0=q0, qd0=v0 / tf, z=np.r_[b2, b3, tf], rms=np.zeros(ocp.nq))
     target3 = target if target.size == 3 else np.array([target[0], 0.0, target[1]])
@@ -197,6 +198,7 @@ def table_section(action, methods, rate):
 def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
     """KKT on cubic vs trapezoidal data, and the sensitivity to the segment end."""
     from ocr_nodes.core.ioc.fit import fit_track, models
+    from ocr_nodes.core.ocp.costs import weights_from_log10
     from ocr_nodes.core.ocp.sweep import default_problem
     from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
     height, mass = MAP_SUBJECT['reach']
@@ -212,7 +214,7 @@ def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
         if trapezoidal:
             t0 = time.perf_counter()
             trap = TrapezoidalOCP(arm, 'reach', tf_max=4.0).solve(
-                x0, target, 10.0 ** lwp, 10.0 ** lwv, warm=sol)
+                x0, target, *weights_from_log10(lwp, lwv), warm=sol)
             est = kkt.estimate(np.concatenate([trap.q, trap.qd], axis=1), trap.u, trap.tf,
                                target)
             row['kkt_on_trapezoidal'] = (est.log10_wp, est.log10_wv, est.residuals,

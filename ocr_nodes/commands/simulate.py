@@ -183,25 +183,20 @@ def sample_motion(ocp, sol, rate_hz, hold_s):
 
 def run(args):
     """Solve, print and optionally record the motion; returns the exit code."""
-    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.model.arms import arm_for
     from ocr_nodes.core.ocp.clusters import ClusterMapError, lookup_cluster
+    from ocr_nodes.core.ocp.costs import weights_from_log10
     from ocr_nodes.core.ocp.cubic import CubicOCP, DEFAULT_TF_BOUNDS
     from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
 
     try:
         height, mass, start, target, log_wp, log_wv = _problem(args)
-        params = arm_params(height, mass)
+        arm = arm_for(args.action, height, mass)
     except ValueError as exc:
         print(f'ocr simulate: {exc}', file=sys.stderr)
         return 2
-    if args.action == 'reach':
-        from ocr_nodes.core.model.arm3d import Arm3D
-        arm = Arm3D(params)
-    else:
-        from ocr_nodes.core.model.arm2d import Arm2D
-        arm = Arm2D(params)
     tf_max = args.tf_max if args.tf_max is not None else DEFAULT_TF_BOUNDS[1]
-    w_p, w_v = 10.0 ** log_wp, 10.0 ** log_wv
+    w_p, w_v = weights_from_log10(log_wp, log_wv)
     if args.method == 'cubic':
         ocp = CubicOCP(arm, action=args.action, M=args.points,
                        tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max), max_iter=args.max_iter)
@@ -230,7 +225,7 @@ def run(args):
         'peak_hand_speed': sol.peak_hand_speed,
         'solve_ms': sol.solve_ms, 'iterations': sol.iterations, 'kkt_error': sol.kkt_error,
         'cluster': cluster,
-        'model': params.to_dict(),
+        'model': arm.params.to_dict(),
         't': sol.t.tolist(), 'q': sol.q.tolist(), 'qd': sol.qd.tolist(),
         'u': sol.u.tolist(), 'hand': sol.hand.tolist(),
         'hand_velocity': sol.hand_velocity.tolist(),

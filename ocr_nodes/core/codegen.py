@@ -187,9 +187,12 @@ class BufferedFunction:
     Numeric calls of a CasADi Function on preallocated arrays (``Function.buffer``).
 
     CasADi's converting call (numpy -> DM -> numpy) costs ~30 us for the few numbers of one
-    cubic problem, more than the compiled derivatives themselves; here the inputs are copied
-    into arrays the function reads in place. One set of arrays per thread (the estimator
-    node's executor runs service callbacks on several). All inputs and outputs must be dense.
+    cubic problem (about 55 ns per number), more than the compiled derivatives themselves;
+    here the inputs are copied into arrays the function reads in place. One set of arrays
+    per thread (the estimator node's executor runs service callbacks on several). All
+    inputs and outputs must be dense. A mapped function over a batch of w problems reads a
+    (rows, w) input column-major, which is a row-major (w, rows) view of its flat array:
+    :meth:`arrays` gives the arrays for such views.
 
     Parameters
     ----------
@@ -208,7 +211,17 @@ class BufferedFunction:
         self.fun = fun
         self._local = threading.local()
 
-    def _arrays(self):
+    def arrays(self):
+        """
+        Return this thread's buffers: flat inputs, flat outputs and the trigger.
+
+        Returns
+        -------
+        tuple
+            (inputs (list of numpy.ndarray), outputs (list of numpy.ndarray), trigger):
+            write the inputs in place (column-major), call ``trigger()``, read the outputs.
+
+        """
         arrays = getattr(self._local, 'arrays', None)
         if arrays is None:
             fun = self.fun
@@ -219,7 +232,9 @@ class BufferedFunction:
                 buf.set_arg(i, memoryview(a))
             for i, a in enumerate(outs):
                 buf.set_res(i, memoryview(a))
-            arrays = self._local.arrays = (ins, outs, trigger, buf)
+            # the buffer object must live as long as its trigger
+            self._local.buffer = buf
+            arrays = self._local.arrays = (ins, outs, trigger)
         return arrays
 
     def __call__(self, *args):
@@ -237,7 +252,7 @@ class BufferedFunction:
             The flat outputs (column-major), overwritten by this thread's next call.
 
         """
-        ins, outs, trigger, _ = self._arrays()
+        ins, outs, trigger = self.arrays()
         for a, x in zip(ins, args):
             a[:] = np.ravel(x, order='F')
         trigger()
@@ -247,60 +262,3 @@ class BufferedFunction:
 def buffered(fun):
     """Return :class:`BufferedFunction` of ``fun``, or None if this CasADi has no buffers."""
     return BufferedFunction(fun) if hasattr(ca.Function, 'buffer') else None
-
-
-class _Buffered:
-    """
-    Zero-copy calls of a mapped CasADi function through ``Function.buffer``.
-
-    The converting call (numpy -> DM -> numpy) costs about 55 ns per element; here the
-    inputs are copied into preallocated arrays that the function reads in place (a
-    row-major (w, rows) array is the column-major (rows, w) matrix CasADi expects). Not
-    re-entrant: one call at a time per instance.
-
-    Parameters
-    ----------
-    fun : casadi.Function
-        Function of a (rows, w) matrix and a constant column, returning (n_out, w).
-    rows : tuple of int
-        Rows of the mapped input and of the constant input.
-    n_out : int
-        Rows of the output.
-    width : int
-        Columns (problems) per call.
-
-    """
-
-    def __init__(self, fun, rows, n_out, width):
-        self.width = int(width)
-        self.cols = np.zeros((self.width, rows[0]))
-        self.const = np.zeros(rows[1])
-        self.res = np.zeros((self.width, n_out))
-        self.buffer, self.trigger = fun.buffer()
-        self.buffer.set_arg(0, memoryview(self.cols))
-        self.buffer.set_arg(1, memoryview(self.const))
-        self.buffer.set_res(0, memoryview(self.res))
-
-    def __call__(self, cols, const):
-        """
-        Evaluate for up to ``width`` problems (the rest padded with the last row).
-
-        Parameters
-        ----------
-        cols : numpy.ndarray, shape (n, rows)
-            Problem rows, n <= width.
-        const : numpy.ndarray, shape (n_const,)
-            Constant input.
-
-        Returns
-        -------
-        numpy.ndarray, shape (n, n_out)
-            The output rows (a copy).
-
-        """
-        n = cols.shape[0]
-        self.cols[:n] = cols
-        self.cols[n:] = cols[-1]
-        self.const[:] = const
-        self.trigger()
-        return self.res[:n].copy()

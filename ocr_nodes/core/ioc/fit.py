@@ -32,6 +32,7 @@ from ocr_nodes.core.blas import single_thread
 from ocr_nodes.core.ioc.cubic import CubicIOC
 from ocr_nodes.core.ioc.cubic_fit import canonical_cubic, fit_cubic, fit_cubic_directions
 from ocr_nodes.core.ioc.kkt import KKTIOC
+from ocr_nodes.core.model.arms import arm_for
 from ocr_nodes.core.tracking.bodyframe import arm_points
 from ocr_nodes.core.tracking.ik import arm_angles
 from ocr_nodes.core.tracking.smoothing import smooth
@@ -165,14 +166,7 @@ class FitResult:
 
 @functools.lru_cache(maxsize=16)
 def _models(action, height, mass, n_points):
-    from ocr_nodes.core.model.anthropometrics import arm_params
-    params = arm_params(height, mass)
-    if action == 'reach':
-        from ocr_nodes.core.model.arm3d import Arm3D
-        arm = Arm3D(params)
-    else:
-        from ocr_nodes.core.model.arm2d import Arm2D
-        arm = Arm2D(params)
+    arm = arm_for(action, height, mass)
     return arm, CubicIOC(arm, action, n_points), KKTIOC(arm, action, n_points)
 
 

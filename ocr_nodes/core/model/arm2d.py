@@ -17,10 +17,11 @@ I_1, I_2 are the transverse moments of the cylinders about their CoM (``I[0][0]`
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.model.lagrangian import lagrangian_bias, make_functions, mass_matrix
+from ocr_nodes.core.model.base import ArmModel
+from ocr_nodes.core.model.lagrangian import lagrangian_bias, mass_matrix
 
 
-class Arm2D:
+class Arm2D(ArmModel):
     """
     Two-degree-of-freedom planar arm, appendix B.
 
@@ -44,14 +45,9 @@ class Arm2D:
     nq = 2
 
     def __init__(self, params):
-        self.params = params
         self.inertia1 = float(params.I1[0][0])
         self.inertia2 = float(params.I2[0][0])
-        self._maps = {}
-        self._build()
-
-    def __reduce__(self):
-        return (type(self), (self.params,))
+        super().__init__(params)
 
     def _positions_sx(self, q):
         p = self.params
@@ -74,37 +70,14 @@ class Arm2D:
         coriolis, gravity = lagrangian_bias(q, qd, mass, potential)
         return mass, coriolis, gravity
 
+    def _hand_sx(self, q):
+        """Hand position of eq. (B.1) in SX."""
+        return self._positions_sx(q)['hand']
+
     def _inverse_dynamics_sx(self, q, qd, qdd, gravity_on):
+        """Torques of eq. (B.3) from the Lagrangian route, in SX."""
         mass, coriolis, gravity = self._lagrangian_sx(q, qd)
         return ca.mtimes(mass, qdd) + coriolis + gravity_on * gravity
-
-    def _build(self):
-        q = ca.SX.sym('q', 2)
-        qd = ca.SX.sym('qd', 2)
-        funcs = make_functions(q, qd, self._inverse_dynamics_sx, self._positions_sx(q)['hand'])
-        self.f_fk = funcs['fk']
-        self.f_jac = funcs['jac']
-        self.f_hand_vel = funcs['hand_vel']
-        self.f_mass = funcs['mass']
-        self.f_gravity = funcs['gravity']
-        self.f_bias = funcs['bias']
-        self.f_id = funcs['id']
-        self.f_fd = funcs['fd']
-        self.f_xdot = funcs['xdot']
-
-    def f_id_map(self, n):
-        """Return ``f_id`` mapped over ``n`` columns (cached): (q, qd, qdd) (2, n) -> u."""
-        key = ('id', int(n))
-        if key not in self._maps:
-            self._maps[key] = self.f_id.map(int(n))
-        return self._maps[key]
-
-    def f_fd_map(self, n):
-        """Return ``f_fd`` mapped over ``n`` columns (cached): (q, qd, u) (2, n) -> qdd."""
-        key = ('fd', int(n))
-        if key not in self._maps:
-            self._maps[key] = self.f_fd.map(int(n))
-        return self._maps[key]
 
     # ------------------------------------------------------------------ numpy kinematics
     def _point(self, q, dist):
@@ -168,21 +141,3 @@ class Arm2D:
         row_x = np.stack([p.L1 * s1 + p.L2 * s12, p.L2 * s12], axis=-1)
         row_z = np.stack([-p.L1 * c1 - p.L2 * c12, -p.L2 * c12], axis=-1)
         return np.stack([row_x, row_z], axis=-2)
-
-    def hand_velocity(self, q, qd):
-        """
-        Hand velocity (x_dot, z_dot); x_dot is eq. (B.2).
-
-        Parameters
-        ----------
-        q, qd : array_like, shape (..., 2)
-            Joint angles (rad) and velocities (rad/s).
-
-        Returns
-        -------
-        numpy.ndarray, shape (..., 2)
-            Hand velocity in m/s.
-
-        """
-        qd = np.asarray(qd, dtype=float)
-        return np.einsum('...ij,...j->...i', self.jacobian(q), qd)

@@ -25,7 +25,8 @@ pinocchio. Use ``f_id_map(n)`` to evaluate many time nodes in one call.
 import casadi as ca
 import numpy as np
 
-from ocr_nodes.core.model.lagrangian import lagrangian_bias, make_functions, mass_matrix
+from ocr_nodes.core.model.base import ArmModel
+from ocr_nodes.core.model.lagrangian import lagrangian_bias, mass_matrix
 
 
 def _rx(c, s, v):
@@ -55,7 +56,7 @@ def _rot_z_sx(a):
     return ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
 
 
-class Arm3D:
+class Arm3D(ArmModel):
     """
     Four-degree-of-freedom arm (3 shoulder rotations, 1 elbow rotation), appendix A.
 
@@ -80,14 +81,6 @@ class Arm3D:
 
     nq = 4
 
-    def __init__(self, params):
-        self.params = params
-        self._maps = {}
-        self._build()
-
-    def __reduce__(self):
-        return (type(self), (self.params,))
-
     # ------------------------------------------------------------------ symbolic model
     def _kinematics_sx(self, q):
         """Rotations, elbow, CoM and hand positions of eq. (A.4) in SX."""
@@ -103,7 +96,11 @@ class Arm3D:
             'hand': elbow + ca.mtimes(rot2, ca.DM([0.0, -p.L2, 0.0])),
         }
 
-    def _newton_euler_sx(self, q, qd, qdd, gravity_on):
+    def _hand_sx(self, q):
+        """Hand position of eq. (A.4) in SX."""
+        return self._kinematics_sx(q)['hand']
+
+    def _inverse_dynamics_sx(self, q, qd, qdd, gravity_on):
         """
         Joint torques of eq. (A.17) by the recursive Newton-Euler algorithm, in SX.
 
@@ -147,21 +144,6 @@ class Arm3D:
         moment_z = ca.mtimes(rot[1], moment_y)
         return ca.vertcat(moment_z[2], moment_y[1], moment_x[0], moment2[2])
 
-    def _build(self):
-        q = ca.SX.sym('q', 4)
-        qd = ca.SX.sym('qd', 4)
-        hand = self._kinematics_sx(q)['hand']
-        funcs = make_functions(q, qd, self._newton_euler_sx, hand)
-        self.f_fk = funcs['fk']
-        self.f_jac = funcs['jac']
-        self.f_hand_vel = funcs['hand_vel']
-        self.f_mass = funcs['mass']
-        self.f_gravity = funcs['gravity']
-        self.f_bias = funcs['bias']
-        self.f_id = funcs['id']
-        self.f_fd = funcs['fd']
-        self.f_xdot = funcs['xdot']
-
     def lagrangian_functions(self):
         """
         Build M(q), C(q, qd) qd and N(q) by the Lagrangian route of eqs. (A.11)-(A.17).
@@ -195,33 +177,6 @@ class Arm3D:
         return (ca.Function('lagrange_mass', [q], [ca.cse(mass)]),
                 ca.Function('lagrange_coriolis', [q, qd], [ca.cse(coriolis)]),
                 ca.Function('lagrange_gravity', [q], [ca.cse(gravity)]))
-
-    def f_id_map(self, n):
-        """
-        Return ``f_id`` mapped over ``n`` columns (cached).
-
-        Parameters
-        ----------
-        n : int
-            Number of time nodes.
-
-        Returns
-        -------
-        casadi.Function
-            ``(q (4, n), qd (4, n), qdd (4, n)) -> u (4, n)``.
-
-        """
-        key = ('id', int(n))
-        if key not in self._maps:
-            self._maps[key] = self.f_id.map(int(n))
-        return self._maps[key]
-
-    def f_fd_map(self, n):
-        """Return ``f_fd`` mapped over ``n`` columns (cached): (q, qd, u) (4, n) -> qdd."""
-        key = ('fd', int(n))
-        if key not in self._maps:
-            self._maps[key] = self.f_fd.map(int(n))
-        return self._maps[key]
 
     # ------------------------------------------------------------------ numpy kinematics
     @staticmethod
@@ -336,21 +291,3 @@ class Arm3D:
         hand = self.fk(q)
         arms = np.stack([hand, hand, hand, hand - self.elbow(q)], axis=-2)
         return np.swapaxes(np.cross(axes, arms), -1, -2)
-
-    def hand_velocity(self, q, qd):
-        """
-        Hand velocity e_dot = J(q) qd.
-
-        Parameters
-        ----------
-        q, qd : array_like, shape (..., 4)
-            Joint angles (rad) and velocities (rad/s).
-
-        Returns
-        -------
-        numpy.ndarray, shape (..., 3)
-            Hand velocity in m/s.
-
-        """
-        qd = np.asarray(qd, dtype=float)
-        return np.einsum('...ij,...j->...i', self.jacobian(q), qd)

@@ -17,6 +17,7 @@ import os
 
 import numpy as np
 from ocr_nodes.core.files.resources import shipped_candidates
+from ocr_nodes.core.model.arms import arm_for
 
 
 class ClusterMapError(ValueError):
@@ -176,13 +177,8 @@ def trajectory_features(record, start_hand, target, n_samples=25, duration_weigh
 
 def start_hand_position(action, height, mass, start):
     """Hand position of the start state for a subject (3D arm for reach, planar for punch)."""
-    from ocr_nodes.core.model.anthropometrics import arm_params
-    params = arm_params(height, mass)
-    if action == 'reach':
-        from ocr_nodes.core.model.arm3d import Arm3D
-        return Arm3D(params).fk(np.asarray(start[:4], dtype=float))
-    from ocr_nodes.core.model.arm2d import Arm2D
-    return Arm2D(params).fk(np.asarray(start[:2], dtype=float))
+    arm = arm_for(action, height, mass)
+    return arm.fk(np.asarray(start[:arm.nq], dtype=float))
 
 
 @dataclass(frozen=True)

@@ -77,6 +77,90 @@ def energy_term(u, tf):
     return 0.5 * delta * np.einsum('...k,...kj,...kj->...', c, u, u)
 
 
+def weights_from_log10(log_wp, log_wv):
+    """
+    Return the weights (w_p, w_v) of log10 weights, the coordinates of the thesis's grids.
+
+    Parameters
+    ----------
+    log_wp, log_wv : float
+        log10 w_p and log10 w_v.
+
+    Returns
+    -------
+    tuple of float
+        (10^log_wp, 10^log_wv).
+
+    """
+    return float(10.0 ** log_wp), float(10.0 ** log_wv)
+
+
+@dataclass(frozen=True)
+class ParameterLayout:
+    """
+    The parameter vector p = (x0, c, w_p, w_v) of the compiled forward problems.
+
+    Start state, target and weights are parameters of the compiled functions (so one build
+    serves every problem of an arm and action); this is their one layout.
+
+    Attributes
+    ----------
+    nq : int
+        Number of joints (x0 has 2 nq entries).
+    nc : int
+        Dimension of the target c (3 for the 3D arm, 2 for the planar arm).
+
+    """
+
+    nq: int
+    nc: int
+
+    @property
+    def size(self):
+        """Return the length of p, 2 nq + nc + 2."""
+        return 2 * self.nq + self.nc + 2
+
+    def split(self, p):
+        """
+        Return the parts (x0, c, w_p, w_v) of a parameter vector (CasADi symbol or array).
+
+        Parameters
+        ----------
+        p : casadi.SX, casadi.MX or numpy.ndarray
+            (size,) parameter vector.
+
+        Returns
+        -------
+        tuple
+            x0 (2 nq), c (nc), w_p, w_v.
+
+        """
+        n_x, nc = 2 * self.nq, self.nc
+        return p[:n_x], p[n_x:n_x + nc], p[n_x + nc], p[n_x + nc + 1]
+
+    def rows(self, x0, target, w_p, w_v):
+        """
+        Stack parameter rows for a batch of problems.
+
+        Parameters
+        ----------
+        x0 : numpy.ndarray
+            (N, 2 nq) start states.
+        target : numpy.ndarray
+            (N, nc) targets.
+        w_p, w_v : numpy.ndarray
+            (N,) weights.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N, size) rows p = (x0, c, w_p, w_v).
+
+        """
+        return np.hstack([x0, target, np.asarray(w_p, dtype=float)[:, None],
+                          np.asarray(w_v, dtype=float)[:, None]])
+
+
 def _sumsqr(v):
     if isinstance(v, (ca.SX, ca.MX)):
         return ca.sumsqr(v)
@@ -92,22 +176,12 @@ class _TerminalCost:
 
     action: ClassVar[str] = ''
     term_names: ClassVar[tuple] = TERM_NAMES
-    weight_names: ClassVar[tuple] = ('w_p', 'w_v', 'R')
 
     def __post_init__(self):
         if not (np.isfinite(self.w_p) and np.isfinite(self.w_v)):
             raise ValueError('cost weights must be finite')
         if self.w_p < 0.0 or self.w_v < 0.0:
             raise ValueError('cost weights must be non-negative')
-
-    @classmethod
-    def from_log10(cls, log_wp, log_wv):
-        """Build the primitive from log10 weights, as on the thesis's w_p-w_v grids."""
-        return cls(w_p=float(10.0 ** log_wp), w_v=float(10.0 ** log_wv))
-
-    def weights(self):
-        """Return the weights of the named terms (w_p, w_v, 1) in ``term_names`` order."""
-        return np.array([self.w_p, self.w_v, 1.0])
 
     def terms(self, arm, x_f, target, u, tf):
         """

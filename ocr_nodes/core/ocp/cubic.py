@@ -41,7 +41,7 @@ C compiler the same derivatives are evaluated by CasADi's virtual machine.
 import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import buffered, compile_fast
-from ocr_nodes.core.ocp.costs import cost_class, trapezoid_weights
+from ocr_nodes.core.ocp.costs import cost_class, ParameterLayout, trapezoid_weights
 from ocr_nodes.core.ocp.newton import ExactSolver
 from ocr_nodes.core.ocp.path_bounds import PathBounds
 from ocr_nodes.core.ocp.solution import ForwardSolution
@@ -240,7 +240,9 @@ class CubicOCP:
             self._energy_w = trapezoid_weights(self.M) / (2.0 * (self.M - 1))
             self.path = PathBounds(self.s_grid[1:-1], self.nq)
         self.nc = int(arm.f_fk.size1_out(0))
-        self.n_params = 2 * self.nq + self.nc + 2
+        #: the parameter vector p = (x0, c, w_p, w_v) of the compiled functions
+        self.layout = ParameterLayout(self.nq, self.nc)
+        self.n_params = self.layout.size
         self.compiled = False
         self._build(use_compiler)
         #: the method that solves this problem (:class:`ExactSolver`)
@@ -251,9 +253,7 @@ class CubicOCP:
         nq, nz = self.nq, self.nz
         z = ca.SX.sym('z', nz)
         p = ca.SX.sym('p', self.n_params)
-        x0 = p[:2 * nq]
-        target = p[2 * nq:2 * nq + self.nc]
-        w_p, w_v = p[2 * nq + self.nc], p[2 * nq + self.nc + 1]
+        x0, target, w_p, w_v = self.layout.split(p)
         # terminal cost h(x_M): x_M = (q_f, qd_f) = z[:2 nq]
         phi = self.cost_cls.features(self.arm, z[:2 * nq], target)
         h = w_p * phi[0] + w_v * phi[1]
@@ -279,7 +279,8 @@ class CubicOCP:
         mapped = point.map('ocr_cubic_points', 'serial', self.M, [0, 1], [0, 1, 2])
         zm = ca.MX.sym('z', nz)
         pm = ca.MX.sym('p', self.n_params)
-        e_sum, g_sum, h_sum = mapped(zm, pm[:2 * nq], ca.DM(self.s_grid).T,
+        x0m = self.layout.split(pm)[0]
+        e_sum, g_sum, h_sum = mapped(zm, x0m, ca.DM(self.s_grid).T,
                                      ca.DM(self._energy_w).T)
         ht, gt, hht = terminal(zm, pm)
         #: (J, g, H) of (z, p) as a graph of SX functions, for mapped and compiled copies
@@ -288,7 +289,7 @@ class CubicOCP:
         # the objective alone the same way (its C stays small for M = 101 too)
         point_value = ca.Function('ocr_cubic_point_value', [z, x0, s, wk], [e_k])
         e_val = point_value.map('ocr_cubic_point_values', 'serial', self.M, [0, 1], [0])(
-            zm, pm[:2 * nq], ca.DM(self.s_grid).T, ca.DM(self._energy_w).T)
+            zm, x0m, ca.DM(self.s_grid).T, ca.DM(self._energy_w).T)
         value_graph = ca.Function('ocr_cubic_objective', [zm, pm],
                                   [e_val + ca.Function('h', [z, p], [h])(zm, pm)])
         self.f_derivatives = self.derivatives_graph
@@ -340,7 +341,7 @@ class CubicOCP:
             raise ValueError('start state and target must be finite')
         if not (np.isfinite(w_p) and np.isfinite(w_v)) or w_p < 0 or w_v < 0:
             raise ValueError('weights must be finite and non-negative')
-        return np.concatenate([x0, target, [float(w_p), float(w_v)]])
+        return self.layout.rows(x0[None, :], target[None, :], [float(w_p)], [float(w_v)])[0]
 
     # ------------------------------------------------------------------ evaluation
     def objective(self, z, x0, target, w_p, w_v):

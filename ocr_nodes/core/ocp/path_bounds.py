@@ -8,7 +8,7 @@ feasible plans.
 """
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import _Buffered, buffered, compile_fast, compile_function
+from ocr_nodes.core.codegen import buffered, compile_fast, compile_function
 
 
 class PathBounds:
@@ -347,12 +347,11 @@ class PathCheck:
         wrapped = ca.Function('%s_x%d' % (fun.name(), self.width), [cols, cst],
                               [mapped(cols, ca.repmat(cst, 1, self.width))])
         compiled = compile_fast(wrapped)
-        self.compiled = compiled is not None
+        self._call = buffered(compiled) if compiled is not None else None
+        self.compiled = self._call is not None
         self.const = np.r_[np.asarray(ocp.z_lower, dtype=float)[:nq],
                            np.asarray(ocp.z_upper, dtype=float)[:nq],
                            np.broadcast_to(np.asarray(ocp.qd_bound, dtype=float), (nq,))]
-        self._call = (_Buffered(compiled, (nz + 2 * nq, 3 * nq), 1, self.width)
-                      if self.compiled else None)
 
     def __call__(self, z, x0):
         """
@@ -372,7 +371,13 @@ class PathCheck:
         """
         rows = np.hstack([z, x0])
         out = np.empty(rows.shape[0])
+        ins, outs, trigger = self._call.arrays()
+        cols = ins[0].reshape(self.width, rows.shape[1])
+        ins[1][:] = self.const
         for a in range(0, rows.shape[0], self.width):
             b = min(rows.shape[0], a + self.width)
-            out[a:b] = self._call(rows[a:b], self.const)[:, 0]
+            cols[:b - a] = rows[a:b]
+            cols[b - a:] = rows[b - 1]
+            trigger()
+            out[a:b] = outs[0][:b - a]
         return out

@@ -31,6 +31,7 @@ import sys
 import time
 
 import numpy as np
+from ocr_nodes.core.ocp.costs import weights_from_log10
 
 
 REACH_LOG_WP = (0.0, 4.0)
@@ -231,16 +232,9 @@ class SweepSpec:
 
 def _default_solver_factory(action, height, mass, n_points):
     """Build the forward solver of one subject (imports the solver lazily)."""
-    from ocr_nodes.core.model.anthropometrics import arm_params
+    from ocr_nodes.core.model.arms import arm_for
     from ocr_nodes.core.ocp.cubic import CubicOCP
-    params = arm_params(height, mass)
-    if action == 'reach':
-        from ocr_nodes.core.model.arm3d import Arm3D
-        arm = Arm3D(params)
-    else:
-        from ocr_nodes.core.model.arm2d import Arm2D
-        arm = Arm2D(params)
-    return CubicOCP(arm, action=action, M=n_points)
+    return CubicOCP(arm_for(action, height, mass), action=action, M=n_points)
 
 
 def solve_cell(solver, spec, cell, warm=None):
@@ -266,8 +260,7 @@ def solve_cell(solver, spec, cell, warm=None):
         cost terms, solve time, time grid, hand path and the decision vector ``z``).
 
     """
-    w_p = 10.0 ** cell.log_wp
-    w_v = 10.0 ** cell.log_wv
+    w_p, w_v = weights_from_log10(cell.log_wp, cell.log_wv)
     start = time.perf_counter()
     base = {'key': spec.key(cell), **asdict(cell)}
     try:

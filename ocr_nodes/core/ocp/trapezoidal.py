@@ -12,7 +12,7 @@ import time
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.ocp.costs import cost_class, trapezoid_weights
+from ocr_nodes.core.ocp.costs import cost_class, ParameterLayout, trapezoid_weights
 from ocr_nodes.core.ocp.cubic import DEFAULT_TF_BOUNDS
 from ocr_nodes.core.ocp.solution import ForwardSolution
 from ocr_nodes.core.ocp.starts import DEFAULT_TF_GUESS
@@ -57,6 +57,7 @@ class TrapezoidalOCP:
         self.nq = int(arm.nq)
         self.nx = 2 * self.nq
         self.nc = int(arm.f_fk.size1_out(0))
+        self.layout = ParameterLayout(self.nq, self.nc)
         self.tf_bounds = (float(tf_min), float(tf_max))
         self.bounds = (float(q_bound), float(qd_bound), float(u_bound))
         self._build(ipopt_options or {})
@@ -66,10 +67,8 @@ class TrapezoidalOCP:
         X = ca.MX.sym('X', nx, M)
         U = ca.MX.sym('U', nq, M)
         tf = ca.MX.sym('tf')
-        p = ca.MX.sym('p', nx + self.nc + 2)
-        x0 = p[:nx]
-        target = p[nx:nx + self.nc]
-        w_p, w_v = p[nx + self.nc], p[nx + self.nc + 1]
+        p = ca.MX.sym('p', self.layout.size)
+        x0, target, w_p, w_v = self.layout.split(p)
         delta = tf / (M - 1)
         xdot = self.arm.f_xdot.map(M)(X, U)
         defects = X[:, 1:] - X[:, :-1] - delta / 2 * (xdot[:, 1:] + xdot[:, :-1])
@@ -112,7 +111,7 @@ class TrapezoidalOCP:
 
     def defects(self, w, x0, target, w_p, w_v):
         """Constraint values (x_1 - x0 and the defects of eq. (2.4)), (n_g,)."""
-        p = np.concatenate([x0, target, [w_p, w_v]])
+        p = self.layout.rows(np.ravel(x0)[None], np.ravel(target)[None], [w_p], [w_v])[0]
         return np.asarray(self.f_defects(w, p)).ravel()
 
     def solve(self, x0, target, w_p, w_v, warm=None):
@@ -140,7 +139,7 @@ class TrapezoidalOCP:
         t_start = time.perf_counter()
         x0 = np.asarray(x0, dtype=float).ravel()
         target = np.asarray(target, dtype=float).ravel()
-        p = np.concatenate([x0, target, [float(w_p), float(w_v)]])
+        p = self.layout.rows(x0[None], target[None], [w_p], [w_v])[0]
         if isinstance(warm, ForwardSolution):
             w0 = self.pack(warm.q, warm.qd, warm.u, warm.tf)
         elif warm is not None:

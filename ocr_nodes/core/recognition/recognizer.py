@@ -27,11 +27,11 @@ import math
 import time
 
 import numpy as np
-
-from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.model.arms import arm_model
 from ocr_nodes.core.recognition.filter import (FilterConfig, IMMAuxiliaryParticleFilter,
                                                ObservationNoise)
 from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
+
 
 #: hanging arm, elbow slightly flexed: the posture the nominal plans start from
 REST_Q_3D = (0.0, 0.0, 0.5 * math.pi, 0.1)
@@ -380,15 +380,6 @@ class ArmSwitchingModel:
         return np.hstack([q, qd]), modes, self.transition.initial_memory(n)
 
 
-def _build_arm(library, height_m, mass_kg):
-    params = arm_params(height_m, mass_kg)
-    if library.arm == '3d':
-        from ocr_nodes.core.model.arm3d import Arm3D
-        return Arm3D(params)
-    from ocr_nodes.core.model.arm2d import Arm2D
-    return Arm2D(params)
-
-
 def build_ocps(arm, library, horizon_points=DEFAULT_HORIZON_POINTS, tf_min_s=0.1,
                tf_max_s=4.0, quadrature=DEFAULT_QUADRATURE):
     """
@@ -451,7 +442,7 @@ class Recognizer:
         self.rng = np.random.default_rng(0) if rng is None else rng
         self.height_m = float(cfg.height_m or library.subject.height_m)
         self.mass_kg = float(cfg.mass_kg or library.subject.mass_kg)
-        self.arm = _build_arm(library, self.height_m, self.mass_kg) if arm is None else arm
+        self.arm = arm_model(library.arm, self.height_m, self.mass_kg) if arm is None else arm
         self.ocps = (build_ocps(self.arm, library, cfg.horizon_points, cfg.tf_min_s,
                                 quadrature=cfg.quadrature)
                      if ocps is None else ocps)

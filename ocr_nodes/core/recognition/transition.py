@@ -140,13 +140,6 @@ class RecedingHorizonTransition:
             nominal.append(np.asarray(sol.z, dtype=float))
             nominal_tf.append(float(sol.tf))
             ok.append(bool(sol.success))
-        for i in range(self.n_modes):   # the batched parameter rows must match the solver's
-            row = self._params(self.mode_ocps[i], self.reference_state[None, :],
-                               np.array([i]))[0]
-            expected = self.mode_ocps[i].params_vector(self.reference_state, self.targets[i],
-                                                       self.w_p[i], self.w_v[i])
-            if row.shape != expected.shape or not np.allclose(row, expected):
-                raise RuntimeError('CubicOCP.params_vector layout is not (x0, c, w_p, w_v)')
         self.nominal_z = np.stack(nominal)
         self.nominal_tf = np.array(nominal_tf)
         self.nominal_success = np.array(ok)
@@ -214,9 +207,8 @@ class RecedingHorizonTransition:
         return warm
 
     def _params(self, ocp, states, modes):
-        """Rows of ``CubicOCP.params_vector``, p = (x0, c, w_p, w_v), for a batch."""
-        return np.hstack([states, self.targets[modes], self.w_p[modes, None],
-                          self.w_v[modes, None]])
+        """Parameter rows p = (x0, c, w_p, w_v) of a batch (``CubicOCP.layout``)."""
+        return ocp.layout.rows(states, self.targets[modes], self.w_p[modes], self.w_v[modes])
 
     def __call__(self, states, modes, memory, dt):
         """

@@ -40,7 +40,7 @@ import ctypes
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import compile_fast, compile_fast_source
+from ocr_nodes.core.codegen import BufferedFunction, compile_fast, compile_fast_source
 from ocr_nodes.core.model.lagrangian import cholesky_solve
 from ocr_nodes.core.ocp.path_bounds import path_violation
 
@@ -61,8 +61,9 @@ class BatchGradient:
     use_compiler : bool
         Compile the gradient to C (else CasADi's virtual machine).
     buffered : bool
-        Call the maps through ``casadi.Function.buffer`` on preallocated arrays (no
-        numpy <-> DM conversion; not re-entrant: one call at a time per instance).
+        Call the maps through ``casadi.Function.buffer`` on preallocated arrays, one set
+        per thread (:class:`~ocr_nodes.core.codegen.BufferedFunction`: no numpy <-> DM
+        conversion).
 
     """
 
@@ -88,20 +89,10 @@ class BatchGradient:
             compiled = compile_fast(wrapped) if use_compiler else None
             self.compiled = self.compiled and compiled is not None
             self._maps[w] = compiled if compiled is not None else fun.map(w)
-        # zero-copy calls (Function.buffer; the converting call costs ~55 ns per element):
-        # row-major (w, rows) arrays are the column-major (rows, w) matrices CasADi reads
+        # zero-copy calls (codegen.BufferedFunction)
         self._buffers = None
         if buffered and hasattr(ca.Function, 'buffer'):
-            self._buffers = {}
-            for w, f in self._maps.items():
-                zb, pb = np.zeros((w, self.nz)), np.zeros((w, self.n_params))
-                jb, gb = np.zeros(w), np.zeros((w, self.nz))
-                buf, trigger = f.buffer()
-                for k, arr in enumerate((zb, pb)):
-                    buf.set_arg(k, memoryview(arr))
-                for k, arr in enumerate((jb, gb)):
-                    buf.set_res(k, memoryview(arr))
-                self._buffers[w] = (zb, pb, jb, gb, trigger, buf)
+            self._buffers = {w: BufferedFunction(f) for w, f in self._maps.items()}
 
     def _plan(self, n):
         """Split n problems into map calls: widest maps that fit, then padding <= 25 %."""
@@ -139,7 +130,9 @@ class BatchGradient:
         g = np.empty((n, self.nz))
         if self._buffers is not None:
             for w, a, b in self._plan(n):
-                zb, pb, jb, gb, trigger, _ = self._buffers[w]
+                ins, outs, trigger = self._buffers[w].arrays()
+                zb, pb = ins[0].reshape(w, self.nz), ins[1].reshape(w, self.n_params)
+                jb, gb = outs[0], outs[1].reshape(w, self.nz)
                 zb[:b - a], pb[:b - a] = z[a:b], p[a:b]
                 zb[b - a:], pb[b - a:] = z[b - 1], p[b - 1]
                 trigger()
