@@ -51,9 +51,8 @@ def _target(values, action):
         raise ValueError('--target needs x y z for reach')
     if action == 'punch' and len(values) not in (2, 3):
         raise ValueError('--target needs x z (or x y z) for punch')
-    if action == 'punch' and len(values) == 2:
-        return [values[0], 0.0, values[1]]
-    return list(values)
+    from ocr_nodes.core.model.arm2d import lift_to_3d
+    return lift_to_3d(values).tolist()
 
 
 def run(args):

@@ -95,6 +95,7 @@ def simulate(action, log_wp, log_wv, height, mass):
 
     """
     from ocr_nodes.core.ioc.cubic_fit import CubicFit
+    from ocr_nodes.core.model.arm2d import lift_to_3d
     from ocr_nodes.core.ocp.costs import weights_from_log10
     from ocr_nodes.core.ocp.cubic import cubic_coefficients
     from ocr_nodes.core.ocp.sweep import default_problem
@@ -103,7 +104,7 @@ def simulate(action, log_wp, log_wv, height, mass):
     sol = ocp.solve(x0, target, *weights_from_log10(log_wp, log_wv))
     q0, v0, b2, b3, tf = cubic_coefficients(x0, sol.z, ocp.nq)
     fit = CubicFit(q0=q0, qd0=v0 / tf, z=np.r_[b2, b3, tf], rms=np.zeros(ocp.nq))
-    target3 = target if target.size == 3 else np.array([target[0], 0.0, target[1]])
+    target3 = lift_to_3d(target)
     return sol, fit, target3, arm
 
 
@@ -123,14 +124,13 @@ def skeleton_track(arm, fit, rate, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.
 
     """
     from ocr_nodes.core.files.bags import SkeletonTrack
+    from ocr_nodes.core.model.arm2d import lift_to_3d
     tf = fit.tf
     t = np.arange(0.0, tf + 1e-9, 1.0 / rate)
     if t[-1] < tf - 1e-9:
         t = np.r_[t, tf]
     q = fit.evaluate(t)[0]
-    pts = [arm.elbow(q), arm.wrist(q), arm.fk(q)]
-    if pts[0].shape[1] == 2:
-        pts = [np.stack([p[:, 0], np.zeros(len(t)), p[:, 1]], axis=1) for p in pts]
+    pts = [lift_to_3d(p) for p in (arm.elbow(q), arm.wrist(q), arm.fk(q))]
     zero = np.zeros((len(t), 3))
     joints = [zero, *pts, zero + [0.0, 0.36, 0.0], zero + [0.0, 0.18, -0.3],
               zero + [0.0, 0.18, 0.08]]

@@ -122,16 +122,11 @@ def skeleton_joints(arm, q):
         y left, z up).
 
     """
+    from ocr_nodes.core.model.arm2d import lift_to_3d
     from ocr_nodes.core.sim.demo_data import (NECK_HEIGHT_FRACTION, SHOULDER_WIDTH_FRACTION,
                                               TORSO_DEPTH_FRACTION)
 
     n = q.shape[0]
-
-    def lift(p):
-        p = np.asarray(p, dtype=float)
-        if p.shape[-1] == 3:
-            return p
-        return np.stack([p[..., 0], np.zeros(n), p[..., 1]], axis=-1)
 
     height = float(arm.params.height)
     width = SHOULDER_WIDTH_FRACTION * height
@@ -139,8 +134,8 @@ def skeleton_joints(arm, q):
     def fixed(p):
         return np.tile(np.asarray(p, dtype=float), (n, 1))
 
-    return {'r_shoulder': np.zeros((n, 3)), 'r_elbow': lift(arm.elbow(q)),
-            'r_wrist': lift(arm.wrist(q)), 'r_hand': lift(arm.fk(q)),
+    return {'r_shoulder': np.zeros((n, 3)), 'r_elbow': lift_to_3d(arm.elbow(q)),
+            'r_wrist': lift_to_3d(arm.wrist(q)), 'r_hand': lift_to_3d(arm.fk(q)),
             'l_shoulder': fixed([0.0, width, 0.0]),
             'neck': fixed([0.0, 0.5 * width, NECK_HEIGHT_FRACTION * height]),
             'torso': fixed([0.0, 0.5 * width, -TORSO_DEPTH_FRACTION * height])}

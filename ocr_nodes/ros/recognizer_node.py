@@ -24,6 +24,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from ocr_msgs.msg import ModePosterior, Skeleton3D
 from ocr_nodes.core.blas import limit_process
+from ocr_nodes.core.model.arm2d import lift_to_3d
 from ocr_nodes.core.recognition.primitives import default_library_path, load_library
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest, body_seed
@@ -171,9 +172,7 @@ class RecognizerNode(Node):
         ns = f'ocr/{body_id}'
         for k, prim in enumerate(rec.library.primitives):
             m = Marker(header=header, ns=ns, id=k, type=Marker.SPHERE, action=Marker.ADD)
-            tgt = np.asarray(prim.target, dtype=float)
-            tgt = np.array([tgt[0], 0.0, tgt[1]]) if tgt.size == 2 else tgt
-            m.pose.position = conversions.array_to_point(tgt)
+            m.pose.position = conversions.array_to_point(lift_to_3d(prim.target))
             m.pose.orientation.w = 1.0
             m.scale.x = m.scale.y = m.scale.z = 0.06
             p = float(result.probabilities[k])

@@ -21,6 +21,29 @@ from ocr_nodes.core.model.base import ArmModel
 from ocr_nodes.core.model.lagrangian import lagrangian_bias, mass_matrix
 
 
+def lift_to_3d(points):
+    """
+    Put points of the planar arm's plane into the 3D base frame: (x, z) -> (x, 0, z).
+
+    The planar arm moves in the sagittal x-z plane of the 3D arm's base frame (x forward,
+    z up, origin at the shoulder), so its points have y = 0 there.
+
+    Parameters
+    ----------
+    points : array_like, shape (..., 2) or (..., 3)
+        Planar points (x, z); 3D points are returned unchanged.
+
+    Returns
+    -------
+    numpy.ndarray, shape (..., 3)
+
+    """
+    p = np.asarray(points, dtype=float)
+    if p.shape[-1] == 3:
+        return p
+    return np.stack([p[..., 0], np.zeros(p.shape[:-1]), p[..., 1]], axis=-1)
+
+
 class Arm2D(ArmModel):
     """
     Two-degree-of-freedom planar arm, appendix B.

@@ -27,6 +27,7 @@ import math
 import time
 
 import numpy as np
+from ocr_nodes.core.model.arm2d import lift_to_3d
 from ocr_nodes.core.model.arms import arm_model
 from ocr_nodes.core.recognition.filter import (FilterConfig, IMMAuxiliaryParticleFilter,
                                                ObservationNoise)
@@ -511,10 +512,7 @@ class Recognizer:
         times = self.model.dt + np.linspace(0.0, float(self.config.path_horizon_s),
                                             int(self.config.path_points))
         states = self.transition.planned_states(mode, origin, z, times)
-        hand = self.arm.fk(states[:, :self.arm.nq])
-        if hand.shape[1] == 2:
-            hand = np.stack([hand[:, 0], np.zeros(len(hand)), hand[:, 1]], axis=1)
-        return hand
+        return lift_to_3d(self.arm.fk(states[:, :self.arm.nq]))
 
     def step(self, t, y):
         """
