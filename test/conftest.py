@@ -28,7 +28,6 @@ os.environ.pop('ROS_STATIC_PEERS', None)
 
 def pytest_configure(config):
     config.addinivalue_line('markers', 'ros: test uses rclpy and DDS (loopback only)')
-    config.addinivalue_line('markers', 'slow: test takes more than ~30 s')
     config.addinivalue_line('markers', 'linter: ament-style lint test')
 
 

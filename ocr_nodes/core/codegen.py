@@ -22,8 +22,6 @@ import numpy as np
 
 
 COMPILER_FLAGS = ('-O1', '-fPIC', '-shared')
-
-
 #: flags of the compiled derivatives and batch maps (:func:`compile_fast`); -march=native
 #: code is cached under a key that includes the CPU model
 FAST_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared')

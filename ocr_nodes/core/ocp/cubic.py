@@ -48,8 +48,6 @@ from ocr_nodes.core.ocp.solution import ForwardSolution
 
 
 DEFAULT_TF_BOUNDS = (0.05, 4.0)
-
-
 #: loose joint-angle bounds (rad) on the final posture, by number of joints: 3D arm
 #: (thz, thy, thx, the) around the hanging posture (0, 0, pi/2, 0); planar arm (th1, th2)
 #: around hanging (pi/2, 0). They exclude full turns and a hyperextended elbow.
@@ -57,8 +55,6 @@ DEFAULT_JOINT_BOUNDS = {
     4: ((-0.5 * np.pi, -np.pi, -0.5 * np.pi, 0.0), (0.5 * np.pi, 1.0, 0.5 * np.pi + 0.8, 2.6)),
     2: ((0.5 * np.pi - 1.0, 0.0), (1.5 * np.pi, 2.6)),
 }
-
-
 #: bound on the joint angular velocities (rad/s), by action. For reaching it is loose (the
 #: fastest reaches of the w_p-w_v grid peak near 6 rad/s at the elbow). For punching it is
 #: what limits the swinging countermovement at high w_v: the thesis reports a plateau of

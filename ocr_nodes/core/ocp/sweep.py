@@ -34,18 +34,6 @@ import numpy as np
 from ocr_nodes.core.ocp.costs import weights_from_log10
 
 
-REACH_LOG_WP = (0.0, 4.0)
-
-
-REACH_LOG_WV = (0.0, 3.0)
-
-
-PUNCH_LOG_WP = (0.0, 6.0)
-
-
-PUNCH_LOG_WV = (-1.0, 6.0)
-
-
 # Default problems. Reach (3D arm, q = thz, thy, thx, the): from the arm hanging at rest
 # at the side (an equilibrium, so that "no movement" costs nothing, as for w_p < 1 in
 # sec. 2.2.3) to a target in front of the body below shoulder height, 0.63 m from the
@@ -54,19 +42,15 @@ PUNCH_LOG_WV = (-1.0, 6.0)
 # horizontal, i.e. 10 degrees forward of vertical, elbow flexed 140 degrees, hand at the chin)
 # to a target straight ahead at shoulder height.
 DEFAULT_REACH_START = (0.0, 0.0, math.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0)
-
-
 DEFAULT_REACH_TARGET = (0.35, -0.1, -0.25)
-
-
 DEFAULT_PUNCH_START = (math.radians(100.0), math.radians(140.0), 0.0, 0.0)
-
-
 DEFAULT_PUNCH_TARGET = (0.6, 0.0)
 
-
-SOLVER_SOURCES = ('ocp/cubic.py', 'ocp/costs.py', 'model/arm3d.py', 'model/arm2d.py',
-                  'model/lagrangian.py', 'model/anthropometrics.py')
+#: the sources (below ``ocr_nodes/core``) whose code decides a sweep's solutions: a cached
+#: cell is reused only when they are unchanged (:func:`solver_version`)
+SOLVER_SOURCES = ('ocp/cubic.py', 'ocp/newton.py', 'ocp/starts.py', 'ocp/path_bounds.py',
+                  'ocp/costs.py', 'model/base.py', 'model/arm3d.py', 'model/arm2d.py',
+                  'model/lagrangian.py', 'model/anthropometrics.py', 'codegen.py')
 
 
 @functools.lru_cache(maxsize=1)
