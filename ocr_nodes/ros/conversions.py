@@ -10,7 +10,9 @@ from geometry_msgs.msg import Point, PointStamped
 import numpy as np
 from ocr_msgs.msg import ModePosterior
 from ocr_msgs.srv import FitCostWeights
+from ocr_nodes.core.model.arm2d import lift_to_3d
 from sensor_msgs.msg import JointState
+from visualization_msgs.msg import Marker, MarkerArray
 
 
 def stamp_to_seconds(stamp):
@@ -67,6 +69,54 @@ def mode_posterior(header, body_id, modes, result, particles):
         log_likelihood=float(result.log_likelihood), step_time_ms=float(result.step_time_ms),
         exact_fallback_share=float(result.exact_fallback_share),
         prediction_only=bool(result.prediction_only), reinitialised=bool(result.reinitialised))
+
+
+def posterior_markers(header, body_id, primitives, result):
+    """
+    Build the RViz markers of one recognizer step.
+
+    One sphere per primitive at its target, coloured by its posterior probability (red =
+    probable, blue = improbable), and a line strip of the hand path predicted under the
+    most probable mode (deleted when the step predicted none).
+
+    Parameters
+    ----------
+    header : std_msgs.msg.Header
+        Header of every marker (the step's stamp, the shoulder frame).
+    body_id : str
+        Tracked body; the markers' namespace is ``ocr/<body_id>``.
+    primitives : sequence of Primitive
+        The library's primitives, in mode order; sphere ``k`` is at ``primitives[k].target``
+        (planar (x, z) targets are lifted to (x, 0, z)).
+    result : StepResult
+        The recognizer step: ``probabilities`` (one per primitive) and
+        ``predicted_hand_path`` (n x 3, m).
+
+    Returns
+    -------
+    visualization_msgs.msg.MarkerArray
+        Spheres with ids 0..K-1, then the path with id 100.
+
+    """
+    arr = MarkerArray()
+    ns = f'ocr/{body_id}'
+    for k, prim in enumerate(primitives):
+        m = Marker(header=header, ns=ns, id=k, type=Marker.SPHERE, action=Marker.ADD)
+        m.pose.position = array_to_point(lift_to_3d(prim.target))
+        m.pose.orientation.w = 1.0
+        m.scale.x = m.scale.y = m.scale.z = 0.06
+        p = float(result.probabilities[k])
+        m.color.r, m.color.g, m.color.b, m.color.a = p, 0.2, 1.0 - p, 0.4 + 0.6 * p
+        arr.markers.append(m)
+    path = Marker(header=header, ns=ns, id=100, type=Marker.LINE_STRIP, action=Marker.ADD)
+    path.pose.orientation.w = 1.0
+    path.scale.x = 0.01
+    path.color.g, path.color.a = 1.0, 1.0
+    path.points = [array_to_point(p) for p in result.predicted_hand_path]
+    if not path.points:
+        path.action = Marker.DELETE
+    arr.markers.append(path)
+    return arr
 
 
 def fit_failure(message):

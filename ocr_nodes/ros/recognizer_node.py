@@ -24,7 +24,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from ocr_msgs.msg import ModePosterior, Skeleton3D
 from ocr_nodes.core.blas import limit_process
-from ocr_nodes.core.model.arm2d import lift_to_3d
 from ocr_nodes.core.recognition.primitives import default_library_path, load_library
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest, body_seed
@@ -36,7 +35,7 @@ from ocr_nodes.ros.skeleton_ingest_node import input_qos, topic_safe
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
-from visualization_msgs.msg import Marker, MarkerArray
+from visualization_msgs.msg import MarkerArray
 
 
 class RecognizerNode(Node):
@@ -156,7 +155,8 @@ class RecognizerNode(Node):
         names = arm_joint_names(self.side) if nq == 4 else ('shoulder', 'elbow')
         self.state_pubs[body_id].publish(
             conversions.joint_state(header, names, x[:nq], x[nq:]))
-        self.marker_pub.publish(self.markers(header, body_id, rec, result))
+        self.marker_pub.publish(conversions.posterior_markers(
+            header, body_id, rec.library.primitives, result))
         st = self.stats[body_id]
         st['seen'] = time.monotonic()
         st['steps'] += 1
@@ -165,28 +165,6 @@ class RecognizerNode(Node):
         st['step_ms'].append(result.step_time_ms)
         st['ess'] = result.ess
         st['fallback'] = result.exact_fallback_share
-
-    def markers(self, header, body_id, rec, result):
-        """Targets coloured by posterior (red = probable) and the predicted hand path."""
-        arr = MarkerArray()
-        ns = f'ocr/{body_id}'
-        for k, prim in enumerate(rec.library.primitives):
-            m = Marker(header=header, ns=ns, id=k, type=Marker.SPHERE, action=Marker.ADD)
-            m.pose.position = conversions.array_to_point(lift_to_3d(prim.target))
-            m.pose.orientation.w = 1.0
-            m.scale.x = m.scale.y = m.scale.z = 0.06
-            p = float(result.probabilities[k])
-            m.color.r, m.color.g, m.color.b, m.color.a = p, 0.2, 1.0 - p, 0.4 + 0.6 * p
-            arr.markers.append(m)
-        path = Marker(header=header, ns=ns, id=100, type=Marker.LINE_STRIP, action=Marker.ADD)
-        path.pose.orientation.w = 1.0
-        path.scale.x = 0.01
-        path.color.g, path.color.a = 1.0, 1.0
-        path.points = [conversions.array_to_point(p) for p in result.predicted_hand_path]
-        if not path.points:
-            path.action = Marker.DELETE
-        arr.markers.append(path)
-        return arr
 
     def housekeeping(self):
         """
