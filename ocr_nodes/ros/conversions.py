@@ -33,6 +33,27 @@ def skeleton_fields(msg):
             list(msg.confidences))
 
 
+def skeleton_markers(msg):
+    """
+    Unpack a MarkerArray of skeleton joints into the input of :func:`group_markers`.
+
+    Parameters
+    ----------
+    msg : visualization_msgs.msg.MarkerArray
+        Skeleton joints, one marker each (Azure Kinect ROS driver style).
+
+    Returns
+    -------
+    list of (marker_id, stamp_s, frame_id, (x, y, z))
+        One entry per marker, in message order, for
+        :func:`ocr_nodes.core.tracking.skeleton.group_markers`.
+
+    """
+    return [(m.id, stamp_to_seconds(m.header.stamp), m.header.frame_id,
+             (m.pose.position.x, m.pose.position.y, m.pose.position.z))
+            for m in msg.markers]
+
+
 def point_to_array(p, action='reach'):
     """Return a geometry_msgs/Point as a target array: (x, y, z), or (x, z) for punch."""
     return np.array([p.x, p.z]) if action == 'punch' else np.array([p.x, p.y, p.z])

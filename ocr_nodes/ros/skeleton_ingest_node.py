@@ -139,9 +139,7 @@ class SkeletonIngestNode(Node):
 
     def on_markers(self, msg):
         """Handle a MarkerArray of skeleton joints (Azure Kinect body tracking style)."""
-        markers = [(m.id, conversions.stamp_to_seconds(m.header.stamp), m.header.frame_id,
-                    (m.pose.position.x, m.pose.position.y, m.pose.position.z))
-                   for m in msg.markers]
+        markers = conversions.skeleton_markers(msg)
         for body in group_markers(markers, self.joint_map, self.id_stride):
             self.process_frame(*body)
 
