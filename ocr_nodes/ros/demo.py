@@ -133,7 +133,7 @@ def run(args):
     node.create_subscription(ModePosterior, 'mode_posterior', posts.append, 5000)
     node.create_subscription(ModeLabel, '/skeleton/ground_truth', truth.append, 5000)
     body = track.body_id
-    from ocr_nodes.ros.skeleton_ingest_node import topic_safe
+    from ocr_nodes.ros.params import topic_safe
     ns = f'humans/bodies/{topic_safe(body)}'
     node.create_subscription(JointState, f'{ns}/joint_states', ingest_js.append, 5000)
     node.create_subscription(JointState, f'{ns}/estimated_joint_states', est_js.append, 5000)

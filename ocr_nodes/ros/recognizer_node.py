@@ -29,9 +29,8 @@ from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest, body_seed
 from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
 from ocr_nodes.ros import conversions
-from ocr_nodes.ros.params import declare
+from ocr_nodes.ros.params import declare, input_qos, topic_safe
 from ocr_nodes.ros.runner import spin
-from ocr_nodes.ros.skeleton_ingest_node import input_qos, topic_safe
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header

@@ -17,7 +17,6 @@ and on ``/diagnostics`` the counts of accepted and rejected frames by reason.
 
     ros2 run ocr_nodes skeleton_ingest --ros-args -p marker_topic:=/body_tracking_data
 """
-import re
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -26,38 +25,13 @@ from ocr_msgs.msg import Skeleton3D
 from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest
 from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig, group_markers, parse_joint_map
 from ocr_nodes.ros import conversions
-from ocr_nodes.ros.params import declare
+from ocr_nodes.ros.params import declare, input_qos, topic_safe
 from ocr_nodes.ros.runner import spin
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
-
-
-def input_qos(node):
-    """
-    Declare the input QoS parameters and return the QoS of the tracker input.
-
-    Sensor-data QoS (best effort, depth 5) for live streams; ``input_reliable`` with a large
-    ``input_queue_depth`` replays bags without loss.
-    """
-    depth = declare(node, 'input_queue_depth', 5,
-                    'skeleton subscription depth (large + input_reliable for replay)')
-    reliable = declare(node, 'input_reliable', False,
-                       'reliable skeleton subscription (replay without loss) instead '
-                       'of best-effort sensor-data QoS')
-    if not reliable and depth == qos_profile_sensor_data.depth:
-        return qos_profile_sensor_data
-    return QoSProfile(depth=int(depth), history=HistoryPolicy.KEEP_LAST,
-                      reliability=(ReliabilityPolicy.RELIABLE if reliable
-                                   else ReliabilityPolicy.BEST_EFFORT))
-
-
-def topic_safe(body_id):
-    """Return ``body_id`` made safe for a topic name component."""
-    safe = re.sub(r'[^A-Za-z0-9_]', '_', body_id) or 'unnamed'
-    return safe if not safe[0].isdigit() else 'b' + safe
 
 
 class SkeletonIngestNode(Node):
