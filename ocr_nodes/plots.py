@@ -1,21 +1,15 @@
 """
 PNG plots of the demo: posteriors over time, joint angles, weights on the cluster map.
 
-Headless (matplotlib's Agg backend). Works on received messages (only their fields are
-read) so it plots exactly what went over DDS.
+Headless (matplotlib's Agg backend, :func:`ocr_nodes.core.files.figures.pyplot`). Works on
+received messages (only their fields are read) so it plots exactly what went over DDS.
 """
 import json
 import pathlib
 
 import numpy as np
+from ocr_nodes.core.files.figures import pyplot
 from ocr_nodes.core.files.resources import shipped_file
-
-
-def _plt():
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    return plt
 
 
 def _t(msg, t0):
@@ -24,7 +18,7 @@ def _t(msg, t0):
 
 def plot_posteriors(path, posts, stamp0, label_t, labels):
     """Posterior of each mode over time with the ground truth, like thesis Figs. 4.3-4.4."""
-    plt = _plt()
+    plt = pyplot()
     modes = list(posts[0].modes)
     t = np.array([_t(p, stamp0) for p in posts])
     probs = np.array([p.probabilities for p in posts])
@@ -49,7 +43,7 @@ def plot_posteriors(path, posts, stamp0, label_t, labels):
 
 def plot_joint_angles(path, ingest_js, est_js, stamp0):
     """Joint angles from the track (ingest IK) against the filter's estimate (eq. 4.10)."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
     names = list(ingest_js[0].name) if ingest_js else [f'q{k}' for k in range(4)]
     for msgs, style, label in ((ingest_js, 'k-', 'track (IK)'), (est_js, 'r--', 'estimate')):
@@ -70,7 +64,7 @@ def plot_joint_angles(path, ingest_js, est_js, stamp0):
 
 def plot_weights_on_map(path, fit, action='reach'):
     """Plot the fitted weights (and the library's) over the shipped cluster map."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 5))
     map_file = pathlib.Path(shipped_file('config', f'cluster_map_{action}.json'))
     if map_file.is_file():

@@ -372,10 +372,9 @@ def print_noise(action, section, out=sys.stdout):
 
 def plot(report, path):
     """Estimates over the cluster maps (Figs. 3.3, 3.19; estimates as crosses)."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from ocr_nodes.core.files.figures import pyplot
     from ocr_nodes.core.ocp.clusters import load_cluster_map
+    plt = pyplot()
     actions = list(report['tables'])
     fig, axes = plt.subplots(1, len(actions), figsize=(6.5 * len(actions), 5.5),
                              squeeze=False)

@@ -1,1 +1,1 @@
-"""Reading and writing rosbag2 files, and where the shipped files (config, bags) are."""
+"""Files in and out: rosbag2 files, the shipped files (config, bags), headless figures."""

@@ -16,6 +16,7 @@ import json
 import os
 
 import numpy as np
+from ocr_nodes.core.files.figures import pyplot
 from ocr_nodes.core.files.resources import shipped_candidates
 from ocr_nodes.core.model.arms import arm_for
 
@@ -367,9 +368,7 @@ def plot_cluster_map(cmap, path, records=None):
         hand paths coloured by cluster.
 
     """
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     labels = np.asarray(cmap['labels'])
     log_wp = np.asarray(cmap['log_wp'])

@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ocr_nodes.core.files.figures import pyplot
 from ocr_nodes.core.model.anthropometrics import (FOREARM_LENGTH_FRACTION, HAND_LENGTH_FRACTION,
                                                   UPPER_ARM_LENGTH_FRACTION)
 from ocr_nodes.core.recognition.metrics import score
@@ -345,9 +346,7 @@ def plot_run(run, path, title=None):
         Figure title.
 
     """
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     k = len(run.mode_names)
     fig, axes = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True,
                              gridspec_kw={'height_ratios': [3, 1]})
