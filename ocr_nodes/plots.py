@@ -4,12 +4,11 @@ PNG plots of the demo: posteriors over time, joint angles, weights on the cluste
 Headless (matplotlib's Agg backend, :func:`ocr_nodes.core.files.figures.pyplot`). Works on
 received messages (only their fields are read) so it plots exactly what went over DDS.
 """
-import json
 import pathlib
 
 import numpy as np
 from ocr_nodes.core.files.figures import pyplot
-from ocr_nodes.core.files.resources import shipped_file
+from ocr_nodes.core.ocp.clusters import load_cluster_map
 
 
 def _t(msg, t0):
@@ -63,15 +62,14 @@ def plot_joint_angles(path, ingest_js, est_js, stamp0):
 
 
 def plot_weights_on_map(path, fit, action='reach'):
-    """Plot the fitted weights (and the library's) over the shipped cluster map."""
+    """Plot the fitted weights (and the library's) over the action's cluster map."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 5))
-    map_file = pathlib.Path(shipped_file('config', f'cluster_map_{action}.json'))
-    if map_file.is_file():
-        cmap = json.loads(map_file.read_text())
-        wp, wv = np.asarray(cmap['log_wp']), np.asarray(cmap['log_wv'])
-        lab = np.asarray(cmap['labels'], dtype=float)
-        ax.pcolormesh(wv, wp, lab, shading='nearest', cmap='tab10', alpha=0.6)
+    loaded = load_cluster_map(action)
+    if loaded is not None:
+        wp, wv, labels = loaded
+        ax.pcolormesh(wv, wp, labels.astype(float), shading='nearest', cmap='tab10',
+                      alpha=0.6)
     if fit.get('success'):
         ax.plot(fit['log10_wv'], fit['log10_wp'], 'kx', ms=12, mew=3, label='estimate')
     ax.plot(fit['library_log10_wv'], fit['library_log10_wp'], 'o', mfc='none', mec='b',
