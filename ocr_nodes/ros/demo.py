@@ -200,7 +200,7 @@ def run(args):
         else:
             print(f"demo: fit failed: {f.get('message')}")
             code = 1
-        from ocr_nodes import plots
+        from ocr_nodes.ros import plots
         summary['plots'] = plots.demo_plots(out, posts, track, label_t, labels, ingest_js,
                                             est_js, summary['fit'])
     except RuntimeError as exc:
