@@ -508,19 +508,3 @@ class RecedingHorizonTransition:
         z = np.asarray(z, dtype=float)[None, :]
         return np.stack([np.asarray(ocp.state_at(origin, z, float(t)))[0]
                          for t in np.atleast_1d(times)])
-
-    def plan_duration(self, z):
-        """
-        Return the planned duration tf (s) of decision vectors z = (q_f, qd_f, log tf).
-
-        Parameters
-        ----------
-        z : array_like, shape (..., nz)
-            Decision vectors.
-
-        Returns
-        -------
-        numpy.ndarray
-
-        """
-        return np.exp(np.asarray(z, dtype=float)[..., -1])
