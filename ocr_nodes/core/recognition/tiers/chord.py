@@ -28,21 +28,20 @@ and J has not risen above its value at the warm start (the descent test: undampe
 jump to another KKT point, such as the corner of the joint box, that a descent method from
 the same start never reaches); otherwise the caller falls back to full Newton iterations
 with exact Hessians and, failing those, to the exact solver. The whole iteration of every
-particle runs in generated C (:class:`ChordDriver`, ``-O3``, one call per batch): the
-gradient (CasADi code of the arm's objective), the rest of the iteration (BFGS update,
-projected step, planned state at ``dt`` and the estimates above: :class:`ChordStep`) and
+particle runs in generated C (:mod:`~ocr_nodes.core.recognition.tiers.chord_driver`,
+``-O3``, one call per batch): the gradient (CasADi code of the arm's objective), the rest of
+the iteration (BFGS update, projected step, planned state at ``dt`` and the estimates
+above: ``ChordStep``) and
 the acceptance rules, with :meth:`ChordNewton.solve_numpy` as the numpy reference. Batch
 gradients alone (:class:`BatchGradient`) are one compiled mapped call, through
 ``casadi.Function.buffer`` on preallocated arrays, since converting numpy arrays to and
 from ``DM`` costs about 55 ns per number.
 """
-import ctypes
-
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import BufferedFunction, compile_fast, compile_fast_source
-from ocr_nodes.core.model.lagrangian import cholesky_solve
+from ocr_nodes.core.codegen import BufferedFunction, compile_fast
 from ocr_nodes.core.ocp.path_bounds import path_violation
+from ocr_nodes.core.recognition.tiers.chord_driver import ChordDriver, ChordStep
 
 
 class BatchGradient:
@@ -212,8 +211,9 @@ class ChordNewton:
         dt and tf sits at its bound) do not come back below the cap, and running them to
         ``steps`` gradients cost a quarter of the chord tier's time on such frames.
     fused : bool
-        Run the whole iteration of every problem in generated C (:class:`ChordDriver`:
-        the gradient, the step logic of :class:`ChordStep` and the acceptance tests, one
+        Run the whole iteration of every problem in generated C
+        (:class:`~ocr_nodes.core.recognition.tiers.chord_driver.ChordDriver`: the gradient,
+        the step logic of ``ChordStep`` and the acceptance tests, one
         call per batch) instead of numpy; falls back to numpy without a C compiler. Same
         iterates up to rounding of the linear solve (about 1e-14), same acceptance
         tests.
@@ -438,296 +438,3 @@ class ChordNewton:
         if idx.size:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
         return z, ok, h.reshape(n, nz, nz), error, evaluations
-
-
-def _chord_step_layout(nz, nq):
-    """Rows of the packed input and output columns of the fused chord step."""
-    n_x = 2 * nq
-    inputs = (('z', nz), ('h', nz * nz), ('g', nz), ('j', 1), ('g_bad', 1), ('j_nan', 1),
-              ('z_prev', nz), ('g_prev', nz), ('n_prev', 1), ('x_cur', n_x), ('x0', n_x),
-              ('cap', 1))
-    outputs = inputs + (('keep', 1), ('done', 1), ('descent', 1), ('est', 1))
-
-    def offsets(rows):
-        out, start = {}, 0
-        for name, size in rows:
-            out[name] = slice(start, start + size)
-            start += size
-        return out, start
-    return offsets(inputs), offsets(outputs)
-
-
-class ChordStep:
-    """
-    One iteration of :meth:`ChordNewton.solve` after the gradient, as a CasADi function.
-
-    Per problem, with the gradient g_j and J_j at z_j already evaluated: the BFGS update of
-    H~ with the secant pair (z_j - z_j-1, g_j - g_j-1) where its curvature is positive, the
-    projected chord step d_j = -H~^-1 P g_j clipped to the box of z, the planned state at
-    ``dt`` of z_j + d_j (eq. (4.4), the cubic of sec. 2.1.1), the contraction rate
-    rho = |d_j| / |d_j-1|, the error estimates rho / (1 - rho) |d_j| and
-    rho / (1 - rho) |x(z_j + d_j) - x(z_j)|, the projected-gradient estimate rho |P g_j|
-    relative to max(1, |J|) (eq. (4.3)) and the descent test J_j <= J_max. The arithmetic is
-    that of the numpy iteration; ``function`` maps the packed column of ``inp`` and the
-    constants to the packed column of ``out`` (the next iteration's column, then the
-    flags) and depends on the number of joints only. :class:`ChordDriver` generates C for it.
-
-    Parameters
-    ----------
-    nq : int
-        Number of joints (nz = 2 nq + 1).
-
-    """
-
-    def __init__(self, nq):
-        self.nq = int(nq)
-        self.nz = 2 * self.nq + 1
-        nz, nq = self.nz, self.nq
-        (self.inp, self.n_in), (self.out, self.n_out) = _chord_step_layout(nz, nq)
-        col = ca.SX.sym('col', self.n_in)
-        # constants: box, dt, first iteration flag, rho_max, ztol, state_tol, kkt_tol,
-        # max_first_step, descent_tol
-        const = ca.SX.sym('const', 2 * nz + 8)
-        lo, hi = const[:nz], const[nz:2 * nz]
-        dt, first, rho_max, ztol, state_tol, kkt_tol, max_first, descent_tol = (
-            const[2 * nz + k] for k in range(8))
-        v = {name: col[sl] for name, sl in self.inp.items()}
-        # h is packed row-major (numpy), CasADi reshapes column-major
-        z, g, jv, h = v['z'], v['g'], v['j'][0], ca.reshape(v['h'], nz, nz).T
-        good = 1 - v['g_bad'][0]   # the caller zeroes a non-finite gradient
-        # BFGS update (eq. of ChordNewton.solve), skipped on the first iteration
-        s_vec = z - v['z_prev']
-        y_vec = g - v['g_prev']
-        sy = ca.dot(s_vec, y_vec)
-        hs = ca.mtimes(h, s_vec)
-        shs = ca.dot(s_vec, hs)
-        upd = ca.logic_and(ca.logic_and(ca.logic_and(1 - first, good),
-                                        sy > 1e-10 * ca.norm_2(s_vec) * ca.norm_2(y_vec)),
-                           shs > 0.0)
-        h_new = ca.if_else(upd, h + (ca.mtimes(y_vec, y_vec.T) / sy
-                                     - ca.mtimes(hs, hs.T) / shs), h)
-        # projected step (ChordNewton._step)
-        tol = 1e-12 * ca.fmax(1.0, ca.fabs(z))
-        fixed = ca.logic_or(ca.logic_and(z <= lo + tol, g > 0.0),
-                            ca.logic_and(z >= hi - tol, g < 0.0))
-        free = 1 - fixed
-        a = h_new * ca.mtimes(free, free.T) + ca.diag(1 - free)
-        gp = g * free
-        d = -cholesky_solve(a, gp)
-        trial = ca.fmin(ca.fmax(z + d, lo), hi)
-        d = trial - z
-        norm = ca.mmax(ca.fabs(d))
-        keep = ca.if_else(first, norm <= max_first, 1)
-        rho = ca.if_else(v['n_prev'][0] > 0.0, norm / v['n_prev'][0],
-                         ca.if_else(norm > 0.0, ca.inf, 0.0))
-        factor = ca.if_else(rho < 1.0, rho / ca.fmax(1.0 - rho, 1e-12), ca.inf)
-        x_new = self._state_at(v['x0'], trial, dt)
-        change = ca.mmax(ca.fabs(x_new - v['x_cur']))
-        est = factor * change
-        kkt = rho * ca.mmax(ca.fabs(gp))
-        done = ca.logic_and(ca.logic_and(ca.logic_and(rho <= rho_max, factor * norm <= ztol),
-                                         est <= state_tol),
-                            kkt <= kkt_tol * ca.fmax(1.0, ca.fabs(jv)))
-        done = ca.logic_and(ca.logic_and(1 - first, done), 1 - v['j_nan'][0])
-        cap = v['cap'][0]
-        descent = jv <= cap + descent_tol * ca.fmax(1.0, ca.fabs(cap))
-        # the next iteration's column (same layout), then the flags
-        out = ca.vertcat(trial, ca.vec(h_new.T), g, v['j'], v['g_bad'], v['j_nan'], z, g,
-                         norm, x_new, v['x0'], v['cap'], ca.logic_and(keep, good), done,
-                         descent, est)
-        self.function = ca.Function('ocr_chord_step_%d' % nq, [col, const], [out])
-
-    def _state_at(self, x0, z, dt):
-        """Planned state at dt (``CubicOCP.state_at``, clipped to tf) in SX."""
-        nq = self.nq
-        tf = ca.exp(z[-1])
-        q0, qd0 = x0[:nq], x0[nq:]
-        v0 = qd0 * tf
-        v1 = z[nq:2 * nq] * tf
-        dq = z[:nq] - q0
-        b2 = 3.0 * dq - 2.0 * v0 - v1
-        b3 = -2.0 * dq + v0 + v1
-        s = ca.fmin(ca.fmax(dt / tf, 0.0), 1.0)
-        q = q0 + s * (v0 + s * (b2 + s * b3))
-        qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf
-        return ca.vertcat(q, qd)
-
-
-_DRIVER_C = r"""
-/* ChordNewton.solve, per problem: gradient, ChordStep, acceptance (policy.ChordDriver) */
-#include <stdlib.h>
-#include <string.h>
-
-CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
-                                         const casadi_real *p, casadi_real *rows,
-                                         const casadi_real *cnst_in, casadi_real give_up,
-                                         casadi_int has_cap, casadi_real *z_out,
-                                         casadi_real *h_out, casadi_real *info) {
-  casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, j, k;
-  casadi_real out[N_OUT], cnst[N_CONST], g[NZ], jv;
-  GRAD_WORK(&sz_arg, &sz_res, &sz_iw, &sz_w);
-  STEP_WORK(&a2, &r2, &iw2, &w2);
-  if (a2 > sz_arg) sz_arg = a2;
-  if (r2 > sz_res) sz_res = r2;
-  if (iw2 > sz_iw) sz_iw = iw2;
-  if (w2 > sz_w) sz_w = w2;
-  const casadi_real **arg = malloc(sizeof(*arg) * (sz_arg + 2));
-  casadi_real **res = malloc(sizeof(*res) * (sz_res + 2));
-  casadi_int *iw = malloc(sizeof(*iw) * (sz_iw + 1));
-  casadi_real *w = malloc(sizeof(*w) * (sz_w + 1));
-  if (!arg || !res || !iw || !w) {
-    free(arg); free(res); free(iw); free(w);
-    return 1;
-  }
-  memcpy(cnst, cnst_in, sizeof(cnst));
-  for (i = 0; i < n; ++i) {
-    casadi_real *col = rows + i * N_IN;
-    const casadi_real *pi = p + i * NP;
-    casadi_real cap = col[CAP], err = INFINITY;
-    int ok = 0, go = 1, keep = 0;
-    casadi_int evals = 0;
-    for (j = 0; j < steps && go; ++j) {
-      arg[0] = col + Z; arg[1] = pi; res[0] = &jv; res[1] = g;
-      if (GRAD(arg, res, iw, w, 0)) {
-        jv = NAN;
-        for (k = 0; k < NZ; ++k) g[k] = NAN;
-      }
-      ++evals;
-      int good = 1;
-      for (k = 0; k < NZ; ++k) good = good && isfinite(g[k]);
-      if (j == 0 && !has_cap) cap = isfinite(jv) ? jv : -INFINITY;
-      for (k = 0; k < NZ; ++k) col[G + k] = good ? g[k] : 0.0;
-      col[J] = jv; col[G_BAD] = !good; col[J_NAN] = isnan(jv); col[CAP] = cap;
-      cnst[FIRST] = j == 0 ? 1.0 : 0.0;
-      arg[0] = col; arg[1] = cnst; res[0] = out;
-      STEP(arg, res, iw, w, 0);
-      /* one finiteness test of z and H~: a sum is non-finite iff an entry is */
-      casadi_real sum = 0.0;
-      for (k = 0; k < N_FIN; ++k) sum += out[k];
-      keep = out[KEEP] > 0.5 && isfinite(sum);
-      if (j > 0) {
-        int done = keep && out[DONE] > 0.5;
-        err = isfinite(out[EST]) ? out[EST] : INFINITY;
-        if (done && out[DESCENT] > 0.5) ok = 1;
-        go = keep && !done && !(jv > cap + give_up * fmax(1.0, fabs(cap)));
-      } else {
-        go = keep;
-      }
-      if (go) memcpy(col, out, sizeof(casadi_real) * N_IN);
-    }
-    /* leaving: z_j+1 where the step was kept, else z_j; H~ as updated */
-    const casadi_real *zs = (go || keep) ? (go ? col + Z : out + Z) : col + Z;
-    const casadi_real *hs = go ? col + H : out + H;
-    memcpy(z_out + i * NZ, zs, sizeof(casadi_real) * NZ);
-    memcpy(h_out + i * NZ * NZ, hs, sizeof(casadi_real) * NZ * NZ);
-    info[3 * i] = ok;
-    info[3 * i + 1] = err;
-    info[3 * i + 2] = (casadi_real) evals;
-  }
-  free(arg); free(res); free(iw); free(w);
-  return 0;
-}
-"""
-
-
-class ChordDriver:
-    """
-    The whole chord iteration of :meth:`ChordNewton.solve` in generated C, one call a batch.
-
-    The C code of the problem's gradient (:attr:`BatchGradient.function`) and of the step
-    (:attr:`ChordStep.function`) is generated into one file with a small hand-written loop:
-    per problem, up to ``steps`` times, evaluate J and g at z_j, run the step, and apply
-    the acceptance and stopping rules of :meth:`ChordNewton.solve_numpy`. Each problem's
-    packed column stays in place through its iterations (the batched numpy/C alternation
-    copied ~140 numbers a problem in and out of every compiled call and re-indexed the
-    active set each iteration: 11.9 us a problem at 5000 particles, 7 Hz, against ~7 here).
-    Compiled once per arm (the gradient depends on it) with the flags of
-    :func:`compile_fast`, cached on disk, called through ctypes (which releases the GIL;
-    the call allocates its own work arrays).
-
-    Parameters
-    ----------
-    gradient : casadi.Function
-        (z, p) -> (J, g) of one problem (SX).
-    step : ChordStep
-        The step function and its packed layout.
-    n_params : int
-        Length of a parameter row.
-
-    """
-
-    def __init__(self, gradient, step, n_params):
-        self.step = step
-        self.nz = step.nz
-        self.n_params = int(n_params)
-        inp, out = step.inp, step.out
-        defines = {'GRAD': gradient.name(), 'STEP': step.function.name(),
-                   'GRAD_WORK': gradient.name() + '_work',
-                   'STEP_WORK': step.function.name() + '_work',
-                   'N_IN': step.n_in, 'N_OUT': step.n_out, 'NZ': self.nz, 'NP': self.n_params,
-                   'N_CONST': step.function.nnz_in(1), 'FIRST': 2 * self.nz + 1,
-                   'N_FIN': self.nz + self.nz * self.nz,
-                   'Z': inp['z'].start, 'H': inp['h'].start, 'G': inp['g'].start,
-                   'J': inp['j'].start, 'G_BAD': inp['g_bad'].start,
-                   'J_NAN': inp['j_nan'].start, 'CAP': inp['cap'].start,
-                   'KEEP': out['keep'].start, 'DONE': out['done'].start,
-                   'DESCENT': out['descent'].start, 'EST': out['est'].start}
-        gen = ca.CodeGenerator('ocr_chord.c', {'with_header': False})
-        gen.add(gradient)
-        gen.add(step.function)
-        source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
-                  + _DRIVER_C)
-        library = compile_fast_source('ocr_chord_' + gradient.name(), source)
-        self._fun = None
-        try:
-            self._lib = ctypes.CDLL(library) if library is not None else None
-        except OSError:
-            self._lib = None
-        self.compiled = self._lib is not None
-        if self.compiled:
-            fun = self._lib.ocr_chord_solve
-            ptr = ctypes.POINTER(ctypes.c_double)
-            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr,
-                            ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr]
-            fun.restype = ctypes.c_int
-            self._fun = fun
-
-    def __call__(self, rows, p, const, steps, give_up, has_cap):
-        """
-        Run the iteration on packed problem columns.
-
-        Parameters
-        ----------
-        rows : numpy.ndarray, shape (N, n_in)
-            One packed column per problem (``ChordStep.inp``: z, H~, x0 and, with
-            ``has_cap``, the cap set; the rest zero); overwritten.
-        p : numpy.ndarray, shape (N, n_params)
-            Parameter rows.
-        const : numpy.ndarray
-            Constants of :class:`ChordStep` (box, dt, first-iteration flag, tolerances).
-        steps : int
-            Gradient evaluations at most.
-        give_up : float
-            ``ChordNewton.give_up``.
-        has_cap : bool
-            Whether ``rows`` carry the caps (else J at the start).
-
-        Returns
-        -------
-        tuple
-            z (N, nz), H~ (N, nz * nz), ok (N,) bool, error estimates (N,) and the
-            number of gradient evaluations.
-
-        """
-        n = rows.shape[0]
-        rows = np.ascontiguousarray(rows, dtype=float)
-        p = np.ascontiguousarray(p, dtype=float)
-        const = np.ascontiguousarray(const, dtype=float)
-        z, h, info = np.empty((n, self.nz)), np.empty((n, self.nz * self.nz)), np.empty((n, 3))
-        ptr = ctypes.POINTER(ctypes.c_double)
-        if n and self._fun(n, int(steps), p.ctypes.data_as(ptr), rows.ctypes.data_as(ptr),
-                           const.ctypes.data_as(ptr), float(give_up), int(bool(has_cap)),
-                           z.ctypes.data_as(ptr), h.ctypes.data_as(ptr),
-                           info.ctypes.data_as(ptr)):
-            raise MemoryError('the chord driver could not allocate its work arrays')
-        return z, h, info[:, 0] > 0.5, info[:, 1], int(info[:, 2].sum())
