@@ -10,10 +10,26 @@ import math
 
 import numpy as np
 from ocr_nodes.core.recognition.primitives import load_library
-from ocr_nodes.core.recognition.tiers.chord import BatchGradient, ChordNewton, modified_hessian
+from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+from ocr_nodes.core.recognition.tiers.chord import (BatchGradient, ChordNewton, ChordTier,
+                                                    farthest_point_representatives,
+                                                    modified_hessian)
+from ocr_nodes.core.recognition.tiers.exact import ExactTier
+from ocr_nodes.core.recognition.tiers.newton import NewtonTier
+from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
 import pytest
 
 REST = np.r_[0.0, 0.0, 0.5 * math.pi, 0.1, 0.0, 0.0, 0.0, 0.0]
+#: Newton iterations of the transitions here (fewer than the recognizer's)
+NEWTON_ITERATIONS = 8
+
+
+def _transition(ocps, library, cluster_size=16):
+    """Build a transition: chord, Newton and exact tiers, NEWTON_ITERATIONS Newton iterations."""
+    newton = NewtonTier(ocps, NEWTON_ITERATIONS)
+    chord = ChordTier(ocps, RecognizerConfig.chord_steps, newton=newton,
+                      cluster_size=cluster_size)
+    return RecedingHorizonTransition(ocps, library, REST, [chord, newton, ExactTier(library)])
 
 
 @pytest.fixture(scope='module')
@@ -26,10 +42,9 @@ def parts(library):
     """Arm (1.75 m, 70 kg), its M = 21 problem and a transition with the chord tier."""
     from ocr_nodes.core.model.arms import arm_model
     from ocr_nodes.core.recognition.recognizer import build_ocps
-    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
     arm = arm_model(library.arm, 1.75, 70.0)
     ocps = build_ocps(arm, library, horizon_points=21, tf_min_s=0.1)
-    return arm, ocps, RecedingHorizonTransition(ocps, library, REST)
+    return arm, ocps, _transition(ocps, library)
 
 
 def _plans(transition, n, seed, noise=(0.01, 0.1)):
@@ -42,7 +57,7 @@ def _plans(transition, n, seed, noise=(0.01, 0.1)):
     x += rng.standard_normal(x.shape) * np.r_[[noise[0]] * 4, [noise[1]] * 4]
     z = transition.nominal_z[modes].copy()
     z[:, -1] = np.log(np.maximum(np.exp(z[:, -1]) - times, 0.1))
-    params = transition._params(ocp, x, modes)
+    params = transition.params(ocp, x, modes)
     return x, modes, z, params
 
 
@@ -89,8 +104,8 @@ def test_chord_solutions_agree_with_the_exact_solver(library, parts):
     _, _, h = transition.ocps['reach'].derivatives_rows(z_ref, params)
     noise_std = np.r_[[0.01] * 4, [0.1] * 4]
     x_new = x + np.random.default_rng(4).standard_normal(x.shape) * noise_std
-    p_new = transition._params(ocp, x_new, modes)
-    chord = transition.chord['reach']
+    p_new = transition.params(ocp, x_new, modes)
+    chord = transition.tier('chord').solvers['reach']
     z_c, ok, _, error, evaluations = chord.solve(z_ref, p_new, modified_hessian(h), x_new, dt,
                                                  steps=16)
     assert np.mean(ok) >= 0.8 and evaluations <= 16 * x.shape[0]
@@ -127,7 +142,8 @@ def test_vectorised_path_check_equals_the_per_particle_one(parts):
                   for zi, xi in zip(z, x)])
     assert np.any(a > 0.0)   # the perturbation violates some bounds
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
-    np.testing.assert_array_equal(transition.newton['reach'].path_violation(z, x), a)
+    newton = transition.tier('newton').solvers['reach']
+    np.testing.assert_array_equal(newton.path_violation(z, x), a)
     # the compiled check (PathCheck, used when a C compiler is there) against the numpy one
     from ocr_nodes.core.ocp.path_bounds import path_violation_numpy
     assert getattr(ocp, '_ocr_path_check').compiled
@@ -180,7 +196,7 @@ def _corner_plan(transition, x, mode):
     box-constrained problem, a local optimum far above the global one.
     """
     ocp = transition.ocps['reach']
-    p = transition._params(ocp, x[None], np.array([mode]))
+    p = transition.params(ocp, x[None], np.array([mode]))
     z = np.r_[ocp.z_upper[0], ocp.z_lower[1], ocp.z_upper[2], ocp.z_upper[3], [0.0] * 5]
     free = slice(4, 9)
     for _ in range(40):
@@ -216,8 +232,8 @@ def test_chord_solutions_uphill_of_the_warm_start_are_rejected(library, parts):
     assert ok[0] and j_c > j_warm + 100.0
     # from the corner, the chord map converges to the corner of a nearby state; it is
     # accepted only against its own start, not against a lower warm start
-    chord = transition.chord['reach']
-    p1 = transition._params(ocp, states[1:], np.array([mode]))
+    chord = transition.tier('chord').solvers['reach']
+    p1 = transition.params(ocp, states[1:], np.array([mode]))
     hm = modified_hessian(h_c[None])
     _, accepted, _, _, _ = chord.solve(z_c[None], p1, hm, states[1:], dt, steps=16)
     _, capped, _, _, _ = chord.solve(z_c[None], p1, hm, states[1:], dt, steps=16,
@@ -250,7 +266,7 @@ def _recorded_chord_calls(library, n_particles=300, n_steps=12):
     config = RecognizerConfig(n_particles=n_particles, height_m=round(float(obs.height_m), 3))
     rec = Recognizer(library, config, np.random.default_rng(0))
     calls = []
-    for action, chord in rec.transition.chord.items():
+    for action, chord in rec.transition.tier('chord').solvers.items():
         def record(*args, chord=chord, solve=chord.solve, **kwargs):
             calls.append((chord, args, kwargs))
             return solve(*args, **kwargs)
@@ -258,7 +274,7 @@ def _recorded_chord_calls(library, n_particles=300, n_steps=12):
     for i in range(n_steps):
         calls.clear()
         rec.step(obs.times[i], obs.hand[i])
-    for chord in rec.transition.chord.values():
+    for chord in rec.transition.tier('chord').solvers.values():
         del chord.solve   # the class's method again
     return calls
 
@@ -309,7 +325,7 @@ def test_a_chord_that_cannot_meet_its_cap_stops_early(library, parts):
     _, ocps, transition = parts
     x, modes, z, params = _plans(transition, 12, seed=9)
     _, _, h = transition.ocps['reach'].derivatives_rows(z, params)
-    chord = transition.chord['reach']
+    chord = transition.tier('chord').solvers['reach']
     j0 = chord.gradient(z, params)[0]
     assert np.all(j0 > 0.0)
     _, ok, _, _, evaluations = chord.solve(z, params, modified_hessian(h), x, 1.0 / 30.0,
@@ -326,9 +342,9 @@ def test_representatives_are_farthest_points_and_owners_the_nearest(parts):
     x = rng.standard_normal((90, 8)) * np.r_[[0.1] * 4, [1.0] * 4]
     modes = rng.integers(0, 3, 90)
     index = np.flatnonzero(rng.random(90) < 0.8)
-    reps, owner = transition._representatives(x, modes, index, 10)
-    assert np.all(owner[np.setdiff1d(np.arange(90), index)] == -1)
     scale = np.r_[[1.0] * 4, [0.1] * 4]
+    reps, owner = farthest_point_representatives(x, modes, index, 10, scale)
+    assert np.all(owner[np.setdiff1d(np.arange(90), index)] == -1)
     for mode in np.unique(modes[index]):
         rows = index[modes[index] == mode]
         mine = reps[modes[reps] == mode]
@@ -368,8 +384,7 @@ def test_particles_entering_a_mode_far_from_its_plans_go_through_representatives
     assert np.all(ok)
     np.testing.assert_allclose(x_next, ocp.state_at(states, z_e, dt), atol=1e-5)
     # without the representatives the same particles need the Newton tier or the exact one
-    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
-    plain = RecedingHorizonTransition(ocps, library, REST, cluster_size=0)
+    plain = _transition(ocps, library, cluster_size=0)
     memory = plain.initial_memory(40)
     memory['plan_mode'][:] = 0
     _, _, info_plain = plain(states, modes, memory, dt)

@@ -15,7 +15,8 @@ from ocr_nodes.core.recognition.offline import align_labels
 from ocr_nodes.core.recognition.primitives import (library_from_dict, library_to_dict,
                                                    load_library, PrimitiveLibraryError,
                                                    switching_matrix)
-from ocr_nodes.core.recognition.recognizer import sample_postures_2d, sample_postures_3d
+from ocr_nodes.core.recognition.recognizer import (RecognizerConfig, sample_postures_2d,
+                                                   sample_postures_3d)
 from ocr_nodes.core.sim.demo_data import body_points, mode_schedule, world_transform
 import pytest
 import yaml
@@ -249,10 +250,16 @@ def recognizer_parts(library):
     return arm, build_ocps(arm, library, horizon_points=21, tf_min_s=0.1)
 
 
+def _transition(ocps, library, tiers=RecognizerConfig.solver_tiers):
+    """Build a transition with ``tiers`` and 8 Newton iterations (fewer than the recognizer's)."""
+    from ocr_nodes.core.recognition.transition import build_tiers, RecedingHorizonTransition
+    return RecedingHorizonTransition(ocps, library, REST, build_tiers(
+        tiers, ocps, library, chord_steps=RecognizerConfig.chord_steps, newton_iterations=8))
+
+
 @pytest.fixture(scope='module')
 def transition(library, recognizer_parts):
-    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
-    return RecedingHorizonTransition(recognizer_parts[1], library, REST)
+    return _transition(recognizer_parts[1], library)
 
 
 def _particles(transition, n, seed):
@@ -290,9 +297,9 @@ def test_transition_is_the_planned_state_of_a_kkt_point(library, transition):
         kkt = ocp.kkt_error(z, x[i], prim.target_array, prim.w_p, prim.w_v)
         cost = ocp.objective(z, x[i], prim.target_array, prim.w_p, prim.w_v)
         assert kkt < 2e-3 * max(1.0, cost)
-        # the fast path's feasibility test agrees with the problem's own path constraints
+        # the Newton tier's feasibility test agrees with the problem's own path constraints
         c = ocp.path.constraints(z, x[i], *ocp.path_bounds_for(x[i]))
-        newton = transition.newton['reach']
+        newton = transition.tier('newton').solvers['reach']
         assert newton.path_violation(z[None, :], x[i][None, :])[0] == pytest.approx(
             max(0.0, -float(np.min(c))), abs=1e-12)
         # a full exact solve from there moves the state at dt by (far) less than 1e-3
@@ -302,8 +309,7 @@ def test_transition_is_the_planned_state_of_a_kkt_point(library, transition):
 
 
 def test_transition_exact_only_equals_solve_batch(library, recognizer_parts):
-    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
-    exact = RecedingHorizonTransition(recognizer_parts[1], library, REST, fast_iterations=0)
+    exact = _transition(recognizer_parts[1], library, tiers=('exact',))
     x, modes, memory = _particles(exact, 24, seed=1)
     dt = 1.0 / 7.0
     x_next, mem, info = exact(x, modes, memory, dt)
@@ -315,6 +321,50 @@ def test_transition_exact_only_equals_solve_batch(library, recognizer_parts):
         z, _ = ocp.solve_batch(x[idx], library.targets[m], exact.w_p[m], exact.w_v[m],
                                warm[idx])
         np.testing.assert_allclose(x_next[idx], ocp.state_at(x[idx], z, dt), atol=1e-12)
+
+
+@pytest.mark.parametrize('tiers, message', [
+    (('chord', 'bogus', 'exact'), "unknown solver tier(s) 'bogus'"),
+    (('exact', 'chord'), "the last solver tier must be 'exact'"),
+    ((), "the last solver tier must be 'exact'"),
+    (('newton', 'newton', 'exact'), 'solver tiers must not repeat'),
+    ('exact', 'a sequence of names')])
+def test_solver_tiers_are_chosen_by_name_with_exact_last(tiers, message):
+    with pytest.raises(ValueError) as error:
+        RecognizerConfig(solver_tiers=tiers)
+    assert message in str(error.value)
+
+
+def test_transition_needs_the_exact_tier_last(library, recognizer_parts):
+    from ocr_nodes.core.recognition.tiers.newton import NewtonTier
+    from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
+    with pytest.raises(ValueError, match='the last solver tier must be the exact tier'):
+        RecedingHorizonTransition(recognizer_parts[1], library, REST,
+                                  [NewtonTier(recognizer_parts[1], 8)])
+
+
+@pytest.mark.parametrize('tiers', [('chord', 'exact'), ('newton', 'chord', 'exact')])
+def test_tiers_run_in_any_order_before_the_exact_one(library, recognizer_parts, tiers):
+    ocps = recognizer_parts[1]
+    other = _transition(ocps, library, tiers=tiers)
+    dt = 1.0 / 30.0
+    x, modes, memory = _particles(other, 40, seed=2)
+    x_next, mem, info = other(x, modes, memory, dt)
+    # every particle is accepted by exactly one tier
+    assert (info['chord_share'] + info['rescued_share'] + info['newton_share']
+            + info['fallback_share']) == pytest.approx(1.0)
+    first = {'chord': info['chord_share'] + info['rescued_share'],
+             'newton': info['newton_share']}[tiers[0]]
+    assert first > 0.5 and info['failed_share'] == 0.0   # the first tier takes most
+    assert np.all(np.isfinite(mem['hess']))   # the chord tier's finish: an H~ for every plan
+    ocp = other.mode_ocps[0]
+    for i in range(0, 40, 5):
+        prim = library.primitives[modes[i]]
+        z = mem['z'][i, modes[i]]
+        np.testing.assert_allclose(x_next[i], ocp.state_at(x[i], z, dt), atol=1e-12)
+        cost = ocp.objective(z, x[i], prim.target_array, prim.w_p, prim.w_v)
+        assert ocp.kkt_error(z, x[i], prim.target_array, prim.w_p,
+                             prim.w_v) < 2e-3 * max(1.0, cost)
 
 
 def test_warm_starts_shift_same_mode_plans(transition):
@@ -368,7 +418,7 @@ def test_noise_free_recognizer_follows_the_receding_horizon_rollout(library,
         x = x_next[0]
         out = rec.step(k * dt, arm.fk(x[:4]) + 0.01)
         # the same optimum to the solvers' tolerances, not bit for bit: the 16 identical
-        # particles are solved through one representative (transition._representatives)
+        # particles are solved through one representative (the chord tier's stage 3)
         # and chord steps from its plan, the single state by the Newton tier
         np.testing.assert_allclose(out.state_estimate, x, atol=1e-5)
         assert out.probabilities.tolist() == [1.0]
@@ -591,7 +641,9 @@ def test_recognizer_benchmark_reports_step_times(capsys):
 
 @pytest.mark.parametrize('option, value, message', [
     ('--tau', '0.5', 'must be > 1'), ('--particles', '0', 'must be >= 1'),
-    ('--obs-std', '0', 'must be > 0'), ('--chord-steps', '-1', 'must be >= 0')])
+    ('--obs-std', '0', 'must be > 0'), ('--chord-steps', '1', 'must be >= 2'),
+    ('--solver-tiers', 'bogus', 'invalid choice'),
+    ('--solver-tiers', 'chord', "the last solver tier must be 'exact'")])
 def test_recognize_command_rejects_bad_settings_with_a_message(option, value, message,
                                                                capsys):
     with pytest.raises(SystemExit) as exit_info:

@@ -97,17 +97,15 @@ def plan_controls(ocp, arm, x0, z, dt, n_times=3):
     return np.stack(out)
 
 
-#: chord steps of the fast filter measured here (``--chord-steps``; None = the default)
-_CHORD_STEPS = [None]
+#: RecognizerConfig changes of the fast filter measured here (``--solver-tiers``,
+#: ``--chord-steps``; none = the recognizer's defaults)
+_FAST_CHANGES = {}
 
 
 def _recognizer(library, arm, ocps, n, rate, seed, exact=False):
     from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
-    chord = _CHORD_STEPS[0]
-    cfg = RecognizerConfig(n_particles=int(n), nominal_rate_hz=rate,
-                           fast_iterations=0 if exact else RecognizerConfig.fast_iterations,
-                           chord_steps=(RecognizerConfig.chord_steps if chord is None
-                                        else int(chord)))
+    changes = {'solver_tiers': ('exact',)} if exact else _FAST_CHANGES
+    cfg = RecognizerConfig(n_particles=int(n), nominal_rate_hz=rate, **changes)
     return Recognizer(library, cfg, np.random.default_rng(seed), arm=arm, ocps=ocps)
 
 
@@ -313,8 +311,8 @@ def run_benchmark(args):
     args : argparse.Namespace
         ``particles`` (list of counts, default 100 1000), ``rate`` (Hz, default 30),
         ``modes`` (default 4), ``seed``, ``quick`` (fewer frames, no scaling table),
-        ``json``, ``chord_steps`` (the chord tier of the transition; None = the recognizer's
-        default, which is off).
+        ``json``, ``solver_tiers`` and ``chord_steps`` of the fast filter (None = the
+        recognizer's defaults).
 
     Returns
     -------
@@ -328,7 +326,11 @@ def run_benchmark(args):
         the load average, and without ``quick`` the ``scaling`` table.
 
     """
-    _CHORD_STEPS[0] = getattr(args, 'chord_steps', None)
+    _FAST_CHANGES.clear()
+    if getattr(args, 'solver_tiers', None):
+        _FAST_CHANGES['solver_tiers'] = tuple(args.solver_tiers)
+    if getattr(args, 'chord_steps', None) is not None:
+        _FAST_CHANGES['chord_steps'] = int(args.chord_steps)
     from ocr_nodes.core.blas import limit_process
     from ocr_nodes.core.model.arms import arm_model
     from ocr_nodes.core.recognition.recognizer import build_ocps

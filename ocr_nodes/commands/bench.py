@@ -8,14 +8,16 @@ as one JSON object instead (``all``: one object per benchmark; ``all`` leaves ou
 import importlib
 import json
 
-from ocr_nodes.commands.recognize import _number
+from ocr_nodes.commands.recognize import _number, _TierNames
 
 BENCHMARKS = ('forward', 'ioc', 'recognizer')
 EXTRA = ('soak',)
 
 
 def add_arguments(parser):
-    """Add the bench options."""
+    """Add the bench options (the recognizer's defaults: ``RecognizerConfig``'s)."""
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+    from ocr_nodes.core.recognition.transition import TIER_NAMES
     parser.add_argument('which', choices=BENCHMARKS + EXTRA + ('all',))
     parser.add_argument('--json', action='store_true', help='print figures as JSON')
     parser.add_argument('--quick', action='store_true', help='fewer repetitions')
@@ -24,9 +26,13 @@ def add_arguments(parser):
     parser.add_argument('--rate', type=float, default=30.0, help='recognizer: frame rate, Hz')
     parser.add_argument('--modes', type=int, default=4, help='recognizer: number of modes')
     parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--chord-steps', type=int, default=None,
-                        help='recognizer: chord (quasi-Newton) tier steps, 0 = off; '
-                             'default: the recognizer default (16)')
+    parser.add_argument('--solver-tiers', nargs='+', choices=TIER_NAMES, action=_TierNames,
+                        default=None, metavar='TIER',
+                        help='recognizer: solver tiers of the fast filter, exact last '
+                             '(default: %s)' % ' '.join(RecognizerConfig.solver_tiers))
+    parser.add_argument('--chord-steps', type=_number(int, at_least=2), default=None,
+                        help='recognizer: gradient evaluations per chord solve '
+                             '(default %d)' % RecognizerConfig.chord_steps)
     parser.add_argument('--duration', type=float, default=None,
                         help='soak: seconds of stream (default 600; 60 with --quick)')
     parser.add_argument('--sample-s', type=float, default=None,

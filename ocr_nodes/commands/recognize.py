@@ -28,8 +28,24 @@ def _number(kind, above=None, at_least=None):
     return convert
 
 
+class _TierNames(argparse.Action):
+    """Argparse action: solver-tier names in order, checked as ``RecognizerConfig`` does."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        """Store the names as a tuple, or exit with the checker's message."""
+        from ocr_nodes.core.recognition.transition import check_tier_names
+        try:
+            check_tier_names(values)
+        except ValueError as exc:
+            parser.error('argument %s: %s' % (option_string, exc))
+        setattr(namespace, self.dest, tuple(values))
+
+
 def add_arguments(parser):
-    """Declare the command line of ``ocr recognize``."""
+    """Declare the command line of ``ocr recognize`` (defaults: ``RecognizerConfig``'s)."""
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+    from ocr_nodes.core.recognition.transition import TIER_NAMES
+    defaults = RecognizerConfig()
     parser.add_argument('bag', help='bag directory (sqlite3 or mcap)')
     parser.add_argument('--primitives', default=None,
                         help='primitive library YAML (default: config/primitives.yaml)')
@@ -54,17 +70,21 @@ def add_arguments(parser):
     parser.add_argument('--tau', type=_number(float, above=1.0), default=None,
                         help='mean dwell time tau of eq. (4.2), in steps of the library step '
                         'rate step_rate_hz (default: the library value, 10 steps at 7 Hz)')
-    parser.add_argument('--chord-steps', type=_number(int, at_least=0), default=None,
-                        help='chord (quasi-Newton) tier steps of the transition, 0 = off '
-                             '(default: the recognizer default, 16)')
+    parser.add_argument('--solver-tiers', nargs='+', choices=TIER_NAMES, action=_TierNames,
+                        default=defaults.solver_tiers, metavar='TIER',
+                        help='solver tiers of the transition in the order they run, exact last '
+                             '(%s; default: %s)' % (', '.join(TIER_NAMES),
+                                                    ' '.join(defaults.solver_tiers)))
+    parser.add_argument('--chord-steps', type=_number(int, at_least=2),
+                        default=defaults.chord_steps,
+                        help='gradient evaluations per solve of the chord tier '
+                             '(default %(default)s)')
 
 
 def _config(args):
-    from dataclasses import replace
-
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
-    cfg = RecognizerConfig(n_particles=int(args.particles))
-    changes = {}
+    changes = {'n_particles': int(args.particles), 'solver_tiers': tuple(args.solver_tiers),
+               'chord_steps': int(args.chord_steps)}
     if args.height:
         changes['height_m'] = float(args.height)
     if args.mass:
@@ -73,9 +93,7 @@ def _config(args):
         changes['obs_std_m'] = float(args.obs_std)
     if args.tau:
         changes['mean_dwell_steps'] = float(args.tau)
-    if getattr(args, 'chord_steps', None) is not None:
-        changes['chord_steps'] = int(args.chord_steps)
-    return replace(cfg, **changes)
+    return RecognizerConfig(**changes)
 
 
 def summary_lines(result):

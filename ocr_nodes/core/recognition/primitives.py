@@ -135,6 +135,16 @@ class PrimitiveLibrary:
         """Targets stacked, shape (N, 3) or (N, 2)."""
         return np.array([p.target for p in self.primitives], dtype=float)
 
+    @property
+    def position_weights(self):
+        """Weights w_p of the terminal position error (eq. (2.7)) per mode, shape (N,)."""
+        return np.array([p.w_p for p in self.primitives], dtype=float)
+
+    @property
+    def velocity_weights(self):
+        """Weights w_v of the terminal velocity (eqs. (2.7), (2.8)) per mode, shape (N,)."""
+        return np.array([p.w_v for p in self.primitives], dtype=float)
+
     def index(self, name):
         """
         Return the index of the mode called ``name``.

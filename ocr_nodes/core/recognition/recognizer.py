@@ -31,7 +31,8 @@ from ocr_nodes.core.model.arm2d import lift_to_3d
 from ocr_nodes.core.model.arms import arm_model
 from ocr_nodes.core.recognition.filter import (FilterConfig, IMMAuxiliaryParticleFilter,
                                                ObservationNoise)
-from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
+from ocr_nodes.core.recognition.transition import (build_tiers, check_tier_names,
+                                                   RecedingHorizonTransition)
 
 
 #: hanging arm, elbow slightly flexed: the posture the nominal plans start from
@@ -102,20 +103,19 @@ class RecognizerConfig:
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
         Newton systems well conditioned there.
-    fast_iterations : int
-        Batched Newton iterations per step before the exact per-particle fallback
-        (:mod:`ocr_nodes.core.recognition.transition`; the Newton tier runs only for the
-        particles the chord tier did not accept). 20 rather than 8: at 7 Hz, 1000 particles,
-        the exact share drops from 4.3 % to 0.1 % of the solves and the median step from 229 to
-        155 ms (``ocr bench recognizer``); 0 = every solve exact.
+    solver_tiers : tuple of str
+        The solver tiers of the receding-horizon transition, in the order they run
+        (:mod:`ocr_nodes.core.recognition.transition`): ``'chord'`` (chord-Newton steps
+        from inherited Newton matrices), ``'newton'`` (a few batched Newton iterations),
+        ``'exact'`` (the forward solver to full tolerance; must be last). ``('exact',)``
+        solves every particle exactly.
     chord_steps : int
-        Quasi-Newton (chord) steps of the fastest tier of the transition (default 16); 0
-        turns that tier off. With its descent test (a chord solution must not be above the
-        objective of the particle's own warm start) the whole-stream frame accuracy equals
-        the filter's without the tier (``ocr recognize --particles 1000``, seeds 0 and 1:
-        95.9 / 96.1 % on bags/demo_reach_30hz, 96.2 / 97.1 % on bags/demo_reach_7hz) at a
-        fraction of the step time; without that test it had accepted far worse KKT points
-        (all final joint angles at their bounds) and lost track (80.6 %).
+        Gradient evaluations per chord solve of the ``'chord'`` tier (at least 2).
+    newton_iterations : int
+        Newton iterations per solve of the ``'newton'`` tier (at least 1), which also
+        solves the chord tier's representatives: enough that at 7 Hz, where plans change
+        most between frames, the exact tier is left a small share of the solves
+        (``exact_fallback_share``, ``ocr bench recognizer``).
     path_points : int
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
@@ -143,10 +143,15 @@ class RecognizerConfig:
     horizon_points: int = DEFAULT_HORIZON_POINTS
     quadrature: str = DEFAULT_QUADRATURE
     tf_min_s: float = 0.1
-    fast_iterations: int = 20
+    solver_tiers: tuple = ('chord', 'newton', 'exact')
     chord_steps: int = 16
+    newton_iterations: int = 20
     path_points: int = 20
     path_horizon_s: float = 1.5
+
+    def __post_init__(self):
+        """Check the solver tiers' names (the other settings are checked where used)."""
+        check_tier_names(self.solver_tiers)
 
 
 @dataclass(frozen=True)
@@ -175,8 +180,8 @@ class StepResult:
         jumped).
     exact_fallback_share : float
         Share of the receding-horizon solves of this step that the fast tiers (chord and
-        Newton, :mod:`ocr_nodes.core.recognition.transition`) did not accept and the exact solver
-        (``CubicOCP.solve_batch``) had to do (0..1).
+        Newton, :mod:`ocr_nodes.core.recognition.transition`) did not accept and the exact
+        tier (``CubicOCP.solve_batch``) had to do (0..1).
     state_estimate : numpy.ndarray, shape (2 nq,)
         State estimate, eq. (4.10) (joint angles and velocities).
     predicted_hand_path : numpy.ndarray, shape (n, 3)
@@ -449,9 +454,9 @@ class Recognizer:
                      if ocps is None else ocps)
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
-        self.transition = RecedingHorizonTransition(self.ocps, library, reference,
-                                                    fast_iterations=cfg.fast_iterations,
-                                                    chord_steps=cfg.chord_steps)
+        tiers = build_tiers(cfg.solver_tiers, self.ocps, library, chord_steps=cfg.chord_steps,
+                            newton_iterations=cfg.newton_iterations)
+        self.transition = RecedingHorizonTransition(self.ocps, library, reference, tiers)
         tau = cfg.mean_dwell_steps or library.mean_dwell_steps
         self.model = ArmSwitchingModel(
             self.arm, self.transition,

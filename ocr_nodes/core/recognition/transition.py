@@ -10,55 +10,143 @@ discarded. With the cubic-polynomial transcription of sec. 2.1.1
 dynamics hold by construction, so applying the optimal control for ``dt`` is evaluating the
 planned trajectory at ``t = dt`` (``CubicOCP.state_at``, clipped to the planned tf).
 
-Solving, for all particles at once:
+The problem, its warm starts and the solvers are apart:
 
-* warm start: a particle whose previous plan was for the same mode starts from that plan
+* problem: one ``CubicOCP`` per action, the modes' costs (``targets``, ``w_p``, ``w_v``)
+  and the parameter rows of a batch (:meth:`RecedingHorizonTransition.params`);
+* warm starts: a particle whose previous plan was for the same mode starts from that plan
   shifted by ``dt`` (``CubicOCP.shift``: same final state, tf - dt); a particle entering a
   mode starts from its lineage's last plan for that mode, or from the mode's nominal plan
   (one cold solve per mode from a reference posture, at construction). Because z is the
   final state and the duration, these are good starts from any nearby state;
-* chord tier (:class:`~ocr_nodes.core.recognition.tiers.chord.ChordNewton`, the real-time path): a
-  particle whose lineage has a plan for the same mode and a Newton matrix H~ (the
-  eigenvalue-modified exact Hessian of an earlier converged plan, BFGS-updated by every later solve
-  and carried in the memory through resampling) takes chord / quasi-Newton steps z <- z - H~^-1
-  g(z) from the shifted plan, all iterations of all particles in one call of generated C
-  (:class:`~ocr_nodes.core.recognition.tiers.chord.ChordDriver`, exact gradients); it is accepted
-  when the error estimates of the planned state at ``dt`` (1e-6), of z (1e-3) and of the projected
-  gradient (1e-5 relative to J) are met and J is not above its value at the particle's own warm
-  start (the descent test: the steps have no line search and can jump to another KKT point, e.g.
-  the corner of the joint box, that the Newton tier, a descent method from the same warm start,
-  never reaches). A particle entering a mode, or one whose chord is rejected, starts from the plan
-  and H~ of the nearest particle solved in that mode in this step. Those still open are far from
-  every particle solved in the mode (typically they enter it from another mode's part of the state
-  cloud): per mode, one in ``cluster_size`` of them, chosen by farthest-point sampling
-  (:meth:`_representatives`), is solved by the Newton tier below from the better of its own and the
-  borrowed start, and the others take chord steps from their nearest representative's plan and
-  exact Hessian (at 7 Hz, 5000 particles, this halved the particles left to the Newton tier's
-  costly iterations and cut the median step by a quarter). Last, one fresh exact Hessian at the
-  warm start. All under the same descent test against the particle's own warm start. Particles not
-  accepted go on to the Newton iterations below;
-* fast path (:class:`BatchedNewton`): a few iterations of the same projected damped Newton
-  method as ``CubicOCP._minimise_rows`` (exact Hessian, eigenvalue modification, Levenberg
-  damping, Armijo acceptance, tf kept in its box), vectorised over the particles (one
-  compiled derivative call per particle, ``CubicOCP.derivatives_rows``); a particle has
-  converged when its projected gradient meets the solver's tolerance or its last Newton step
-  moved the planned state at ``dt`` by less than ``state_tol``;
-* exact fallback: particles that have not converged within ``fast_iterations`` (or whose
-  evaluation failed) are solved by ``CubicOCP.solve_batch`` to its full tolerance. The share
-  of particles that needed it is reported as ``fallback_share`` (``exact_fallback_share``
-  of the recognizer). A failed exact solve keeps its last finite iterate, otherwise the
-  warm start. Particles solved by the Newton or the exact tier get a fresh H~ at their plan.
+* solver tiers (:mod:`ocr_nodes.core.recognition.tiers`): the particles of each action form
+  one :class:`~ocr_nodes.core.recognition.tiers.base.ActionBatch`, and the configured tiers
+  run on it in order, each solving the particles still open by its own method:
+  ``'chord'`` (:class:`~ocr_nodes.core.recognition.tiers.chord.ChordTier`: chord-Newton
+  steps from an inherited Newton matrix, the real-time path), ``'newton'``
+  (:class:`~ocr_nodes.core.recognition.tiers.newton.NewtonTier`: a few batched projected
+  Newton iterations) and ``'exact'``
+  (:class:`~ocr_nodes.core.recognition.tiers.exact.ExactTier`: ``CubicOCP.solve_batch`` to
+  full tolerance), which must be last: it solves every particle left. :func:`build_tiers`
+  builds them from their names (``RecognizerConfig.solver_tiers``); with both the chord and
+  the Newton tier, the chord tier also uses the Newton tier for its representatives. The
+  orchestration here is only: build a batch per action, run the tiers' ``solve`` in order,
+  then their ``finish``, apply and remember the plans.
 
-The memory (last z per mode, start state and mode of the latest plan) travels with each
-particle through resampling: the filter reorders it by ancestor.
+The memory (last z per mode, start state and mode of the latest plan, the chord tier's
+Newton matrix of that plan) travels with each particle through resampling: the filter
+reorders it by ancestor. ``info`` reports, per step, the shares of the solves accepted by
+each tier, which add up to one: ``chord_share`` (of it, ``borrowed_share`` from another
+particle's plan) and ``rescued_share`` (chord solves after a fresh Hessian) for the chord
+tier, ``newton_share`` for the Newton tier (the chord tier's representatives included),
+``fallback_share`` for the exact tier (``failed_share`` where it failed too); and
+``hessian_refresh_share`` (exact Hessians evaluated), ``gradients_per_solve`` and
+``solve_ms``.
 """
-import math
 import time
 
 import numpy as np
 from ocr_nodes.core.ocp.path_bounds import path_violation
-from ocr_nodes.core.recognition.tiers.chord import BatchGradient, ChordNewton, modified_hessian
-from ocr_nodes.core.recognition.tiers.newton import BatchedNewton
+from ocr_nodes.core.recognition.tiers.base import ActionBatch, COUNTERS
+from ocr_nodes.core.recognition.tiers.chord import ChordTier
+from ocr_nodes.core.recognition.tiers.exact import ExactTier
+from ocr_nodes.core.recognition.tiers.newton import NewtonTier
+
+#: names of the solver tiers, as ``RecognizerConfig.solver_tiers`` selects them
+TIER_NAMES = (ChordTier.name, NewtonTier.name, ExactTier.name)
+
+
+def check_tier_names(names):
+    """
+    Check a sequence of solver-tier names.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Tier names in the order they run.
+
+    Raises
+    ------
+    ValueError
+        Unless the names are known, distinct, and the last is ``'exact'`` (the tier that
+        solves every particle left).
+
+    """
+    if isinstance(names, str):
+        raise ValueError('solver_tiers must be a sequence of names, e.g. %r, got %r'
+                         % (TIER_NAMES, names))
+    names = tuple(names)
+    unknown = [name for name in names if name not in TIER_NAMES]
+    if unknown:
+        raise ValueError('unknown solver tier(s) %s (known: %s)'
+                         % (', '.join(map(repr, unknown)), ', '.join(TIER_NAMES)))
+    if len(set(names)) != len(names):
+        raise ValueError('solver tiers must not repeat, got %s' % ', '.join(names))
+    if not names or names[-1] != ExactTier.name:
+        raise ValueError('the last solver tier must be %r (it solves every particle left), '
+                         'got %s' % (ExactTier.name, ', '.join(names) or 'none'))
+
+
+def action_problems(ocp, library):
+    """
+    Map each action of a library to its optimal control problem.
+
+    Parameters
+    ----------
+    ocp : CubicOCP or dict
+        One problem for every action, or a dict action -> CubicOCP.
+    library : PrimitiveLibrary
+        The modes (their actions).
+
+    Returns
+    -------
+    dict
+        Action -> CubicOCP, for the library's actions in sorted order (or the dict given).
+
+    """
+    actions = sorted({p.action for p in library.primitives})
+    ocps = dict(ocp) if isinstance(ocp, dict) else {a: ocp for a in actions}
+    missing = [a for a in actions if a not in ocps]
+    if missing:
+        raise ValueError('no optimal control problem for action(s) %s' % ', '.join(missing))
+    return ocps
+
+
+def build_tiers(names, ocp, library, chord_steps, newton_iterations):
+    """
+    Build solver tiers from their names (once per recognizer; they compile per action).
+
+    Parameters
+    ----------
+    names : sequence of str
+        Tiers in the order they run (:data:`TIER_NAMES`, ``'exact'`` last).
+    ocp : CubicOCP or dict
+        The problems, as :func:`action_problems` takes them.
+    library : PrimitiveLibrary
+        The modes.
+    chord_steps : int
+        Gradient evaluations per chord solve (the ``'chord'`` tier).
+    newton_iterations : int
+        Newton iterations per solve (the ``'newton'`` tier; also the chord tier's
+        representatives, which it solves when both are configured).
+
+    Returns
+    -------
+    list of SolverTier
+
+    """
+    check_tier_names(names)
+    ocps = action_problems(ocp, library)
+    newton = (NewtonTier(ocps, newton_iterations) if NewtonTier.name in names else None)
+    tiers = []
+    for name in names:
+        if name == ChordTier.name:
+            tiers.append(ChordTier(ocps, chord_steps, newton=newton))
+        elif name == NewtonTier.name:
+            tiers.append(newton)
+        else:
+            tiers.append(ExactTier(library))
+    return tiers
 
 
 class RecedingHorizonTransition:
@@ -69,70 +157,38 @@ class RecedingHorizonTransition:
     ----------
     ocp : CubicOCP or dict
         Forward optimal control problem built once for the arm (3D or planar), providing
-        ``solve``, ``solve_batch``, ``state_at``, ``shift``, ``params_vector`` and the
-        compiled ``derivatives_rows`` / ``objective_rows``; or a dict action -> CubicOCP when the
+        ``solve``, ``solve_batch``, ``state_at``, ``shift``, ``layout`` and the compiled
+        ``derivatives_rows`` / ``objective_rows``; or a dict action -> CubicOCP when the
         library mixes actions (reach, punch).
     library : PrimitiveLibrary
         The modes (targets ``c`` and weights ``w_p``, ``w_v`` of eq. (2.7)).
     reference_state : array_like, shape (2 nq,)
         Posture from which the nominal plan of each mode is computed (the cold warm start).
-    fast_iterations : int
-        Newton iterations of the fast path before the exact fallback (0 = always exact).
-    state_tol : float
-        Convergence threshold of the fast path: change of the planned state at ``dt`` made
-        by the last Newton step (inf-norm; rad, rad/s).
-    chord_steps : int
-        Gradient evaluations of the chord tier
-        (:class:`~ocr_nodes.core.recognition.tiers.chord.ChordNewton`) tried before the Newton
-        iterations; 0 disables the tier (it is also off when ``fast_iterations`` is 0).
-    chord_ztol : float
-        Largest accepted error estimate of a chord solution (inf-norm in z).
-    chord_state_tol : float
-        Largest accepted error estimate of the planned state at ``dt`` of a chord solution
-        (inf-norm; rad, rad/s). Tight: the filter's resampling amplifies differences of
-        the predicted states, and at 1e-6 the mode posteriors of the fast filter follow the
-        exact filter's (see ``ocr bench recognizer``).
-    chord_kkt_tol : float
-        Largest accepted estimate of the projected gradient after a chord solution,
-        relative to max(1, |J|).
-    cluster_size : int
-        Particles per representative among those no chord start reached (see above);
-        0 turns the representatives off.
+    tiers : sequence of SolverTier
+        The solver tiers in the order they run (:func:`build_tiers`); the last must be the
+        exact tier.
 
     """
 
-    def __init__(self, ocp, library, reference_state, fast_iterations=8, state_tol=1e-3,
-                 chord_steps=16, chord_ztol=1e-3, chord_state_tol=1e-6,
-                 chord_kkt_tol=1e-5, cluster_size=16):
-        actions = sorted({p.action for p in library.primitives})
-        self.ocps = dict(ocp) if isinstance(ocp, dict) else {a: ocp for a in actions}
-        missing = [a for a in actions if a not in self.ocps]
-        if missing:
-            raise ValueError('no optimal control problem for action(s) %s' % ', '.join(missing))
+    def __init__(self, ocp, library, reference_state, tiers):
+        self.ocps = action_problems(ocp, library)
+        self.tiers = tuple(tiers)
+        if not self.tiers or not isinstance(self.tiers[-1], ExactTier):
+            raise ValueError('the last solver tier must be the exact tier (it solves every '
+                             'particle left), got %s'
+                             % ', '.join(str(t.name) for t in self.tiers))
         self.mode_ocps = [self.ocps[p.action] for p in library.primitives]
         self.mode_actions = [p.action for p in library.primitives]
+        #: action -> its modes' indices
+        self.action_modes = {action: [i for i, a in enumerate(self.mode_actions) if a == action]
+                             for action in self.ocps}
         self.library = library
         self.n_modes = library.n_modes
         self.targets = library.targets
-        self.w_p = np.array([p.w_p for p in library.primitives], dtype=float)
-        self.w_v = np.array([p.w_v for p in library.primitives], dtype=float)
+        self.w_p = library.position_weights
+        self.w_v = library.velocity_weights
         self.reference_state = np.asarray(reference_state, dtype=float)
         self.state_dim = self.reference_state.size
-        self.fast_iterations = int(fast_iterations)
-        self.state_tol = float(state_tol)
-        self.cluster_size = int(cluster_size)
-        # metric of the donor and representative searches: joint angles (rad) and a tenth of
-        # the joint velocities (rad/s), the ratio of the process noise of eq. (4.6)
-        nq = self.state_dim // 2
-        self._donor_scale = np.r_[np.ones(nq), np.full(self.state_dim - nq, 0.1)]
-        self.newton = {a: BatchedNewton(o) for a, o in self.ocps.items()}
-        self.chord_steps = int(chord_steps) if self.fast_iterations > 0 else 0
-        self.chord = {}
-        if self.chord_steps > 0:
-            for action, o in self.ocps.items():
-                self.chord[action] = ChordNewton(o, BatchGradient(o), ztol=chord_ztol,
-                                                 state_tol=chord_state_tol,
-                                                 kkt_tol=chord_kkt_tol)
         nominal, nominal_tf, ok = [], [], []
         for i in range(self.n_modes):
             sol = self.mode_ocps[i].solve(self.reference_state, self.targets[i], self.w_p[i],
@@ -149,6 +205,25 @@ class RecedingHorizonTransition:
                            self.reference_state[None, :])
         self.nz = self.nominal_z.shape[1]
         self.last_info = {}
+
+    def tier(self, name):
+        """
+        Return the configured tier called ``name``.
+
+        Parameters
+        ----------
+        name : str
+            A tier name (:data:`TIER_NAMES`).
+
+        Returns
+        -------
+        SolverTier
+
+        """
+        for tier in self.tiers:
+            if tier.name == name:
+                return tier
+        raise KeyError('no %r tier in %s' % (name, ', '.join(t.name for t in self.tiers)))
 
     def initial_memory(self, n):
         """
@@ -198,16 +273,31 @@ class RecedingHorizonTransition:
         warm = memory['z'][np.arange(n), modes].copy()
         same = memory['plan_mode'] == modes
         for action, ocp in self.ocps.items():
-            sel = same & np.isin(modes, [i for i, a in enumerate(self.mode_actions)
-                                         if a == action])
+            sel = same & np.isin(modes, self.action_modes[action])
             if np.any(sel):
                 warm[sel] = ocp.shift(warm[sel], dt)
         missing = ~np.all(np.isfinite(warm), axis=1)
         warm[missing] = self.nominal_z[modes[missing]]
         return warm
 
-    def _params(self, ocp, states, modes):
-        """Parameter rows p = (x0, c, w_p, w_v) of a batch (``CubicOCP.layout``)."""
+    def params(self, ocp, states, modes):
+        """
+        Parameter rows p = (x0, c, w_p, w_v) of problems of eq. (4.3) (``CubicOCP.layout``).
+
+        Parameters
+        ----------
+        ocp : CubicOCP
+            The problem of the modes' action.
+        states : numpy.ndarray, shape (n, 2 nq)
+            Start states x0.
+        modes : numpy.ndarray of int, shape (n,)
+            Modes (select c, w_p, w_v).
+
+        Returns
+        -------
+        numpy.ndarray, shape (n, np)
+
+        """
         return ocp.layout.rows(states, self.targets[modes], self.w_p[modes], self.w_v[modes])
 
     def __call__(self, states, modes, memory, dt):
@@ -232,9 +322,8 @@ class RecedingHorizonTransition:
         memory : dict
             Updated memory (a new dict; the input is not modified).
         info : dict
-            ``solves`` (particles), ``fallback_share`` (share solved by the exact
-            fallback), ``failed_share`` (share whose exact solve failed too),
-            ``solve_ms``.
+            ``solves`` (particles), the tiers' shares of them and ``solve_ms`` (see the
+            module docstring).
 
         """
         start = time.perf_counter()
@@ -248,240 +337,51 @@ class RecedingHorizonTransition:
         x_next = np.full_like(states, np.nan)
         finite = np.all(np.isfinite(states), axis=1)
         warm = self.warm_starts(memory, modes, dt)
-        fallbacks = failures = chord_count = borrowed = newton_count = refreshed = gradients = 0
-        rescued = 0
+        counts = dict.fromkeys(COUNTERS, 0)
         for action, ocp in self.ocps.items():
-            mode_ids = [i for i, a in enumerate(self.mode_actions) if a == action]
-            index = np.flatnonzero(finite & np.isin(modes, mode_ids))
+            index = np.flatnonzero(finite & np.isin(modes, self.action_modes[action]))
             if index.size == 0:
                 continue
-            x0, m, w0 = states[index], modes[index], warm[index]
-            params = self._params(ocp, x0, m)
-            z = w0.copy()
-            ok = np.zeros(index.size, dtype=bool)
-            hm = memory['hess'][index]
-            fresh = np.ones(index.size, dtype=bool)   # needs an exact Hessian at its plan
-            if self.chord_steps > 0:
-                chord = self.chord[action]
+            batch = self._batch(action, ocp, index, states, modes, warm, memory, dt)
+            for tier in self.tiers:
+                tier.solve(batch)
+            for tier in self.tiers:
+                tier.finish(batch)
+            self._store(batch, index, memory, x_next)
+            for key in COUNTERS:
+                counts[key] += batch.counts[key]
+        self.last_info = self._info(counts, n, start)
+        return x_next, memory, self.last_info
 
-                def chord_try(rows, start, hess, j_max=None):
-                    """Chord steps for ``rows``; take the accepted ones; (count, gradients)."""
-                    zc, okc, hc, _, ev = chord.solve(start, params[rows], hess, x0[rows], dt,
-                                                     self.chord_steps, j_max)
-                    acc = rows[okc]
-                    z[acc] = zc[okc]
-                    hm[acc] = hc[okc]
-                    ok[acc] = True
-                    fresh[acc] = False
-                    return acc.size, ev
+    def _batch(self, action, ocp, index, states, modes, warm, memory, dt):
+        """Collect the problems of the particles ``index`` (all of one action) in this step."""
+        x0, m = states[index], modes[index]
+        return ActionBatch(action=action, ocp=ocp, x0=x0, modes=m,
+                           params=self.params(ocp, x0, m), warm=warm[index],
+                           plan_mode=memory['plan_mode'][index], hess=memory['hess'][index],
+                           dt=dt)
 
-                same = ((memory['plan_mode'][index] == m)
-                        & np.all(np.isfinite(hm), axis=(1, 2)))
-                ci = np.flatnonzero(same)
-                if ci.size:
-                    n_acc, ev = chord_try(ci, w0[ci], hm[ci])
-                    gradients += ev
-                    chord_count += n_acc
-                # entering a mode, or a rejected chord: start from the plan and Newton
-                # matrix of the nearest particle solved in the same mode in this step
-                rescue_start = w0.copy()
-                ei = np.flatnonzero(~ok)
-                # a borrowed start must not lead above the particle's own warm start, where
-                # the Newton tier would start its descent (saddles, worse optima)
-                j_own = np.full(index.size, np.inf)
-                if ei.size:
-                    j_own[ei] = chord.gradient(w0[ei], params[ei])[0]
-                    gradients += ei.size
-                if ei.size and np.any(ok):
-                    donor = self._nearest_donors(x0, m, ok, ei)
-                    has = donor >= 0
-                    if np.any(has):
-                        bi, dn = ei[has], donor[has]
-                        rescue_start[bi] = z[dn]
-                        n_acc, ev = chord_try(bi, z[dn], hm[dn], j_own[bi])
-                        gradients += ev
-                        chord_count += n_acc
-                        borrowed += n_acc
-                # still open: far from every particle solved in the mode (typically particles
-                # entering it from another mode's part of the state cloud). A few of them,
-                # farthest-point representatives, one per ``cluster_size`` per mode, are
-                # solved by the Newton tier from the better of their own and the borrowed
-                # start; the others take chord steps from the plan and exact Hessian of their
-                # representative, a start in their own part of the cloud
-                ri = np.flatnonzero(~ok)
-                if ri.size and self.cluster_size > 0 and self.fast_iterations > 0:
-                    reps, owner = self._representatives(x0, m, ri, self.cluster_size)
-                    j_borrowed = np.full(reps.size, np.inf)
-                    moved = np.any(rescue_start[reps] != w0[reps], axis=1)
-                    if np.any(moved):
-                        j_borrowed[moved] = chord.gradient(rescue_start[reps[moved]],
-                                                           params[reps[moved]])[0]
-                        gradients += int(np.count_nonzero(moved))
-                    start_r = np.where((j_borrowed < j_own[reps])[:, None],
-                                       rescue_start[reps], w0[reps])
-                    zr, okr, _ = self.newton[action].solve(
-                        start_r, params[reps], self.fast_iterations, self.state_tol,
-                        x0=x0[reps], dt=dt)
-                    # a representative's iterate is a start for its members (and for itself
-                    # when the Newton tier stopped short of its test) wherever it is finite
-                    usable = np.flatnonzero(np.all(np.isfinite(zr), axis=1))
-                    if usable.size:
-                        _, _, h = ocp.derivatives_rows(zr[usable], params[reps[usable]])
-                        refreshed += usable.size
-                        finite_h = np.all(np.isfinite(h), axis=(1, 2))
-                        usable, h = usable[finite_h], h[finite_h]
-                        source = reps[usable]
-                        z_rep, h_rep = zr[usable], modified_hessian(h)
-                        solved = okr[usable]
-                        z[source[solved]] = z_rep[solved]
-                        hm[source[solved]] = h_rep[solved]
-                        ok[source[solved]] = True
-                        fresh[source[solved]] = False
-                        newton_count += int(np.count_nonzero(solved))
-                        slot = np.full(index.size, -1)   # row of each source in z_rep
-                        slot[source] = np.arange(source.size)
-                        k = np.where(owner >= 0, slot[np.maximum(owner, 0)], -1)
-                        members = np.flatnonzero(~ok & (k >= 0))
-                        if members.size:
-                            k = k[members]
-                            rescue_start[members] = z_rep[k]
-                            n_acc, ev = chord_try(members, z_rep[k], h_rep[k], j_own[members])
-                            gradients += ev
-                            chord_count += n_acc
-                            borrowed += n_acc
-                # still open: one exact Hessian at the warm start (the donor's plan where
-                # there is one), then chord steps again
-                ti = np.flatnonzero(~ok)
-                if ti.size:
-                    _, _, h = ocp.derivatives_rows(rescue_start[ti], params[ti])
-                    good = np.all(np.isfinite(h), axis=(1, 2))
-                    ti, h = ti[good], h[good]
-                    refreshed += ti.size
-                if ti.size:
-                    n_acc, ev = chord_try(ti, rescue_start[ti], modified_hessian(h), j_own[ti])
-                    gradients += ev
-                    rescued += n_acc
-            todo = np.flatnonzero(~ok)
-            if todo.size and self.fast_iterations > 0:
-                zn, okn, _ = self.newton[action].solve(
-                    w0[todo], params[todo], self.fast_iterations, self.state_tol,
-                    x0=x0[todo], dt=dt)
-                z[todo] = zn
-                ok[todo] = okn
-                newton_count += int(np.count_nonzero(okn))
-            elif todo.size:
-                z[todo] = w0[todo]
-            redo = np.flatnonzero(~ok)
-            fallbacks += redo.size
-            for mode in np.unique(m[redo]):
-                sel = redo[m[redo] == mode]
-                start_z = np.where(np.all(np.isfinite(z[sel]), axis=1)[:, None], z[sel],
-                                   w0[sel])
-                z_exact, success = ocp.solve_batch(x0[sel], self.targets[mode],
-                                                   self.w_p[mode], self.w_v[mode], start_z)
-                z_exact = np.asarray(z_exact, dtype=float)
-                usable = success | np.all(np.isfinite(z_exact), axis=1)
-                z_exact[~usable] = w0[sel][~usable]
-                failures += int(np.count_nonzero(~np.asarray(success, dtype=bool)))
-                z[sel] = z_exact
-            if self.chord_steps > 0:
-                ri = np.flatnonzero(fresh & np.all(np.isfinite(z), axis=1))
-                if ri.size:
-                    _, _, h = ocp.derivatives_rows(z[ri], params[ri])
-                    good = np.all(np.isfinite(h), axis=(1, 2))
-                    hm[ri[good]] = modified_hessian(h[good])
-                    hm[ri[~good]] = np.nan
-                    refreshed += ri.size
-                memory['hess'][index] = hm
-            x_next[index] = ocp.state_at(x0, z, float(dt))
-            memory['z'][index, m] = z
-            memory['origin'][index] = x0
-            memory['plan_mode'][index] = m
-        info = {'solves': int(n), 'fallback_share': fallbacks / n if n else 0.0,
-                'failed_share': failures / n if n else 0.0,
-                'chord_share': chord_count / n if n else 0.0,
-                'borrowed_share': borrowed / n if n else 0.0,
-                'rescued_share': rescued / n if n else 0.0,
-                'newton_share': newton_count / n if n else 0.0,
-                'hessian_refresh_share': refreshed / n if n else 0.0,
-                'gradients_per_solve': gradients / n if n else 0.0,
+    @staticmethod
+    def _store(batch, index, memory, x_next):
+        """Apply the batch's plans for dt (eq. (4.4)) and remember them."""
+        memory['hess'][index] = batch.hess
+        x_next[index] = batch.ocp.state_at(batch.x0, batch.z, float(batch.dt))
+        memory['z'][index, batch.modes] = batch.z
+        memory['origin'][index] = batch.x0
+        memory['plan_mode'][index] = batch.modes
+
+    @staticmethod
+    def _info(counts, n, start):
+        """Shares of the solves per tier (the ``info`` of :meth:`__call__`)."""
+        def share(key):
+            return counts[key] / n if n else 0.0
+        return {'solves': int(n), 'fallback_share': share('fallbacks'),
+                'failed_share': share('failures'), 'chord_share': share('chord'),
+                'borrowed_share': share('borrowed'), 'rescued_share': share('rescued'),
+                'newton_share': share('newton'),
+                'hessian_refresh_share': share('refreshed'),
+                'gradients_per_solve': share('gradients'),
                 'solve_ms': 1e3 * (time.perf_counter() - start)}
-        self.last_info = info
-        return x_next, memory, info
-
-    def _representatives(self, x0, modes, index, size):
-        """
-        Farthest-point representatives of particles, per mode, and the nearest one of each.
-
-        In the metric of :meth:`_nearest_donors`. Per mode, ``ceil(n / size)`` representatives
-        of its ``n`` particles of ``index``: the first is the particle nearest the mode's
-        mean, each next one the particle farthest from those chosen (every particle is then
-        within the covering radius of one).
-
-        Parameters
-        ----------
-        x0 : numpy.ndarray, shape (N, 2 nq)
-            Start states of all particles.
-        modes : numpy.ndarray of int, shape (N,)
-            Their modes.
-        index : numpy.ndarray of int
-            Particles to cover.
-        size : int
-            Particles per representative.
-
-        Returns
-        -------
-        (numpy.ndarray, numpy.ndarray)
-            Representatives (indices into x0) and, per particle of x0, the index of its
-            representative (-1 outside ``index``).
-
-        """
-        scale = self._donor_scale
-        owner = np.full(x0.shape[0], -1, dtype=int)
-        reps = []
-        for mode in np.unique(modes[index]):
-            rows = index[modes[index] == mode]
-            xs = x0[rows] * scale
-            k = int(math.ceil(rows.size / float(size)))
-            chosen = [int(np.argmin(np.sum((xs - xs.mean(axis=0)) ** 2, axis=1)))]
-            d2 = np.sum((xs - xs[chosen[0]]) ** 2, axis=1)
-            nearest = np.zeros(rows.size, dtype=int)
-            for j in range(1, k):
-                far = int(np.argmax(d2))
-                if d2[far] <= 0.0:
-                    break
-                chosen.append(far)
-                dn = np.sum((xs - xs[far]) ** 2, axis=1)
-                closer = dn < d2
-                nearest[closer] = j
-                d2 = np.minimum(d2, dn)
-            chosen = np.asarray(chosen)
-            owner[rows] = rows[chosen[nearest]]
-            reps.append(rows[chosen])
-        return np.concatenate(reps), owner
-
-    def _nearest_donors(self, x0, modes, solved, index, max_donors=1024):
-        """
-        Nearest solved particle of the same mode for each particle of ``index``.
-
-        Distances use the joint angles (rad) and a tenth of the joint velocities (rad/s),
-        the ratio of the process noise of eq. (4.6); at most ``max_donors`` candidates per
-        mode (evenly strided). Returns the donor index per entry of ``index`` (-1: none).
-        """
-        donor = np.full(index.size, -1, dtype=int)
-        xs = x0 * self._donor_scale
-        for mode in np.unique(modes[index]):
-            rows = np.flatnonzero(modes[index] == mode)
-            cand = np.flatnonzero(solved & (modes == mode))
-            if cand.size == 0:
-                continue
-            if cand.size > max_donors:
-                cand = cand[np.linspace(0, cand.size - 1, max_donors).astype(int)]
-            a, b = xs[index[rows]], xs[cand]
-            d2 = (np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :]
-                  - 2.0 * a @ b.T)
-            donor[rows] = cand[np.argmin(d2, axis=1)]
-        return donor
 
     def planned_states(self, mode, origin, z, times):
         """

@@ -1,5 +1,5 @@
 """
-Real-time receding-horizon solves: chord-Newton steps with an inherited Hessian.
+The chord tier of the receding-horizon solves: chord-Newton steps with an inherited Hessian.
 
 The receding-horizon problem of eq. (4.3) is time-invariant, so each mode has a stationary
 policy u = pi_m(x): the solution z*(x0) of the cubic problem of sec. 2.1.1 (decision vector
@@ -8,39 +8,60 @@ start state. Between two observations a particle moves by the planned state at `
 the process noise of eq. (4.6); its previous plan shifted by ``dt`` (``CubicOCP.shift``) is
 the optimal plan of the noise-free part, so the new solution is a small correction of it.
 
-Here that correction is computed by chord (simplified Newton) iterations
+That correction is computed by chord (simplified Newton) iterations (:class:`ChordNewton`)
 
     z_{j+1} = z_j - H~^-1 g(z_j),
 
 with g the exact gradient of the objective J of eq. (2.3) at the particle's own start state
 and H~ the (eigenvalue-modified, positive definite) Hessian of the particle's lineage,
-evaluated at the latest exactly converged plan and carried through resampling with the
-particle. A gradient costs about an eighth of a Hessian, and a stale H~ changes only the rate,
-not the fixed point: the iteration stops only where the projected gradient vanishes, i.e. at
-a KKT point of the box-constrained problem. Two gradient evaluations give two steps d0, d1,
-the observed contraction rate rho = |d1| / |d0| and the error estimate of the final iterate
-z2 = z1 + d1,
+evaluated at an earlier converged plan, BFGS-updated by every later solve and carried
+through resampling with the particle. A gradient costs about an eighth of a Hessian, and a
+stale H~ changes only the rate, not the fixed point: the iteration stops only where the
+projected gradient vanishes, i.e. at a KKT point of the box-constrained problem. Two
+gradient evaluations give two steps d0, d1, the observed contraction rate rho = |d1| / |d0|
+and the error estimate of the final iterate z2 = z1 + d1,
 
     |z2 - z*| <= rho / (1 - rho) |d1|    (linear convergence at rate rho).
 
-A particle is accepted when rho is below ``rho_max`` and the estimate is below ``ztol``,
-and J has not risen above its value at the warm start (the descent test: undamped steps can
-jump to another KKT point, such as the corner of the joint box, that a descent method from
-the same start never reaches); otherwise the caller falls back to full Newton iterations
-with exact Hessians and, failing those, to the exact solver. The whole iteration of every
-particle runs in generated C (:mod:`~ocr_nodes.core.recognition.tiers.chord_driver`,
-``-O3``, one call per batch): the gradient (CasADi code of the arm's objective), the rest of
-the iteration (BFGS update, projected step, planned state at ``dt`` and the estimates
-above: ``ChordStep``) and
-the acceptance rules, with :meth:`ChordNewton.solve_numpy` as the numpy reference. Batch
-gradients alone (:class:`BatchGradient`) are one compiled mapped call, through
-``casadi.Function.buffer`` on preallocated arrays, since converting numpy arrays to and
-from ``DM`` costs about 55 ns per number.
+A particle is accepted when rho is below ``rho_max``, the error estimates of z (1e-3), of
+the planned state at ``dt`` (1e-6) and of the projected gradient (1e-5 relative to J) are
+met, and J is not above its value at the particle's own warm start (the descent test: the
+steps have no line search and can jump to another KKT point, such as the corner of the joint
+box, that the Newton tier, a descent method from the same warm start, never reaches). The
+whole iteration of every particle runs in generated C
+(:class:`~ocr_nodes.core.recognition.tiers.chord_driver.ChordDriver`, one call per batch),
+with :meth:`ChordNewton.solve_numpy` as the numpy reference. Batch gradients alone
+(:class:`BatchGradient`) are one compiled mapped call, through ``casadi.Function.buffer``
+on preallocated arrays, since converting numpy arrays to and from ``DM`` costs about 55 ns
+per number.
+
+:class:`ChordTier` runs the iteration from four kinds of start, each under the descent test
+against the particle's own warm start:
+
+1. own plan: a particle whose lineage has a plan for the same mode and an H~ starts from
+   that plan shifted by ``dt``;
+2. donor: a particle entering a mode, or one whose chord was rejected, starts from the plan
+   and H~ of the nearest particle accepted in that mode in this step
+   (:func:`nearest_donors`);
+3. representatives: those still open are far from every particle solved in the mode
+   (typically they enter it from another mode's part of the state cloud). Per mode, one in
+   ``cluster_size`` of them, chosen by farthest-point sampling
+   (:func:`farthest_point_representatives`), is solved by the Newton tier from the better
+   of its own and its borrowed start; the others start from their nearest representative's
+   plan with its exact Hessian, a start in their own part of the cloud;
+4. fresh Hessian: the rest start from their borrowed start (else their own) with an exact
+   Hessian there.
+
+Particles still open go to the next tier. After the last tier, every particle the chord
+tier did not accept gets a fresh H~ at its plan (:meth:`ChordTier.finish`).
 """
+import math
+
 import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import BufferedFunction, compile_fast
 from ocr_nodes.core.ocp.path_bounds import path_violation
+from ocr_nodes.core.recognition.tiers.base import SolverTier
 from ocr_nodes.core.recognition.tiers.chord_driver import ChordDriver, ChordStep
 
 
@@ -438,3 +459,279 @@ class ChordNewton:
         if idx.size:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
         return z, ok, h.reshape(n, nz, nz), error, evaluations
+
+
+def nearest_donors(x0, modes, solved, index, scale, max_donors=1024):
+    """
+    Nearest solved particle of the same mode for each particle of ``index``.
+
+    Parameters
+    ----------
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states of all particles.
+    modes : numpy.ndarray of int, shape (N,)
+        Their modes.
+    solved : numpy.ndarray of bool, shape (N,)
+        Particles that may be donors.
+    index : numpy.ndarray of int
+        Particles that need a donor.
+    scale : numpy.ndarray, shape (2 nq,)
+        Weights of the state components in the Euclidean distance.
+    max_donors : int
+        Candidates per mode at most (evenly strided).
+
+    Returns
+    -------
+    numpy.ndarray of int
+        The donor (index into x0) of each entry of ``index``; -1 where its mode has none.
+
+    """
+    donor = np.full(index.size, -1, dtype=int)
+    xs = x0 * scale
+    for mode in np.unique(modes[index]):
+        rows = np.flatnonzero(modes[index] == mode)
+        cand = np.flatnonzero(solved & (modes == mode))
+        if cand.size == 0:
+            continue
+        if cand.size > max_donors:
+            cand = cand[np.linspace(0, cand.size - 1, max_donors).astype(int)]
+        a, b = xs[index[rows]], xs[cand]
+        d2 = (np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :]
+              - 2.0 * a @ b.T)
+        donor[rows] = cand[np.argmin(d2, axis=1)]
+    return donor
+
+
+def farthest_point_representatives(x0, modes, index, size, scale):
+    """
+    Farthest-point representatives of particles, per mode, and the nearest one of each.
+
+    Per mode, ``ceil(n / size)`` representatives of its ``n`` particles of ``index``: the
+    first is the particle nearest the mode's mean, each next one the particle farthest from
+    those chosen (every particle is then within the covering radius of one).
+
+    Parameters
+    ----------
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states of all particles.
+    modes : numpy.ndarray of int, shape (N,)
+        Their modes.
+    index : numpy.ndarray of int
+        Particles to cover.
+    size : int
+        Particles per representative.
+    scale : numpy.ndarray, shape (2 nq,)
+        Weights of the state components in the Euclidean distance.
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+        Representatives (indices into x0) and, per particle of x0, the index of its
+        representative (-1 outside ``index``).
+
+    """
+    owner = np.full(x0.shape[0], -1, dtype=int)
+    reps = []
+    for mode in np.unique(modes[index]):
+        rows = index[modes[index] == mode]
+        xs = x0[rows] * scale
+        k = int(math.ceil(rows.size / float(size)))
+        chosen = [int(np.argmin(np.sum((xs - xs.mean(axis=0)) ** 2, axis=1)))]
+        d2 = np.sum((xs - xs[chosen[0]]) ** 2, axis=1)
+        nearest = np.zeros(rows.size, dtype=int)
+        for j in range(1, k):
+            far = int(np.argmax(d2))
+            if d2[far] <= 0.0:
+                break
+            chosen.append(far)
+            dn = np.sum((xs - xs[far]) ** 2, axis=1)
+            closer = dn < d2
+            nearest[closer] = j
+            d2 = np.minimum(d2, dn)
+        chosen = np.asarray(chosen)
+        owner[rows] = rows[chosen[nearest]]
+        reps.append(rows[chosen])
+    return np.concatenate(reps), owner
+
+
+class ChordTier(SolverTier):
+    """
+    The chord tier: :class:`ChordNewton` from own, donor, representative and fresh starts.
+
+    Parameters
+    ----------
+    ocps : dict
+        Action -> CubicOCP; one :class:`ChordNewton` (and its compiled gradient) each.
+    steps : int
+        Gradient evaluations per chord solve at most (at least 2: the error estimates
+        compare two steps).
+    newton : NewtonTier or None
+        Solves the representatives (stage 3 of the module docstring); None leaves that
+        stage out.
+    ztol : float
+        Largest accepted error estimate of a chord solution (inf-norm in z).
+    state_tol : float
+        Largest accepted error estimate of the planned state at ``dt`` of a chord solution
+        (inf-norm; rad, rad/s). Tight: the filter's resampling amplifies differences of
+        the predicted states, and at 1e-6 the mode posteriors of the fast filter follow the
+        exact filter's (see ``ocr bench recognizer``).
+    kkt_tol : float
+        Largest accepted estimate of the projected gradient after a chord solution,
+        relative to max(1, |J|).
+    cluster_size : int
+        Particles per representative among those no own or donor start reached; 0 leaves
+        the representatives out.
+
+    """
+
+    name = 'chord'
+
+    def __init__(self, ocps, steps, newton=None, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
+                 cluster_size=16):
+        if int(steps) < 2:
+            raise ValueError('chord_steps must be >= 2 (got %s)' % steps)
+        self.steps = int(steps)
+        self.newton = newton
+        self.cluster_size = int(cluster_size)
+        self.solvers = {action: ChordNewton(ocp, BatchGradient(ocp), ztol=ztol,
+                                            state_tol=state_tol, kkt_tol=kkt_tol)
+                        for action, ocp in ocps.items()}
+        # metric of the donor and representative searches: joint angles (rad) and a tenth of
+        # the joint velocities (rad/s), the ratio of the process noise of eq. (4.6)
+        self.metric = {action: np.r_[np.ones(ocp.nq), np.full(ocp.nq, 0.1)]
+                       for action, ocp in ocps.items()}
+
+    def solve(self, batch):
+        """
+        Run the four stages of the module docstring on the batch's open particles.
+
+        Parameters
+        ----------
+        batch : ActionBatch
+            Updated in place.
+
+        """
+        chord = self.solvers[batch.action]
+        self._from_own_plans(batch, chord)
+        # where each open particle goes on from: its own warm start, or a borrowed plan
+        starts = batch.warm.copy()
+        j_own = self._own_objectives(batch, chord)
+        self._from_donors(batch, chord, starts, j_own)
+        if self.newton is not None and self.cluster_size > 0:
+            self._through_representatives(batch, chord, starts, j_own)
+        self._from_fresh_hessians(batch, chord, starts, j_own)
+
+    def finish(self, batch):
+        """
+        Give every plan the chord tier did not accept an H~: its modified exact Hessian.
+
+        Parameters
+        ----------
+        batch : ActionBatch
+            The solved batch; ``hess`` is updated (NaN where the Hessian is not finite).
+
+        """
+        rows = np.flatnonzero(batch.fresh & np.all(np.isfinite(batch.z), axis=1))
+        if rows.size:
+            _, _, h = batch.ocp.derivatives_rows(batch.z[rows], batch.params[rows])
+            good = np.all(np.isfinite(h), axis=(1, 2))
+            batch.hess[rows[good]] = modified_hessian(h[good])
+            batch.hess[rows[~good]] = np.nan
+            batch.counts['refreshed'] += rows.size
+
+    def _try(self, batch, chord, rows, start, hess, j_max=None):
+        """Chord solves of ``rows`` from ``start``; accept what passes; return the count."""
+        z, ok, h, _, evaluations = chord.solve(start, batch.params[rows], hess, batch.x0[rows],
+                                               batch.dt, self.steps, j_max)
+        batch.counts['gradients'] += evaluations
+        batch.accept(rows[ok], z[ok], h[ok])
+        return int(np.count_nonzero(ok))
+
+    def _from_own_plans(self, batch, chord):
+        """Stage 1: the lineage's plan for the same mode, shifted, with its H~."""
+        rows = np.flatnonzero(~batch.accepted & (batch.plan_mode == batch.modes)
+                              & np.all(np.isfinite(batch.hess), axis=(1, 2)))
+        if rows.size:
+            batch.counts['chord'] += self._try(batch, chord, rows, batch.warm[rows],
+                                               batch.hess[rows])
+
+    def _own_objectives(self, batch, chord):
+        """J at the own warm start of each open particle (inf elsewhere): the descent cap."""
+        # a borrowed start must not lead above the particle's own warm start, where the Newton
+        # tier would start its descent (saddles, worse optima)
+        j_own = np.full(batch.size, np.inf)
+        rows = batch.open_rows()
+        if rows.size:
+            j_own[rows] = chord.gradient(batch.warm[rows], batch.params[rows])[0]
+            batch.counts['gradients'] += rows.size
+        return j_own
+
+    def _from_donors(self, batch, chord, starts, j_own):
+        """Stage 2: the plan and H~ of the nearest particle accepted in the same mode."""
+        rows = batch.open_rows()
+        if not (rows.size and np.any(batch.accepted)):
+            return
+        donor = nearest_donors(batch.x0, batch.modes, batch.accepted, rows,
+                               self.metric[batch.action])
+        has = donor >= 0
+        if np.any(has):
+            rows, donor = rows[has], donor[has]
+            starts[rows] = batch.z[donor]
+            n_acc = self._try(batch, chord, rows, batch.z[donor], batch.hess[donor],
+                              j_own[rows])
+            batch.counts['chord'] += n_acc
+            batch.counts['borrowed'] += n_acc
+
+    def _through_representatives(self, batch, chord, starts, j_own):
+        """Stage 3: Newton solves of farthest-point representatives, chords from their plans."""
+        rows = batch.open_rows()
+        if rows.size == 0:
+            return
+        reps, owner = farthest_point_representatives(batch.x0, batch.modes, rows,
+                                                     self.cluster_size,
+                                                     self.metric[batch.action])
+        # the Newton tier starts from the better of the own and the borrowed start
+        j_borrowed = np.full(reps.size, np.inf)
+        moved = np.any(starts[reps] != batch.warm[reps], axis=1)
+        if np.any(moved):
+            j_borrowed[moved] = chord.gradient(starts[reps[moved]],
+                                               batch.params[reps[moved]])[0]
+            batch.counts['gradients'] += int(np.count_nonzero(moved))
+        start = np.where((j_borrowed < j_own[reps])[:, None], starts[reps], batch.warm[reps])
+        z_rep, solved = self.newton.iterate(batch, reps, start)
+        # a representative's iterate is a start for its members (and for itself when the
+        # Newton tier stopped short of its test) wherever it and its Hessian are finite
+        usable = np.flatnonzero(np.all(np.isfinite(z_rep), axis=1))
+        if usable.size == 0:
+            return
+        _, _, h = batch.ocp.derivatives_rows(z_rep[usable], batch.params[reps[usable]])
+        batch.counts['refreshed'] += usable.size
+        finite = np.all(np.isfinite(h), axis=(1, 2))
+        usable, h = usable[finite], h[finite]
+        source = reps[usable]
+        z_rep, h_rep, solved = z_rep[usable], modified_hessian(h), solved[usable]
+        batch.accept(source[solved], z_rep[solved], h_rep[solved])
+        batch.counts['newton'] += int(np.count_nonzero(solved))
+        slot = np.full(batch.size, -1)   # row of each source in z_rep
+        slot[source] = np.arange(source.size)
+        k = np.where(owner >= 0, slot[np.maximum(owner, 0)], -1)
+        members = np.flatnonzero(~batch.accepted & (k >= 0))
+        if members.size:
+            k = k[members]
+            starts[members] = z_rep[k]
+            n_acc = self._try(batch, chord, members, z_rep[k], h_rep[k], j_own[members])
+            batch.counts['chord'] += n_acc
+            batch.counts['borrowed'] += n_acc
+
+    def _from_fresh_hessians(self, batch, chord, starts, j_own):
+        """Stage 4: one exact Hessian at the borrowed (else own) start, then chord steps."""
+        rows = batch.open_rows()
+        if rows.size == 0:
+            return
+        _, _, h = batch.ocp.derivatives_rows(starts[rows], batch.params[rows])
+        good = np.all(np.isfinite(h), axis=(1, 2))
+        rows, h = rows[good], h[good]
+        batch.counts['refreshed'] += rows.size
+        if rows.size:
+            batch.counts['rescued'] += self._try(batch, chord, rows, starts[rows],
+                                                 modified_hessian(h), j_own[rows])

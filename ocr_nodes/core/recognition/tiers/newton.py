@@ -4,16 +4,21 @@ The Newton tier of the receding-horizon solves: a few batched projected Newton i
 The same projected damped Newton method as the exact solver
 (:class:`~ocr_nodes.core.ocp.newton.ExactSolver`: exact Hessian, eigenvalue modification,
 Levenberg damping, Armijo acceptance, tf kept in its box) without the augmented Lagrangian,
-vectorised over the particles, with a convergence test on the planned state at ``dt`` (the
-only part of a plan that eq. (4.4) uses).
+vectorised over the particles (:class:`BatchedNewton`), with a convergence test on the
+planned state at ``dt`` (the only part of a plan that eq. (4.4) uses). :class:`NewtonTier`
+runs it from each open particle's own warm start; a particle is accepted when its projected
+gradient meets the solver's tolerance or its last Newton step moved the planned state at
+``dt`` by less than ``state_tol``, and its plan meets the path bounds. The chord tier also
+uses it for its representatives.
 """
 import numpy as np
 from ocr_nodes.core.ocp.path_bounds import path_violation
+from ocr_nodes.core.recognition.tiers.base import SolverTier
 
 
 class BatchedNewton:
     """
-    Projected damped Newton iterations on many cubic problems at once (the fast path).
+    Projected damped Newton iterations on many cubic problems at once.
 
     Parameters
     ----------
@@ -42,7 +47,7 @@ class BatchedNewton:
         return np.clip(z, self.lower, self.upper)
 
     def path_violation(self, z, x0):
-        """Largest violation of the interior path bounds (see :func:`policy.path_violation`)."""
+        """Largest violation of the interior path bounds (see :func:`path_violation`)."""
         return path_violation(self.ocp, z, x0)
 
     def solve(self, z0, p, iterations=4, state_tol=1e-3, x0=None, dt=None, gtol=1e-8,
@@ -163,8 +168,80 @@ class BatchedNewton:
                 active = active[finite]
         ok = converged & ~failed
         if np.any(ok) and x0 is not None:
-            # the fast path ignores the path bounds: accept only feasible solutions (an
+            # these iterations ignore the path bounds: accept only feasible solutions (an
             # inactive bound has a zero multiplier, so they solve the bounded problem too)
             idx = np.flatnonzero(ok)
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
         return z, ok, evaluations
+
+
+class NewtonTier(SolverTier):
+    """
+    The Newton tier: :class:`BatchedNewton` from each open particle's own warm start.
+
+    Parameters
+    ----------
+    ocps : dict
+        Action -> CubicOCP; one :class:`BatchedNewton` each.
+    iterations : int
+        Newton iterations per solve at most (at least 1); a particle not converged by then
+        goes to the next tier.
+    state_tol : float
+        Convergence threshold: change of the planned state at ``dt`` made by the last
+        Newton step (inf-norm; rad, rad/s).
+
+    """
+
+    name = 'newton'
+
+    def __init__(self, ocps, iterations, state_tol=1e-3):
+        if int(iterations) < 1:
+            raise ValueError('newton_iterations must be >= 1 (got %s)' % iterations)
+        self.iterations = int(iterations)
+        self.state_tol = float(state_tol)
+        self.solvers = {action: BatchedNewton(ocp) for action, ocp in ocps.items()}
+
+    def iterate(self, batch, rows, start):
+        """
+        Run the Newton iterations on some problems of a batch.
+
+        Parameters
+        ----------
+        batch : ActionBatch
+            The batch (read only).
+        rows : numpy.ndarray of int
+            Its problems to solve.
+        start : numpy.ndarray, shape (len(rows), nz)
+            Their starts (finite).
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray)
+            Final iterates (len(rows), nz) and whether each converged and meets the path
+            bounds.
+
+        """
+        z, ok, _ = self.solvers[batch.action].solve(
+            start, batch.params[rows], self.iterations, self.state_tol, x0=batch.x0[rows],
+            dt=batch.dt)
+        return z, ok
+
+    def solve(self, batch):
+        """
+        Iterate on every open particle; accept the converged ones.
+
+        The others keep their last iterate as the next tier's start.
+
+        Parameters
+        ----------
+        batch : ActionBatch
+            Updated in place (``z``, ``accepted``, ``counts['newton']``).
+
+        """
+        rows = batch.open_rows()
+        if rows.size == 0:
+            return
+        z, ok = self.iterate(batch, rows, batch.warm[rows])
+        batch.z[rows] = z
+        batch.accepted[rows] = ok
+        batch.counts['newton'] += int(np.count_nonzero(ok))
