@@ -92,9 +92,17 @@ def constant_velocity_data(seed, steps=50):
     return ys
 
 
+def filter_config(n_particles, **changes):
+    """Return the filter settings of the tests: systematic resampling, gate 100, 5 rejections."""
+    settings = {'n_particles': n_particles, 'resampling': 'systematic',
+                'gate_mahalanobis2': 100.0, 'max_consecutive_rejections': 5}
+    settings.update(changes)
+    return FilterConfig(**settings)
+
+
 def run_pf(model, noise, ys, n, seed, init=None, **config):
     rng = np.random.default_rng(seed)
-    pf = IMMAuxiliaryParticleFilter(model, noise, FilterConfig(n_particles=n, **config), rng)
+    pf = IMMAuxiliaryParticleFilter(model, noise, filter_config(n, **config), rng)
     if init is not None:
         pf.reset(init(rng, n))
     return pf, [pf.step(y) for y in ys]
@@ -135,8 +143,7 @@ def test_posterior_variance_matches_kalman():
                                np.eye(2), ys)
     model = LinearSwitchingModel(A_CV, Q_CV, C_CV)
     pf = IMMAuxiliaryParticleFilter(model, ObservationNoise.isotropic(STD_N, 1),
-                                    FilterConfig(n_particles=5000,
-                                                 gate_mahalanobis2=math.inf),
+                                    filter_config(5000, gate_mahalanobis2=math.inf),
                                     np.random.default_rng(5))
     pf.reset(prior_sampler(np.random.default_rng(6), 5000))
     for y in ys:
@@ -263,7 +270,7 @@ def test_same_seed_same_output_and_other_seed_differs():
 def test_first_observation_initialises_and_memory_follows_ancestors():
     model = LinearSwitchingModel(np.eye(1), [[0.01]], np.eye(1))
     pf = IMMAuxiliaryParticleFilter(model, ObservationNoise.isotropic(0.1, 1),
-                                    FilterConfig(n_particles=50), np.random.default_rng(0))
+                                    filter_config(50), np.random.default_rng(0))
     first = pf.step(None)
     assert first.prediction_only and not pf.initialised
     np.testing.assert_allclose(first.probabilities, 1.0)
@@ -389,7 +396,7 @@ def test_stratified_and_multinomial_shapes_and_errors():
     with pytest.raises(ValueError, match='unknown resampling'):
         resample([1.0], 1, rng, 'bogus')
     with pytest.raises(ValueError, match='unknown resampling'):
-        FilterConfig(resampling='bogus')
+        filter_config(10, resampling='bogus')
 
 
 def test_sample_modes_follows_markov_chain():

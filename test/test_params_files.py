@@ -5,8 +5,17 @@ import pytest
 import yaml
 
 CONFIG = pathlib.Path(__file__).resolve().parents[1] / 'config'
+#: recognizer.yaml key -> RecognizerConfig field (0 in the file stands for the field's None)
+RECOGNIZER_CONFIG_KEYS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
+                          'process_std_q': 'process_std_q', 'process_std_qd': 'process_std_qd',
+                          'mean_dwell_steps': 'mean_dwell_steps', 'height': 'height_m',
+                          'mass': 'mass_kg', 'nominal_rate': 'nominal_rate_hz'}
 
 pytestmark = pytest.mark.ros
+
+
+def _params(name):
+    return yaml.safe_load((CONFIG / f'{name}.yaml').read_text())[name]['ros__parameters']
 
 
 def _node_class(name):
@@ -24,7 +33,7 @@ def _node_class(name):
 def test_params_file_matches_declared_parameters(name, tmp_path):
     import rclpy
     path = CONFIG / f'{name}.yaml'
-    params = yaml.safe_load(path.read_text())[name]['ros__parameters']
+    params = _params(name)
     if name == 'estimator':
         params['bag_root'] = str(tmp_path)
         path = tmp_path / 'estimator.yaml'
@@ -42,6 +51,38 @@ def test_params_file_matches_declared_parameters(name, tmp_path):
             for key, value in params.items():
                 got = node.get_parameter(key).value
                 assert list(got) == value if isinstance(value, list) else got == value, key
+            if name == 'recognizer':
+                # the shipped values give the recognizer its defaults
+                from dataclasses import replace
+
+                from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+                assert replace(node.config, n_particles=RecognizerConfig.n_particles) == \
+                    RecognizerConfig()
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
+def test_recognizer_params_file_holds_the_recognizer_config_defaults():
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+    params, defaults = _params('recognizer'), RecognizerConfig()
+    for key, field in RECOGNIZER_CONFIG_KEYS.items():
+        default = getattr(defaults, field)
+        assert params[key] == (0.0 if default is None else default), key
+
+
+def test_recognizer_node_defaults_are_the_params_file_values():
+    from ocr_nodes.ros.recognizer_node import RecognizerNode
+    import rclpy
+    params = _params('recognizer')
+    rclpy.init(args=['--ros-args', '-p', 'particles:=20'])
+    try:
+        node = RecognizerNode()
+        try:
+            for key, value in params.items():
+                if key != 'particles':
+                    assert node.get_parameter(key).value == value, key
         finally:
             node.destroy_node()
     finally:

@@ -272,7 +272,7 @@ def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
 
     """
     from ocr_nodes.core.model.arms import arm_model
-    from ocr_nodes.core.recognition.recognizer import build_ocps, DEFAULT_HORIZON_POINTS
+    from ocr_nodes.core.recognition.recognizer import build_ocps, RecognizerConfig
     out = {}
     base_library = _library(4)
     arm = arm_model(base_library.arm, base_library.subject.height_m, base_library.subject.mass_kg)
@@ -290,7 +290,7 @@ def scaling(seed, rate, frames, particles=(100, 1000, 10000), modes=(2, 4, 8),
     scans = (('particles', particles, lambda v: (base_library, ocps_default, v)),
              ('modes', modes, lambda v: (_library(v), ocps_default, 1000)),
              ('horizon_points', horizons,
-              lambda v: (base_library, ocps_default if v == DEFAULT_HORIZON_POINTS
+              lambda v: (base_library, ocps_default if v == RecognizerConfig.horizon_points
                          else build_ocps(arm, base_library, horizon_points=v), 1000)))
     for name, values, setup in scans:
         rows = []

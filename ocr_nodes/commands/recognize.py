@@ -49,8 +49,8 @@ def add_arguments(parser):
     parser.add_argument('bag', help='bag directory (sqlite3 or mcap)')
     parser.add_argument('--primitives', default=None,
                         help='primitive library YAML (default: config/primitives.yaml)')
-    parser.add_argument('--particles', type=_number(int, at_least=1), default=1000,
-                        help='particles (default 1000)')
+    parser.add_argument('--particles', type=_number(int, at_least=1),
+                        default=defaults.n_particles, help='particles (default %(default)s)')
     parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     parser.add_argument('--json', action='store_true', help='print the result as JSON')
     parser.add_argument('--output', default=None, help='also write the JSON to this file')
@@ -65,8 +65,9 @@ def add_arguments(parser):
                         help='subject height (m); default: from the tracked arm length')
     parser.add_argument('--mass', type=float, default=None,
                         help='subject mass (kg); default: the library value (70 kg)')
-    parser.add_argument('--obs-std', type=_number(float, above=0.0), default=None,
-                        help='hand observation noise per axis (m)')
+    parser.add_argument('--obs-std', type=_number(float, above=0.0),
+                        default=defaults.obs_std_m,
+                        help='hand observation noise per axis (m; default %(default)s)')
     parser.add_argument('--tau', type=_number(float, above=1.0), default=None,
                         help='mean dwell time tau of eq. (4.2), in steps of the library step '
                         'rate step_rate_hz (default: the library value, 10 steps at 7 Hz)')
@@ -83,14 +84,12 @@ def add_arguments(parser):
 
 def _config(args):
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
-    changes = {'n_particles': int(args.particles), 'solver_tiers': tuple(args.solver_tiers),
-               'chord_steps': int(args.chord_steps)}
+    changes = {'n_particles': int(args.particles), 'obs_std_m': float(args.obs_std),
+               'solver_tiers': tuple(args.solver_tiers), 'chord_steps': int(args.chord_steps)}
     if args.height:
         changes['height_m'] = float(args.height)
     if args.mass:
         changes['mass_kg'] = float(args.mass)
-    if args.obs_std:
-        changes['obs_std_m'] = float(args.obs_std)
     if args.tau:
         changes['mean_dwell_steps'] = float(args.tau)
     return RecognizerConfig(**changes)

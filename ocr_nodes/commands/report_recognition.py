@@ -19,12 +19,14 @@ DEFAULT_BAGS = ('bags/demo_reach_30hz', 'bags/demo_reach_7hz')
 
 def add_arguments(parser):
     """Declare the command line of ``ocr report-recognition``."""
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     parser.add_argument('bags', nargs='*', help='labelled bags (default: %s)'
                         % ' '.join(DEFAULT_BAGS))
     parser.add_argument('--from-json', nargs='+', default=None, metavar='FILE',
                         help='score saved `ocr recognize --json/--output` results instead')
     parser.add_argument('--primitives', default=None, help='primitive library YAML')
-    parser.add_argument('--particles', type=int, default=1000, help='particles (default 1000)')
+    parser.add_argument('--particles', type=int, default=RecognizerConfig.n_particles,
+                        help='particles (default %(default)s)')
     parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     parser.add_argument('--window', type=int, default=2,
                         help='frames around a switch counted as boundary (default 2)')

@@ -44,21 +44,24 @@ class RecognizerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('recognizer', **kwargs)
+        # the filter's defaults are RecognizerConfig's; 0 stands for its None (library value)
+        defaults = RecognizerConfig()
         path = declare(self, 'primitives_file', '',
                        'primitive library YAML; empty = the shipped config/primitives.yaml')
-        self.particles = declare(self, 'particles', 1000, 'particles per body (N_s)')
+        self.particles = declare(self, 'particles', defaults.n_particles,
+                                 'particles per body (N_s)')
         self.seed = declare(self, 'seed', 0, 'random seed (each body: seed + crc32(body_id))')
-        obs_std = declare(self, 'obs_std', 0.025,
+        obs_std = declare(self, 'obs_std', defaults.obs_std_m,
                           'hand observation noise per axis, Sigma_n = obs_std^2 I (m)')
-        std_q = declare(self, 'process_std_q', 0.05,
+        std_q = declare(self, 'process_std_q', defaults.process_std_q,
                         'joint-angle process noise sigma_q (rad per sqrt(s))')
-        std_qd = declare(self, 'process_std_qd', 0.6,
+        std_qd = declare(self, 'process_std_qd', defaults.process_std_qd,
                          'joint-velocity process noise sigma_qd (rad/s per sqrt(s))')
         tau = declare(self, 'mean_dwell_steps', 0.0,
                       'tau of eq. (4.2), steps at the library step_rate_hz; 0 = library value')
         height = declare(self, 'height', 0.0, 'subject body height (m); 0 = library default')
         mass = declare(self, 'mass', 0.0, 'subject body mass (kg); 0 = library default')
-        rate = declare(self, 'nominal_rate', 30.0,
+        rate = declare(self, 'nominal_rate', defaults.nominal_rate_hz,
                        'frame rate assumed for the first step of a body (Hz)')
         self.body_filter = str(declare(self, 'body_id', '',
                                        'only this body (one recognizer process per body); '

@@ -353,6 +353,9 @@ class FilterConfig:
     """
     Settings of :class:`IMMAuxiliaryParticleFilter`.
 
+    No defaults: the caller chooses (the recognizer passes those of its
+    :class:`~ocr_nodes.core.recognition.recognizer.RecognizerConfig`).
+
     Attributes
     ----------
     n_particles : int
@@ -368,10 +371,10 @@ class FilterConfig:
 
     """
 
-    n_particles: int = 1000
-    resampling: str = 'systematic'
-    gate_mahalanobis2: float = 100.0
-    max_consecutive_rejections: int = 5
+    n_particles: int
+    resampling: str
+    gate_mahalanobis2: float
+    max_consecutive_rejections: int
 
     def __post_init__(self):
         """Validate the settings."""

@@ -40,16 +40,14 @@ REST_Q_3D = (0.0, 0.0, 0.5 * math.pi, 0.1)
 REST_Q_2D = (0.5 * math.pi, 0.1)
 
 
-#: grid points M of the receding-horizon problem (4.3) (see RecognizerConfig.horizon_points)
-DEFAULT_HORIZON_POINTS = 6
-#: quadrature of its energy integral (see RecognizerConfig.quadrature)
-DEFAULT_QUADRATURE = 'gauss'
-
-
 @dataclass(frozen=True)
 class RecognizerConfig:
     """
-    Settings of :class:`Recognizer`.
+    Settings of :class:`Recognizer`, with the recognizer's defaults.
+
+    The recognizer node, ``ocr recognize``, ``ocr report-recognition`` and ``ocr bench``
+    take their defaults from here; the shipped config/recognizer.yaml repeats them (a test
+    holds the two equal).
 
     Attributes
     ----------
@@ -140,8 +138,8 @@ class RecognizerConfig:
     init_std_qd: float = 0.3
     init_swivel_std: float = 0.35
     init_angle_std: float = 0.02
-    horizon_points: int = DEFAULT_HORIZON_POINTS
-    quadrature: str = DEFAULT_QUADRATURE
+    horizon_points: int = 6
+    quadrature: str = 'gauss'
     tf_min_s: float = 0.1
     solver_tiers: tuple = ('chord', 'newton', 'exact')
     chord_steps: int = 16
@@ -386,8 +384,9 @@ class ArmSwitchingModel:
         return np.hstack([q, qd]), modes, self.transition.initial_memory(n)
 
 
-def build_ocps(arm, library, horizon_points=DEFAULT_HORIZON_POINTS, tf_min_s=0.1,
-               tf_max_s=4.0, quadrature=DEFAULT_QUADRATURE):
+def build_ocps(arm, library, horizon_points=RecognizerConfig.horizon_points,
+               tf_min_s=RecognizerConfig.tf_min_s, tf_max_s=4.0,
+               quadrature=RecognizerConfig.quadrature):
     """
     Build the forward optimal control problems of a library's actions (once).
 
