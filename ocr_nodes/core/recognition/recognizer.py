@@ -85,15 +85,12 @@ class RecognizerConfig:
     init_angle_std : float
         Extra joint-angle spread at initialisation, rad.
     horizon_points : int
-        M, points of the energy quadrature of the free-final-time problem (4.3): 6 (not the
-        101 of ch. 2), with ``quadrature`` 'gauss'. The receding-horizon step only uses the
-        plan's first ``dt``; over 60 start states along the four default primitives' plans
-        (noise 0.02 rad, 0.3 rad/s) the state at dt of these plans differs from the M = 101
-        trapezoid ones by 7e-5 rad/s (median; p90 7.6e-4, max 2.6e-3) at dt = 1/30 s and
-        1.1e-4 rad/s (p90 2.7e-3, max 9.5e-3) at 1/7 s, 100-1000 times below the process
-        noise of one step (sigma_qd sqrt(dt) = 0.11 / 0.23 rad/s); 11 trapezoid points
-        (the default until 2026-12-13) were 50-100 times further (median 5.9e-3 / 1.1e-2
-        rad/s) at 1.7 times the cost of a gradient.
+        M, points of the energy quadrature of the free-final-time problem (4.3), with
+        ``quadrature`` 'gauss': far fewer than the 101 of ch. 2, because the
+        receding-horizon step only uses the plan's first ``dt``. Along the default
+        primitives' plans the state at dt of these plans differs from the M = 101
+        trapezoid ones by about 1e-4 rad/s (median), 100-1000 times below the process
+        noise of one step (sigma_qd sqrt(dt)).
     quadrature : str
         'gauss' (Gauss-Legendre nodes and weights, the path bounds at the same nodes) or
         'trapezoid' (the thesis's rule on M uniform points); see ``CubicOCP``.

@@ -196,7 +196,7 @@ def modified_hessian(h, floor=1e-10):
 
 class ChordNewton:
     """
-    Two chord-Newton steps per problem with an inherited Hessian and an error estimate.
+    Chord / quasi-Newton iterations per problem from an inherited Hessian, with error estimates.
 
     Parameters
     ----------
@@ -217,11 +217,10 @@ class ChordNewton:
         step, relative to max(1, |J|) (the first-order optimality of eq. (4.3)).
     max_first_step : float
         Largest accepted first step |d0| (inf-norm); larger ones are not local corrections.
-        0.5 (was 2.0): at the end of a reach at 7 Hz (tf near its bound, below dt, joint
-        speeds ~2 rad/s) the first step of most particles jumps by ~1 rad in a final angle
-        and the iteration then climbs; stopped at once, they go to the donor tier, which
-        solves them. 5000 particles at 7 Hz: step p99 208-219 -> 190-199 ms, median the
-        same (0.3 stops too many: median 139 ms).
+        At the end of a reach at 7 Hz (tf near its bound, below dt, joint speeds ~2 rad/s)
+        the first step of most particles jumps by ~1 rad in a final angle and the iteration
+        then climbs; stopped at once, they go to the chord tier's donor stage, which
+        solves them. A smaller bound also stops good corrections.
     descent_tol : float
         Largest accepted increase of J over the start's (or ``j_max``), relative to
         max(1, |J|): the descent test that rejects other, worse KKT points.
@@ -229,8 +228,8 @@ class ChordNewton:
         A problem whose iterate (after the first step) has J more than ``give_up``
         max(1, |J_max|) above its cap is stopped and left to the next tier: undamped steps
         that climbed that far (e.g. late in a reach at 7 Hz, where the plan's tf is below
-        dt and tf sits at its bound) do not come back below the cap, and running them to
-        ``steps`` gradients cost a quarter of the chord tier's time on such frames.
+        dt and tf sits at its bound) do not come back below the cap, so running them to
+        ``steps`` gradients would only cost time.
     fused : bool
         Run the whole iteration of every problem in generated C
         (:class:`~ocr_nodes.core.recognition.tiers.chord_driver.ChordDriver`: the gradient,

@@ -213,9 +213,8 @@ class ChordDriver:
     (:attr:`ChordStep.function`) is generated into one file with a small hand-written loop:
     per problem, up to ``steps`` times, evaluate J and g at z_j, run the step, and apply
     the acceptance and stopping rules of ``ChordNewton.solve_numpy``. Each problem's
-    packed column stays in place through its iterations (the batched numpy/C alternation
-    copied ~140 numbers a problem in and out of every compiled call and re-indexed the
-    active set each iteration: 11.9 us a problem at 5000 particles, 7 Hz, against ~7 here).
+    packed column stays in place through its iterations: nothing is copied in and out of
+    compiled calls between iterations, and there is no active set to re-index.
     Compiled once per arm (the gradient depends on it) with the flags of
     :func:`compile_fast`, cached on disk, called through ctypes (which releases the GIL;
     the call allocates its own work arrays).
