@@ -31,7 +31,8 @@ from ocr_nodes.core.model.arm2d import lift_to_3d
 from ocr_nodes.core.model.arms import arm_model
 from ocr_nodes.core.recognition.filter import (FilterConfig, IMMAuxiliaryParticleFilter,
                                                ObservationNoise)
-from ocr_nodes.core.recognition.transition import RecedingHorizonTransition
+from ocr_nodes.core.recognition.transition import (build_tiers, check_tier_names,
+                                                   RecedingHorizonTransition)
 
 
 #: hanging arm, elbow slightly flexed: the posture the nominal plans start from
@@ -39,16 +40,14 @@ REST_Q_3D = (0.0, 0.0, 0.5 * math.pi, 0.1)
 REST_Q_2D = (0.5 * math.pi, 0.1)
 
 
-#: grid points M of the receding-horizon problem (4.3) (see RecognizerConfig.horizon_points)
-DEFAULT_HORIZON_POINTS = 6
-#: quadrature of its energy integral (see RecognizerConfig.quadrature)
-DEFAULT_QUADRATURE = 'gauss'
-
-
 @dataclass(frozen=True)
 class RecognizerConfig:
     """
-    Settings of :class:`Recognizer`.
+    Settings of :class:`Recognizer`, with the recognizer's defaults.
+
+    The recognizer node, ``ocr recognize``, ``ocr report-recognition`` and ``ocr bench``
+    take their defaults from here; the shipped config/recognizer.yaml repeats them (a test
+    holds the two equal).
 
     Attributes
     ----------
@@ -86,15 +85,12 @@ class RecognizerConfig:
     init_angle_std : float
         Extra joint-angle spread at initialisation, rad.
     horizon_points : int
-        M, points of the energy quadrature of the free-final-time problem (4.3): 6 (not the
-        101 of ch. 2), with ``quadrature`` 'gauss'. The receding-horizon step only uses the
-        plan's first ``dt``; over 60 start states along the four default primitives' plans
-        (noise 0.02 rad, 0.3 rad/s) the state at dt of these plans differs from the M = 101
-        trapezoid ones by 7e-5 rad/s (median; p90 7.6e-4, max 2.6e-3) at dt = 1/30 s and
-        1.1e-4 rad/s (p90 2.7e-3, max 9.5e-3) at 1/7 s, 100-1000 times below the process
-        noise of one step (sigma_qd sqrt(dt) = 0.11 / 0.23 rad/s); 11 trapezoid points
-        (the default until 2026-12-13) were 50-100 times further (median 5.9e-3 / 1.1e-2
-        rad/s) at 1.7 times the cost of a gradient.
+        M, points of the energy quadrature of the free-final-time problem (4.3), with
+        ``quadrature`` 'gauss': far fewer than the 101 of ch. 2, because the
+        receding-horizon step only uses the plan's first ``dt``. Along the default
+        primitives' plans the state at dt of these plans differs from the M = 101
+        trapezoid ones by about 1e-4 rad/s (median), 100-1000 times below the process
+        noise of one step (sigma_qd sqrt(dt)).
     quadrature : str
         'gauss' (Gauss-Legendre nodes and weights, the path bounds at the same nodes) or
         'trapezoid' (the thesis's rule on M uniform points); see ``CubicOCP``.
@@ -102,20 +98,19 @@ class RecognizerConfig:
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
         Newton systems well conditioned there.
-    fast_iterations : int
-        Batched Newton iterations per step before the exact per-particle fallback
-        (:mod:`ocr_nodes.core.recognition.transition`; the Newton tier runs only for the
-        particles the chord tier did not accept). 20 rather than 8: at 7 Hz, 1000 particles,
-        the exact share drops from 4.3 % to 0.1 % of the solves and the median step from 229 to
-        155 ms (``ocr bench recognizer``); 0 = every solve exact.
+    solver_tiers : tuple of str
+        The solver tiers of the receding-horizon transition, in the order they run
+        (:mod:`ocr_nodes.core.recognition.transition`): ``'chord'`` (chord-Newton steps
+        from inherited Newton matrices), ``'newton'`` (a few batched Newton iterations),
+        ``'exact'`` (the forward solver to full tolerance; must be last). ``('exact',)``
+        solves every particle exactly.
     chord_steps : int
-        Quasi-Newton (chord) steps of the fastest tier of the transition (default 16); 0
-        turns that tier off. With its descent test (a chord solution must not be above the
-        objective of the particle's own warm start) the whole-stream frame accuracy equals
-        the filter's without the tier (``ocr recognize --particles 1000``, seeds 0 and 1:
-        95.9 / 96.1 % on bags/demo_reach_30hz, 96.2 / 97.1 % on bags/demo_reach_7hz) at a
-        fraction of the step time; without that test it had accepted far worse KKT points
-        (all final joint angles at their bounds) and lost track (80.6 %).
+        Gradient evaluations per chord solve of the ``'chord'`` tier (at least 2).
+    newton_iterations : int
+        Newton iterations per solve of the ``'newton'`` tier (at least 1), which also
+        solves the chord tier's representatives: enough that at 7 Hz, where plans change
+        most between frames, the exact tier is left a small share of the solves
+        (``exact_fallback_share``, ``ocr bench recognizer``).
     path_points : int
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
@@ -140,13 +135,18 @@ class RecognizerConfig:
     init_std_qd: float = 0.3
     init_swivel_std: float = 0.35
     init_angle_std: float = 0.02
-    horizon_points: int = DEFAULT_HORIZON_POINTS
-    quadrature: str = DEFAULT_QUADRATURE
+    horizon_points: int = 6
+    quadrature: str = 'gauss'
     tf_min_s: float = 0.1
-    fast_iterations: int = 20
+    solver_tiers: tuple = ('chord', 'newton', 'exact')
     chord_steps: int = 16
+    newton_iterations: int = 20
     path_points: int = 20
     path_horizon_s: float = 1.5
+
+    def __post_init__(self):
+        """Check the solver tiers' names (the other settings are checked where used)."""
+        check_tier_names(self.solver_tiers)
 
 
 @dataclass(frozen=True)
@@ -175,8 +175,8 @@ class StepResult:
         jumped).
     exact_fallback_share : float
         Share of the receding-horizon solves of this step that the fast tiers (chord and
-        Newton, :mod:`ocr_nodes.core.recognition.transition`) did not accept and the exact solver
-        (``CubicOCP.solve_batch``) had to do (0..1).
+        Newton, :mod:`ocr_nodes.core.recognition.transition`) did not accept and the exact
+        tier (``CubicOCP.solve_batch``) had to do (0..1).
     state_estimate : numpy.ndarray, shape (2 nq,)
         State estimate, eq. (4.10) (joint angles and velocities).
     predicted_hand_path : numpy.ndarray, shape (n, 3)
@@ -381,8 +381,9 @@ class ArmSwitchingModel:
         return np.hstack([q, qd]), modes, self.transition.initial_memory(n)
 
 
-def build_ocps(arm, library, horizon_points=DEFAULT_HORIZON_POINTS, tf_min_s=0.1,
-               tf_max_s=4.0, quadrature=DEFAULT_QUADRATURE):
+def build_ocps(arm, library, horizon_points=RecognizerConfig.horizon_points,
+               tf_min_s=RecognizerConfig.tf_min_s, tf_max_s=4.0,
+               quadrature=RecognizerConfig.quadrature):
     """
     Build the forward optimal control problems of a library's actions (once).
 
@@ -449,9 +450,9 @@ class Recognizer:
                      if ocps is None else ocps)
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
-        self.transition = RecedingHorizonTransition(self.ocps, library, reference,
-                                                    fast_iterations=cfg.fast_iterations,
-                                                    chord_steps=cfg.chord_steps)
+        tiers = build_tiers(cfg.solver_tiers, self.ocps, library, chord_steps=cfg.chord_steps,
+                            newton_iterations=cfg.newton_iterations)
+        self.transition = RecedingHorizonTransition(self.ocps, library, reference, tiers)
         tau = cfg.mean_dwell_steps or library.mean_dwell_steps
         self.model = ArmSwitchingModel(
             self.arm, self.transition,

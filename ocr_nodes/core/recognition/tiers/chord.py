@@ -1,5 +1,5 @@
 """
-Real-time receding-horizon solves: chord-Newton steps with an inherited Hessian.
+The chord tier of the receding-horizon solves: chord-Newton steps with an inherited Hessian.
 
 The receding-horizon problem of eq. (4.3) is time-invariant, so each mode has a stationary
 policy u = pi_m(x): the solution z*(x0) of the cubic problem of sec. 2.1.1 (decision vector
@@ -8,41 +8,61 @@ start state. Between two observations a particle moves by the planned state at `
 the process noise of eq. (4.6); its previous plan shifted by ``dt`` (``CubicOCP.shift``) is
 the optimal plan of the noise-free part, so the new solution is a small correction of it.
 
-Here that correction is computed by chord (simplified Newton) iterations
+That correction is computed by chord (simplified Newton) iterations (:class:`ChordNewton`)
 
     z_{j+1} = z_j - H~^-1 g(z_j),
 
 with g the exact gradient of the objective J of eq. (2.3) at the particle's own start state
 and H~ the (eigenvalue-modified, positive definite) Hessian of the particle's lineage,
-evaluated at the latest exactly converged plan and carried through resampling with the
-particle. A gradient costs about an eighth of a Hessian, and a stale H~ changes only the rate,
-not the fixed point: the iteration stops only where the projected gradient vanishes, i.e. at
-a KKT point of the box-constrained problem. Two gradient evaluations give two steps d0, d1,
-the observed contraction rate rho = |d1| / |d0| and the error estimate of the final iterate
-z2 = z1 + d1,
+evaluated at an earlier converged plan, BFGS-updated by every later solve and carried
+through resampling with the particle. A gradient costs about an eighth of a Hessian, and a
+stale H~ changes only the rate, not the fixed point: the iteration stops only where the
+projected gradient vanishes, i.e. at a KKT point of the box-constrained problem. Two
+gradient evaluations give two steps d0, d1, the observed contraction rate rho = |d1| / |d0|
+and the error estimate of the final iterate z2 = z1 + d1,
 
     |z2 - z*| <= rho / (1 - rho) |d1|    (linear convergence at rate rho).
 
-A particle is accepted when rho is below ``rho_max`` and the estimate is below ``ztol``,
-and J has not risen above its value at the warm start (the descent test: undamped steps can
-jump to another KKT point, such as the corner of the joint box, that a descent method from
-the same start never reaches); otherwise the caller falls back to full Newton iterations
-with exact Hessians and, failing those, to the exact solver. The whole iteration of every
-particle runs in generated C (:class:`ChordDriver`, ``-O3``, one call per batch): the
-gradient (CasADi code of the arm's objective), the rest of the iteration (BFGS update,
-projected step, planned state at ``dt`` and the estimates above: :class:`ChordStep`) and
-the acceptance rules, with :meth:`ChordNewton.solve_numpy` as the numpy reference. Batch
-gradients alone (:class:`BatchGradient`) are one compiled mapped call, through
-``casadi.Function.buffer`` on preallocated arrays, since converting numpy arrays to and
-from ``DM`` costs about 55 ns per number.
+A particle is accepted when rho is below ``rho_max``, the error estimates of z (1e-3), of
+the planned state at ``dt`` (1e-6) and of the projected gradient (1e-5 relative to J) are
+met, and J is not above its value at the particle's own warm start (the descent test: the
+steps have no line search and can jump to another KKT point, such as the corner of the joint
+box, that the Newton tier, a descent method from the same warm start, never reaches). The
+whole iteration of every particle runs in generated C
+(:class:`~ocr_nodes.core.recognition.tiers.chord_driver.ChordDriver`, one call per batch),
+with :meth:`ChordNewton.solve_numpy` as the numpy reference. Batch gradients alone
+(:class:`BatchGradient`) are one compiled mapped call, through ``casadi.Function.buffer``
+on preallocated arrays, since converting numpy arrays to and from ``DM`` costs about 55 ns
+per number.
+
+:class:`ChordTier` runs the iteration from four kinds of start, each under the descent test
+against the particle's own warm start:
+
+1. own plan: a particle whose lineage has a plan for the same mode and an H~ starts from
+   that plan shifted by ``dt``;
+2. donor: a particle entering a mode, or one whose chord was rejected, starts from the plan
+   and H~ of the nearest particle accepted in that mode in this step
+   (:func:`nearest_donors`);
+3. representatives: those still open are far from every particle solved in the mode
+   (typically they enter it from another mode's part of the state cloud). Per mode, one in
+   ``cluster_size`` of them, chosen by farthest-point sampling
+   (:func:`farthest_point_representatives`), is solved by the Newton tier from the better
+   of its own and its borrowed start; the others start from their nearest representative's
+   plan with its exact Hessian, a start in their own part of the cloud;
+4. fresh Hessian: the rest start from their borrowed start (else their own) with an exact
+   Hessian there.
+
+Particles still open go to the next tier. After the last tier, every particle the chord
+tier did not accept gets a fresh H~ at its plan (:meth:`ChordTier.finish`).
 """
-import ctypes
+import math
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import BufferedFunction, compile_fast, compile_fast_source
-from ocr_nodes.core.model.lagrangian import cholesky_solve
+from ocr_nodes.core.codegen import BufferedFunction, compile_fast
 from ocr_nodes.core.ocp.path_bounds import path_violation
+from ocr_nodes.core.recognition.tiers.base import SolverTier
+from ocr_nodes.core.recognition.tiers.chord_driver import ChordDriver, ChordStep
 
 
 class BatchGradient:
@@ -176,7 +196,7 @@ def modified_hessian(h, floor=1e-10):
 
 class ChordNewton:
     """
-    Two chord-Newton steps per problem with an inherited Hessian and an error estimate.
+    Chord / quasi-Newton iterations per problem from an inherited Hessian, with error estimates.
 
     Parameters
     ----------
@@ -197,11 +217,10 @@ class ChordNewton:
         step, relative to max(1, |J|) (the first-order optimality of eq. (4.3)).
     max_first_step : float
         Largest accepted first step |d0| (inf-norm); larger ones are not local corrections.
-        0.5 (was 2.0): at the end of a reach at 7 Hz (tf near its bound, below dt, joint
-        speeds ~2 rad/s) the first step of most particles jumps by ~1 rad in a final angle
-        and the iteration then climbs; stopped at once, they go to the donor tier, which
-        solves them. 5000 particles at 7 Hz: step p99 208-219 -> 190-199 ms, median the
-        same (0.3 stops too many: median 139 ms).
+        At the end of a reach at 7 Hz (tf near its bound, below dt, joint speeds ~2 rad/s)
+        the first step of most particles jumps by ~1 rad in a final angle and the iteration
+        then climbs; stopped at once, they go to the chord tier's donor stage, which
+        solves them. A smaller bound also stops good corrections.
     descent_tol : float
         Largest accepted increase of J over the start's (or ``j_max``), relative to
         max(1, |J|): the descent test that rejects other, worse KKT points.
@@ -209,11 +228,12 @@ class ChordNewton:
         A problem whose iterate (after the first step) has J more than ``give_up``
         max(1, |J_max|) above its cap is stopped and left to the next tier: undamped steps
         that climbed that far (e.g. late in a reach at 7 Hz, where the plan's tf is below
-        dt and tf sits at its bound) do not come back below the cap, and running them to
-        ``steps`` gradients cost a quarter of the chord tier's time on such frames.
+        dt and tf sits at its bound) do not come back below the cap, so running them to
+        ``steps`` gradients would only cost time.
     fused : bool
-        Run the whole iteration of every problem in generated C (:class:`ChordDriver`:
-        the gradient, the step logic of :class:`ChordStep` and the acceptance tests, one
+        Run the whole iteration of every problem in generated C
+        (:class:`~ocr_nodes.core.recognition.tiers.chord_driver.ChordDriver`: the gradient,
+        the step logic of ``ChordStep`` and the acceptance tests, one
         call per batch) instead of numpy; falls back to numpy without a C compiler. Same
         iterates up to rounding of the linear solve (about 1e-14), same acceptance
         tests.
@@ -440,294 +460,277 @@ class ChordNewton:
         return z, ok, h.reshape(n, nz, nz), error, evaluations
 
 
-def _chord_step_layout(nz, nq):
-    """Rows of the packed input and output columns of the fused chord step."""
-    n_x = 2 * nq
-    inputs = (('z', nz), ('h', nz * nz), ('g', nz), ('j', 1), ('g_bad', 1), ('j_nan', 1),
-              ('z_prev', nz), ('g_prev', nz), ('n_prev', 1), ('x_cur', n_x), ('x0', n_x),
-              ('cap', 1))
-    outputs = inputs + (('keep', 1), ('done', 1), ('descent', 1), ('est', 1))
-
-    def offsets(rows):
-        out, start = {}, 0
-        for name, size in rows:
-            out[name] = slice(start, start + size)
-            start += size
-        return out, start
-    return offsets(inputs), offsets(outputs)
-
-
-class ChordStep:
+def nearest_donors(x0, modes, solved, index, scale, max_donors=1024):
     """
-    One iteration of :meth:`ChordNewton.solve` after the gradient, as a CasADi function.
-
-    Per problem, with the gradient g_j and J_j at z_j already evaluated: the BFGS update of
-    H~ with the secant pair (z_j - z_j-1, g_j - g_j-1) where its curvature is positive, the
-    projected chord step d_j = -H~^-1 P g_j clipped to the box of z, the planned state at
-    ``dt`` of z_j + d_j (eq. (4.4), the cubic of sec. 2.1.1), the contraction rate
-    rho = |d_j| / |d_j-1|, the error estimates rho / (1 - rho) |d_j| and
-    rho / (1 - rho) |x(z_j + d_j) - x(z_j)|, the projected-gradient estimate rho |P g_j|
-    relative to max(1, |J|) (eq. (4.3)) and the descent test J_j <= J_max. The arithmetic is
-    that of the numpy iteration; ``function`` maps the packed column of ``inp`` and the
-    constants to the packed column of ``out`` (the next iteration's column, then the
-    flags) and depends on the number of joints only. :class:`ChordDriver` generates C for it.
+    Nearest solved particle of the same mode for each particle of ``index``.
 
     Parameters
     ----------
-    nq : int
-        Number of joints (nz = 2 nq + 1).
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states of all particles.
+    modes : numpy.ndarray of int, shape (N,)
+        Their modes.
+    solved : numpy.ndarray of bool, shape (N,)
+        Particles that may be donors.
+    index : numpy.ndarray of int
+        Particles that need a donor.
+    scale : numpy.ndarray, shape (2 nq,)
+        Weights of the state components in the Euclidean distance.
+    max_donors : int
+        Candidates per mode at most (evenly strided).
+
+    Returns
+    -------
+    numpy.ndarray of int
+        The donor (index into x0) of each entry of ``index``; -1 where its mode has none.
 
     """
-
-    def __init__(self, nq):
-        self.nq = int(nq)
-        self.nz = 2 * self.nq + 1
-        nz, nq = self.nz, self.nq
-        (self.inp, self.n_in), (self.out, self.n_out) = _chord_step_layout(nz, nq)
-        col = ca.SX.sym('col', self.n_in)
-        # constants: box, dt, first iteration flag, rho_max, ztol, state_tol, kkt_tol,
-        # max_first_step, descent_tol
-        const = ca.SX.sym('const', 2 * nz + 8)
-        lo, hi = const[:nz], const[nz:2 * nz]
-        dt, first, rho_max, ztol, state_tol, kkt_tol, max_first, descent_tol = (
-            const[2 * nz + k] for k in range(8))
-        v = {name: col[sl] for name, sl in self.inp.items()}
-        # h is packed row-major (numpy), CasADi reshapes column-major
-        z, g, jv, h = v['z'], v['g'], v['j'][0], ca.reshape(v['h'], nz, nz).T
-        good = 1 - v['g_bad'][0]   # the caller zeroes a non-finite gradient
-        # BFGS update (eq. of ChordNewton.solve), skipped on the first iteration
-        s_vec = z - v['z_prev']
-        y_vec = g - v['g_prev']
-        sy = ca.dot(s_vec, y_vec)
-        hs = ca.mtimes(h, s_vec)
-        shs = ca.dot(s_vec, hs)
-        upd = ca.logic_and(ca.logic_and(ca.logic_and(1 - first, good),
-                                        sy > 1e-10 * ca.norm_2(s_vec) * ca.norm_2(y_vec)),
-                           shs > 0.0)
-        h_new = ca.if_else(upd, h + (ca.mtimes(y_vec, y_vec.T) / sy
-                                     - ca.mtimes(hs, hs.T) / shs), h)
-        # projected step (ChordNewton._step)
-        tol = 1e-12 * ca.fmax(1.0, ca.fabs(z))
-        fixed = ca.logic_or(ca.logic_and(z <= lo + tol, g > 0.0),
-                            ca.logic_and(z >= hi - tol, g < 0.0))
-        free = 1 - fixed
-        a = h_new * ca.mtimes(free, free.T) + ca.diag(1 - free)
-        gp = g * free
-        d = -cholesky_solve(a, gp)
-        trial = ca.fmin(ca.fmax(z + d, lo), hi)
-        d = trial - z
-        norm = ca.mmax(ca.fabs(d))
-        keep = ca.if_else(first, norm <= max_first, 1)
-        rho = ca.if_else(v['n_prev'][0] > 0.0, norm / v['n_prev'][0],
-                         ca.if_else(norm > 0.0, ca.inf, 0.0))
-        factor = ca.if_else(rho < 1.0, rho / ca.fmax(1.0 - rho, 1e-12), ca.inf)
-        x_new = self._state_at(v['x0'], trial, dt)
-        change = ca.mmax(ca.fabs(x_new - v['x_cur']))
-        est = factor * change
-        kkt = rho * ca.mmax(ca.fabs(gp))
-        done = ca.logic_and(ca.logic_and(ca.logic_and(rho <= rho_max, factor * norm <= ztol),
-                                         est <= state_tol),
-                            kkt <= kkt_tol * ca.fmax(1.0, ca.fabs(jv)))
-        done = ca.logic_and(ca.logic_and(1 - first, done), 1 - v['j_nan'][0])
-        cap = v['cap'][0]
-        descent = jv <= cap + descent_tol * ca.fmax(1.0, ca.fabs(cap))
-        # the next iteration's column (same layout), then the flags
-        out = ca.vertcat(trial, ca.vec(h_new.T), g, v['j'], v['g_bad'], v['j_nan'], z, g,
-                         norm, x_new, v['x0'], v['cap'], ca.logic_and(keep, good), done,
-                         descent, est)
-        self.function = ca.Function('ocr_chord_step_%d' % nq, [col, const], [out])
-
-    def _state_at(self, x0, z, dt):
-        """Planned state at dt (``CubicOCP.state_at``, clipped to tf) in SX."""
-        nq = self.nq
-        tf = ca.exp(z[-1])
-        q0, qd0 = x0[:nq], x0[nq:]
-        v0 = qd0 * tf
-        v1 = z[nq:2 * nq] * tf
-        dq = z[:nq] - q0
-        b2 = 3.0 * dq - 2.0 * v0 - v1
-        b3 = -2.0 * dq + v0 + v1
-        s = ca.fmin(ca.fmax(dt / tf, 0.0), 1.0)
-        q = q0 + s * (v0 + s * (b2 + s * b3))
-        qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf
-        return ca.vertcat(q, qd)
+    donor = np.full(index.size, -1, dtype=int)
+    xs = x0 * scale
+    for mode in np.unique(modes[index]):
+        rows = np.flatnonzero(modes[index] == mode)
+        cand = np.flatnonzero(solved & (modes == mode))
+        if cand.size == 0:
+            continue
+        if cand.size > max_donors:
+            cand = cand[np.linspace(0, cand.size - 1, max_donors).astype(int)]
+        a, b = xs[index[rows]], xs[cand]
+        d2 = (np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :]
+              - 2.0 * a @ b.T)
+        donor[rows] = cand[np.argmin(d2, axis=1)]
+    return donor
 
 
-_DRIVER_C = r"""
-/* ChordNewton.solve, per problem: gradient, ChordStep, acceptance (policy.ChordDriver) */
-#include <stdlib.h>
-#include <string.h>
-
-CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
-                                         const casadi_real *p, casadi_real *rows,
-                                         const casadi_real *cnst_in, casadi_real give_up,
-                                         casadi_int has_cap, casadi_real *z_out,
-                                         casadi_real *h_out, casadi_real *info) {
-  casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, j, k;
-  casadi_real out[N_OUT], cnst[N_CONST], g[NZ], jv;
-  GRAD_WORK(&sz_arg, &sz_res, &sz_iw, &sz_w);
-  STEP_WORK(&a2, &r2, &iw2, &w2);
-  if (a2 > sz_arg) sz_arg = a2;
-  if (r2 > sz_res) sz_res = r2;
-  if (iw2 > sz_iw) sz_iw = iw2;
-  if (w2 > sz_w) sz_w = w2;
-  const casadi_real **arg = malloc(sizeof(*arg) * (sz_arg + 2));
-  casadi_real **res = malloc(sizeof(*res) * (sz_res + 2));
-  casadi_int *iw = malloc(sizeof(*iw) * (sz_iw + 1));
-  casadi_real *w = malloc(sizeof(*w) * (sz_w + 1));
-  if (!arg || !res || !iw || !w) {
-    free(arg); free(res); free(iw); free(w);
-    return 1;
-  }
-  memcpy(cnst, cnst_in, sizeof(cnst));
-  for (i = 0; i < n; ++i) {
-    casadi_real *col = rows + i * N_IN;
-    const casadi_real *pi = p + i * NP;
-    casadi_real cap = col[CAP], err = INFINITY;
-    int ok = 0, go = 1, keep = 0;
-    casadi_int evals = 0;
-    for (j = 0; j < steps && go; ++j) {
-      arg[0] = col + Z; arg[1] = pi; res[0] = &jv; res[1] = g;
-      if (GRAD(arg, res, iw, w, 0)) {
-        jv = NAN;
-        for (k = 0; k < NZ; ++k) g[k] = NAN;
-      }
-      ++evals;
-      int good = 1;
-      for (k = 0; k < NZ; ++k) good = good && isfinite(g[k]);
-      if (j == 0 && !has_cap) cap = isfinite(jv) ? jv : -INFINITY;
-      for (k = 0; k < NZ; ++k) col[G + k] = good ? g[k] : 0.0;
-      col[J] = jv; col[G_BAD] = !good; col[J_NAN] = isnan(jv); col[CAP] = cap;
-      cnst[FIRST] = j == 0 ? 1.0 : 0.0;
-      arg[0] = col; arg[1] = cnst; res[0] = out;
-      STEP(arg, res, iw, w, 0);
-      /* one finiteness test of z and H~: a sum is non-finite iff an entry is */
-      casadi_real sum = 0.0;
-      for (k = 0; k < N_FIN; ++k) sum += out[k];
-      keep = out[KEEP] > 0.5 && isfinite(sum);
-      if (j > 0) {
-        int done = keep && out[DONE] > 0.5;
-        err = isfinite(out[EST]) ? out[EST] : INFINITY;
-        if (done && out[DESCENT] > 0.5) ok = 1;
-        go = keep && !done && !(jv > cap + give_up * fmax(1.0, fabs(cap)));
-      } else {
-        go = keep;
-      }
-      if (go) memcpy(col, out, sizeof(casadi_real) * N_IN);
-    }
-    /* leaving: z_j+1 where the step was kept, else z_j; H~ as updated */
-    const casadi_real *zs = (go || keep) ? (go ? col + Z : out + Z) : col + Z;
-    const casadi_real *hs = go ? col + H : out + H;
-    memcpy(z_out + i * NZ, zs, sizeof(casadi_real) * NZ);
-    memcpy(h_out + i * NZ * NZ, hs, sizeof(casadi_real) * NZ * NZ);
-    info[3 * i] = ok;
-    info[3 * i + 1] = err;
-    info[3 * i + 2] = (casadi_real) evals;
-  }
-  free(arg); free(res); free(iw); free(w);
-  return 0;
-}
-"""
-
-
-class ChordDriver:
+def farthest_point_representatives(x0, modes, index, size, scale):
     """
-    The whole chord iteration of :meth:`ChordNewton.solve` in generated C, one call a batch.
+    Farthest-point representatives of particles, per mode, and the nearest one of each.
 
-    The C code of the problem's gradient (:attr:`BatchGradient.function`) and of the step
-    (:attr:`ChordStep.function`) is generated into one file with a small hand-written loop:
-    per problem, up to ``steps`` times, evaluate J and g at z_j, run the step, and apply
-    the acceptance and stopping rules of :meth:`ChordNewton.solve_numpy`. Each problem's
-    packed column stays in place through its iterations (the batched numpy/C alternation
-    copied ~140 numbers a problem in and out of every compiled call and re-indexed the
-    active set each iteration: 11.9 us a problem at 5000 particles, 7 Hz, against ~7 here).
-    Compiled once per arm (the gradient depends on it) with the flags of
-    :func:`compile_fast`, cached on disk, called through ctypes (which releases the GIL;
-    the call allocates its own work arrays).
+    Per mode, ``ceil(n / size)`` representatives of its ``n`` particles of ``index``: the
+    first is the particle nearest the mode's mean, each next one the particle farthest from
+    those chosen (every particle is then within the covering radius of one).
 
     Parameters
     ----------
-    gradient : casadi.Function
-        (z, p) -> (J, g) of one problem (SX).
-    step : ChordStep
-        The step function and its packed layout.
-    n_params : int
-        Length of a parameter row.
+    x0 : numpy.ndarray, shape (N, 2 nq)
+        Start states of all particles.
+    modes : numpy.ndarray of int, shape (N,)
+        Their modes.
+    index : numpy.ndarray of int
+        Particles to cover.
+    size : int
+        Particles per representative.
+    scale : numpy.ndarray, shape (2 nq,)
+        Weights of the state components in the Euclidean distance.
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+        Representatives (indices into x0) and, per particle of x0, the index of its
+        representative (-1 outside ``index``).
+
+    """
+    owner = np.full(x0.shape[0], -1, dtype=int)
+    reps = []
+    for mode in np.unique(modes[index]):
+        rows = index[modes[index] == mode]
+        xs = x0[rows] * scale
+        k = int(math.ceil(rows.size / float(size)))
+        chosen = [int(np.argmin(np.sum((xs - xs.mean(axis=0)) ** 2, axis=1)))]
+        d2 = np.sum((xs - xs[chosen[0]]) ** 2, axis=1)
+        nearest = np.zeros(rows.size, dtype=int)
+        for j in range(1, k):
+            far = int(np.argmax(d2))
+            if d2[far] <= 0.0:
+                break
+            chosen.append(far)
+            dn = np.sum((xs - xs[far]) ** 2, axis=1)
+            closer = dn < d2
+            nearest[closer] = j
+            d2 = np.minimum(d2, dn)
+        chosen = np.asarray(chosen)
+        owner[rows] = rows[chosen[nearest]]
+        reps.append(rows[chosen])
+    return np.concatenate(reps), owner
+
+
+class ChordTier(SolverTier):
+    """
+    The chord tier: :class:`ChordNewton` from own, donor, representative and fresh starts.
+
+    Parameters
+    ----------
+    ocps : dict
+        Action -> CubicOCP; one :class:`ChordNewton` (and its compiled gradient) each.
+    steps : int
+        Gradient evaluations per chord solve at most (at least 2: the error estimates
+        compare two steps).
+    newton : NewtonTier or None
+        Solves the representatives (stage 3 of the module docstring); None leaves that
+        stage out.
+    ztol : float
+        Largest accepted error estimate of a chord solution (inf-norm in z).
+    state_tol : float
+        Largest accepted error estimate of the planned state at ``dt`` of a chord solution
+        (inf-norm; rad, rad/s). Tight: the filter's resampling amplifies differences of
+        the predicted states, and at 1e-6 the mode posteriors of the fast filter follow the
+        exact filter's (see ``ocr bench recognizer``).
+    kkt_tol : float
+        Largest accepted estimate of the projected gradient after a chord solution,
+        relative to max(1, |J|).
+    cluster_size : int
+        Particles per representative among those no own or donor start reached; 0 leaves
+        the representatives out.
 
     """
 
-    def __init__(self, gradient, step, n_params):
-        self.step = step
-        self.nz = step.nz
-        self.n_params = int(n_params)
-        inp, out = step.inp, step.out
-        defines = {'GRAD': gradient.name(), 'STEP': step.function.name(),
-                   'GRAD_WORK': gradient.name() + '_work',
-                   'STEP_WORK': step.function.name() + '_work',
-                   'N_IN': step.n_in, 'N_OUT': step.n_out, 'NZ': self.nz, 'NP': self.n_params,
-                   'N_CONST': step.function.nnz_in(1), 'FIRST': 2 * self.nz + 1,
-                   'N_FIN': self.nz + self.nz * self.nz,
-                   'Z': inp['z'].start, 'H': inp['h'].start, 'G': inp['g'].start,
-                   'J': inp['j'].start, 'G_BAD': inp['g_bad'].start,
-                   'J_NAN': inp['j_nan'].start, 'CAP': inp['cap'].start,
-                   'KEEP': out['keep'].start, 'DONE': out['done'].start,
-                   'DESCENT': out['descent'].start, 'EST': out['est'].start}
-        gen = ca.CodeGenerator('ocr_chord.c', {'with_header': False})
-        gen.add(gradient)
-        gen.add(step.function)
-        source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
-                  + _DRIVER_C)
-        library = compile_fast_source('ocr_chord_' + gradient.name(), source)
-        self._fun = None
-        try:
-            self._lib = ctypes.CDLL(library) if library is not None else None
-        except OSError:
-            self._lib = None
-        self.compiled = self._lib is not None
-        if self.compiled:
-            fun = self._lib.ocr_chord_solve
-            ptr = ctypes.POINTER(ctypes.c_double)
-            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr,
-                            ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr]
-            fun.restype = ctypes.c_int
-            self._fun = fun
+    name = 'chord'
 
-    def __call__(self, rows, p, const, steps, give_up, has_cap):
+    def __init__(self, ocps, steps, newton=None, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
+                 cluster_size=16):
+        if int(steps) < 2:
+            raise ValueError('chord_steps must be >= 2 (got %s)' % steps)
+        self.steps = int(steps)
+        self.newton = newton
+        self.cluster_size = int(cluster_size)
+        self.solvers = {action: ChordNewton(ocp, BatchGradient(ocp), ztol=ztol,
+                                            state_tol=state_tol, kkt_tol=kkt_tol)
+                        for action, ocp in ocps.items()}
+        # metric of the donor and representative searches: joint angles (rad) and a tenth of
+        # the joint velocities (rad/s), the ratio of the process noise of eq. (4.6)
+        self.metric = {action: np.r_[np.ones(ocp.nq), np.full(ocp.nq, 0.1)]
+                       for action, ocp in ocps.items()}
+
+    def solve(self, batch):
         """
-        Run the iteration on packed problem columns.
+        Run the four stages of the module docstring on the batch's open particles.
 
         Parameters
         ----------
-        rows : numpy.ndarray, shape (N, n_in)
-            One packed column per problem (``ChordStep.inp``: z, H~, x0 and, with
-            ``has_cap``, the cap set; the rest zero); overwritten.
-        p : numpy.ndarray, shape (N, n_params)
-            Parameter rows.
-        const : numpy.ndarray
-            Constants of :class:`ChordStep` (box, dt, first-iteration flag, tolerances).
-        steps : int
-            Gradient evaluations at most.
-        give_up : float
-            ``ChordNewton.give_up``.
-        has_cap : bool
-            Whether ``rows`` carry the caps (else J at the start).
-
-        Returns
-        -------
-        tuple
-            z (N, nz), H~ (N, nz * nz), ok (N,) bool, error estimates (N,) and the
-            number of gradient evaluations.
+        batch : ActionBatch
+            Updated in place.
 
         """
-        n = rows.shape[0]
-        rows = np.ascontiguousarray(rows, dtype=float)
-        p = np.ascontiguousarray(p, dtype=float)
-        const = np.ascontiguousarray(const, dtype=float)
-        z, h, info = np.empty((n, self.nz)), np.empty((n, self.nz * self.nz)), np.empty((n, 3))
-        ptr = ctypes.POINTER(ctypes.c_double)
-        if n and self._fun(n, int(steps), p.ctypes.data_as(ptr), rows.ctypes.data_as(ptr),
-                           const.ctypes.data_as(ptr), float(give_up), int(bool(has_cap)),
-                           z.ctypes.data_as(ptr), h.ctypes.data_as(ptr),
-                           info.ctypes.data_as(ptr)):
-            raise MemoryError('the chord driver could not allocate its work arrays')
-        return z, h, info[:, 0] > 0.5, info[:, 1], int(info[:, 2].sum())
+        chord = self.solvers[batch.action]
+        self._from_own_plans(batch, chord)
+        # where each open particle goes on from: its own warm start, or a borrowed plan
+        starts = batch.warm.copy()
+        j_own = self._own_objectives(batch, chord)
+        self._from_donors(batch, chord, starts, j_own)
+        if self.newton is not None and self.cluster_size > 0:
+            self._through_representatives(batch, chord, starts, j_own)
+        self._from_fresh_hessians(batch, chord, starts, j_own)
+
+    def finish(self, batch):
+        """
+        Give every plan the chord tier did not accept an H~: its modified exact Hessian.
+
+        Parameters
+        ----------
+        batch : ActionBatch
+            The solved batch; ``hess`` is updated (NaN where the Hessian is not finite).
+
+        """
+        rows = np.flatnonzero(batch.fresh & np.all(np.isfinite(batch.z), axis=1))
+        if rows.size:
+            _, _, h = batch.ocp.derivatives_rows(batch.z[rows], batch.params[rows])
+            good = np.all(np.isfinite(h), axis=(1, 2))
+            batch.hess[rows[good]] = modified_hessian(h[good])
+            batch.hess[rows[~good]] = np.nan
+            batch.counts['refreshed'] += rows.size
+
+    def _try(self, batch, chord, rows, start, hess, j_max=None):
+        """Chord solves of ``rows`` from ``start``; accept what passes; return the count."""
+        z, ok, h, _, evaluations = chord.solve(start, batch.params[rows], hess, batch.x0[rows],
+                                               batch.dt, self.steps, j_max)
+        batch.counts['gradients'] += evaluations
+        batch.accept(rows[ok], z[ok], h[ok])
+        return int(np.count_nonzero(ok))
+
+    def _from_own_plans(self, batch, chord):
+        """Stage 1: the lineage's plan for the same mode, shifted, with its H~."""
+        rows = np.flatnonzero(~batch.accepted & (batch.plan_mode == batch.modes)
+                              & np.all(np.isfinite(batch.hess), axis=(1, 2)))
+        if rows.size:
+            batch.counts['chord'] += self._try(batch, chord, rows, batch.warm[rows],
+                                               batch.hess[rows])
+
+    def _own_objectives(self, batch, chord):
+        """J at the own warm start of each open particle (inf elsewhere): the descent cap."""
+        # a borrowed start must not lead above the particle's own warm start, where the Newton
+        # tier would start its descent (saddles, worse optima)
+        j_own = np.full(batch.size, np.inf)
+        rows = batch.open_rows()
+        if rows.size:
+            j_own[rows] = chord.gradient(batch.warm[rows], batch.params[rows])[0]
+            batch.counts['gradients'] += rows.size
+        return j_own
+
+    def _from_donors(self, batch, chord, starts, j_own):
+        """Stage 2: the plan and H~ of the nearest particle accepted in the same mode."""
+        rows = batch.open_rows()
+        if not (rows.size and np.any(batch.accepted)):
+            return
+        donor = nearest_donors(batch.x0, batch.modes, batch.accepted, rows,
+                               self.metric[batch.action])
+        has = donor >= 0
+        if np.any(has):
+            rows, donor = rows[has], donor[has]
+            starts[rows] = batch.z[donor]
+            n_acc = self._try(batch, chord, rows, batch.z[donor], batch.hess[donor],
+                              j_own[rows])
+            batch.counts['chord'] += n_acc
+            batch.counts['borrowed'] += n_acc
+
+    def _through_representatives(self, batch, chord, starts, j_own):
+        """Stage 3: Newton solves of farthest-point representatives, chords from their plans."""
+        rows = batch.open_rows()
+        if rows.size == 0:
+            return
+        reps, owner = farthest_point_representatives(batch.x0, batch.modes, rows,
+                                                     self.cluster_size,
+                                                     self.metric[batch.action])
+        # the Newton tier starts from the better of the own and the borrowed start
+        j_borrowed = np.full(reps.size, np.inf)
+        moved = np.any(starts[reps] != batch.warm[reps], axis=1)
+        if np.any(moved):
+            j_borrowed[moved] = chord.gradient(starts[reps[moved]],
+                                               batch.params[reps[moved]])[0]
+            batch.counts['gradients'] += int(np.count_nonzero(moved))
+        start = np.where((j_borrowed < j_own[reps])[:, None], starts[reps], batch.warm[reps])
+        z_rep, solved = self.newton.iterate(batch, reps, start)
+        # a representative's iterate is a start for its members (and for itself when the
+        # Newton tier stopped short of its test) wherever it and its Hessian are finite
+        usable = np.flatnonzero(np.all(np.isfinite(z_rep), axis=1))
+        if usable.size == 0:
+            return
+        _, _, h = batch.ocp.derivatives_rows(z_rep[usable], batch.params[reps[usable]])
+        batch.counts['refreshed'] += usable.size
+        finite = np.all(np.isfinite(h), axis=(1, 2))
+        usable, h = usable[finite], h[finite]
+        source = reps[usable]
+        z_rep, h_rep, solved = z_rep[usable], modified_hessian(h), solved[usable]
+        batch.accept(source[solved], z_rep[solved], h_rep[solved])
+        batch.counts['newton'] += int(np.count_nonzero(solved))
+        slot = np.full(batch.size, -1)   # row of each source in z_rep
+        slot[source] = np.arange(source.size)
+        k = np.where(owner >= 0, slot[np.maximum(owner, 0)], -1)
+        members = np.flatnonzero(~batch.accepted & (k >= 0))
+        if members.size:
+            k = k[members]
+            starts[members] = z_rep[k]
+            n_acc = self._try(batch, chord, members, z_rep[k], h_rep[k], j_own[members])
+            batch.counts['chord'] += n_acc
+            batch.counts['borrowed'] += n_acc
+
+    def _from_fresh_hessians(self, batch, chord, starts, j_own):
+        """Stage 4: one exact Hessian at the borrowed (else own) start, then chord steps."""
+        rows = batch.open_rows()
+        if rows.size == 0:
+            return
+        _, _, h = batch.ocp.derivatives_rows(starts[rows], batch.params[rows])
+        good = np.all(np.isfinite(h), axis=(1, 2))
+        rows, h = rows[good], h[good]
+        batch.counts['refreshed'] += rows.size
+        if rows.size:
+            batch.counts['rescued'] += self._try(batch, chord, rows, starts[rows],
+                                                 modified_hessian(h), j_own[rows])
