@@ -34,15 +34,16 @@ available, as the forward solver does), and the small non-negative least squares
 exactly.
 
 ``method='ml'`` (the default) -- maximum likelihood under tracker noise
-(:meth:`CubicIOC.refine`): the weights and start state whose forward-optimal trajectory fits
-the tracked segment directions best, by Levenberg-Marquardt over (log w, start state) with
-warm-started forward solves and implicit-function sensitivities, started from the 'cubic'
-estimate (and from a coarse weight-grid scan when that start fits clearly worse than the
-best cubic). On data of the forward model it returns the 'cubic' estimate (exact); with
-tracker noise it is far more accurate, because the linear stationarity conditions are
-evaluated on a noisy cubic and amplify its errors (they are also sensitive to t_f: one
-30 Hz frame of error in the segment end moves log10 w_p by ~0.5; 'ml' lets the model choose
-t_f and is insensitive). It costs 10-100 forward solves with noise (see ``ocr bench ioc``).
+(:class:`ocr_nodes.core.ioc.ml.MLRefinement`): the weights and start state whose
+forward-optimal trajectory fits the tracked segment directions best, by Levenberg-Marquardt
+over (log w, start state) with warm-started forward solves and implicit-function
+sensitivities, started from the 'cubic' estimate (and from a coarse weight-grid scan when
+that start fits clearly worse than the best cubic). On data of the forward model it returns
+the 'cubic' estimate (exact); with tracker noise it is far more accurate, because the linear
+stationarity conditions are evaluated on a noisy cubic and amplify its errors (they are also
+sensitive to t_f: one 30 Hz frame of error in the segment end moves log10 w_p by ~0.5; 'ml'
+lets the model choose t_f and is insensitive). It costs 10-100 forward solves with noise
+(see ``ocr bench ioc``).
 
 Why the thesis's estimates are biased: the simulated data of Tables 3.1 and 3.6 came from
 the cubic parameterisation, whose optimum satisfies the stationarity conditions of the

@@ -12,11 +12,13 @@ The data path of thesis sec. 3.2 for a skeleton stream:
    3D arm of appendix A for reaching, the planar arm of appendix B for punching (eq. (3.12));
 4. smoothing and differentiation (:mod:`ocr_nodes.core.tracking.smoothing`) evaluated on the
    M-point grid of eq. (3.1), torques by inverse dynamics (eq. (A.17) / (B.3));
-5. estimation (:mod:`ocr_nodes.core.ioc`): ``method='cubic'`` (default) projects the
-   segment onto the forward solver's cubic family and solves its stationarity conditions;
+5. estimation (:mod:`ocr_nodes.core.ioc`): ``method='cubic'`` projects the segment onto
+   the forward solver's cubic family and solves its stationarity conditions;
+   ``method='ml'`` (default) refines that estimate to the forward-optimal trajectory that
+   fits the tracked segment directions best (:mod:`ocr_nodes.core.ioc.ml`);
    ``method='kkt'`` solves the thesis's discrete KKT conditions (3.8)-(3.10) on the
-   smoothed grid data. Either way the residual blocks of eqs. (3.3)-(3.6) of the smoothed
-   grid data at the estimate are reported (so the two methods are comparable);
+   smoothed grid data. Every method reports the residual blocks of eqs. (3.3)-(3.6) of the
+   smoothed grid data at the estimate (so the methods are comparable);
 6. the estimate is placed on the shipped cluster map (``lookup_cluster``).
 
 Models and estimators are built once per (action, H, m, M) and cached.
@@ -32,6 +34,7 @@ from ocr_nodes.core.blas import single_thread
 from ocr_nodes.core.ioc.cubic import CubicIOC
 from ocr_nodes.core.ioc.cubic_fit import canonical_cubic, fit_cubic, fit_cubic_directions
 from ocr_nodes.core.ioc.kkt import KKTIOC
+from ocr_nodes.core.ioc.ml import MLRefinement
 from ocr_nodes.core.model.arms import arm_for
 from ocr_nodes.core.tracking.bodyframe import arm_points
 from ocr_nodes.core.tracking.ik import arm_angles
@@ -393,7 +396,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
         Body-frame arm points of the frames (direction observations for the cubic fits);
         without them the directions are computed from ``q``.
     ml_options : dict, optional
-        Keyword arguments of :meth:`ocr_nodes.core.ioc.cubic.CubicIOC.refine`. By default
+        Keyword arguments of :class:`ocr_nodes.core.ioc.ml.MLRefinement`. By default
         ``global_check`` is on for the punch (its terminal joint velocities sit at their
         bounds, on either side, so its forward problem has competing local optima: Table 3.6's
         (10^4, 10^3) is fitted on the wrong branch without the check) and off for the reach
@@ -455,8 +458,8 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MAS
             extra['cubic_rms'] = cfit.rms.tolist()
             if method == 'ml':
                 opts = {'global_check': action == 'punch', **(ml_options or {})}
-                fit_ml, psi, info = cubic.refine(t, dirs, cfit, target, [est.w_p, est.w_v],
-                                                 **opts)
+                fit_ml, psi, info = MLRefinement(cubic, t, dirs, cfit, target,
+                                                 **opts).solve([est.w_p, est.w_v])
                 if info['failed']:
                     est = _failed(est, 'ml: no forward solution converged')
                 else:
@@ -535,7 +538,7 @@ def fit_track(track, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, s
     max_missing : float
         Largest share of frames allowed to miss an arm joint.
     ml_options : dict, optional
-        Options of the 'ml' refinement (:meth:`ocr_nodes.core.ioc.cubic.CubicIOC.refine`).
+        Options of the 'ml' refinement (:class:`ocr_nodes.core.ioc.ml.MLRefinement`).
 
     Returns
     -------

@@ -1,0 +1,508 @@
+"""
+Maximum-likelihood weights: the forward-optimal trajectory that fits the tracked arm best (ch. 3).
+
+:class:`MLRefinement` solves
+
+    min_{theta, q0, qd0}  1/2 sum_t sum_s L_s^2 |n_s(q(t)) - n_obs_s(t)|^2,
+    q(t) = cubic (q0, qd0, z*),  z* = the forward solution for psi = exp(theta)
+    from the start state (q0, qd0) (sec. 2.1.1, :class:`ocr_nodes.core.ocp.cubic.CubicOCP`),
+
+i.e. the weight pair psi = (w_p, w_v) of eq. (2.7)/(3.11) or (2.8)/(3.12) (and the start
+state) whose optimal trajectory explains the observed segment directions n_obs_s of the
+upper arm and forearm (lengths L_s) best; tracker noise enters through positions only, so
+this is the maximum-likelihood estimate under isotropic position noise.
+
+The forward solutions are warm-started Newton solves of the project's forward solver; their
+sensitivities follow from the implicit-function theorem, dz*/dp = -H_zz^-1 d(grad_z J)/dp
+(J the Lagrangian of :meth:`ocr_nodes.core.ioc.cubic.CubicIOC.evaluate`), so the outer
+problem is a 2 + 2 nq parameter Levenberg-Marquardt fit over p = (theta, q0, qd0). It
+starts from the linear ('cubic') estimate; for data on the optimal family that is already
+the solution. The optimal cubic cannot fit better than the unconstrained cubic of the
+directions: when the solution misfits clearly more (20 %), the misfit is scanned on a coarse
+weight grid (forward solves warm-started along the grid) and the local fit restarted from
+the best grid point; the better of the two is kept. Optionally (``global_check``) the
+estimate is checked against the forward model's own multi-start solution at its weights,
+and refitted from a grid of cold-started forward solutions when it is only a local optimum.
+
+One :class:`MLRefinement` is one refinement: it holds the data, the budget of forward
+solves (and wall-clock time) and the counters; the forward solvers themselves are built
+once per estimator (:meth:`CubicIOC.forward_solver`, :meth:`CubicIOC.coarse_solver`).
+"""
+import math
+import time
+
+import numpy as np
+from ocr_nodes.core.ioc.cubic_fit import CubicFit, direction_function, direction_residuals
+from ocr_nodes.core.ioc.diagnostics import cartesian_target
+from ocr_nodes.core.ocp.cubic import cubic_coefficients
+
+
+class MLRefinement:
+    """
+    One maximum-likelihood refinement of the weights of a tracked segment.
+
+    Parameters
+    ----------
+    ioc : CubicIOC
+        The estimator: arm, Lagrangian derivatives and forward solvers.
+    t : array_like
+        (T,) frame times from the segment start, s.
+    dirs : list of tuple
+        Observed segment directions, as for
+        :func:`ocr_nodes.core.ioc.cubic_fit.fit_cubic_directions`.
+    fit : CubicFit
+        The unconstrained cubic fit of the directions (start point, misfit floor).
+    target : array_like
+        Target hand position.
+    max_iter : int
+        Outer iterations per start.
+    log10_bounds : tuple of float
+        Box for log10 w; a weight at the upper bound is reported as such (the trajectory
+        no longer changes with it: e.g. any large w_v stops the hand).
+    tol : float, optional
+        Relative decrease of the misfit (sum of squares) at which to stop. Default: the
+        decrease worth 1 % of one residual variance, 0.01 / (n - p) for n residuals and
+        p = 2 + 2 nq parameters (Delta chi^2 < 0.01: the estimate moves by ~0.1 of its
+        standard error at most), which also holds for noise-free data, where the
+        misfit falls by orders of magnitude per iteration until it reaches rounding.
+    max_solves : int
+        Budget of forward solves.
+    max_time_s : float
+        Wall-clock budget, s (checked before each forward solve; the clock starts once the
+        forward solvers are built).
+    grid_log10 : tuple of sequence
+        log10 w_p and log10 w_v values of the coarse scan.
+    global_check : bool
+        Also solve the forward problem at the estimate from scratch (multi-start): the
+        fitted trajectory is only a local optimum for the estimated weights when the
+        global one costs less (the weights then do not explain the motion as the forward
+        model would produce it). The fit is then restarted from the best point of the
+        weight grid scanned with cold-started forward solves (the model's own
+        predictions) and the restart's result is kept when it passes the same check;
+        ``info['globally_optimal']`` reports the check of the returned estimate.
+    global_max_time_s : float
+        Wall-clock budget of that restart, s (a cold punch solve costs 0.1-0.3 s).
+
+    """
+
+    def __init__(self, ioc, t, dirs, fit, target, max_iter=15, log10_bounds=(-3.0, 6.0),
+                 tol=None, max_solves=60, max_time_s=1.0,
+                 grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False,
+                 global_max_time_s=10.0):
+        self.ioc = ioc
+        self.nq = ioc.arm.nq
+        self.target = cartesian_target(ioc.arm, target)
+        self.ocp = ioc.forward_solver()
+        self.coarse = ioc.coarse_solver()   # built (compiled) before the clock starts
+        self.dfun = direction_function(self.nq)
+        self.t = np.asarray(t, dtype=float)
+        self.dirs = dirs
+        self.fit = fit
+        self.max_iter = max_iter
+        self.tol = tol
+        self.max_solves = max_solves
+        self.grid_log10 = grid_log10
+        self.global_check = global_check
+        self.global_max_time_s = global_max_time_s
+        self.lo, self.hi = (math.log(10.0) * b for b in log10_bounds)
+        #: forward solves so far
+        self.solves = 0
+        #: budget: the solve count and the wall-clock time at which forward solves stop
+        self.solve_limit = max_solves
+        self.deadline = time.perf_counter() + float(max_time_s)
+
+    # ------------------------------------------------------------------ forward problem
+    def exhausted(self):
+        """Whether the budget of forward solves or of time is spent."""
+        return self.solves >= self.solve_limit or time.perf_counter() > self.deadline
+
+    def _to_solver_z(self, q0, qd0, z):
+        """(b2, b3, t_f) -> the solver's endpoint form (q_f, qd_f, log t_f)."""
+        nq = self.nq
+        b2, b3, tf = z[:nq], z[nq:2 * nq], z[2 * nq]
+        return np.concatenate([q0 + qd0 * tf + b2 + b3, qd0 + (2.0 * b2 + 3.0 * b3) / tf,
+                               [math.log(tf)]])
+
+    def _from_solver_z(self, q0, qd0, zs):
+        """(q_f, qd_f, log t_f), the solver's endpoint form -> (b2, b3, t_f)."""
+        _, v0, b2, b3, tf = cubic_coefficients(np.concatenate([q0, qd0]), zs, self.nq)
+        return np.concatenate([b2, b3, [float(tf)]])
+
+    def cold_solve(self, x0, w_p, w_v):
+        """
+        Multi-start forward solve, its starts run on a coarse grid, polished on the fine one.
+
+        The solver's starting guesses are solved on the 21-point grid of
+        :meth:`CubicIOC.coarse_solver` (a fifth of the work; the competing local optima of
+        the punch are the same there), the best converged one is then solved warm on the
+        estimator's grid.
+
+        Parameters
+        ----------
+        x0 : numpy.ndarray
+            (2 nq,) start state.
+        w_p, w_v : float
+            Weights.
+
+        Returns
+        -------
+        tuple
+            (z in the solver's form, J, success).
+
+        """
+        z, _, ok = self.coarse.solve_z(x0, self.target, w_p, w_v)[:3]
+        if not ok:
+            return z, math.nan, False
+        return self.ocp.solve_z(x0, self.target, w_p, w_v, warm=z)[:3]
+
+    def forward(self, q0, qd0, z_guess, theta):
+        """
+        Forward solution from a start state at weights exp(theta), or None.
+
+        Counts against the budget (None once it is spent). Solved warm from ``z_guess``
+        when it is given and finite, else by :meth:`cold_solve`.
+
+        Parameters
+        ----------
+        q0, qd0 : numpy.ndarray
+            (nq,) start state.
+        z_guess : numpy.ndarray or None
+            (2 nq + 1,) (b2, b3, t_f) to start from.
+        theta : numpy.ndarray
+            (2,) log weights.
+
+        Returns
+        -------
+        numpy.ndarray or None
+            (2 nq + 1,) (b2, b3, t_f) of the solution; None when the solve failed.
+
+        """
+        if self.exhausted():
+            return None
+        self.solves += 1
+        x0 = np.concatenate([q0, qd0])
+        psi = np.exp(theta)
+        try:
+            warm = None if z_guess is None else self._to_solver_z(q0, qd0, z_guess)
+            if warm is not None and np.all(np.isfinite(warm)):
+                zs, _, success = self.ocp.solve_z(x0, self.target, psi[0], psi[1],
+                                                  warm=warm)[:3]
+            else:
+                zs, _, success = self.cold_solve(x0, psi[0], psi[1])
+        except (ValueError, FloatingPointError):
+            return None
+        if not success:
+            return None
+        return self._from_solver_z(q0, qd0, np.asarray(zs, dtype=float))
+
+    def derivatives(self, q0, qd0, z, theta):
+        """Lagrangian derivatives at a forward solution (:meth:`CubicIOC.evaluate`)."""
+        return self.ioc.evaluate(q0, qd0, z, np.exp(theta), self.target)
+
+    # ------------------------------------------------------------------ direction misfit
+    def residual(self, q0, qd0, z, jac=True):
+        """
+        Direction misfit L_s (n_s(q(t)) - n_obs_s(t)) of a cubic and its Jacobian.
+
+        Parameters
+        ----------
+        q0, qd0 : numpy.ndarray
+            (nq,) start state.
+        z : numpy.ndarray
+            (2 nq + 1,) (b2, b3, t_f).
+        jac : bool
+            Also return the Jacobian.
+
+        Returns
+        -------
+        r : numpy.ndarray
+            Stacked residuals of the observed frames, m.
+        jacobian : numpy.ndarray or None
+            d r / d (q0, qd0, b2, b3, t_f), (len(r), 4 nq + 1).
+
+        """
+        t, nq = self.t, self.nq
+        tf = z[-1]
+        s = t / tf
+        b2, b3 = z[:nq], z[nq:2 * nq]
+        q = q0 + qd0 * t[:, None] + b2 * s[:, None] ** 2 + b3 * s[:, None] ** 3
+        n_u, n_f, dn_u, dn_f = self.dfun(q)
+        factors = np.stack([np.ones_like(t), t, s ** 2, s ** 3], axis=1)
+        dq_dtf = -(2.0 * b2 * s[:, None] ** 2 + 3.0 * b3 * s[:, None] ** 3) / tf
+        res, jacs = [], []
+        for n_obs, length, which in self.dirs:
+            model, dmod = (n_u, dn_u) if which == 'upper' else (n_f, dn_f)
+            ok = np.all(np.isfinite(n_obs), axis=1)
+            res.append((length * (model - n_obs))[ok].ravel())
+            if jac:    # columns: q0, qd0, b2, b3 (nq each), tf
+                dm = length * dmod[ok]                                      # (T, d, nq)
+                blocks = dm[:, :, None, :] * factors[ok][:, None, :, None]  # (T,d,4,nq)
+                d_tf = np.einsum('tdj,tj->td', dm, dq_dtf[ok])
+                jacs.append(np.concatenate(
+                    [blocks.reshape(dm.shape[0], dm.shape[1], -1), d_tf[:, :, None]],
+                    axis=2).reshape(-1, 4 * nq + 1))
+        r = np.concatenate(res)
+        return r, (np.concatenate(jacs) if jac else None)
+
+    def outer_jacobian(self, ev, theta, jr):
+        """
+        Jacobian of the misfit with respect to p = (theta, q0, qd0) through z*(p).
+
+        Parameters
+        ----------
+        ev : dict
+            :meth:`derivatives` at the forward solution.
+        theta : numpy.ndarray
+            (2,) log weights.
+        jr : numpy.ndarray
+            Jacobian of :meth:`residual` at the forward solution.
+
+        Returns
+        -------
+        jp : numpy.ndarray
+            (len(r), 2 + 2 nq) d r / d p.
+        dz_dp : numpy.ndarray
+            (2 nq + 1, 2 + 2 nq) implicit-function sensitivities -H_zz^-1 d(grad_z J)/dp.
+
+        Raises
+        ------
+        numpy.linalg.LinAlgError
+            When H_zz is singular.
+
+        """
+        nq = self.nq
+        hzz = ev['hess'][2 * nq:, 2 * nq:]
+        ds_dp = np.concatenate([ev['G'] * np.exp(theta)[None, :],
+                                ev['hess'][2 * nq:, :2 * nq]], axis=1)
+        dz_dp = -np.linalg.solve(hzz, ds_dp)                       # (nz, 2 + 2nq)
+        jp = jr[:, 2 * nq:] @ dz_dp
+        jp[:, 2:] += jr[:, :2 * nq]
+        return jp, dz_dp
+
+    def misfit_floor(self):
+        """RMS direction misfit of the unconstrained cubic ``fit``, m."""
+        fit, nq = self.fit, self.nq
+        vand = np.vander(self.t / fit.tf, 4, increasing=True)
+        coef = np.stack([fit.q0, fit.qd0 * fit.tf, fit.z[:nq], fit.z[nq:2 * nq]])
+        return float(np.sqrt(np.mean(direction_residuals(vand, coef, self.dirs, self.dfun,
+                                                         jac=False)[0] ** 2)))
+
+    # ------------------------------------------------------------------ the fit
+    def levenberg_marquardt(self, theta, z_guess, share=None):
+        """
+        Local fit of (theta, q0, qd0) from a start, the start state at ``fit``'s.
+
+        Parameters
+        ----------
+        theta : numpy.ndarray
+            (2,) starting log weights.
+        z_guess : numpy.ndarray or None
+            (b2, b3, t_f) to warm-start the first forward solve from (None: cold).
+        share : int, optional
+            Forward solves this run may use (default: up to the budget).
+
+        Returns
+        -------
+        dict or None
+            'q0', 'qd0', 'z', 'theta', 'misfit' (RMS, m), 'iterations', 'converged',
+            'jacobian' (d r / d p), 'residual'; None when no forward solve converged.
+
+        """
+        nq = self.nq
+        limit = self.solve_limit if share is None else self.solves + share
+        q0, qd0 = self.fit.q0.copy(), self.fit.qd0.copy()
+        z = self.forward(q0, qd0, z_guess, theta)
+        if z is None and z_guess is not None:
+            z = self.forward(q0, qd0, None, theta)
+        if z is None:
+            return None
+        ev = self.derivatives(q0, qd0, z, theta)
+        r, jr = self.residual(q0, qd0, z)
+        cost = float(r @ r)
+        mu, it, converged = 1e-3, 0, False
+        rel_tol = (0.01 / max(r.size - 2 - 2 * nq, 1)) if self.tol is None else float(self.tol)
+        for it in range(1, self.max_iter + 1):
+            try:
+                jp, dz_dp = self.outer_jacobian(ev, theta, jr)
+            except np.linalg.LinAlgError:
+                break
+            jtj = jp.T @ jp
+            grad_p = jp.T @ r
+            dscale = np.maximum(np.diag(jtj), 1e-12 * max(float(np.max(np.diag(jtj))),
+                                                          1e-300))
+            accepted = False
+            while not self.exhausted() and self.solves < limit and mu <= 1e8:
+                step = -np.linalg.solve(jtj + mu * np.diag(dscale), grad_p)
+                th_t = np.clip(theta + step[:2], self.lo, self.hi)
+                p_step = np.concatenate([th_t - theta, step[2:]])
+                q0_t, qd0_t = q0 + step[2:2 + nq], qd0 + step[2 + nq:]
+                z_try = z + dz_dp @ p_step
+                if not z_try[-1] > 0.05 * z[-1]:
+                    z_try = z.copy()
+                z_t = self.forward(q0_t, qd0_t, z_try, th_t)
+                if z_t is not None:
+                    r_t, _ = self.residual(q0_t, qd0_t, z_t, jac=False)
+                    cost_t = float(r_t @ r_t)
+                    if cost_t < cost:
+                        accepted = True
+                        break
+                mu *= 10.0
+            if not accepted:
+                converged = mu > 1e8
+                break
+            rel = (cost - cost_t) / max(cost, 1e-300)
+            theta, q0, qd0 = th_t, q0_t, qd0_t
+            z = z_t
+            ev = self.derivatives(q0, qd0, z, theta)
+            r, jr = self.residual(q0, qd0, z)
+            cost = cost_t
+            mu = max(mu / 10.0, 1e-9)
+            if rel < rel_tol or cost < 1e-24:
+                converged = True
+                break
+        misfit = float(np.sqrt(np.mean(r ** 2))) if r.size else 0.0
+        try:
+            jp = self.outer_jacobian(ev, theta, jr)[0]
+        except np.linalg.LinAlgError:
+            jp = np.full((r.size, 2 + 2 * nq), np.nan)
+        return {'q0': q0, 'qd0': qd0, 'z': z, 'theta': theta, 'misfit': misfit,
+                'iterations': it, 'converged': converged, 'jacobian': jp, 'residual': r}
+
+    def scan(self, cold=False):
+        """
+        Misfit of forward solutions on the coarse weight grid; best (theta, z) or None.
+
+        The forward solves are warm-started along the grid (continuation, one branch of
+        solutions), or with ``cold`` solved from the solver's own starting guesses at every
+        grid point (its best local optimum: the motion the forward model predicts).
+
+        Parameters
+        ----------
+        cold : bool
+            Cold-start every forward solve.
+
+        Returns
+        -------
+        tuple or None
+            (theta, z) of the grid point that fits best.
+
+        """
+        fit, grid_log10 = self.fit, self.grid_log10
+        best, z_prev = None, None
+        for i, lwv in enumerate(grid_log10[1]):
+            row = grid_log10[0] if i % 2 == 0 else grid_log10[0][::-1]   # snake order
+            for lwp in row:
+                theta = math.log(10.0) * np.array([lwp, lwv])
+                z = self.forward(fit.q0, fit.qd0, None if cold else z_prev, theta)
+                if z is None:
+                    z_prev = None
+                    continue
+                z_prev = z
+                r, _ = self.residual(fit.q0, fit.qd0, z, jac=False)
+                cost = float(r @ r)
+                if best is None or cost < best[2]:
+                    best = (theta, z, cost)
+        return None if best is None else best[:2]
+
+    def globally_optimal(self, cand):
+        """
+        Whether a fitted trajectory is the forward model's best solution at its weights.
+
+        The forward problem is solved from the solver's own starting guesses (multi-start)
+        at the candidate's weights and start state; the fitted trajectory is globally
+        optimal when no start converges to a lower cost. This solve does not count against
+        the budget.
+
+        Parameters
+        ----------
+        cand : dict
+            A result of :meth:`levenberg_marquardt`.
+
+        Returns
+        -------
+        bool or None
+            None when the check failed.
+
+        """
+        x0 = np.concatenate([cand['q0'], cand['qd0']])
+        psi = np.exp(cand['theta'])
+        try:
+            _, j_cold, ok = self.cold_solve(x0, psi[0], psi[1])
+            here = self.ocp.objective(self._to_solver_z(cand['q0'], cand['qd0'], cand['z']),
+                                      x0, self.target, psi[0], psi[1])
+        except (ValueError, FloatingPointError):
+            return None
+        return bool(not ok or j_cold >= here - 1e-6 * max(abs(here), 1.0))
+
+    def solve(self, psi0):
+        """
+        Run the refinement from starting weights.
+
+        Parameters
+        ----------
+        psi0 : array_like
+            (2,) starting weights, the linear estimate (a zero weight starts at 10^2 for
+            w_p, 10 for w_v).
+
+        Returns
+        -------
+        fit : CubicFit
+            The optimal cubic found (its t_f is the model's); ``fit`` when none was found.
+        psi : numpy.ndarray
+            (2,) weights.
+        info : dict
+            'iterations', 'solves', 'restarts', 'converged', 'failed', 'misfit_rms' (m),
+            'misfit_floor' (m, of ``fit``), 'at_bound' ('lower'/'upper'/'' per weight),
+            'jacobian' (d residual / d (theta, q0, qd0) at the solution), 'residual',
+            'globally_optimal' (None without ``global_check``).
+
+        """
+        lo, hi = self.lo, self.hi
+        floor = self.misfit_floor()
+        psi0 = np.asarray(psi0, dtype=float)
+        start = np.where(psi0 > 0.0, psi0, np.array([1e2, 1e1]))
+        best = self.levenberg_marquardt(np.clip(np.log(start), lo, hi), self.fit.z.copy(),
+                                        share=self.max_solves // 3)
+        n_restart = 0
+        if best is None or best['misfit'] > 1.2 * floor + 1e-9:
+            # coarse scan of the weight grid (warm-started continuation along it) for a
+            # start in the right basin, then the local fit from the best grid point
+            scan = self.scan()
+            n_restart = 1
+            if scan is not None:
+                cand = self.levenberg_marquardt(scan[0], scan[1])
+                if cand is not None and (best is None or cand['misfit'] < best['misfit']):
+                    best = cand
+        globally_optimal = None
+        if best is not None and self.global_check:
+            globally_optimal = self.globally_optimal(best)
+            if globally_optimal is False:
+                # the fit followed a branch of local optima that the forward model does
+                # not predict at these weights: restart from the best grid point of the
+                # forward model's own (cold-started) solutions, with a budget of its own
+                n_grid = len(self.grid_log10[0]) * len(self.grid_log10[1])
+                self.solve_limit = self.solves + n_grid + self.max_solves
+                self.deadline = time.perf_counter() + float(self.global_max_time_s)
+                n_restart += 1
+                scan = self.scan(cold=True)
+                cand = None if scan is None else self.levenberg_marquardt(scan[0], scan[1])
+                if cand is not None:
+                    cand_global = self.globally_optimal(cand)
+                    if cand_global is not False:
+                        best, globally_optimal = cand, cand_global
+        if best is None:
+            info = {'iterations': 0, 'solves': self.solves, 'restarts': n_restart,
+                    'converged': False, 'failed': True, 'misfit_rms': math.nan,
+                    'misfit_floor': floor, 'at_bound': ('', ''), 'globally_optimal': None}
+            return self.fit, start, info
+        theta = best['theta']
+        info = {'globally_optimal': globally_optimal,
+                'iterations': best['iterations'], 'solves': self.solves,
+                'restarts': n_restart, 'converged': best['converged'], 'failed': False,
+                'jacobian': best['jacobian'], 'residual': best['residual'],
+                'misfit_rms': best['misfit'], 'misfit_floor': floor,
+                'at_bound': tuple('lower' if v <= lo + 1e-9 else ('upper' if v >= hi - 1e-9
+                                                                  else '') for v in theta)}
+        out_fit = CubicFit(q0=best['q0'], qd0=best['qd0'], z=best['z'],
+                           rms=np.array([best['misfit']]))
+        return out_fit, np.exp(theta), info
