@@ -1,4 +1,5 @@
 # Parameters of the estimator (ros2 run ocr_nodes estimator --ros-args --params-file ...)
+# default_height, default_mass and method are the defaults of ocr_nodes/core/ioc/defaults.py
 estimator:
   ros__parameters:
     bag_root: "."              # only bags under this directory may be read ("" = cwd)

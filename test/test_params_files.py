@@ -75,3 +75,15 @@ def test_node_with_an_invalid_parameter_exits_with_a_message(override, message, 
     assert proc.returncode == 2
     assert 'recognizer: invalid configuration: ' + message in proc.stderr
     assert 'Traceback' not in proc.stderr
+
+
+def test_estimator_params_file_has_the_core_defaults():
+    # the subject and the method are written once, in the ioc room; the shipped YAML
+    # must repeat them as they are there
+    from ocr_nodes.core.ioc import defaults
+    params = yaml.safe_load((CONFIG / 'estimator.yaml').read_text())['estimator'][
+        'ros__parameters']
+    assert params['default_height'] == defaults.DEFAULT_HEIGHT_M
+    assert params['default_mass'] == defaults.DEFAULT_MASS_KG
+    assert params['method'] == defaults.DEFAULT_METHOD
+    assert defaults.DEFAULT_METHOD in defaults.METHODS

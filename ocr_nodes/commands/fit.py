@@ -21,6 +21,8 @@ Example: ocr fit bags/reach_demo --action reach --target 0.35 -0.1 -0.25 --json
 import json
 import sys
 
+from ocr_nodes.core.ioc.defaults import DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFAULT_METHOD, METHODS
+
 
 def add_arguments(parser):
     """Declare the options of ``ocr fit``."""
@@ -32,14 +34,15 @@ def add_arguments(parser):
     parser.add_argument('--topic', default=None, help='Skeleton3D topic (default: the only)')
     parser.add_argument('--body', default=None, help='body id (default: the first)')
     parser.add_argument('--height', type=float, default=None,
-                        help='body height in m (default 1.75)')
-    parser.add_argument('--mass', type=float, default=None, help='body mass in kg (default 70)')
+                        help=f'body height in m (default {DEFAULT_HEIGHT_M:g})')
+    parser.add_argument('--mass', type=float, default=None,
+                        help=f'body mass in kg (default {DEFAULT_MASS_KG:g})')
     parser.add_argument('--start', type=float, default=0.0,
                         help='segment start, s from the bag start (default 0)')
     parser.add_argument('--end', type=float, default=0.0,
                         help='segment end, s from the bag start (default 0 = end of bag)')
-    parser.add_argument('--method', choices=('ml', 'cubic', 'kkt'), default='ml',
-                        help='estimator (default ml)')
+    parser.add_argument('--method', choices=METHODS, default=DEFAULT_METHOD,
+                        help=f'estimator (default {DEFAULT_METHOD})')
     parser.add_argument('--side', choices=('r', 'l'), default='r', help='arm (default r)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.add_argument('--arrays', action='store_true',

@@ -27,6 +27,7 @@ import sys
 import time
 
 import numpy as np
+from ocr_nodes.core.ioc.defaults import DEFAULT_METHOD, METHODS
 
 #: Table 3.1 (reach): actual log10 (w_p, w_v) and the thesis's estimates
 TABLE_3_1 = [((0.5, 2.0), (0.207, 1.996)), ((0.0, 1.0), (0.000, 0.926)),
@@ -51,8 +52,7 @@ def add_arguments(parser):
     """Declare the options of ``ocr report-ioc``."""
     parser.add_argument('--actions', nargs='+', choices=('reach', 'punch'),
                         default=['reach', 'punch'])
-    parser.add_argument('--methods', nargs='+', choices=('ml', 'cubic', 'kkt'),
-                        default=['ml', 'cubic', 'kkt'])
+    parser.add_argument('--methods', nargs='+', choices=METHODS, default=list(METHODS))
     parser.add_argument('--rate', type=float, default=120.0,
                         help='frame rate of the noise-free data, Hz (default 120)')
     parser.add_argument('--trials', type=int, default=2,
@@ -63,8 +63,8 @@ def add_arguments(parser):
                         help='frame rates of the noisy data, Hz (default 30 60 120)')
     parser.add_argument('--subjects', nargs='+', default=['1.60:60', '1.75:70', '1.90:90'],
                         help='subjects H:m of the noisy data (default 1.60:60 1.75:70 1.90:90)')
-    parser.add_argument('--noise-method', choices=('ml', 'cubic', 'kkt'), default='ml',
-                        help='estimator of the noise study (default ml)')
+    parser.add_argument('--noise-method', choices=METHODS, default=DEFAULT_METHOD,
+                        help=f'estimator of the noise study (default {DEFAULT_METHOD})')
     parser.add_argument('--trapezoidal', action='store_true',
                         help='also fit data of the trapezoidal transcription (slow)')
     parser.add_argument('--seed', type=int, default=0)

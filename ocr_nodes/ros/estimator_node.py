@@ -18,6 +18,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from ocr_msgs.srv import FitCostWeights
 from ocr_nodes.core.files import bags
+from ocr_nodes.core.ioc.defaults import DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFAULT_METHOD
 from ocr_nodes.ros import conversions
 from ocr_nodes.ros.params import declare
 from ocr_nodes.ros.runner import spin
@@ -34,11 +35,11 @@ class EstimatorNode(Node):
         self.bag_root = declare(self, 'bag_root', os.getcwd(),
                                 'directory whose bags may be read; requests outside it, '
                                 'with "..", or through symbolic links out of it are refused')
-        self.default_height = declare(self, 'default_height', 1.75,
+        self.default_height = declare(self, 'default_height', DEFAULT_HEIGHT_M,
                                       'subject body height used when a request gives 0 (m)')
-        self.default_mass = declare(self, 'default_mass', 70.0,
+        self.default_mass = declare(self, 'default_mass', DEFAULT_MASS_KG,
                                     'subject body mass used when a request gives 0 (kg)')
-        self.method = declare(self, 'method', 'ml',
+        self.method = declare(self, 'method', DEFAULT_METHOD,
                               'estimator: "ml" (best-fitting forward-optimal trajectory), '
                               '"cubic" (stationarity of the forward solver\'s cubic family) '
                               'or "kkt" (thesis eqs. 3.8-3.10)')

@@ -33,6 +33,8 @@ import numpy as np
 from ocr_nodes.core.blas import single_thread
 from ocr_nodes.core.ioc.cubic import CubicIOC
 from ocr_nodes.core.ioc.cubic_fit import canonical_cubic, fit_cubic, fit_cubic_directions
+from ocr_nodes.core.ioc.defaults import (DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFAULT_METHOD,
+                                         METHODS, N_POINTS)
 from ocr_nodes.core.ioc.kkt import KKTIOC
 from ocr_nodes.core.ioc.ml import MLRefinement
 from ocr_nodes.core.model.arms import arm_for
@@ -42,16 +44,10 @@ from ocr_nodes.core.tracking.smoothing import smooth
 
 
 ACTIONS = ('reach', 'punch')
-#: estimators (:mod:`ocr_nodes.core.ioc`): maximum likelihood, cubic stationarity, KKT
-METHODS = ('ml', 'cubic', 'kkt')
-DEFAULT_METHOD = 'ml'
 #: fewest frames a segment may have (a cubic per joint has 4 coefficients)
 MIN_FRAMES = 6
 #: largest share of frames that may miss an arm joint (they are dropped)
 MAX_MISSING = 0.2
-DEFAULT_HEIGHT = 1.75
-DEFAULT_MASS = 70.0
-N_POINTS = 101
 
 
 class FitError(ValueError):
@@ -173,7 +169,7 @@ def _models(action, height, mass, n_points):
     return arm, CubicIOC(arm, action, n_points), KKTIOC(arm, action, n_points)
 
 
-def models(action, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, n_points=N_POINTS):
+def models(action, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_KG, n_points=N_POINTS):
     """
     Arm model and estimators for an action and subject (built once, cached).
 
@@ -364,7 +360,7 @@ def direction_observations(t, q, action, points=None, arm=None):
     return out
 
 
-def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS,
+def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_KG,
                method=DEFAULT_METHOD, n_points=N_POINTS, smoothing='gcv', noise_std=None,
                points=None, ml_options=None):
     """
@@ -499,8 +495,8 @@ def _failed(est, message):
     return dataclasses.replace(est, success=False, message=message)
 
 
-def fit_track(track, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, start=0.0,
-              end=0.0, method=DEFAULT_METHOD, side='r', up=(0.0, 0.0, 1.0),
+def fit_track(track, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_KG,
+              start=0.0, end=0.0, method=DEFAULT_METHOD, side='r', up=(0.0, 0.0, 1.0),
               n_points=N_POINTS, smoothing='gcv', noise_std=None, max_missing=MAX_MISSING,
               ml_options=None):
     """
@@ -517,7 +513,8 @@ def fit_track(track, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, s
         Target hand position in the body frame (x forward, y left, z up, origin at the
         shoulder), m.
     height, mass : float
-        Subject body height (m) and mass (kg); None/0 = defaults (1.75 m, 70 kg).
+        Subject body height (m) and mass (kg); None/0 = the default subject
+        (``DEFAULT_HEIGHT_M``, ``DEFAULT_MASS_KG`` of :mod:`ocr_nodes.core.ioc.defaults`).
     start, end : float
         Segment in seconds from the bag start (both 0 = whole track).
     method : {'ml', 'cubic', 'kkt'}
@@ -553,8 +550,8 @@ def fit_track(track, action, target, height=DEFAULT_HEIGHT, mass=DEFAULT_MASS, s
 
     """
     t_start = time.perf_counter()
-    height = float(height or DEFAULT_HEIGHT)
-    mass = float(mass or DEFAULT_MASS)
+    height = float(height or DEFAULT_HEIGHT_M)
+    mass = float(mass or DEFAULT_MASS_KG)
     if not (height > 0.0 and mass > 0.0 and math.isfinite(height) and math.isfinite(mass)):
         raise FitError(f'height and mass must be positive, got {height}, {mass}')
     if method not in METHODS:

@@ -12,6 +12,7 @@ import time
 
 import casadi as ca
 import numpy as np
+from ocr_nodes.core.ioc.defaults import N_POINTS
 from ocr_nodes.core.ioc.diagnostics import (cartesian_target, diagnostics, drop_negligible,
                                             make_estimate, nnls_small, W_MAX)
 from ocr_nodes.core.ocp.costs import cost_class, trapezoid_weights
@@ -64,7 +65,7 @@ class KKTIOC:
 
     """
 
-    def __init__(self, arm, action, n_points=101):
+    def __init__(self, arm, action, n_points=N_POINTS):
         self.arm = arm
         self.action = action
         self.cost = cost_class(action)

@@ -1,0 +1,18 @@
+"""
+Defaults of the inverse fit (thesis ch. 3), written once.
+
+The fit (:mod:`ocr_nodes.core.ioc.fit`), the estimators, the estimator node, ``ocr fit`` and
+``config/estimator.yaml`` take them from here (a test checks the YAML). The default subject
+is the one of the arm model (:mod:`ocr_nodes.core.model.anthropometrics`). This module
+imports nothing heavy, so the node can read it at start-up.
+"""
+from ocr_nodes.core.model.anthropometrics import DEFAULT_HEIGHT_M, DEFAULT_MASS_KG
+
+#: estimators (:mod:`ocr_nodes.core.ioc`): maximum likelihood, cubic stationarity, KKT
+METHODS = ('ml', 'cubic', 'kkt')
+DEFAULT_METHOD = 'ml'
+#: grid size M of eq. (3.1) on which torques, the energy of eq. (2.3) and the KKT
+#: conditions (3.8)-(3.10) are evaluated (101 in the thesis, as in the forward solver)
+N_POINTS = 101
+
+__all__ = ['DEFAULT_HEIGHT_M', 'DEFAULT_MASS_KG', 'DEFAULT_METHOD', 'METHODS', 'N_POINTS']
