@@ -10,7 +10,6 @@ import json
 import pathlib
 
 import numpy as np
-from ocr_nodes.commands.report_ioc import skeleton_track
 from ocr_nodes.core.files.bags import SkeletonTrack, write_skeleton_bag
 from ocr_nodes.core.ioc.cubic_fit import CubicFit
 from ocr_nodes.core.ioc.diagnostics import diagnostics, nnls_small
@@ -21,6 +20,7 @@ from ocr_nodes.core.model.pinocchio_reference import build_model_2d, build_model
 from ocr_nodes.core.ocp.cubic import cubic_coefficients, CubicOCP
 from ocr_nodes.core.ocp.sweep import default_problem
 from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
+from ocr_nodes.core.sim.tracker import skeleton_track
 import pinocchio as pin
 import pytest
 from scipy.optimize import lsq_linear, nnls

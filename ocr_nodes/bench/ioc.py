@@ -45,11 +45,12 @@ def run_benchmark(args):
     """
     from scipy.optimize import lsq_linear
 
-    from ocr_nodes.commands.report_ioc import MAP_SUBJECT, simulate, skeleton_track
     from ocr_nodes.core.blas import single_thread
     from ocr_nodes.core.ioc.diagnostics import nnls_small
     from ocr_nodes.core.ioc.fit import fit_track, models, segment_angles
     from ocr_nodes.core.ioc.kkt import KKTIOC
+    from ocr_nodes.core.sim.cubic_motion import MAP_SUBJECT, optimal_motion
+    from ocr_nodes.core.sim.tracker import skeleton_track
     from ocr_nodes.core.tracking.bodyframe import arm_points
     from ocr_nodes.core.tracking.smoothing import smooth
 
@@ -61,7 +62,7 @@ def run_benchmark(args):
     for action, log_w, noise in (('reach', (3.0, 2.0), 0.0), ('reach', (3.0, 2.0), 0.01),
                                  ('punch', (3.0, 0.5), 0.0)):
         height, mass = MAP_SUBJECT[action]
-        sol, fit, target, arm = simulate(action, *log_w, height, mass)
+        sol, fit, target, arm = optimal_motion(action, *log_w, height, mass)
         track, hold = skeleton_track(arm, fit, 60.0, noise, rng)
         cases.append((f'{action} {log_w[0]:g}/{log_w[1]:g}, {noise * 100:g} cm, 60 Hz',
                       action, track, hold, fit, target, height, mass, sol))

@@ -46,7 +46,8 @@ def run(args):
     from ocr_nodes.core.ocp.cubic import CubicOCP
     from ocr_nodes.core.recognition.primitives import load_library, PrimitiveLibraryError
     from ocr_nodes.core.sim.demo_data import (PersonConfig, sample_stream, simulate_person,
-                                              TrackerConfig, write_stream_bag)
+                                              write_stream_bag)
+    from ocr_nodes.core.sim.tracker import TrackerConfig
     try:
         library = load_library(args.primitives)
     except PrimitiveLibraryError as exc:

@@ -3,8 +3,9 @@ Validate inverse optimal control on simulated data (thesis Tables 3.1 and 3.6, F
 
 1. Noise-free tables: for the 10 reach weight pairs of Table 3.1 and the 11 punch pairs of
    Table 3.6 the forward solver (CubicOCP, sec. 2.1.1) computes the optimal motion of the
-   default problem (``ocr sweep``'s start and target), which is sampled as a tracker would
-   (skeleton joints in a rotated, translated world frame, --rate Hz) and fitted through the
+   default problem (``ocr sweep``'s start and target; :mod:`ocr_nodes.core.sim.cubic_motion`),
+   which is sampled as a tracker would (:func:`ocr_nodes.core.sim.tracker.skeleton_track`:
+   skeleton joints in a rotated, translated world frame, --rate Hz) and fitted through the
    whole data path (body frame, IK, smoothing, torques, estimator) with each --methods
    estimator. Printed: actual and estimated log10 weights (and the thesis's estimates),
    the residual blocks of eqs. (3.3)-(3.6), clusters of truth and estimate on the shipped
@@ -28,6 +29,8 @@ import time
 
 import numpy as np
 from ocr_nodes.core.ioc.defaults import DEFAULT_METHOD, METHODS
+from ocr_nodes.core.sim.cubic_motion import MAP_SUBJECT, optimal_motion
+from ocr_nodes.core.sim.tracker import skeleton_track
 
 #: Table 3.1 (reach): actual log10 (w_p, w_v) and the thesis's estimates
 TABLE_3_1 = [((0.5, 2.0), (0.207, 1.996)), ((0.0, 1.0), (0.000, 0.926)),
@@ -43,9 +46,6 @@ TABLE_3_6 = [((1.0, 1.0), (0.936, -0.344)), ((2.0, 0.5), (1.546, 0.300)),
              ((5.0, 0.0), (4.576, 0.077)), ((5.0, 1.0), (4.436, 0.396)),
              ((6.0, 1.5), (5.016, 0.395))]
 TABLES = {'reach': TABLE_3_1, 'punch': TABLE_3_6}
-#: subjects of the shipped cluster maps / the thesis's punch simulations (sec. 2.3)
-MAP_SUBJECT = {'reach': (1.75, 70.0), 'punch': (1.65, 60.0)}
-JOINT_NAMES = ('r_shoulder', 'r_elbow', 'r_wrist', 'r_hand', 'l_shoulder', 'torso', 'neck')
 
 
 def add_arguments(parser):
@@ -72,79 +72,6 @@ def add_arguments(parser):
     parser.add_argument('--json', action='store_true', help='print all figures as JSON')
 
 
-# ----------------------------------------------------------------------------- data
-def solver_for(action, height, mass, cache={}):
-    """Forward solver and arm for an action and subject (cached per process)."""
-    key = (action, float(height), float(mass))
-    if key not in cache:
-        from ocr_nodes.core.ioc.fit import models
-        from ocr_nodes.core.ocp.cubic import CubicOCP
-        arm = models(action, height, mass)[0]
-        cache[key] = (arm, CubicOCP(arm, action))
-    return cache[key]
-
-
-def simulate(action, log_wp, log_wv, height, mass):
-    """
-    Forward-optimal motion of the default problem as a cubic.
-
-    Returns
-    -------
-    tuple
-        (ForwardSolution, CubicFit, target (3,) in the body frame, arm).
-
-    """
-    from ocr_nodes.core.ioc.cubic_fit import CubicFit
-    from ocr_nodes.core.model.arm2d import lift_to_3d
-    from ocr_nodes.core.ocp.costs import weights_from_log10
-    from ocr_nodes.core.ocp.cubic import cubic_coefficients
-    from ocr_nodes.core.ocp.sweep import default_problem
-    arm, ocp = solver_for(action, height, mass)
-    x0, target = (np.asarray(v, dtype=float) for v in default_problem(action))
-    sol = ocp.solve(x0, target, *weights_from_log10(log_wp, log_wv))
-    q0, v0, b2, b3, tf = cubic_coefficients(x0, sol.z, ocp.nq)
-    fit = CubicFit(q0=q0, qd0=v0 / tf, z=np.r_[b2, b3, tf], rms=np.zeros(ocp.nq))
-    target3 = lift_to_3d(target)
-    return sol, fit, target3, arm
-
-
-def skeleton_track(arm, fit, rate, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.4, 1.1),
-                   hold=0.3):
-    """
-    Tracker-like skeleton stream of a cubic motion.
-
-    Joints r_shoulder, r_elbow, r_wrist, r_hand (from the model's kinematics), l_shoulder,
-    torso, neck, rotated by ``yaw`` about the vertical and shifted, sampled at ``rate`` Hz
-    (plus the final instant), with Gaussian noise of ``noise`` m per coordinate.
-
-    Returns
-    -------
-    tuple
-        (SkeletonTrack, hold): the motion starts ``hold`` s into the track.
-
-    """
-    from ocr_nodes.core.files.bags import SkeletonTrack
-    from ocr_nodes.core.model.arm2d import lift_to_3d
-    tf = fit.tf
-    t = np.arange(0.0, tf + 1e-9, 1.0 / rate)
-    if t[-1] < tf - 1e-9:
-        t = np.r_[t, tf]
-    q = fit.evaluate(t)[0]
-    pts = [lift_to_3d(p) for p in (arm.elbow(q), arm.wrist(q), arm.fk(q))]
-    zero = np.zeros((len(t), 3))
-    joints = [zero, *pts, zero + [0.0, 0.36, 0.0], zero + [0.0, 0.18, -0.3],
-              zero + [0.0, 0.18, 0.08]]
-    c, s = math.cos(yaw), math.sin(yaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    world = np.stack(joints, axis=1) @ rot.T + np.asarray(shift)
-    if noise:
-        world = world + noise * rng.standard_normal(world.shape)
-    track = SkeletonTrack(times=t + hold, stamps=t + hold, joint_names=JOINT_NAMES,
-                          positions=world, confidences=np.full(world.shape[:2], np.nan),
-                          body_id='0', frame_id='world', topic='/skeleton')
-    return track, hold
-
-
 def _cluster(action, log_wp, log_wv):
     from ocr_nodes.core.ioc.fit import _lookup_cluster
     return _lookup_cluster(action, log_wp, log_wv)
@@ -157,7 +84,7 @@ def table_section(action, methods, rate):
     height, mass = MAP_SUBJECT[action]
     rows = []
     for (lwp, lwv), thesis in TABLES[action]:
-        sol, fit, target, arm = simulate(action, lwp, lwv, height, mass)
+        sol, fit, target, arm = optimal_motion(action, lwp, lwv, height, mass)
         row = {'actual': (lwp, lwv), 'thesis': thesis, 'solver_success': bool(sol.success),
                'cluster_actual': _cluster(action, lwp, lwv), 'methods': {}}
         if sol.success:
@@ -206,7 +133,7 @@ def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
     x0 = np.asarray(default_problem('reach')[0], dtype=float)
     out = []
     for lwp, lwv in pairs:
-        sol, fit, target, _ = simulate('reach', lwp, lwv, height, mass)
+        sol, fit, target, _ = optimal_motion('reach', lwp, lwv, height, mass)
         row = {'actual': (lwp, lwv)}
         x = np.concatenate([sol.q, sol.qd], axis=1)
         est = kkt.estimate(x, sol.u, sol.tf, target)
@@ -251,7 +178,7 @@ def noise_section(action, trials, noises, rates, subjects, method, seed):
     for (lwp, lwv), _ in TABLES[action]:
         truth_cluster = _cluster(action, lwp, lwv)
         for height, mass in subjects:
-            sol, fit, target, arm = simulate(action, lwp, lwv, height, mass)
+            sol, fit, target, arm = optimal_motion(action, lwp, lwv, height, mass)
             if not sol.success:
                 continue
             for noise in noises:

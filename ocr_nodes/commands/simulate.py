@@ -12,8 +12,10 @@ H = 1.75 m); punch from a guard posture (th1 = 100 deg, th2 = 140 deg) to (0.6, 
 With --json one JSON object is printed (trajectories per grid point, figures, cost terms,
 solver status, cluster, model parameters in the notation of Table A.1); with --bag the
 motion is written as a Skeleton3D stream (r_shoulder, r_elbow, r_wrist, r_hand,
-l_shoulder, neck, torso) sampled at --rate. The exit status is 1 when the solver did not
-converge (the result is then reported with success = false and no bag is written).
+l_shoulder, neck, torso of :func:`ocr_nodes.core.sim.tracker.body_points`, noise-free, in
+the unrotated body frame raised to shoulder height) sampled at --rate. The exit status is
+1 when the solver did not converge (the result is then reported with success = false and
+no bag is written).
 
 Example: ocr simulate reach --log-wp 3 --log-wv 2 --json
 """
@@ -103,44 +105,6 @@ def _problem(args):
     return height, mass, start, target, log_wp, log_wv
 
 
-def skeleton_joints(arm, q):
-    """
-    Body-frame joint positions of an arm trajectory (right shoulder at the origin).
-
-    Parameters
-    ----------
-    arm : Arm3D or Arm2D
-        Arm model (planar arm: its x-z plane is the right shoulder's sagittal plane).
-    q : numpy.ndarray
-        (T, nq) joint angles.
-
-    Returns
-    -------
-    dict
-        Joint name -> (T, 3) positions: r_shoulder, r_elbow, r_wrist, r_hand and the fixed
-        l_shoulder, neck and torso points of :mod:`ocr_nodes.core.sim.demo_data` (x forward,
-        y left, z up).
-
-    """
-    from ocr_nodes.core.model.arm2d import lift_to_3d
-    from ocr_nodes.core.sim.demo_data import (NECK_HEIGHT_FRACTION, SHOULDER_WIDTH_FRACTION,
-                                              TORSO_DEPTH_FRACTION)
-
-    n = q.shape[0]
-
-    height = float(arm.params.height)
-    width = SHOULDER_WIDTH_FRACTION * height
-
-    def fixed(p):
-        return np.tile(np.asarray(p, dtype=float), (n, 1))
-
-    return {'r_shoulder': np.zeros((n, 3)), 'r_elbow': lift_to_3d(arm.elbow(q)),
-            'r_wrist': lift_to_3d(arm.wrist(q)), 'r_hand': lift_to_3d(arm.fk(q)),
-            'l_shoulder': fixed([0.0, width, 0.0]),
-            'neck': fixed([0.0, 0.5 * width, NECK_HEIGHT_FRACTION * height]),
-            'torso': fixed([0.0, 0.5 * width, -TORSO_DEPTH_FRACTION * height])}
-
-
 def sample_motion(ocp, sol, rate_hz, hold_s):
     """
     Joint angles of a solution at a fixed rate, with rest before and after.
@@ -226,11 +190,14 @@ def run(args):
         'hand_velocity': sol.hand_velocity.tolist(),
     }
     if sol.success and args.bag:
-        times, q = sample_motion(ocp, sol, args.rate, args.hold)
-        joints = skeleton_joints(arm, q)
-        shoulder_height = 0.818 * height  # Winter (1990): shoulder at 0.818 H
-        joints = {name: p + np.array([0.0, 0.0, shoulder_height]) for name, p in joints.items()}
         from ocr_nodes.core.files.bags import write_skeleton_bag
+        from ocr_nodes.core.sim.tracker import (body_points, SHOULDER_HEIGHT_FRACTION,
+                                                world_transform)
+        times, q = sample_motion(ocp, sol, args.rate, args.hold)
+        # world frame: the body frame, unrotated, with the shoulder at its height above
+        # the floor
+        rot, offset = world_transform(0.0, (0.0, 0.0, SHOULDER_HEIGHT_FRACTION * height))
+        joints = {name: p @ rot.T + offset for name, p in body_points(arm, q).items()}
         try:
             write_skeleton_bag(args.bag, times, joints, frame_id='world', topic=args.topic,
                                storage=args.storage, labels=[args.action] * len(times))

@@ -11,10 +11,11 @@ tele-immersion rate, 7 fps, and 30 fps). The person's body (height, mass) differ
 recognizer's defaults, and each reach scatters the primitive's weights a little
 (log-normal), as a real person's preferences vary between repetitions (ch. 3).
 
-The tracker sees the right arm (shoulder, elbow, wrist, hand), the left shoulder, the neck
-and the torso in a world frame rotated about the vertical and translated from the body
-frame, with independent Gaussian noise per joint and axis; optionally some frames lose the
-hand and some carry an outlier. A ground-truth mode label is recorded with every frame.
+The tracker (:mod:`ocr_nodes.core.sim.tracker`, :class:`TrackerConfig`) sees the right arm
+(shoulder, elbow, wrist, hand), the left shoulder, the neck and the torso in a world frame
+rotated about the vertical and translated from the body frame, with independent Gaussian
+noise per joint and axis; optionally some frames lose the hand and some carry an outlier.
+A ground-truth mode label is recorded with every frame.
 """
 from dataclasses import dataclass
 import math
@@ -22,13 +23,12 @@ import math
 import numpy as np
 
 from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.sim.tracker import body_points, tracker_frames, TrackerConfig, world_transform
 
-JOINT_NAMES = ('r_shoulder', 'r_elbow', 'r_wrist', 'r_hand', 'l_shoulder', 'neck', 'torso')
-#: biacromial (shoulder) width as a fraction of body height
-SHOULDER_WIDTH_FRACTION = 0.22
-#: neck above, torso centre below the shoulder line, fractions of body height
-NECK_HEIGHT_FRACTION = 0.05
-TORSO_DEPTH_FRACTION = 0.19
+#: the parts of the tracker model that the demo streams use are importable from here too
+__all__ = ['DemoStream', 'PersonConfig', 'PersonMotion', 'TrackerConfig', 'body_points',
+           'mode_schedule', 'sample_motion', 'sample_stream', 'simulate_person',
+           'tracker_frames', 'world_transform', 'write_stream_bag']
 
 
 @dataclass(frozen=True)
@@ -63,40 +63,6 @@ class PersonConfig:
     weight_scatter_log10: float = 0.1
     initial_q: tuple = (0.0, 0.0, 0.5 * math.pi, 0.1)
     horizon_points: int = 101
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """
-    The simulated tracker.
-
-    Attributes
-    ----------
-    rate_hz : float
-        Frame rate.
-    noise_std_m : float
-        Per-joint, per-axis Gaussian noise (m).
-    hand_dropout_prob : float
-        Probability that a frame loses the hand and wrist.
-    outlier_prob : float
-        Probability that a frame's hand is displaced by ``outlier_offset_m`` in a random
-        direction.
-    outlier_offset_m : float
-        Size of an outlier displacement.
-    world_yaw_rad : float
-        Rotation of the body frame about the vertical in the world frame.
-    world_offset_m : tuple of float
-        Position of the right shoulder in the world frame.
-
-    """
-
-    rate_hz: float = 30.0
-    noise_std_m: float = 0.015
-    hand_dropout_prob: float = 0.01
-    outlier_prob: float = 0.003
-    outlier_offset_m: float = 0.4
-    world_yaw_rad: float = 0.6
-    world_offset_m: tuple = (1.6, -0.4, 1.45)
 
 
 @dataclass(frozen=True)
@@ -264,98 +230,6 @@ def sample_motion(motion, ocp, times):
         states[s] = np.asarray(ocp.state_at(motion.states[j][None, :],
                                             motion.plans[j][None, :], tau))[0]
     return states, motion.modes[index]
-
-
-def body_points(arm, states):
-    """
-    Tracked joints in the body frame (right shoulder origin, x forward, y left, z up).
-
-    Parameters
-    ----------
-    arm : Arm3D
-        The person's arm.
-    states : array_like, shape (T, 8)
-        Arm states.
-
-    Returns
-    -------
-    dict
-        Joint name -> (T, 3), for the joints of ``JOINT_NAMES``.
-
-    """
-    q = np.asarray(states, dtype=float)[:, :4]
-    n = q.shape[0]
-    height = float(arm.params.height)
-    width = SHOULDER_WIDTH_FRACTION * height
-
-    def fixed(p):
-        return np.tile(np.asarray(p, dtype=float), (n, 1))
-
-    return {'r_shoulder': np.zeros((n, 3)), 'r_elbow': arm.elbow(q), 'r_wrist': arm.wrist(q),
-            'r_hand': arm.fk(q), 'l_shoulder': fixed([0.0, width, 0.0]),
-            'neck': fixed([0.0, 0.5 * width, NECK_HEIGHT_FRACTION * height]),
-            'torso': fixed([0.0, 0.5 * width, -TORSO_DEPTH_FRACTION * height])}
-
-
-def world_transform(yaw_rad, offset_m):
-    """
-    Rotation and translation from the body frame to the world frame.
-
-    Parameters
-    ----------
-    yaw_rad : float
-        Rotation about the vertical.
-    offset_m : array_like, shape (3,)
-        World position of the body-frame origin.
-
-    Returns
-    -------
-    (numpy.ndarray, numpy.ndarray)
-        R (3, 3) and t (3,) with ``p_world = R p_body + t``.
-
-    """
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return rot, np.asarray(offset_m, dtype=float)
-
-
-def tracker_frames(points, tracker, rng):
-    """
-    Pass body-frame joints through the tracker: world frame, noise, dropouts, outliers.
-
-    Parameters
-    ----------
-    points : dict
-        Joint name -> (T, 3) body-frame positions (:func:`body_points`).
-    tracker : TrackerConfig
-        Noise and world-frame settings.
-    rng : numpy.random.Generator
-        Source of the noise.
-
-    Returns
-    -------
-    (dict, numpy.ndarray, numpy.ndarray)
-        World-frame joints (NaN rows where a joint is lost), and boolean masks (T,) of the
-        frames with a dropped hand and with an outlier hand.
-
-    """
-    rot, offset = world_transform(tracker.world_yaw_rad, tracker.world_offset_m)
-    n = next(iter(points.values())).shape[0]
-    dropped = rng.random(n) < float(tracker.hand_dropout_prob)
-    outlier = (rng.random(n) < float(tracker.outlier_prob)) & ~dropped
-    out = {}
-    for name in JOINT_NAMES:
-        body = np.asarray(points[name], dtype=float)
-        noisy = body + float(tracker.noise_std_m) * rng.standard_normal(body.shape)
-        if name == 'r_hand' and np.any(outlier):
-            direction = rng.standard_normal((int(outlier.sum()), 3))
-            direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-            noisy[outlier] += float(tracker.outlier_offset_m) * direction
-        world = noisy @ rot.T + offset
-        if name in ('r_hand', 'r_wrist'):
-            world[dropped] = np.nan
-        out[name] = world
-    return out, dropped, outlier
 
 
 @dataclass(frozen=True)
