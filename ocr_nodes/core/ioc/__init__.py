@@ -61,4 +61,11 @@ the position fit). A weight is flagged non-identifiable when its column is negli
 the hand ends exactly on the target, so grad h_p = 0), when it sits at a bound, when bound
 multipliers leave the system underdetermined, or when its log10 standard error exceeds
 ``SE_LOG10_MAX``.
+
+Modules: :mod:`~ocr_nodes.core.ioc.kkt` ('kkt'), :mod:`~ocr_nodes.core.ioc.cubic`
+('cubic', and the forward solvers it builds once), :mod:`~ocr_nodes.core.ioc.cubic_fit`
+(the projection of a segment onto the cubic family), :mod:`~ocr_nodes.core.ioc.ml` ('ml'),
+:mod:`~ocr_nodes.core.ioc.diagnostics` (the estimate and its diagnostics),
+:mod:`~ocr_nodes.core.ioc.defaults` (subject, method, grid size) and
+:mod:`~ocr_nodes.core.ioc.fit` (the data path from a skeleton track to an estimate).
 """
