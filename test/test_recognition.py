@@ -17,7 +17,8 @@ from ocr_nodes.core.recognition.primitives import (library_from_dict, library_to
                                                    switching_matrix)
 from ocr_nodes.core.recognition.recognizer import (RecognizerConfig, sample_postures_2d,
                                                    sample_postures_3d)
-from ocr_nodes.core.sim.demo_data import body_points, mode_schedule, world_transform
+from ocr_nodes.core.sim.demo_data import mode_schedule
+from ocr_nodes.core.sim.tracker import body_points, world_transform
 import pytest
 import yaml
 
@@ -442,8 +443,8 @@ def _simulated_clip(library, seconds, rate, seed, modes=(0, 2)):
     from dataclasses import replace as dc_replace
 
     from ocr_nodes.core.ocp.cubic import CubicOCP
-    from ocr_nodes.core.sim.demo_data import (PersonConfig, sample_stream, simulate_person,
-                                              TrackerConfig)
+    from ocr_nodes.core.sim.demo_data import PersonConfig, sample_stream, simulate_person
+    from ocr_nodes.core.sim.tracker import TrackerConfig
     person = PersonConfig(duration_s=seconds, dwell_s=(seconds / len(modes),) * 2,
                           weight_scatter_log10=0.0)
     arm = Arm3D(arm_params(person.height_m, person.mass_kg))

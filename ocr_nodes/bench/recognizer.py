@@ -44,8 +44,8 @@ def _library(n_modes):
 
 
 def _stream(library, ocp, arm, rate_hz, frames, rng):
-    from ocr_nodes.core.sim.demo_data import (PersonConfig, sample_stream, simulate_person,
-                                              TrackerConfig)
+    from ocr_nodes.core.sim.demo_data import PersonConfig, sample_stream, simulate_person
+    from ocr_nodes.core.sim.tracker import TrackerConfig
     duration = (frames + 1) / float(rate_hz)
     person = PersonConfig(height_m=arm.params.height, mass_kg=arm.params.mass,
                           duration_s=duration, control_rate_hz=max(rate_hz, 10.0),

@@ -549,7 +549,6 @@ def fit_track(track, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_
         samples, bad target.
 
     """
-    t_start = time.perf_counter()
     height = float(height or DEFAULT_HEIGHT_M)
     mass = float(mass or DEFAULT_MASS_KG)
     if not (height > 0.0 and mass > 0.0 and math.isfinite(height) and math.isfinite(mass)):

@@ -26,11 +26,6 @@ from ocr_nodes.core.model.anthropometrics import arm_params
 from ocr_nodes.core.sim.tracker import body_points, tracker_frames, TrackerConfig, world_transform
 
 #: the parts of the tracker model that the demo streams use are importable from here too
-__all__ = ['DemoStream', 'PersonConfig', 'PersonMotion', 'TrackerConfig', 'body_points',
-           'mode_schedule', 'sample_motion', 'sample_stream', 'simulate_person',
-           'tracker_frames', 'world_transform', 'write_stream_bag']
-
-
 @dataclass(frozen=True)
 class PersonConfig:
     """
