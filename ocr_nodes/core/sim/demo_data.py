@@ -21,11 +21,10 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
-
 from ocr_nodes.core.model.anthropometrics import arm_params
-from ocr_nodes.core.sim.tracker import body_points, tracker_frames, TrackerConfig, world_transform
+from ocr_nodes.core.sim.tracker import body_points, tracker_frames
 
-#: the parts of the tracker model that the demo streams use are importable from here too
+
 @dataclass(frozen=True)
 class PersonConfig:
     """
