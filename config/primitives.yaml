@@ -1,5 +1,5 @@
 # Default library of cost-function primitives for recognition (thesis ch. 4, Fig. 4.2):
-# four reaches to four targets in front of the body.  Read by ocr_nodes.core.primitives.
+# four reaches to four targets in front of the body.  Read by ocr_nodes.core.recognition.primitives.
 library:
   # free-form name of this library
   name: four_reaches

@@ -16,7 +16,7 @@ With --json one JSON object is printed (log10_wp, log10_wv, residuals, cluster, 
 success, identifiability, ...; --arrays adds the processed grid arrays t, q, qd, qdd, u).
 The exit status is 1 with the message on stderr when the input cannot be fitted.
 
-Example: ocr fit bags/reach_demo --action reach --target 0.35 -0.1 -0.25 --json
+Example: ocr fit bags/demo_reach_7hz --action reach --target 0.40 -0.20 0.20 --end 3.29 --json
 """
 import json
 import sys
