@@ -15,8 +15,11 @@ demo: setup
 test: setup
 	@$(PY) -m pytest -q test
 
+test-fast: setup
+	@$(PY) -m pytest -q test/unit
+
 lint: setup
-	@$(PY) -m pytest -q test/test_lint.py
+	@$(PY) -m pytest -q test/ros/test_lint.py
 
 bench: setup
 	@$(VENV)/bin/ocr bench all

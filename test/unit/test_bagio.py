@@ -5,7 +5,7 @@ import numpy as np
 from ocr_nodes.core.files import bags
 import pytest
 
-MSG_DIR = pathlib.Path(__file__).resolve().parents[1] / 'msg_defs' / 'msg'
+MSG_DIR = pathlib.Path(__file__).resolve().parents[2] / 'msg_defs' / 'msg'
 
 
 def _track(T=40, seed=0):

@@ -18,7 +18,7 @@ from ocr_nodes.core.files import bags
 import pytest
 
 pytestmark = pytest.mark.ros
-BAG = pathlib.Path(__file__).resolve().parents[1] / 'bags' / 'demo_reach_7hz'
+BAG = pathlib.Path(__file__).resolve().parents[2] / 'bags' / 'demo_reach_7hz'
 N_CLEAN = 24
 RECOGNIZER_ARGS = ['-p', 'particles:=40', '-p', 'seed:=5', '-p', 'input_reliable:=true',
                    '-p', 'input_queue_depth:=2000', '-p', 'diagnostics_period:=0.25',

@@ -118,7 +118,7 @@ def test_bad_thresholds_are_refused():
         SegmentationConfig(min_duration_s=-1.0)
 
 
-MOCAP = pathlib.Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'mocap' / 'smartbody'
+MOCAP = pathlib.Path(__file__).resolve().parents[3] / 'shared' / 'data' / 'mocap' / 'smartbody'
 
 
 @pytest.mark.skipif(not (MOCAP / 'segments.json').is_file(),

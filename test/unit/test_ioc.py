@@ -294,7 +294,7 @@ def test_the_fit_budget_does_not_pay_for_building_solvers(monkeypatch):
     from ocr_nodes.core.ioc import fit as fit_module
     from ocr_nodes.core.ocp import cubic as forward
     from ocr_nodes.core.recognition.primitives import default_library_path, load_library
-    bag = pathlib.Path(__file__).resolve().parents[1] / 'bags' / 'demo_reach_7hz'
+    bag = pathlib.Path(__file__).resolve().parents[2] / 'bags' / 'demo_reach_7hz'
     track = bags.read_skeleton_bag(bag)
     target = load_library(default_library_path()).primitives[0].target_array
     kwargs = {'start': 0.0, 'end': 3.29, 'height': 1.71, 'mass': 70.0}

@@ -202,7 +202,7 @@ def test_continuation_passes_never_increase_cost(tiny_run, tmp_path):
     ('punch', ((0, -1), (-1, 0))),
 ])
 def test_shipped_cluster_maps(action, different):
-    path = pathlib.Path(__file__).resolve().parents[1] / 'config' / f'cluster_map_{action}.json'
+    path = pathlib.Path(__file__).resolve().parents[2] / 'config' / f'cluster_map_{action}.json'
     cmap = json.loads(path.read_text())
     assert cmap['action'] == action
     labels = np.array(cmap['labels'])

@@ -261,7 +261,7 @@ def _recorded_chord_calls(library, n_particles=300, n_steps=12):
     from ocr_nodes.core.recognition.offline import track_observations
     from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     import pathlib
-    bag = pathlib.Path(__file__).resolve().parents[1] / 'bags' / 'demo_reach_30hz'
+    bag = pathlib.Path(__file__).resolve().parents[2] / 'bags' / 'demo_reach_30hz'
     obs = track_observations(read_skeleton_bag(str(bag)))
     config = RecognizerConfig(n_particles=n_particles, height_m=round(float(obs.height_m), 3))
     rec = Recognizer(library, config, np.random.default_rng(0))

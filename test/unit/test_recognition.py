@@ -544,7 +544,7 @@ def test_recognizer_robustness_and_determinism(library, recognizer_parts):
 
 
 # ---------------------------------------------------------------- command line
-SHIPPED_7HZ = str(__import__('pathlib').Path(__file__).resolve().parents[1] / 'bags'
+SHIPPED_7HZ = str(__import__('pathlib').Path(__file__).resolve().parents[2] / 'bags'
                   / 'demo_reach_7hz')
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 pytestmark = pytest.mark.ros
-BAG = pathlib.Path(__file__).resolve().parents[1] / 'bags' / 'demo_reach_7hz'
+BAG = pathlib.Path(__file__).resolve().parents[2] / 'bags' / 'demo_reach_7hz'
 PARTICLES, SEED, HEIGHT = 60, 11, 1.8
 
 

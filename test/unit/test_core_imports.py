@@ -3,7 +3,7 @@ import pathlib
 import subprocess
 import sys
 
-CORE = pathlib.Path(__file__).resolve().parents[1] / 'ocr_nodes' / 'core'
+CORE = pathlib.Path(__file__).resolve().parents[2] / 'ocr_nodes' / 'core'
 
 
 def test_importing_every_core_module_loads_no_ros():

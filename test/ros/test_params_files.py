@@ -4,7 +4,7 @@ import pathlib
 import pytest
 import yaml
 
-CONFIG = pathlib.Path(__file__).resolve().parents[1] / 'config'
+CONFIG = pathlib.Path(__file__).resolve().parents[2] / 'config'
 #: recognizer.yaml key -> RecognizerConfig field (0 in the file stands for the field's None)
 RECOGNIZER_CONFIG_KEYS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
                           'process_std_q': 'process_std_q', 'process_std_qd': 'process_std_qd',

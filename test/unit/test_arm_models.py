@@ -19,7 +19,7 @@ from ocr_nodes.core.model.pinocchio_reference import (build_model_2d, build_mode
 import pinocchio as pin
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 SUBJECTS = [(1.75, 70.0), (1.55, 52.0), (1.95, 98.0)]
 
