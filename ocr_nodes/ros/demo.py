@@ -154,7 +154,7 @@ def run(args):
             raise RuntimeError('nodes did not come up within 120 s')
         time.sleep(0.5)
         # the ingest node and the recognizer both read /skeleton: play when both are matched
-        # (with one, the other missed the first frames when its discovery was slower)
+        # (a reliable, volatile publisher keeps nothing for a reader matched later)
         procs.start('bag_player', [str(bag), '--rate', str(args.rate),
                                    '--wait-for-subscribers', '/skeleton=2'])
         t_play = time.monotonic()

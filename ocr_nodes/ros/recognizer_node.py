@@ -175,7 +175,7 @@ class RecognizerNode(Node):
         ``body_timeout`` counts the time this node ran: a run of this timer more than a
         period late means the process (or the machine) stalled, and frames that arrived
         meanwhile may still wait in the queue, so the stall is not held against the bodies
-        (before, a stall of over 5 s dropped and re-initialised every body on resume).
+        (a stall longer than the timeout must not drop and re-initialise every body).
         """
         now = time.monotonic()
         stalled = now - self.last_housekeeping - self.period

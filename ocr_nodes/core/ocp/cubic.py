@@ -300,8 +300,8 @@ class CubicOCP:
                 self.f_derivatives = derivatives
                 self._derivatives_call = buffered(derivatives)
                 self._objective_call = buffered(value)
-                # the path term too, now rather than in the first constrained solve (a
-                # timed loop, e.g. the inverse fit's budget, must not pay for a compile)
+                # the path term too, here and not in the first constrained solve (a timed
+                # loop, e.g. the inverse fit's budget, must not pay for a compile)
                 self.path._compiled_augmentation()
         qs = ca.SX.sym('q', nq)
         self._f_fk_jac = ca.Function('fk_jac', [qs], [self.arm.f_fk(qs),

@@ -315,8 +315,8 @@ class PathCheck:
 
     The interior-point states of the cubic (``CubicOCP.path``), the bounds relaxed to
     contain the start state (``CubicOCP.path_bounds_for``) and the largest violation, in
-    generated C: about a tenth of the numpy version's cost, which was as large as a
-    gradient of the problem per accepted plan.
+    generated C: about a tenth of the cost of :func:`path_violation_numpy`, whose cost is
+    that of a gradient of the problem per accepted plan.
 
     Parameters
     ----------
