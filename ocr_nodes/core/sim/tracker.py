@@ -202,7 +202,7 @@ def tracker_frames(points, tracker, rng):
 
 
 def skeleton_track(arm, fit, rate, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.4, 1.1),
-                   hold=0.3, torso_m=(0.36, 0.08, 0.3)):
+                   hold=0.3, torso_m=(0.36, 0.08, 0.3), rest_s=0.0):
     """
     Tracker-like skeleton stream of a cubic motion (the data of ``ocr report-ioc``).
 
@@ -227,6 +227,10 @@ def skeleton_track(arm, fit, rate, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.
     torso_m : tuple of float
         Shoulder width, neck height and torso depth of :func:`body_points`, m (the same for
         every subject).
+    rest_s : float
+        Still frames before and after the motion, s (the arm at its start and end posture:
+        a whole recording rather than the cut movement; the motion then starts
+        ``hold + rest_s`` s into the track).
 
     Returns
     -------
@@ -238,12 +242,21 @@ def skeleton_track(arm, fit, rate, noise=0.0, rng=None, yaw=0.9, shift=(1.2, -0.
     t = np.arange(0.0, tf + 1e-9, 1.0 / rate)
     if t[-1] < tf - 1e-9:
         t = np.r_[t, tf]
-    points = body_points(arm, fit.evaluate(t)[0], torso_m=torso_m)
+    q = fit.evaluate(t)[0]
+    first = hold
+    if rest_s > 0.0:
+        n_rest = int(round(rest_s * rate))
+        q = np.concatenate([np.repeat(q[:1], n_rest, axis=0), q,
+                            np.repeat(q[-1:], n_rest, axis=0)])
+        t = n_rest / rate + np.r_[np.arange(-n_rest, 0) / rate, t,
+                                  t[-1] + np.arange(1, n_rest + 1) / rate]
+        hold = first + n_rest / rate
+    points = body_points(arm, q, torso_m=torso_m)
     rot, offset = world_transform(yaw, shift)
     world = np.stack([points[name] for name in TRACK_JOINT_NAMES], axis=1) @ rot.T + offset
     if noise:
         world = gaussian_noise(world, noise, rng)
-    track = SkeletonTrack(times=t + hold, stamps=t + hold, joint_names=TRACK_JOINT_NAMES,
+    track = SkeletonTrack(times=t + first, stamps=t + first, joint_names=TRACK_JOINT_NAMES,
                           positions=world, confidences=np.full(world.shape[:2], np.nan),
                           body_id='0', frame_id='world', topic='/skeleton')
     return track, hold

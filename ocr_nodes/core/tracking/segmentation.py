@@ -20,7 +20,8 @@ tracker, at 7 to 120 frames a second), and on the smoothed speed v(t):
 * movements shorter than ``min_duration_s`` or displacing the hand by less than
   ``min_amplitude_m`` are dropped;
 * a movement that ends farther from the rest position (the hand where the window's first
-  movement starts) than it started is ``outward``, else a ``return``.
+  movement starts) than it started is ``outward``, else a ``return``; for a punch, one that
+  ends farther from the shoulder (a strike; else a retraction).
 """
 from dataclasses import dataclass
 
@@ -54,6 +55,11 @@ class SegmentationConfig:
         A movement that flows into the next one without stopping ends at the turning
         point: the hand has come back by this distance from the farthest point of its path
         from the start (m).
+    noise_factor : float
+        The low threshold is at least this many times the speed of the quietest tenth of
+        the frames (a resting hand seen through the tracker's noise).
+    extension_tol_m : float
+        A punch ends at the first frame within this distance of its farthest reach (m).
 
     """
 
@@ -64,6 +70,7 @@ class SegmentationConfig:
     min_amplitude_m: float = 0.05
     turn_back_m: float = 0.03
     noise_factor: float = 2.5
+    extension_tol_m: float = 0.005
 
     def __post_init__(self):
         """Validate the thresholds."""
@@ -205,7 +212,8 @@ def find_movements(t, hand, action='reach', config=SegmentationConfig(), shoulde
     config : SegmentationConfig
         Thresholds.
     shoulder_distance : array_like, optional
-        (T,) distance of the hand from the shoulder (default: the norm of ``hand``).
+        (T,) distance of the hand from the shoulder (default: the norm of ``hand``), for the
+        full extension of a punch.
 
     Returns
     -------
@@ -225,8 +233,12 @@ def find_movements(t, hand, action='reach', config=SegmentationConfig(), shoulde
     idx = np.flatnonzero(good)
     v = v_good
     p = p_good
-    dist = (np.linalg.norm(p, axis=1) if shoulder_distance is None
+    # the reach of a punch on the measured positions: a spline smooths the kink where the
+    # arm stops straight; the tolerance grows with the tracker's noise (what the spline took)
+    dist = (np.linalg.norm(hand[good], axis=1) if shoulder_distance is None
             else np.asarray(shoulder_distance, dtype=float)[good])
+    ext_tol = config.extension_tol_m + 2.0 * float(
+        np.sqrt(np.mean(np.sum((hand[good] - p) ** 2, axis=1))))
     high = max(config.peak_fraction * float(np.max(v)), config.min_peak_speed_mps)
     # the speed of a resting hand through the tracker's noise: the quietest frames
     floor = config.noise_factor * float(np.percentile(v, 10))
@@ -245,8 +257,12 @@ def find_movements(t, hand, action='reach', config=SegmentationConfig(), shoulde
                 break
             pk = top
         if action == 'punch' and np.max(dist[pk:end + 1]) > dist[start]:
-            # a strike (away from the shoulder) ends at full extension
-            end, ended_by = pk + int(np.argmax(dist[pk:end + 1])), 'extension'
+            # a strike (away from the shoulder) ends at full extension: the first frame
+            # within extension_tol_m of the farthest reach (an arm held straight, or the
+            # spline's overshoot of a sudden stop, must not move the end later)
+            reach = dist[pk:end + 1]
+            end = pk + int(np.flatnonzero(reach >= np.max(reach) - ext_tol)[0])
+            ended_by = 'extension'
         last_end = end
         duration = t[idx[end]] - t[idx[start]]
         amplitude = float(np.linalg.norm(p[end] - p[start]))
@@ -258,7 +274,10 @@ def find_movements(t, hand, action='reach', config=SegmentationConfig(), shoulde
     rest = p[movements[0][0]]
     out = []
     for start, end, pk, amplitude, ended_by in movements:
-        outward = np.linalg.norm(p[end] - rest) > np.linalg.norm(p[start] - rest)
+        if action == 'punch':   # a strike goes away from the shoulder, a retraction back
+            outward = dist[end] > dist[start]
+        else:
+            outward = np.linalg.norm(p[end] - rest) > np.linalg.norm(p[start] - rest)
         out.append(Movement(
             start_index=int(idx[start]), end_index=int(idx[end]), peak_index=int(idx[pk]),
             start_s=float(t[idx[start]]), end_s=float(t[idx[end]]),
