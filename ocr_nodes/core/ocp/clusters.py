@@ -12,6 +12,7 @@ log10 coordinates), or None when no map is shipped or the nearest cell failed.
 """
 from dataclasses import dataclass
 import functools
+import hashlib
 import json
 import os
 
@@ -176,9 +177,15 @@ def trajectory_features(record, start_hand, target, n_samples=25, duration_weigh
     return np.concatenate([sampled.ravel(), [duration_weight * tf]])
 
 
+@functools.lru_cache(maxsize=16)
+def _arm(action, height, mass):
+    """Return the arm of a subject, built once (its numpy kinematics are what is used)."""
+    return arm_for(action, height, mass)
+
+
 def start_hand_position(action, height, mass, start):
     """Hand position of the start state for a subject (3D arm for reach, planar for punch)."""
-    arm = arm_for(action, height, mass)
+    arm = _arm(action, float(height), float(mass))
     return arm.fk(np.asarray(start[:arm.nq], dtype=float))
 
 
@@ -424,3 +431,185 @@ def plot_cluster_map(cmap, path, records=None):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------ the map of a fit
+#: a map applies to a fit whose start hand, target (m) and height (m) are this close to its
+#: own (its subjects' range of heights, widened by this)
+MAP_TOLERANCE_M = 0.03
+#: and whose mass lies within its subjects' range widened by this, kg
+MAP_MASS_TOLERANCE_KG = 10.0
+#: the weight grid of a map built for a fit (log10 w_p, log10 w_v: start, stop, step)
+BUILT_MAP_GRID = {'reach': ((0.0, 4.0, 0.5), (0.0, 3.0, 0.5)),
+                  'punch': ((0.0, 6.0, 0.5), (-1.0, 6.0, 0.5))}
+
+
+def _load_map_file(path):
+    with open(path) as handle:
+        return json.load(handle)
+
+
+def map_applies(cmap, action, height, mass, start, target):
+    """
+    Whether a cluster map was built for a fit's subject, start and target.
+
+    The clusters of the thesis's maps (Figs. 2.6, 2.14) are shapes of the optimal motion
+    from one start to one target: they tell nothing about a motion elsewhere.
+
+    Parameters
+    ----------
+    cmap : dict
+        The map (the JSON of :func:`cluster_map`).
+    action : str
+        'reach' or 'punch'.
+    height, mass : float
+        The fit's subject.
+    start : array_like
+        The fit's start state (q0, qd0) (2 nq,).
+    target : array_like
+        The fit's target (3 for the 3D arm, (x, z) for the planar arm), m.
+
+    Returns
+    -------
+    tuple
+        (bool, reason when it does not apply).
+
+    """
+    subjects = cmap.get('subjects') or [cmap.get('subject', {})]
+    heights = [float(s['height_m']) for s in subjects]
+    masses = [float(s['mass_kg']) for s in subjects]
+    if not min(heights) - MAP_TOLERANCE_M <= height <= max(heights) + MAP_TOLERANCE_M:
+        return False, (f'the map is for subjects of {min(heights):.2f}-{max(heights):.2f} m, '
+                       f'this one is {height:.2f} m')
+    if not min(masses) - MAP_MASS_TOLERANCE_KG <= mass <= max(masses) + MAP_MASS_TOLERANCE_KG:
+        return False, f'the map is for {min(masses):g}-{max(masses):g} kg, this is {mass:g}'
+    target = np.asarray(target, dtype=float)
+    map_target = np.asarray(cmap['target'], dtype=float)
+    if map_target.shape != target.shape or np.linalg.norm(map_target - target) > \
+            MAP_TOLERANCE_M:
+        return False, f'the map is for the target {np.round(map_target, 3).tolist()} m'
+    here = start_hand_position(action, height, mass, start)
+    there = start_hand_position(action, height, mass, cmap['start'])
+    if np.linalg.norm(here - there) > MAP_TOLERANCE_M:
+        return False, 'the map is for another start posture'
+    return True, ''
+
+
+def _map_problem(start, target):
+    """Return the problem of a built map: the start at rest to 0.01 rad, target to 1 cm."""
+    start = np.asarray(start, dtype=float)
+    nq = start.size // 2
+    return (tuple(np.r_[np.round(start[:nq], 2), np.zeros(nq)].tolist()),
+            tuple(np.round(np.asarray(target, dtype=float), 2).tolist()))
+
+
+def built_map_path(action, height, mass, start, target):
+    """Return the cache file of the map built for a subject, start and target."""
+    from ocr_nodes.core.codegen import cache_dir
+    start, target = _map_problem(start, target)
+    key = json.dumps([action, round(float(height), 2), round(float(mass), 1), start, target])
+    name = f'cluster_map_{action}_{hashlib.sha1(key.encode()).hexdigest()[:12]}.json'
+    return os.path.join(cache_dir(), 'cluster_maps', name)
+
+
+def build_cluster_map(action, height, mass, start, target, k=None):
+    """
+    Sweep the weight grid for one subject, start and target; cluster; cache the map.
+
+    Parameters
+    ----------
+    action : str
+        'reach' or 'punch'.
+    height, mass : float
+        Subject.
+    start : array_like
+        Start state (its velocities are set to zero: the maps start at rest), rounded to
+        0.01 rad.
+    target : array_like
+        Target, rounded to 1 cm.
+    k : int, optional
+        Clusters (default: the shipped map's, else the thesis's variance criterion).
+
+    Returns
+    -------
+    dict
+        The map, also written to :func:`built_map_path`.
+
+    """
+    from ocr_nodes.core.ocp.sweep import grid_axis, run_sweep, SweepSpec
+    start, target = _map_problem(start, target)
+    path = built_map_path(action, height, mass, start, target)
+    if os.path.isfile(path):
+        return _load_map_file(path)
+    wp_axis, wv_axis = BUILT_MAP_GRID[action]
+    spec = SweepSpec(action=action, log_wp=grid_axis(*wp_axis), log_wv=grid_axis(*wv_axis),
+                     subjects=((round(float(height), 2), round(float(mass), 1)),),
+                     start=start, target=target)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    if k is None:
+        shipped = next((p for p in map_paths(action) if os.path.isfile(p)), None)
+        k = int(_load_map_file(shipped)['k']) if shipped else None
+    run = run_sweep(spec, path[:-5] + '.jsonl', jobs=1, progress=None)
+    cmap = cluster_map(spec, cluster_sweep(run, spec, k=k))
+    write_cluster_map(path, cmap)
+    return cmap
+
+
+def cluster_of_fit(action, log_wp, log_wv, height, mass, start, target, build=False):
+    """
+    Return the cluster of a fitted weight pair on a map built for its problem.
+
+    The shipped map when it applies (:func:`map_applies`), else one built before for this
+    subject, start and target (:func:`build_cluster_map`), else, with ``build``, one built
+    now (a coarse sweep: seconds); an estimate outside the map's grid has no cluster.
+
+    Parameters
+    ----------
+    action : str
+        'reach' or 'punch'.
+    log_wp, log_wv : float
+        The estimate.
+    height, mass : float
+        Subject.
+    start : array_like
+        Start state of the fitted motion.
+    target : array_like
+        Target of the fit.
+    build : bool
+        Build (and cache) a map when none applies.
+
+    Returns
+    -------
+    tuple
+        (label or None, note saying which map, or why there is none).
+
+    """
+    candidates = [p for p in map_paths(action) if os.path.isfile(p)]
+    candidates.append(built_map_path(action, height, mass, start, target))
+    reason = 'no cluster map is shipped for this action'
+    for path in candidates:
+        if not os.path.isfile(path):
+            continue
+        cmap = _load_map_file(path)
+        ok, why = map_applies(cmap, action, height, mass, start, target)
+        if ok:
+            return _on_map(cmap, path, log_wp, log_wv)
+        reason = 'no cluster map for this fit: ' + why
+    if build:
+        cmap = build_cluster_map(action, height, mass, start, target)
+        return _on_map(cmap, built_map_path(action, height, mass, start, target), log_wp,
+                       log_wv)
+    return None, reason
+
+
+def _on_map(cmap, path, log_wp, log_wv):
+    """Label of an estimate on a map, or None off its grid."""
+    grid_wp, grid_wv = np.asarray(cmap['log_wp'], float), np.asarray(cmap['log_wv'], float)
+    half = [0.5 * float(np.min(np.diff(g))) if g.size > 1 else 0.0 for g in (grid_wp, grid_wv)]
+    if not (grid_wp[0] - half[0] <= log_wp <= grid_wp[-1] + half[0]
+            and grid_wv[0] - half[1] <= log_wv <= grid_wv[-1] + half[1]):
+        return None, (f'the estimate lies off the map ({os.path.basename(path)}: log10 w_p '
+                      f'{grid_wp[0]:g}-{grid_wp[-1]:g}, log10 w_v {grid_wv[0]:g}-'
+                      f'{grid_wv[-1]:g})')
+    label = lookup_cluster(cmap['action'], log_wp, log_wv, path=path)
+    return label, f'cluster map {os.path.basename(path)}'
