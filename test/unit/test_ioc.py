@@ -7,14 +7,14 @@ sec. 2.1.1; TrapezoidalOCP: the full transcription (2.3)-(2.4)), sampled as a tr
 """
 import dataclasses
 import json
-import pathlib
 
 import numpy as np
 from ocr_nodes.core.files.bags import SkeletonTrack, write_skeleton_bag
 from ocr_nodes.core.ioc.cubic_fit import CubicFit
 from ocr_nodes.core.ioc.diagnostics import diagnostics, nnls_small
-from ocr_nodes.core.ioc.fit import fit_angles, fit_track, FitError, models
+from ocr_nodes.core.ioc.fit import fit_angles, FitError, models
 from ocr_nodes.core.ioc.kkt import KKTIOC
+from ocr_nodes.core.ioc.track import fit_all_movements, fit_track
 from ocr_nodes.core.model.anthropometrics import arm_params
 from ocr_nodes.core.model.pinocchio_reference import build_model_2d, build_model_3d
 from ocr_nodes.core.ocp.cubic import cubic_coefficients, CubicOCP
@@ -66,7 +66,7 @@ def test_fit_torques_match_pinocchio_rnea(action, reach, punch):
     track, hold = track_of(arm, fit)
     res = fit_track(track, action, target if action == 'reach' else [target[0], 0, target[1]],
                     *(REACH_SUBJECT if action == 'reach' else PUNCH_SUBJECT),
-                    start=hold, end=hold + fit.tf, method='cubic')
+                    movement='window', start=hold, end=hold + fit.tf, method='cubic')
     model = build_model_3d(params) if action == 'reach' else build_model_2d(params)
     data = model.createData()
     u_pin = np.array([pin.rnea(model, data, q, qd, qdd)
@@ -134,8 +134,8 @@ def test_cubic_method_recovers_reach_weights_through_the_tracker_path(log_w, rea
     arm, ocp, _ = reach
     _, fit, target = forward_cubic(ocp, 'reach', *log_w)
     track, hold = track_of(arm, fit, rate=30.0)
-    res = fit_track(track, 'reach', target, *REACH_SUBJECT, start=hold, end=hold + fit.tf,
-                    method='cubic')
+    res = fit_track(track, 'reach', target, *REACH_SUBJECT, movement='window', start=hold,
+                    end=hold + fit.tf, method='cubic')
     assert res.success
     assert abs(res.log10_wp - log_w[0]) < 2e-3
     assert abs(res.log10_wv - log_w[1]) < 2e-3
@@ -148,7 +148,7 @@ def test_cubic_method_recovers_punch_weights(log_w, punch):
     _, fit, target = forward_cubic(ocp, 'punch', *log_w)
     track, hold = track_of(arm, fit, rate=60.0)
     res = fit_track(track, 'punch', [target[0], 0.0, target[1]], *PUNCH_SUBJECT,
-                    start=hold, end=hold + fit.tf, method='cubic')
+                    movement='window', start=hold, end=hold + fit.tf, method='cubic')
     assert abs(res.log10_wp - log_w[0]) < 2e-3
     assert abs(res.log10_wv - log_w[1]) < 2e-3
     # the forward solver's final-velocity bound is active: without its multiplier the
@@ -160,12 +160,14 @@ def test_ml_method_noise_free_equals_truth_and_noisy_recovers_wp(reach):
     arm, ocp, _ = reach
     _, fit, target = forward_cubic(ocp, 'reach', 3.0, 2.0)
     track, hold = track_of(arm, fit, rate=60.0)
-    res = fit_track(track, 'reach', target, *REACH_SUBJECT, start=hold, end=hold + fit.tf)
+    res = fit_track(track, 'reach', target, *REACH_SUBJECT, movement='window', start=hold,
+                    end=hold + fit.tf)
     assert res.method == 'ml'
     assert abs(res.log10_wp - 3.0) < 2e-3 and abs(res.log10_wv - 2.0) < 2e-3
     rng = np.random.default_rng(11)
     track, hold = track_of(arm, fit, rate=60.0, noise=0.01, rng=rng)
-    noisy = fit_track(track, 'reach', target, *REACH_SUBJECT, start=hold, end=hold + fit.tf)
+    noisy = fit_track(track, 'reach', target, *REACH_SUBJECT, movement='window', start=hold,
+                      end=hold + fit.tf)
     assert noisy.success
     assert abs(noisy.log10_wp - 3.0) < 0.6          # spread at 1 cm noise: see report-ioc
 
@@ -181,7 +183,7 @@ def test_ml_punch_refits_on_the_branch_the_forward_model_predicts(punch):
     assert np.all(sol.z[2:4] < 0.0)
     track, hold = track_of(arm, fit, rate=60.0)
     target3 = [target[0], 0.0, target[1]]
-    common = {'start': hold, 'end': hold + fit.tf, 'method': 'ml'}
+    common = {'start': hold, 'end': hold + fit.tf, 'method': 'ml', 'movement': 'window'}
     local = fit_track(track, 'punch', target3, *PUNCH_SUBJECT, **common,
                       ml_options={'global_check': False})
     assert abs(local.log10_wp - 4.0) > 0.5            # the wrong branch
@@ -214,12 +216,22 @@ def test_bad_inputs_raise_fit_error(reach):
         fit_track(track, 'wave', target)
     with pytest.raises(FitError, match='unknown method'):
         fit_track(track, 'reach', target, method='magic')
-    with pytest.raises(FitError, match='empty'):
+    with pytest.raises(FitError, match='outside the bag'):
         fit_track(track, 'reach', target, start=100.0, end=101.0)
+    with pytest.raises(FitError, match='outside the bag'):
+        fit_track(track, 'reach', target, start=-5.0)
+    with pytest.raises(FitError, match='outside the bag'):
+        fit_track(track, 'reach', target, start=0.0, end=track.times[-1] + 1.0)
     with pytest.raises(FitError, match='too few frames'):
-        fit_track(track, 'reach', target, start=hold, end=hold + 0.1)
-    with pytest.raises(FitError, match='bad segment'):
+        fit_track(track, 'reach', target, movement='window', start=hold, end=hold + 0.1)
+    with pytest.raises(FitError, match='bad window'):
         fit_track(track, 'reach', target, start=2.0, end=1.0)
+    with pytest.raises(FitError, match='beyond the reach'):
+        fit_track(track, 'reach', [3.0, 0.0, 0.0])
+    with pytest.raises(FitError, match='no movement'):
+        still = SkeletonTrack(**{**track.__dict__,
+                                 'positions': np.repeat(track.positions[:1], len(track), 0)})
+        fit_track(still, 'reach', target)
     nan_track = SkeletonTrack(**{**track.__dict__, 'positions': track.positions.copy()})
     nan_track.positions[3:12, 1] = np.nan                   # elbow lost in 9 of ~21 frames
     with pytest.raises(FitError, match='NaN'):
@@ -235,7 +247,8 @@ def test_bad_inputs_raise_fit_error(reach):
     # a few missing frames are dropped, not fatal
     few = SkeletonTrack(**{**track.__dict__, 'positions': track.positions.copy()})
     few.positions[4, 1] = np.nan
-    res = fit_track(few, 'reach', target, start=hold, end=hold + fit.tf, method='cubic')
+    res = fit_track(few, 'reach', target, movement='window', start=hold, end=hold + fit.tf,
+                    method='cubic')
     assert res.frames == len(track) - 1 and res.extra['dropped_frames'] == 1
 
 
@@ -248,12 +261,14 @@ def test_ocr_fit_command_on_a_bag(tmp_path, reach, capsys):
     joints = {n: track.positions[:, j] for j, n in enumerate(track.joint_names)}
     bag = str(tmp_path / 'reach_bag')
     write_skeleton_bag(bag, track.times, joints)
-    # bag times count from the first message; the whole bag is the segment
+    # bag times count from the first message; the whole bag is the window
     argv = ['fit', bag, '--action', 'reach', '--target', *map(str, target), '--json',
-            '--method', 'cubic']
+            '--height', str(REACH_SUBJECT[0]), '--mass', str(REACH_SUBJECT[1])]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
-    assert abs(out['log10_wp'] - 2.0) < 2e-3 and abs(out['log10_wv'] - 1.5) < 2e-3
+    assert abs(out['log10_wp'] - 2.0) < 0.05 and abs(out['log10_wv'] - 1.5) < 0.05
+    assert out['segment']['kind'] == 'outward' and len(out['movements']) == 1
+    assert out['ml']['converged'] and not any(out['ml']['at_bound'])
     assert set(out['residuals']) == {'state', 'costate', 'control', 'terminal'}
     assert out['success'] and out['fit_ms'] > 0.0
     assert main(['fit', str(tmp_path / 'missing'), '--action', 'reach', '--target', '0', '0',
@@ -261,14 +276,21 @@ def test_ocr_fit_command_on_a_bag(tmp_path, reach, capsys):
     assert 'ocr fit:' in capsys.readouterr().err
 
 
-def test_arm_params_defaults_used_for_missing_subject(reach):
+def test_the_subject_comes_from_the_tracked_arm_unless_given(reach):
     arm, ocp, _ = reach
     _, fit, target = forward_cubic(ocp, 'reach', 2.0, 1.5)
     track, hold = track_of(arm, fit, rate=30.0)
-    res = fit_track(track, 'reach', target, height=None, mass=0, start=hold,
+    res = fit_track(track, 'reach', target, height=None, mass=0, movement='window', start=hold,
                     end=hold + fit.tf, method='cubic')
     assert arm.params == arm_params(*REACH_SUBJECT)
+    assert res.subject['source'] == 'track'
+    assert res.subject['height_m'] == pytest.approx(REACH_SUBJECT[0], abs=0.005)
+    assert res.subject['mass_kg'] == arm_params(*REACH_SUBJECT).mass and not res.warnings
     assert abs(res.log10_wp - 2.0) < 2e-3
+    tall = fit_track(track, 'reach', target, height=1.95, movement='window', start=hold,
+                     end=hold + fit.tf, method='cubic')
+    assert tall.subject['source'] == 'given' and len(tall.warnings) == 2
+    assert 'upper arm' in tall.warnings[0] and 'warning:' in tall.message
 
 
 def test_ioc_benchmark_runs_and_reports_its_figures(capsys):
@@ -277,38 +299,175 @@ def test_ioc_benchmark_runs_and_reports_its_figures(capsys):
 
     from ocr_nodes.bench.ioc import run_benchmark
     out = run_benchmark(Namespace(quick=True, seed=0, json=False))
-    assert 'goal: a single M = 101 fit' in capsys.readouterr().out
+    assert 'goal: a warm fit <= 100 ms' in capsys.readouterr().out
     assert out['fit_ms'] and all(ms > 0.0 for row in out['fit_ms'].values()
                                  for ms in row.values())
     assert out['least_squares_ms']
 
 
-def test_the_fit_budget_does_not_pay_for_building_solvers(monkeypatch):
-    # the 'ml' refinement has a wall-clock budget (1 s); it once built (compiled) its
-    # 21-point solver inside it, and with an empty compile cache the demo's fit stopped
-    # after 21 of its 60 forward solves with other weights. Solvers that take 1.2 s to
-    # build must not change the fit.
-    import time as _time
+def test_concurrent_fits_are_those_of_one_fit_alone(reach):
+    # the estimator node serves requests from several threads; the fits share solvers
+    # (CasADi functions and their work memory) and must answer as each would alone
+    import threading
+    arm, ocp, _ = reach
+    _, fit, target = forward_cubic(ocp, 'reach', 3.0, 1.5)
+    track, _ = track_of(arm, fit, rate=30.0, noise=0.01, rng=np.random.default_rng(4))
+    alone = fit_track(track, 'reach', target, *REACH_SUBJECT, movement='window')
+    out = [None] * 6
 
-    from ocr_nodes.core.files import bags
-    from ocr_nodes.core.ioc import fit as fit_module
-    from ocr_nodes.core.ocp import cubic as forward
-    from ocr_nodes.core.recognition.primitives import default_library_path, load_library
-    bag = pathlib.Path(__file__).resolve().parents[2] / 'bags' / 'demo_reach_7hz'
-    track = bags.read_skeleton_bag(bag)
-    target = load_library(default_library_path()).primitives[0].target_array
-    kwargs = {'start': 0.0, 'end': 3.29, 'height': 1.71, 'mass': 70.0}
-    fit_module._models.cache_clear()
-    reference = fit_track(track, 'reach', target, **kwargs)
+    def work(k):
+        out[k] = fit_track(track, 'reach', target, *REACH_SUBJECT, movement='window')
 
-    class SlowToBuild(forward.CubicOCP):
-        def __init__(self, *args, **kw):
-            _time.sleep(1.2)
-            super().__init__(*args, **kw)
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(len(out))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert all((r.log10_wp, r.log10_wv) == (alone.log10_wp, alone.log10_wv) for r in out)
+    assert all(r.extra['ml']['solves'] == alone.extra['ml']['solves'] for r in out)
 
-    monkeypatch.setattr(forward, 'CubicOCP', SlowToBuild)
-    fit_module._models.cache_clear()
-    slow = fit_track(track, 'reach', target, **kwargs)
-    fit_module._models.cache_clear()
-    assert (slow.log10_wp, slow.log10_wv) == pytest.approx(
-        (reference.log10_wp, reference.log10_wv), abs=1e-9)
+
+def _simulated_bag(tmp_path, log_w, target, capsys, extra=()):
+    from ocr_nodes.cli import main
+    bag = tmp_path / f'reach_{log_w[0]}_{log_w[1]}'
+    assert main(['simulate', 'reach', '--log-wp', str(log_w[0]), '--log-wv', str(log_w[1]),
+                 '--target', *map(str, target), '--bag', str(bag), *extra]) == 0
+    capsys.readouterr()
+    return bag
+
+
+@pytest.mark.parametrize('log_w', [(3.0, 1.0), (2.0, 2.5), (3.5, 0.0), (3.5, 2.5)])
+def test_a_whole_simulated_bag_is_fitted_on_its_detected_movement(log_w, tmp_path, capsys):
+    # ocr simulate --bag: 0.5 s of rest, the reach, 0.5 s of rest; `ocr fit` on the whole
+    # bag once took t_f as the length of the bag and gave other clusters. The shipped map's
+    # problem (start, target, subject), so that the truth's cluster is known
+    from ocr_nodes.cli import main
+    from ocr_nodes.core.ocp.clusters import lookup_cluster
+    target = default_problem('reach')[1]
+    bag = _simulated_bag(tmp_path, log_w, target, capsys)
+    assert main(['fit', str(bag), '--action', 'reach', '--target', *map(str, target),
+                 '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert abs(out['log10_wp'] - log_w[0]) < 0.05 and abs(out['log10_wv'] - log_w[1]) < 0.05
+    assert out['success'] and out['ml']['converged']
+    assert out['segment']['start_s'] == pytest.approx(0.5, abs=1 / 30 + 1e-6)
+    assert out['subject']['source'] == 'track' and not out['warnings']
+    assert out['cluster'] == lookup_cluster('reach', *log_w)
+    assert out['cluster_map'].startswith('cluster map')
+
+
+def test_a_cluster_only_on_a_map_of_the_fits_problem(tmp_path, capsys, monkeypatch):
+    # the shipped map was built for one subject, start and target: a fit elsewhere gets no
+    # cluster, unless a map is built for its problem (cached)
+    from ocr_nodes.cli import main
+    monkeypatch.setenv('OCR_CACHE_DIR', str(tmp_path / 'cache'))
+    target = (0.45, -0.15, -0.25)
+    bag = _simulated_bag(tmp_path, (3.0, 1.0), target, capsys)
+    argv = ['fit', str(bag), '--action', 'reach', '--target', *map(str, target), '--json']
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['cluster'] is None and 'the map is for the target' in out['cluster_map']
+    assert main(argv + ['--build-map']) == 0
+    built = json.loads(capsys.readouterr().out)
+    assert built['cluster'] is not None and built['cluster_map'].startswith('cluster map')
+    assert list((tmp_path / 'cache' / 'cluster_maps').glob('*.json'))
+
+
+def test_every_movement_of_a_window_and_the_chosen_one(tmp_path, capsys):
+    from ocr_nodes.core.files.bags import read_skeleton_bag
+    target = (0.45, -0.15, -0.25)
+    bag = _simulated_bag(tmp_path, (3.0, 1.0), target, capsys)
+    track = read_skeleton_bag(bag)
+    # the reach, then the same frames played backwards: a return to rest
+    joints = {n: np.concatenate([track.positions[:, j], track.positions[::-1, j]])
+              for j, n in enumerate(track.joint_names)}
+    times = np.arange(2 * len(track)) / 30.0
+    both = tmp_path / 'reach_and_return'
+    write_skeleton_bag(str(both), times, joints)
+    track = read_skeleton_bag(both)
+    results = fit_all_movements(track, 'reach', target)
+    assert [r.segment['kind'] for r in results] == ['outward', 'return']
+    assert results[0].success and abs(results[0].log10_wp - 3.0) < 0.05
+    chosen = fit_track(track, 'reach', target)               # ends nearest the target
+    assert chosen.segment == results[0].segment
+    second = fit_track(track, 'reach', target, movement=1)
+    assert second.segment == results[1].segment
+    with pytest.raises(FitError, match='2 found'):
+        fit_track(track, 'reach', target, movement=2)
+
+
+def test_a_hand_ending_on_its_target_fails_honestly(reach, tmp_path, capsys):
+    # the hand ends exactly on the target: w_p has no finite best value (any larger w_p
+    # fits as well); the fit must say so and `ocr fit` exit 1, not report success
+    from ocr_nodes.cli import main
+    arm, ocp, _ = reach
+    sol, fit, _ = forward_cubic(ocp, 'reach', 3.0, 2.0)
+    track, hold = track_of(arm, fit, rate=30.0)
+    res = fit_track(track, 'reach', sol.hand[-1], *REACH_SUBJECT, movement='window')
+    assert not res.success and 'bound' in res.message
+    joints = {n: track.positions[:, j] for j, n in enumerate(track.joint_names)}
+    bag = str(tmp_path / 'on_target')
+    write_skeleton_bag(bag, track.times - track.times[0], joints)
+    code = main(['fit', bag, '--action', 'reach', '--target', *map(str, sol.hand[-1]),
+                 '--movement', 'window', '--json'])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 1 and not out['success'] and any(out['ml']['at_bound'])
+
+
+def _rotated_track(arm, fit, arm_yaw_deg=0.0, torso_turn_deg=0.0, rate=60.0, rest_s=0.4):
+    """
+    Return a track of a motion with the arm turned about the shoulder and a turning torso.
+
+    The arm moves in a plane turned by ``arm_yaw_deg`` about the shoulder's vertical; the
+    torso turns by ``torso_turn_deg`` during the motion; ``rest_s`` of stillness around it.
+    """
+    from ocr_nodes.core.sim.tracker import body_points
+    t = np.arange(0.0, fit.tf + 1e-9, 1.0 / rate)
+    t = np.r_[t, fit.tf] if t[-1] < fit.tf - 1e-9 else t       # the final posture too
+    n_rest = int(rest_s * rate)
+    q = fit.evaluate(t)[0]
+    q = np.concatenate([np.repeat(q[:1], n_rest, 0), q, np.repeat(q[-1:], n_rest, 0)])
+    pts = body_points(arm, q)
+    turn = np.radians(torso_turn_deg) * np.clip((np.arange(len(q)) - n_rest) / len(t), 0, 1)
+    out = {}
+    for name, p in pts.items():
+        yaw = turn + (np.radians(arm_yaw_deg) if name in ('r_elbow', 'r_wrist', 'r_hand')
+                      else 0.0)
+        c, s = np.cos(yaw), np.sin(yaw)
+        out[name] = np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1],
+                              p[:, 2]], axis=1) + [1.0, 0.5, 1.3]
+    names = tuple(out)
+    times = np.r_[np.arange(n_rest) / rate, rest_s + t, rest_s + fit.tf
+                  + np.arange(1, n_rest + 1) / rate]
+    track = SkeletonTrack(times=times, stamps=times, joint_names=names,
+                          positions=np.stack([out[k] for k in names], axis=1),
+                          confidences=np.full((len(q), len(names)), np.nan), body_id='0',
+                          frame_id='world', topic='/skeleton')
+    return track
+
+
+def test_a_punch_is_fitted_in_its_own_plane(punch):
+    # a jab 40 degrees to the left of straight ahead: the planar arm in the punch's vertical
+    # plane, the target projected into it, nothing dropped
+    arm, ocp, _ = punch
+    _, fit, target = forward_cubic(ocp, 'punch', 3.0, 0.5)
+    yaw = np.radians(40.0)
+    track = _rotated_track(arm, fit, arm_yaw_deg=40.0)
+    target3 = [target[0] * np.cos(yaw), target[0] * np.sin(yaw), target[1]]
+    res = fit_track(track, 'punch', target3, *PUNCH_SUBJECT)
+    assert res.segment['punch_plane_deg'] == pytest.approx(40.0, abs=1.0)
+    assert abs(res.log10_wp - 3.0) < 0.1 and abs(res.log10_wv - 0.5) < 0.1
+    assert not res.warnings
+    straight = fit_track(track, 'punch', [target[0], 0.0, target[1]], *PUNCH_SUBJECT)
+    assert any('beside the plane of the punch' in w for w in straight.warnings)
+
+
+def test_a_turning_torso_is_flagged(reach):
+    arm, ocp, _ = reach
+    _, fit, target = forward_cubic(ocp, 'reach', 3.0, 2.0)
+    still = fit_track(_rotated_track(arm, fit), 'reach', target, *REACH_SUBJECT)
+    assert not any('torso' in w for w in still.warnings)
+    turning = fit_track(_rotated_track(arm, fit, torso_turn_deg=30.0), 'reach', target,
+                        *REACH_SUBJECT)
+    assert any('turns 30 degrees' in w for w in turning.warnings)
+    assert turning.segment['torso_turn_deg'] == pytest.approx(30.0, abs=2.0)

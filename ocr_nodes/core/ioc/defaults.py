@@ -14,5 +14,9 @@ DEFAULT_METHOD = 'ml'
 #: grid size M of eq. (3.1) on which torques, the energy of eq. (2.3) and the KKT
 #: conditions (3.8)-(3.10) are evaluated (101 in the thesis, as in the forward solver)
 N_POINTS = 101
+#: subject height of a track's fit when none is given: 0 = the height whose arm is as long
+#: as the tracked one (the recognizer's rule, :mod:`ocr_nodes.core.tracking.subject`)
+FIT_HEIGHT_M = 0.0
 
-__all__ = ['DEFAULT_HEIGHT_M', 'DEFAULT_MASS_KG', 'DEFAULT_METHOD', 'METHODS', 'N_POINTS']
+__all__ = ['DEFAULT_HEIGHT_M', 'DEFAULT_MASS_KG', 'DEFAULT_METHOD', 'FIT_HEIGHT_M', 'METHODS',
+           'N_POINTS']

@@ -124,7 +124,7 @@ def nnls_small(g, r):
     return best
 
 
-def ml_diagnostics(jacobian, residual, psi, at_bound):
+def ml_diagnostics(jacobian, residual, psi, at_bound, relative_residual=math.nan):
     """
     Compute standard errors and identifiability of maximum-likelihood log-weights.
 
@@ -139,6 +139,8 @@ def ml_diagnostics(jacobian, residual, psi, at_bound):
         (2,) weights.
     at_bound : tuple of str
         'lower', 'upper' or '' per weight.
+    relative_residual : float
+        Misfit relative to the motion (:meth:`MLRefinement.still_misfit`).
 
     Returns
     -------
@@ -170,7 +172,8 @@ def ml_diagnostics(jacobian, residual, psi, at_bound):
         'singular_values': tuple(float(v) for v in sv), 'condition_number': cond,
         'se_log10': tuple(float(v) for v in se), 'identifiable': ident,
         'at_bound': tuple(bool(b) for b in at_bound),
-        'stationarity_rms': math.sqrt(rss / max(m, 1)), 'relative_residual': 0.0,
+        'stationarity_rms': math.sqrt(rss / max(m, 1)),
+        'relative_residual': float(relative_residual),
     }
 
 

@@ -1,15 +1,9 @@
 """
-Fit the cost weights of one recorded action: track -> segment -> IK -> smoothing -> estimate.
+Fit the cost weights of one movement's joint angles: smoothing -> estimate -> verdict.
 
-The data path of thesis sec. 3.2 for a skeleton stream:
+The estimation steps of thesis sec. 3.2, after :mod:`ocr_nodes.core.ioc.track` has cut a
+movement from a track and computed its joint angles:
 
-1. segment: frames whose bag time lies in [start, end] (both 0 = the whole track); the
-   segment bounds give t_f (t_f = end - start when they are given, else first to last
-   frame); the time axis is the header stamps when they are usable, else the bag times;
-2. body frame at the shoulder (x forward, y left, z up;
-   :mod:`ocr_nodes.core.tracking.bodyframe`);
-3. joint angles by closed-form inverse kinematics (:mod:`ocr_nodes.core.tracking.ik`): the
-   3D arm of appendix A for reaching, the planar arm of appendix B for punching (eq. (3.12));
 4. smoothing and differentiation (:mod:`ocr_nodes.core.tracking.smoothing`) evaluated on the
    M-point grid of eq. (3.1), torques by inverse dynamics (eq. (A.17) / (B.3));
 5. estimation (:mod:`ocr_nodes.core.ioc`): ``method='cubic'`` projects the segment onto
@@ -19,14 +13,20 @@ The data path of thesis sec. 3.2 for a skeleton stream:
    ``method='kkt'`` solves the thesis's discrete KKT conditions (3.8)-(3.10) on the
    smoothed grid data. Every method reports the residual blocks of eqs. (3.3)-(3.6) of the
    smoothed grid data at the estimate (so the methods are comparable);
-6. the estimate is placed on the shipped cluster map (``lookup_cluster``).
+6. the verdict (:func:`judge`): a weight at a bound, an unconverged refinement or a large
+   relative residual make the fit a failure, with the reasons;
+7. the estimate is placed on a cluster map built for its subject, start and target
+   (:func:`ocr_nodes.core.ocp.clusters.cluster_of_fit`), when there is one.
 
-Models and estimators are built once per (action, H, m, M) and cached.
+Models and estimators are built once per (action, H, m, M) and cached; fits that share
+them run one at a time (threads of the estimator node), so concurrent requests get the
+answers they would get alone.
 """
 import dataclasses
 from dataclasses import dataclass, field
 import functools
 import math
+import threading
 import time
 
 import numpy as np
@@ -38,8 +38,7 @@ from ocr_nodes.core.ioc.defaults import (DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFA
 from ocr_nodes.core.ioc.kkt import KKTIOC
 from ocr_nodes.core.ioc.ml import MLRefinement
 from ocr_nodes.core.model.arms import arm_for
-from ocr_nodes.core.tracking.bodyframe import arm_points
-from ocr_nodes.core.tracking.ik import arm_angles
+from ocr_nodes.core.ocp.clusters import cluster_of_fit
 from ocr_nodes.core.tracking.smoothing import smooth
 
 
@@ -48,6 +47,9 @@ ACTIONS = ('reach', 'punch')
 MIN_FRAMES = 6
 #: largest share of frames that may miss an arm joint (they are dropped)
 MAX_MISSING = 0.2
+#: largest relative residual of a fit that counts as an explanation of the motion (the
+#: misfit over the motion's own scale, see :attr:`IOCEstimate.relative_residual`)
+MAX_RELATIVE_RESIDUAL = 0.25
 
 
 class FitError(ValueError):
@@ -71,7 +73,8 @@ class FitResult:
     wp_identifiable, wv_identifiable : bool
         Identifiability flags (:func:`ocr_nodes.core.ioc.diagnostics.diagnostics`).
     cluster : int or None
-        Cluster of the estimate on the shipped map (None without a map).
+        Cluster of the estimate on a map built for its subject, start and target (None
+        without one: ``extra['cluster_map']`` says why).
     tf : float
         Duration t_f of the segment, s.
     frames : int
@@ -93,6 +96,16 @@ class FitResult:
     extra : dict
         Diagnostics: singular values, se_log10, at_bound, relative residual, smoothing
         parameters, observed frames (t_obs, q_obs), the cubic fit (q_cubic on the grid).
+    segment : dict
+        The movement fitted (:func:`ocr_nodes.core.ioc.track.fit_track`): 'start_s',
+        'end_s' (s from the bag start), 'tf', 'frames', 'kind', 'ended_by',
+        'torso_turn_deg', 'punch_plane_deg'; empty for a fit of given joint angles.
+    movements : tuple of dict
+        Every movement found in the window (``Movement.to_dict``).
+    subject : dict
+        The subject model (``TrackedSubject.to_dict``).
+    warnings : tuple of str
+        What the fit assumed that the data do not quite show (subject, torso, plane).
 
     """
 
@@ -118,6 +131,10 @@ class FitResult:
     w_p: float = 0.0
     w_v: float = 0.0
     extra: dict = field(default_factory=dict)
+    segment: dict = field(default_factory=dict)
+    movements: tuple = ()
+    subject: dict = field(default_factory=dict)
+    warnings: tuple = ()
 
     def to_dict(self, arrays=False):
         """
@@ -148,12 +165,24 @@ class FitResult:
             'wv_identifiable': bool(self.wv_identifiable),
             'cluster': None if self.cluster is None else int(self.cluster),
             'tf': num(self.tf), 'frames': int(self.frames), 'fit_ms': num(self.fit_ms),
+            'segment': {k: (num(v) if isinstance(v, float) else v)
+                        for k, v in self.segment.items()},
+            'movements': list(self.movements), 'subject': dict(self.subject),
+            'warnings': list(self.warnings),
         }
+        if 'ml' in self.extra:
+            ml = self.extra['ml']
+            out['ml'] = {'converged': bool(ml.get('converged')), 'solves': ml.get('solves'),
+                         'iterations': ml.get('iterations'), 'restarts': ml.get('restarts'),
+                         'at_bound': list(ml.get('at_bound', ())),
+                         'misfit_rms_m': num(ml.get('misfit_rms', math.nan)),
+                         'misfit_floor_m': num(ml.get('misfit_floor', math.nan)),
+                         'globally_optimal': ml.get('globally_optimal')}
         ex = self.extra
         for key in ('singular_values', 'se_log10', 'at_bound'):
             if key in ex:
                 out[key] = [num(v) if not isinstance(v, bool) else v for v in ex[key]]
-        for key in ('relative_residual', 'cubic_rms', 'body_frame_source'):
+        for key in ('relative_residual', 'cubic_rms', 'body_frame_source', 'cluster_map'):
             if key in ex:
                 out[key] = ex[key] if isinstance(ex[key], str) else (
                     [num(v) for v in ex[key]] if np.ndim(ex[key]) else num(ex[key]))
@@ -163,10 +192,16 @@ class FitResult:
         return out
 
 
+#: building models (CasADi code generation and compilation) happens one at a time
+_BUILD_LOCK = threading.Lock()
+
+
 @functools.lru_cache(maxsize=16)
 def _models(action, height, mass, n_points):
     arm = arm_for(action, height, mass)
-    return arm, CubicIOC(arm, action, n_points), KKTIOC(arm, action, n_points)
+    # the estimators and their forward solvers keep work memory: one fit at a time uses them
+    return arm, CubicIOC(arm, action, n_points), KKTIOC(arm, action, n_points), \
+        threading.Lock()
 
 
 def models(action, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_KG, n_points=N_POINTS):
@@ -188,130 +223,15 @@ def models(action, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_KG, n_points=N_POI
         (arm, CubicIOC, KKTIOC).
 
     """
+    return _model_entry(action, height, mass, n_points)[:3]
+
+
+def _model_entry(action, height, mass, n_points):
+    """Return the cached (arm, CubicIOC, KKTIOC, lock) of a subject, built once."""
     if action not in ACTIONS:
         raise FitError(f'unknown action {action!r}; expected one of {list(ACTIONS)}')
-    return _models(action, float(height), float(mass), int(n_points))
-
-
-def _lookup_cluster(action, log_wp, log_wv):
-    try:
-        from ocr_nodes.core.ocp.clusters import lookup_cluster
-    except ImportError:
-        return None
-    try:
-        return lookup_cluster(action, log_wp, log_wv)
-    except (OSError, ValueError, KeyError):
-        return None
-
-
-def _time_axis(track, sel):
-    """
-    Frame times: header stamps (measurement time) unless they agree with the bag times.
-
-    Absolute stamps as float seconds (~1.7e9 s) resolve only ~0.2 us; where they agree
-    with the (relative, nanosecond) bag times up to 10 us, the bag times are used.
-    """
-    times = np.asarray(track.times, dtype=float)[sel]
-    stamps = np.asarray(getattr(track, 'stamps', times), dtype=float)
-    stamps = stamps[sel] if stamps.shape == np.asarray(track.times).shape else times
-    if (stamps.size == times.size and np.all(np.isfinite(stamps))
-            and np.all(np.diff(stamps) > 0.0) and np.any(stamps != 0.0)):
-        rel = (stamps - stamps[0]) - (times - times[0])
-        if np.max(np.abs(rel)) > 1e-5:
-            return stamps, stamps - times
-    return times, np.zeros_like(times)
-
-
-def segment_angles(track, action, start=0.0, end=0.0, side='r', up=(0.0, 0.0, 1.0),
-                   max_missing=MAX_MISSING):
-    """
-    Segment a track and compute the joint angles of its frames (steps 1-3).
-
-    Parameters
-    ----------
-    track : SkeletonTrack
-        Track read by :func:`ocr_nodes.core.files.bags.read_skeleton_bag`.
-    action : {'reach', 'punch'}
-        3D arm (reach) or planar arm (punch).
-    start, end : float
-        Segment bounds in seconds from the bag start; both 0 = the whole track, end 0 =
-        to the end.
-    side : {'r', 'l'}
-        Arm.
-    up : array_like
-        Vertical of the tracker frame.
-    max_missing : float
-        Largest share of frames allowed to miss an arm joint (those frames are dropped).
-
-    Returns
-    -------
-    t : numpy.ndarray
-        (T,) frame times from the segment start, s.
-    q : numpy.ndarray
-        (T, nq) joint angles.
-    tf : float
-        Segment duration, s.
-    info : dict
-        'body_frame_source', 'dropped' (frames without an arm joint), 'points'.
-
-    Raises
-    ------
-    FitError
-        Unknown action, empty segment, too few frames, non-finite samples.
-
-    """
-    if action not in ACTIONS:
-        raise FitError(f'unknown action {action!r}; expected one of {list(ACTIONS)}')
-    start = float(start or 0.0)
-    end = float(end or 0.0)
-    if not (math.isfinite(start) and math.isfinite(end)) or (end and end <= start):
-        raise FitError(f'bad segment [{start}, {end}] s')
-    times = np.asarray(track.times, dtype=float)
-    sel = times >= start
-    if end:
-        sel &= times <= end
-    idx = np.flatnonzero(sel)
-    if idx.size == 0:
-        raise FitError(f'segment [{start}, {end or "end"}] s is empty '
-                       f'(track covers {times[0] if times.size else 0:.3f}-'
-                       f'{times[-1] if times.size else 0:.3f} s, {times.size} frames)')
-    try:
-        points, frame = arm_points(track, side=side, up=up)
-    except (ValueError, KeyError) as exc:
-        raise FitError(f'cannot compute the body frame: {exc}') from None
-    seg = {k: v[idx] for k, v in points.items()}
-    if np.any(np.isinf(np.asarray(track.positions, dtype=float)[idx])):
-        raise FitError('infinite joint positions in the segment')
-    hand = np.where(np.all(np.isfinite(seg['hand']), axis=1)[:, None], seg['hand'],
-                    seg['wrist'])
-    arm_pts = np.stack([seg['shoulder'], seg['elbow'], hand], axis=1)     # (T, 3, 3)
-    good = np.all(np.isfinite(arm_pts), axis=(1, 2))
-    n_bad = int(np.count_nonzero(~good))
-    if n_bad > max_missing * idx.size:
-        raise FitError(f'{n_bad} of {idx.size} frames miss the {side}_shoulder, '
-                       f'{side}_elbow or {side}_hand/{side}_wrist (NaN); at most '
-                       f'{max_missing:.0%} may')
-    if np.count_nonzero(good) < MIN_FRAMES:
-        raise FitError(f'too few frames: {int(np.count_nonzero(good))} usable in the '
-                       f'segment, need at least {MIN_FRAMES}')
-    t_axis, offset = _time_axis(track, idx)
-    t0 = t_axis[0] - (times[idx[0]] - start) if start else t_axis[0]
-    if end:
-        tf = end - (start if start else times[idx[0]])
-    else:
-        tf = t_axis[-1] - t0
-    keep = idx[good]
-    t = t_axis[good] - t0
-    if not np.all(np.diff(t) > 0.0):
-        raise FitError('frame times are not strictly increasing')
-    if not tf > 0.0:
-        raise FitError(f'segment duration {tf} s is not positive')
-    pts = {k: v[keep] for k, v in points.items()}
-    q = arm_angles(pts, action)
-    if not np.all(np.isfinite(q)):
-        raise FitError('inverse kinematics failed (coincident joints?)')
-    return t, q, float(tf), {'body_frame_source': frame.source, 'dropped': n_bad,
-                             'points': pts}
+    with _BUILD_LOCK:
+        return _models(action, float(height), float(mass), int(n_points))
 
 
 def direction_observations(t, q, action, points=None, arm=None):
@@ -362,7 +282,7 @@ def direction_observations(t, q, action, points=None, arm=None):
 
 def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_KG,
                method=DEFAULT_METHOD, n_points=N_POINTS, smoothing='gcv', noise_std=None,
-               points=None, ml_options=None):
+               points=None, ml_options=None, build_map=False):
     """
     Estimate the weights from the frames of a segment (steps 4-6).
 
@@ -397,6 +317,10 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
         bounds, on either side, so its forward problem has competing local optima: Table 3.6's
         (10^4, 10^3) is fitted on the wrong branch without the check) and off for the reach
         (one optimum over Table 3.1; the check's multi-start solve would cost ~20 ms).
+    build_map : bool
+        When no cluster map applies to the fit's subject, start and target, build one (a
+        coarse weight sweep, cached: seconds the first time;
+        :func:`ocr_nodes.core.ocp.clusters.cluster_of_fit`).
 
     Returns
     -------
@@ -408,7 +332,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
     t_start = time.perf_counter()
     if method not in METHODS:
         raise FitError(f'unknown method {method!r}; expected one of {list(METHODS)}')
-    arm, cubic, kkt = models(action, height, mass, n_points)
+    arm, cubic, kkt, lock = _model_entry(action, height, mass, n_points)
     t = np.asarray(t, dtype=float)
     q = np.asarray(q, dtype=float)
     if q.ndim != 2 or q.shape[1] != arm.nq or q.shape[0] != t.shape[0]:
@@ -422,7 +346,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
         raise FitError(f'target must be 3 finite numbers (body frame, m), got {target}')
     if not (math.isfinite(tf) and tf > 0.0):
         raise FitError(f'segment duration must be positive, got {tf}')
-    with single_thread():
+    with lock, single_thread():
         try:
             spline = smooth(t, q, lam=smoothing, noise_std=noise_std)
         except ValueError as exc:
@@ -460,10 +384,13 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
                     est = _failed(est, 'ml: no forward solution converged')
                 else:
                     diag = ml_diagnostics(info['jacobian'], info['residual'], psi,
-                                          info['at_bound'])
+                                          info['at_bound'], info['relative_residual'])
                     if info.get('globally_optimal') is False:
                         diag['identifiable'] = (False, False)
                     est = make_estimate(psi, {}, diag, 'ml', 0.0)
+                    est = dataclasses.replace(est, message=est.message + (
+                        f"; {info['solves']} forward solves, "
+                        + ('converged' if info['converged'] else 'not converged')))
                     if info.get('globally_optimal') is False:
                         est = dataclasses.replace(est, message=est.message + (
                             '; the fitted motion is only a local optimum of the forward '
@@ -479,96 +406,95 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
     extra.update({'singular_values': est.singular_values, 'se_log10': est.se_log10,
                   'at_bound': est.at_bound, 'relative_residual': est.relative_residual,
                   't_obs': t, 'q_obs': q})
-    cluster = _lookup_cluster(action, est.log10_wp, est.log10_wv)
+    success, reasons = judge(est, extra.get('ml'))
+    message = '; '.join([est.message] + [r for r in reasons if r != est.message])
+    if 'q0' in extra:
+        start = np.r_[extra['q0'], extra['qd0']]
+    else:
+        start = np.r_[qg[0], qdg[0]]
+    cluster, extra['cluster_map'] = cluster_of_fit(action, est.log10_wp, est.log10_wv,
+                                                   height, mass, start, target,
+                                                   build=build_map)
     fit_ms = (time.perf_counter() - t_start) * 1e3
     return FitResult(
         log10_wp=est.log10_wp, log10_wv=est.log10_wv, residuals=res,
         condition_number=est.condition_number, wp_identifiable=est.wp_identifiable,
         wv_identifiable=est.wv_identifiable, cluster=cluster, tf=float(tf),
-        frames=int(t.shape[0]), fit_ms=fit_ms, success=est.success, message=est.message,
+        frames=int(t.shape[0]), fit_ms=fit_ms, success=success, message=message,
         t=grid, q=qg, qd=qdg, qdd=qddg, u=ug, method=method, action=action,
         w_p=est.w_p, w_v=est.w_v, extra=extra)
+
+
+def judge(est, ml_info=None):
+    """
+    Whether an estimate explains the motion, and the reasons when it does not.
+
+    A fit fails when the estimator found no solution, a weight sits at a bound of its
+    search (the motion does not determine it there: e.g. w_p at its upper bound when the
+    hand ends on the target, where any larger w_p fits as well), the maximum-likelihood
+    refinement stopped before converging, or the relative residual exceeds
+    ``MAX_RELATIVE_RESIDUAL``.
+
+    Parameters
+    ----------
+    est : IOCEstimate
+        The estimate.
+    ml_info : dict, optional
+        The refinement's report (:meth:`MLRefinement.solve`) for the 'ml' method.
+
+    Returns
+    -------
+    tuple
+        (success bool, list of str reasons).
+
+    """
+    reasons = [] if est.success else [est.message]
+    if ml_info is not None:
+        for name, side in zip(('w_p', 'w_v'), ml_info.get('at_bound', ('', ''))):
+            if side:
+                reasons.append(f'{name} at its {side} bound: the motion does not determine it')
+        if not ml_info.get('failed') and not ml_info.get('converged'):
+            reasons.append(f"ml did not converge ({ml_info.get('iterations')} iterations, "
+                           f"{ml_info.get('solves')} forward solves)")
+    else:
+        for name, at in zip(('w_p', 'w_v'), est.at_bound):
+            if at:
+                reasons.append(f'{name} at its bound 0: the motion does not determine it')
+    rel = float(est.relative_residual)
+    if not rel <= MAX_RELATIVE_RESIDUAL:
+        reasons.append(f'relative residual {rel:.2f} above {MAX_RELATIVE_RESIDUAL}: the '
+                       f'model does not explain the motion')
+    return not reasons, reasons
+
+
+def failed_result(action, method, message, **fields):
+    """
+    Return a FitResult that reports a fit that could not be made (NaN weights).
+
+    Parameters
+    ----------
+    action, method : str
+        What was asked for.
+    message : str
+        Why it failed.
+    **fields
+        Other FitResult fields to set (e.g. ``segment``, ``movements``, ``subject``).
+
+    Returns
+    -------
+    FitResult
+
+    """
+    nan, empty = math.nan, np.zeros((0, 0))
+    base = {'log10_wp': nan, 'log10_wv': nan, 'residuals': {}, 'condition_number': nan,
+            'wp_identifiable': False, 'wv_identifiable': False, 'cluster': None, 'tf': nan,
+            'frames': 0, 'fit_ms': 0.0, 'success': False, 'message': message,
+            't': np.zeros(0), 'q': empty, 'qd': empty, 'qdd': empty, 'u': empty,
+            'method': method, 'action': action, 'w_p': nan, 'w_v': nan}
+    base.update(fields)
+    return FitResult(**base)
 
 
 def _failed(est, message):
     """Copy of an estimate marked failed (the ML refinement found no solution)."""
     return dataclasses.replace(est, success=False, message=message)
-
-
-def fit_track(track, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_KG,
-              start=0.0, end=0.0, method=DEFAULT_METHOD, side='r', up=(0.0, 0.0, 1.0),
-              n_points=N_POINTS, smoothing='gcv', noise_std=None, max_missing=MAX_MISSING,
-              ml_options=None):
-    """
-    Estimate the cost weights of one segmented action in a skeleton track (thesis ch. 3).
-
-    Parameters
-    ----------
-    track : SkeletonTrack
-        From :func:`ocr_nodes.core.files.bags.read_skeleton_bag` (joints r_shoulder, r_elbow,
-        r_hand or r_wrist; l_shoulder/neck/torso for the heading).
-    action : {'reach', 'punch'}
-        Reach (3D arm, eq. (3.11)) or punch (planar arm, eq. (3.12)).
-    target : array_like
-        Target hand position in the body frame (x forward, y left, z up, origin at the
-        shoulder), m.
-    height, mass : float
-        Subject body height (m) and mass (kg); None/0 = the default subject
-        (``DEFAULT_HEIGHT_M``, ``DEFAULT_MASS_KG`` of :mod:`ocr_nodes.core.ioc.defaults`).
-    start, end : float
-        Segment in seconds from the bag start (both 0 = whole track).
-    method : {'ml', 'cubic', 'kkt'}
-        Estimator (:mod:`ocr_nodes.core.ioc`): 'ml' (default; the forward-optimal
-        trajectory that best fits the tracked arm), 'cubic' (linear stationarity of the
-        best-fitting cubic; exact on the forward solver's data, fastest) or 'kkt' (the
-        thesis's sec. 3.1).
-    side : {'r', 'l'}
-        Arm.
-    up : array_like
-        Tracker vertical.
-    n_points : int
-        Grid size M of eq. (3.1).
-    smoothing : {'gcv', 'noise'} or float
-        Smoothing parameter rule.
-    noise_std : float, optional
-        Joint-angle noise (rad) for ``smoothing='noise'``.
-    max_missing : float
-        Largest share of frames allowed to miss an arm joint.
-    ml_options : dict, optional
-        Options of the 'ml' refinement (:class:`ocr_nodes.core.ioc.ml.MLRefinement`).
-
-    Returns
-    -------
-    FitResult
-        Estimate, residuals, identifiability, cluster, timings and processed arrays.
-
-    Raises
-    ------
-    FitError
-        Bad input: unknown action or method, empty segment, too few frames, NaN/inf
-        samples, bad target.
-
-    """
-    height = float(height or DEFAULT_HEIGHT_M)
-    mass = float(mass or DEFAULT_MASS_KG)
-    if not (height > 0.0 and mass > 0.0 and math.isfinite(height) and math.isfinite(mass)):
-        raise FitError(f'height and mass must be positive, got {height}, {mass}')
-    if method not in METHODS:
-        raise FitError(f'unknown method {method!r}; expected one of {list(METHODS)}')
-    models(action, height, mass, n_points)      # validate + build before timing
-    t_start = time.perf_counter()
-    with single_thread():
-        t, q, tf, info = segment_angles(track, action, start, end, side=side, up=up,
-                                        max_missing=max_missing)
-    result = fit_angles(t, q, tf, action, target, height=height, mass=mass, method=method,
-                        n_points=n_points, smoothing=smoothing, noise_std=noise_std,
-                        points=info['points'], ml_options=ml_options)
-    extra = dict(result.extra)
-    extra['body_frame_source'] = info['body_frame_source']
-    extra['dropped_frames'] = info['dropped']
-    fit_ms = (time.perf_counter() - t_start) * 1e3
-    msg = result.message
-    if info['dropped']:
-        msg += f'; {info["dropped"]} frames without arm joints dropped'
-    return FitResult(**{**result.__dict__, 'fit_ms': fit_ms, 'extra': extra,
-                        'message': msg})

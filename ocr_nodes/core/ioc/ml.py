@@ -24,12 +24,14 @@ the best grid point; the better of the two is kept. Optionally (``global_check``
 estimate is checked against the forward model's own multi-start solution at its weights,
 and refitted from a grid of cold-started forward solutions when it is only a local optimum.
 
-One :class:`MLRefinement` is one refinement: it holds the data, the budget of forward
-solves (and wall-clock time) and the counters; the forward solvers themselves are built
-once per estimator (:meth:`CubicIOC.forward_solver`, :meth:`CubicIOC.coarse_solver`).
+The model chooses its own t_f (the weights set the duration); observed frames after it are
+compared with the posture where the plan ends. One :class:`MLRefinement` is one
+refinement: it holds the data, the budget of forward solves (a count, so that the same
+input gives the same estimate anywhere) and the counters; the forward solvers themselves
+are built once per estimator (:meth:`CubicIOC.forward_solver`,
+:meth:`CubicIOC.coarse_solver`).
 """
 import math
-import time
 
 import numpy as np
 from ocr_nodes.core.ioc.cubic_fit import CubicFit, direction_function, direction_residuals
@@ -66,10 +68,8 @@ class MLRefinement:
         standard error at most), which also holds for noise-free data, where the
         misfit falls by orders of magnitude per iteration until it reaches rounding.
     max_solves : int
-        Budget of forward solves.
-    max_time_s : float
-        Wall-clock budget, s (checked before each forward solve; the clock starts once the
-        forward solvers are built).
+        Budget of forward solves (an iteration count, never a clock: the same input gives
+        the same estimate on any machine and under any load).
     grid_log10 : tuple of sequence
         log10 w_p and log10 w_v values of the coarse scan.
     global_check : bool
@@ -80,20 +80,17 @@ class MLRefinement:
         weight grid scanned with cold-started forward solves (the model's own
         predictions) and the restart's result is kept when it passes the same check;
         ``info['globally_optimal']`` reports the check of the returned estimate.
-    global_max_time_s : float
-        Wall-clock budget of that restart, s (a cold punch solve costs 0.1-0.3 s).
 
     """
 
-    def __init__(self, ioc, t, dirs, fit, target, max_iter=15, log10_bounds=(-3.0, 6.0),
-                 tol=None, max_solves=60, max_time_s=1.0,
-                 grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False,
-                 global_max_time_s=10.0):
+    def __init__(self, ioc, t, dirs, fit, target, max_iter=30, log10_bounds=(-3.0, 6.0),
+                 tol=None, max_solves=120,
+                 grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False):
         self.ioc = ioc
         self.nq = ioc.arm.nq
         self.target = cartesian_target(ioc.arm, target)
         self.ocp = ioc.forward_solver()
-        self.coarse = ioc.coarse_solver()   # built (compiled) before the clock starts
+        self.coarse = ioc.coarse_solver()
         self.dfun = direction_function(self.nq)
         self.t = np.asarray(t, dtype=float)
         self.dirs = dirs
@@ -103,18 +100,16 @@ class MLRefinement:
         self.max_solves = max_solves
         self.grid_log10 = grid_log10
         self.global_check = global_check
-        self.global_max_time_s = global_max_time_s
         self.lo, self.hi = (math.log(10.0) * b for b in log10_bounds)
         #: forward solves so far
         self.solves = 0
-        #: budget: the solve count and the wall-clock time at which forward solves stop
+        #: budget: the solve count at which forward solves stop
         self.solve_limit = max_solves
-        self.deadline = time.perf_counter() + float(max_time_s)
 
     # ------------------------------------------------------------------ forward problem
     def exhausted(self):
-        """Whether the budget of forward solves or of time is spent."""
-        return self.solves >= self.solve_limit or time.perf_counter() > self.deadline
+        """Whether the budget of forward solves is spent."""
+        return self.solves >= self.solve_limit
 
     def _to_solver_z(self, q0, qd0, z):
         """(b2, b3, t_f) -> the solver's endpoint form (q_f, qd_f, log t_f)."""
@@ -223,12 +218,18 @@ class MLRefinement:
         """
         t, nq = self.t, self.nq
         tf = z[-1]
-        s = t / tf
+        # frames after the planned t_f see the arm where the plan ends (the segment's end
+        # is found on the hand speed, the model chooses its own t_f)
+        late = t > tf
+        tc = np.where(late, tf, t)
+        s = tc / tf
         b2, b3 = z[:nq], z[nq:2 * nq]
-        q = q0 + qd0 * t[:, None] + b2 * s[:, None] ** 2 + b3 * s[:, None] ** 3
+        q = q0 + qd0 * tc[:, None] + b2 * s[:, None] ** 2 + b3 * s[:, None] ** 3
         n_u, n_f, dn_u, dn_f = self.dfun(q)
-        factors = np.stack([np.ones_like(t), t, s ** 2, s ** 3], axis=1)
-        dq_dtf = -(2.0 * b2 * s[:, None] ** 2 + 3.0 * b3 * s[:, None] ** 3) / tf
+        factors = np.stack([np.ones_like(t), tc, s ** 2, s ** 3], axis=1)
+        # d q(t_c) / d t_f: through s = t / t_f before t_f, through t_c = t_f after it
+        dq_dtf = np.where(late[:, None], qd0[None, :],
+                          -(2.0 * b2 * s[:, None] ** 2 + 3.0 * b3 * s[:, None] ** 3) / tf)
         res, jacs = [], []
         for n_obs, length, which in self.dirs:
             model, dmod = (n_u, dn_u) if which == 'upper' else (n_f, dn_f)
@@ -287,10 +288,26 @@ class MLRefinement:
         return float(np.sqrt(np.mean(direction_residuals(vand, coef, self.dirs, self.dfun,
                                                          jac=False)[0] ** 2)))
 
-    # ------------------------------------------------------------------ the fit
-    def levenberg_marquardt(self, theta, z_guess, share=None):
+    def still_misfit(self):
         """
-        Local fit of (theta, q0, qd0) from a start, the start state at ``fit``'s.
+        RMS direction misfit of a still arm (each segment at its mean direction), m.
+
+        The scale of the observed motion: the relative residual of a fit is its misfit
+        over this one (0 = every frame explained, 1 = no better than not moving).
+        """
+        res = []
+        for n_obs, length, _ in self.dirs:
+            ok = np.all(np.isfinite(n_obs), axis=1)
+            mean = np.mean(n_obs[ok], axis=0)
+            mean = mean / max(float(np.linalg.norm(mean)), 1e-12)
+            res.append((length * (n_obs[ok] - mean)).ravel())
+        r = np.concatenate(res)
+        return float(np.sqrt(np.mean(r ** 2))) if r.size else 0.0
+
+    # ------------------------------------------------------------------ the fit
+    def levenberg_marquardt(self, theta, z_guess, share=None, state=None):
+        """
+        Local fit of (theta, q0, qd0) from a start (the start state at ``fit``'s by default).
 
         Parameters
         ----------
@@ -300,6 +317,8 @@ class MLRefinement:
             (b2, b3, t_f) to warm-start the first forward solve from (None: cold).
         share : int, optional
             Forward solves this run may use (default: up to the budget).
+        state : tuple, optional
+            (q0, qd0) to start from (default ``fit``'s).
 
         Returns
         -------
@@ -310,7 +329,8 @@ class MLRefinement:
         """
         nq = self.nq
         limit = self.solve_limit if share is None else self.solves + share
-        q0, qd0 = self.fit.q0.copy(), self.fit.qd0.copy()
+        q0, qd0 = (self.fit.q0, self.fit.qd0) if state is None else state
+        q0, qd0 = np.array(q0, dtype=float), np.array(qd0, dtype=float)
         z = self.forward(q0, qd0, z_guess, theta)
         if z is None and z_guess is not None:
             z = self.forward(q0, qd0, None, theta)
@@ -330,7 +350,7 @@ class MLRefinement:
             grad_p = jp.T @ r
             dscale = np.maximum(np.diag(jtj), 1e-12 * max(float(np.max(np.diag(jtj))),
                                                           1e-300))
-            accepted = False
+            accepted, solved = False, 0
             while not self.exhausted() and self.solves < limit and mu <= 1e8:
                 step = -np.linalg.solve(jtj + mu * np.diag(dscale), grad_p)
                 th_t = np.clip(theta + step[:2], self.lo, self.hi)
@@ -341,6 +361,7 @@ class MLRefinement:
                     z_try = z.copy()
                 z_t = self.forward(q0_t, qd0_t, z_try, th_t)
                 if z_t is not None:
+                    solved += 1
                     r_t, _ = self.residual(q0_t, qd0_t, z_t, jac=False)
                     cost_t = float(r_t @ r_t)
                     if cost_t < cost:
@@ -348,7 +369,9 @@ class MLRefinement:
                         break
                 mu *= 10.0
             if not accepted:
-                converged = mu > 1e8
+                # no step lowers the misfit: a minimum, unless the forward solves of the
+                # trial steps failed (then nothing was learnt) or the budget ended it
+                converged = mu > 1e8 and solved > 0
                 break
             rel = (cost - cost_t) / max(cost, 1e-300)
             theta, q0, qd0 = th_t, q0_t, qd0_t
@@ -452,19 +475,28 @@ class MLRefinement:
             (2,) weights.
         info : dict
             'iterations', 'solves', 'restarts', 'converged', 'failed', 'misfit_rms' (m),
-            'misfit_floor' (m, of ``fit``), 'at_bound' ('lower'/'upper'/'' per weight),
+            'misfit_floor' (m, of ``fit``), 'relative_residual' (misfit over that of a still
+            arm, :meth:`still_misfit`), 'at_bound' ('lower'/'upper'/'' per weight),
             'jacobian' (d residual / d (theta, q0, qd0) at the solution), 'residual',
             'globally_optimal' (None without ``global_check``).
 
         """
         lo, hi = self.lo, self.hi
         floor = self.misfit_floor()
+        still = self.still_misfit()
         psi0 = np.asarray(psi0, dtype=float)
         start = np.where(psi0 > 0.0, psi0, np.array([1e2, 1e1]))
         best = self.levenberg_marquardt(np.clip(np.log(start), lo, hi), self.fit.z.copy(),
                                         share=self.max_solves // 3)
+        good = best is not None and best['misfit'] <= 1.2 * floor + 1e-9
+        if good and not best['converged']:
+            # on the right track but stopped by its share: go on with the whole budget
+            more = self.levenberg_marquardt(best['theta'], best['z'],
+                                            state=(best['q0'], best['qd0']))
+            if more is not None and more['misfit'] <= best['misfit']:
+                best = more
         n_restart = 0
-        if best is None or best['misfit'] > 1.2 * floor + 1e-9:
+        if not good:
             # coarse scan of the weight grid (warm-started continuation along it) for a
             # start in the right basin, then the local fit from the best grid point
             scan = self.scan()
@@ -482,7 +514,6 @@ class MLRefinement:
                 # forward model's own (cold-started) solutions, with a budget of its own
                 n_grid = len(self.grid_log10[0]) * len(self.grid_log10[1])
                 self.solve_limit = self.solves + n_grid + self.max_solves
-                self.deadline = time.perf_counter() + float(self.global_max_time_s)
                 n_restart += 1
                 scan = self.scan(cold=True)
                 cand = None if scan is None else self.levenberg_marquardt(scan[0], scan[1])
@@ -493,7 +524,8 @@ class MLRefinement:
         if best is None:
             info = {'iterations': 0, 'solves': self.solves, 'restarts': n_restart,
                     'converged': False, 'failed': True, 'misfit_rms': math.nan,
-                    'misfit_floor': floor, 'at_bound': ('', ''), 'globally_optimal': None}
+                    'misfit_floor': floor, 'relative_residual': math.nan,
+                    'at_bound': ('', ''), 'globally_optimal': None}
             return self.fit, start, info
         theta = best['theta']
         info = {'globally_optimal': globally_optimal,
@@ -501,6 +533,7 @@ class MLRefinement:
                 'restarts': n_restart, 'converged': best['converged'], 'failed': False,
                 'jacobian': best['jacobian'], 'residual': best['residual'],
                 'misfit_rms': best['misfit'], 'misfit_floor': floor,
+                'relative_residual': best['misfit'] / still if still > 0.0 else math.nan,
                 'at_bound': tuple('lower' if v <= lo + 1e-9 else ('upper' if v >= hi - 1e-9
                                                                   else '') for v in theta)}
         out_fit = CubicFit(q0=best['q0'], qd0=best['qd0'], z=best['z'],
