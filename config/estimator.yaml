@@ -3,8 +3,9 @@
 estimator:
   ros__parameters:
     bag_root: "."              # only bags under this directory may be read ("" = cwd)
-    default_height: 1.75       # m; subject height when a request gives 0
+    default_height: 0.0        # m; subject height when a request gives 0 (0 = from the track)
     default_mass: 70.0         # kg; subject mass when a request gives 0
     method: ml                 # ml (best-fitting forward solution), cubic, or kkt (thesis)
     default_topic: ""          # Skeleton3D topic when a request gives none ("" = the only one)
+    build_cluster_maps: false  # build (and cache) a cluster map when none applies to a fit
     diagnostics_period: 1.0    # s between /diagnostics messages

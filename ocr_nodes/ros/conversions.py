@@ -4,6 +4,8 @@ The one place that knows both ROS message types and core types.
 Callbacks do: message -> conversion -> core -> message; everything numerical stays in
 :mod:`ocr_nodes.core`.
 """
+import math
+
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PointStamped
@@ -54,9 +56,38 @@ def skeleton_markers(msg):
             for m in msg.markers]
 
 
-def point_to_array(p, action='reach'):
-    """Return a geometry_msgs/Point as a target array: (x, y, z), or (x, z) for punch."""
-    return np.array([p.x, p.z]) if action == 'punch' else np.array([p.x, p.y, p.z])
+def point_to_array(p):
+    """Return a geometry_msgs/Point as a (3,) array."""
+    return np.array([p.x, p.y, p.z])
+
+
+def movement_choice(text):
+    """
+    Return the movement of a FitCostWeights request as ``fit_track`` takes it.
+
+    Parameters
+    ----------
+    text : str
+        '' or 'auto', 'window', or a movement index ('0', '1', ...).
+
+    Returns
+    -------
+    str or int
+
+    Raises
+    ------
+    ValueError
+        Anything else.
+
+    """
+    text = text.strip().lower()
+    if text in ('', 'auto'):
+        return 'auto'
+    if text == 'window':
+        return 'window'
+    if text.isdigit():
+        return int(text)
+    raise ValueError(f'movement must be "auto", "window" or an index, got {text!r}')
 
 
 def array_to_point(a):
@@ -150,16 +181,25 @@ def fit_failure(message):
 def fit_result_to_response(result):
     """Convert a core FitResult into a FitCostWeights response."""
     r = result.residuals
+    ml = result.extra.get('ml', {})
     cluster = -1 if result.cluster is None else int(result.cluster)
     return FitCostWeights.Response(
         success=bool(result.success), message=result.message,
         log10_wp=float(result.log10_wp), log10_wv=float(result.log10_wv),
-        residual_state=float(r['state']), residual_costate=float(r['costate']),
-        residual_control=float(r['control']), residual_terminal=float(r['terminal']),
+        residual_state=float(r.get('state', math.nan)),
+        residual_costate=float(r.get('costate', math.nan)),
+        residual_control=float(r.get('control', math.nan)),
+        residual_terminal=float(r.get('terminal', math.nan)),
         cluster=cluster, condition_number=float(result.condition_number),
         wp_identifiable=bool(result.wp_identifiable),
         wv_identifiable=bool(result.wv_identifiable), tf=float(result.tf),
-        frames=int(result.frames), fit_ms=float(result.fit_ms))
+        frames=int(result.frames), fit_ms=float(result.fit_ms),
+        warnings=list(result.warnings),
+        segment_start=float(result.segment.get('start_s', math.nan)),
+        segment_end=float(result.segment.get('end_s', math.nan)),
+        movements_found=len(result.movements),
+        subject_height=float(result.subject.get('height_m', math.nan)),
+        converged=bool(ml.get('converged', True)), solves=int(ml.get('solves', 0)))
 
 
 def diagnostics(node, name, values, error=False, message=''):

@@ -3,11 +3,14 @@ Estimator node: fits cost-function weights of recorded actions (thesis ch. 3) as
 
 Service ``fit_cost_weights`` (ocr_msgs/srv/FitCostWeights): reads a rosbag2 (sqlite3 or
 mcap) under ``bag_root`` with rosbags, selects the segment, runs inverse optimal control
-(:func:`ocr_nodes.core.ioc.fit.fit_track`) and answers with the weights, the residuals of the
-optimality conditions and the cluster of the estimate. Requests are served in a reentrant
-callback group on a multi-threaded executor, so a fit never blocks other callbacks or
-other requests; a bad request gets ``success=false`` and a message saying what is wrong,
-and the node never dies on a request.
+(:func:`ocr_nodes.core.ioc.track.fit_track`: the movement of the window that ends nearest the
+target, or the one the request names) and answers with the weights, the segment fitted, the
+residuals of the optimality conditions and the cluster of the estimate. Requests are served
+in a reentrant callback group on a multi-threaded executor, so a fit never blocks other
+callbacks; the fits themselves run one at a time (they share the solvers, which are not
+thread-safe), in the order they came, and the service queue is deep enough that every
+request is answered. A bad request gets ``success=false`` and a message saying what is
+wrong, and the node never dies on a request.
 
     ros2 run ocr_nodes estimator --ros-args -p bag_root:=/data/bags
 """
@@ -18,13 +21,14 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from ocr_msgs.srv import FitCostWeights
 from ocr_nodes.core.files import bags
-from ocr_nodes.core.ioc.defaults import DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFAULT_METHOD
+from ocr_nodes.core.ioc.defaults import DEFAULT_MASS_KG, DEFAULT_METHOD, FIT_HEIGHT_M
 from ocr_nodes.ros import conversions
 from ocr_nodes.ros.params import declare
 from ocr_nodes.ros.runner import spin
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 
 class EstimatorNode(Node):
@@ -35,8 +39,9 @@ class EstimatorNode(Node):
         self.bag_root = declare(self, 'bag_root', os.getcwd(),
                                 'directory whose bags may be read; requests outside it, '
                                 'with "..", or through symbolic links out of it are refused')
-        self.default_height = declare(self, 'default_height', DEFAULT_HEIGHT_M,
-                                      'subject body height used when a request gives 0 (m)')
+        self.default_height = declare(self, 'default_height', FIT_HEIGHT_M,
+                                      'subject body height used when a request gives 0 (m); '
+                                      '0 = the height whose arm is as long as the tracked one')
         self.default_mass = declare(self, 'default_mass', DEFAULT_MASS_KG,
                                     'subject body mass used when a request gives 0 (kg)')
         self.method = declare(self, 'method', DEFAULT_METHOD,
@@ -45,12 +50,20 @@ class EstimatorNode(Node):
                               'or "kkt" (thesis eqs. 3.8-3.10)')
         self.default_topic = declare(self, 'default_topic', '',
                                      'Skeleton3D topic used when a request gives none')
+        self.build_maps = declare(self, 'build_cluster_maps', False,
+                                  'when no cluster map applies to a fit (its subject, start '
+                                  'and target), build one: a coarse weight sweep, cached '
+                                  '(seconds the first time)')
         self.diagnostics_period = declare(self, 'diagnostics_period', 1.0,
                                           'period of /diagnostics messages (s)')
         self.lock = threading.Lock()
         self.stats = {'requests': 0, 'succeeded': 0, 'failed': 0, 'in_progress': 0,
                       'last_fit_ms': 0.0, 'last_error': ''}
+        # a deep request queue: requests wait for a fit slot instead of being dropped
         self.create_service(FitCostWeights, 'fit_cost_weights', self.on_fit,
+                            qos_profile=QoSProfile(depth=1000,
+                                                   history=HistoryPolicy.KEEP_LAST,
+                                                   reliability=ReliabilityPolicy.RELIABLE),
                             callback_group=ReentrantCallbackGroup())
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_timer(self.diagnostics_period, self.publish_diagnostics,
@@ -61,7 +74,8 @@ class EstimatorNode(Node):
         """Run one fit; return a FitCostWeights.Response (never raises)."""
         t0 = time.perf_counter()
         try:
-            from ocr_nodes.core.ioc.fit import fit_track, FitError
+            from ocr_nodes.core.ioc.fit import FitError
+            from ocr_nodes.core.ioc.track import fit_track
         except ImportError as exc:  # a broken install, reported instead of crashing
             return conversions.fit_failure(f'estimator unavailable: {exc}')
         try:
@@ -72,12 +86,14 @@ class EstimatorNode(Node):
             track = bags.read_skeleton_bag(
                 path, topic=request.topic or self.default_topic or None,
                 body_id=request.body_id or None)
+            movement = conversions.movement_choice(request.movement)
+            # fits that share solvers run one at a time (the core locks them)
             result = fit_track(
-                track, action=action,
-                target=conversions.point_to_array(request.target, action),
-                height=request.height or self.default_height,
+                track, action=action, target=conversions.point_to_array(request.target),
+                height=request.height or self.default_height or None,
                 mass=request.mass or self.default_mass,
-                start=request.start_time, end=request.end_time, method=self.method)
+                start=request.start_time, end=request.end_time, movement=movement,
+                method=self.method, build_map=self.build_maps)
         except (bags.BagError, FitError, ValueError) as exc:
             return conversions.fit_failure(str(exc))
         except Exception as exc:  # never let a request take the node down

@@ -104,7 +104,7 @@ def test_service_fit_equals_cli_fit_and_recovers_weights(bag_root, client, estim
     target = ['0.35', '-0.1', '-0.25']
     sim = subprocess.run([console_script('ocr'), 'simulate', 'reach', '--log-wp', '3',
                           '--log-wv', '2', '--target', *target, '--bag', str(root / 'sim'),
-                          '--hold', '0', '--rate', '60'],
+                          '--rate', '60'],
                          env=ros_env, capture_output=True, text=True, timeout=300)
     assert sim.returncode == 0, sim.stderr
     cli = subprocess.run([console_script('ocr'), 'fit', str(root / 'sim'), '--action', 'reach',
@@ -141,3 +141,29 @@ def test_ten_concurrent_calls_all_answered(bag_root, client, estimator):
     fits = [r for r in results if r.success]
     assert len({(r.log10_wp, r.log10_wv) for r in fits}) == 1   # same bag, same answer
     assert estimator.poll() is None
+
+
+def test_twenty_concurrent_requests_get_twenty_identical_answers(bag_root, client, estimator):
+    # 5 simultaneous first requests once crashed the node (segfault in the solvers shared
+    # between threads), concurrent fits of one segment differed (a wall-clock budget) and
+    # beyond ~11 requests the rest waited forever: every request must be answered, alike
+    root, _ = bag_root
+    assert (root / 'sim').is_dir()
+    good = _request(bag_path='sim', height=1.75, mass=71.0)   # solvers not built yet
+    good.target.x, good.target.y, good.target.z = 0.35, -0.1, -0.25
+    results = _call_many(client, [good] * 20, timeout=300)
+    assert all(r.success for r in results), [r.message for r in results if not r.success]
+    assert len({(r.log10_wp, r.log10_wv, r.solves, r.segment_start) for r in results}) == 1
+    assert results[0].movements_found == 1 and results[0].converged
+    assert estimator.poll() is None
+
+
+def test_the_response_names_the_movement_fitted(bag_root, client, estimator):
+    root, _ = bag_root
+    req = _request(bag_path='sim', movement='window')
+    req.target.x, req.target.y, req.target.z = 0.35, -0.1, -0.25
+    whole, = _call_many(client, [req])
+    auto, = _call_many(client, [_request(bag_path='sim', movement='')])
+    assert whole.segment_start <= auto.segment_start
+    bad, = _call_many(client, [_request(bag_path='sim', movement='third')])
+    assert not bad.success and 'movement' in bad.message

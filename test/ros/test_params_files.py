@@ -124,7 +124,7 @@ def test_estimator_params_file_has_the_core_defaults():
     from ocr_nodes.core.ioc import defaults
     params = yaml.safe_load((CONFIG / 'estimator.yaml').read_text())['estimator'][
         'ros__parameters']
-    assert params['default_height'] == defaults.DEFAULT_HEIGHT_M
+    assert params['default_height'] == defaults.FIT_HEIGHT_M
     assert params['default_mass'] == defaults.DEFAULT_MASS_KG
     assert params['method'] == defaults.DEFAULT_METHOD
     assert defaults.DEFAULT_METHOD in defaults.METHODS
