@@ -3,15 +3,20 @@ Benchmark of the inverse fit (thesis ch. 3): one M = 101 fit from a skeleton tra
 
 Measured in one run, on one core (BLAS limited to one thread inside the fit):
 
-* ``fit_track`` wall-clock time per method (IK, smoothing, torques, estimation and the
-  residual blocks included) on a noise-free 60 Hz reach, a 1 cm-noise 60 Hz reach and a
-  noise-free 60 Hz punch, and the time of the steps of the default data path;
+* ``fit_track`` wall-clock time per method of a warm fit (the solvers built; the window,
+  body frame, segmentation, IK, smoothing, torques, estimation and the residual blocks
+  included) on whole recordings (0.5 s of rest, the motion, 0.5 s of rest) of a noise-free
+  60 Hz reach, a 1 cm-noise 60 Hz reach and a noise-free 60 Hz punch, on the real reaches
+  of ``--real DIR`` (default ``shared/data/mocap/smartbody`` beside the checkout, when it is
+  there; the median over the clips), and the time of the steps of the default data path;
 * the thesis's least squares, eqs. (3.4)-(3.10) (1205 equations, 802 unknowns for the 3D
   arm), solved (a) by this package's banded elimination of the multipliers plus the
   2-column non-negative least squares and (b) densely as a baseline: the same bounded least
   squares on the full matrix with ``scipy.optimize.lsq_linear`` (BVLS), and unbounded with
   ``numpy.linalg.lstsq``. The estimates agree; the medians and the speed-up are printed.
 """
+import json
+import pathlib
 import statistics
 import time
 
@@ -46,12 +51,15 @@ def run_benchmark(args):
     from scipy.optimize import lsq_linear
 
     from ocr_nodes.core.blas import single_thread
+    from ocr_nodes.core.files.resources import SOURCE_ROOT
     from ocr_nodes.core.ioc.diagnostics import nnls_small
-    from ocr_nodes.core.ioc.fit import fit_track, models, segment_angles
+    from ocr_nodes.core.ioc.fit import models
     from ocr_nodes.core.ioc.kkt import KKTIOC
+    from ocr_nodes.core.ioc.recorded import fit_reach_folder
+    from ocr_nodes.core.ioc.track import fit_track, track_window, window_movements
     from ocr_nodes.core.sim.cubic_motion import MAP_SUBJECT, optimal_motion
     from ocr_nodes.core.sim.tracker import skeleton_track
-    from ocr_nodes.core.tracking.bodyframe import arm_points
+    from ocr_nodes.core.tracking.ik import arm_angles
     from ocr_nodes.core.tracking.smoothing import smooth
 
     quick = bool(getattr(args, 'quick', False))
@@ -63,34 +71,55 @@ def run_benchmark(args):
                                  ('punch', (3.0, 0.5), 0.0)):
         height, mass = MAP_SUBJECT[action]
         sol, fit, target, arm = optimal_motion(action, *log_w, height, mass)
-        track, hold = skeleton_track(arm, fit, 60.0, noise, rng)
+        track, hold = skeleton_track(arm, fit, 60.0, noise, rng, rest_s=0.5)
         cases.append((f'{action} {log_w[0]:g}/{log_w[1]:g}, {noise * 100:g} cm, 60 Hz',
                       action, track, hold, fit, target, height, mass, sol))
-    print('IOC benchmark: one M = 101 fit from a skeleton track (median wall-clock, ms)')
+    print('IOC benchmark: a warm M = 101 fit of a whole recording (median wall-clock, ms)')
     print(f'{"case":>32} | {"ml":>8} {"cubic":>8} {"kkt":>8} | estimates (log10 w_p / w_v)')
     for name, action, track, hold, fit, target, h, m, _ in cases:
         row = {}
         ests = []
         for method in ('ml', 'cubic', 'kkt'):
-            fit_track(track, action, target, h, m, start=hold, end=hold + fit.tf,
-                      method=method)                       # warm the caches
-            ms, res = _median_ms(lambda: fit_track(track, action, target, h, m, start=hold,
-                                                   end=hold + fit.tf, method=method), reps)
+            fit_track(track, action, target, h, m, method=method)   # build the solvers
+            ms, res = _median_ms(lambda: fit_track(track, action, target, h, m,
+                                                   method=method), reps)
             row[method] = ms
             ests.append(f'{method} {res.log10_wp:.2f}/{res.log10_wv:.2f}')
         figures['fit_ms'][name] = row
         print(f'{name:>32} | {row["ml"]:8.1f} {row["cubic"]:8.1f} {row["kkt"]:8.1f} | '
               + ', '.join(ests))
+    folder = getattr(args, 'real', None) or str(
+        SOURCE_ROOT.parent / 'shared' / 'data' / 'mocap' / 'smartbody')
+    if pathlib.Path(folder, 'segments.json').is_file():
+        clips = None
+        if quick:   # the first three clips
+            clips = [c['clip'] for c in json.loads(
+                pathlib.Path(folder, 'segments.json').read_text())[:3]]
+        fit_reach_folder(folder, clips=clips)                   # build the solvers
+        rows = fit_reach_folder(folder, clips=clips)
+        ms = [r['fit_ms'] for r in rows if 'fit_ms' in r]
+        figures['real_reaches'] = {'folder': folder, 'clips': len(rows),
+                                   'fit_ms_median': statistics.median(ms),
+                                   'fit_ms_max': max(ms),
+                                   'succeeded': int(sum(r['success'] for r in rows))}
+        print(f'{"real reaches (median, " + str(len(rows)) + " clips)":>32} | '
+              f'{statistics.median(ms):8.1f} {"":>8} {"":>8} | max {max(ms):.0f} ms, '
+              f'{figures["real_reaches"]["succeeded"]} fits succeed')
     # steps of the data path (noise-free reach case)
     name, action, track, hold, fit, target, h, m, sol = cases[0]
     arm, cubic, kkt = models(action, h, m)
     with single_thread():
+        window = track_window(track)
+        moves = window_movements(window, action)
+        sel = slice(moves[0].start_index - 1, moves[0].end_index + 2)
+        points = {k: v[sel] for k, v in window.points.items()}
         steps = {
-            'body frame + IK': _median_ms(lambda: segment_angles(
-                track, action, hold, hold + fit.tf), reps)[0],
-            'body frame only': _median_ms(lambda: arm_points(track), reps)[0],
+            'window + body frame': _median_ms(lambda: track_window(track), reps)[0],
+            'segmentation': _median_ms(lambda: window_movements(window, action), reps)[0],
+            'IK': _median_ms(lambda: arm_angles(points, action), reps)[0],
         }
-        t, q, tf, _ = segment_angles(track, action, hold, hold + fit.tf)
+        t = window.t[sel] - window.t[sel][0]
+        q = arm_angles(points, action)
         steps['smoothing (GCV, 4 joints)'] = _median_ms(lambda: smooth(t, q), reps)[0]
         x = np.concatenate([sol.q, sol.qd], axis=1)
         steps['KKT assembly (3.8)-(3.10)'] = _median_ms(
@@ -132,8 +161,11 @@ def run_benchmark(args):
     print(f'  dense lstsq, unbounded (numpy)    : {t_lstsq:8.2f} ms   w = {x_lstsq[:2]}  '
           f'(x{t_lstsq / t_band:.0f})')
     default_ms = figures['fit_ms'][cases[0][0]]['ml']
-    print(f'\ngoal: a single M = 101 fit <= 50 ms; default method (ml) on noise-free data '
-          f'{default_ms:.1f} ms, cubic {figures["fit_ms"][cases[0][0]]["cubic"]:.1f} ms, '
-          f'ml with 1 cm noise {figures["fit_ms"][cases[1][0]]["ml"]:.1f} ms; punch ml '
-          f'(incl. its multi-start global check) {figures["fit_ms"][cases[2][0]]["ml"]:.1f} ms')
+    real = figures.get('real_reaches')
+    print(f'\ngoal: a warm fit <= 100 ms median, real clips included: ml on the noise-free '
+          f'reach {default_ms:.1f} ms, with 1 cm noise {figures["fit_ms"][cases[1][0]]["ml"]:.1f}'
+          f' ms, punch (incl. its multi-start global check) '
+          f'{figures["fit_ms"][cases[2][0]]["ml"]:.1f} ms'
+          + (f', real reaches {real["fit_ms_median"]:.1f} ms' if real else
+             ' (no real clips found: --real DIR)'))
     return figures

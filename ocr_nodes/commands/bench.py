@@ -26,6 +26,9 @@ def add_arguments(parser):
     parser.add_argument('--rate', type=float, default=30.0, help='recognizer: frame rate, Hz')
     parser.add_argument('--modes', type=int, default=4, help='recognizer: number of modes')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--real', default=None, metavar='DIR',
+                        help='ioc: folder of real reach clips (default: shared/data/mocap/'
+                             'smartbody beside the checkout, when it is there)')
     parser.add_argument('--solver-tiers', nargs='+', choices=TIER_NAMES, action=_TierNames,
                         default=None, metavar='TIER',
                         help='recognizer: solver tiers of the fast filter, exact last '

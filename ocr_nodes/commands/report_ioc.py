@@ -18,9 +18,19 @@ Validate inverse optimal control on simulated data (thesis Tables 3.1 and 3.6, F
    noise level (--noise, metres per coordinate), default method: spread of the estimates
    (median and 90th percentile |error|, share in the right cluster).
 
+4. Whole recordings (--whole): the same pairs as a whole recording (--rest s of stillness
+   before and after the motion), fitted on the movement the segmentation finds, noise-free
+   and with --noise: the error of the estimates, the right cluster, the detected onset.
+5. Real motion capture (--real DIR, --punches DIR: clips of the layout of
+   ``shared/data/mocap``, :mod:`ocr_nodes.core.ioc.recorded`): every clip fitted whole, the
+   detected movement against the annotated one, the weights with their flags, and with
+   --real-noise the spread under tracker noise and a rerun (same input, same answer).
+   With --real or --punches only these sections run.
+
 --plot writes a PNG of the estimates over the cluster maps; --json prints every figure.
 
 Example: ocr report-ioc --plot out/ioc_report.png
+         ocr report-ioc --real ../shared/data/mocap/smartbody --plot out/real_reaches.png
 """
 import json
 import math
@@ -67,20 +77,30 @@ def add_arguments(parser):
                         help=f'estimator of the noise study (default {DEFAULT_METHOD})')
     parser.add_argument('--trapezoidal', action='store_true',
                         help='also fit data of the trapezoidal transcription (slow)')
+    parser.add_argument('--whole', action='store_true',
+                        help='also fit the pairs as whole recordings (segmentation)')
+    parser.add_argument('--rest', type=float, default=0.5,
+                        help='stillness before and after the motion of --whole, s (0.5)')
+    parser.add_argument('--real', default=None, metavar='DIR',
+                        help='fit the real reaches of DIR (CSV clips + segments.json)')
+    parser.add_argument('--punches', default=None, metavar='DIR',
+                        help='fit the real punches of DIR (CSV + segments.json)')
+    parser.add_argument('--real-noise', nargs='*', type=float, default=[0.01, 0.02],
+                        help='tracker noise added to the real clips, m (default 0.01 0.02)')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--plot', default=None, help='write a PNG of the estimates')
     parser.add_argument('--json', action='store_true', help='print all figures as JSON')
 
 
 def _cluster(action, log_wp, log_wv):
-    from ocr_nodes.core.ioc.fit import _lookup_cluster
-    return _lookup_cluster(action, log_wp, log_wv)
+    from ocr_nodes.core.ocp.clusters import lookup_cluster
+    return lookup_cluster(action, log_wp, log_wv)
 
 
 # ----------------------------------------------------------------------------- sections
 def table_section(action, methods, rate):
     """Noise-free estimates for the thesis's table of an action."""
-    from ocr_nodes.core.ioc.fit import fit_track
+    from ocr_nodes.core.ioc.track import fit_track
     height, mass = MAP_SUBJECT[action]
     rows = []
     for (lwp, lwv), thesis in TABLES[action]:
@@ -90,7 +110,7 @@ def table_section(action, methods, rate):
         if sol.success:
             track, hold = skeleton_track(arm, fit, rate)
             for m in methods:
-                res = fit_track(track, action, target, height, mass, start=hold,
+                res = fit_track(track, action, target, height, mass, movement='window', start=hold,
                                 end=hold + fit.tf, method=m,
                                 ml_options={'global_check': True} if m == 'ml' else None)
                 row['methods'][m] = {
@@ -124,7 +144,8 @@ def table_section(action, methods, rate):
 
 def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
     """KKT on cubic vs trapezoidal data, and the sensitivity to the segment end."""
-    from ocr_nodes.core.ioc.fit import fit_track, models
+    from ocr_nodes.core.ioc.fit import models
+    from ocr_nodes.core.ioc.track import fit_track
     from ocr_nodes.core.ocp.costs import weights_from_log10
     from ocr_nodes.core.ocp.sweep import default_problem
     from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
@@ -152,13 +173,124 @@ def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
         for m in ('ml', 'cubic', 'kkt'):
             vals = []
             for dt in (-1.0 / 30.0, 0.0, 1.0 / 30.0):
-                res = fit_track(track, 'reach', target, height, mass, start=hold,
-                                end=hold + fit.tf + dt, method=m)
+                res = fit_track(track, 'reach', target, height, mass, movement='window',
+                                start=hold, end=hold + fit.tf + dt, method=m)
                 vals.append((res.log10_wp, res.log10_wv))
             shifts[m] = vals
         row['segment_end_shift'] = shifts
         out.append(row)
     return out
+
+
+def whole_section(action, rate, noises, rest, seed):
+    """Fit the table pairs as whole recordings: the movement found, then fitted (ml)."""
+    from ocr_nodes.core.ioc.fit import FitError
+    from ocr_nodes.core.ioc.track import fit_track
+    rng = np.random.default_rng(seed)
+    height, mass = MAP_SUBJECT[action]
+    rows = []
+    for (lwp, lwv), _ in TABLES[action]:
+        sol, fit, target, arm = optimal_motion(action, lwp, lwv, height, mass)
+        if not sol.success:
+            continue
+        for noise in [0.0] + list(noises):
+            track, hold = skeleton_track(arm, fit, rate, noise, rng, rest_s=rest)
+            row = {'actual': (lwp, lwv), 'noise': noise,
+                   'cluster_actual': _cluster(action, lwp, lwv)}
+            try:
+                res = fit_track(track, action, target)
+                row.update({'log10_wp': res.log10_wp, 'log10_wv': res.log10_wv,
+                            'success': res.success, 'cluster': res.cluster,
+                            'onset_error_s': res.segment['start_s'] - hold,
+                            'tf_error_s': res.tf - fit.tf, 'fit_ms': res.fit_ms})
+            except FitError as exc:
+                row.update({'success': False, 'error': str(exc)})
+            rows.append(row)
+    summary = {}
+    for noise in [0.0] + list(noises):
+        cell = [r for r in rows if r['noise'] == noise and 'log10_wp' in r]
+        dwp = np.array([abs(r['log10_wp'] - r['actual'][0]) for r in cell])
+        dwv = np.array([abs(r['log10_wv'] - r['actual'][1]) for r in cell])
+        same = [r['cluster'] == r['cluster_actual'] for r in cell]
+        summary[str(noise)] = {
+            'n': len(cell), 'max_abs_dlog10_wp': float(dwp.max()) if dwp.size else None,
+            'median_abs_dlog10_wp': float(np.median(dwp)) if dwp.size else None,
+            'max_abs_dlog10_wv': float(dwv.max()) if dwv.size else None,
+            'same_cluster': float(np.mean(same)) if same else None,
+            'success': int(sum(r['success'] for r in cell))}
+    return {'rows': rows, 'summary': summary, 'rate': rate, 'rest_s': rest}
+
+
+def print_whole(action, section, out=sys.stdout):
+    """Print the whole-recording section."""
+    print(f'\n{action}: the pairs as whole recordings ({section["rest_s"]:g} s of rest, '
+          f'{section["rate"]:g} Hz), the detected movement fitted (ml)', file=out)
+    for noise, s in section['summary'].items():
+        print(f'  noise {float(noise) * 100:g} cm: {s["n"]} fits, {s["success"]} succeeded; '
+              f'|d log10 w_p| median {_fmt(s["median_abs_dlog10_wp"], 5, 3)}, max '
+              f'{_fmt(s["max_abs_dlog10_wp"], 5, 3)}; |d log10 w_v| max '
+              f'{_fmt(s["max_abs_dlog10_wv"], 5, 3)}; right cluster '
+              f'{_fmt(None if s["same_cluster"] is None else 100 * s["same_cluster"], 4, 0)} %',
+              file=out)
+
+
+def real_section(folder, punches, noises, seed):
+    """Real motion capture, fitted whole; noise spread and a rerun."""
+    from ocr_nodes.core.ioc.recorded import fit_punch_folder, fit_reach_folder
+    rng = np.random.default_rng(seed)
+    fit = fit_punch_folder if punches else fit_reach_folder
+    rows = fit(folder)
+    again = fit(folder)
+    repeat = all(a.get('log10_wp') == b.get('log10_wp') and a.get('log10_wv') ==
+                 b.get('log10_wv') for a, b in zip(rows, again))
+    spread = {}
+    for noise in noises:
+        noisy = fit(folder, noise_m=noise, rng=rng)
+        d = np.array([abs(n['log10_wp'] - r['log10_wp']) for n, r in zip(noisy, rows)
+                      if 'log10_wp' in n and 'log10_wp' in r
+                      and np.isfinite(n['log10_wp']) and np.isfinite(r['log10_wp'])])
+        spread[str(noise)] = {
+            'median_abs_dlog10_wp': float(np.median(d)) if d.size else None,
+            'p90_abs_dlog10_wp': float(np.percentile(d, 90)) if d.size else None,
+            'success': int(sum(bool(n.get('success')) for n in noisy)), 'rows': noisy}
+    ok_wp = [r for r in rows if r.get('success') and 0.5 <= r['log10_wp'] <= 4.5]
+    return {'folder': str(folder), 'kind': 'punch' if punches else 'reach', 'rows': rows,
+            'identical_on_rerun': bool(repeat), 'noise': spread,
+            'succeeded': int(sum(bool(r.get('success')) for r in rows)),
+            'wp_in_0.5_4.5_and_ok': len(ok_wp),
+            'segment_within_2_frames': int(sum(
+                abs(r.get('onset_error_frames', 99)) <= 2 and abs(r.get('end_error_frames', 99))
+                <= 2 for r in rows))}
+
+
+def print_real(section, out=sys.stdout):
+    """Print the table of the real clips."""
+    kind = section['kind']
+    print(f'\nreal {kind}es: {section["folder"]} (each fitted whole; target = the hand at '
+          f'the end of the movement)', file=out)
+    print(f'{"clip":>26} {"log10 w_p":>9} {"log10 w_v":>9} {"ok":>3} {"rel.res":>7} '
+          f'{"onset":>5} {"end":>4}  flags', file=out)
+    for r in section['rows']:
+        name = r['clip'] + (f' #{r["punch"]}' if 'punch' in r else '')
+        if 'log10_wp' not in r:
+            print(f'{name:>26}  {r["message"]}', file=out)
+            continue
+        flags = ', '.join(['w_p ' + b for b in r['at_bound'][:1] if b]
+                          + ['w_v ' + b for b in r['at_bound'][1:] if b]
+                          + ([] if r['converged'] else ['not converged'])
+                          + [w.split(';')[0] for w in r['warnings']])
+        print(f'{name:>26} {r["log10_wp"]:9.2f} {r["log10_wv"]:9.2f} '
+              f'{"yes" if r["success"] else "no":>3} {r["relative_residual"]:7.2f} '
+              f'{r["onset_error_frames"]:+5d} {r["end_error_frames"]:+4d}  {flags}', file=out)
+    n = len(section['rows'])
+    print(f'  {section["succeeded"]} of {n} fits succeed; {section["wp_in_0.5_4.5_and_ok"]} '
+          f'with log10 w_p in 0.5-4.5 and no flag; segment within 2 frames of the '
+          f'annotation: {section["segment_within_2_frames"]} of {n}; identical on a rerun: '
+          f'{section["identical_on_rerun"]}', file=out)
+    for noise, s in section['noise'].items():
+        print(f'  with {float(noise) * 100:g} cm tracker noise: |d log10 w_p| median '
+              f'{_fmt(s["median_abs_dlog10_wp"], 5, 2)}, p90 {_fmt(s["p90_abs_dlog10_wp"], 5, 2)}'
+              f'; {s["success"]} succeed', file=out)
 
 
 def parse_subjects(items):
@@ -172,7 +304,8 @@ def parse_subjects(items):
 
 def noise_section(action, trials, noises, rates, subjects, method, seed):
     """Spread of the estimates with tracker noise, per noise level and rate."""
-    from ocr_nodes.core.ioc.fit import fit_track, FitError
+    from ocr_nodes.core.ioc.fit import FitError
+    from ocr_nodes.core.ioc.track import fit_track
     rng = np.random.default_rng(seed)
     cells = []
     for (lwp, lwv), _ in TABLES[action]:
@@ -188,8 +321,9 @@ def noise_section(action, trials, noises, rates, subjects, method, seed):
                         cell = {'actual': (lwp, lwv), 'subject': (height, mass),
                                 'noise': noise, 'rate': rate, 'cluster_actual': truth_cluster}
                         try:
-                            res = fit_track(track, action, target, height, mass, start=hold,
-                                            end=hold + fit.tf, method=method)
+                            res = fit_track(track, action, target, height, mass,
+                                            movement='window', start=hold, end=hold + fit.tf,
+                                            method=method)
                             cell.update({'log10_wp': res.log10_wp, 'log10_wv': res.log10_wv,
                                          'cluster': res.cluster, 'fit_ms': res.fit_ms,
                                          'success': res.success,
@@ -297,6 +431,43 @@ def print_noise(action, section, out=sys.stdout):
               f'{g["right_cluster"][1]};  fit {g["median_fit_ms"]:.0f} ms{failed}', file=out)
 
 
+def plot_real(report, path):
+    """Real-clip estimates (and their noisy refits) over the shipped map's axes."""
+    from ocr_nodes.core.files.figures import pyplot
+    from ocr_nodes.core.ocp.clusters import load_cluster_map
+    plt = pyplot()
+    sections = [report[k] for k in ('real_reaches', 'real_punches') if k in report]
+    fig, axes = plt.subplots(1, len(sections), figsize=(6.5 * len(sections), 5.5),
+                             squeeze=False)
+    for ax, section in zip(axes[0], sections):
+        loaded = load_cluster_map(section['kind'])
+        if loaded is not None:
+            gp, gv, labels = loaded
+            for lab in sorted(set(labels.ravel()) - {-1}):
+                ii, jj = np.nonzero(labels == lab)
+                ax.scatter(gv[jj], gp[ii], s=18, facecolors='none',
+                           edgecolors=plt.cm.tab10(lab % 10), alpha=0.4)
+        for noise, s in section['noise'].items():
+            pts = np.array([(r['log10_wv'], r['log10_wp']) for r in s['rows']
+                            if 'log10_wp' in r and np.isfinite(r['log10_wp'])])
+            if pts.size:
+                ax.scatter(pts[:, 0], pts[:, 1], marker='.', s=12, alpha=0.5,
+                           label=f'{float(noise) * 100:g} cm noise')
+        for ok, style, label in ((True, 'rx', 'fit succeeded'), (False, 'k+', 'fit failed')):
+            pts = np.array([(r['log10_wv'], r['log10_wp']) for r in section['rows']
+                            if 'log10_wp' in r and bool(r['success']) == ok])
+            if pts.size:
+                ax.plot(pts[:, 0], pts[:, 1], style, ms=8, label=label)
+        ax.set_xlabel('log10 w_v')
+        ax.set_ylabel('log10 w_p')
+        ax.set_title(f'real {section["kind"]}es (map: the default problem, for reference)',
+                     fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot(report, path):
     """Estimates over the cluster maps (Figs. 3.3, 3.19; estimates as crosses)."""
     from ocr_nodes.core.files.figures import pyplot
@@ -370,12 +541,32 @@ def run(args):
         print('ocr report-ioc: --subjects takes H:m pairs, e.g. 1.75:70', file=sys.stderr)
         return 2
     out = sys.stderr if args.json else sys.stdout
+    if args.real or args.punches:
+        for folder, punches in ((args.real, False), (args.punches, True)):
+            if folder:
+                key = 'real_punches' if punches else 'real_reaches'
+                report[key] = real_section(folder, punches, args.real_noise, args.seed)
+                print_real(report[key], out)
+        if args.plot:
+            plot_real(report, args.plot)
+            print(f'\nplot: {args.plot}', file=out)
+        report['wall_s'] = time.perf_counter() - t0
+        print(f'\nreport-ioc took {report["wall_s"]:.0f} s', file=out)
+        if args.json:
+            print(json.dumps(report, indent=1, default=str))
+        return 0
     for action in args.actions:
         report['tables'][action] = table_section(action, methods, args.rate)
         print_table(action, report['tables'][action], methods, out)
     if 'reach' in args.actions:
         report['bias'] = bias_section(args.trapezoidal)
         print_bias(report['bias'], out)
+    if args.whole:
+        report['whole'] = {}
+        for action in args.actions:
+            report['whole'][action] = whole_section(action, args.rate, args.noise,
+                                                    args.rest, args.seed)
+            print_whole(action, report['whole'][action], out)
     if args.trials > 0:
         for action in args.actions:
             report['noise'][action] = noise_section(action, args.trials, args.noise,

@@ -126,7 +126,8 @@ def run(args):
     procs.start('skeleton_ingest', ['--ros-args', '-p', 'diagnostics_period:=1.0'])
     procs.start('recognizer', ['--ros-args', '-p', f'particles:={args.particles}',
                                '-p', 'input_reliable:=true', '-p', 'input_queue_depth:=5000'])
-    procs.start('estimator', ['--ros-args', '-p', f'bag_root:={bag.parent}'])
+    procs.start('estimator', ['--ros-args', '-p', f'bag_root:={bag.parent}',
+                              '-p', 'build_cluster_maps:=true'])
     rclpy.init()
     node = rclpy.create_node('ocr_demo')
     posts, truth, ingest_js, est_js = [], [], [], []
@@ -193,7 +194,8 @@ def run(args):
         summary['fit'] = fit_summary(res, mode, s0, s1, prim)
         f = summary['fit']
         if res is not None and res.success:
-            print(f'demo: fit of segment {mode} [{s0:.2f}, {s1:.2f}] s: '
+            print(f'demo: fit of the movement {res.segment_start:.2f}-{res.segment_end:.2f} s '
+                  f'found in the segment of {mode} [{s0:.2f}, {s1:.2f}] s: '
                   f"log10 w_p = {f['log10_wp']:.2f}, log10 w_v = {f['log10_wv']:.2f} "
                   f"(library: {f['library_log10_wp']:.2f}, {f['library_log10_wv']:.2f}), "
                   f"cluster {f['cluster']}, {f['fit_ms']:.0f} ms")
@@ -248,7 +250,9 @@ def fit_summary(res, mode, s0, s1, prim):
                 residuals={'state': res.residual_state, 'costate': res.residual_costate,
                            'control': res.residual_control,
                            'terminal': res.residual_terminal},
-                condition_number=res.condition_number, tf=res.tf, frames=res.frames)
+                condition_number=res.condition_number, tf=res.tf, frames=res.frames,
+                segment_start=res.segment_start, segment_end=res.segment_end,
+                warnings=list(res.warnings), converged=res.converged)
 
 
 def main(argv=None):
