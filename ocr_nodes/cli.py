@@ -14,6 +14,7 @@ COMMANDS = (
     'sweep',
     'report-forward',
     'fit',
+    'fit-batch',
     'report-ioc',
     'recognize',
     'make-demo-bags',
