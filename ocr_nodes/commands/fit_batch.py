@@ -132,7 +132,8 @@ def run(args):
                 for _, out in engine.run(fit_rows, args.all_movements):
                     writer.add(out)
                     progress.update(1, int(not all(r['success'] for r in out)))
-        progress.finish()
+        if todo:
+            progress.finish()
     except KeyboardInterrupt:
         progress.finish()
         status = 130

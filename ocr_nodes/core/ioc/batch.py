@@ -27,8 +27,9 @@ import time
 #: version of the fit as the batch records it (part of the input key of every row)
 FIT_VERSION = 1
 
-#: error kinds of a failed row: the row's own values, its bag, the fit, an unexpected
-#: exception in the fit, the engine (task lost with its worker: retried on a rerun)
+#: error kinds of a failed row (None for a successful one): the row's own values, its bag,
+#: the fit, an unexpected exception in the fit, the engine (task lost with its worker:
+#: retried on a rerun)
 ERROR_KINDS = ('input', 'bag', 'fit', 'internal', 'engine')
 
 #: (name, type) of the columns a fit adds to its manifest row, in RESULTS order.
@@ -221,7 +222,7 @@ def fit_row(row, all_movements=False):
         r = d['residuals']
         out.append({
             **row, 'method': method, 'movement': k, 'movements': len(movements),
-            'success': bool(res.success), 'error': '' if res.success else 'fit',
+            'success': bool(res.success), 'error': None if res.success else 'fit',
             'message': res.message, 'log10_wp': d['log10_wp'], 'log10_wv': d['log10_wv'],
             'cluster': d['cluster'], 'tf': d['tf'], 'segment_start': seg_start,
             'segment_end': seg_start + res.tf, 'frames': d['frames'],
