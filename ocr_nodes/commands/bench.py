@@ -1,9 +1,10 @@
 """
-Run the benchmarks: forward solver, inverse fit, recognizer (figures and ratios), soak.
+Run the benchmarks: forward solver, inverse fit, recognizer (figures and ratios), soak, batch.
 
 Each prints a table with a baseline measured in the same run; ``--json`` prints the figures
 as one JSON object instead (``all``: one object per benchmark; ``all`` leaves out the
-10-minute ``soak``, which runs the nodes on a live 2-body stream).
+10-minute ``soak``, which runs the nodes on a live 2-body stream, and ``fit-batch``, which
+starts Dask clusters and a loop of ``ocr fit`` processes).
 """
 import importlib
 import json
@@ -11,7 +12,7 @@ import json
 from ocr_nodes.commands.recognize import _number, _TierNames
 
 BENCHMARKS = ('forward', 'ioc', 'recognizer')
-EXTRA = ('soak',)
+EXTRA = ('soak', 'fit-batch')
 
 
 def add_arguments(parser):
@@ -20,7 +21,8 @@ def add_arguments(parser):
     from ocr_nodes.core.recognition.transition import TIER_NAMES
     parser.add_argument('which', choices=BENCHMARKS + EXTRA + ('all',))
     parser.add_argument('--json', action='store_true', help='print figures as JSON')
-    parser.add_argument('--quick', action='store_true', help='fewer repetitions')
+    parser.add_argument('--quick', action='store_true',
+                        help='fewer repetitions (fit-batch: 24 bags, not 72)')
     parser.add_argument('--particles', type=int, nargs='*', default=None,
                         help='recognizer: particle counts')
     parser.add_argument('--rate', type=float, default=30.0, help='recognizer: frame rate, Hz')
@@ -48,7 +50,7 @@ def run(args):
     names = BENCHMARKS if args.which == 'all' else (args.which,)
     results = {}
     for name in names:
-        module = importlib.import_module(f'ocr_nodes.bench.{name}')
+        module = importlib.import_module(f'ocr_nodes.bench.{name.replace("-", "_")}')
         results[name] = module.run_benchmark(args)
     if args.json:
         print(json.dumps(results if args.which == 'all' else results[args.which],

@@ -120,12 +120,11 @@ def run(args):
         writer.add(bad)
         progress.update(len(bad), len(bad), draw=False)
         if fit_rows:
+            actions = {r['action'] for r in fit_rows}
             if args.workers == 0 and not args.scheduler:
-                engine = SerialEngine()
+                engine = SerialEngine(actions, args.method)
             else:
-                engine = DaskEngine(args.scheduler, args.workers,
-                                    actions={r['action'] for r in fit_rows},
-                                    method=args.method)
+                engine = DaskEngine(args.scheduler, args.workers, actions, args.method)
             with engine:
                 print(f'fit-batch: engine: {engine.description}', file=err)
                 progress.restart_clock()

@@ -63,13 +63,26 @@ def local_core_count():
 
 
 class SerialEngine:
-    """Rows fitted one after the other in this process."""
+    """
+    Rows fitted one after the other in this process.
 
-    def __init__(self):
+    Parameters
+    ----------
+    actions : iterable of str
+        Actions of the manifest (warmed up on entering, as a Dask worker is).
+    method : str, optional
+        Estimator of the batch (for the warm-up fit).
+
+    """
+
+    def __init__(self, actions=(), method=None):
+        self.actions = sorted(set(actions))
+        self.method = method
         self.description = 'serial, in this process'
         self.workers = 1
 
     def __enter__(self):
+        batch.warm_up(self.actions, self.method)
         return self
 
     def __exit__(self, *exc):
