@@ -16,7 +16,8 @@ the client's. A row whose task is lost (its worker died twice, it was cancelled)
 as a failure of kind ``engine``, which a rerun retries; no row is ever dropped.
 
 :class:`SerialEngine` runs the same function in this process (``--workers 0``), for
-debugging and small manifests.
+debugging and small manifests. :meth:`DaskEngine.fit_one` fits a single row and waits (the
+estimator node's ``scheduler`` parameter).
 """
 import contextlib
 import logging
@@ -150,6 +151,10 @@ class DaskEngine:
         self._close()
         return False
 
+    def close(self):
+        """Cancel what is left, disconnect, and stop the LocalCluster if it is ours."""
+        self._close()
+
     def _start(self):
         import dask
         from distributed import Client, LocalCluster
@@ -211,6 +216,31 @@ class DaskEngine:
         if self.cluster is not None:
             self.cluster.close()
             self.cluster = None
+
+    def fit_one(self, row, all_movements=False):
+        """
+        Fit one row on the cluster and wait for it (callable from several threads at once).
+
+        Parameters
+        ----------
+        row : dict
+            Manifest row (:func:`ocr_nodes.core.ioc.batch.fit_row`).
+        all_movements : bool
+            Passed to :func:`ocr_nodes.core.ioc.batch.fit_row`.
+
+        Returns
+        -------
+        list of dict
+            The row's result dicts; a failure of kind ``engine`` when the task was lost.
+
+        """
+        fut = self.client.submit(batch.fit_row, row, all_movements, pure=False)
+        try:
+            return fut.result()
+        except Exception as exc:  # the task or its worker was lost
+            return [batch.failure(row, f'engine: task {fut.status}: {exc!r}', 'engine')]
+        finally:
+            fut.release()
 
     def run(self, rows, all_movements=False):
         """
