@@ -8,3 +8,4 @@ estimator:
     method: ml                 # ml (best-fitting forward solution), cubic, or kkt (thesis)
     default_topic: ""          # Skeleton3D topic when a request gives none ("" = the only one)
     diagnostics_period: 1.0    # s between /diagnostics messages
+    scheduler: ""              # Dask scheduler (tcp://host:8786) whose workers fit ("" = here)

@@ -162,6 +162,38 @@ def fit_result_to_response(result):
         frames=int(result.frames), fit_ms=float(result.fit_ms))
 
 
+def fit_row_to_response(row):
+    """
+    Convert a result dict of a batch fit into a FitCostWeights response.
+
+    Parameters
+    ----------
+    row : dict
+        One dict of :func:`ocr_nodes.core.ioc.batch.fit_row` (None where not computed).
+
+    Returns
+    -------
+    FitCostWeights.Response
+
+    """
+    def num(key):
+        value = row.get(key)
+        return float('nan') if value is None else float(value)
+
+    cluster = row.get('cluster')
+    return FitCostWeights.Response(
+        success=bool(row.get('success')), message=str(row.get('message') or ''),
+        log10_wp=num('log10_wp'), log10_wv=num('log10_wv'),
+        residual_state=num('residual_state'), residual_costate=num('residual_costate'),
+        residual_control=num('residual_control'), residual_terminal=num('residual_terminal'),
+        cluster=-1 if cluster is None else int(cluster),
+        condition_number=num('condition_number'),
+        wp_identifiable=bool(row.get('wp_identifiable')),
+        wv_identifiable=bool(row.get('wv_identifiable')),
+        tf=0.0 if row.get('tf') is None else float(row['tf']),
+        frames=int(row.get('frames') or 0), fit_ms=num('fit_ms'))
+
+
 def diagnostics(node, name, values, error=False, message=''):
     """Build a one-status DiagnosticArray of key/value figures."""
     status = DiagnosticStatus(

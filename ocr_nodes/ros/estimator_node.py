@@ -9,6 +9,11 @@ callback group on a multi-threaded executor, so a fit never blocks other callbac
 other requests; a bad request gets ``success=false`` and a message saying what is wrong,
 and the node never dies on a request.
 
+With ``scheduler`` set to the address of a Dask scheduler (``tcp://host:8786``) the fits run
+on that cluster, through the engine of ``ocr fit-batch``
+(:meth:`ocr_nodes.engine.cluster.DaskEngine.fit_one`): the node checks the request and the
+path, a worker reads the bag (it must see ``bag_root`` under the same path) and fits it.
+
     ros2 run ocr_nodes estimator --ros-args -p bag_root:=/data/bags
 """
 import os
@@ -47,6 +52,12 @@ class EstimatorNode(Node):
                                      'Skeleton3D topic used when a request gives none')
         self.diagnostics_period = declare(self, 'diagnostics_period', 1.0,
                                           'period of /diagnostics messages (s)')
+        self.scheduler = declare(self, 'scheduler', '',
+                                 'Dask scheduler address (tcp://host:8786) whose workers run '
+                                 'the fits; "" = fit in this node')
+        self.engine = None
+        if self.scheduler:
+            self._connect_engine()
         self.lock = threading.Lock()
         self.stats = {'requests': 0, 'succeeded': 0, 'failed': 0, 'in_progress': 0,
                       'last_fit_ms': 0.0, 'last_error': ''}
@@ -86,6 +97,43 @@ class EstimatorNode(Node):
         response = conversions.fit_result_to_response(result)
         response.fit_ms = (time.perf_counter() - t0) * 1e3
         return response
+
+    def _connect_engine(self):
+        """Connect to the ``scheduler``; from then on every request is fitted there."""
+        from ocr_nodes.engine.cluster import DaskEngine, EngineError
+        try:
+            self.engine = DaskEngine(scheduler=self.scheduler).__enter__()
+        except EngineError as exc:
+            raise ValueError(f'scheduler {self.scheduler!r}: {exc}') from None
+        self.fit = self.fit_on_cluster
+        self.get_logger().info(f'fits run on {self.engine.description}')
+
+    def fit_on_cluster(self, request):
+        """Run one fit on the Dask cluster; return a FitCostWeights.Response (never raises)."""
+        t0 = time.perf_counter()
+        try:
+            path = bags.resolve_inside(self.bag_root, request.bag_path)
+        except bags.BagError as exc:
+            return conversions.fit_failure(str(exc))
+        action = request.action.strip().lower()
+        p = request.target
+        row = {'row': 0, 'bag': request.bag_path, 'bag_path': str(path), 'action': action,
+               'target_x': p.x, 'target_y': None if action == 'punch' else p.y,
+               'target_z': p.z, 'topic': request.topic or self.default_topic or None,
+               'body_id': request.body_id or None,
+               'height': request.height or self.default_height,
+               'mass': request.mass or self.default_mass,
+               'start': request.start_time, 'end': request.end_time, 'method': self.method}
+        response = conversions.fit_row_to_response(self.engine.fit_one(row)[0])
+        response.fit_ms = (time.perf_counter() - t0) * 1e3
+        return response
+
+    def destroy_node(self):
+        """Disconnect from the cluster, then destroy the node."""
+        if self.engine is not None:
+            self.engine.close()
+            self.engine = None
+        super().destroy_node()
 
     def on_fit(self, request, response):
         """Serve one request (runs in the reentrant group, concurrently with others)."""
