@@ -8,8 +8,10 @@ dashboard. With an address (``tcp://host:8786``) it connects to a cluster the us
 with ``dask scheduler`` and ``dask worker ... --nthreads 1``; every worker needs this package
 installed and must see the bags under the same paths as the client (shared storage).
 
-Each row is one task of :func:`ocr_nodes.core.ioc.batch.fit_row`: only the row (a small
-dict with the bag's path) goes through the scheduler; the worker opens the bag itself.
+Each task fits a few rows with :func:`ocr_nodes.core.ioc.batch.fit_row` (:func:`fit_rows`,
+:meth:`DaskEngine.rows_per_task`: a task costs the client and scheduler ~5 ms, a fit ~30
+ms). Only the rows (small dicts with the bag's path) go through the scheduler; the worker
+opens the bags itself.
 Before the first row every worker builds what the fits of the manifest's actions need
 (:func:`ocr_nodes.core.ioc.batch.warm_up`) and reports its fit version, which must match
 the client's. A row whose task is lost (its worker died twice, it was cancelled) comes back
@@ -30,6 +32,9 @@ from ocr_nodes.core.ioc import batch
 
 #: seconds to wait for the workers of an existing cluster
 CONNECT_TIMEOUT_S = 60.0
+#: most rows in one task, and fewest tasks per worker (:meth:`DaskEngine.rows_per_task`)
+MAX_ROWS_PER_TASK = 8
+TASKS_PER_WORKER = 8
 
 
 class EngineError(RuntimeError):
@@ -242,6 +247,17 @@ class DaskEngine:
         finally:
             fut.release()
 
+    def rows_per_task(self, n_rows):
+        """
+        Rows in one task: enough tasks to keep every worker busy, few enough to be cheap.
+
+        A task costs the client and scheduler ~5 ms here (a fit ~30 ms), a quarter of a
+        core at 2 workers; up to ``MAX_ROWS_PER_TASK`` rows share one task, keeping at least
+        ``TASKS_PER_WORKER`` tasks per worker so that the last ones end together.
+        """
+        per_worker = max(self.workers, 1) * TASKS_PER_WORKER
+        return max(1, min(MAX_ROWS_PER_TASK, -(-int(n_rows) // per_worker)))
+
     def run(self, rows, all_movements=False):
         """
         Submit every row and yield the results as they complete.
@@ -249,35 +265,62 @@ class DaskEngine:
         Parameters
         ----------
         rows : list of dict
-            Manifest rows (they travel as small dicts; the workers open the bags).
+            Manifest rows (they travel as small dicts; the workers open the bags), in
+            tasks of :meth:`rows_per_task` rows.
         all_movements : bool
             Passed to :func:`ocr_nodes.core.ioc.batch.fit_row`.
 
         Yields
         ------
         tuple
-            (row, list of result dicts), in completion order. A lost task yields the
-            row's :func:`ocr_nodes.core.ioc.batch.failure` of kind ``engine``.
+            (row, list of result dicts), in completion order. A lost task yields each of
+            its rows' :func:`ocr_nodes.core.ioc.batch.failure` of kind ``engine``.
 
         """
         from distributed import as_completed
         token = uuid.uuid4().hex[:8]
+        size = self.rows_per_task(len(rows))
         by_key = {}
-        for row in rows:
-            key = f'ocr-fit-row-{row["row"]}-{token}'
-            fut = self.client.submit(batch.fit_row, row, all_movements, key=key, pure=False)
+        for first in range(0, len(rows), size):
+            chunk = rows[first:first + size]
+            key = f'ocr-fit-rows-{chunk[0]["row"]}-{token}'
+            fut = self.client.submit(fit_rows, chunk, all_movements, key=key, pure=False)
             self.futures[key] = fut
-            by_key[key] = row
+            by_key[key] = chunk
         for fut in as_completed(list(self.futures.values())):
-            row = by_key[fut.key]
+            chunk = by_key.pop(fut.key)
+            outs = None
             if fut.status == 'finished':
                 try:
-                    out = fut.result()
+                    outs = fut.result()
+                    why = None
                 except Exception as exc:  # the result could not be fetched
-                    out = [batch.failure(row, f'engine: result lost: {exc!r}', 'engine')]
+                    why = f'engine: result lost: {exc!r}'
             else:
                 exc = fut.exception() if fut.status == 'error' else fut.status
-                out = [batch.failure(row, f'engine: task {fut.status}: {exc!r}', 'engine')]
+                why = f'engine: task {fut.status}: {exc!r}'
             del self.futures[fut.key]
             fut.release()
-            yield row, out
+            for k, row in enumerate(chunk):
+                yield row, (outs[k] if outs is not None else
+                            [batch.failure(row, why, 'engine')])
+
+
+def fit_rows(rows, all_movements=False):
+    """
+    Fit several rows one after the other (one Dask task).
+
+    Parameters
+    ----------
+    rows : list of dict
+        Manifest rows.
+    all_movements : bool
+        Passed to :func:`ocr_nodes.core.ioc.batch.fit_row`.
+
+    Returns
+    -------
+    list of list of dict
+        The result dicts of each row, in order.
+
+    """
+    return [batch.fit_row(row, all_movements) for row in rows]

@@ -301,3 +301,11 @@ def test_neither_the_cli_nor_the_core_loads_dask():
                          timeout=60, cwd=pathlib.Path(__file__).resolve().parents[2])
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == '[]'
+
+
+def test_rows_per_task_keeps_every_worker_busy():
+    from ocr_nodes.engine.cluster import DaskEngine, MAX_ROWS_PER_TASK
+    engine = DaskEngine()
+    engine.workers = 2
+    assert [engine.rows_per_task(n) for n in (1, 6, 16, 17, 72, 10000)] == [
+        1, 1, 1, 2, 5, MAX_ROWS_PER_TASK]
