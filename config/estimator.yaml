@@ -9,3 +9,4 @@ estimator:
     default_topic: ""          # Skeleton3D topic when a request gives none ("" = the only one)
     build_cluster_maps: false  # build (and cache) a cluster map when none applies to a fit
     diagnostics_period: 1.0    # s between /diagnostics messages
+    scheduler: ""              # Dask scheduler (tcp://host:8786) whose workers fit ("" = here)
