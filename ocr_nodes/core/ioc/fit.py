@@ -98,8 +98,9 @@ class FitResult:
         parameters, observed frames (t_obs, q_obs), the cubic fit (q_cubic on the grid).
     segment : dict
         The movement fitted (:func:`ocr_nodes.core.ioc.track.fit_track`): 'start_s',
-        'end_s' (s from the bag start), 'tf', 'frames', 'kind', 'ended_by',
-        'torso_turn_deg', 'punch_plane_deg'; empty for a fit of given joint angles.
+        'end_s' (s from the bag start), 'tf', 'frames', 'movement' (its index in
+        ``movements``; None for a whole window), 'kind', 'ended_by', 'torso_turn_deg',
+        'punch_plane_deg'; empty for a fit of given joint angles.
     movements : tuple of dict
         Every movement found in the window (``Movement.to_dict``).
     subject : dict

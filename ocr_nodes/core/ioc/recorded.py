@@ -79,11 +79,12 @@ def fit_reach_folder(folder, method=DEFAULT_METHOD, noise_m=0.0, rng=None, clips
         except FitError as exc:
             rows.append({'clip': ann['clip'], 'success': False, 'message': str(exc)})
             continue
-        start, end = (round(result.segment[k] * rate) for k in ('start_s', 'end_s'))
-        # the fit takes the still frame on either side of the movement (fitted_frames)
+        # the movement as segmented (the fit also takes the slow frames around it)
+        mv = result.movements[result.segment['movement']]
+        start, end = (round(mv[k] * rate) for k in ('start_s', 'end_s'))
         rows.append(_row(result, clip=ann['clip'],
-                         onset_error_frames=start + 1 - ann['outward_start_frame'],
-                         end_error_frames=end - 1 - ann['outward_end_frame']))
+                         onset_error_frames=start - ann['outward_start_frame'],
+                         end_error_frames=end - ann['outward_end_frame']))
     return rows
 
 

@@ -71,6 +71,9 @@ class TrackWindow:
         Joints that fixed the body frame.
     dropped : int
         Frames of the window without the arm (left out).
+    duration_s : float
+        Length of the window asked for, end - start (s; from its first to its last frame
+        when it runs to the end of the track): t_f of a fit of the whole window.
 
     """
 
@@ -80,6 +83,7 @@ class TrackWindow:
     heading: np.ndarray
     frame_source: str
     dropped: int
+    duration_s: float
 
 
 def _time_axis(track, sel):
@@ -170,9 +174,11 @@ def track_window(track, start=0.0, end=0.0, side='r', up=(0.0, 0.0, 1.0),
         raise FitError('frame times are not strictly increasing')
     lateral = per_frame.rotation[good][:, 1, :]          # body y axis in the tracker frame
     heading = np.unwrap(np.arctan2(lateral[:, 1], lateral[:, 0]))
-    return TrackWindow(bag_s=times[idx][good], t=t,
-                       points={k: v[good] for k, v in points.items()}, heading=heading,
-                       frame_source=frame.source, dropped=n_bad)
+    bag_s = times[idx][good]
+    duration = (end - max(start, first)) if end else float(bag_s[-1] - bag_s[0])
+    return TrackWindow(bag_s=bag_s, t=t, points={k: v[good] for k, v in points.items()},
+                       heading=heading, frame_source=frame.source, dropped=n_bad,
+                       duration_s=float(duration))
 
 
 def window_movements(window, action, config=None):
@@ -191,11 +197,48 @@ def window_movements(window, action, config=None):
     Returns
     -------
     list of Movement
-        Frame indices into the window.
+        Frame indices into the window; ``start_s`` and ``end_s`` in bag time (s from the
+        bag start, as the window and the fitted segment), the speeds from the measurement
+        times.
 
     """
-    return find_movements(window.t, window.points['hand'], action=action,
-                          config=config or SegmentationConfig())
+    found = find_movements(window.t, window.points['hand'], action=action,
+                           config=config or SegmentationConfig())
+    return [replace(m, start_s=float(window.bag_s[m.start_index]),
+                    end_s=float(window.bag_s[m.end_index])) for m in found]
+
+
+def parse_movement(text):
+    """
+    Return the movement choice written as text ('', 'auto', 'window', '0', '1', ...).
+
+    Parameters
+    ----------
+    text : str or int or None
+        As a user writes it (``--movement``, a service request, a manifest cell); '' or
+        None is 'auto'.
+
+    Returns
+    -------
+    str or int
+        'auto', 'window' or a movement index (>= 0), as :func:`pick_movement` takes it.
+
+    Raises
+    ------
+    ValueError
+        Anything else.
+
+    """
+    if text is None or isinstance(text, (int, np.integer)) and not isinstance(text, bool):
+        choice = 'auto' if text is None else int(text)
+    else:
+        word = str(text).strip().lower()
+        choice = word or 'auto'
+        if word.lstrip('-').isdigit():
+            choice = int(word)
+    if choice in MOVEMENT_CHOICES or isinstance(choice, int) and choice >= 0:
+        return choice
+    raise ValueError(f'movement must be "auto", "window" or an index >= 0, got {text!r}')
 
 
 def pick_movement(movements, window, target, movement='auto'):
@@ -253,15 +296,17 @@ def _rotate_z(points, angle):
                      p[..., 2]], axis=-1)
 
 
-def fitted_frames(window, mv, movements, action):
+def fitted_frames(window, mv, action):
     """
-    First and last frame of the fit of a movement: its onset and end, and the rest around.
+    First and last frame of the fit of a movement: from the rest it leaves to the rest it
+    reaches.
 
-    The onset is the first frame at 5 % of the peak speed and the end the last one; the
-    hand was still on the frame before and is still again on the frame after, so the fit
-    takes those too (one frame each side, not into a neighbouring movement): t_f is then
-    the movement's duration to within the frame spacing, and the final posture is seen. A
-    punch ends at full extension, where the hand still moves: its end is not extended.
+    The 5 % thresholds mark the onset and the end as the thesis does, but the hand already
+    moves (slowly) a frame or two before and after them; the fit takes the frames from the
+    speed minimum before the onset to the one after the end
+    (``Movement.rest_before_index`` and ``rest_after_index``), so that t_f is the whole
+    movement's duration and the start and final postures are seen. A punch ends at full
+    extension, where the hand still moves: its end is not extended.
 
     Parameters
     ----------
@@ -269,8 +314,6 @@ def fitted_frames(window, mv, movements, action):
         The frames.
     mv : Movement or None
         The movement (None: the whole window).
-    movements : list of Movement
-        All movements of the window (the neighbours).
     action : {'reach', 'punch'}
         The action.
 
@@ -282,12 +325,7 @@ def fitted_frames(window, mv, movements, action):
     """
     if mv is None:
         return 0, window.t.size - 1
-    before = [m.end_index for m in movements if m.end_index < mv.start_index]
-    after = [m.start_index for m in movements if m.start_index > mv.end_index]
-    first = max(mv.start_index - 1, max(before, default=-1) + 1, 0)
-    last = mv.end_index if action == 'punch' else min(
-        mv.end_index + 1, min(after, default=window.t.size) - 1, window.t.size - 1)
-    return first, last
+    return mv.rest_before_index, mv.end_index if action == 'punch' else mv.rest_after_index
 
 
 def fit_window_movement(window, mv, action, target, subject, method=DEFAULT_METHOD,
@@ -312,7 +350,7 @@ def fit_window_movement(window, mv, action, target, subject, method=DEFAULT_METH
     method, n_points, smoothing, noise_std, ml_options
         As for :func:`ocr_nodes.core.ioc.fit.fit_angles`.
     movements : sequence of Movement
-        All movements of the window (:func:`fitted_frames` does not enter the neighbours).
+        All movements of the window (the fit records the index of ``mv`` among them).
     build_map : bool
         Build a cluster map for the fit's problem when none applies (see ``fit_angles``).
 
@@ -322,10 +360,12 @@ def fit_window_movement(window, mv, action, target, subject, method=DEFAULT_METH
         With ``segment``, ``subject`` and ``warnings`` filled.
 
     """
-    i0, i1 = fitted_frames(window, mv, list(movements), action)
+    i0, i1 = fitted_frames(window, mv, action)
     sel = slice(i0, i1 + 1)
     t = window.t[sel] - window.t[i0]
-    tf = float(t[-1])
+    # a movement lasts from its first fitted frame to its last; a window cut by hand as long
+    # as it was asked for (its end may fall between frames)
+    tf = float(t[-1]) if mv is not None else max(float(t[-1]), window.duration_s)
     if t.size < MIN_FRAMES:
         raise FitError(f'too few frames: the movement has {t.size}, need {MIN_FRAMES}')
     pts = {k: v[sel] for k, v in window.points.items()}
@@ -360,8 +400,11 @@ def fit_window_movement(window, mv, action, target, subject, method=DEFAULT_METH
                         mass=subject.mass_kg, method=method, n_points=n_points,
                         smoothing=smoothing, noise_std=noise_std, points=pts,
                         ml_options=ml_options, build_map=build_map)
-    segment = {'start_s': float(window.bag_s[i0]), 'end_s': float(window.bag_s[i1]),
+    movements = list(movements)
+    end_s = float(window.bag_s[i1]) if mv is not None else float(window.bag_s[i0]) + tf
+    segment = {'start_s': float(window.bag_s[i0]), 'end_s': end_s,
                'tf': tf, 'frames': int(t.size),
+               'movement': movements.index(mv) if mv in movements else None,
                'kind': 'window' if mv is None else mv.kind,
                'ended_by': 'window' if mv is None else mv.ended_by,
                'torso_turn_deg': turn, 'punch_plane_deg': plane_deg}
@@ -518,7 +561,7 @@ def _fit(track, action, target, height, mass, start, end, movement, method, side
             result = failed_result(action, method, str(exc), subject=subject.to_dict(),
                                    segment={'start_s': float(window.bag_s[mv.start_index]),
                                             'end_s': float(window.bag_s[mv.end_index]),
-                                            'kind': mv.kind})
+                                            'movement': found.index(mv), 'kind': mv.kind})
         out.append(replace(result, movements=listed,
                            fit_ms=(time.perf_counter() - t_start) * 1e3))
     return out

@@ -60,6 +60,9 @@ class SegmentationConfig:
         the frames (a resting hand seen through the tracker's noise).
     extension_tol_m : float
         A punch ends at the first frame within this distance of its farthest reach (m).
+    rest_search_s : float
+        The rest around a movement (``Movement.rest_before_index``, ``rest_after_index``)
+        is looked for this far at most before the onset and after the end (s).
 
     """
 
@@ -71,13 +74,14 @@ class SegmentationConfig:
     turn_back_m: float = 0.03
     noise_factor: float = 2.5
     extension_tol_m: float = 0.005
+    rest_search_s: float = 0.1
 
     def __post_init__(self):
         """Validate the thresholds."""
         if not 0.0 < self.onset_fraction < self.peak_fraction < 1.0:
             raise ValueError('need 0 < onset_fraction < peak_fraction < 1')
         for name in ('min_peak_speed_mps', 'min_duration_s', 'min_amplitude_m',
-                     'turn_back_m'):
+                     'turn_back_m', 'rest_search_s'):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f'{name} must be >= 0')
 
@@ -106,6 +110,14 @@ class Movement:
     ended_by : str
         'speed' (fell below the low threshold), 'turn' (turned back without stopping),
         'extension' (punch: farthest from the shoulder) or 'window' (the window ended).
+    rest_before_index, rest_after_index : int
+        The frames nearest the times where the speed flank at the onset and at the end,
+        extrapolated linearly, reaches zero (within ``SegmentationConfig.rest_search_s``,
+        never inside a neighbouring movement): where
+        the hand leaves its rest and comes to rest again, the first and last frames a fit
+        of the movement takes. The 5 % thresholds mark the movement as the thesis does but
+        miss its slow first and last frames. A movement that turns back without stopping
+        or a punch at full extension ends at its end.
 
     """
 
@@ -119,6 +131,8 @@ class Movement:
     amplitude_m: float
     kind: str
     ended_by: str
+    rest_before_index: int
+    rest_after_index: int
 
     @property
     def duration_s(self):
@@ -133,7 +147,8 @@ class Movement:
                 'peak_speed_mps': float(self.peak_speed_mps),
                 'end_speed_mps': float(self.end_speed_mps),
                 'amplitude_m': float(self.amplitude_m), 'kind': self.kind,
-                'ended_by': self.ended_by}
+                'ended_by': self.ended_by, 'rest_before_index': int(self.rest_before_index),
+                'rest_after_index': int(self.rest_after_index)}
 
 
 def hand_speed(t, hand):
@@ -273,7 +288,12 @@ def find_movements(t, hand, action='reach', config=SegmentationConfig(), shoulde
         return []
     rest = p[movements[0][0]]
     out = []
-    for start, end, pk, amplitude, ended_by in movements:
+    for k, (start, end, pk, amplitude, ended_by) in enumerate(movements):
+        lo = movements[k - 1][1] + 1 if k else 0
+        hi = movements[k + 1][0] - 1 if k + 1 < len(movements) else v.size - 1
+        before = _rest_frame(t[idx], v, start, -1, lo, config.rest_search_s)
+        after = (_rest_frame(t[idx], v, end, 1, hi, config.rest_search_s)
+                 if ended_by == 'speed' else end)
         if action == 'punch':   # a strike goes away from the shoulder, a retraction back
             outward = dist[end] > dist[start]
         else:
@@ -282,5 +302,29 @@ def find_movements(t, hand, action='reach', config=SegmentationConfig(), shoulde
             start_index=int(idx[start]), end_index=int(idx[end]), peak_index=int(idx[pk]),
             start_s=float(t[idx[start]]), end_s=float(t[idx[end]]),
             peak_speed_mps=float(v[pk]), end_speed_mps=float(v[end]), amplitude_m=amplitude,
-            kind='outward' if outward else 'return', ended_by=ended_by))
+            kind='outward' if outward else 'return', ended_by=ended_by,
+            rest_before_index=int(idx[before]), rest_after_index=int(idx[after])))
     return out
+
+
+def _rest_frame(t, v, k, step, bound, reach_s):
+    """
+    The frame where the hand is at rest, before (step -1) or after (+1) the crossing ``k``.
+
+    The speed flank at the crossing, extrapolated linearly to zero speed, gives the time
+    the hand leaves (or reaches) its rest; the frame nearest it, not past ``bound`` (the
+    neighbouring movement or the window's edge) nor more than ``reach_s`` from ``k``. The
+    smoothed speed itself cannot tell: the spline spreads a sudden start over a frame or
+    two, which at 30 Hz puts 3 % of the peak speed on the last frame of the rest.
+    """
+    inner = k - step
+    if not 0 <= inner < v.size:
+        return k
+    slope = (v[inner] - v[k]) / (t[inner] - t[k])          # speed per second, inwards
+    rest_t = t[k] - v[k] / slope if slope * step < 0 else t[k]
+    rest_t = float(np.clip(rest_t, t[k] - reach_s, t[k] + reach_s))
+    j = k
+    while (j + step - bound) * step <= 0 and \
+            abs(t[j + step] - rest_t) < abs(t[j] - rest_t):
+        j += step
+    return j
