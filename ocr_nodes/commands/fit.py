@@ -31,15 +31,8 @@ from ocr_nodes.core.ioc.defaults import DEFAULT_MASS_KG, DEFAULT_METHOD, METHODS
 
 
 def _movement(text):
-    if text in ('auto', 'window'):
-        return text
-    try:
-        index = int(text)
-    except ValueError:
-        raise ValueError(f'--movement takes auto, window or an index, not {text!r}') from None
-    if index < 0:
-        raise ValueError('--movement index must be >= 0')
-    return index
+    from ocr_nodes.core.ioc.track import parse_movement
+    return parse_movement(text)
 
 
 def add_arguments(parser):

@@ -61,35 +61,6 @@ def point_to_array(p):
     return np.array([p.x, p.y, p.z])
 
 
-def movement_choice(text):
-    """
-    Return the movement of a FitCostWeights request as ``fit_track`` takes it.
-
-    Parameters
-    ----------
-    text : str
-        '' or 'auto', 'window', or a movement index ('0', '1', ...).
-
-    Returns
-    -------
-    str or int
-
-    Raises
-    ------
-    ValueError
-        Anything else.
-
-    """
-    text = text.strip().lower()
-    if text in ('', 'auto'):
-        return 'auto'
-    if text == 'window':
-        return 'window'
-    if text.isdigit():
-        return int(text)
-    raise ValueError(f'movement must be "auto", "window" or an index, got {text!r}')
-
-
 def array_to_point(a):
     """Return a 3-vector as geometry_msgs/Point."""
     return Point(x=float(a[0]), y=float(a[1]), z=float(a[2]))

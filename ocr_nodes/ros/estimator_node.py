@@ -86,7 +86,7 @@ class EstimatorNode(Node):
         t0 = time.perf_counter()
         try:
             from ocr_nodes.core.ioc.fit import FitError
-            from ocr_nodes.core.ioc.track import fit_track
+            from ocr_nodes.core.ioc.track import fit_track, parse_movement
         except ImportError as exc:  # a broken install, reported instead of crashing
             return conversions.fit_failure(f'estimator unavailable: {exc}')
         try:
@@ -97,7 +97,7 @@ class EstimatorNode(Node):
             track = bags.read_skeleton_bag(
                 path, topic=request.topic or self.default_topic or None,
                 body_id=request.body_id or None)
-            movement = conversions.movement_choice(request.movement)
+            movement = parse_movement(request.movement)
             # fits that share solvers run one at a time (the core locks them)
             result = fit_track(
                 track, action=action, target=conversions.point_to_array(request.target),
@@ -139,7 +139,8 @@ class EstimatorNode(Node):
                'body_id': request.body_id or None,
                'height': request.height or self.default_height,
                'mass': request.mass or self.default_mass,
-               'start': request.start_time, 'end': request.end_time, 'method': self.method}
+               'start': request.start_time, 'end': request.end_time, 'method': self.method,
+               'movement': request.movement or None}
         response = conversions.fit_row_to_response(self.engine.fit_one(row)[0])
         response.fit_ms = (time.perf_counter() - t0) * 1e3
         return response

@@ -29,7 +29,7 @@ TRUTH = (
     (1.5, 0.5, (0.30, -0.15, -0.30), 's2', 'second'),
 )
 HOLD_S = 0.5
-HEADER = 'bag,action,target_x,target_y,target_z,start,end,subject,label'
+HEADER = 'bag,action,target_x,target_y,target_z,start,end,subject,label,movement'
 
 
 def _simulate(bag, log_wp, log_wv, target):
@@ -50,13 +50,14 @@ def study(tmp_path_factory):
     lines = []
     for k, (wp, wv, target, subject, label) in enumerate(TRUTH):
         tf = _simulate(root / 'bags' / f'reach{k}', wp, wv, target)
+        # cut by hand to the movement: fitted as the window, with its t_f (cubic is exact)
         lines.append(f'bags/reach{k},reach,{target[0]},{target[1]},{target[2]},{HOLD_S},'
-                     f'{HOLD_S + tf!r},{subject},{label}')
+                     f'{HOLD_S + tf!r},{subject},{label},window')
     corrupt = root / 'bags' / 'corrupt'
     subprocess.run(['cp', '-r', str(root / 'bags' / 'reach0'), str(corrupt)], check=True)
     db3 = next(corrupt.glob('*.db3'))
     db3.write_bytes(db3.read_bytes()[:len(db3.read_bytes()) // 3])
-    lines.append(f'bags/corrupt,reach,0.35,-0.1,-0.25,{HOLD_S},1.2,s2,first')
+    lines.append(f'bags/corrupt,reach,0.35,-0.1,-0.25,{HOLD_S},1.2,s2,first,window')
     return root, lines
 
 
@@ -92,8 +93,8 @@ def test_local_cluster_fits_five_bags_and_records_the_corrupt_one(study, tmp_pat
         assert abs(r['log10_wp'] - wp) < 2e-3 and abs(r['log10_wv'] - wv) < 2e-3
         assert r['segment_start'] == HOLD_S and abs(r['segment_end'] - r['end']) < 1e-9
         assert abs(r['tf'] - (r['end'] - HOLD_S)) < 1e-9
-        assert (r['subject'], r['label'], r['movement'], r['movements']) == (
-            subject, label, 0, 1)
+        assert (r['subject'], r['label'], r['movement'], r['movement_index']) == (
+            subject, label, 'window', None)
         assert r['residual_terminal'] is not None and r['fit_ms'] > 0.0
         assert r['bag_path'] == str(root / 'bags' / f'reach{r["row"] - 1}')
     bad = rows[5]
@@ -185,17 +186,37 @@ def test_resume_skips_done_rows_and_an_interrupt_leaves_a_whole_file(study, tmp_
     assert _numbers(done[1:]) == _numbers(whole[1:]) and done[0]['label'] == 'first'
 
 
+def test_whole_bags_are_fitted_on_their_detected_movement(study, tmp_path, capsys):
+    # no window and no movement: 'auto' finds the reach between the rests; ml, whose t_f
+    # is its own, gives the weights of the simulation
+    root, lines = study
+    whole = [','.join(cells[:5] + ['', ''] + cells[7:9] + ['']) for cells in
+             csv.reader(lines[:2])]
+    man = _manifest(root / 'whole.csv', whole)
+    out = tmp_path / 'whole.csv'
+    status, _, stderr = _run([man, '--out', str(out), '--workers', '0', '--method', 'ml',
+                              '--plot', 'none'], capsys)
+    assert status == 0, stderr
+    for r, (wp, wv, *_), line in zip(results.read_results(out), TRUTH, lines):
+        assert r['success'] and r['converged'] and r['solves'] > 0, r['message']
+        assert abs(r['log10_wp'] - wp) < 0.05 and abs(r['log10_wv'] - wv) < 0.05
+        assert (r['movement_index'], r['movements']) == (0, 1) and not r['warnings']
+        end = float(next(csv.reader([line]))[6])
+        assert abs(r['segment_start'] - HOLD_S) < 0.034 and abs(r['segment_end'] - end) < 0.034
+
+
 def test_bad_manifest_rows_are_reported_per_row(study, tmp_path, capsys):
     root, lines = study
     good = lines[0]
     bad = [
-        'bags/nowhere,reach,0.35,-0.1,-0.25,,,s1,first',            # missing bag
-        'bags/reach0,wave,0.35,-0.1,-0.25,,,s1,first',              # bad action
-        'bags/reach0,reach,nan,-0.1,-0.25,,,s1,first',              # NaN target
-        'bags/reach0,reach,0.35,-0.1,,,,s1,first',                  # missing target_z
-        'bags/reach0,reach,0.35,-0.1,-0.25,1.0,0.5,s1,first',       # end before start
-        'bags/reach0,reach,0.35,-0.1,-0.25,abc,,s1,first',          # not a number
-        'bags/reach0,reach,0.35,-0.1,-0.25,,,s1,first,extra',       # a cell too many
+        'bags/nowhere,reach,0.35,-0.1,-0.25,,,s1,first,',           # missing bag
+        'bags/reach0,wave,0.35,-0.1,-0.25,,,s1,first,',             # bad action
+        'bags/reach0,reach,nan,-0.1,-0.25,,,s1,first,',             # NaN target
+        'bags/reach0,reach,0.35,-0.1,,,,s1,first,',                 # missing target_z
+        'bags/reach0,reach,0.35,-0.1,-0.25,1.0,0.5,s1,first,',      # end before start
+        'bags/reach0,reach,0.35,-0.1,-0.25,abc,,s1,first,',         # not a number
+        'bags/reach0,reach,0.35,-0.1,-0.25,,,s1,first,,extra',      # a cell too many
+        'bags/reach0,reach,0.35,-0.1,-0.25,,,s1,first,sideways',    # bad movement
     ]
     man = _manifest(root / 'bad.csv', [good] + bad)
     rows, extra = manifest.read_manifest(man)
@@ -204,16 +225,16 @@ def test_bad_manifest_rows_are_reported_per_row(study, tmp_path, capsys):
     assert problems[0] is None
     expected = ['bag not found', "unknown action 'wave'", 'target_x is nan',
                 'missing target_z', 'not after start', "start 'abc' is not a number",
-                '10 cells for 9 columns']
+                '11 cells for 10 columns', 'movement must be "auto", "window" or an index']
     for problem, text in zip(problems[1:], expected):
         assert text in problem
     out = tmp_path / 'results.csv'
     status, _, stderr = _run([man, '--out', str(out), '--workers', '0', '--method', 'cubic',
                               '--plot', 'none'], capsys)
-    assert status == 0 and '7 manifest row(s) cannot be fitted' in stderr
+    assert status == 0 and '8 manifest row(s) cannot be fitted' in stderr
     got = results.read_results(out)
     assert got[0]['success'] and abs(got[0]['log10_wp'] - TRUTH[0][0]) < 2e-3
-    assert [r['error'] for r in got[1:]] == ['input'] * 7
+    assert [r['error'] for r in got[1:]] == ['input'] * 8
     for r, text in zip(got[1:], expected):
         assert not r['success'] and text in r['message']
     # fit_row itself never raises on such a row, and reports what the reader found
@@ -234,7 +255,7 @@ def test_yaml_manifest_and_parquet_results(study, tmp_path, capsys):
     (root / 'manifest.yaml').write_text(
         f'bags:\n  - bag: {cells[0]}\n    action: reach\n'
         f'    target: [{cells[2]}, {cells[3]}, {cells[4]}]\n    start: {cells[5]}\n'
-        f'    end: {cells[6]}\n    subject: s1\n    repetition: 3\n')
+        f'    end: {cells[6]}\n    movement: window\n    subject: s1\n    repetition: 3\n')
     out = tmp_path / 'results.parquet'
     status, _, stderr = _run([str(root / 'manifest.yaml'), '--out', str(out), '--workers', '0',
                               '--method', 'cubic', '--plot', 'none'], capsys)

@@ -2,9 +2,11 @@
 The manifest of a batch fit: one row per bag, read from CSV or YAML.
 
 Columns (``MANIFEST_COLUMNS``): ``bag, action, target_x, target_y, target_z`` are required;
-``topic, body_id, height, mass, start, end, subject, label`` are optional (empty = the
-default: the only Skeleton3D topic, the first body, the default subject, the whole bag, no
-subject or label). The target is in the body frame (x forward, y left, z up, m from the
+``topic, body_id, height, mass, start, end, movement, subject, label`` are optional (empty =
+the default: the only Skeleton3D topic, the first body, the subject of the tracked arm
+length, the whole bag, the outward movement ending nearest the target, no subject or
+label). ``movement`` is ``auto``, ``window`` (the window as one movement) or the index of a
+movement of the window (:func:`ocr_nodes.core.ioc.track.parse_movement`). The target is in the body frame (x forward, y left, z up, m from the
 shoulder); a punch's ``target_y`` may be empty (the planar arm of appendix B). Start and end
 are seconds from the bag start. A relative bag path is relative to the manifest's folder.
 Columns the reader does not know are kept (as text) and copied into the results.
@@ -24,7 +26,7 @@ import os
 import pathlib
 
 MANIFEST_COLUMNS = ('bag', 'action', 'target_x', 'target_y', 'target_z', 'topic', 'body_id',
-                    'height', 'mass', 'start', 'end', 'subject', 'label')
+                    'height', 'mass', 'start', 'end', 'movement', 'subject', 'label')
 REQUIRED = ('bag', 'action', 'target_x', 'target_y', 'target_z')
 FLOAT_COLUMNS = ('target_x', 'target_y', 'target_z', 'height', 'mass', 'start', 'end')
 #: what the reader adds to every row: its 1-based number in the manifest, the bag as the
@@ -114,6 +116,12 @@ def _parse_row(raw, number, folder, check_bags):
     for key in ('start', 'end'):
         if row[key] is not None and math.isfinite(row[key]) and row[key] < 0.0:
             problems.append(f'{key} must be >= 0 s from the bag start, got {row[key]}')
+    if row['movement'] is not None:
+        from ocr_nodes.core.ioc.track import parse_movement
+        try:
+            row['movement'] = parse_movement(row['movement'])
+        except ValueError as exc:
+            problems.append(str(exc))
     if (row['start'] is not None and row['end'] and math.isfinite(row['start'])
             and math.isfinite(row['end']) and row['end'] <= row['start']):
         problems.append(f'end {row["end"]} s is not after start {row["start"]} s')

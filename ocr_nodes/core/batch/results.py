@@ -328,7 +328,7 @@ def order_rows(rows, current_keys):
     """
     def key(r):
         return (r.get('input_key') not in current_keys, r.get('row') or 0,
-                r.get('movement') or 0)
+                r.get('movement_index') or 0)
     return sorted(rows, key=key)
 
 

@@ -7,7 +7,7 @@ its engine, manifest and results modules never look inside a
 ch. 3 goes through this module:
 
 * :func:`fit_row` reads one bag (:func:`ocr_nodes.core.files.bags.read_skeleton_bag`),
-  fits it (:func:`ocr_nodes.core.ioc.fit.fit_track`) and returns one flat dict per fitted
+  fits it (:func:`ocr_nodes.core.ioc.track.fit_track`) and returns one flat dict per fitted
   movement with the columns ``FIT_COLUMNS``; a bad row or bag is a failure dict (``success``
   false, ``error`` and ``message`` saying why), never an exception;
 * :func:`check_row` tells a bad row before any bag is read (the same check :func:`fit_row`
@@ -15,9 +15,8 @@ ch. 3 goes through this module:
 * :func:`failure` is the dict of a row that produced no fit;
 * :func:`warm_up` builds what the fits need once per worker process.
 
-The fit itself is deterministic for ``method='cubic'`` and ``'kkt'``; ``'ml'`` has a
-wall-clock budget (``max_time_s`` of :class:`ocr_nodes.core.ioc.ml.MLRefinement`), so under
-load its answer can change. ``FIT_VERSION`` is part of every row's input key
+The fit is deterministic for every method (``'ml'`` is budgeted by iterations and forward
+solves, never by the clock), so the engines give identical rows. ``FIT_VERSION`` is part of every row's input key
 (:func:`ocr_nodes.core.batch.results.input_key`): bump it when the fit's answer changes, so
 that a resumed batch refits instead of keeping stale rows.
 """
@@ -25,7 +24,7 @@ import math
 import time
 
 #: version of the fit as the batch records it (part of the input key of every row)
-FIT_VERSION = 1
+FIT_VERSION = 2
 
 #: error kinds of a failed row (None for a successful one): the row's own values, its bag,
 #: the fit, an unexpected exception in the fit, the engine (task lost with its worker:
@@ -33,18 +32,21 @@ FIT_VERSION = 1
 ERROR_KINDS = ('input', 'bag', 'fit', 'internal', 'engine')
 
 #: (name, type) of the columns a fit adds to its manifest row, in RESULTS order.
-#: movement: index of the movement in the row's window (0-based); movements: how many the
-#: window held; segment_start/segment_end: seconds from the bag start; tf: the movement's
+#: movement_index: index of the fitted movement in the row's window (0-based; empty for a
+#: whole window); movements: how many the window held; segment_start/segment_end: seconds from the bag start; tf: the movement's
 #: duration t_f (s); residual_*: RMS residuals of eqs. (3.3)-(3.6) at the estimate;
-#: model_height/model_mass: the subject the arm model was built for (m, kg).
+#: relative_residual: the fit's misfit over a still arm's; converged/solves: of 'ml'
+#: (empty for the linear methods); warnings: '; '-joined; model_height/model_mass: the
+#: subject the arm model was built for (m, kg; from the track unless the row gives them).
 FIT_COLUMNS = (
-    ('method', str), ('movement', int), ('movements', int),
+    ('method', str), ('movement_index', int), ('movements', int),
     ('success', bool), ('error', str), ('message', str),
     ('log10_wp', float), ('log10_wv', float), ('cluster', int),
     ('tf', float), ('segment_start', float), ('segment_end', float), ('frames', int),
     ('residual_state', float), ('residual_costate', float), ('residual_control', float),
-    ('residual_terminal', float), ('condition_number', float),
-    ('wp_identifiable', bool), ('wv_identifiable', bool),
+    ('residual_terminal', float), ('relative_residual', float), ('condition_number', float),
+    ('wp_identifiable', bool), ('wv_identifiable', bool), ('converged', bool),
+    ('solves', int), ('warnings', str),
     ('model_height', float), ('model_mass', float), ('fit_ms', float),
 )
 
@@ -72,7 +74,7 @@ def failure(row, message, error, fit_ms=None):
     """
     out = dict(row)
     out.update({name: None for name, _ in FIT_COLUMNS})
-    out.update({'method': row.get('method'), 'movement': 0, 'movements': 0,
+    out.update({'method': row.get('method'), 'movement_index': None, 'movements': 0,
                 'success': False, 'error': error, 'message': str(message),
                 'fit_ms': fit_ms})
     return out
@@ -128,8 +130,8 @@ def warm_up(actions, method=None):
     A simulated forward-optimal motion of each action (default subject) is fitted with the
     batch's method, so that the models, the estimators, their compiled functions, the cluster
     map and the bag reader's type store exist before the first row (the first fit of a fresh
-    process otherwise takes ~0.7 s, the others ~30 ms). Rows of other subjects build their
-    models on first use (cached).
+    process otherwise takes ~0.7 s, the others ~30 ms). Rows of other subjects (a height
+    from the track is rounded to 1 cm) build their models on first use (cached).
 
     Parameters
     ----------
@@ -146,7 +148,8 @@ def warm_up(actions, method=None):
     """
     from ocr_nodes.core.files.bags import typestore
     from ocr_nodes.core.ioc.defaults import DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFAULT_METHOD
-    from ocr_nodes.core.ioc.fit import ACTIONS, fit_track, FitError
+    from ocr_nodes.core.ioc.fit import ACTIONS, FitError
+    from ocr_nodes.core.ioc.track import fit_track
     from ocr_nodes.core.sim.cubic_motion import optimal_motion
     from ocr_nodes.core.sim.tracker import skeleton_track
     typestore()
@@ -155,7 +158,8 @@ def warm_up(actions, method=None):
                                                 DEFAULT_MASS_KG)
         track, hold = skeleton_track(arm, motion, 30.0)
         try:
-            fit_track(track, action, target, start=hold, end=hold + motion.tf,
+            fit_track(track, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_MASS_KG,
+                      start=hold, end=hold + motion.tf, movement='window',
                       method=method or DEFAULT_METHOD)
         except FitError:   # the rows will say what is wrong; warming up is best effort
             pass
@@ -172,10 +176,12 @@ def fit_row(row, all_movements=False):
         Manifest row: ``bag_path`` (the bag as the worker sees it), ``action``,
         ``target_x/y/z`` (body frame, m), optional ``topic``, ``body_id``, ``height`` (m),
         ``mass`` (kg), ``start``/``end`` (s from the bag start; None or 0 = the whole bag),
+        ``movement`` (None = 'auto'; see :func:`ocr_nodes.core.ioc.track.pick_movement`),
         ``method``; other keys are copied into every result.
     all_movements : bool
-        Fit every movement of the window rather than one. The fit treats the window as
-        one movement, so today both give the same single row.
+        Fit every movement found in the window
+        (:func:`ocr_nodes.core.ioc.track.fit_all_movements`) rather than the row's
+        ``movement`` (:func:`ocr_nodes.core.ioc.track.fit_track`).
 
     Returns
     -------
@@ -193,10 +199,10 @@ def fit_row(row, all_movements=False):
     if problem:
         return [failure(row, problem, 'input', elapsed_ms())]
     from ocr_nodes.core.files.bags import BagError, read_skeleton_bag
-    from ocr_nodes.core.ioc.defaults import DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFAULT_METHOD
-    from ocr_nodes.core.ioc.fit import fit_track, FitError
+    from ocr_nodes.core.ioc.defaults import DEFAULT_METHOD
+    from ocr_nodes.core.ioc.fit import FitError
+    from ocr_nodes.core.ioc.track import fit_all_movements, fit_track, parse_movement
     method = row.get('method') or DEFAULT_METHOD
-    start, end = float(row.get('start') or 0.0), float(row.get('end') or 0.0)
     try:
         track = read_skeleton_bag(row.get('bag_path') or row['bag'],
                                   topic=row.get('topic') or None,
@@ -205,32 +211,42 @@ def fit_row(row, all_movements=False):
         return [failure(row, exc, 'bag', elapsed_ms())]
     except Exception as exc:  # rosbags raises several types for unreadable bags
         return [failure(row, f'cannot read the bag: {exc!r}', 'bag', elapsed_ms())]
+    options = dict(height=row.get('height') or None, mass=row.get('mass') or None,
+                   start=float(row.get('start') or 0.0), end=float(row.get('end') or 0.0),
+                   method=method)
     try:
-        result = fit_track(track, row['action'], _target(row), height=row.get('height'),
-                           mass=row.get('mass'), start=start, end=end, method=method)
+        if all_movements:
+            results = fit_all_movements(track, row['action'], _target(row), **options)
+            if not results:
+                return [failure(row, 'no movement found in the window', 'fit', elapsed_ms())]
+        else:
+            results = [fit_track(track, row['action'], _target(row),
+                                 movement=parse_movement(row.get('movement')), **options)]
     except (FitError, ValueError) as exc:
         return [failure(row, exc, 'fit', elapsed_ms())]
     except Exception as exc:  # a bug in the fit is one failed row, not a lost batch
         return [failure(row, f'internal error: {exc!r}', 'internal', elapsed_ms())]
-    # the window is one movement; it begins at `start`, or at its first frame
-    movements = [(result, start if start else float(track.times[0]))]
-    if not all_movements:
-        movements = movements[:1]
-    out = []
-    for k, (res, seg_start) in enumerate(movements):
-        d = res.to_dict()
-        r = d['residuals']
-        out.append({
-            **row, 'method': method, 'movement': k, 'movements': len(movements),
-            'success': bool(res.success), 'error': None if res.success else 'fit',
-            'message': res.message, 'log10_wp': d['log10_wp'], 'log10_wv': d['log10_wv'],
-            'cluster': d['cluster'], 'tf': d['tf'], 'segment_start': seg_start,
-            'segment_end': seg_start + res.tf, 'frames': d['frames'],
-            'residual_state': r.get('state'), 'residual_costate': r.get('costate'),
-            'residual_control': r.get('control'), 'residual_terminal': r.get('terminal'),
-            'condition_number': d['condition_number'],
-            'wp_identifiable': d['wp_identifiable'], 'wv_identifiable': d['wv_identifiable'],
-            'model_height': float(row.get('height') or DEFAULT_HEIGHT_M),
-            'model_mass': float(row.get('mass') or DEFAULT_MASS_KG), 'fit_ms': d['fit_ms'],
-        })
-    return out
+    return [_result_row(row, method, res) for res in results]
+
+
+def _result_row(row, method, res):
+    """The result dict of one fitted movement."""
+    d = res.to_dict()
+    r, seg, ml = d['residuals'], d['segment'], d.get('ml', {})
+    return {
+        **row, 'method': method, 'movement_index': seg.get('movement'),
+        'movements': len(d['movements']),
+        'success': bool(res.success), 'error': None if res.success else 'fit',
+        'message': res.message, 'log10_wp': d['log10_wp'], 'log10_wv': d['log10_wv'],
+        'cluster': d['cluster'], 'tf': d['tf'], 'segment_start': seg.get('start_s'),
+        'segment_end': seg.get('end_s'), 'frames': d['frames'],
+        'residual_state': r.get('state'), 'residual_costate': r.get('costate'),
+        'residual_control': r.get('control'), 'residual_terminal': r.get('terminal'),
+        'relative_residual': d.get('relative_residual'),
+        'condition_number': d['condition_number'],
+        'wp_identifiable': d['wp_identifiable'], 'wv_identifiable': d['wv_identifiable'],
+        'converged': ml.get('converged'), 'solves': ml.get('solves'),
+        'warnings': '; '.join(d['warnings']),
+        'model_height': d['subject'].get('height_m'),
+        'model_mass': d['subject'].get('mass_kg'), 'fit_ms': d['fit_ms'],
+    }
