@@ -6,10 +6,11 @@ Columns (``MANIFEST_COLUMNS``): ``bag, action, target_x, target_y, target_z`` ar
 the default: the only Skeleton3D topic, the first body, the subject of the tracked arm
 length, the whole bag, the outward movement ending nearest the target, no subject or
 label). ``movement`` is ``auto``, ``window`` (the window as one movement) or the index of a
-movement of the window (:func:`ocr_nodes.core.ioc.track.parse_movement`). The target is in the body frame (x forward, y left, z up, m from the
-shoulder); a punch's ``target_y`` may be empty (the planar arm of appendix B). Start and end
-are seconds from the bag start. A relative bag path is relative to the manifest's folder.
-Columns the reader does not know are kept (as text) and copied into the results.
+movement of the window (:func:`ocr_nodes.core.ioc.track.parse_movement`). The target is in
+the body frame (x forward, y left, z up, m from the shoulder); a punch's ``target_y`` may be
+empty (the planar arm of appendix B). Start and end are seconds from the bag start. A
+relative bag path is relative to the manifest's folder. Columns the reader does not know are
+kept (as text) and copied into the results.
 
 CSV: a header line, then one line per bag; lines whose first cell starts with ``#`` are
 comments. YAML: a list of mappings with the same keys (or ``{bags: [...]}``); ``target: [x,

@@ -16,9 +16,9 @@ ch. 3 goes through this module:
 * :func:`warm_up` builds what the fits need once per worker process.
 
 The fit is deterministic for every method (``'ml'`` is budgeted by iterations and forward
-solves, never by the clock), so the engines give identical rows. ``FIT_VERSION`` is part of every row's input key
-(:func:`ocr_nodes.core.batch.results.input_key`): bump it when the fit's answer changes, so
-that a resumed batch refits instead of keeping stale rows.
+solves, never by the clock), so the engines give identical rows. ``FIT_VERSION`` is part of
+every row's input key (:func:`ocr_nodes.core.batch.results.input_key`): bump it when the
+fit's answer changes, so that a resumed batch refits instead of keeping stale rows.
 """
 import math
 import time
@@ -33,9 +33,9 @@ ERROR_KINDS = ('input', 'bag', 'fit', 'internal', 'engine')
 
 #: (name, type) of the columns a fit adds to its manifest row, in RESULTS order.
 #: movement_index: index of the fitted movement in the row's window (0-based; empty for a
-#: whole window); movements: how many the window held; segment_start/segment_end: seconds from the bag start; tf: the movement's
-#: duration t_f (s); residual_*: RMS residuals of eqs. (3.3)-(3.6) at the estimate;
-#: relative_residual: the fit's misfit over a still arm's; converged/solves: of 'ml'
+#: whole window); movements: how many the window held; segment_start/segment_end: seconds
+#: from the bag start; tf: the movement's duration t_f (s); residual_*: RMS residuals of
+#: eqs. (3.3)-(3.6) at the estimate; relative_residual: the fit's misfit over a still arm's; converged/solves: of 'ml'
 #: (empty for the linear methods); warnings: '; '-joined; model_height/model_mass: the
 #: subject the arm model was built for (m, kg; from the track unless the row gives them).
 FIT_COLUMNS = (
@@ -211,9 +211,9 @@ def fit_row(row, all_movements=False):
         return [failure(row, exc, 'bag', elapsed_ms())]
     except Exception as exc:  # rosbags raises several types for unreadable bags
         return [failure(row, f'cannot read the bag: {exc!r}', 'bag', elapsed_ms())]
-    options = dict(height=row.get('height') or None, mass=row.get('mass') or None,
-                   start=float(row.get('start') or 0.0), end=float(row.get('end') or 0.0),
-                   method=method)
+    options = {'height': row.get('height') or None, 'mass': row.get('mass') or None,
+               'start': float(row.get('start') or 0.0), 'end': float(row.get('end') or 0.0),
+               'method': method}
     try:
         if all_movements:
             results = fit_all_movements(track, row['action'], _target(row), **options)
@@ -230,7 +230,7 @@ def fit_row(row, all_movements=False):
 
 
 def _result_row(row, method, res):
-    """The result dict of one fitted movement."""
+    """Return the result dict of one fitted movement."""
     d = res.to_dict()
     r, seg, ml = d['residuals'], d['segment'], d.get('ml', {})
     return {

@@ -298,8 +298,7 @@ def _rotate_z(points, angle):
 
 def fitted_frames(window, mv, action):
     """
-    First and last frame of the fit of a movement: from the rest it leaves to the rest it
-    reaches.
+    First and last frame of the fit of a movement: from the rest it leaves to its next rest.
 
     The 5 % thresholds mark the onset and the end as the thesis does, but the hand already
     moves (slowly) a frame or two before and after them; the fit takes the frames from the

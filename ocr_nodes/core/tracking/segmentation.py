@@ -309,7 +309,7 @@ def find_movements(t, hand, action='reach', config=SegmentationConfig(), shoulde
 
 def _rest_frame(t, v, k, step, bound, reach_s):
     """
-    The frame where the hand is at rest, before (step -1) or after (+1) the crossing ``k``.
+    Return the frame where the hand rests, before (step -1) or after (+1) the crossing k.
 
     The speed flank at the crossing, extrapolated linearly to zero speed, gives the time
     the hand leaves (or reaches) its rest; the frame nearest it, not past ``bound`` (the
