@@ -35,9 +35,10 @@ ERROR_KINDS = ('input', 'bag', 'fit', 'internal', 'engine')
 #: movement_index: index of the fitted movement in the row's window (0-based; empty for a
 #: whole window); movements: how many the window held; segment_start/segment_end: seconds
 #: from the bag start; tf: the movement's duration t_f (s); residual_*: RMS residuals of
-#: eqs. (3.3)-(3.6) at the estimate; relative_residual: the fit's misfit over a still arm's; converged/solves: of 'ml'
-#: (empty for the linear methods); warnings: '; '-joined; model_height/model_mass: the
-#: subject the arm model was built for (m, kg; from the track unless the row gives them).
+#: eqs. (3.3)-(3.6) at the estimate; relative_residual: the fit's misfit over a still
+#: arm's; converged/solves: of 'ml' (empty for the linear methods); warnings: '; '-joined;
+#: model_height/model_mass: the subject the arm model was built for (m, kg; from the track
+#: unless the row gives them).
 FIT_COLUMNS = (
     ('method', str), ('movement_index', int), ('movements', int),
     ('success', bool), ('error', str), ('message', str),
