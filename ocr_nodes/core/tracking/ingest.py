@@ -76,6 +76,23 @@ class ArmSample:
     rotation: np.ndarray
     shoulder: np.ndarray
 
+    def to_tracker(self, points):
+        """
+        Express body-frame points (shoulder origin) in the tracker frame of this sample.
+
+        Parameters
+        ----------
+        points : array_like, shape (..., 3)
+            Points in the body frame relative to the shoulder (m), like ``hand``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., 3)
+            The same points in the frame of the tracker's positions (m).
+
+        """
+        return self.shoulder + np.asarray(points, dtype=float) @ self.rotation
+
 
 class ArmIngest:
     """
@@ -195,6 +212,8 @@ def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
         frame, _ = gate.accept(track.body_id, float(track.stamps[k]), track.frame_id,
                                [names[j] for j in present],
                                [track.positions[k, j] for j in present], conf)
+        if frame is not None and frame.restarted:
+            ingest.forget(track.body_id)      # the stream started again (as the nodes do)
         sample = ingest.process(frame) if frame is not None else None
         if sample is not None:
             hands[k] = sample.hand
