@@ -1,6 +1,6 @@
 # Parameters of the estimator (ros2 run ocr_nodes estimator --ros-args --params-file ...)
 # default_height, default_mass and method are the defaults of ocr_nodes/core/ioc/defaults.py
-estimator:
+/**:   # any node that loads this file, in any namespace (-r __ns:=/lab1)
   ros__parameters:
     bag_root: "."              # only bags under this directory may be read ("" = cwd)
     default_height: 1.75       # m; subject height when a request gives 0

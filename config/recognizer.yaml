@@ -1,5 +1,8 @@
 # Parameters of the recognizer (ros2 run ocr_nodes recognizer --ros-args --params-file ...)
-recognizer:
+# Ranges are in the parameter descriptors (ros2 param describe); out-of-range values are
+# refused at start-up (exit 2) and at run time. particles, obs_std, process_std_*,
+# mean_dwell_steps and nominal_rate apply at run time (every body's filter restarts).
+/**:   # any node that loads this file, in any namespace (-r __ns:=/lab1)
   ros__parameters:
     primitives_file: ""        # primitive library YAML; "" = the shipped config/primitives.yaml
     particles: 1000            # particles per body (N_s; 1000 in thesis sec. 4.3)
@@ -16,6 +19,9 @@ recognizer:
     side: r                    # arm modelled: r or l
     body_timeout: 5.0          # s; a body unseen this long (while the node runs) is dropped
     min_interval: 0.01         # s; frames of a body closer than this are dropped as bursts
+    max_clock_jump: 5.0        # s; a frame further from its body's clock is rejected;
+                               #    3 frames in a row that follow each other restart the body
+    joint_naming: model        # model (r_shoulder_z, ...) or ros4hri (r_y_shoulder_<id>, ...)
     input_queue_depth: 5       # skeleton subscription depth
     input_reliable: false      # true (with a large depth) to replay bags without loss
     diagnostics_period: 1.0    # s between /diagnostics messages

@@ -4,7 +4,7 @@ The one place that knows both ROS message types and core types.
 Callbacks do: message -> conversion -> core -> message; everything numerical stays in
 :mod:`ocr_nodes.core`.
 """
-from builtin_interfaces.msg import Time
+from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PointStamped
 import numpy as np
@@ -12,6 +12,7 @@ from ocr_msgs.msg import ModePosterior
 from ocr_msgs.srv import FitCostWeights
 from ocr_nodes.core.model.arm2d import lift_to_3d
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 
@@ -92,7 +93,7 @@ def mode_posterior(header, body_id, modes, result, particles):
         prediction_only=bool(result.prediction_only), reinitialised=bool(result.reinitialised))
 
 
-def posterior_markers(header, body_id, primitives, result):
+def posterior_markers(header, ns, primitives, result, to_frame=None, lifetime_s=0.0):
     """
     Build the RViz markers of one recognizer step.
 
@@ -103,15 +104,23 @@ def posterior_markers(header, body_id, primitives, result):
     Parameters
     ----------
     header : std_msgs.msg.Header
-        Header of every marker (the step's stamp, the shoulder frame).
-    body_id : str
-        Tracked body; the markers' namespace is ``ocr/<body_id>``.
+        Header of every marker: the input's stamp and frame (the tracker's
+        ``header.frame_id``, which its TF tree has).
+    ns : str
+        Marker namespace, one per body (``ocr/<name>``), so that a DELETEALL in it
+        (:func:`delete_markers`) removes that body's markers only.
     primitives : sequence of Primitive
         The library's primitives, in mode order; sphere ``k`` is at ``primitives[k].target``
         (planar (x, z) targets are lifted to (x, 0, z)).
     result : StepResult
         The recognizer step: ``probabilities`` (one per primitive) and
         ``predicted_hand_path`` (n x 3, m).
+    to_frame : callable, optional
+        Maps (n, 3) body-frame points (shoulder origin) to the header's frame, e.g.
+        :meth:`ArmSample.to_tracker` of the body's latest sample; None keeps them as
+        they are.
+    lifetime_s : float
+        Marker lifetime (s); 0 = until replaced or deleted.
 
     Returns
     -------
@@ -119,25 +128,55 @@ def posterior_markers(header, body_id, primitives, result):
         Spheres with ids 0..K-1, then the path with id 100.
 
     """
+    def place(points):
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        return points if to_frame is None else np.asarray(to_frame(points)).reshape(-1, 3)
+
+    lifetime = Duration(sec=int(lifetime_s), nanosec=int(round((lifetime_s % 1.0) * 1e9)))
     arr = MarkerArray()
-    ns = f'ocr/{body_id}'
-    for k, prim in enumerate(primitives):
-        m = Marker(header=header, ns=ns, id=k, type=Marker.SPHERE, action=Marker.ADD)
-        m.pose.position = array_to_point(lift_to_3d(prim.target))
+    targets = place([lift_to_3d(prim.target) for prim in primitives])
+    for k, target in enumerate(targets):
+        m = Marker(header=header, ns=ns, id=k, type=Marker.SPHERE, action=Marker.ADD,
+                   lifetime=lifetime)
+        m.pose.position = array_to_point(target)
         m.pose.orientation.w = 1.0
         m.scale.x = m.scale.y = m.scale.z = 0.06
         p = float(result.probabilities[k])
         m.color.r, m.color.g, m.color.b, m.color.a = p, 0.2, 1.0 - p, 0.4 + 0.6 * p
         arr.markers.append(m)
-    path = Marker(header=header, ns=ns, id=100, type=Marker.LINE_STRIP, action=Marker.ADD)
+    path = Marker(header=header, ns=ns, id=100, type=Marker.LINE_STRIP, action=Marker.ADD,
+                  lifetime=lifetime)
     path.pose.orientation.w = 1.0
     path.scale.x = 0.01
     path.color.g, path.color.a = 1.0, 1.0
-    path.points = [array_to_point(p) for p in result.predicted_hand_path]
-    if not path.points:
+    if len(result.predicted_hand_path):
+        path.points = [array_to_point(p) for p in place(result.predicted_hand_path)]
+    else:
         path.action = Marker.DELETE
     arr.markers.append(path)
     return arr
+
+
+def delete_markers(header, ns):
+    """
+    Return a MarkerArray that deletes every marker of namespace ``ns`` (a body that left).
+
+    Parameters
+    ----------
+    header : std_msgs.msg.Header
+        Header of the DELETEALL marker.
+    ns : str
+        The body's marker namespace; RViz 2 (since Galactic) deletes only the markers of
+        a DELETEALL's namespace when it is not empty.
+
+    Returns
+    -------
+    visualization_msgs.msg.MarkerArray
+        One marker, action DELETEALL.
+
+    """
+    return MarkerArray(markers=[Marker(header=header, ns=ns, id=0,
+                                       action=Marker.DELETEALL)])
 
 
 def fit_failure(message):
@@ -162,15 +201,54 @@ def fit_result_to_response(result):
         frames=int(result.frames), fit_ms=float(result.fit_ms))
 
 
-def diagnostics(node, name, values, error=False, message=''):
-    """Build a one-status DiagnosticArray of key/value figures."""
-    status = DiagnosticStatus(
-        level=DiagnosticStatus.ERROR if error else DiagnosticStatus.OK, name=name,
-        message=message, hardware_id=node.get_fully_qualified_name(),
+#: /diagnostics levels by name
+LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
+          'ERROR': DiagnosticStatus.ERROR}
+
+
+def diagnostic_status(node, name, values, level='OK', message=''):
+    """
+    Build one DiagnosticStatus of key/value figures.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The reporting node (its fully qualified name is the hardware id).
+    name : str
+        Status name.
+    values : dict
+        Figures, written as key/value strings.
+    level : {'OK', 'WARN', 'ERROR'}
+        Severity.
+    message : str
+        One line saying what the level is for.
+
+    Returns
+    -------
+    diagnostic_msgs.msg.DiagnosticStatus
+
+    """
+    return DiagnosticStatus(
+        level=LEVELS[level], name=name, message=message,
+        hardware_id=node.get_fully_qualified_name(),
         values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
-    return DiagnosticArray(header=_now_header(node), status=[status])
 
 
-def _now_header(node):
-    from std_msgs.msg import Header
-    return Header(stamp=node.get_clock().now().to_msg())
+def diagnostics(node, statuses):
+    """
+    Return a DiagnosticArray stamped now holding ``statuses``.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The reporting node (its clock stamps the array).
+    statuses : list of diagnostic_msgs.msg.DiagnosticStatus
+        The statuses, e.g. from :func:`diagnostic_status`.
+
+    Returns
+    -------
+    diagnostic_msgs.msg.DiagnosticArray
+
+    """
+    return DiagnosticArray(header=Header(stamp=node.get_clock().now().to_msg()),
+                           status=list(statuses))

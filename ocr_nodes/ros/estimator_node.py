@@ -7,7 +7,9 @@ mcap) under ``bag_root`` with rosbags, selects the segment, runs inverse optimal
 optimality conditions and the cluster of the estimate. Requests are served in a reentrant
 callback group on a multi-threaded executor, so a fit never blocks other callbacks or
 other requests; a bad request gets ``success=false`` and a message saying what is wrong,
-and the node never dies on a request.
+and the node never dies on a request. ``bag_root`` is read-only (a parameter client cannot
+widen what may be read); the subject defaults and ``method`` are checked and apply to the
+next request. /diagnostics is ERROR when a request failed in the last period.
 
     ros2 run ocr_nodes estimator --ros-args -p bag_root:=/data/bags
 """
@@ -18,13 +20,20 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from ocr_msgs.srv import FitCostWeights
 from ocr_nodes.core.files import bags
-from ocr_nodes.core.ioc.defaults import DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFAULT_METHOD
+from ocr_nodes.core.ioc.defaults import (DEFAULT_HEIGHT_M, DEFAULT_MASS_KG, DEFAULT_METHOD,
+                                         METHODS)
 from ocr_nodes.ros import conversions
-from ocr_nodes.ros.params import declare
+from ocr_nodes.ros.params import NodeParameters
 from ocr_nodes.ros.runner import spin
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
+
+
+def _directory_refusal(path):
+    if not os.path.isdir(path or os.getcwd()):
+        return 'not an existing directory'
+    return None
 
 
 class EstimatorNode(Node):
@@ -32,24 +41,37 @@ class EstimatorNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('estimator', **kwargs)
-        self.bag_root = declare(self, 'bag_root', os.getcwd(),
-                                'directory whose bags may be read; requests outside it, '
-                                'with "..", or through symbolic links out of it are refused')
-        self.default_height = declare(self, 'default_height', DEFAULT_HEIGHT_M,
-                                      'subject body height used when a request gives 0 (m)')
-        self.default_mass = declare(self, 'default_mass', DEFAULT_MASS_KG,
-                                    'subject body mass used when a request gives 0 (kg)')
-        self.method = declare(self, 'method', DEFAULT_METHOD,
-                              'estimator: "ml" (best-fitting forward-optimal trajectory), '
-                              '"cubic" (stationarity of the forward solver\'s cubic family) '
-                              'or "kkt" (thesis eqs. 3.8-3.10)')
-        self.default_topic = declare(self, 'default_topic', '',
-                                     'Skeleton3D topic used when a request gives none')
-        self.diagnostics_period = declare(self, 'diagnostics_period', 1.0,
-                                          'period of /diagnostics messages (s)')
+        params = self.params = NodeParameters(self)
+        # read-only: a parameter client must not be able to widen what may be read
+        self.bag_root = params.declare('bag_root', os.getcwd(),
+                                       'directory whose bags may be read; requests outside '
+                                       'it, with "..", or through symbolic links out of it '
+                                       'are refused', check=_directory_refusal, read_only=True)
+        self.default_height = params.declare(
+            'default_height', DEFAULT_HEIGHT_M,
+            'subject body height used when a request gives 0 (m)', low=0.5, high=2.5,
+            apply=lambda v: setattr(self, 'default_height', float(v)))
+        self.default_mass = params.declare(
+            'default_mass', DEFAULT_MASS_KG, 'subject body mass used when a request gives 0 '
+            '(kg)', low=10.0, high=300.0,
+            apply=lambda v: setattr(self, 'default_mass', float(v)))
+        self.method = params.declare('method', DEFAULT_METHOD,
+                                     'estimator: "ml" (best-fitting forward-optimal '
+                                     'trajectory), "cubic" (stationarity of the forward '
+                                     'solver\'s cubic family) or "kkt" (thesis eqs. 3.8-3.10)',
+                                     choices=METHODS,
+                                     apply=lambda v: setattr(self, 'method', v))
+        self.default_topic = params.declare(
+            'default_topic', '', 'Skeleton3D topic used when a request gives none',
+            apply=lambda v: setattr(self, 'default_topic', v))
+        self.diagnostics_period = params.declare('diagnostics_period', 1.0,
+                                                 'period of /diagnostics messages (s)',
+                                                 low=0.01, high=3600.0, read_only=True)
+        params.start()
         self.lock = threading.Lock()
         self.stats = {'requests': 0, 'succeeded': 0, 'failed': 0, 'in_progress': 0,
                       'last_fit_ms': 0.0, 'last_error': ''}
+        self.reported = dict(self.stats)
         self.create_service(FitCostWeights, 'fit_cost_weights', self.on_fit,
                             callback_group=ReentrantCallbackGroup())
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
@@ -108,12 +130,27 @@ class EstimatorNode(Node):
         return out
 
     def publish_diagnostics(self):
-        """Publish request counters and the last fit time on /diagnostics."""
+        """
+        Publish request counters and the last fit time on /diagnostics.
+
+        ERROR when a request failed (or was refused) since the previous report, with the
+        counts of the period and in all; OK otherwise.
+        """
         with self.lock:
             stats = dict(self.stats)
-        self.diag_pub.publish(conversions.diagnostics(
-            self, 'estimator: fit_cost_weights', stats,
-            error=False, message=f"{stats['succeeded']} fits, {stats['failed']} refused"))
+        failed = stats['failed'] - self.reported['failed']
+        done = failed + stats['succeeded'] - self.reported['succeeded']
+        self.reported = stats
+        values = dict(stats, period_requests=done, period_failed=failed)
+        message = f"{stats['succeeded']} fits, {stats['failed']} refused"
+        level = 'OK'
+        if failed:
+            level = 'ERROR'
+            message = (f'{failed} of {done} requests failed in the last '
+                       f'{self.diagnostics_period:g} s (last: {stats["last_error"]}); '
+                       + message)
+        self.diag_pub.publish(conversions.diagnostics(self, [conversions.diagnostic_status(
+            self, 'estimator: fit_cost_weights', values, level, message)]))
 
 
 def main(args=None):

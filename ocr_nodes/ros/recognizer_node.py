@@ -6,35 +6,71 @@ hand position relative to the shoulder in the body frame (the same online path a
 ``skeleton_ingest``, :mod:`ocr_nodes.core.tracking.ingest`), which is the observation y_k of the
 IMM-style auxiliary particle filter of thesis sec. 4.2
 (:class:`ocr_nodes.core.recognition.recognizer.Recognizer`); frames that arrive without a usable
-arm are prediction-only steps. Publishes
+arm are prediction-only steps, if their stamp is on the body's clock (after its last
+step: a prediction-only posterior is never stamped before the last accepted frame). A frame
+far from the body's clock is rejected; when the body's stream jumps (a looped bag), the
+body restarts (:class:`ocr_nodes.core.tracking.skeleton.FrameGate`). Publishes
 
 * ``mode_posterior`` (ocr_msgs/ModePosterior, reliable): every observation of every body;
-* ``humans/bodies/<body_id>/estimated_joint_states`` (sensor_msgs/JointState): the state
-  estimate of eq. (4.10);
+* ``humans/bodies/<name>/estimated_joint_states`` (sensor_msgs/JointState): the state
+  estimate of eq. (4.10), ``<name>`` the body id made topic-safe
+  (:func:`ocr_nodes.ros.params.topic_safe`); the publisher is destroyed when the body leaves;
 * ``recognizer/markers`` (visualization_msgs/MarkerArray): the primitives' targets coloured
-  by their posterior and the hand path predicted under the most probable mode;
-* ``/diagnostics``: step time, ESS, solver fallbacks, frames rejected, per body.
+  by their posterior and the hand path predicted under the most probable mode, in the
+  input's frame (the tracker's ``header.frame_id``), namespace ``ocr/<name>``, living a few
+  frames; a DELETEALL of the namespace when the body leaves;
+* ``/diagnostics``: per body step time, ESS, solver fallbacks, frames rejected (WARN above
+  5 % over the last period), overruns (a step longer than the interval to the previous
+  frame) and failed steps (ERROR); the frame counts of all bodies (WARN when
+  ``max_bodies`` refused one).
 
     ros2 run ocr_nodes recognizer --ros-args --params-file config/recognizer.yaml
 """
 from collections import deque
+from dataclasses import replace
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 from ocr_msgs.msg import ModePosterior, Skeleton3D
 from ocr_nodes.core.blas import limit_process
+from ocr_nodes.core.model.human_description import (DEFAULT_JOINT_NAMING,
+                                                    human_description_joint_names,
+                                                    JOINT_NAMINGS, to_human_description)
 from ocr_nodes.core.recognition.primitives import default_library_path, load_library
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest, body_seed
 from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
 from ocr_nodes.ros import conversions
-from ocr_nodes.ros.params import declare, input_qos, topic_safe
+from ocr_nodes.ros.bodies import BodyTopics, frames_verdict, worst
+from ocr_nodes.ros.params import input_qos, NodeParameters, printable_id
 from ocr_nodes.ros.runner import spin
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
+
+#: RViz markers live this many frame intervals of their body
+MARKER_LIFETIME_FRAMES = 3
+#: filter settings that apply at run time (every body's filter restarts with them):
+#: parameter -> RecognizerConfig field
+FILTER_PARAMETERS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
+                     'process_std_q': 'process_std_q', 'process_std_qd': 'process_std_qd',
+                     'mean_dwell_steps': 'mean_dwell_steps', 'nominal_rate': 'nominal_rate_hz'}
+
+
+def _zero_or_at_least(low, unit):
+    def check(value):
+        if value != 0.0 and value < low:
+            return f'must be 0 (the library default) or at least {low:g} {unit}'
+        return None
+    return check
+
+
+def _dwell_refusal(value):
+    if value != 0.0 and not value > 1.0:
+        return 'tau must be 0 (the library value) or > 1 step'
+    return None
 
 
 class RecognizerNode(Node):
@@ -44,36 +80,70 @@ class RecognizerNode(Node):
         super().__init__('recognizer', **kwargs)
         # the filter's defaults are RecognizerConfig's; 0 stands for its None (library value)
         defaults = RecognizerConfig()
-        path = declare(self, 'primitives_file', '',
-                       'primitive library YAML; empty = the shipped config/primitives.yaml')
-        self.particles = declare(self, 'particles', defaults.n_particles,
-                                 'particles per body (N_s)')
-        self.seed = declare(self, 'seed', 0, 'random seed (each body: seed + crc32(body_id))')
-        obs_std = declare(self, 'obs_std', defaults.obs_std_m,
-                          'hand observation noise per axis, Sigma_n = obs_std^2 I (m)')
-        std_q = declare(self, 'process_std_q', defaults.process_std_q,
-                        'joint-angle process noise sigma_q (rad per sqrt(s))')
-        std_qd = declare(self, 'process_std_qd', defaults.process_std_qd,
-                         'joint-velocity process noise sigma_qd (rad/s per sqrt(s))')
-        tau = declare(self, 'mean_dwell_steps', 0.0,
-                      'tau of eq. (4.2), steps at the library step_rate_hz; 0 = library value')
-        height = declare(self, 'height', 0.0, 'subject body height (m); 0 = library default')
-        mass = declare(self, 'mass', 0.0, 'subject body mass (kg); 0 = library default')
-        rate = declare(self, 'nominal_rate', defaults.nominal_rate_hz,
-                       'frame rate assumed for the first step of a body (Hz)')
-        self.body_filter = str(declare(self, 'body_id', '',
-                                       'only this body (one recognizer process per body); '
-                                       'empty = every body on the topic; numbers are '
-                                       'taken as the id text (body_id:=0 is "0")',
-                                       any_type=True))
-        self.max_bodies = declare(self, 'max_bodies', 4, 'bodies tracked at once')
-        self.side = declare(self, 'side', 'r', 'arm modelled: "r" or "l"')
-        self.body_timeout = declare(self, 'body_timeout', 5.0,
-                                    'a body unseen this long is dropped (s)')
-        min_interval = declare(self, 'min_interval', 0.01,
-                               'frames of a body closer than this are dropped as bursts (s)')
-        period = declare(self, 'diagnostics_period', 1.0, 'period of /diagnostics (s)')
+        gate = GateConfig()
+        self.params = params = NodeParameters(self)
+        path = params.declare('primitives_file', '', 'primitive library YAML; empty = the '
+                              'shipped config/primitives.yaml', read_only=True)
+        self.particles = params.declare('particles', defaults.n_particles,
+                                        'particles per body (N_s)', low=1, high=1_000_000,
+                                        apply=self._filter_setter('particles'))
+        self.seed = params.declare('seed', 0, 'random seed (each body: seed + crc32(body_id))',
+                                   low=0, high=2 ** 62, read_only=True)
+        obs_std = params.declare('obs_std', defaults.obs_std_m,
+                                 'hand observation noise per axis, Sigma_n = obs_std^2 I (m)',
+                                 low=1e-4, high=10.0, apply=self._filter_setter('obs_std'))
+        std_q = params.declare('process_std_q', defaults.process_std_q,
+                               'joint-angle process noise sigma_q (rad per sqrt(s))',
+                               low=1e-6, high=100.0, apply=self._filter_setter('process_std_q'))
+        std_qd = params.declare('process_std_qd', defaults.process_std_qd,
+                                'joint-velocity process noise sigma_qd (rad/s per sqrt(s))',
+                                low=1e-6, high=1000.0,
+                                apply=self._filter_setter('process_std_qd'))
+        tau = params.declare('mean_dwell_steps', 0.0,
+                             'tau of eq. (4.2), steps at the library step_rate_hz; 0 = library '
+                             'value', low=0.0, high=1e9, check=_dwell_refusal,
+                             apply=self._filter_setter('mean_dwell_steps'))
+        height = params.declare('height', 0.0, 'subject body height (m); 0 = library default',
+                                low=0.0, high=3.0, check=_zero_or_at_least(0.5, 'm'),
+                                read_only=True)
+        mass = params.declare('mass', 0.0, 'subject body mass (kg); 0 = library default',
+                              low=0.0, high=500.0, check=_zero_or_at_least(10.0, 'kg'),
+                              read_only=True)
+        rate = params.declare('nominal_rate', defaults.nominal_rate_hz,
+                              'frame rate assumed for the first step of a body (Hz)',
+                              low=0.1, high=10000.0, apply=self._filter_setter('nominal_rate'))
+        self.body_filter = str(params.declare('body_id', '',
+                                              'only this body (one recognizer process per '
+                                              'body); empty = every body on the topic; '
+                                              'numbers are taken as the id text (body_id:=0 '
+                                              'is "0")', any_type=True, read_only=True))
+        max_bodies = params.declare('max_bodies', 4, 'bodies tracked at once; frames of more '
+                                    'are refused', low=1, high=1000,
+                                    apply=self._gate_setter('max_bodies'))
+        self.side = params.declare('side', 'r', 'arm modelled: "r" or "l"', choices=('r', 'l'),
+                                   read_only=True)
+        self.body_timeout = params.declare(
+            'body_timeout', 5.0, 'a body unseen this long (while the node runs) is dropped (s)',
+            low=0.05, high=86400.0, apply=lambda v: setattr(self, 'body_timeout', float(v)))
+        min_interval = params.declare(
+            'min_interval', 0.01, 'frames of a body closer than this are dropped as bursts (s)',
+            low=0.0, high=60.0, apply=self._gate_setter('min_interval_s'))
+        max_jump = params.declare(
+            'max_clock_jump', gate.max_clock_jump_s,
+            "a frame further than this from its body's clock is rejected; frames that "
+            'follow it restart the body (s)', low=0.01, high=1e9,
+            apply=self._gate_setter('max_clock_jump_s'))
+        self.joint_naming = params.declare(
+            'joint_naming', DEFAULT_JOINT_NAMING, 'joint names of estimated_joint_states: '
+            '"model" (r_shoulder_z, ..., with velocities) or "ros4hri" (human_description: '
+            'r_y_shoulder_<id>, ...; positions only)', choices=JOINT_NAMINGS,
+            check=self._naming_refusal, apply=lambda v: setattr(self, 'joint_naming', v))
+        self.period = float(params.declare('diagnostics_period', 1.0,
+                                           'period of /diagnostics (s)', low=0.01,
+                                           high=3600.0, read_only=True))
+        qos = input_qos(params)
         self.library = load_library(path or default_library_path())
+        params.start()
         self.config = RecognizerConfig(
             n_particles=int(self.particles), obs_std_m=obs_std, process_std_q=std_q,
             process_std_qd=std_qd, mean_dwell_steps=tau or None, height_m=height or None,
@@ -86,34 +156,58 @@ class RecognizerNode(Node):
             f'{self.particles} particles; solvers built in '
             f'{time.perf_counter() - t0:.1f} s')
         s = self.side
-        self.gate = FrameGate(GateConfig(required=(f'{s}_shoulder', f'{s}_elbow', f'{s}_hand'),
-                                         min_interval_s=min_interval))
+        self.gate = FrameGate(replace(
+            gate, required=(f'{s}_shoulder', f'{s}_elbow', f'{s}_hand'),
+            min_interval_s=min_interval, max_clock_jump_s=max_jump, max_bodies=max_bodies))
         self.ingest = ArmIngest(side=s)
         self.bodies = {}
         self.stats = {}
-        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton, input_qos(self))
+        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton, qos)
         self.post_pub = self.create_publisher(ModePosterior, 'mode_posterior', 100)
         self.marker_pub = self.create_publisher(MarkerArray, 'recognizer/markers', 10)
-        self.state_pubs = {}
+        self.topics = BodyTopics(self, [('state', JointState, 'estimated_joint_states', 10)])
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.period = float(period)
         self.last_housekeeping = time.monotonic()
-        self.create_timer(period, self.housekeeping)
+        self.create_timer(self.period, self.housekeeping)
+
+    def _naming_refusal(self, value):
+        library = getattr(self, 'library', None)
+        if value == 'ros4hri' and library is not None and library.arm != '3d':
+            return 'the human_description joints need the 3d arm library'
+        return None
+
+    def _filter_setter(self, name):
+        def apply(value):
+            if name == 'particles':
+                self.particles = int(value)
+            field = FILTER_PARAMETERS[name]
+            value = (value or None) if name == 'mean_dwell_steps' else value
+            self.config = replace(self.config, **{field: value})
+            for body_id in self.bodies:          # the filters restart with the new settings
+                self.bodies[body_id] = self._new_recognizer(body_id)
+                self.stats[body_id]['restart'] = True
+        return apply
+
+    def _gate_setter(self, field):
+        def apply(value):
+            self.gate.config = replace(self.gate.config, **{field: value})
+        return apply
+
+    def _new_recognizer(self, body_id):
+        rng = np.random.default_rng(body_seed(self.seed, body_id))
+        return Recognizer(self.library, self.config, rng, arm=self.arm, ocps=self.ocps)
 
     def recognizer_for(self, body_id):
         """Return the body's recognizer, creating it (sharing the built solvers)."""
         if body_id not in self.bodies:
-            if len(self.bodies) >= self.max_bodies:
-                return None
-            rng = np.random.default_rng(body_seed(self.seed, body_id))
-            self.bodies[body_id] = Recognizer(self.library, self.config, rng,
-                                              arm=self.arm, ocps=self.ocps)
-            self.stats[body_id] = {'steps': 0, 'prediction_only': 0, 'reinitialised': 0,
-                                   'step_ms': deque(maxlen=300), 'ess': 0.0,
-                                   'fallback': 0.0, 'seen': time.monotonic()}
-            self.state_pubs[body_id] = self.create_publisher(
-                JointState, f'humans/bodies/{topic_safe(body_id)}/estimated_joint_states', 10)
-            self.get_logger().info(f'tracking body {body_id!r}')
+            self.bodies[body_id] = self._new_recognizer(body_id)
+            self.stats[body_id] = {
+                'steps': 0, 'prediction_only': 0, 'reinitialised': 0, 'restarts': 0,
+                'step_ms': deque(maxlen=300), 'ess': 0.0, 'fallback': 0.0,
+                'seen': time.monotonic(), 'last_t': None, 'sample': None, 'frame_id': '',
+                'overruns': 0, 'period_overruns': 0, 'period_steps': 0, 'errors': 0,
+                'period_errors': 0, 'restart': False}
+            self.get_logger().info(f'tracking body {printable_id(body_id)}')
         return self.bodies[body_id]
 
     def on_skeleton(self, msg):
@@ -122,51 +216,108 @@ class RecognizerNode(Node):
         if self.body_filter and body_id != self.body_filter:
             return
         frame, why = self.gate.accept(body_id, stamp, frame_id, names, positions, conf)
-        y = None
+        sample = None
         if frame is not None:
+            restarted = frame.restarted and body_id in self.bodies
+            if restarted:
+                self.ingest.forget(body_id)
             sample = self.ingest.process(frame)
-            y = None if sample is None else sample.hand
-        elif why != 'missing_joint' or body_id not in self.bodies:
-            return  # malformed, stale or burst: nothing to step on
-        rec = self.recognizer_for(body_id)
-        if rec is None:
-            self.gate.counts['too_many_bodies'] += 1
-            return
+        elif (why != 'missing_joint' or body_id not in self.bodies
+              or not self.gate.advance(body_id, stamp)):
+            return  # malformed, stale, far from the clock or a burst: nothing to step on
+        else:
+            restarted = False
         try:
-            result = rec.step(stamp, y)
+            rec = self.recognizer_for(body_id)
+        except Exception as exc:  # a body that cannot be set up must not take the node down
+            self.gate.counts['step_error'] += 1
+            self.gate.forget(body_id)
+            self.ingest.forget(body_id)
+            self.get_logger().error(f'body {printable_id(body_id)}: no filter ({exc!r})',
+                                    throttle_duration_sec=5.0)
+            return
+        st = self.stats[body_id]
+        st['seen'] = time.monotonic()
+        if restarted:
+            rec.reset()
+            st['restarts'] += 1
+            st['restart'] = True
+            self.get_logger().info(f'body {printable_id(body_id)}: its clock jumped; '
+                                   'the filter restarts', throttle_duration_sec=5.0)
+        if sample is not None:
+            st['sample'], st['frame_id'] = sample, frame_id
+        try:
+            result = rec.step(stamp, None if sample is None else sample.hand)
         except ValueError as exc:
             self.gate.counts['step_refused'] += 1
-            self.get_logger().warning(f'body {body_id!r}: {exc}', throttle_duration_sec=5.0)
+            self.get_logger().warning(f'body {printable_id(body_id)}: {exc}',
+                                      throttle_duration_sec=5.0)
             return
         except Exception as exc:  # a filter fault must not take the node (and all bodies) down
             self.gate.counts['step_error'] += 1
-            self.get_logger().error(f'body {body_id!r}: filter step failed ({exc!r}); '
-                                    'the body is re-initialised', throttle_duration_sec=5.0)
+            st['errors'] += 1
+            st['period_errors'] += 1
+            self.get_logger().error(f'body {printable_id(body_id)}: filter step failed '
+                                    f'({exc!r}); the body is re-initialised',
+                                    throttle_duration_sec=5.0)
             rec.reset()
             return
+        if st['restart'] and not result.prediction_only:
+            result = replace(result, reinitialised=True)   # the stream or settings restarted
+            st['restart'] = False
         self.publish(body_id, msg.header.stamp, rec, result)
 
     def publish(self, body_id, stamp, rec, result):
         """Publish the posterior, the state estimate and the RViz markers of one step."""
+        st = self.stats[body_id]
         header = Header(stamp=stamp,  # the input's stamp, passed through exactly
                         frame_id=f'{body_id}/{self.side}_shoulder')
         self.post_pub.publish(conversions.mode_posterior(
             header, body_id, list(rec.mode_names), result, self.particles))
         nq = rec.arm.nq
         x = np.asarray(result.state_estimate)
-        names = arm_joint_names(self.side) if nq == 4 else ('shoulder', 'elbow')
-        self.state_pubs[body_id].publish(
-            conversions.joint_state(header, names, x[:nq], x[nq:]))
-        self.marker_pub.publish(conversions.posterior_markers(
-            header, body_id, rec.library.primitives, result))
-        st = self.stats[body_id]
-        st['seen'] = time.monotonic()
+        pubs = self.topics.publishers(body_id)
+        if pubs is not None and x.size == 2 * nq:
+            if self.joint_naming == 'ros4hri' and nq == 4:
+                names = human_description_joint_names(self.side, self.topics.name(body_id))
+                js = conversions.joint_state(header, names,
+                                             to_human_description(x[:nq], self.side))
+            else:
+                names = arm_joint_names(self.side) if nq == 4 else ('shoulder', 'elbow')
+                js = conversions.joint_state(header, names, x[:nq], x[nq:])
+            pubs['state'].publish(js)
+        interval = (result.t - st['last_t'] if st['last_t'] is not None
+                    else 1.0 / float(self.config.nominal_rate_hz))
+        st['last_t'] = result.t
+        sample = st['sample']
+        if sample is not None:
+            lifetime = MARKER_LIFETIME_FRAMES * max(interval, 1.0 / 1000.0)
+            self.marker_pub.publish(conversions.posterior_markers(
+                Header(stamp=stamp, frame_id=st['frame_id']),
+                f'ocr/{self.topics.name(body_id)}', rec.library.primitives, result,
+                to_frame=sample.to_tracker, lifetime_s=lifetime))
+        if not result.initialised and result.step_time_ms > 1e3 * interval:
+            st['overruns'] += 1
+            st['period_overruns'] += 1
         st['steps'] += 1
+        st['period_steps'] += 1
         st['prediction_only'] += int(result.prediction_only)
         st['reinitialised'] += int(result.reinitialised)
         st['step_ms'].append(result.step_time_ms)
         st['ess'] = result.ess
         st['fallback'] = result.exact_fallback_share
+
+    def forget(self, body_id):
+        """Drop a body: its filter, clock, ingest memory, publishers and RViz markers."""
+        st = self.stats.pop(body_id, None)
+        self.bodies.pop(body_id, None)
+        self.gate.forget(body_id)
+        self.ingest.forget(body_id)
+        if st is not None and st['sample'] is not None:
+            self.marker_pub.publish(conversions.delete_markers(
+                Header(stamp=self.get_clock().now().to_msg(), frame_id=st['frame_id']),
+                f'ocr/{self.topics.name(body_id)}'))
+        self.topics.remove(body_id)
 
     def housekeeping(self):
         """
@@ -185,27 +336,48 @@ class RecognizerNode(Node):
                 st['seen'] += stalled
         for body_id in list(self.bodies):
             if now - self.stats[body_id]['seen'] > self.body_timeout:
-                del self.bodies[body_id], self.stats[body_id]
+                self.forget(body_id)
+                self.get_logger().info(f'body {printable_id(body_id)} left')
+        for body_id in self.gate.bodies:      # held by the gate, never stepped
+            if body_id not in self.bodies:
                 self.gate.forget(body_id)
-                self.ingest.forget(body_id)
-                self.destroy_publisher(self.state_pubs.pop(body_id))
-                self.get_logger().info(f'body {body_id!r} left')
-        arr = DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()))
+        frames, total = self.gate.take_period()
+        statuses = []
         for body_id, st in self.stats.items():
             ms = np.asarray(st['step_ms']) if st['step_ms'] else np.zeros(1)
-            values = {'steps': st['steps'], 'prediction_only': st['prediction_only'],
-                      'reinitialised': st['reinitialised'],
+            counts = frames.get(body_id, {})
+            level, text = frames_verdict(counts, self.period)
+            if st['period_overruns'] or st['period_errors']:
+                level = 'ERROR'
+                text = (f"{st['period_overruns']} of {st['period_steps']} steps overran the "
+                        f"frame interval, {st['period_errors']} failed; " + text)
+            values = {'body_id': printable_id(body_id, 80), 'steps': st['steps'],
+                      'prediction_only': st['prediction_only'],
+                      'reinitialised': st['reinitialised'], 'restarts': st['restarts'],
                       'step_ms_median': f'{np.median(ms):.2f}',
                       'step_ms_p99': f'{np.percentile(ms, 99):.2f}',
                       'ess': f"{st['ess']:.1f}", 'exact_fallback_share': st['fallback'],
-                      'particles': self.particles}
-            arr.status += conversions.diagnostics(
-                self, f'recognizer: body {body_id}', values,
-                message=f"{st['steps']} steps").status
-        arr.status += conversions.diagnostics(
-            self, 'recognizer: frames', dict(self.gate.counts),
-            message=f'{len(self.bodies)} bodies').status
-        self.diag_pub.publish(arr)
+                      'particles': self.particles, 'overruns': st['overruns'],
+                      'period_overruns': st['period_overruns'], 'errors': st['errors'],
+                      'period_errors': st['period_errors'],
+                      'period_frames': counts.get('frames', 0),
+                      'period_rejected': counts.get('rejected', 0)}
+            statuses.append(conversions.diagnostic_status(
+                self, f'recognizer: body {self.topics.name(body_id)}', values, level,
+                f"{st['steps']} steps; " + text))
+            st['period_overruns'] = st['period_steps'] = st['period_errors'] = 0
+        counts = dict(self.gate.counts)
+        counts.update(bodies=len(self.bodies), period_frames=total['frames'],
+                      period_rejected=total['rejected'],
+                      period_too_many_bodies=total['too_many_bodies'])
+        level, text = frames_verdict(total, self.period)
+        if total['too_many_bodies']:
+            level = worst(level, 'WARN')
+            text += (f"; {total['too_many_bodies']} frames of new bodies refused "
+                     f'(max_bodies {self.gate.config.max_bodies} tracked)')
+        statuses.append(conversions.diagnostic_status(
+            self, 'recognizer: frames', counts, level, f'{len(self.bodies)} bodies; ' + text))
+        self.diag_pub.publish(conversions.diagnostics(self, statuses))
 
 
 def main(args=None):

@@ -8,7 +8,7 @@ from ocr_nodes.ros import conversions
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-HEADER = Header(stamp=Time(sec=12, nanosec=345), frame_id='7/r_shoulder')
+HEADER = Header(stamp=Time(sec=12, nanosec=345), frame_id='camera_depth_frame')
 PRIMITIVES = [Primitive('reach_a', 'reach', (0.4, -0.1, -0.2), 100.0, 1.0),
               Primitive('punch_b', 'punch', (0.6, 0.1), 10.0, 0.1)]
 
@@ -16,7 +16,7 @@ PRIMITIVES = [Primitive('reach_a', 'reach', (0.4, -0.1, -0.2), 100.0, 1.0),
 def test_posterior_markers_spheres_and_path():
     path = np.array([[0.1, 0.0, -0.3], [0.2, 0.05, -0.25]])
     result = SimpleNamespace(probabilities=np.array([0.75, 0.25]), predicted_hand_path=path)
-    arr = conversions.posterior_markers(HEADER, '7', PRIMITIVES, result)
+    arr = conversions.posterior_markers(HEADER, 'ocr/7', PRIMITIVES, result)
     assert [m.id for m in arr.markers] == [0, 1, 100]
     assert all(m.header == HEADER and m.ns == 'ocr/7' for m in arr.markers)
     a, b, line = arr.markers
@@ -33,8 +33,52 @@ def test_posterior_markers_spheres_and_path():
 
 def test_posterior_markers_without_path_deletes_the_line():
     result = SimpleNamespace(probabilities=[0.5, 0.5], predicted_hand_path=np.zeros((0, 3)))
-    line = conversions.posterior_markers(HEADER, '7', PRIMITIVES, result).markers[-1]
+    line = conversions.posterior_markers(HEADER, 'ocr/7', PRIMITIVES, result).markers[-1]
     assert line.id == 100 and line.action == Marker.DELETE and not line.points
+
+
+def test_posterior_markers_in_the_tracker_frame_with_a_lifetime():
+    # markers used to be in a body frame nobody publishes ('0/r_shoulder') and lived
+    # forever; they are now in the input's frame, placed with the body's latest pose
+    from ocr_nodes.core.tracking.ingest import ArmSample
+    yaw = 0.7
+    rotation = np.array([[np.cos(yaw), np.sin(yaw), 0], [-np.sin(yaw), np.cos(yaw), 0],
+                         [0, 0, 1.0]])       # rows: body axes in the tracker frame
+    shoulder = np.array([1.0, -2.0, 1.4])
+    sample = ArmSample(stamp=0.0, q=np.zeros(4), qd=np.zeros(4), hand=np.zeros(3),
+                       elbow=np.zeros(3), upper_arm_length=0.3, forearm_length=0.4,
+                       rotation=rotation, shoulder=shoulder)
+    path = np.array([[0.1, 0.0, -0.3], [0.2, 0.05, -0.25]])
+    result = SimpleNamespace(probabilities=np.array([0.75, 0.25]), predicted_hand_path=path)
+    arr = conversions.posterior_markers(HEADER, 'ocr/b7', PRIMITIVES, result,
+                                        to_frame=sample.to_tracker, lifetime_s=0.25)
+    a, b, line = arr.markers
+    assert all(m.header.frame_id == 'camera_depth_frame' for m in arr.markers)
+    assert all((m.lifetime.sec, m.lifetime.nanosec) == (0, 250_000_000) for m in arr.markers)
+    for marker, body_point in ((a, (0.4, -0.1, -0.2)), (b, (0.6, 0.0, 0.1))):
+        want = shoulder + rotation.T @ np.array(body_point)
+        got = (marker.pose.position.x, marker.pose.position.y, marker.pose.position.z)
+        np.testing.assert_allclose(got, want, atol=1e-12)
+        # back in the body frame, as ArmIngest measured it
+        np.testing.assert_allclose(rotation @ (np.array(got) - shoulder), body_point,
+                                   atol=1e-12)
+    np.testing.assert_allclose([(p.x, p.y, p.z) for p in line.points],
+                               shoulder + path @ rotation, atol=1e-12)
+
+
+def test_delete_markers_clears_one_namespace():
+    arr = conversions.delete_markers(HEADER, 'ocr/b7')
+    (m,) = arr.markers
+    assert m.action == Marker.DELETEALL and m.ns == 'ocr/b7' and m.header == HEADER
+
+
+def test_diagnostic_levels():
+    from diagnostic_msgs.msg import DiagnosticStatus
+    node = SimpleNamespace(get_fully_qualified_name=lambda: '/x')
+    for level in ('OK', 'WARN', 'ERROR'):
+        st = conversions.diagnostic_status(node, 'n', {'a': 1}, level, 'm')
+        assert st.level == getattr(DiagnosticStatus, level)
+        assert [(v.key, v.value) for v in st.values] == [('a', '1')]
 
 
 def test_skeleton_markers():

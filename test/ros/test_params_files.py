@@ -15,7 +15,7 @@ pytestmark = pytest.mark.ros
 
 
 def _params(name):
-    return yaml.safe_load((CONFIG / f'{name}.yaml').read_text())[name]['ros__parameters']
+    return yaml.safe_load((CONFIG / f'{name}.yaml').read_text())['/**']['ros__parameters']
 
 
 def _node_class(name):
@@ -37,11 +37,11 @@ def test_params_file_matches_declared_parameters(name, tmp_path):
     if name == 'estimator':
         params['bag_root'] = str(tmp_path)
         path = tmp_path / 'estimator.yaml'
-        path.write_text(yaml.safe_dump({name: {'ros__parameters': params}}))
+        path.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
     if name == 'recognizer':
         params['particles'] = 20   # construction builds the solvers; keep the filter small
         path = tmp_path / 'recognizer.yaml'
-        path.write_text(yaml.safe_dump({name: {'ros__parameters': params}}))
+        path.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
     rclpy.init(args=['--ros-args', '--params-file', str(path)])
     try:
         node = _node_class(name)()
@@ -105,8 +105,8 @@ def test_numeric_body_id_on_the_command_line_is_the_id_text():
 
 
 @pytest.mark.parametrize('override, message', [
-    ('mean_dwell_steps:=0.5', 'mean_dwell_steps (tau) must be a finite number > 1'),
-    ('particles:=0', 'n_particles must be >= 1')])
+    ('mean_dwell_steps:=0.5', 'parameter mean_dwell_steps = 0.5: tau must be 0'),
+    ('particles:=0', 'parameter particles (range [1, 1e+06])')])
 def test_node_with_an_invalid_parameter_exits_with_a_message(override, message, ros_env):
     import subprocess
 
@@ -122,9 +122,44 @@ def test_estimator_params_file_has_the_core_defaults():
     # the subject and the method are written once, in the ioc room; the shipped YAML
     # must repeat them as they are there
     from ocr_nodes.core.ioc import defaults
-    params = yaml.safe_load((CONFIG / 'estimator.yaml').read_text())['estimator'][
-        'ros__parameters']
+    params = _params('estimator')
     assert params['default_height'] == defaults.DEFAULT_HEIGHT_M
     assert params['default_mass'] == defaults.DEFAULT_MASS_KG
     assert params['method'] == defaults.DEFAULT_METHOD
     assert defaults.DEFAULT_METHOD in defaults.METHODS
+
+
+def test_shipped_files_reach_nodes_in_a_namespace(tmp_path):
+    # the README's one-recognizer-per-body recipe runs nodes under -r __ns:=/lab1; files
+    # keyed on the plain node name were ignored there
+    import rclpy
+    from ocr_nodes.ros.skeleton_ingest_node import SkeletonIngestNode
+    changed = dict(_params('skeleton_ingest'), min_confidence=0.37, max_bodies=3)
+    path = tmp_path / 'ingest.yaml'
+    text = (CONFIG / 'skeleton_ingest.yaml').read_text()
+    path.write_text(text.replace('min_confidence: 0.1', 'min_confidence: 0.37')
+                    .replace('max_bodies: 32', 'max_bodies: 3'))
+    rclpy.init(args=['--ros-args', '--params-file', str(path), '-r', '__ns:=/lab1'])
+    try:
+        node = SkeletonIngestNode()
+        try:
+            assert node.get_fully_qualified_name() == '/lab1/skeleton_ingest'
+            for key in ('min_confidence', 'max_bodies'):
+                assert node.get_parameter(key).value == changed[key], key
+            assert node.gate.config.min_confidence == 0.37 and node.gate.config.max_bodies == 3
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
+def test_gate_params_in_the_files_are_the_gate_config_defaults():
+    # written once, in GateConfig; the nodes and the files read it
+    from ocr_nodes.core.tracking.skeleton import GateConfig
+    gate = GateConfig()
+    ingest, recognizer = _params('skeleton_ingest'), _params('recognizer')
+    assert ingest['max_abs_coordinate'] == gate.max_abs_coordinate_m
+    assert ingest['min_confidence'] == gate.min_confidence
+    assert ingest['min_interval'] == gate.min_interval_s
+    assert ingest['max_bodies'] == gate.max_bodies
+    assert ingest['max_clock_jump'] == recognizer['max_clock_jump'] == gate.max_clock_jump_s
