@@ -22,9 +22,10 @@ def stamp_to_seconds(stamp):
 
 
 def seconds_to_stamp(t):
-    """Return float seconds as builtin_interfaces/Time."""
+    """Return float seconds as builtin_interfaces/Time (rounded to the nanosecond)."""
     sec = int(np.floor(t))
-    return Time(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
+    carry, nanosec = divmod(int(round((t - sec) * 1e9)), 1_000_000_000)
+    return Time(sec=sec + carry, nanosec=nanosec)
 
 
 def skeleton_fields(msg):

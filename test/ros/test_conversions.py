@@ -92,3 +92,11 @@ def test_skeleton_markers():
     assert [(i, f, p) for i, _, f, p in out] == [(200, 'depth_camera_link', (0.0, 0.1, 1.4)),
                                                  (201, 'depth_camera_link', (0.2, -0.3, 1.0))]
     np.testing.assert_allclose([s for _, s, _, _ in out], [3.5, 3.5 + 1e-9], rtol=0, atol=1e-12)
+
+
+def test_seconds_to_stamp_carries_into_the_second():
+    # 100.9999999999 s used to become (100, 0): a stamp a second early
+    for t in (100.0, 100.9999999999, 100.9999999996, 0.5, 1.7e9 + 0.25, 2.15e9):
+        stamp = conversions.seconds_to_stamp(t)
+        assert 0 <= stamp.nanosec < 1_000_000_000
+        assert abs(conversions.stamp_to_seconds(stamp) - t) <= 1e-9 + 1e-16 * t
