@@ -8,15 +8,32 @@
   <license>Apache-2.0</license>
 
   <depend>ocr_msgs</depend>
+  <!-- ROS packages the nodes, the launch file and bag_player import -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <!-- the numerical core (rosdep keys of rosdistro's rosdep/python.yaml; pinocchio is a
+       ROS package) -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-sklearn</exec_depend>
+  <exec_depend>casadi-pip</exec_depend>
+  <exec_depend>pinocchio</exec_depend>
+  <!-- no rosdep key exists for these two yet: pip install rosbags threadpoolctl
+       (README, "The ROS-workspace way"); test/ros/test_package_manifest.py holds this list
+       and the code's imports together.
+       no-rosdep-key: rosbags threadpoolctl -->
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
