@@ -2,8 +2,13 @@
 A small rosbag2 player built on ``rosbags`` (``ros2 bag play`` is not available as wheels).
 
 Republishes every message of a bag (sqlite3 or mcap) on its recorded topic, at its recorded
-rate (scaled by ``--rate``), as the raw CDR bytes stored in the bag, so any message type
-whose Python package is importable works unchanged. On a full ROS install
+rate (scaled by ``--rate``). With ``--restamp`` (the default) a message with a ``header``
+gets ``header.stamp`` shifted by one offset per play, so that the first message of the play
+is stamped now and the recorded intervals are kept exactly (at ``--rate 1`` every stamp is
+its publication time; each ``--loop`` starts from now again, so stamps never run backwards);
+``--no-restamp`` publishes the raw CDR bytes stored in the bag unchanged, recorded stamps
+included. ``--clock [HZ]`` publishes ``/clock`` (rosgraph_msgs/Clock) with the bag's time,
+shifted like the stamps, for nodes run with ``use_sim_time:=true``. On a full ROS install
 ``ros2 bag play`` plays the same bags.
 
     ros2 run ocr_nodes bag_player bags/demo_reach_30hz --rate 1.0
@@ -13,11 +18,14 @@ import importlib
 import sys
 import time
 
+from builtin_interfaces.msg import Time
 from ocr_nodes.core.files import bags
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
 
 
 def message_class(msgtype):
@@ -42,9 +50,17 @@ def parse_args(argv):
                    help='seconds to wait for subscribers before playing anyway')
     p.add_argument('--start-delay', type=float, default=0.0, help='seconds before playing')
     p.add_argument('--loop', action='store_true', help='play the bag again and again')
+    p.add_argument('--restamp', action=argparse.BooleanOptionalAction, default=True,
+                   help='shift header stamps so that each play starts now, recorded intervals '
+                        'kept (default); --no-restamp publishes the recorded bytes unchanged')
+    p.add_argument('--clock', nargs='?', type=float, const=40.0, default=0.0, metavar='HZ',
+                   help='publish /clock (the bag time, shifted as the stamps) at HZ '
+                        '(default 40 when given without a value) for use_sim_time nodes')
     args = p.parse_args(argv)
     if args.rate <= 0:
         p.error('--rate must be positive')
+    if args.clock < 0 or args.clock != args.clock:
+        p.error('--clock must be a rate >= 0 (Hz)')
     try:
         args.wait_for_subscribers = _subscriber_counts(args.wait_for_subscribers)
     except ValueError as exc:
@@ -87,8 +103,15 @@ class BagPlayer(Node):
                                 f'in the bag')
         remap = dict(r.split(':=', 1) for r in args.remap)
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self.pubs = {t: self.create_publisher(message_class(ty), remap.get(t, t), qos)
-                     for t, ty in topics.items()}
+        self.types = {t: message_class(ty) for t, ty in topics.items()}
+        self.pubs = {t: self.create_publisher(self.types[t], remap.get(t, t), qos)
+                     for t in topics}
+        self.stamped = {t for t, cls in self.types.items()
+                        if 'header' in cls.get_fields_and_field_types()}
+        self.clock_pub = None
+        if args.clock > 0:
+            self.clock_pub = self.create_publisher(
+                Clock, '/clock', QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.published = 0
 
     def wait_for_subscribers(self):
@@ -102,18 +125,43 @@ class BagPlayer(Node):
             rclpy.spin_once(self, timeout_sec=0.05)
         return not any(need.values())
 
+    def _restamped(self, topic, raw, offset_ns):
+        """Return the message's CDR bytes with ``header.stamp`` moved by ``offset_ns``."""
+        msg = deserialize_message(raw, self.types[topic])
+        ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec + offset_ns
+        msg.header.stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        return serialize_message(msg)
+
+    def _publish_clock(self, bag_ns):
+        self.clock_pub.publish(Clock(clock=Time(sec=bag_ns // 1_000_000_000,
+                                                nanosec=bag_ns % 1_000_000_000)))
+
+    def _wait_until(self, due, t_wall0, t_bag0, offset_ns):
+        """Sleep until wall time ``due``, publishing /clock on the way when asked."""
+        period = 1.0 / self.args.clock if self.clock_pub is not None else None
+        while True:
+            now = time.monotonic()
+            if period is not None:
+                bag_now = t_bag0 + int((now - t_wall0) * self.args.rate * 1e9)
+                self._publish_clock(bag_now + offset_ns)
+            if now >= due or not rclpy.ok():
+                return
+            time.sleep(min(due - now, period) if period is not None else due - now)
+
     def play_once(self):
         """Publish the whole bag once at the recorded rate; return messages published."""
-        t_wall0, t_bag0, count = None, None, 0
+        t_wall0, t_bag0, offset_ns, count = None, None, 0, 0
         for topic, _, ns, raw in bags.iter_messages(self.args.bag, list(self.pubs)):
             if t_wall0 is None:
                 t_wall0, t_bag0 = time.monotonic(), ns
+                if self.args.restamp:
+                    offset_ns = time.time_ns() - ns
             due = t_wall0 + (ns - t_bag0) * 1e-9 / self.args.rate
-            delay = due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            self._wait_until(due, t_wall0, t_bag0, offset_ns)
             if not rclpy.ok():
                 break
+            if self.args.restamp and topic in self.stamped:
+                raw = self._restamped(topic, raw, offset_ns)
             self.pubs[topic].publish(raw)
             count += 1
         self.published += count

@@ -155,7 +155,8 @@ def run(args):
         time.sleep(0.5)
         # the ingest node and the recognizer both read /skeleton: play when both are matched
         # (a reliable, volatile publisher keeps nothing for a reader matched later)
-        procs.start('bag_player', [str(bag), '--rate', str(args.rate),
+        # recorded stamps (--no-restamp): the accuracy matches posteriors to the bag's frames
+        procs.start('bag_player', [str(bag), '--rate', str(args.rate), '--no-restamp',
                                    '--wait-for-subscribers', '/skeleton=2'])
         t_play = time.monotonic()
         last_line = 0.0

@@ -115,3 +115,70 @@ def test_player_reports_a_wait_topic_that_is_not_in_the_bag(tmp_path, ros_env):
                           env=ros_env, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert '/skeletn' in proc.stderr and 'not in the bag' in proc.stderr
+
+
+def test_player_restamps_from_now_and_publishes_clock(tmp_path, ros_env, rclpy_context):
+    # recorded stamps (years old in a real bag) made stamp-based latency read years; by
+    # default each play is stamped from now with the recorded intervals kept exactly
+    from ocr_msgs.msg import Skeleton3D
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+
+    T = 12
+    t = np.arange(T) / 30.0
+    bags.write_skeleton_bag(tmp_path / 'bag', t, {'r_shoulder': np.zeros((T, 3)),
+                                                  'r_hand': np.c_[t, t, t]})
+    recorded = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in _read(tmp_path / 'bag')]
+    node = rclpy.create_node('player_restamp_test')
+    got, clock = [], []
+    node.create_subscription(Skeleton3D, '/skeleton', got.append, 100)
+    node.create_subscription(Clock, '/clock', clock.append,
+                             QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+    t_start = time.time()
+    proc = _player(tmp_path / 'bag', ros_env, '--wait-for-subscribers', '1', '--clock', '50',
+                   '--loop')
+    try:
+        _spin_until(node, lambda: len(got) >= T + 3, 30)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+        node.destroy_node()
+    ns = [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in got]
+    first = ns[0] * 1e-9
+    assert t_start - 1.0 < first < time.time(), (first, t_start)
+    rec_ns = [s * 1_000_000_000 + n for s, n in recorded]
+    assert np.diff(ns[:T]).tolist() == np.diff(rec_ns).tolist()    # intervals exactly
+    assert ns[T] > ns[T - 1]                # the loop goes on forward in time, not back
+    assert len(clock) >= 10
+    clock_s = [c.clock.sec + 1e-9 * c.clock.nanosec for c in clock]
+    assert all(b >= a for a, b in zip(clock_s, clock_s[1:T]))
+    assert abs(clock_s[0] - first) < 1.0
+
+
+def test_player_no_restamp_keeps_the_recorded_bytes(tmp_path, ros_env, rclpy_context):
+    from ocr_msgs.msg import Skeleton3D
+    import rclpy
+    T = 5
+    t = np.arange(T) / 30.0
+    bags.write_skeleton_bag(tmp_path / 'bag', t, {'r_shoulder': np.zeros((T, 3)),
+                                                  'r_hand': np.c_[t, t, t]})
+    recorded = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in _read(tmp_path / 'bag')]
+    node = rclpy.create_node('player_norestamp_test')
+    got = []
+    node.create_subscription(Skeleton3D, '/skeleton', got.append, 100)
+    proc = _player(tmp_path / 'bag', ros_env, '--wait-for-subscribers', '1', '--no-restamp')
+    try:
+        _spin_until(node, lambda: len(got) >= T, 30)
+        proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+        node.destroy_node()
+    assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in got] == recorded
+
+
+def _read(bag):
+    from ocr_msgs.msg import Skeleton3D
+    from rclpy.serialization import deserialize_message
+    return [deserialize_message(raw, Skeleton3D)
+            for _, _, _, raw in bags.iter_messages(bag, ['/skeleton'])]

@@ -48,7 +48,8 @@ def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rcl
         while node.count_publishers('mode_posterior') < 1 and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
         player = subprocess.Popen([console_script('bag_player'), str(BAG), '--rate', '5',
-                                   '--topics', '/skeleton', '--wait-for-subscribers', '1'],
+                                   '--no-restamp', '--topics', '/skeleton',
+                                   '--wait-for-subscribers', '1'],
                                   env=ros_env, stdout=subprocess.PIPE,
                                   stderr=subprocess.STDOUT, text=True)
         deadline = time.monotonic() + 240
