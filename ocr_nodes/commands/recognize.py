@@ -6,11 +6,15 @@ frame, takes the subject height from the tracked arm length (mass fixed, sec. 4.
 the same IMM auxiliary particle filter as the recognizer node, frame by frame. Prints a
 summary (or --json: modes, per-frame t, probabilities and MAP mode, step-time statistics,
 and, when the bag has a ground-truth ModeLabel topic, per-frame truth and the accuracy);
---plot draws the posterior per mode over time like Figs. 4.3-4.4.
+--plot draws the posterior per mode over time like Figs. 4.3-4.4. On a terminal (and not
+with --json) a progress line on stderr tells how far it got; a bag whose labels name no
+mode of the library gets no accuracy (rather than "nan %").
 """
 import argparse
 import json
+import math
 import sys
+import time
 
 import numpy as np
 
@@ -129,6 +133,9 @@ def summary_lines(result):
     counts = np.bincount(maps, minlength=len(modes))
     per_mode = ', '.join('%s %d' % (m, c) for m, c in zip(modes, counts))
     lines.append('MAP frames per mode: ' + per_mode)
+    if 'accuracy' not in result and 'truth' in result['frames']:
+        lines.append('ground truth: no frame is labelled with a mode of the library, '
+                     'no accuracy')
     if 'accuracy' in result:
         sc = result['scores']
         lines.append('accuracy %.1f %% (%d / %d frames); errors within %d frames of a switch '
@@ -142,6 +149,46 @@ def summary_lines(result):
                                             sc['latency_frames_max'],
                                             sc['undetected_switches']))
     return lines
+
+
+class Progress:
+    """
+    A one-line progress report on a terminal, rewritten at most every ``interval_s``.
+
+    Parameters
+    ----------
+    stream : file
+        Where the line goes (``sys.stderr``, a terminal).
+    interval_s : float
+        Shortest time between two rewrites (s).
+
+    """
+
+    def __init__(self, stream, interval_s=0.2):
+        self.stream = stream
+        self.interval_s = interval_s
+        self.start = time.monotonic()
+        self.shown = -math.inf
+        self.written = False
+
+    def __call__(self, done, total):
+        """Show ``done`` of ``total`` frames (the last frame always)."""
+        now = time.monotonic()
+        if now - self.shown < self.interval_s and done < total:
+            return
+        self.shown = now
+        rate = done / max(now - self.start, 1e-9)
+        left = (total - done) / rate if rate > 0 else 0.0
+        self.stream.write('\rocr recognize: frame %d / %d (%3.0f %%), %.0f frames/s, %.0f s '
+                          'left ' % (done, total, 100.0 * done / max(total, 1), rate, left))
+        self.stream.flush()
+        self.written = True
+
+    def close(self):
+        """End the line (nothing was written for an empty track)."""
+        if self.written:
+            self.stream.write('\n')
+            self.stream.flush()
 
 
 def run(args):
@@ -168,7 +215,11 @@ def run(args):
         labels = None
     if labels is not None and len(labels[0]) == 0:
         labels = None
-    run_ = recognize_track(track, library, _config(args), labels=labels, seed=args.seed)
+    show = Progress(sys.stderr) if not args.json and sys.stderr.isatty() else None
+    run_ = recognize_track(track, library, _config(args), labels=labels, seed=args.seed,
+                           progress=show)
+    if show is not None:
+        show.close()
     result = {'bag': str(args.bag)}
     result.update(run_.to_dict())
     if args.output:

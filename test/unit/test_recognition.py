@@ -652,3 +652,62 @@ def test_recognize_command_rejects_bad_settings_with_a_message(option, value, me
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert option in err and message in err
+
+
+def test_recognize_command_without_usable_ground_truth_prints_no_nan(tmp_path, capsys):
+    # a bag whose labels name no mode of the library (or label another body) printed
+    # "accuracy nan %" and wrote NaN into the JSON
+    import json
+
+    from ocr_nodes.core.files import bags
+    track = bags.read_skeleton_bag(SHIPPED_7HZ, end=3.0)
+    joints = {n: track.positions[:, j] for j, n in enumerate(track.joint_names)}
+    bags.write_skeleton_bag(tmp_path / 'bag', track.times, joints,
+                            labels=['waving'] * len(track))
+    rc, cap = _cli(['recognize', str(tmp_path / 'bag'), '--particles', '20'], capsys)
+    assert rc == 0
+    assert 'nan' not in cap.out.lower() and 'no accuracy' in cap.out
+    assert cap.err == ''                       # not a terminal: no progress line
+    rc, cap = _cli(['recognize', str(tmp_path / 'bag'), '--particles', '20', '--json'],
+                   capsys)
+    result = json.loads(cap.out, parse_constant=lambda c: pytest.fail(f'{c} in the JSON'))
+    assert 'accuracy' not in result and set(result['frames']['truth']) == {-1}
+
+
+def test_recognize_command_shows_progress_on_a_terminal_only(tmp_path):
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    from ocr_nodes.core.files import bags
+    track = bags.read_skeleton_bag(SHIPPED_7HZ, end=4.0)
+    joints = {n: track.positions[:, j] for j, n in enumerate(track.joint_names)}
+    bags.write_skeleton_bag(tmp_path / 'bag', track.times, joints)
+    ocr = [sys.executable, '-m', 'ocr_nodes.cli', 'recognize', str(tmp_path / 'bag'),
+           '--particles', '20']
+
+    def run(*extra):
+        master, slave = pty.openpty()
+        proc = subprocess.Popen(ocr + list(extra), stdout=subprocess.PIPE, stderr=slave,
+                                text=True)
+        os.close(slave)
+        err = b''
+        while True:
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:                   # the child closed the terminal
+                break
+            if not chunk:
+                break
+            err += chunk
+        out = proc.communicate(timeout=120)[0]
+        os.close(master)
+        assert proc.returncode == 0, err
+        return out, err.decode()
+
+    out, err = run()
+    n = len(track)
+    assert f'frame {n} / {n} (100 %)' in err and 'bag ' in out
+    out, err = run('--json')
+    assert err == '' and out.startswith('{')

@@ -190,9 +190,11 @@ class RecognitionRun:
         Returns
         -------
         dict or None
+            None without ground truth, or when no frame is labelled with a mode of the
+            library (an accuracy over no frame is undefined).
 
         """
-        if self.truth is None:
+        if self.truth is None or not np.any(self.truth >= 0):
             return None
         return score(self.map_index, self.truth, len(self.mode_names), times=self.times,
                      window_frames=window_frames)
@@ -243,8 +245,9 @@ class RecognitionRun:
             out['frames']['truth_mode'] = [self.mode_names[int(v)] if v >= 0 else None
                                            for v in self.truth]
             sc = self.scores()
-            out['accuracy'] = sc['accuracy']
-            out['scores'] = sc
+            if sc is not None:
+                out['accuracy'] = sc['accuracy']
+                out['scores'] = sc
         return out
 
 
@@ -272,7 +275,7 @@ def timing_stats(step_time_ms):
 
 
 def recognize_track(track, library, config=None, rng=None, labels=None, seed=None,
-                    use_track_lengths=True, recognizer=None):
+                    use_track_lengths=True, recognizer=None, progress=None):
     """
     Run the recognizer over a whole track.
 
@@ -296,6 +299,8 @@ def recognize_track(track, library, config=None, rng=None, labels=None, seed=Non
         fixes it.
     recognizer : Recognizer, optional
         A prebuilt recognizer to reuse (its subject model is kept; it is reset first).
+    progress : callable, optional
+        ``progress(done, total)`` after each frame (e.g. a progress line on a terminal).
 
     Returns
     -------
@@ -312,7 +317,14 @@ def recognize_track(track, library, config=None, rng=None, labels=None, seed=Non
                if rng is None else rng)
         recognizer = Recognizer(library, config, rng)
     recognizer.reset()
-    results = recognizer.run(obs.times, obs.hand)
+    if progress is None:
+        results = recognizer.run(obs.times, obs.hand)
+    else:
+        results = []
+        hand = np.asarray(obs.hand, dtype=float)
+        for k, (t, y) in enumerate(zip(obs.times, hand)):
+            results.append(recognizer.step(t, y))
+            progress(k + 1, len(hand))
     truth = None
     if labels is not None:
         truth = align_labels(track.times, labels[0], labels[1], library.mode_names)
@@ -360,11 +372,12 @@ def plot_run(run, path, title=None):
     ax2 = axes[1]
     ax2.step(run.times, run.map_index + 1, where='post', color='tab:red', lw=1.2,
              label='MAP mode')
+    sc = run.scores()
     if run.truth is not None:
         truth = np.where(run.truth >= 0, run.truth + 1, np.nan)
         ax2.step(run.times, truth, where='post', color='tab:blue', lw=2.2, alpha=0.6,
                  label='ground truth')
-        sc = run.scores()
+    if sc is not None:
         ax.set_title((title or '') + '  accuracy %.1f %%' % (100 * sc['accuracy']))
     elif title:
         ax.set_title(title)
