@@ -17,6 +17,8 @@ float64 effective_sample_size
 uint32 particles
 
 # log p(y_k | y_1:k-1): the filter's predictive log-likelihood of this observation.
+# NaN on prediction-only steps (prediction_only = true): there is no observation to score
+# (missing, gated out as an outlier, or a repeated stamp). Test with isnan(), never compare.
 float64 log_likelihood
 
 # Wall-clock time of this filter step in milliseconds.
@@ -25,8 +27,11 @@ float64 step_time_ms
 # Share of receding-horizon solves in this step that fell back to an exact solve (0..1).
 float64 exact_fallback_share
 
-# True when this observation was missing/rejected and the step was prediction-only.
+# True when this observation was missing/rejected and the step was prediction-only; the
+# header stamp is then that frame's, never older than the body's last accepted frame.
 bool prediction_only
 
-# True when the filter was re-initialised from this observation (all weights vanished).
+# True when the filter was re-initialised from this observation: all weights vanished, the
+# body's stream restarted (its clock jumped, e.g. a looped bag), or the filter settings
+# changed at run time.
 bool reinitialised

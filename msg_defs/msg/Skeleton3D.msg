@@ -5,8 +5,11 @@
 #                 frame from the shoulders/torso, thesis sec. 3.2)
 std_msgs/Header header
 
-# Stable identifier of the tracked person ("0", "alice", ...). Topics derived from this
-# body are namespaced humans/bodies/<body_id>/.
+# Stable identifier of the tracked person ("0", "alice", ...); any text. Topics derived
+# from this body are namespaced humans/bodies/<name>/, <name> = the id itself when it is
+# letters and digits starting with a letter (at most 32, not "b" + digit), "b" + the id
+# when it starts with a digit ("0" -> "b0"), else a readable prefix + "_" + 12 hex digits of its SHA-256
+# (ocr_nodes.ros.params.topic_safe; the nodes log each mapping).
 string body_id
 
 # Joint names, REP-155 style: r_shoulder, r_elbow, r_wrist, r_hand, l_shoulder, l_elbow,
