@@ -4,7 +4,11 @@ Bad input, faults and recovery against the running nodes (real processes, loopba
 A clean stream from the bundled 7 fps bag is sent once to fresh ``skeleton_ingest`` and
 ``recognizer`` processes, and once more to fresh processes with every kind of tracker junk
 interleaved. The nodes must stay up, count the junk by reason on /diagnostics, and give the
-clean frames exactly the posteriors of the clean run (junk never moves the filter).
+clean frames exactly the posteriors of the clean run (junk never moves the filter). A 50 s
+fuzz run then sends random bodies (ids of 0-10,000 characters of any kind, random stamps,
+joint sets, sizes, bursts of new bodies) beside one good body and single bad frames of the
+good body's own: no crash, RSS growth under 10 %, every frame counted, and the good body's
+posteriors back within 1 s of each bad frame.
 """
 import math
 import pathlib
@@ -284,3 +288,246 @@ def test_soak_runs_one_recognizer_process_per_body():
     counts = out['posteriors_per_body']
     assert set(counts) == {'0', '1', '2'} and all(c > 30 for c in counts.values())
     assert sum(counts.values()) == out['posteriors'] <= out['published']
+
+
+FUZZ_SECONDS = 50.0      # the whole test, start-up and drain included, takes about 60 s
+GOOD_RATE_HZ = 15.0
+
+
+def _rss_kib(pid):
+    for line in pathlib.Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1])
+    raise AssertionError(f'no VmRSS for {pid}')
+
+
+def _any_text(rng, length):
+    """Return random text of any characters (NULs too; no surrogates: not in UTF-8)."""
+    pools = ((0x00, 0x7f), (0x80, 0x7ff), (0x800, 0xd7ff), (0xe000, 0xffff),
+             (0x10000, 0x10ffff))
+    return ''.join(chr(rng.randint(*pools[rng.randrange(5)])) for _ in range(length))
+
+
+def _id_length(rng):
+    return rng.choice((0, 1, 2, 5, 8, 16, 33, 64, 219, 220, 300, 1000, 4000, 10_000))
+
+
+def _ns(msg):
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def _stamp_of(msg, t):
+    from ocr_nodes.ros.conversions import seconds_to_stamp
+    msg.header.stamp = seconds_to_stamp(t)
+    return msg
+
+
+class Fuzzer:
+    """Make random frames of random bodies, and single bad frames of the good body."""
+
+    def __init__(self, rng, clean):
+        from ocr_nodes.core.tracking.skeleton import KNOWN_JOINTS
+        self.rng, self.clean = rng, clean
+        self.known = sorted(KNOWN_JOINTS)
+
+    def good(self, k, t):
+        m = _copy(self.clean[k % len(self.clean)])
+        m.body_id = 'good'
+        return _stamp_of(m, t)
+
+    def bad_for_good(self, last, t):
+        """One bad frame of the good body (``last``: its latest good frame at ``t``)."""
+        import math
+        rng, m = self.rng, _copy(last)
+        kind = rng.choice(('2038', '1970', 'far_back', 'ahead_2s', 'ahead_half_s',
+                           'duplicate', 'nan', 'inf', 'huge', 'old_missing_joint',
+                           'missing_joint', 'mismatched', 'empty', 'confidence', 'many_joints',
+                           'unknown_joints'))
+        j = m.joint_names.index('r_hand')
+        if kind == '2038':
+            _stamp_of(m, 2.15e9)
+        elif kind == '1970':
+            _stamp_of(m, 3.0)
+        elif kind == 'far_back':
+            _stamp_of(m, t - 30.0)
+        elif kind == 'ahead_2s':
+            _stamp_of(m, t + 2.0)
+        elif kind == 'ahead_half_s':
+            _stamp_of(m, t + 0.5)
+        elif kind in ('nan', 'inf', 'huge'):
+            m.positions[j].y = {'nan': math.nan, 'inf': -math.inf, 'huge': 1e12}[kind]
+        elif kind == 'old_missing_joint':
+            del m.joint_names[j], m.positions[j]
+            _stamp_of(m, t - 1.0)
+        elif kind == 'missing_joint':
+            del m.joint_names[j], m.positions[j]
+            _stamp_of(m, t + 0.01)
+        elif kind == 'mismatched':
+            m.joint_names = m.joint_names[:-1]
+        elif kind == 'empty':
+            m.joint_names, m.positions, m.confidences = [], [], []
+        elif kind == 'confidence':
+            m.confidences = [rng.choice((-0.5, 1.7, float('nan')))] * len(m.joint_names)
+        elif kind == 'many_joints':
+            self._joints(m, rng.randint(1000, 5000))
+        else:
+            m.joint_names = ['x_' + n for n in m.joint_names]
+        return kind, m
+
+    def _joints(self, m, n):
+        from geometry_msgs.msg import Point
+        rng = self.rng
+        names = [rng.choice(self.known) if rng.random() < 0.7
+                 else _any_text(rng, rng.randint(0, 12)) for _ in range(n)]
+        vals = (0.0, 1.0, -2.5, float('nan'), float('inf'), 1e12, -1e-300)
+        m.joint_names = names
+        m.positions = [Point(x=rng.uniform(-3, 3), y=rng.choice(vals) if rng.random() < 0.1
+                             else rng.uniform(-3, 3), z=rng.uniform(-3, 3)) for _ in names]
+        if rng.random() < 0.3:
+            m.confidences = [rng.uniform(-0.5, 1.5) for _ in names]
+
+    def junk(self, t):
+        """Return a frame of a random body: random id, stamp, joint set and size."""
+        from ocr_msgs.msg import Skeleton3D
+        rng = self.rng
+        if rng.random() < 0.25:               # a well-formed arm under a random id
+            m = _copy(self.clean[rng.randrange(len(self.clean))])
+        else:
+            m = Skeleton3D()
+            self._joints(m, rng.choice((0, 1, 3, 5, 10, 30, rng.randint(0, 300))))
+            if rng.random() < 0.1:
+                m.positions = m.positions[:max(0, len(m.positions) - 1)]
+        m.body_id = _any_text(rng, _id_length(rng))
+        m.header.frame_id = _any_text(rng, rng.choice((0, 5, 100)))
+        stamp = rng.choice((t, t, t + rng.uniform(-5, 5), 0.0, 2.15e9, -1e9, 3.0))
+        _stamp_of(m, stamp)
+        if rng.random() < 0.05:
+            m.header.stamp.nanosec = rng.randint(1_000_000_000, 2 ** 32 - 1)   # out of range
+        return m
+
+
+def test_fuzz_live_nodes_with_random_ids_stamps_joints_sizes_and_bodies(
+        ros_env, rclpy_context, tmp_path):
+    # 50 s of random input against the live nodes: nothing crashes, memory stays flat,
+    # every frame is counted, and the good body's posteriors come back within 1 s of
+    # any single bad frame of its own
+    import random
+
+    from diagnostic_msgs.msg import DiagnosticArray
+    from ocr_msgs.msg import ModePosterior, Skeleton3D
+    import rclpy
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    rng = random.Random(1616)
+    fuzzer = Fuzzer(rng, _clean_messages())
+    common = ['-p', 'input_reliable:=true', '-p', 'input_queue_depth:=50000',
+              '-p', 'diagnostics_period:=0.5', '-p', 'body_timeout:=1.0']
+    logs = {name: open(tmp_path / f'{name}.log', 'w') for name in ('ingest', 'recognizer')}
+
+    def start(exe, args, log):
+        return subprocess.Popen([console_script(exe), '--ros-args', *common, *args],
+                                env=ros_env, stdout=log, stderr=subprocess.STDOUT)
+    ingest = start('skeleton_ingest', ['-p', 'max_bodies:=6'], logs['ingest'])
+    recognizer = start('recognizer', ['-p', 'particles:=30', '-p', 'max_bodies:=4'],
+                       logs['recognizer'])
+    node = rclpy.create_node('fuzz_live')
+    good_posts, diags = [], []
+
+    def on_post(p):
+        if p.body_id == 'good':
+            good_posts.append((time.monotonic(), _ns(p), p.prediction_only))
+    node.create_subscription(ModePosterior, 'mode_posterior', on_post, 5000)
+    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 1000)
+    pub = node.create_publisher(Skeleton3D, 'skeleton', QoSProfile(
+        depth=50000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE))
+
+    def spin(seconds):
+        end = time.monotonic() + seconds
+        while True:
+            rclpy.spin_once(node, timeout_sec=max(0.0, min(0.01, end - time.monotonic())))
+            if time.monotonic() >= end:
+                return
+
+    def latest(prefix):
+        for d in reversed(diags):
+            for st in d.status:
+                if st.name.startswith(prefix):
+                    return {v.key: v.value for v in st.values}
+        return {}
+
+    sent, good_sent, bad_sent = 0, [], []
+    rss = {}
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (
+                pub.get_subscription_count() >= 2 and node.count_publishers('mode_posterior')):
+            spin(0.05)
+        assert pub.get_subscription_count() >= 2, 'nodes did not come up'
+        spin(1.0)
+        t0, wall0 = time.time(), time.monotonic()
+        k, next_bad, last = 0, wall0 + 2.0, None
+        while time.monotonic() - wall0 < FUZZ_SECONDS:
+            t = t0 + k / GOOD_RATE_HZ
+            last = fuzzer.good(k, t)
+            pub.publish(last)
+            good_sent.append((time.monotonic(), _ns(last)))
+            sent += 1
+            k += 1
+            now = time.monotonic()
+            if now >= next_bad and now - wall0 < FUZZ_SECONDS - 2.0:
+                kind, bad = fuzzer.bad_for_good(last, t)
+                pub.publish(bad)
+                bad_sent.append((time.monotonic(), kind))
+                sent += 1
+                next_bad = now + rng.uniform(0.4, 1.0)
+            burst = rng.choice((0, 1, 2, 3, 5, 8)) if rng.random() > 0.02 else 40
+            for _ in range(burst):                       # other bodies, most of them junk
+                pub.publish(fuzzer.junk(t))
+                sent += 1
+            if not rss and now - wall0 > 10.0:           # after the warm-up
+                rss = {'ingest': _rss_kib(ingest.pid), 'recognizer': _rss_kib(recognizer.pid)}
+            spin(max(0.0, wall0 + k / GOOD_RATE_HZ - time.monotonic()))
+        for _ in range(int(1.5 * GOOD_RATE_HZ)):         # the last bad frame resolves
+            t = t0 + k / GOOD_RATE_HZ
+            m = fuzzer.good(k, t)
+            pub.publish(m)
+            good_sent.append((time.monotonic(), _ns(m)))
+            sent += 1
+            k += 1
+            spin(1.0 / GOOD_RATE_HZ)
+        rss_end = {'ingest': _rss_kib(ingest.pid), 'recognizer': _rss_kib(recognizer.pid)}
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not all(
+                int(latest(p).get('frames', -1)) == sent
+                for p in ('skeleton_ingest: frames', 'recognizer: frames')):
+            spin(0.1)
+        alive = ingest.poll() is None and recognizer.poll() is None
+        counts = {p: latest(p) for p in ('skeleton_ingest: frames', 'recognizer: frames')}
+    finally:
+        node.destroy_node()
+        codes = _stop(ingest), _stop(recognizer)
+        for log in logs.values():
+            log.close()
+    tail = {n: (tmp_path / f'{n}.log').read_text()[-3000:] for n in logs}
+    assert alive and codes == (0, 0), (codes, tail)
+    for name in rss:
+        growth = rss_end[name] / rss[name] - 1.0
+        assert growth < 0.10, (name, rss[name], rss_end[name])
+    for prefix, c in counts.items():                    # every frame accounted for
+        assert int(c['frames']) == sent, (prefix, c, sent)
+        assert int(c['accepted']) + int(c['rejected']) == sent, (prefix, c)
+        for reason in ('malformed', 'empty', 'missing_joint', 'stale_stamp', 'clock_jump',
+                       'too_many_bodies', 'restarts', 'bad_confidence', 'nonfinite_joint'):
+            assert int(c.get(reason, 0)) > 0, (prefix, reason, c)
+    # after each bad frame of its own, the good body's posteriors flow again within 1 s
+    send_of = {ns: w for w, ns in good_sent}
+    answered = [(r, send_of.get(ns)) for r, ns, _ in good_posts]
+    assert len(bad_sent) > 30
+    late = []
+    for w_bad, kind in bad_sent:
+        after = [r for r, w in answered if w is not None and w > w_bad]
+        if not after or min(after) - w_bad > 1.0:
+            late.append((kind, min(after) - w_bad if after else None))
+    assert not late, late
+    # a prediction-only posterior is never stamped before the step it follows
+    for (_, s0, _), (_, s1, prediction_only) in zip(good_posts, good_posts[1:]):
+        assert not prediction_only or s1 > s0, (s0, s1)
