@@ -298,7 +298,7 @@ def _rss_kib(pid):
     for line in pathlib.Path(f'/proc/{pid}/status').read_text().splitlines():
         if line.startswith('VmRSS:'):
             return int(line.split()[1])
-    raise AssertionError(f'no VmRSS for {pid}')
+    raise AssertionError(f'process {pid} has no VmRSS: it died')
 
 
 def _any_text(rng, length):
