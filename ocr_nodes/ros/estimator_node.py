@@ -7,10 +7,12 @@ mcap) under ``bag_root`` with rosbags, selects the segment, runs inverse optimal
 target, or the one the request names) and answers with the weights, the segment fitted, the
 residuals of the optimality conditions and the cluster of the estimate. Requests are served
 in a reentrant callback group on a multi-threaded executor, so a fit never blocks other
-callbacks; the fits themselves run one at a time (they share the solvers, which are not
-thread-safe), in the order they came, and the service queue is deep enough that every
-request is answered. A bad request gets ``success=false`` and a message saying what is
-wrong, and the node never dies on a request.
+callbacks or other requests (fits that share solvers take turns: the core locks them), and
+the service queue is deep enough that every request is answered. A bad request gets
+``success=false`` and a message saying what is wrong, and the node never dies on a request.
+``bag_root`` is read-only (a parameter client cannot widen what may be read); the subject
+defaults, ``method`` and ``build_cluster_maps`` are checked and apply to the next request.
+/diagnostics is ERROR when a request failed in the last period.
 
 With ``scheduler`` set to the address of a Dask scheduler (``tcp://host:8786``) the fits run
 on that cluster, through the engine of ``ocr fit-batch``
@@ -26,9 +28,10 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from ocr_msgs.srv import FitCostWeights
 from ocr_nodes.core.files import bags
-from ocr_nodes.core.ioc.defaults import DEFAULT_MASS_KG, DEFAULT_METHOD, FIT_HEIGHT_M
+from ocr_nodes.core.ioc.defaults import (DEFAULT_MASS_KG, DEFAULT_METHOD, FIT_HEIGHT_M,
+                                         METHODS)
 from ocr_nodes.ros import conversions
-from ocr_nodes.ros.params import declare
+from ocr_nodes.ros.params import NodeParameters, zero_or_at_least
 from ocr_nodes.ros.runner import spin
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
@@ -36,40 +39,61 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 
+def _directory_refusal(path):
+    if not os.path.isdir(path or os.getcwd()):
+        return 'not an existing directory'
+    return None
+
+
 class EstimatorNode(Node):
     """ROS wrapper of the bag -> inverse-optimal-control fit."""
 
     def __init__(self, **kwargs):
         super().__init__('estimator', **kwargs)
-        self.bag_root = declare(self, 'bag_root', os.getcwd(),
-                                'directory whose bags may be read; requests outside it, '
-                                'with "..", or through symbolic links out of it are refused')
-        self.default_height = declare(self, 'default_height', FIT_HEIGHT_M,
-                                      'subject body height used when a request gives 0 (m); '
-                                      '0 = the height whose arm is as long as the tracked one')
-        self.default_mass = declare(self, 'default_mass', DEFAULT_MASS_KG,
-                                    'subject body mass used when a request gives 0 (kg)')
-        self.method = declare(self, 'method', DEFAULT_METHOD,
-                              'estimator: "ml" (best-fitting forward-optimal trajectory), '
-                              '"cubic" (stationarity of the forward solver\'s cubic family) '
-                              'or "kkt" (thesis eqs. 3.8-3.10)')
-        self.default_topic = declare(self, 'default_topic', '',
-                                     'Skeleton3D topic used when a request gives none')
-        self.build_maps = declare(self, 'build_cluster_maps', False,
-                                  'when no cluster map applies to a fit (its subject, start '
-                                  'and target), build one: a coarse weight sweep, cached '
-                                  '(seconds the first time)')
-        self.diagnostics_period = declare(self, 'diagnostics_period', 1.0,
-                                          'period of /diagnostics messages (s)')
-        self.scheduler = declare(self, 'scheduler', '',
-                                 'Dask scheduler address (tcp://host:8786) whose workers run '
-                                 'the fits; "" = fit in this node')
+        params = self.params = NodeParameters(self)
+        # read-only: a parameter client must not be able to widen what may be read
+        self.bag_root = params.declare('bag_root', os.getcwd(),
+                                       'directory whose bags may be read; requests outside '
+                                       'it, with "..", or through symbolic links out of it '
+                                       'are refused', check=_directory_refusal, read_only=True)
+        self.default_height = params.declare(
+            'default_height', FIT_HEIGHT_M,
+            'subject body height used when a request gives 0 (m); 0 = the height whose arm '
+            'is as long as the tracked one', low=0.0, high=2.5,
+            check=zero_or_at_least(0.5, 'm', 'the height of the tracked arm'),
+            apply=lambda v: setattr(self, 'default_height', float(v)))
+        self.default_mass = params.declare(
+            'default_mass', DEFAULT_MASS_KG, 'subject body mass used when a request gives 0 '
+            '(kg)', low=10.0, high=300.0,
+            apply=lambda v: setattr(self, 'default_mass', float(v)))
+        self.method = params.declare('method', DEFAULT_METHOD,
+                                     'estimator: "ml" (best-fitting forward-optimal '
+                                     'trajectory), "cubic" (stationarity of the forward '
+                                     'solver\'s cubic family) or "kkt" (thesis eqs. 3.8-3.10)',
+                                     choices=METHODS,
+                                     apply=lambda v: setattr(self, 'method', v))
+        self.default_topic = params.declare(
+            'default_topic', '', 'Skeleton3D topic used when a request gives none',
+            apply=lambda v: setattr(self, 'default_topic', v))
+        self.build_maps = params.declare(
+            'build_cluster_maps', False, 'when no cluster map applies to a fit (its subject, '
+            'start and target), build one: a coarse weight sweep, cached (seconds the first '
+            'time)', apply=lambda v: setattr(self, 'build_maps', bool(v)))
+        self.diagnostics_period = params.declare('diagnostics_period', 1.0,
+                                                 'period of /diagnostics messages (s)',
+                                                 low=0.01, high=3600.0, read_only=True)
+        self.scheduler = params.declare('scheduler', '',
+                                        'Dask scheduler address (tcp://host:8786) whose '
+                                        'workers run the fits; "" = fit in this node',
+                                        read_only=True)
+        params.start()
         self.engine = None
         if self.scheduler:
             self._connect_engine()
         self.lock = threading.Lock()
         self.stats = {'requests': 0, 'succeeded': 0, 'failed': 0, 'in_progress': 0,
                       'last_fit_ms': 0.0, 'last_error': ''}
+        self.reported = dict(self.stats)
         # a deep request queue: requests wait for a fit slot instead of being dropped
         self.create_service(FitCostWeights, 'fit_cost_weights', self.on_fit,
                             qos_profile=QoSProfile(depth=1000,
@@ -173,12 +197,27 @@ class EstimatorNode(Node):
         return out
 
     def publish_diagnostics(self):
-        """Publish request counters and the last fit time on /diagnostics."""
+        """
+        Publish request counters and the last fit time on /diagnostics.
+
+        ERROR when a request failed (or was refused) since the previous report, with the
+        counts of the period and in all; OK otherwise.
+        """
         with self.lock:
             stats = dict(self.stats)
-        self.diag_pub.publish(conversions.diagnostics(
-            self, 'estimator: fit_cost_weights', stats,
-            error=False, message=f"{stats['succeeded']} fits, {stats['failed']} refused"))
+        failed = stats['failed'] - self.reported['failed']
+        done = failed + stats['succeeded'] - self.reported['succeeded']
+        self.reported = stats
+        values = dict(stats, period_requests=done, period_failed=failed)
+        message = f"{stats['succeeded']} fits, {stats['failed']} refused"
+        level = 'OK'
+        if failed:
+            level = 'ERROR'
+            message = (f'{failed} of {done} requests failed in the last '
+                       f'{self.diagnostics_period:g} s (last: {stats["last_error"]}); '
+                       + message)
+        self.diag_pub.publish(conversions.diagnostics(self, [conversions.diagnostic_status(
+            self, 'estimator: fit_cost_weights', values, level, message)]))
 
 
 def main(args=None):

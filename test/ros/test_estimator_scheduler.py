@@ -59,11 +59,12 @@ def client(estimator):
     rclpy.try_shutdown()
 
 
-def _call(client, bag_path, end=0.0):
+def _call(client, bag_path, end=0.0, movement=''):
     from ocr_msgs.srv import FitCostWeights
     import rclpy
     node, cli = client
-    req = FitCostWeights.Request(bag_path=bag_path, action='reach', end_time=float(end))
+    req = FitCostWeights.Request(bag_path=bag_path, action='reach', end_time=float(end),
+                                 movement=movement)
     req.target.x, req.target.y, req.target.z = TARGET
     future = cli.call_async(req)
     deadline = time.monotonic() + 120.0
@@ -76,15 +77,23 @@ def _call(client, bag_path, end=0.0):
 def test_fits_run_on_the_cluster_with_the_local_answer(bag_root, client, estimator):
     from ocr_nodes.core.ioc import batch
     root, tf = bag_root
-    res = _call(client, 'sim', end=tf)
+    # the bag cut to the motion and fitted as one movement: cubic is exact with the cut's t_f
+    res = _call(client, 'sim', end=tf, movement='window')
     assert res.success, res.message
     local = batch.fit_row({'row': 0, 'bag_path': str(root / 'sim'), 'action': 'reach',
                            'target_x': TARGET[0], 'target_y': TARGET[1],
-                           'target_z': TARGET[2], 'end': tf, 'method': 'cubic'})[0]
+                           'target_z': TARGET[2], 'end': tf, 'movement': 'window',
+                           'method': 'cubic'})[0]
     assert res.log10_wp == pytest.approx(local['log10_wp'], abs=1e-12)
     assert res.log10_wv == pytest.approx(local['log10_wv'], abs=1e-12)
     assert abs(res.log10_wp - 2.5) < 2e-3 and res.tf == pytest.approx(tf)
     assert res.cluster == local['cluster'] and res.frames == local['frames']
+    assert (res.segment_start, res.segment_end) == (local['segment_start'],
+                                                    local['segment_end'])
+    assert res.subject_height == local['model_height'] and res.movements_found == 1
+    # the movement found in the whole bag, as the node would fit it itself
+    auto = _call(client, 'sim')
+    assert auto.movements_found == 1 and auto.segment_start == 0.0
     # the node still refuses paths outside bag_root; the worker reports a missing bag
     refused = _call(client, '../elsewhere')
     assert not refused.success and '..' in refused.message
