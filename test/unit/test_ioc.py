@@ -356,6 +356,22 @@ def test_a_whole_simulated_bag_is_fitted_on_its_detected_movement(log_w, tmp_pat
     assert out['cluster_map'].startswith('cluster map')
 
 
+@pytest.mark.parametrize('rate', [7.0, 120.0])
+def test_whole_bags_at_the_tracker_and_the_mocap_rates(rate, tmp_path, capsys):
+    # the fit starts where the speed flank at the onset, extrapolated, reaches zero: one
+    # frame before the 5 % crossing was right at 30 Hz only (at 120 Hz it started a frame
+    # late and put w_v at its bound)
+    from ocr_nodes.cli import main
+    target = default_problem('reach')[1]
+    log_w = (3.5, 2.5)
+    bag = _simulated_bag(tmp_path, log_w, target, capsys, extra=('--rate', str(rate)))
+    assert main(['fit', str(bag), '--action', 'reach', '--target', *map(str, target),
+                 '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert abs(out['log10_wp'] - log_w[0]) < 0.05 and abs(out['log10_wv'] - log_w[1]) < 0.05
+    assert out['segment']['start_s'] == pytest.approx(0.5, abs=1 / rate + 1e-6)
+
+
 def test_a_cluster_only_on_a_map_of_the_fits_problem(tmp_path, capsys, monkeypatch):
     # the shipped map was built for one subject, start and target: a fit elsewhere gets no
     # cluster, unless a map is built for its problem (cached)

@@ -136,3 +136,41 @@ def test_real_reaches_are_found_within_two_frames_of_the_annotation():
         best = min(outward, key=lambda m: abs(m.start_index - ann['outward_start_frame']))
         assert abs(best.start_index - ann['outward_start_frame']) <= 2, ann['clip']
         assert abs(best.end_index - ann['outward_end_frame']) <= 2, ann['clip']
+
+
+@pytest.mark.parametrize('rate', [30.0, 120.0])
+def test_the_rest_frames_bracket_the_movement(rate):
+    # the fit takes the frames from where the hand leaves its rest to where it reaches the
+    # next: the movement begins at 0.6 s and ends at 1.5 s. A minimum-jerk speed rises as
+    # t^2, so the flank's linear extrapolation lands half-way between the true onset and
+    # the 5 % crossing (53 ms after it); the cubic motions of the model rise as t, and
+    # there it lands on the onset (test_ioc's whole bags at 7, 30 and 120 Hz)
+    t, hand = reach_and_return(rate)
+    reach = find_movements(t, hand)[0]
+    frame = 1.0 / rate
+    before, after = t[reach.rest_before_index], t[reach.rest_after_index]
+    assert 0.6 - frame - 1e-9 <= before < reach.start_s
+    assert reach.end_s < after <= 1.5 + frame + 1e-9
+    half = TAU_5 * 0.9 / 2.0
+    assert before == pytest.approx(0.6 + half, abs=frame + 1e-9)
+    assert after == pytest.approx(1.5 - half, abs=frame + 1e-9)
+
+
+def test_an_end_effect_of_a_noisy_track_does_not_hide_the_movement():
+    # a window that ends on a bad frame: the spline's speed there may exceed any real speed,
+    # and the high threshold is taken away from the window's ends
+    rng = np.random.default_rng(5)
+    t, hand = reach_and_return(30.0)
+    hand = hand + 0.01 * rng.standard_normal(hand.shape)
+    hand[-1] += np.array([0.0, 0.0, 0.25])
+    moves = find_movements(t, hand)
+    assert [m.kind for m in moves][:2] == ['outward', 'return'], moves
+
+
+def test_a_jab_of_a_tenth_of_a_second_is_a_movement():
+    # a jab from onset to full extension lasts 0.1-0.3 s (the shared punch clips)
+    t = np.arange(0.0, 1.2, 1.0 / 30.0)
+    guard, strike = np.array([0.20, 0.20, 0.0]), np.array([0.55, 0.22, 0.05])
+    hand = min_jerk(t, 0.5, 0.16, guard, strike)
+    moves = find_movements(t, hand, action='punch')
+    assert len(moves) == 1 and moves[0].kind == 'outward', moves

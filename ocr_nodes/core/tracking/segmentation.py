@@ -69,7 +69,7 @@ class SegmentationConfig:
     onset_fraction: float = 0.05
     peak_fraction: float = 0.25
     min_peak_speed_mps: float = 0.15
-    min_duration_s: float = 0.15
+    min_duration_s: float = 0.1
     min_amplitude_m: float = 0.05
     turn_back_m: float = 0.03
     noise_factor: float = 2.5
@@ -254,7 +254,10 @@ def find_movements(t, hand, action='reach', config=SegmentationConfig(), shoulde
             else np.asarray(shoulder_distance, dtype=float)[good])
     ext_tol = config.extension_tol_m + 2.0 * float(
         np.sqrt(np.mean(np.sum((hand[good] - p) ** 2, axis=1))))
-    high = max(config.peak_fraction * float(np.max(v)), config.min_peak_speed_mps)
+    # the largest speed away from the window's ends: the spline's end effects on a noisy
+    # track can exceed any real speed there (and would hide every movement)
+    inner = v[1:-1] if v.size > 4 else v
+    high = max(config.peak_fraction * float(np.max(inner)), config.min_peak_speed_mps)
     # the speed of a resting hand through the tracker's noise: the quietest frames
     floor = config.noise_factor * float(np.percentile(v, 10))
     movements = []
