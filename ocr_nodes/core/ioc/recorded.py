@@ -136,9 +136,11 @@ def fit_punch_folder(folder, method=DEFAULT_METHOD, noise_m=0.0, rng=None, side=
                              'message': 'no strike found'})
                 continue
             best = min(strikes, key=lambda r: abs(r.segment['start_s'] - onset))
-            start, end = (round(best.segment[k] * rate) for k in ('start_s', 'end_s'))
+            # the movement as segmented (the fit also takes the slow frames before it)
+            mv = best.movements[best.segment['movement']]
+            start, end = (round(mv[k] * rate) for k in ('start_s', 'end_s'))
             rows.append(_row(best, clip=path.name, punch=punch['punch'],
-                             onset_error_frames=start + 1 - punch['onset_frame'],
+                             onset_error_frames=start - punch['onset_frame'],
                              end_error_frames=end - punch['full_extension_frame'],
                              plane_deg=best.segment.get('punch_plane_deg'),
                              torso_turn_deg=best.segment.get('torso_turn_deg')))
