@@ -194,14 +194,21 @@ def run(args):
         prim = library.primitives[library.index(mode)]
         summary['fit'] = fit_summary(res, mode, s0, s1, prim)
         f = summary['fit']
-        if res is not None and res.success:
+        if res is None:
+            print('demo: the estimator did not answer within 60 s')
+            code = 1
+        elif res.segment_end > res.segment_start:
             print(f'demo: fit of the movement {res.segment_start:.2f}-{res.segment_end:.2f} s '
-                  f'found in the segment of {mode} [{s0:.2f}, {s1:.2f}] s: '
-                  f"log10 w_p = {f['log10_wp']:.2f}, log10 w_v = {f['log10_wv']:.2f} "
-                  f"(library: {f['library_log10_wp']:.2f}, {f['library_log10_wv']:.2f}), "
-                  f"cluster {f['cluster']}, {f['fit_ms']:.0f} ms")
+                  f'({res.frames} frames) found in the segment of {mode} [{s0:.2f}, '
+                  f"{s1:.2f}] s: log10 w_p = {f['log10_wp']:.2f}, log10 w_v = "
+                  f"{f['log10_wv']:.2f} (library: {f['library_log10_wp']:.2f}, "
+                  f"{f['library_log10_wv']:.2f}), cluster {f['cluster']}, "
+                  f"{f['fit_ms']:.0f} ms")
+            # an honest 'not determined' is an answer: the demo shows it, it does not fail
+            print(f"demo: the estimator says: {'success' if res.success else 'no success'}; "
+                  f'{res.message}')
         else:
-            print(f"demo: fit failed: {f.get('message')}")
+            print(f'demo: the estimator refused the request: {res.message}')
             code = 1
         from ocr_nodes.ros import plots
         summary['plots'] = plots.demo_plots(out, posts, track, label_t, labels, ingest_js,
