@@ -50,6 +50,24 @@ def rclpy_context():
     rclpy.try_shutdown()
 
 
+def fit_service_client(node_name, timeout_s):
+    """
+    Yield (node, client) of ``fit_cost_weights`` once the estimator serves it.
+
+    For a module-scoped fixture of a test that runs an estimator process: rclpy is
+    initialised here and shut down after the module.
+    """
+    from ocr_msgs.srv import FitCostWeights
+    import rclpy
+    rclpy.init()
+    node = rclpy.create_node(node_name)
+    cli = node.create_client(FitCostWeights, 'fit_cost_weights')
+    assert cli.wait_for_service(timeout_sec=timeout_s), 'estimator did not come up'
+    yield node, cli
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
 def console_script(name):
     """Path of an installed console script, where ``ros2 run ocr_nodes <name>`` finds it."""
     for base in (VENV_BIN.parent / 'lib' / 'ocr_nodes', VENV_BIN):

@@ -2,7 +2,7 @@
 import subprocess
 import time
 
-from conftest import console_script
+from conftest import console_script, fit_service_client
 import numpy as np
 from ocr_nodes.core.files import bags
 import pytest
@@ -43,15 +43,7 @@ def estimator(bag_root, ros_env):
 
 @pytest.fixture(scope='module')
 def client(estimator):
-    from ocr_msgs.srv import FitCostWeights
-    import rclpy
-    rclpy.init()
-    node = rclpy.create_node('estimator_test')
-    cli = node.create_client(FitCostWeights, 'fit_cost_weights')
-    assert cli.wait_for_service(timeout_sec=30.0), 'estimator did not come up'
-    yield node, cli
-    node.destroy_node()
-    rclpy.try_shutdown()
+    yield from fit_service_client('estimator_test', 30.0)
 
 
 def _request(**kw):

@@ -5,7 +5,7 @@ import json
 import subprocess
 import time
 
-from conftest import console_script
+from conftest import console_script, fit_service_client
 import pytest
 
 pytestmark = pytest.mark.ros
@@ -48,15 +48,7 @@ def estimator(bag_root, cluster, ros_env):
 
 @pytest.fixture(scope='module')
 def client(estimator):
-    from ocr_msgs.srv import FitCostWeights
-    import rclpy
-    rclpy.init()
-    node = rclpy.create_node('estimator_scheduler_test')
-    cli = node.create_client(FitCostWeights, 'fit_cost_weights')
-    assert cli.wait_for_service(timeout_sec=60.0), 'estimator did not come up'
-    yield node, cli
-    node.destroy_node()
-    rclpy.try_shutdown()
+    yield from fit_service_client('estimator_scheduler_test', 60.0)
 
 
 def _call(client, bag_path, end=0.0, movement=''):

@@ -302,10 +302,10 @@ def fitted_frames(window, mv, action):
 
     The 5 % thresholds mark the onset and the end as the thesis does, but the hand already
     moves (slowly) a frame or two before and after them; the fit takes the frames from the
-    speed minimum before the onset to the one after the end
-    (``Movement.rest_before_index`` and ``rest_after_index``), so that t_f is the whole
-    movement's duration and the start and final postures are seen. A punch ends at full
-    extension, where the hand still moves: its end is not extended.
+    rest before the onset to the rest after the end (``Movement.rest_before_index`` and
+    ``rest_after_index``: where the speed flank, extrapolated, reaches zero), so that t_f is
+    the whole movement's duration and the start and final postures are seen. A punch ends
+    at full extension, where the hand still moves: its end is not extended.
 
     Parameters
     ----------
