@@ -10,7 +10,6 @@ import json
 
 import numpy as np
 from ocr_nodes.core.files.bags import SkeletonTrack, write_skeleton_bag
-from ocr_nodes.core.ioc.cubic_fit import CubicFit
 from ocr_nodes.core.ioc.diagnostics import diagnostics, nnls_small
 from ocr_nodes.core.ioc.fit import fit_angles, FitError, models
 from ocr_nodes.core.ioc.kkt import KKTIOC
@@ -18,6 +17,7 @@ from ocr_nodes.core.ioc.track import fit_all_movements, fit_track
 from ocr_nodes.core.model.anthropometrics import arm_params
 from ocr_nodes.core.model.pinocchio_reference import build_model_2d, build_model_3d
 from ocr_nodes.core.ocp.cubic import cubic_coefficients, CubicOCP
+from ocr_nodes.core.ocp.solution import CubicFit
 from ocr_nodes.core.ocp.sweep import default_problem
 from ocr_nodes.core.ocp.trapezoidal import TrapezoidalOCP
 from ocr_nodes.core.sim.tracker import skeleton_track

@@ -6,66 +6,15 @@ refines the fit in position space, on the observed upper-arm and forearm directi
 (tracker noise enters through positions); :func:`canonical_cubic` picks the joint-angle
 branch nearest a reference posture.
 """
-from dataclasses import dataclass
 import math
 
 import numpy as np
+from ocr_nodes.core.ocp.solution import CubicFit
 
 
 # ---------------------------------------------------------------------------------------
 # consistent formulation: stationarity of the cubic-parameterised problem (sec. 2.1.1)
 # ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class CubicFit:
-    """
-    Least-squares cubic of an observed segment in the forward solver's parameters.
-
-    Attributes
-    ----------
-    q0, qd0 : numpy.ndarray
-        (nq,) start state of the cubic.
-    z : numpy.ndarray
-        (2 nq + 1,) decision vector (b2, b3, t_f) of q(s) = q0 + qd0 t_f s + b2 s^2 + b3 s^3.
-    rms : numpy.ndarray
-        (nq,) RMS deviation of the samples from the cubic, rad.
-
-    """
-
-    q0: np.ndarray
-    qd0: np.ndarray
-    z: np.ndarray
-    rms: np.ndarray
-
-    @property
-    def tf(self):
-        """Duration t_f, s."""
-        return float(self.z[-1])
-
-    def evaluate(self, t):
-        """
-        Angles, velocities and accelerations of the cubic at times t (from its start).
-
-        Parameters
-        ----------
-        t : array_like
-            (N,) times in s, 0 at the start of the segment.
-
-        Returns
-        -------
-        tuple of numpy.ndarray
-            q, qd, qdd, each (N, nq).
-
-        """
-        nq = self.q0.shape[0]
-        tf = self.tf
-        s = np.asarray(t, dtype=float)[:, None] / tf
-        b2, b3 = self.z[:nq], self.z[nq:2 * nq]
-        q = self.q0 + self.qd0 * tf * s + b2 * s ** 2 + b3 * s ** 3
-        qd = self.qd0 + (2.0 * b2 * s + 3.0 * b3 * s ** 2) / tf
-        qdd = (2.0 * b2 + 6.0 * b3 * s) / tf ** 2 + 0.0 * s
-        return q, qd, qdd
-
-
 def fit_cubic(t, q, tf=None, weights=None):
     """
     Least-squares cubic per joint over a segment (the forward solver's trajectory family).

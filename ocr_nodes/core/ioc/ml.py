@@ -34,9 +34,10 @@ are built once per estimator (:meth:`CubicIOC.forward_solver`,
 import math
 
 import numpy as np
-from ocr_nodes.core.ioc.cubic_fit import CubicFit, direction_function, direction_residuals
+from ocr_nodes.core.ioc.cubic_fit import direction_function, direction_residuals
 from ocr_nodes.core.ioc.diagnostics import cartesian_target
 from ocr_nodes.core.ocp.cubic import cubic_coefficients
+from ocr_nodes.core.ocp.solution import CubicFit
 
 
 class MLRefinement:

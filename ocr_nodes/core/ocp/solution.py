@@ -1,4 +1,9 @@
-"""A solved (or failed) forward problem: grid trajectory, hand path, cost terms, report."""
+"""
+Solutions of the forward problem (ch. 2).
+
+:class:`ForwardSolution` is a solved (or failed) problem: grid trajectory, hand path, cost
+terms, report; :class:`CubicFit` a motion of the cubic family by its parameters.
+"""
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -109,3 +114,57 @@ class ForwardSolution:
             'peak_hand_speed': self.peak_hand_speed, 'solve_ms': float(self.solve_ms),
             'iterations': int(self.iterations), 'kkt_error': float(self.kkt_error),
         }
+
+
+@dataclass(frozen=True)
+class CubicFit:
+    """
+    A motion of the forward solver's cubic family (sec. 2.1.1).
+
+    A forward solution, or the least-squares cubic of an observed segment
+    (:mod:`ocr_nodes.core.ioc.cubic_fit`).
+
+    Attributes
+    ----------
+    q0, qd0 : numpy.ndarray
+        (nq,) start state of the cubic.
+    z : numpy.ndarray
+        (2 nq + 1,) decision vector (b2, b3, t_f) of q(s) = q0 + qd0 t_f s + b2 s^2 + b3 s^3.
+    rms : numpy.ndarray
+        (nq,) RMS deviation of the samples from the cubic, rad.
+
+    """
+
+    q0: np.ndarray
+    qd0: np.ndarray
+    z: np.ndarray
+    rms: np.ndarray
+
+    @property
+    def tf(self):
+        """Duration t_f, s."""
+        return float(self.z[-1])
+
+    def evaluate(self, t):
+        """
+        Angles, velocities and accelerations of the cubic at times t (from its start).
+
+        Parameters
+        ----------
+        t : array_like
+            (N,) times in s, 0 at the start of the segment.
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            q, qd, qdd, each (N, nq).
+
+        """
+        nq = self.q0.shape[0]
+        tf = self.tf
+        s = np.asarray(t, dtype=float)[:, None] / tf
+        b2, b3 = self.z[:nq], self.z[nq:2 * nq]
+        q = self.q0 + self.qd0 * tf * s + b2 * s ** 2 + b3 * s ** 3
+        qd = self.qd0 + (2.0 * b2 * s + 3.0 * b3 * s ** 2) / tf
+        qdd = (2.0 * b2 + 6.0 * b3 * s) / tf ** 2 + 0.0 * s
+        return q, qd, qdd

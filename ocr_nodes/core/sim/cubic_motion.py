@@ -4,7 +4,7 @@ Forward-optimal motions of the default problems as cubics: the simulated data of
 :func:`optimal_motion` solves the forward problem (:class:`ocr_nodes.core.ocp.cubic.CubicOCP`,
 the cubic parameterisation of sec. 2.1.1) from ``ocr sweep``'s default start to its default
 target (:func:`ocr_nodes.core.ocp.sweep.default_problem`) at given weights, and returns the
-motion as a :class:`ocr_nodes.core.ioc.cubic_fit.CubicFit`: the data of Tables 3.1 and 3.6,
+motion as a :class:`ocr_nodes.core.ocp.solution.CubicFit`: the data of Tables 3.1 and 3.6,
 which :func:`ocr_nodes.core.sim.tracker.skeleton_track` samples as a tracker would.
 """
 import numpy as np
@@ -30,14 +30,14 @@ def solver_for(action, height, mass, cache={}):
     Returns
     -------
     tuple
-        (arm, CubicOCP); the arm is the one of :func:`ocr_nodes.core.ioc.fit.models`.
+        (arm, CubicOCP): the arm of the action (:func:`ocr_nodes.core.model.arms.arm_for`).
 
     """
     key = (action, float(height), float(mass))
     if key not in cache:
-        from ocr_nodes.core.ioc.fit import models
+        from ocr_nodes.core.model.arms import arm_for
         from ocr_nodes.core.ocp.cubic import CubicOCP
-        arm = models(action, height, mass)[0]
+        arm = arm_for(action, height, mass)
         cache[key] = (arm, CubicOCP(arm, action))
     return cache[key]
 
@@ -61,10 +61,10 @@ def optimal_motion(action, log_wp, log_wv, height, mass):
         (ForwardSolution, CubicFit, target (3,) in the body frame, arm).
 
     """
-    from ocr_nodes.core.ioc.cubic_fit import CubicFit
     from ocr_nodes.core.model.arm2d import lift_to_3d
     from ocr_nodes.core.ocp.costs import weights_from_log10
     from ocr_nodes.core.ocp.cubic import cubic_coefficients
+    from ocr_nodes.core.ocp.solution import CubicFit
     from ocr_nodes.core.ocp.sweep import default_problem
     arm, ocp = solver_for(action, height, mass)
     x0, target = (np.asarray(v, dtype=float) for v in default_problem(action))
