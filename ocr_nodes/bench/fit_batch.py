@@ -2,8 +2,8 @@
 Benchmark of ``ocr fit-batch``: bags per second on Dask with 1 and 2 workers, against a loop.
 
 Measured in one run, on the same simulated bags (forward-optimal reaches of
-``ocr simulate reach ... --bag`` at 30 Hz between 0.5 s of rest, each fitted on its reach
-window with the default method):
+``ocr simulate reach ... --bag`` at 30 Hz between 0.5 s of rest, each fitted whole with the
+default method, on the reach the segmentation finds):
 
 * the baseline: a serial loop of ``ocr fit BAG ... --json`` processes (what a lab does
   today), on the first few bags; each process pays the interpreter, CasADi and the models;
@@ -56,33 +56,30 @@ def _load():
 
 
 def _simulated_bags(folder, n):
-    """Write n simulated reach bags; return manifest rows (dicts) of their reach windows."""
+    """Write n simulated reach bags; return their manifest rows (dicts) and true weights."""
     from ocr_nodes.cli import main
     lines = []
     for k in range(n):
         wp, wv = WEIGHTS[k % len(WEIGHTS)]
         target = TARGETS[k % len(TARGETS)]
         bag = os.path.join(folder, f'reach{k:03d}')
-        out = io.StringIO()
-        with contextlib.redirect_stdout(out):
+        with contextlib.redirect_stdout(io.StringIO()):
             status = main(['simulate', 'reach', '--log-wp', str(wp), '--log-wv', str(wv),
-                           '--target', *map(str, target), '--bag', bag, '--json',
+                           '--target', *map(str, target), '--bag', bag,
                            '--hold', str(HOLD_S)])
         if status != 0:
             raise RuntimeError(f'ocr simulate failed for {wp}, {wv}')
-        tf = json.loads(out.getvalue())['tf']
-        lines.append({'bag': bag, 'target': target, 'start': HOLD_S, 'end': HOLD_S + tf,
-                      'truth': (wp, wv)})
+        lines.append({'bag': bag, 'target': target, 'truth': (wp, wv)})
     return lines
 
 
 def _manifest(folder, bags):
     path = os.path.join(folder, 'manifest.csv')
     with open(path, 'w') as handle:
-        handle.write('bag,action,target_x,target_y,target_z,start,end,label\n')
+        handle.write('bag,action,target_x,target_y,target_z,label\n')
         for b in bags:
             x, y, z = b['target']
-            handle.write(f'{b["bag"]},reach,{x},{y},{z},{b["start"]!r},{b["end"]!r},bench\n')
+            handle.write(f'{b["bag"]},reach,{x},{y},{z},bench\n')
     return path
 
 
@@ -93,9 +90,8 @@ def _serial_ocr_fit(bags):
     for b in bags:
         proc = subprocess.run(
             [exe, 'fit', b['bag'], '--action', 'reach', '--target', *map(str, b['target']),
-             '--start', repr(b['start']), '--end', repr(b['end']), '--json'],
-            capture_output=True, text=True, timeout=120)
-        if proc.returncode != 0:
+             '--json'], capture_output=True, text=True, timeout=120)
+        if proc.returncode not in (0, 1):   # 1: a fit that failed honestly, still a fit
             raise RuntimeError(f'ocr fit failed: {proc.stderr.strip()}')
     return time.perf_counter() - t0
 

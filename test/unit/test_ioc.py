@@ -5,11 +5,13 @@ Data come from the project's forward solvers (CubicOCP: the cubic parameterisati
 sec. 2.1.1; TrapezoidalOCP: the full transcription (2.3)-(2.4)), sampled as a tracker would
 (skeleton joints in a rotated, translated world frame) and fitted through the whole path.
 """
+import contextlib
 import dataclasses
+import io
 import json
 
 import numpy as np
-from ocr_nodes.core.files.bags import SkeletonTrack, write_skeleton_bag
+from ocr_nodes.core.files.bags import read_skeleton_bag, SkeletonTrack, write_skeleton_bag
 from ocr_nodes.core.ioc.diagnostics import diagnostics, nnls_small
 from ocr_nodes.core.ioc.fit import fit_angles, FitError, models
 from ocr_nodes.core.ioc.kkt import KKTIOC
@@ -487,3 +489,19 @@ def test_a_turning_torso_is_flagged(reach):
                         *REACH_SUBJECT)
     assert any('turns 30 degrees' in w for w in turning.warnings)
     assert turning.segment['torso_turn_deg'] == pytest.approx(30.0, abs=2.0)
+
+
+def test_a_fit_to_the_rounding_of_the_data_is_converged(tmp_path, capsys):
+    # this noise-free reach, cut to its motion, is fitted to 1e-10 m; the damped steps
+    # then cannot lower the misfit, which once left the fit 'not converged' and failed
+    from ocr_nodes.cli import main
+    target = (0.40, -0.05, -0.20)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(['simulate', 'reach', '--log-wp', '1.5', '--log-wv', '1.5', '--target',
+                     *map(str, target), '--bag', str(tmp_path / 'b'), '--json']) == 0
+    tf = json.loads(out.getvalue())['tf']
+    track = read_skeleton_bag(tmp_path / 'b')
+    res = fit_track(track, 'reach', target, start=0.5, end=0.5 + tf)
+    assert res.extra['ml']['misfit_rms'] < 1e-9 and res.extra['ml']['converged']
+    assert res.success and abs(res.log10_wp - 1.5) < 1e-3 and abs(res.log10_wv - 1.5) < 1e-3

@@ -39,6 +39,9 @@ from ocr_nodes.core.ioc.diagnostics import cartesian_target
 from ocr_nodes.core.ocp.cubic import cubic_coefficients
 from ocr_nodes.core.ocp.solution import CubicFit
 
+#: a direction misfit (RMS, m) this small is the rounding of noise-free data: converged
+ROUNDING_MISFIT_M = 1e-9
+
 
 class MLRefinement:
     """
@@ -385,6 +388,9 @@ class MLRefinement:
                 converged = True
                 break
         misfit = float(np.sqrt(np.mean(r ** 2))) if r.size else 0.0
+        # explained to the rounding of the data: no step can lower the misfit any more,
+        # whatever the damping says
+        converged = converged or misfit <= ROUNDING_MISFIT_M
         try:
             jp = self.outer_jacobian(ev, theta, jr)[0]
         except np.linalg.LinAlgError:
