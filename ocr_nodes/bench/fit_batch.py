@@ -20,7 +20,6 @@ load lets them be.
 """
 import contextlib
 import io
-import json
 import os
 import shutil
 import subprocess
