@@ -24,14 +24,23 @@ def _noisy(track, noise_m, rng):
     if not noise_m:
         return track
     from dataclasses import replace
-    return replace(track, positions=track.positions
-                   + noise_m * rng.standard_normal(track.positions.shape))
+    from ocr_nodes.core.sim.tracker import gaussian_noise
+    return replace(track, positions=gaussian_noise(track.positions, noise_m, rng))
 
 
-def _row(result, **fields):
-    """Return the table row of one fit."""
+def _row(result, rate, onset_frame, end_frame, **fields):
+    """
+    Return the table row of one fit, its movement scored against the annotated frames.
+
+    The movement as segmented, not the fitted frames (the fit also takes the slow frames
+    around it): its onset and end in frames of ``rate`` minus the annotated ones.
+    """
     ml = result.extra.get('ml', {})
-    return dict(fields, log10_wp=float(result.log10_wp), log10_wv=float(result.log10_wv),
+    mv = result.movements[result.segment['movement']]
+    start, end = (round(mv[k] * rate) for k in ('start_s', 'end_s'))
+    return dict(fields, onset_error_frames=start - onset_frame,
+                end_error_frames=end - end_frame, log10_wp=float(result.log10_wp),
+                log10_wv=float(result.log10_wv),
                 success=bool(result.success), cluster=result.cluster,
                 converged=ml.get('converged'), at_bound=list(ml.get('at_bound', ())),
                 relative_residual=float(result.extra.get('relative_residual', np.nan)),
@@ -79,12 +88,8 @@ def fit_reach_folder(folder, method=DEFAULT_METHOD, noise_m=0.0, rng=None, clips
         except FitError as exc:
             rows.append({'clip': ann['clip'], 'success': False, 'message': str(exc)})
             continue
-        # the movement as segmented (the fit also takes the slow frames around it)
-        mv = result.movements[result.segment['movement']]
-        start, end = (round(mv[k] * rate) for k in ('start_s', 'end_s'))
-        rows.append(_row(result, clip=ann['clip'],
-                         onset_error_frames=start - ann['outward_start_frame'],
-                         end_error_frames=end - ann['outward_end_frame']))
+        rows.append(_row(result, rate, ann['outward_start_frame'], ann['outward_end_frame'],
+                         clip=ann['clip']))
     return rows
 
 
@@ -136,12 +141,8 @@ def fit_punch_folder(folder, method=DEFAULT_METHOD, noise_m=0.0, rng=None, side=
                              'message': 'no strike found'})
                 continue
             best = min(strikes, key=lambda r: abs(r.segment['start_s'] - onset))
-            # the movement as segmented (the fit also takes the slow frames before it)
-            mv = best.movements[best.segment['movement']]
-            start, end = (round(mv[k] * rate) for k in ('start_s', 'end_s'))
-            rows.append(_row(best, clip=path.name, punch=punch['punch'],
-                             onset_error_frames=start - punch['onset_frame'],
-                             end_error_frames=end - punch['full_extension_frame'],
+            rows.append(_row(best, rate, punch['onset_frame'], punch['full_extension_frame'],
+                             clip=path.name, punch=punch['punch'],
                              plane_deg=best.segment.get('punch_plane_deg'),
                              torso_turn_deg=best.segment.get('torso_turn_deg')))
     return rows
