@@ -14,14 +14,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ocr_nodes.core.files.figures import pyplot
-from ocr_nodes.core.model.anthropometrics import (FOREARM_LENGTH_FRACTION, HAND_LENGTH_FRACTION,
-                                                  UPPER_ARM_LENGTH_FRACTION)
 from ocr_nodes.core.recognition.metrics import score
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.tracking.bodyframe import arm_points
 from ocr_nodes.core.tracking.ingest import body_seed, track_observations as online_observations
-
-ARM_LENGTH_FRACTION = UPPER_ARM_LENGTH_FRACTION + FOREARM_LENGTH_FRACTION + HAND_LENGTH_FRACTION
+from ocr_nodes.core.tracking.subject import ARM_LENGTH_FRACTION, limb_lengths
 
 
 @dataclass(frozen=True)
@@ -73,10 +70,8 @@ def track_observations(track, side='r'):
     # frame, IK), exactly what the recognizer node computes from the same messages
     stamps, hand = online_observations(track, side=side)
     times = stamps - stamps[0]
-    upper = np.linalg.norm(points['elbow'] - points['shoulder'], axis=1)
-    lower = np.linalg.norm(points['hand'] - points['elbow'], axis=1)
-    upper_m = float(np.nanmedian(upper)) if np.any(np.isfinite(upper)) else float('nan')
-    lower_m = float(np.nanmedian(lower)) if np.any(np.isfinite(lower)) else float('nan')
+    # the limbs and the height by the rule of the estimator's subject (tracking.subject)
+    upper_m, lower_m = limb_lengths(points)
     height = (upper_m + lower_m) / ARM_LENGTH_FRACTION
     return TrackObservations(times=times, hand=hand, upper_arm_m=upper_m,
                              lower_arm_m=lower_m, height_m=float(height),
