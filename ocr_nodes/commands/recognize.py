@@ -84,12 +84,16 @@ def add_arguments(parser):
                         default=defaults.chord_steps,
                         help='gradient evaluations per solve of the chord tier '
                              '(default %(default)s)')
+    parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
+                        default=defaults.rest_mode,
+                        help="only the library's modes (default: a rest mode is appended)")
 
 
 def _config(args):
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     changes = {'n_particles': int(args.particles), 'obs_std_m': float(args.obs_std),
-               'solver_tiers': tuple(args.solver_tiers), 'chord_steps': int(args.chord_steps)}
+               'solver_tiers': tuple(args.solver_tiers), 'chord_steps': int(args.chord_steps),
+               'rest_mode': bool(args.rest_mode)}
     if args.height:
         changes['height_m'] = float(args.height)
     if args.mass:

@@ -104,6 +104,9 @@ class RecognizerNode(Node):
         rate = params.declare('nominal_rate', defaults.nominal_rate_hz,
                               'frame rate assumed for the first step of a body (Hz)',
                               low=0.1, high=10000.0, apply=self._filter_setter('nominal_rate'))
+        rest_mode = params.declare('rest_mode', defaults.rest_mode,
+                                   'append the rest mode (a reach back to the relaxed stance) '
+                                   "to the library's modes", read_only=True)
         self.body_filter = str(params.declare('body_id', '',
                                               'only this body (one recognizer process per '
                                               'body); empty = every body on the topic; '
@@ -139,12 +142,12 @@ class RecognizerNode(Node):
         self.config = RecognizerConfig(
             n_particles=int(self.particles), obs_std_m=obs_std, process_std_q=std_q,
             process_std_qd=std_qd, mean_dwell_steps=tau or None, height_m=height or None,
-            mass_kg=mass or None, nominal_rate_hz=rate)
+            mass_kg=mass or None, nominal_rate_hz=rate, rest_mode=bool(rest_mode))
         t0 = time.perf_counter()
         prototype = Recognizer(self.library, self.config, np.random.default_rng(self.seed))
         self.arm, self.ocps = prototype.arm, prototype.ocps
         self.get_logger().info(
-            f'{self.library.n_modes} primitives {list(self.library.mode_names)}, '
+            f'{prototype.n_modes} modes {list(prototype.mode_names)}, '
             f'{self.particles} particles; solvers built in '
             f'{time.perf_counter() - t0:.1f} s')
         s = self.side

@@ -398,7 +398,7 @@ def test_noise_free_recognizer_follows_the_receding_horizon_rollout(library,
     assert isinstance(one, PrimitiveLibrary)
     cfg = RecognizerConfig(n_particles=16, process_std_q=0.0, process_std_qd=0.0,
                            init_std_qd=0.0, init_swivel_std=0.0, init_angle_std=0.0,
-                           gate_mahalanobis2=math.inf)
+                           gate_mahalanobis2=math.inf, rest_mode=False)
     rec = Recognizer(one, cfg, np.random.default_rng(3), arm=arm, ocps=ocps)
     y0 = arm.fk(REST[:4])
     dt = 1.0 / 30.0
@@ -487,7 +487,7 @@ def test_recognizer_identifies_modes_of_a_simulated_clip(library, recognizer_par
     assert sc['errors_far_from_switch'] <= 2
     assert sc['undetected_switches'] == 0
     for r in results:
-        assert r.probabilities.shape == (4,)
+        assert r.probabilities.shape == (5,)     # the library's four modes and rest
         assert abs(r.probabilities.sum() - 1.0) < 1e-9
         assert 1.0 <= r.ess <= 150.0 + 1e-9
         assert r.state_estimate.shape == (8,) and np.all(np.isfinite(r.state_estimate))
@@ -530,7 +530,7 @@ def test_recognizer_robustness_and_determinism(library, recognizer_parts):
     np.testing.assert_array_equal(dup.probabilities, a[-1].probabilities)
     # the track jumps ~0.5 m for good: after 3 rejections the filter re-initialises there
     t = times[-1]
-    jumped = np.array([0.15, -0.1, -0.55])
+    jumped = np.array([0.25, -0.45, 0.25])
     assert np.linalg.norm(jumped - hand[-1]) > 0.4
     flags = []
     for k in range(1, 5):
@@ -600,7 +600,7 @@ def test_recognize_command_json_and_report(tmp_path, capsys):
     result = json.loads(cap.out)
     frames = result['frames']
     n = result['n_frames']
-    assert result['modes'] == list(load_library().mode_names)
+    assert result['modes'] == list(load_library().mode_names) + ['rest']
     assert len(frames['t']) == len(frames['map']) == len(frames['truth']) == n
     assert 45 <= n <= 55
     probs = np.array(frames['probabilities'])
@@ -711,3 +711,85 @@ def test_recognize_command_shows_progress_on_a_terminal_only(tmp_path):
     assert f'frame {n} / {n} (100 %)' in err and 'bag ' in out
     out, err = run('--json')
     assert err == '' and out.startswith('{')
+
+
+# ---------------------------------------------------------------- rest mode
+def test_rest_mode_is_a_reach_to_the_relaxed_stance_appended_last(library):
+    from ocr_nodes.core.model.arm2d import Arm2D
+    from ocr_nodes.core.recognition.primitives import REST_MODE, with_rest_mode
+    from ocr_nodes.core.recognition.recognizer import rest_target
+    arm = Arm3D(arm_params(1.75, 70.0))
+    l1, l2, elbow = float(arm.params.L1), float(arm.params.L2), math.radians(20.0)
+    # upper arm vertical, forearm flexed 20 degrees forward: closed form
+    target = rest_target(arm)
+    np.testing.assert_allclose(target, [l2 * math.sin(elbow), 0.0,
+                                        -l1 - l2 * math.cos(elbow)], atol=1e-12)
+    np.testing.assert_allclose(rest_target(Arm2D(arm_params(1.75, 70.0))),
+                               [l2 * math.sin(elbow), -l1 - l2 * math.cos(elbow)], atol=1e-12)
+    lib = with_rest_mode(library, target)
+    assert lib.mode_names == library.mode_names + (REST_MODE,)
+    np.testing.assert_array_equal(lib.targets[:-1], library.targets)
+    rest = lib.primitives[-1]
+    assert rest.action == 'reach'
+    np.testing.assert_allclose(rest.target, target)
+    # the median weights of the library's reaches (all 10^3.5 / 10^2.5 in the shipped one)
+    assert rest.w_p == pytest.approx(10.0 ** 3.5) and rest.w_v == pytest.approx(10.0 ** 2.5)
+    assert with_rest_mode(lib, target) is lib         # a library with a rest mode keeps it
+    punches = library_from_dict({'library': {'arm': '2d', 'modes': [
+        {'name': 'jab', 'action': 'punch', 'target_m': [0.5, 0.0], 'log10_w_p': 3,
+         'log10_w_v': 1}]}})
+    with pytest.raises(PrimitiveLibraryError, match='no reach'):
+        with_rest_mode(punches, [0.1, -0.7])
+
+
+def _min_jerk(p0, p1, duration, t):
+    """Minimum-jerk path (Flash & Hogan 1985) from p0 to p1 over ``duration``, at times t."""
+    s = np.clip(t / duration, 0.0, 1.0)[:, None]
+    return p0 + (p1 - p0) * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)
+
+
+def test_rest_mode_keeps_a_still_arm_without_rejections(library, recognizer_parts):
+    """Rest, reach, hold, return (minimum jerk, not the model's motion): rest is modelled."""
+    from dataclasses import replace as dc_replace
+
+    from ocr_nodes.core.recognition.recognizer import Recognizer, rest_target
+    arm, ocps = recognizer_parts
+    rate, rest = 30.0, rest_target(arm)
+    target = library.primitives[1].target_array + [-0.03, 0.02, 0.0]   # 3.6 cm off
+    phases = [(rest, rest, 1.0, -1), (rest, target, 0.9, 1), (target, target, 0.6, 1),
+              (target, rest, 0.9, -1), (rest, rest, 1.0, -1)]
+    hand, truth = [], []
+    for p0, p1, duration, label in phases:
+        t = np.arange(round(duration * rate)) / rate
+        hand.append(_min_jerk(p0, p1, duration, t))
+        truth += [label] * t.size
+    hand = np.vstack(hand) + 0.01 * np.random.default_rng(1).standard_normal((len(truth), 3))
+    truth = np.array(truth)
+    times = np.arange(len(truth)) / rate
+    config = RecognizerConfig(n_particles=150)
+    rec = Recognizer(library, config, np.random.default_rng(0), arm=arm, ocps=ocps)
+    results = rec.run(times, hand)
+    maps = np.array([r.map_index for r in results])
+    rest_index = rec.n_modes - 1
+    assert rec.mode_names[rest_index] == 'rest'
+    still = np.r_[np.arange(30), np.arange(len(truth) - 30, len(truth))]   # at rest
+    held = np.flatnonzero(truth == 1)[-18:]                                # the hold
+    assert not any(results[k].rejected or results[k].reinitialised for k in np.r_[still, held])
+    assert np.mean(maps[still[5:]] == rest_index) >= 0.9
+    assert np.mean(maps[held] == 1) >= 0.9
+    # the library's modes alone: the still arm is rejected as an outlier, in a cycle of
+    # re-initialisations (the failure the rest mode removes)
+    alone = Recognizer(library, dc_replace(config, rest_mode=False), np.random.default_rng(0),
+                       arm=arm, ocps=ocps).run(times, hand)
+    assert alone[0].probabilities.shape == (4,)
+    assert sum(alone[k].reinitialised for k in still) >= 2
+
+
+def test_recognize_command_without_the_rest_mode(capsys):
+    import json
+    rc, cap = _cli(['recognize', SHIPPED_7HZ, '--particles', '20', '--end', '2', '--json',
+                    '--no-rest-mode'], capsys)
+    assert rc == 0
+    result = json.loads(cap.out)
+    assert result['modes'] == list(load_library().mode_names)
+    assert np.array(result['frames']['probabilities']).shape[1] == 4

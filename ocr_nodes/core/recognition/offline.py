@@ -322,12 +322,12 @@ def recognize_track(track, library, config=None, rng=None, labels=None, seed=Non
             progress(k + 1, len(hand))
     truth = None
     if labels is not None:
-        truth = align_labels(track.times, labels[0], labels[1], library.mode_names)
+        truth = align_labels(track.times, labels[0], labels[1], recognizer.mode_names)
     subject = {'height_m': recognizer.height_m, 'mass_kg': recognizer.mass_kg,
                'tracked_upper_arm_m': obs.upper_arm_m, 'tracked_lower_arm_m': obs.lower_arm_m,
                'tracked_height_m': obs.height_m, 'body_frame_source': obs.frame_source}
     return RecognitionRun(
-        mode_names=library.mode_names, times=obs.times,
+        mode_names=recognizer.mode_names, times=obs.times,
         probabilities=np.array([r.probabilities for r in results]),
         map_index=np.array([r.map_index for r in results], dtype=int),
         ess=np.array([r.ess for r in results]),

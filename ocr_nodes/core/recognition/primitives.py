@@ -21,7 +21,7 @@ the frames of the incoming stream, whatever their rate.
 Libraries are YAML files (see ``config/primitives.yaml``); :func:`load_library` validates
 them and raises :class:`PrimitiveLibraryError` naming the file and the offending key.
 """
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 import os
 
@@ -31,6 +31,8 @@ import yaml
 
 ACTIONS = ('reach', 'punch')
 ARMS = {'3d': 3, '2d': 2}
+#: name of the rest mode that :func:`with_rest_mode` appends to a library
+REST_MODE = 'rest'
 
 
 class PrimitiveLibraryError(ValueError):
@@ -186,6 +188,53 @@ class PrimitiveLibrary:
         if self.step_rate_hz > 0.0 and dt is not None:
             steps = float(dt) * self.step_rate_hz
         return switching_matrix(self.n_modes, tau, steps)
+
+
+def with_rest_mode(library, target):
+    """
+    Append a rest mode to a library: a reach back to the arm's rest posture.
+
+    Real streams hold the arm at rest between reaches and bring it back there after each
+    hold; a library of the reaches a user cares about does not model those frames, and a
+    filter whose every mode plans a reach to a target away from the body sees a still hand
+    as an outlier. The rest mode is one more primitive of the same cost structure, the
+    reaching cost of eq. (2.7) with the rest hand position as its target ``c``: at rest
+    its plan keeps the arm still, and a return to rest is a reach to it. Its weights are
+    the medians of the library's reaches (log10), so that it moves like them. A library
+    that already has a mode named ``REST_MODE`` is returned unchanged.
+
+    Parameters
+    ----------
+    library : PrimitiveLibrary
+        The user's modes (their names and indices stay as they are).
+    target : array_like, shape (3,) or (2,)
+        Rest hand position relative to the shoulder, body frame (m).
+
+    Returns
+    -------
+    PrimitiveLibrary
+        ``library`` with the mode ``REST_MODE`` last.
+
+    Raises
+    ------
+    PrimitiveLibraryError
+        When the library has no reach to take the weights from.
+
+    """
+    if REST_MODE in library.mode_names:
+        return library
+    reaches = [p for p in library.primitives if p.action == 'reach']
+    if not reaches:
+        raise PrimitiveLibraryError('primitive library %s has no reach to take the rest '
+                                    "mode's weights from; add a mode named %r or turn the "
+                                    'rest mode off' % (library.source or library.name,
+                                                       REST_MODE))
+    w_p = 10.0 ** float(np.median([math.log10(p.w_p) for p in reaches]))
+    w_v = 10.0 ** float(np.median([math.log10(p.w_v) for p in reaches]))
+    rest = Primitive(name=REST_MODE, action='reach',
+                     target=tuple(float(v) for v in np.asarray(target, dtype=float)),
+                     w_p=w_p, w_v=w_v)
+    return replace(library, primitives=tuple(library.primitives) + (rest,))
 
 
 def switching_matrix(n_modes, mean_dwell_steps, steps=1.0):

@@ -31,6 +31,7 @@ from ocr_nodes.core.model.arm2d import lift_to_3d
 from ocr_nodes.core.model.arms import arm_model
 from ocr_nodes.core.recognition.filter import (FilterConfig, IMMAuxiliaryParticleFilter,
                                                ObservationNoise)
+from ocr_nodes.core.recognition.primitives import with_rest_mode
 from ocr_nodes.core.recognition.transition import (build_tiers, check_tier_names,
                                                    RecedingHorizonTransition)
 
@@ -38,6 +39,10 @@ from ocr_nodes.core.recognition.transition import (build_tiers, check_tier_names
 #: hanging arm, elbow slightly flexed: the posture the nominal plans start from
 REST_Q_3D = (0.0, 0.0, 0.5 * math.pi, 0.1)
 REST_Q_2D = (0.5 * math.pi, 0.1)
+#: relaxed stance, upper arm vertical and elbow flexed 20 degrees: the rest mode's target
+#: is the hand there (:func:`~ocr_nodes.core.recognition.primitives.with_rest_mode`)
+REST_POSE_Q_3D = (0.0, 0.0, 0.5 * math.pi, math.radians(20.0))
+REST_POSE_Q_2D = (0.5 * math.pi, math.radians(20.0))
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,13 @@ class RecognizerConfig:
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
         Look-ahead of the predicted hand path (s; clipped to the plan's tf).
+    rest_mode : bool
+        Append the rest mode (``primitives.REST_MODE``: a reach to the hand of the relaxed
+        stance ``REST_POSE_Q_3D``) to the library's modes, so that rest and the returns to
+        it are modelled; the library's modes keep their names and indices.
+    rest_target_m : tuple of float or None
+        The rest mode's target, hand relative to the shoulder in the body frame (m);
+        None = the hand of ``REST_POSE_Q_3D`` on the subject's arm.
 
     """
 
@@ -143,6 +155,8 @@ class RecognizerConfig:
     newton_iterations: int = 20
     path_points: int = 20
     path_horizon_s: float = 1.5
+    rest_mode: bool = True
+    rest_target_m: tuple = None
 
     def __post_init__(self):
         """Check the solver tiers' names (the other settings are checked where used)."""
@@ -381,6 +395,25 @@ class ArmSwitchingModel:
         return np.hstack([q, qd]), modes, self.transition.initial_memory(n)
 
 
+def rest_target(arm):
+    """
+    Hand of the relaxed stance (``REST_POSE_Q_3D`` / ``_2D``), the rest mode's target.
+
+    Parameters
+    ----------
+    arm : Arm3D or Arm2D
+        Arm model (its segment lengths scale the pose).
+
+    Returns
+    -------
+    numpy.ndarray, shape (3,) or (2,)
+        Hand relative to the shoulder, body frame (m).
+
+    """
+    pose = REST_POSE_Q_3D if arm.nq == 4 else REST_POSE_Q_2D
+    return np.asarray(arm.fk(np.asarray([pose], dtype=float)), dtype=float).reshape(-1)
+
+
 def build_ocps(arm, library, horizon_points=RecognizerConfig.horizon_points,
                tf_min_s=RecognizerConfig.tf_min_s, tf_max_s=4.0,
                quadrature=RecognizerConfig.quadrature):
@@ -438,16 +471,22 @@ class Recognizer:
     """
 
     def __init__(self, library, config=None, rng=None, arm=None, ocps=None):
-        self.library = library
         self.config = RecognizerConfig() if config is None else config
         cfg = self.config
         self.rng = np.random.default_rng(0) if rng is None else rng
         self.height_m = float(cfg.height_m or library.subject.height_m)
         self.mass_kg = float(cfg.mass_kg or library.subject.mass_kg)
         self.arm = arm_model(library.arm, self.height_m, self.mass_kg) if arm is None else arm
-        self.ocps = (build_ocps(self.arm, library, cfg.horizon_points, cfg.tf_min_s,
-                                quadrature=cfg.quadrature)
-                     if ocps is None else ocps)
+        if cfg.rest_mode:
+            library = with_rest_mode(library, rest_target(self.arm) if cfg.rest_target_m is None
+                                     else cfg.rest_target_m)
+        self.library = library
+        if ocps is None or any(p.action not in ocps for p in library.primitives):
+            ocps = dict(ocps or {})
+            ocps.update((action, ocp) for action, ocp in build_ocps(
+                self.arm, library, cfg.horizon_points, cfg.tf_min_s,
+                quadrature=cfg.quadrature).items() if action not in ocps)
+        self.ocps = ocps
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
         tiers = build_tiers(cfg.solver_tiers, self.ocps, library, chord_steps=cfg.chord_steps,
