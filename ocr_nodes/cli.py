@@ -15,6 +15,7 @@ COMMANDS = (
     'report-forward',
     'fit',
     'fit-batch',
+    'fit-library',
     'report-ioc',
     'recognize',
     'make-demo-bags',

@@ -69,6 +69,9 @@ def add_arguments(parser):
     parser.add_argument('--storage', choices=('sqlite3', 'mcap'), default='sqlite3',
                         help='bag storage format (default sqlite3)')
     parser.add_argument('--topic', default='/skeleton', help='Skeleton3D topic of the bag')
+    parser.add_argument('--label', default=None,
+                        help='ground-truth mode written for every frame of the bag (ModeLabel; '
+                             'default: the action), e.g. a library mode for ocr fit-library')
 
 
 def _problem(args):
@@ -200,7 +203,8 @@ def run(args):
         joints = {name: p @ rot.T + offset for name, p in body_points(arm, q).items()}
         try:
             write_skeleton_bag(args.bag, times, joints, frame_id='world', topic=args.topic,
-                               storage=args.storage, labels=[args.action] * len(times))
+                               storage=args.storage,
+                               labels=[args.label or args.action] * len(times))
         except Exception as exc:  # bag I/O errors are reported, not raised
             print(f'ocr simulate: could not write {args.bag}: {exc}', file=sys.stderr)
             return 1
