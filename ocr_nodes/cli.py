@@ -20,6 +20,7 @@ COMMANDS = (
     'recognize',
     'make-demo-bags',
     'report-recognition',
+    'fit-noise',
     'bench',
 )
 

@@ -793,3 +793,49 @@ def test_recognize_command_without_the_rest_mode(capsys):
     result = json.loads(cap.out)
     assert result['modes'] == list(load_library().mode_names)
     assert np.array(result['frames']['probabilities']).shape[1] == 4
+
+
+# ---------------------------------------------------------------- noise by maximum likelihood
+def _rest_reach_return(rest, target, rate, rng, noise_m):
+    phases = [(rest, rest, 0.5), (rest, target, 0.9), (target, target, 0.5), (target, rest, 0.9),
+              (rest, rest, 0.5)]
+    hand = np.vstack([_min_jerk(p0, p1, d, np.arange(round(d * rate)) / rate)
+                      for p0, p1, d in phases])
+    return np.arange(len(hand)) / rate, hand + noise_m * rng.standard_normal(hand.shape)
+
+
+def test_noise_by_maximum_likelihood_finds_the_tracker_noise(library, recognizer_parts):
+    """The grid's best obs_std is the noise the stream was made with (one grid step)."""
+    from ocr_nodes.core.recognition.recognizer import rest_target
+    from ocr_nodes.core.recognition.tuning import noise_grid_search, outlier_floor
+    arm = recognizer_parts[0]
+    grid = {'obs_std_m': [0.005, 0.01, 0.02, 0.04]}
+    config = RecognizerConfig(n_particles=100, height_m=1.75)
+    best = {}
+    for noise in (0.01, 0.04):
+        stream = _rest_reach_return(rest_target(arm), library.primitives[2].target_array, 30.0,
+                                    np.random.default_rng(3), noise)
+        rows = noise_grid_search([stream], library, grid, config=config, seed=1)
+        assert [r['log_likelihood'] for r in rows] == sorted(
+            (r['log_likelihood'] for r in rows), reverse=True)
+        assert all(r['frames'] == len(stream[0]) - 1 for r in rows)
+        best[noise] = rows[0]['obs_std_m']
+    assert best[0.01] in (0.01, 0.02) and best[0.04] == 0.04
+    assert outlier_floor(config) == pytest.approx(math.log(0.01 / 8.0))
+    with pytest.raises(ValueError, match='unknown noise field'):
+        noise_grid_search([stream], library, {'n_particles': [1]})
+    with pytest.raises(ValueError, match='positive'):
+        noise_grid_search([stream], library, {'obs_std_m': [0.0]})
+
+
+def test_fit_noise_command_on_the_demo_bag(capsys):
+    """The demo tracker's 1.5 cm per joint is 2.1 cm on the shoulder-relative hand."""
+    import json
+    rc, cap = _cli(['fit-noise', SHIPPED_7HZ, '--particles', '40', '--obs-std', '0.008',
+                    '0.025', '--json'], capsys)
+    assert rc == 0
+    out = json.loads(cap.out)
+    assert out['best']['obs_std_m'] == 0.025 and len(out['rows']) == 2
+    assert abs(out['height_m'] - 1.82) < 0.05
+    rc, cap = _cli(['fit-noise', SHIPPED_7HZ, '--obs-std', '-1'], capsys)
+    assert rc == 2 and 'positive' in cap.err
