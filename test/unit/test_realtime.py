@@ -408,3 +408,64 @@ def test_recognizer_entry_points_use_one_blas_thread():
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
+
+
+def test_hand_written_chord_step_equals_the_symbolic_step(parts):
+    # ChordDriver's step in hand-written C against ChordStep.function (CasADi) on packed
+    # columns of real problems: first and later iterations, variables held at bounds, BFGS
+    # updates taken and skipped; same flags, numbers equal up to rounding
+    _, ocps, transition = parts
+    chord = transition.tier('chord').solvers['reach']
+    driver, step = chord.fused, chord.fused.step
+    assert driver is not None and driver.hand_step
+    x, _, z, params = _plans(transition, 60, seed=11)
+    rng = np.random.default_rng(12)
+    z_prev = chord.ocp.clip(z + 0.01 * rng.standard_normal(z.shape))
+    z[:10, 0] = chord.lower[0]           # held where the gradient points out
+    z[10:20, -1] = chord.upper[-1]
+    _, g, h = chord.ocp.derivatives_rows(z, params)
+    _, g_prev, _ = chord.ocp.derivatives_rows(z_prev, params)
+    cols = np.zeros((60, step.n_in))
+    cols[:, step.inp['z']] = z
+    cols[:, step.inp['h']] = modified_hessian(h).reshape(60, -1)
+    cols[:, step.inp['g']] = g
+    cols[:, step.inp['j']] = chord.gradient(z, params)[0][:, None]
+    cols[:, step.inp['z_prev']] = z_prev
+    cols[:, step.inp['g_prev']] = np.where(np.arange(60)[:, None] % 3 == 0, g, g_prev)
+    cols[:, step.inp['n_prev']] = rng.uniform(0.0, 1.0, 60)[:, None]
+    cols[:, step.inp['x_cur']] = x + 1e-4 * rng.standard_normal(x.shape)
+    cols[:, step.inp['x0']] = x
+    cols[:, step.inp['cap']] = cols[:, step.inp['j']] + rng.uniform(-1.0, 1.0, (60, 1))
+    flags = [step.out[k].start for k in ('keep', 'done', 'descent')]
+    for first in (1.0, 0.0):
+        const = np.r_[chord.lower, chord.upper, 1.0 / 30.0, first, 0.5, 10.0, 10.0, 1e3,
+                      0.5, 1e-9]
+        hand = driver.step_only(cols, const)
+        symbolic = np.asarray(step.function.map(60)(cols.T, const)).T
+        np.testing.assert_array_equal(hand[:, flags], symbolic[:, flags])
+        finite = np.isfinite(symbolic)   # est is infinite where rho >= 1 (first steps)
+        np.testing.assert_array_equal(np.isfinite(hand), finite)
+        np.testing.assert_array_equal(hand[~finite], symbolic[~finite])
+        scale = np.maximum(1.0, np.abs(symbolic[finite]))
+        assert np.all(np.abs(hand[finite] - symbolic[finite]) <= 1e-9 * scale)
+    assert 0 < np.count_nonzero(hand[:, flags[1]]) < 60   # some done, some not
+
+
+def test_fused_newton_reproduces_the_numpy_iteration(parts):
+    # BatchedNewton in generated C (NewtonDriver: Jacobi eigen-decomposition, damping,
+    # Armijo, state test) against the numpy reference: same converged problems, same
+    # derivative evaluations, iterates equal up to the rounding of the eigen-decomposition
+    from ocr_nodes.core.recognition.tiers.newton import BatchedNewton
+    _, ocps, transition = parts
+    x, _, z, params = _plans(transition, 40, seed=13)
+    z = z + 0.05 * np.random.default_rng(14).standard_normal(z.shape)
+    newton = BatchedNewton(ocps['reach'])
+    assert newton.fused is not None
+    for iterations, kwargs in ((8, {'x0': x, 'dt': 1.0 / 30.0}), (3, {'x0': x, 'dt': 0.15}),
+                               (6, {})):
+        z_f, ok_f, ev_f = newton.solve(z, params, iterations, 1e-3, **kwargs)
+        z_n, ok_n, ev_n = newton.solve_numpy(z, params, iterations, 1e-3, **kwargs)
+        np.testing.assert_array_equal(ok_f, ok_n)
+        assert ev_f == ev_n
+        np.testing.assert_allclose(z_f, z_n, rtol=0.0, atol=1e-9)
+    assert np.count_nonzero(ok_f) >= 20

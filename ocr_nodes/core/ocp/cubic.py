@@ -288,6 +288,8 @@ class CubicOCP:
             zm, x0m, ca.DM(self.s_grid).T, ca.DM(self._energy_w).T)
         value_graph = ca.Function('ocr_cubic_objective', [zm, pm],
                                   [e_val + ca.Function('h', [z, p], [h])(zm, pm)])
+        #: J of (z, p) as the same kind of graph (the Newton tier's generated C)
+        self.objective_graph = value_graph
         self.f_derivatives = self.derivatives_graph
         self._objective_call = self._derivatives_call = None
         if compile_mode:

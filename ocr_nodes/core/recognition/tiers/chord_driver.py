@@ -128,6 +128,136 @@ class ChordStep:
         return ca.vertcat(q, qd)
 
 
+#: ``ChordStep.function`` written by hand (same packed columns, same arithmetic in the same
+#: order): the generated code of the symbolic step spends about twice the time of the
+#: gradient on its ~2200 scalar instructions (the BFGS update, the masked Newton matrix and
+#: the unrolled Cholesky solve), this loop a fraction of it
+_STEP_C = r"""
+#include <math.h>
+static void ocr_chord_step_c(const casadi_real *col, const casadi_real *cnst,
+                             casadi_real *out) {
+  const casadi_real *lo = cnst, *hi = cnst + NZ;
+  const casadi_real dt = cnst[2 * NZ], first = cnst[2 * NZ + 1], rho_max = cnst[2 * NZ + 2];
+  const casadi_real ztol = cnst[2 * NZ + 3], state_tol = cnst[2 * NZ + 4];
+  const casadi_real kkt_tol = cnst[2 * NZ + 5], max_first = cnst[2 * NZ + 6];
+  const casadi_real descent_tol = cnst[2 * NZ + 7];
+  const casadi_real *z = col + Z, *h = col + H, *g = col + G;
+  const casadi_real jv = col[J];
+  const int good = col[G_BAD] == 0.0, is_first = first != 0.0;
+  casadi_real sv[NZ], yv[NZ], hsv[NZ], gp[NZ], low[NZ * NZ], yl[NZ], d[NZ];
+  casadi_real sy = 0.0, ss = 0.0, yy = 0.0, shs = 0.0;
+  int free_[NZ];
+  int r, c, k;
+  casadi_real *trial = out + Z, *hn = out + H;
+  /* BFGS update with the secant pair (z_j - z_j-1, g_j - g_j-1), not on the first step */
+  for (k = 0; k < NZ; ++k) {
+    sv[k] = z[k] - col[Z_PREV + k];
+    yv[k] = g[k] - col[G_PREV + k];
+    sy += sv[k] * yv[k];
+    ss += sv[k] * sv[k];
+    yy += yv[k] * yv[k];
+  }
+  for (r = 0; r < NZ; ++r) {
+    casadi_real acc = 0.0;
+    for (c = 0; c < NZ; ++c) acc += h[r * NZ + c] * sv[c];
+    hsv[r] = acc;
+  }
+  for (k = 0; k < NZ; ++k) shs += sv[k] * hsv[k];
+  const int upd = !is_first && good && sy > 1e-10 * sqrt(ss) * sqrt(yy) && shs > 0.0;
+  if (upd) {
+    /* one division each, then products (rounding within an ulp of the divisions) */
+    const casadi_real isy = 1.0 / sy, ishs = 1.0 / shs;
+    for (r = 0; r < NZ; ++r) {
+      const casadi_real yr = yv[r] * isy, hr = hsv[r] * ishs;
+      for (c = 0; c < NZ; ++c) hn[r * NZ + c] = h[r * NZ + c] + (yr * yv[c] - hr * hsv[c]);
+    }
+  } else {
+    for (k = 0; k < NZ * NZ; ++k) hn[k] = h[k];
+  }
+  /* projected step: variables at a bound with an outward gradient are held */
+  for (k = 0; k < NZ; ++k) {
+    const casadi_real tol = 1e-12 * fmax(1.0, fabs(z[k]));
+    const int fixed = (z[k] <= lo[k] + tol && g[k] > 0.0) || (z[k] >= hi[k] - tol && g[k] < 0.0);
+    free_[k] = !fixed;
+    gp[k] = fixed ? 0.0 : g[k];
+  }
+  /* L L^T of the free block (unit diagonal on the held variables) */
+  casadi_real inv[NZ];   /* 1 / L_cc */
+  for (c = 0; c < NZ; ++c) {
+    casadi_real diag = free_[c] ? hn[c * NZ + c] : 1.0;
+    for (k = 0; k < c; ++k) diag -= low[c * NZ + k] * low[c * NZ + k];
+    low[c * NZ + c] = sqrt(diag);
+    inv[c] = 1.0 / low[c * NZ + c];
+    for (r = c + 1; r < NZ; ++r) {
+      casadi_real off = (free_[r] && free_[c]) ? hn[r * NZ + c] : 0.0;
+      for (k = 0; k < c; ++k) off -= low[r * NZ + k] * low[c * NZ + k];
+      low[r * NZ + c] = off * inv[c];
+    }
+  }
+  for (r = 0; r < NZ; ++r) {
+    casadi_real acc = gp[r];
+    for (k = 0; k < r; ++k) acc -= low[r * NZ + k] * yl[k];
+    yl[r] = acc * inv[r];
+  }
+  for (r = NZ - 1; r >= 0; --r) {
+    casadi_real acc = yl[r];
+    for (k = r + 1; k < NZ; ++k) acc -= low[k * NZ + r] * d[k];
+    d[r] = acc * inv[r];
+  }
+  casadi_real norm = 0.0, gmax = 0.0;
+  for (k = 0; k < NZ; ++k) {
+    trial[k] = fmin(fmax(z[k] - d[k], lo[k]), hi[k]);
+    norm = fmax(norm, fabs(trial[k] - z[k]));
+    gmax = fmax(gmax, fabs(gp[k]));
+  }
+  const int keep = is_first ? norm <= max_first : 1;
+  const casadi_real n_prev = col[N_PREV];
+  const casadi_real rho = n_prev > 0.0 ? norm / n_prev : (norm > 0.0 ? INFINITY : 0.0);
+  const casadi_real factor = rho < 1.0 ? rho / fmax(1.0 - rho, 1e-12) : INFINITY;
+  /* planned state at dt of the new iterate (eq. (4.4)) */
+  const casadi_real tf = exp(trial[NZ - 1]);
+  const casadi_real s = fmin(fmax(dt / tf, 0.0), 1.0);
+  casadi_real *x_new = out + X_CUR, change = 0.0;
+  const casadi_real *x0 = col + X0;
+  for (k = 0; k < NQ; ++k) {
+    const casadi_real v0 = x0[NQ + k] * tf, v1 = trial[NQ + k] * tf, dq = trial[k] - x0[k];
+    const casadi_real b2 = 3.0 * dq - 2.0 * v0 - v1, b3 = -2.0 * dq + v0 + v1;
+    x_new[k] = x0[k] + s * (v0 + s * (b2 + s * b3));
+    x_new[NQ + k] = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf;
+  }
+  for (k = 0; k < 2 * NQ; ++k) change = fmax(change, fabs(x_new[k] - col[X_CUR + k]));
+  const casadi_real est = factor * change, kkt = rho * gmax;
+  int done = rho <= rho_max && factor * norm <= ztol && est <= state_tol
+             && kkt <= kkt_tol * fmax(1.0, fabs(jv));
+  done = !is_first && done && col[J_NAN] == 0.0;
+  const casadi_real cap = col[CAP];
+  const int descent = jv <= cap + descent_tol * fmax(1.0, fabs(cap));
+  /* the next iteration's column (same layout), then the flags */
+  for (k = 0; k < NZ; ++k) {
+    out[G + k] = g[k];
+    out[Z_PREV + k] = z[k];
+    out[G_PREV + k] = g[k];
+  }
+  out[J] = jv;
+  out[G_BAD] = col[G_BAD];
+  out[J_NAN] = col[J_NAN];
+  out[N_PREV] = norm;
+  for (k = 0; k < 2 * NQ; ++k) out[X0 + k] = x0[k];
+  out[CAP] = cap;
+  out[KEEP] = keep && good;
+  out[DONE] = done;
+  out[DESCENT] = descent;
+  out[EST] = est;
+}
+
+/* the hand-written step alone, for its test against ChordStep.function */
+CASADI_SYMBOL_EXPORT void ocr_chord_step_only(casadi_int n, const casadi_real *cols,
+                                              const casadi_real *cnst, casadi_real *outs) {
+  casadi_int i;
+  for (i = 0; i < n; ++i) ocr_chord_step_c(cols + i * N_IN, cnst, outs + i * N_OUT);
+}
+"""
+
 _DRIVER_C = r"""
 /* ChordNewton.solve, per problem: gradient, ChordStep, acceptance (ChordDriver) */
 #include <stdlib.h>
@@ -174,8 +304,12 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
       for (k = 0; k < NZ; ++k) col[G + k] = good ? g[k] : 0.0;
       col[J] = jv; col[G_BAD] = !good; col[J_NAN] = isnan(jv); col[CAP] = cap;
       cnst[FIRST] = j == 0 ? 1.0 : 0.0;
+#ifdef OCR_HAND_STEP
+      ocr_chord_step_c(col, cnst, out);
+#else
       arg[0] = col; arg[1] = cnst; res[0] = out;
       STEP(arg, res, iw, w, 0);
+#endif
       /* one finiteness test of z and H~: a sum is non-finite iff an entry is */
       casadi_real sum = 0.0;
       for (k = 0; k < N_FIN; ++k) sum += out[k];
@@ -227,13 +361,18 @@ class ChordDriver:
         The step function and its packed layout.
     n_params : int
         Length of a parameter row.
+    hand_step : bool
+        Run the step as the hand-written C of ``_STEP_C`` (the same arithmetic as
+        :attr:`ChordStep.function`, checked against it by :meth:`step_only`) instead of the
+        generated code of the symbolic step: about 2 us less per gradient evaluation.
 
     """
 
-    def __init__(self, gradient, step, n_params):
+    def __init__(self, gradient, step, n_params, hand_step=True):
         self.step = step
         self.nz = step.nz
         self.n_params = int(n_params)
+        self.hand_step = bool(hand_step)
         inp, out = step.inp, step.out
         defines = {'GRAD': gradient.name(), 'STEP': step.function.name(),
                    'GRAD_WORK': gradient.name() + '_work',
@@ -245,12 +384,17 @@ class ChordDriver:
                    'J': inp['j'].start, 'G_BAD': inp['g_bad'].start,
                    'J_NAN': inp['j_nan'].start, 'CAP': inp['cap'].start,
                    'KEEP': out['keep'].start, 'DONE': out['done'].start,
-                   'DESCENT': out['descent'].start, 'EST': out['est'].start}
+                   'DESCENT': out['descent'].start, 'EST': out['est'].start,
+                   'Z_PREV': inp['z_prev'].start, 'G_PREV': inp['g_prev'].start,
+                   'N_PREV': inp['n_prev'].start, 'X_CUR': inp['x_cur'].start,
+                   'X0': inp['x0'].start, 'NQ': step.nq}
+        if self.hand_step:
+            defines['OCR_HAND_STEP'] = 1
         gen = ca.CodeGenerator('ocr_chord.c', {'with_header': False})
         gen.add(gradient)
         gen.add(step.function)
         source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
-                  + _DRIVER_C)
+                  + _STEP_C + _DRIVER_C)
         library = compile_fast_source('ocr_chord_' + gradient.name(), source)
         self._fun = None
         try:
@@ -265,6 +409,35 @@ class ChordDriver:
                             ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr]
             fun.restype = ctypes.c_int
             self._fun = fun
+            only = self._lib.ocr_chord_step_only
+            only.argtypes = [ctypes.c_longlong, ptr, ptr, ptr]
+            only.restype = None
+            self._step_only = only
+
+    def step_only(self, cols, const):
+        """
+        Run the hand-written step of ``_STEP_C`` on packed columns (its test's entry point).
+
+        Parameters
+        ----------
+        cols : numpy.ndarray, shape (N, n_in)
+            Packed input columns (``ChordStep.inp``).
+        const : numpy.ndarray
+            Constants of :class:`ChordStep`.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n_out)
+            What ``ChordStep.function`` returns for each column.
+
+        """
+        cols = np.ascontiguousarray(cols, dtype=float)
+        const = np.ascontiguousarray(const, dtype=float)
+        outs = np.empty((cols.shape[0], self.step.n_out))
+        ptr = ctypes.POINTER(ctypes.c_double)
+        self._step_only(cols.shape[0], cols.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
+                        outs.ctypes.data_as(ptr))
+        return outs
 
     def __call__(self, rows, p, const, steps, give_up, has_cap):
         """

@@ -14,6 +14,7 @@ uses it for its representatives.
 import numpy as np
 from ocr_nodes.core.ocp.path_bounds import path_violation
 from ocr_nodes.core.recognition.tiers.base import SolverTier
+from ocr_nodes.core.recognition.tiers.newton_driver import NewtonDriver
 
 
 class BatchedNewton:
@@ -26,14 +27,25 @@ class BatchedNewton:
         Problem whose ``derivatives_rows(z, p) -> (J, g, H)`` and ``objective_rows(z, p)
         -> J`` evaluate the batch (one compiled call per problem, ~10 us: the Newton tier
         holds a few dozen particles per step); ``p = (x0, c, w_p, w_v)`` per problem.
+    fused : bool
+        Run every iteration of every problem in generated C
+        (:class:`~ocr_nodes.core.recognition.tiers.newton_driver.NewtonDriver`, one call
+        per batch) instead of numpy (:meth:`solve_numpy`, the reference); falls back to
+        numpy without a C compiler or without the problem's derivative graphs. Same rules,
+        iterates equal up to the rounding of the eigen-decomposition.
 
     """
 
-    def __init__(self, ocp):
+    def __init__(self, ocp, fused=True):
         self.ocp = ocp
         self.nz = int(ocp.nz)
         self.lower = np.asarray(ocp.z_lower, dtype=float)
         self.upper = np.asarray(ocp.z_upper, dtype=float)
+        self.fused = None
+        if fused and getattr(ocp, 'compiled', False) and hasattr(ocp, 'objective_graph'):
+            # generated C, compiled once per problem and cached on disk (None: no compiler)
+            driver = NewtonDriver(ocp)
+            self.fused = driver if driver.compiled else None
 
     def _project(self, z, g):
         """Projected gradient: zero where z sits at a bound of its box and g points out."""
@@ -84,6 +96,38 @@ class BatchedNewton:
         (numpy.ndarray, numpy.ndarray, int)
             z (N, nz), converged (N,) bool and the number of derivative evaluations
             (problem-wise) spent.
+
+        """
+        if self.fused is None:
+            return self.solve_numpy(z0, p, iterations, state_tol, x0, dt, gtol, max_backtracks)
+        z0 = np.asarray(z0, dtype=float)
+        n = z0.shape[0]
+        if n == 0:
+            return self.clip(np.array(z0, dtype=float, copy=True)), np.zeros(0, dtype=bool), 0
+        use_state = x0 is not None and dt is not None
+        xs = np.asarray(x0, dtype=float) if x0 is not None else np.zeros((n, 2 * self.ocp.nq))
+        const = np.r_[self.lower, self.upper, float(dt) if use_state else 0.0, float(state_tol),
+                      float(gtol), 1.0 if use_state else 0.0]
+        z, ok, evaluations = self.fused(z0, p, xs, const, int(iterations), int(max_backtracks))
+        if np.any(ok) and x0 is not None:
+            idx = np.flatnonzero(ok)
+            ok[idx[self.path_violation(z[idx], xs[idx]) > 1e-5]] = False
+        return z, ok, evaluations
+
+    def solve_numpy(self, z0, p, iterations=4, state_tol=1e-3, x0=None, dt=None, gtol=1e-8,
+                    max_backtracks=8):
+        """
+        Run :meth:`solve` in numpy (the reference of the generated C).
+
+        Parameters
+        ----------
+        z0, p, iterations, state_tol, x0, dt, gtol, max_backtracks
+            As :meth:`solve`.
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray, int)
+            As :meth:`solve`.
 
         """
         z = self.clip(np.array(z0, dtype=float, copy=True))

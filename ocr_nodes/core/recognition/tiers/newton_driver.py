@@ -1,0 +1,311 @@
+"""
+The Newton iterations of :meth:`~ocr_nodes.core.recognition.tiers.newton.BatchedNewton.solve` in C.
+
+:class:`NewtonDriver` generates C for the problem's exact derivatives (J, g, H of eq. (2.3),
+``CubicOCP.derivatives_graph``) and its objective (``CubicOCP.objective_graph``) into one
+file with a hand-written loop that runs every projected damped Newton iteration of every
+problem of a batch in one call: projected gradient test, Hessian symmetrised and reduced to
+the free variables, eigenvalues by cyclic Jacobi rotations and replaced by
+max(|lambda|, 1e-10 max|lambda|) + mu (the eigenvalue modification of
+:class:`~ocr_nodes.core.ocp.newton.ExactSolver`), Levenberg damping mu raised until the
+Armijo test holds, the planned state at ``dt`` of eq. (4.4) for the convergence test. The
+numpy iteration (``BatchedNewton.solve_numpy``) is the reference: same rules, same order,
+iterates equal up to the rounding of the eigen-decomposition (Jacobi here, LAPACK there).
+In numpy the iteration costs a few dozen array calls per iteration whatever the batch size,
+which for the few problems a step gives the Newton tier (the chord tier's representatives)
+is most of its time.
+"""
+import ctypes
+
+import casadi as ca
+import numpy as np
+from ocr_nodes.core.codegen import compile_fast_source
+
+
+_DRIVER_C = r"""
+/* BatchedNewton.solve, per problem (NewtonDriver) */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* eigen-decomposition of a symmetric n x n matrix (row-major, destroyed) by cyclic Jacobi
+   rotations: eigenvalues in eig, eigenvector k in column k of v (row-major) */
+static void ocr_jacobi_eigh(int n, casadi_real *a, casadi_real *eig, casadi_real *v) {
+  int i, p, q, k, sweep;
+  for (i = 0; i < n * n; ++i) v[i] = 0.0;
+  for (i = 0; i < n; ++i) v[i * n + i] = 1.0;
+  for (sweep = 0; sweep < 100; ++sweep) {
+    casadi_real off = 0.0;
+    for (p = 0; p < n; ++p)
+      for (q = p + 1; q < n; ++q) off += fabs(a[p * n + q]);
+    if (off == 0.0) break;
+    for (p = 0; p < n; ++p) {
+      for (q = p + 1; q < n; ++q) {
+        casadi_real apq = a[p * n + q];
+        if (apq == 0.0) continue;
+        casadi_real app = a[p * n + p], aqq = a[q * n + q];
+        /* negligible against both diagonal entries: zero it (Numerical Recipes' test) */
+        if (sweep > 3 && fabs(app) + 1e2 * fabs(apq) == fabs(app)
+            && fabs(aqq) + 1e2 * fabs(apq) == fabs(aqq)) {
+          a[p * n + q] = a[q * n + p] = 0.0;
+          continue;
+        }
+        casadi_real theta = (aqq - app) / (2.0 * apq);
+        casadi_real t = 1.0 / (fabs(theta) + sqrt(theta * theta + 1.0));
+        if (theta < 0.0) t = -t;
+        casadi_real c = 1.0 / sqrt(t * t + 1.0), s = t * c;
+        for (k = 0; k < n; ++k) {          /* columns p, q */
+          casadi_real akp = a[k * n + p], akq = a[k * n + q];
+          a[k * n + p] = c * akp - s * akq;
+          a[k * n + q] = s * akp + c * akq;
+        }
+        for (k = 0; k < n; ++k) {          /* rows p, q */
+          casadi_real apk = a[p * n + k], aqk = a[q * n + k];
+          a[p * n + k] = c * apk - s * aqk;
+          a[q * n + k] = s * apk + c * aqk;
+        }
+        a[p * n + q] = a[q * n + p] = 0.0;
+        for (k = 0; k < n; ++k) {
+          casadi_real vkp = v[k * n + p], vkq = v[k * n + q];
+          v[k * n + p] = c * vkp - s * vkq;
+          v[k * n + q] = s * vkp + c * vkq;
+        }
+      }
+    }
+  }
+  for (i = 0; i < n; ++i) eig[i] = a[i * n + i];
+}
+
+/* planned state at dt of the endpoint-form cubic (CubicOCP.state_at) */
+static void ocr_state_at(const casadi_real *x0, const casadi_real *z, casadi_real dt,
+                         casadi_real *x) {
+  int k;
+  casadi_real tf = exp(z[NZ - 1]);
+  casadi_real s = dt / tf;
+  s = s < 0.0 ? 0.0 : (s > 1.0 ? 1.0 : s);
+  for (k = 0; k < NQ; ++k) {
+    casadi_real q0 = x0[k], v0 = x0[NQ + k] * tf, v1 = z[NQ + k] * tf;
+    casadi_real d = z[k] - q0;
+    casadi_real b2 = 3.0 * d - 2.0 * v0 - v1, b3 = -2.0 * d + v0 + v1;
+    x[k] = q0 + s * (v0 + s * (b2 + s * b3));
+    x[NQ + k] = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf;
+  }
+}
+
+static int ocr_all_finite(const casadi_real *x, int n) {
+  casadi_real sum = 0.0;
+  int k;
+  for (k = 0; k < n; ++k) sum += x[k];   /* non-finite iff an entry is (or overflow) */
+  if (isfinite(sum)) return 1;
+  for (k = 0; k < n; ++k) if (!isfinite(x[k])) return 0;
+  return 1;
+}
+
+/* cnst: lower (NZ), upper (NZ), dt, state_tol, gtol, use_state */
+CASADI_SYMBOL_EXPORT int ocr_newton_solve(casadi_int n, casadi_int iterations,
+                                          casadi_int max_backtracks, const casadi_real *p,
+                                          const casadi_real *x0, const casadi_real *cnst,
+                                          casadi_real *z_io, casadi_real *info) {
+  casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, k, it, b;
+  casadi_real jv, g[NZ], h[NZ * NZ], hs[NZ * NZ], eig[NZ], vec[NZ * NZ], gp[NZ], proj[NZ];
+  casadi_real d[NZ], trial[NZ], x_new[2 * NQ], x_old[2 * NQ], jt;
+  int fixed[NZ];
+  const casadi_real *lo = cnst, *hi = cnst + NZ;
+  casadi_real dt = cnst[2 * NZ], state_tol = cnst[2 * NZ + 1], gtol = cnst[2 * NZ + 2];
+  int use_state = cnst[2 * NZ + 3] > 0.5;
+  DERIV_WORK(&sz_arg, &sz_res, &sz_iw, &sz_w);
+  OBJ_WORK(&a2, &r2, &iw2, &w2);
+  if (a2 > sz_arg) sz_arg = a2;
+  if (r2 > sz_res) sz_res = r2;
+  if (iw2 > sz_iw) sz_iw = iw2;
+  if (w2 > sz_w) sz_w = w2;
+  const casadi_real **arg = malloc(sizeof(*arg) * (sz_arg + 3));
+  casadi_real **res = malloc(sizeof(*res) * (sz_res + 3));
+  casadi_int *iw = malloc(sizeof(*iw) * (sz_iw + 1));
+  casadi_real *w = malloc(sizeof(*w) * (sz_w + 1));
+  if (!arg || !res || !iw || !w) {
+    free(arg); free(res); free(iw); free(w);
+    return 1;
+  }
+  for (i = 0; i < n; ++i) {
+    casadi_real *z = z_io + i * NZ;
+    const casadi_real *pi = p + i * NP, *xi = x0 + i * 2 * NQ;
+    int converged = 0, failed = 0;
+    casadi_int evals = 1;
+    for (k = 0; k < NZ; ++k) z[k] = z[k] < lo[k] ? lo[k] : (z[k] > hi[k] ? hi[k] : z[k]);
+    arg[0] = z; arg[1] = pi; res[0] = &jv; res[1] = g; res[2] = h;
+    if (DERIV(arg, res, iw, w, 0) || !isfinite(jv) || !ocr_all_finite(g, NZ)
+        || !ocr_all_finite(h, NZ * NZ)) failed = 1;
+    for (it = 0; it < iterations && !failed; ++it) {
+      /* projected gradient: zero where z sits at a bound and g points out of the box */
+      casadi_real gmax = 0.0;
+      for (k = 0; k < NZ; ++k) {
+        casadi_real tol = 1e-12 * fmax(1.0, fabs(z[k]));
+        int out = (z[k] <= lo[k] + tol && g[k] > 0.0) || (z[k] >= hi[k] - tol && g[k] < 0.0);
+        gp[k] = out ? 0.0 : g[k];
+        if (fabs(gp[k]) > gmax) gmax = fabs(gp[k]);
+      }
+      if (gmax <= gtol * fmax(1.0, fabs(jv))) {
+        converged = 1;
+        break;
+      }
+      /* held variables drop out of the Newton system (a unit diagonal) */
+      for (k = 0; k < NZ; ++k) fixed[k] = gp[k] == 0.0 && g[k] != 0.0;
+      int r, c;
+      for (r = 0; r < NZ; ++r)
+        for (c = 0; c < NZ; ++c)
+          hs[r * NZ + c] = (fixed[r] || fixed[c]) ? (r == c ? 1.0 : 0.0)
+                           : 0.5 * (h[r * NZ + c] + h[c * NZ + r]);
+      ocr_jacobi_eigh(NZ, hs, eig, vec);
+      casadi_real scale = 0.0;
+      for (k = 0; k < NZ; ++k) if (fabs(eig[k]) > scale) scale = fabs(eig[k]);
+      scale = fmax(scale, 1e-12);
+      for (c = 0; c < NZ; ++c) {
+        casadi_real sum = 0.0;
+        for (r = 0; r < NZ; ++r) sum += vec[r * NZ + c] * gp[r];
+        proj[c] = sum;
+      }
+      casadi_real mu = 0.0;
+      int accepted = 0;
+      for (b = 0; b < max_backtracks; ++b) {
+        casadi_real slope = 0.0, big = 0.0;
+        for (r = 0; r < NZ; ++r) {
+          casadi_real sum = 0.0;
+          for (c = 0; c < NZ; ++c)
+            sum += vec[r * NZ + c] * (proj[c] / (fmax(fabs(eig[c]), 1e-10 * scale) + mu));
+          d[r] = fixed[r] ? 0.0 : -sum;
+          casadi_real t = z[r] + d[r];
+          trial[r] = t < lo[r] ? lo[r] : (t > hi[r] ? hi[r] : t);
+          casadi_real step = trial[r] - z[r];
+          slope += g[r] * step;
+          if (fabs(step) > big) big = fabs(step);
+        }
+        arg[0] = trial; arg[1] = pi; res[0] = &jt;
+        if (OBJ(arg, res, iw, w, 0)) jt = NAN;
+        int tiny = big < 1e-14;
+        if (isfinite(jt) && jt <= jv + 1e-4 * fmin(slope, 0.0) && (jt < jv || tiny)) {
+          accepted = 1;
+          break;
+        }
+        mu = fmax(4.0 * mu, 1e-4 * scale);
+      }
+      if (!accepted) {
+        failed = 1;
+        break;
+      }
+      casadi_real change = 0.0;
+      if (use_state) {
+        ocr_state_at(xi, trial, dt, x_new);
+        ocr_state_at(xi, z, dt, x_old);
+        for (k = 0; k < 2 * NQ; ++k) change = fmax(change, fabs(x_new[k] - x_old[k]));
+      } else {
+        for (k = 0; k < NZ; ++k) change = fmax(change, fabs(trial[k] - z[k]));
+      }
+      memcpy(z, trial, sizeof(trial));
+      /* only an undamped Newton step is near quadratic convergence */
+      if (change < state_tol && mu == 0.0) {
+        converged = 1;
+        break;
+      }
+      if (it + 1 < iterations) {
+        arg[0] = z; arg[1] = pi; res[0] = &jv; res[1] = g; res[2] = h;
+        ++evals;
+        if (DERIV(arg, res, iw, w, 0) || !isfinite(jv) || !ocr_all_finite(g, NZ)
+            || !ocr_all_finite(h, NZ * NZ)) failed = 1;
+      }
+    }
+    info[2 * i] = converged && !failed;
+    info[2 * i + 1] = (casadi_real) evals;
+  }
+  free(arg); free(res); free(iw); free(w);
+  return 0;
+}
+"""
+
+
+class NewtonDriver:
+    """
+    The Newton iterations of ``BatchedNewton.solve`` in generated C, one call a batch.
+
+    Compiled once per problem (arm, action, grid) with the flags of
+    :func:`~ocr_nodes.core.codegen.compile_fast`, cached on disk, called through ctypes
+    (which releases the GIL; the call allocates its own work arrays).
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem: ``derivatives_graph`` (z, p) -> (J, g, H), ``objective_graph``
+        (z, p) -> J, ``nz``, ``nq``, ``n_params``.
+
+    """
+
+    def __init__(self, ocp):
+        self.nz, self.nq, self.n_params = int(ocp.nz), int(ocp.nq), int(ocp.n_params)
+        tag = '%s_%d_%d_%s' % (ocp.action, ocp.M, ocp.nq, ocp.quadrature)
+        zs, ps = ca.MX.sym('z', self.nz), ca.MX.sym('p', self.n_params)
+        deriv = ca.Function('ocr_newton_deriv_' + tag, [zs, ps], ocp.derivatives_graph(zs, ps))
+        value = ca.Function('ocr_newton_obj_' + tag, [zs, ps], [ocp.objective_graph(zs, ps)])
+        dense = all(deriv.nnz_out(i) == deriv.numel_out(i) for i in range(3))
+        self.compiled = False
+        self._fun = None
+        if not dense:
+            return
+        defines = {'DERIV': deriv.name(), 'OBJ': value.name(),
+                   'DERIV_WORK': deriv.name() + '_work', 'OBJ_WORK': value.name() + '_work',
+                   'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params}
+        gen = ca.CodeGenerator('ocr_newton.c', {'with_header': False})
+        gen.add(deriv)
+        gen.add(value)
+        source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
+                  + _DRIVER_C)
+        library = compile_fast_source('ocr_newton_' + tag, source)
+        try:
+            lib = ctypes.CDLL(library) if library is not None else None
+        except OSError:
+            lib = None
+        if lib is not None:
+            fun = lib.ocr_newton_solve
+            ptr = ctypes.POINTER(ctypes.c_double)
+            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong, ptr, ptr,
+                            ptr, ptr, ptr]
+            fun.restype = ctypes.c_int
+            self._lib, self._fun = lib, fun
+            self.compiled = True
+
+    def __call__(self, z0, p, x0, const, iterations, max_backtracks):
+        """
+        Run the iterations on every problem.
+
+        Parameters
+        ----------
+        z0 : numpy.ndarray, shape (N, nz)
+            Starts (clipped to the box here).
+        p : numpy.ndarray, shape (N, n_params)
+            Parameter rows.
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states (for the state test; any finite values without it).
+        const : numpy.ndarray
+            Lower and upper bounds of z, dt, state_tol, gtol, and 1.0 for the state test
+            (0.0: the test on the step in z).
+        iterations, max_backtracks : int
+            As ``BatchedNewton.solve``.
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray, int)
+            z (N, nz), converged (N,) bool (before the path check) and the number of
+            derivative evaluations.
+
+        """
+        n = z0.shape[0]
+        z = np.array(z0, dtype=float, order='C', copy=True)
+        p = np.ascontiguousarray(p, dtype=float)
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        const = np.ascontiguousarray(const, dtype=float)
+        info = np.empty((n, 2))
+        ptr = ctypes.POINTER(ctypes.c_double)
+        if n and self._fun(n, int(iterations), int(max_backtracks), p.ctypes.data_as(ptr),
+                           x0.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
+                           z.ctypes.data_as(ptr), info.ctypes.data_as(ptr)):
+            raise MemoryError('the Newton driver could not allocate its work arrays')
+        return z, info[:, 0] > 0.5, int(info[:, 1].sum())
