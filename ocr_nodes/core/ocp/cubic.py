@@ -528,6 +528,30 @@ class CubicOCP:
         q, qd, _ = _evaluate_cubic(q0, v0, b2, b3, tf, s)
         return np.concatenate([q, qd], axis=-1)
 
+    def states_along(self, x0, z, times):
+        """
+        States on one planned trajectory at many times (each clipped to [0, tf]).
+
+        Parameters
+        ----------
+        x0 : array_like
+            (2 nq,) start state.
+        z : array_like
+            (nz,) decision vector.
+        times : array_like
+            (n,) times after the start, s.
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, 2 nq) states (q, qd), those of :meth:`state_at` at each time.
+
+        """
+        q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
+        s = np.clip(np.atleast_1d(np.asarray(times, dtype=float)) / tf, 0.0, 1.0)[:, None]
+        q, qd, _ = _evaluate_cubic(q0, v0, b2, b3, np.asarray(tf), s)
+        return np.concatenate([q, qd], axis=-1)
+
     def trajectory(self, x0, z, n_points=None):
         """
         Grid trajectory of a decision vector.

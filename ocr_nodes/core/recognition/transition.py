@@ -404,7 +404,5 @@ class RecedingHorizonTransition:
 
         """
         ocp = self.mode_ocps[int(mode)]
-        origin = np.asarray(origin, dtype=float)[None, :]
-        z = np.asarray(z, dtype=float)[None, :]
-        return np.stack([np.asarray(ocp.state_at(origin, z, float(t)))[0]
-                         for t in np.atleast_1d(times)])
+        return ocp.states_along(np.asarray(origin, dtype=float), np.asarray(z, dtype=float),
+                                times)
