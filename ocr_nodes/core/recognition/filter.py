@@ -44,10 +44,34 @@ from dataclasses import dataclass, field
 import math
 
 import numpy as np
-from scipy.special import gammaln, logsumexp
+from scipy.special import gammaln
 
 RESAMPLING_SCHEMES = ('systematic', 'multinomial', 'stratified')
 LIKELIHOODS = ('gaussian', 'mixture', 'student_t')
+
+
+def logsumexp(values):
+    """
+    Return log(sum(exp(values))) of a 1-D array, shifted by its maximum (float).
+
+    ``scipy.special.logsumexp`` computes the same; its array-API dispatch costs ~150 us a
+    call on 1000 weights, this ~7 us (four calls a filter step).
+
+    Parameters
+    ----------
+    values : numpy.ndarray, shape (N,)
+        Log values (N >= 1).
+
+    Returns
+    -------
+    float
+        ``-inf`` when every value is ``-inf``; ``inf`` / ``nan`` when one is.
+
+    """
+    top = np.max(values)
+    if not np.isfinite(top):
+        return float(top)
+    return float(top + np.log(np.sum(np.exp(values - top))))
 
 
 def normalise_log_weights(log_weights):
@@ -315,8 +339,10 @@ class ObservationNoise:
 
         """
         residuals = np.atleast_2d(np.asarray(residuals, dtype=float))
-        solved = np.linalg.solve(self._chol(), residuals.T)
-        return np.sum(solved * solved, axis=0)
+        # L^-1 r for every row, as one (N, ny) @ (ny, ny) product (np.linalg.solve on the
+        # transposed residuals takes ~120 us for 1000 particles, this ~10 us)
+        solved = residuals @ np.linalg.inv(self._chol()).T
+        return np.sum(solved * solved, axis=1)
 
     def logpdf(self, residuals):
         """
