@@ -266,16 +266,35 @@ def path_violation(ocp, z, x0):
         state by ``CubicOCP.path_bounds_for``); zeros when the problem has no path bounds.
 
     """
-    path = getattr(ocp, 'path', None)
-    if path is None or not hasattr(ocp, 'path_bounds_for'):
+    check = path_check(ocp)
+    if check is None:
         return np.zeros(z.shape[0])
+    if check.compiled:
+        return check(z, x0)
+    return path_violation_numpy(ocp, z, x0)
+
+
+def path_check(ocp):
+    """
+    Return the problem's :class:`PathCheck`, built on the first call (None: no path bounds).
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem.
+
+    Returns
+    -------
+    PathCheck or None
+
+    """
+    if getattr(ocp, 'path', None) is None or not hasattr(ocp, 'path_bounds_for'):
+        return None
     check = getattr(ocp, '_ocr_path_check', None)
     if check is None:
         check = PathCheck(ocp)
         ocp._ocr_path_check = check   # one compiled check per problem, built once
-    if check.compiled:
-        return check(z, x0)
-    return path_violation_numpy(ocp, z, x0)
+    return check
 
 
 def path_violation_numpy(ocp, z, x0):
@@ -341,6 +360,8 @@ class PathCheck:
         worst = ca.mmin(path.constraints_sx(z, x0, lo, hi, vmax))
         fun = ca.Function('ocr_path_check_%s_%d_%d' % (ocp.action, ocp.M, nq), [col, const],
                           [ca.fmax(0.0, -worst)])
+        #: (z | x0, const) -> largest violation of one plan (SX; the chord driver's C too)
+        self.function = fun
         self.width = int(width)
         mapped = fun.map(self.width, 'serial')
         cols, cst = ca.MX.sym('col', nz + 2 * nq, self.width), ca.MX.sym('const', 3 * nq)

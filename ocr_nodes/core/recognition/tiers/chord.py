@@ -60,7 +60,7 @@ import math
 import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import BufferedFunction, compile_fast
-from ocr_nodes.core.ocp.path_bounds import path_violation
+from ocr_nodes.core.ocp.path_bounds import path_check, path_violation
 from ocr_nodes.core.recognition.tiers.base import SolverTier
 from ocr_nodes.core.recognition.tiers.chord_driver import ChordDriver, ChordStep
 
@@ -258,7 +258,8 @@ class ChordNewton:
         self.fused = None
         if fused and getattr(gradient, 'function', None) is not None:
             # generated C, compiled once per arm and cached on disk (None: no compiler)
-            driver = ChordDriver(gradient.function, ChordStep(self.nq), int(ocp.n_params))
+            driver = ChordDriver(gradient.function, ChordStep(self.nq), int(ocp.n_params),
+                                 path=path_check(ocp))
             self.fused = driver if driver.compiled else None
 
     def _step(self, z, g, hm):
@@ -455,7 +456,7 @@ class ChordNewton:
         z, h, ok, error, evaluations = driver(rows, p, const, max(2, int(steps)),
                                               self.give_up, j_max is not None)
         idx = np.flatnonzero(ok)
-        if idx.size:
+        if idx.size and not driver.has_path:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
         return z, ok, h.reshape(n, nz, nz), error, evaluations
 

@@ -267,7 +267,8 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
                                          const casadi_real *p, casadi_real *rows,
                                          const casadi_real *cnst_in, casadi_real give_up,
                                          casadi_int has_cap, casadi_real *z_out,
-                                         casadi_real *h_out, casadi_real *info) {
+                                         casadi_real *h_out, casadi_real *info,
+                                         const casadi_real *path_cnst) {
   casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, j, k;
   casadi_real out[N_OUT], cnst[N_CONST], g[NZ], jv;
   GRAD_WORK(&sz_arg, &sz_res, &sz_iw, &sz_w);
@@ -276,6 +277,13 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
   if (r2 > sz_res) sz_res = r2;
   if (iw2 > sz_iw) sz_iw = iw2;
   if (w2 > sz_w) sz_w = w2;
+#ifdef PATH
+  PATH_WORK(&a2, &r2, &iw2, &w2);
+  if (a2 > sz_arg) sz_arg = a2;
+  if (r2 > sz_res) sz_res = r2;
+  if (iw2 > sz_iw) sz_iw = iw2;
+  if (w2 > sz_w) sz_w = w2;
+#endif
   const casadi_real **arg = malloc(sizeof(*arg) * (sz_arg + 2));
   casadi_real **res = malloc(sizeof(*res) * (sz_res + 2));
   casadi_int *iw = malloc(sizeof(*iw) * (sz_iw + 1));
@@ -328,6 +336,17 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
     const casadi_real *zs = (go || keep) ? (go ? col + Z : out + Z) : col + Z;
     const casadi_real *hs = go ? col + H : out + H;
     memcpy(z_out + i * NZ, zs, sizeof(casadi_real) * NZ);
+#ifdef PATH
+    /* an accepted plan must meet the interior path bounds (PathCheck) */
+    if (ok) {
+      casadi_real pcol[NZ + 2 * NQ], viol = 0.0;
+      memcpy(pcol, zs, sizeof(casadi_real) * NZ);
+      memcpy(pcol + NZ, col + X0, sizeof(casadi_real) * 2 * NQ);
+      arg[0] = pcol; arg[1] = path_cnst; res[0] = &viol;
+      PATH(arg, res, iw, w, 0);
+      if (viol > 1e-5) ok = 0;
+    }
+#endif
     memcpy(h_out + i * NZ * NZ, hs, sizeof(casadi_real) * NZ * NZ);
     info[3 * i] = ok;
     info[3 * i + 1] = err;
@@ -364,12 +383,19 @@ class ChordDriver:
     hand_step : bool
         Run the step as the hand-written C of ``_STEP_C`` (the same arithmetic as
         :attr:`ChordStep.function`, checked against it by :meth:`step_only`) instead of the
-        generated code of the symbolic step: about 2 us less per gradient evaluation.
+        generated code of the symbolic step.
+    path : PathCheck, optional
+        The problem's path check (:func:`~ocr_nodes.core.ocp.path_bounds.path_check`): an
+        accepted plan whose largest violation of the interior path bounds exceeds 1e-5 is
+        rejected in the same call (else the caller checks).
 
     """
 
-    def __init__(self, gradient, step, n_params, hand_step=True):
+    def __init__(self, gradient, step, n_params, hand_step=True, path=None):
         self.step = step
+        self.has_path = path is not None
+        self._path_const = (np.ascontiguousarray(path.const, dtype=float) if self.has_path
+                            else np.zeros(1))
         self.nz = step.nz
         self.n_params = int(n_params)
         self.hand_step = bool(hand_step)
@@ -393,6 +419,10 @@ class ChordDriver:
         gen = ca.CodeGenerator('ocr_chord.c', {'with_header': False})
         gen.add(gradient)
         gen.add(step.function)
+        if self.has_path:
+            gen.add(path.function)
+            defines['PATH'] = path.function.name()
+            defines['PATH_WORK'] = path.function.name() + '_work'
         source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
                   + _STEP_C + _DRIVER_C)
         library = compile_fast_source('ocr_chord_' + gradient.name(), source)
@@ -406,7 +436,7 @@ class ChordDriver:
             fun = self._lib.ocr_chord_solve
             ptr = ctypes.POINTER(ctypes.c_double)
             fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr,
-                            ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr]
+                            ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr, ptr]
             fun.restype = ctypes.c_int
             self._fun = fun
             only = self._lib.ocr_chord_step_only
@@ -475,6 +505,6 @@ class ChordDriver:
         if n and self._fun(n, int(steps), p.ctypes.data_as(ptr), rows.ctypes.data_as(ptr),
                            const.ctypes.data_as(ptr), float(give_up), int(bool(has_cap)),
                            z.ctypes.data_as(ptr), h.ctypes.data_as(ptr),
-                           info.ctypes.data_as(ptr)):
+                           info.ctypes.data_as(ptr), self._path_const.ctypes.data_as(ptr)):
             raise MemoryError('the chord driver could not allocate its work arrays')
         return z, h, info[:, 0] > 0.5, info[:, 1], int(info[:, 2].sum())
