@@ -98,7 +98,7 @@ def plan_controls(ocp, arm, x0, z, dt, n_times=3):
 
 
 #: RecognizerConfig changes of the fast filter measured here (``--solver-tiers``,
-#: ``--chord-steps``; none = the recognizer's defaults)
+#: ``--chord-steps``, ``--solver-threads``; none = the recognizer's defaults)
 _FAST_CHANGES = {}
 
 
@@ -311,8 +311,8 @@ def run_benchmark(args):
     args : argparse.Namespace
         ``particles`` (list of counts, default 100 1000), ``rate`` (Hz, default 30),
         ``modes`` (default 4), ``seed``, ``quick`` (fewer frames, no scaling table),
-        ``json``, ``solver_tiers`` and ``chord_steps`` of the fast filter (None = the
-        recognizer's defaults).
+        ``json``, ``solver_tiers``, ``chord_steps`` and ``solver_threads`` of the fast
+        filter (None = the recognizer's defaults).
 
     Returns
     -------
@@ -323,7 +323,8 @@ def run_benchmark(args):
         ``cpu_p99_ms``); top level: ``median_ms``, ``p99_ms`` and
         ``exact_fallback_share`` of the largest count, ``control_rel_rms``,
         ``posterior_tv`` and ``speedup_vs_exact`` of the fidelity segment (``fidelity``),
-        the load average, and without ``quick`` the ``scaling`` table.
+        the load average, the CPU model, core count and solver threads (``cpu``), and
+        without ``quick`` the ``scaling`` table.
 
     """
     _FAST_CHANGES.clear()
@@ -331,6 +332,8 @@ def run_benchmark(args):
         _FAST_CHANGES['solver_tiers'] = tuple(args.solver_tiers)
     if getattr(args, 'chord_steps', None) is not None:
         _FAST_CHANGES['chord_steps'] = int(args.chord_steps)
+    if getattr(args, 'solver_threads', None) is not None:
+        _FAST_CHANGES['solver_threads'] = int(args.solver_threads)
     from ocr_nodes.core.blas import limit_process
     from ocr_nodes.core.model.arms import arm_model
     from ocr_nodes.core.recognition.recognizer import build_ocps
@@ -376,6 +379,9 @@ def run_benchmark(args):
     if not quick:
         out['scaling'] = scaling(seed, rate, 30)
     out['load_average'] = {'before': list(load_before), 'after': list(os.getloadavg())}
+    from ocr_nodes.bench.fit_batch import _cpu_model
+    out['cpu'] = {'model': _cpu_model(), 'cores': os.cpu_count(),
+                  'solver_threads': int(_FAST_CHANGES.get('solver_threads', 1))}
     if not getattr(args, 'json', False):
         _print(out, counts, rate, n_modes, build_s)
     return out
@@ -387,6 +393,9 @@ def _print(out, counts, rate, n_modes, build_s):
           'built in %.1f s; load average %.2f before, %.2f after' % (
               n_modes, out['frames'], rate, 1e3 / rate, build_s,
               out['load_average']['before'][0], out['load_average']['after'][0]))
+    print('cpu: %s, %d cores; solver threads %d (cpu columns: CPU time of the process per '
+          'step)' % (out['cpu']['model'], out['cpu']['cores'] or 0,
+                     out['cpu']['solver_threads']))
     print('%10s %10s %10s %10s %10s %12s %10s %9s %9s %9s %9s %9s %9s' % (
         'particles', 'median ms', 'p90 ms', 'p99 ms', 'max ms', 'x frame time',
         'vs %d' % counts[0], 'chord', 'newton', 'fallback', 'grad/sol', 'cpu med', 'cpu p99'))

@@ -38,6 +38,10 @@ def add_arguments(parser):
     parser.add_argument('--chord-steps', type=_number(int, at_least=2), default=None,
                         help='recognizer: gradient evaluations per chord solve '
                              '(default %d)' % RecognizerConfig.chord_steps)
+    parser.add_argument('--solver-threads', type=_number(int, at_least=1), default=None,
+                        help='recognizer: threads of the chord solves of the fast filter '
+                             '(default %d; wall time of one body, not CPU time)'
+                        % RecognizerConfig.solver_threads)
     parser.add_argument('--duration', type=float, default=None,
                         help='soak: seconds of stream (default 600; 60 with --quick)')
     parser.add_argument('--sample-s', type=float, default=None,

@@ -469,3 +469,29 @@ def test_fused_newton_reproduces_the_numpy_iteration(parts):
         assert ev_f == ev_n
         np.testing.assert_allclose(z_f, z_n, rtol=0.0, atol=1e-9)
     assert np.count_nonzero(ok_f) >= 20
+
+
+def test_threaded_chord_driver_gives_the_single_thread_results(parts):
+    # solver_threads: the batch split into contiguous chunks, one ctypes call per thread;
+    # every problem is solved by the same code, so the results are the same bit for bit
+    from ocr_nodes.core.ocp.path_bounds import path_check
+    from ocr_nodes.core.recognition.tiers.chord_driver import ChordDriver
+    _, ocps, transition = parts
+    chord = transition.tier('chord').solvers['reach']
+    one = chord.fused
+    two = ChordDriver(chord.gradient.function, one.step, chord.ocp.n_params,
+                      path=path_check(chord.ocp), threads=2)
+    x, _, z, params = _plans(transition, 300, seed=15)
+    _, _, h = chord.ocp.derivatives_rows(z, params)
+    rows = np.zeros((300, one.step.n_in))
+    rows[:, one.step.inp['z']] = z
+    rows[:, one.step.inp['h']] = modified_hessian(h).reshape(300, -1)
+    rows[:, one.step.inp['x0']] = x
+    const = np.r_[chord.lower, chord.upper, 1.0 / 30.0, 1.0, chord.rho_max, chord.ztol,
+                  chord.state_tol, chord.kkt_tol, chord.max_first_step, chord.descent_tol]
+    a = one(rows.copy(), params, const, 16, chord.give_up, False)
+    b = two(rows.copy(), params, const, 16, chord.give_up, False)
+    assert two._pool is not None   # it did split the batch
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(u, v)
+    assert np.count_nonzero(a[2]) >= 100

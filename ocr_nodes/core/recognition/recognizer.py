@@ -111,6 +111,10 @@ class RecognizerConfig:
         solves the chord tier's representatives: enough that at 7 Hz, where plans change
         most between frames, the exact tier is left a small share of the solves
         (``exact_fallback_share``, ``ocr bench recognizer``).
+    solver_threads : int
+        Threads of the chord tier's solves (at least 1). More than 1 lowers the step's wall
+        time for one body per process on otherwise free cores, not its CPU time: where
+        several recognizers share the cores (one process per body), keep 1.
     path_points : int
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
@@ -141,6 +145,7 @@ class RecognizerConfig:
     solver_tiers: tuple = ('chord', 'newton', 'exact')
     chord_steps: int = 16
     newton_iterations: int = 20
+    solver_threads: int = 1
     path_points: int = 20
     path_horizon_s: float = 1.5
 
@@ -451,7 +456,8 @@ class Recognizer:
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
         tiers = build_tiers(cfg.solver_tiers, self.ocps, library, chord_steps=cfg.chord_steps,
-                            newton_iterations=cfg.newton_iterations)
+                            newton_iterations=cfg.newton_iterations,
+                            threads=cfg.solver_threads)
         self.transition = RecedingHorizonTransition(self.ocps, library, reference, tiers)
         tau = cfg.mean_dwell_steps or library.mean_dwell_steps
         self.model = ArmSwitchingModel(

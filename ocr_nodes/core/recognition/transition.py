@@ -112,7 +112,7 @@ def action_problems(ocp, library):
     return ocps
 
 
-def build_tiers(names, ocp, library, chord_steps, newton_iterations):
+def build_tiers(names, ocp, library, chord_steps, newton_iterations, threads=1):
     """
     Build solver tiers from their names (once per recognizer; they compile per action).
 
@@ -129,6 +129,8 @@ def build_tiers(names, ocp, library, chord_steps, newton_iterations):
     newton_iterations : int
         Newton iterations per solve (the ``'newton'`` tier; also the chord tier's
         representatives, which it solves when both are configured).
+    threads : int
+        Threads of the chord tier's solves (``RecognizerConfig.solver_threads``).
 
     Returns
     -------
@@ -141,7 +143,7 @@ def build_tiers(names, ocp, library, chord_steps, newton_iterations):
     tiers = []
     for name in names:
         if name == ChordTier.name:
-            tiers.append(ChordTier(ocps, chord_steps, newton=newton))
+            tiers.append(ChordTier(ocps, chord_steps, newton=newton, threads=threads))
         elif name == NewtonTier.name:
             tiers.append(newton)
         else:

@@ -237,11 +237,13 @@ class ChordNewton:
         call per batch) instead of numpy; falls back to numpy without a C compiler. Same
         iterates up to rounding of the linear solve (about 1e-14), same acceptance
         tests.
+    threads : int
+        Threads of the fused iteration (``ChordDriver``; same results).
 
     """
 
     def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 max_first_step=0.5, descent_tol=1e-9, give_up=1.0, fused=True):
+                 max_first_step=0.5, descent_tol=1e-9, give_up=1.0, fused=True, threads=1):
         self.ocp = ocp
         self.gradient = gradient
         self.nz = int(ocp.nz)
@@ -259,7 +261,7 @@ class ChordNewton:
         if fused and getattr(gradient, 'function', None) is not None:
             # generated C, compiled once per arm and cached on disk (None: no compiler)
             driver = ChordDriver(gradient.function, ChordStep(self.nq), int(ocp.n_params),
-                                 path=path_check(ocp))
+                                 path=path_check(ocp), threads=threads)
             self.fused = driver if driver.compiled else None
 
     def _step(self, z, g, hm):
@@ -581,20 +583,24 @@ class ChordTier(SolverTier):
     cluster_size : int
         Particles per representative among those no own or donor start reached; 0 leaves
         the representatives out.
+    threads : int
+        Threads of the chord solves of a batch (``ChordDriver``): lower wall time for one
+        body per process on free cores, the same CPU time and results.
 
     """
 
     name = 'chord'
 
     def __init__(self, ocps, steps, newton=None, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 cluster_size=16):
+                 cluster_size=16, threads=1):
         if int(steps) < 2:
             raise ValueError('chord_steps must be >= 2 (got %s)' % steps)
         self.steps = int(steps)
         self.newton = newton
         self.cluster_size = int(cluster_size)
         self.solvers = {action: ChordNewton(ocp, BatchGradient(ocp), ztol=ztol,
-                                            state_tol=state_tol, kkt_tol=kkt_tol)
+                                            state_tol=state_tol, kkt_tol=kkt_tol,
+                                            threads=threads)
                         for action, ocp in ocps.items()}
         # metric of the donor and representative searches: joint angles (rad) and a tenth of
         # the joint velocities (rad/s), the ratio of the process noise of eq. (4.6)

@@ -7,6 +7,7 @@ descent test) as a CasADi function; :class:`ChordDriver` generates C for it and 
 problem's gradient, with a small hand-written loop that runs every iteration of every
 problem of a batch in one call.
 """
+from concurrent.futures import ThreadPoolExecutor
 import ctypes
 
 import casadi as ca
@@ -134,6 +135,14 @@ class ChordStep:
 #: the unrolled Cholesky solve), this loop a fraction of it
 _STEP_C = r"""
 #include <math.h>
+/* fmax / fmin with their NaN rule (the other argument), inlined: the library calls cost
+   a few ns each, ~50 a step */
+static inline casadi_real ocr_fmax(casadi_real a, casadi_real b) {
+  return a != a ? b : (b > a ? b : a);
+}
+static inline casadi_real ocr_fmin(casadi_real a, casadi_real b) {
+  return a != a ? b : (b < a ? b : a);
+}
 static void ocr_chord_step_c(const casadi_real *col, const casadi_real *cnst,
                              casadi_real *out) {
   const casadi_real *lo = cnst, *hi = cnst + NZ;
@@ -176,7 +185,7 @@ static void ocr_chord_step_c(const casadi_real *col, const casadi_real *cnst,
   }
   /* projected step: variables at a bound with an outward gradient are held */
   for (k = 0; k < NZ; ++k) {
-    const casadi_real tol = 1e-12 * fmax(1.0, fabs(z[k]));
+    const casadi_real tol = 1e-12 * ocr_fmax(1.0, fabs(z[k]));
     const int fixed = (z[k] <= lo[k] + tol && g[k] > 0.0) || (z[k] >= hi[k] - tol && g[k] < 0.0);
     free_[k] = !fixed;
     gp[k] = fixed ? 0.0 : g[k];
@@ -206,17 +215,17 @@ static void ocr_chord_step_c(const casadi_real *col, const casadi_real *cnst,
   }
   casadi_real norm = 0.0, gmax = 0.0;
   for (k = 0; k < NZ; ++k) {
-    trial[k] = fmin(fmax(z[k] - d[k], lo[k]), hi[k]);
-    norm = fmax(norm, fabs(trial[k] - z[k]));
-    gmax = fmax(gmax, fabs(gp[k]));
+    trial[k] = ocr_fmin(ocr_fmax(z[k] - d[k], lo[k]), hi[k]);
+    norm = ocr_fmax(norm, fabs(trial[k] - z[k]));
+    gmax = ocr_fmax(gmax, fabs(gp[k]));
   }
   const int keep = is_first ? norm <= max_first : 1;
   const casadi_real n_prev = col[N_PREV];
   const casadi_real rho = n_prev > 0.0 ? norm / n_prev : (norm > 0.0 ? INFINITY : 0.0);
-  const casadi_real factor = rho < 1.0 ? rho / fmax(1.0 - rho, 1e-12) : INFINITY;
+  const casadi_real factor = rho < 1.0 ? rho / ocr_fmax(1.0 - rho, 1e-12) : INFINITY;
   /* planned state at dt of the new iterate (eq. (4.4)) */
   const casadi_real tf = exp(trial[NZ - 1]);
-  const casadi_real s = fmin(fmax(dt / tf, 0.0), 1.0);
+  const casadi_real s = ocr_fmin(ocr_fmax(dt / tf, 0.0), 1.0);
   casadi_real *x_new = out + X_CUR, change = 0.0;
   const casadi_real *x0 = col + X0;
   for (k = 0; k < NQ; ++k) {
@@ -225,13 +234,13 @@ static void ocr_chord_step_c(const casadi_real *col, const casadi_real *cnst,
     x_new[k] = x0[k] + s * (v0 + s * (b2 + s * b3));
     x_new[NQ + k] = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf;
   }
-  for (k = 0; k < 2 * NQ; ++k) change = fmax(change, fabs(x_new[k] - col[X_CUR + k]));
+  for (k = 0; k < 2 * NQ; ++k) change = ocr_fmax(change, fabs(x_new[k] - col[X_CUR + k]));
   const casadi_real est = factor * change, kkt = rho * gmax;
   int done = rho <= rho_max && factor * norm <= ztol && est <= state_tol
-             && kkt <= kkt_tol * fmax(1.0, fabs(jv));
+             && kkt <= kkt_tol * ocr_fmax(1.0, fabs(jv));
   done = !is_first && done && col[J_NAN] == 0.0;
   const casadi_real cap = col[CAP];
-  const int descent = jv <= cap + descent_tol * fmax(1.0, fabs(cap));
+  const int descent = jv <= cap + descent_tol * ocr_fmax(1.0, fabs(cap));
   /* the next iteration's column (same layout), then the flags */
   for (k = 0; k < NZ; ++k) {
     out[G + k] = g[k];
@@ -388,11 +397,21 @@ class ChordDriver:
         The problem's path check (:func:`~ocr_nodes.core.ocp.path_bounds.path_check`): an
         accepted plan whose largest violation of the interior path bounds exceeds 1e-5 is
         rejected in the same call (else the caller checks).
+    threads : int
+        Threads a batch is split over (contiguous chunks, the same results as one call;
+        the calls release the GIL). For one body per process on an idle machine: it
+        lowers the step's wall time, not its CPU time, so several recognizers sharing the
+        cores (one per body) keep 1.
 
     """
 
-    def __init__(self, gradient, step, n_params, hand_step=True, path=None):
+    #: fewest problems per thread worth a thread hand-off (~20 us)
+    MIN_CHUNK = 64
+
+    def __init__(self, gradient, step, n_params, hand_step=True, path=None, threads=1):
         self.step = step
+        self.threads = max(1, int(threads))
+        self._pool = None
         self.has_path = path is not None
         self._path_const = (np.ascontiguousarray(path.const, dtype=float) if self.has_path
                             else np.zeros(1))
@@ -502,9 +521,24 @@ class ChordDriver:
         const = np.ascontiguousarray(const, dtype=float)
         z, h, info = np.empty((n, self.nz)), np.empty((n, self.nz * self.nz)), np.empty((n, 3))
         ptr = ctypes.POINTER(ctypes.c_double)
-        if n and self._fun(n, int(steps), p.ctypes.data_as(ptr), rows.ctypes.data_as(ptr),
-                           const.ctypes.data_as(ptr), float(give_up), int(bool(has_cap)),
-                           z.ctypes.data_as(ptr), h.ctypes.data_as(ptr),
-                           info.ctypes.data_as(ptr), self._path_const.ctypes.data_as(ptr)):
+
+        def run(a, b):
+            return self._fun(b - a, int(steps), p[a:b].ctypes.data_as(ptr),
+                             rows[a:b].ctypes.data_as(ptr), const.ctypes.data_as(ptr),
+                             float(give_up), int(bool(has_cap)), z[a:b].ctypes.data_as(ptr),
+                             h[a:b].ctypes.data_as(ptr), info[a:b].ctypes.data_as(ptr),
+                             self._path_const.ctypes.data_as(ptr))
+        chunks = min(self.threads, n // self.MIN_CHUNK)
+        if chunks > 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix='ocr_chord')
+            bounds = np.linspace(0, n, chunks + 1).astype(int)
+            futures = [self._pool.submit(run, a, b) for a, b in zip(bounds[1:-1], bounds[2:])]
+            failed = run(bounds[0], bounds[1])
+            results = [f.result() for f in futures]   # every chunk done before returning
+            failed = any(results) or failed
+        else:
+            failed = bool(n) and run(0, n)
+        if failed:
             raise MemoryError('the chord driver could not allocate its work arrays')
         return z, h, info[:, 0] > 0.5, info[:, 1], int(info[:, 2].sum())
