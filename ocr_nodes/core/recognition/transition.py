@@ -357,16 +357,22 @@ class RecedingHorizonTransition:
 
     def _batch(self, action, ocp, index, states, modes, warm, memory, dt):
         """Collect the problems of the particles ``index`` (all of one action) in this step."""
+        if index.size == states.shape[0]:
+            # every particle (the common case): views, not copies; the batch's H~ is this
+            # step's memory itself, updated in place by the tiers (index is sorted, unique)
+            index = slice(None)
         x0, m = states[index], modes[index]
         return ActionBatch(action=action, ocp=ocp, x0=x0, modes=m,
                            params=self.params(ocp, x0, m), warm=warm[index],
-                           plan_mode=memory['plan_mode'][index], hess=memory['hess'][index],
-                           dt=dt)
+                           plan_mode=memory['plan_mode'][index],
+                           hess=memory['hess'] if isinstance(index, slice)
+                           else memory['hess'][index], dt=dt)
 
     @staticmethod
     def _store(batch, index, memory, x_next):
         """Apply the batch's plans for dt (eq. (4.4)) and remember them."""
-        memory['hess'][index] = batch.hess
+        if batch.hess is not memory['hess']:
+            memory['hess'][index] = batch.hess
         x_next[index] = batch.ocp.state_at(batch.x0, batch.z, float(batch.dt))
         memory['z'][index, batch.modes] = batch.z
         memory['origin'][index] = batch.x0
