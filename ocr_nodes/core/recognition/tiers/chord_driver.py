@@ -3,9 +3,10 @@ The chord iteration of :meth:`~ocr_nodes.core.recognition.tiers.chord.ChordNewto
 
 :class:`ChordStep` writes one iteration after the gradient (BFGS update of the Newton
 matrix H~, projected step, planned state at ``dt`` of eq. (4.4), the error estimates and the
-descent test) as a CasADi function; :class:`ChordDriver` generates C for it and for the
-problem's gradient, with a small hand-written loop that runs every iteration of every
-problem of a batch in one call.
+descent test) as a CasADi function; :class:`ChordDriver` generates C for the problem's
+gradient and runs the same step as hand-written C (``_STEP_C``, checked against the CasADi
+function), with a small loop that runs every iteration of every problem of a batch, and the
+path check of the accepted plans, in one call.
 """
 from concurrent.futures import ThreadPoolExecutor
 import ctypes

@@ -9,7 +9,9 @@ planned state at ``dt`` (the only part of a plan that eq. (4.4) uses). :class:`N
 runs it from each open particle's own warm start; a particle is accepted when its projected
 gradient meets the solver's tolerance or its last Newton step moved the planned state at
 ``dt`` by less than ``state_tol``, and its plan meets the path bounds. The chord tier also
-uses it for its representatives.
+uses it for its representatives. The iterations of a batch run in generated C
+(:class:`~ocr_nodes.core.recognition.tiers.newton_driver.NewtonDriver`, one call), with
+:meth:`BatchedNewton.solve_numpy` as the numpy reference.
 """
 import numpy as np
 from ocr_nodes.core.ocp.path_bounds import path_violation
