@@ -61,13 +61,55 @@ def compile_function(fun, directory=None, compiler=None, flags=None, key_extra='
         or compilation failed (the caller keeps the interpreted function).
 
     """
+    library = compile_library(fun, directory, compiler, flags, key_extra)
+    return load_function(fun.name(), library)
+
+
+def compile_library(fun, directory=None, compiler=None, flags=None, key_extra=''):
+    """
+    Generate C for a CasADi Function and compile it to a shared library (cached).
+
+    The library :func:`compile_function` loads; its path lets other generated code call the
+    same compiled function (``<name>`` and ``<name>_work`` are exported).
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function to generate C code for.
+    directory, compiler, flags, key_extra
+        As :func:`compile_function`.
+
+    Returns
+    -------
+    str or None
+        Path of the library, or None when no compiler is available or compilation failed.
+
+    """
     gen = ca.CodeGenerator(fun.name() + '.c', {'with_header': False})
     gen.add(fun)
-    library = compile_source(fun.name(), gen.dump(), compiler, flags, key_extra, directory)
+    return compile_source(fun.name(), gen.dump(), compiler, flags, key_extra, directory)
+
+
+def load_function(name, library):
+    """
+    Load a compiled CasADi Function from a library (``casadi.external``).
+
+    Parameters
+    ----------
+    name : str
+        The function's name.
+    library : str or None
+        Path of the library (None: nothing to load).
+
+    Returns
+    -------
+    casadi.Function or None
+
+    """
     if library is None:
         return None
     try:
-        return ca.external(fun.name(), library)
+        return ca.external(name, library)
     except RuntimeError:
         return None
 
@@ -155,6 +197,28 @@ def compile_fast(fun, directory=None, flags=FAST_FLAGS):
 
     """
     return compile_function(fun, directory=directory, flags=flags, key_extra=_cpu_model())
+
+
+def compile_fast_library(fun, directory=None, flags=FAST_FLAGS):
+    """
+    Compile a CasADi Function as :func:`compile_fast` does; return the library's path.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function to generate code for.
+    directory : str, optional
+        Cache directory (default :func:`cache_dir`).
+    flags : tuple of str
+        Compiler flags.
+
+    Returns
+    -------
+    str or None
+        Path of the (cached) library, or None without a working C compiler.
+
+    """
+    return compile_library(fun, directory=directory, flags=flags, key_extra=_cpu_model())
 
 
 def compile_fast_source(name, source, directory=None):

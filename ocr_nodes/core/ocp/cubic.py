@@ -40,7 +40,7 @@ C compiler the same derivatives are evaluated by CasADi's virtual machine.
 """
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import buffered, compile_fast
+from ocr_nodes.core.codegen import buffered, compile_fast_library, load_function
 from ocr_nodes.core.ocp.costs import cost_class, ParameterLayout, trapezoid_weights
 from ocr_nodes.core.ocp.newton import ExactSolver
 from ocr_nodes.core.ocp.path_bounds import PathBounds
@@ -292,9 +292,14 @@ class CubicOCP:
         self.objective_graph = value_graph
         self.f_derivatives = self.derivatives_graph
         self._objective_call = self._derivatives_call = None
+        #: paths of the compiled derivatives and objective (None: not compiled); other
+        #: generated code calls them there (the Newton tier's driver)
+        self.derivatives_library = self.objective_library = None
         if compile_mode:
-            derivatives = compile_fast(self.derivatives_graph)
-            value = compile_fast(value_graph)
+            self.derivatives_library = compile_fast_library(self.derivatives_graph)
+            self.objective_library = compile_fast_library(value_graph)
+            derivatives = load_function(self.derivatives_graph.name(), self.derivatives_library)
+            value = load_function(value_graph.name(), self.objective_library)
             if (derivatives is None or value is None) and compile_mode is True:
                 raise RuntimeError('could not compile the derivatives (no C compiler?)')
             if derivatives is not None and value is not None:

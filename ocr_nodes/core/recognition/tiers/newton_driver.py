@@ -1,11 +1,11 @@
 """
 The Newton iterations of :meth:`~ocr_nodes.core.recognition.tiers.newton.BatchedNewton.solve` in C.
 
-:class:`NewtonDriver` generates C for the problem's exact derivatives (J, g, H of eq. (2.3),
-``CubicOCP.derivatives_graph``) and its objective (``CubicOCP.objective_graph``) into one
-file with a hand-written loop that runs every projected damped Newton iteration of every
-problem of a batch in one call: projected gradient test, Hessian symmetrised and reduced to
-the free variables, eigenvalues by cyclic Jacobi rotations and replaced by
+:class:`NewtonDriver` is a hand-written C loop that calls the problem's compiled exact
+derivatives (J, g, H of eq. (2.3), ``CubicOCP.derivatives_graph``) and objective
+(``CubicOCP.objective_graph``) through pointers into their libraries, and runs every
+projected damped Newton iteration of every problem of a batch in one call: projected
+gradient test, Hessian symmetrised and reduced to the free variables, eigenvalues by cyclic Jacobi rotations and replaced by
 max(|lambda|, 1e-10 max|lambda|) + mu (the eigenvalue modification of
 :class:`~ocr_nodes.core.ocp.newton.ExactSolver`), Levenberg damping mu raised until the
 Armijo test holds, the planned state at ``dt`` of eq. (4.4) for the convergence test. The
@@ -17,7 +17,6 @@ is most of its time.
 """
 import ctypes
 
-import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import compile_fast_source
 
@@ -27,6 +26,14 @@ _DRIVER_C = r"""
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+
+typedef double casadi_real;
+typedef long long int casadi_int;
+#define CASADI_SYMBOL_EXPORT __attribute__ ((visibility ("default")))
+/* the problem's compiled functions, called through pointers (CasADi's C interface) */
+typedef int (*ocr_eval_t)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *,
+                          int);
+typedef int (*ocr_work_t)(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
 
 /* eigen-decomposition of a symmetric n x n matrix (row-major, destroyed) by cyclic Jacobi
    rotations: eigenvalues in eig, eigenvector k in column k of v (row-major) */
@@ -101,11 +108,16 @@ static int ocr_all_finite(const casadi_real *x, int n) {
   return 1;
 }
 
-/* cnst: lower (NZ), upper (NZ), dt, state_tol, gtol, use_state */
+/* cnst: lower (NZ), upper (NZ), dt, state_tol, gtol, use_state; deriv: (z, p) -> (J, g, H),
+   obj: (z, p) -> J */
 CASADI_SYMBOL_EXPORT int ocr_newton_solve(casadi_int n, casadi_int iterations,
                                           casadi_int max_backtracks, const casadi_real *p,
                                           const casadi_real *x0, const casadi_real *cnst,
-                                          casadi_real *z_io, casadi_real *info) {
+                                          casadi_real *z_io, casadi_real *info,
+                                          void *deriv_fn, void *deriv_work_fn, void *obj_fn,
+                                          void *obj_work_fn) {
+  ocr_eval_t DERIV = (ocr_eval_t) deriv_fn, OBJ = (ocr_eval_t) obj_fn;
+  ocr_work_t DERIV_WORK = (ocr_work_t) deriv_work_fn, OBJ_WORK = (ocr_work_t) obj_work_fn;
   casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, k, it, b;
   casadi_real jv, g[NZ], h[NZ * NZ], hs[NZ * NZ], eig[NZ], vec[NZ * NZ], gp[NZ], proj[NZ];
   casadi_real d[NZ], trial[NZ], x_new[2 * NQ], x_old[2 * NQ], jt;
@@ -225,40 +237,48 @@ CASADI_SYMBOL_EXPORT int ocr_newton_solve(casadi_int n, casadi_int iterations,
 
 class NewtonDriver:
     """
-    The Newton iterations of ``BatchedNewton.solve`` in generated C, one call a batch.
+    The Newton iterations of ``BatchedNewton.solve`` in C, one call a batch.
 
-    Compiled once per problem (arm, action, grid) with the flags of
-    :func:`~ocr_nodes.core.codegen.compile_fast`, cached on disk, called through ctypes
-    (which releases the GIL; the call allocates its own work arrays).
+    The loop is compiled once per joint count (it does not depend on the arm's numbers) with
+    the flags of :func:`~ocr_nodes.core.codegen.compile_fast`, cached on disk, and calls the
+    problem's own compiled functions (``CubicOCP.derivatives_library``,
+    ``objective_library``): no second compilation of the 44,000-instruction Hessian per arm
+    (13 s). Called through ctypes (which releases the GIL; the call allocates its own work
+    arrays).
 
     Parameters
     ----------
     ocp : CubicOCP
-        The problem: ``derivatives_graph`` (z, p) -> (J, g, H), ``objective_graph``
-        (z, p) -> J, ``nz``, ``nq``, ``n_params``.
+        The problem: ``derivatives_graph`` (z, p) -> (J, g, H) and ``objective_graph``
+        (z, p) -> J compiled in ``derivatives_library`` / ``objective_library``; ``nz``,
+        ``nq``, ``n_params``.
 
     """
 
     def __init__(self, ocp):
         self.nz, self.nq, self.n_params = int(ocp.nz), int(ocp.nq), int(ocp.n_params)
-        tag = '%s_%d_%d_%s' % (ocp.action, ocp.M, ocp.nq, ocp.quadrature)
-        zs, ps = ca.MX.sym('z', self.nz), ca.MX.sym('p', self.n_params)
-        deriv = ca.Function('ocr_newton_deriv_' + tag, [zs, ps], ocp.derivatives_graph(zs, ps))
-        value = ca.Function('ocr_newton_obj_' + tag, [zs, ps], [ocp.objective_graph(zs, ps)])
-        dense = all(deriv.nnz_out(i) == deriv.numel_out(i) for i in range(3))
         self.compiled = False
         self._fun = None
-        if not dense:
+        libraries = (getattr(ocp, 'derivatives_library', None),
+                     getattr(ocp, 'objective_library', None))
+        graphs = (ocp.derivatives_graph, ocp.objective_graph)
+        if None in libraries or not all(graphs[0].nnz_out(i) == graphs[0].numel_out(i)
+                                        for i in range(3)):
             return
-        defines = {'DERIV': deriv.name(), 'OBJ': value.name(),
-                   'DERIV_WORK': deriv.name() + '_work', 'OBJ_WORK': value.name() + '_work',
-                   'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params}
-        gen = ca.CodeGenerator('ocr_newton.c', {'with_header': False})
-        gen.add(deriv)
-        gen.add(value)
-        source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
-                  + _DRIVER_C)
-        library = compile_fast_source('ocr_newton_' + tag, source)
+        # the problem's own compiled derivatives and objective (cubic.CubicOCP), by pointer:
+        # the driver's C does not depend on the arm and compiles once, in about a second
+        pointers = []
+        try:
+            self._problem_libs = [ctypes.CDLL(path) for path in libraries]
+            for lib, graph in zip(self._problem_libs, graphs):
+                for symbol in (graph.name(), graph.name() + '_work'):
+                    pointers.append(ctypes.cast(getattr(lib, symbol), ctypes.c_void_p))
+        except (OSError, AttributeError):
+            return
+        defines = {'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params}
+        source = ''.join('#define %s %s\n' % kv for kv in defines.items()) + _DRIVER_C
+        library = compile_fast_source('ocr_newton_driver_%d_%d' % (self.nq, self.n_params),
+                                      source)
         try:
             lib = ctypes.CDLL(library) if library is not None else None
         except OSError:
@@ -267,9 +287,9 @@ class NewtonDriver:
             fun = lib.ocr_newton_solve
             ptr = ctypes.POINTER(ctypes.c_double)
             fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong, ptr, ptr,
-                            ptr, ptr, ptr]
+                            ptr, ptr, ptr] + [ctypes.c_void_p] * 4
             fun.restype = ctypes.c_int
-            self._lib, self._fun = lib, fun
+            self._lib, self._fun, self._pointers = lib, fun, pointers
             self.compiled = True
 
     def __call__(self, z0, p, x0, const, iterations, max_backtracks):
@@ -306,6 +326,7 @@ class NewtonDriver:
         ptr = ctypes.POINTER(ctypes.c_double)
         if n and self._fun(n, int(iterations), int(max_backtracks), p.ctypes.data_as(ptr),
                            x0.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
-                           z.ctypes.data_as(ptr), info.ctypes.data_as(ptr)):
+                           z.ctypes.data_as(ptr), info.ctypes.data_as(ptr),
+                           *self._pointers):
             raise MemoryError('the Newton driver could not allocate its work arrays')
         return z, info[:, 0] > 0.5, int(info[:, 1].sum())
