@@ -5,8 +5,9 @@ The Newton iterations of :meth:`~ocr_nodes.core.recognition.tiers.newton.Batched
 derivatives (J, g, H of eq. (2.3), ``CubicOCP.derivatives_graph``) and objective
 (``CubicOCP.objective_graph``) through pointers into their libraries, and runs every
 projected damped Newton iteration of every problem of a batch in one call: projected
-gradient test, Hessian symmetrised and reduced to the free variables, eigenvalues by cyclic Jacobi rotations and replaced by
-max(|lambda|, 1e-10 max|lambda|) + mu (the eigenvalue modification of
+gradient test, Hessian symmetrised and reduced to the free variables, eigenvalues by
+cyclic Jacobi rotations and replaced by max(|lambda|, 1e-10 max|lambda|) + mu (the
+eigenvalue modification of
 :class:`~ocr_nodes.core.ocp.newton.ExactSolver`), Levenberg damping mu raised until the
 Armijo test holds, the planned state at ``dt`` of eq. (4.4) for the convergence test. The
 numpy iteration (``BatchedNewton.solve_numpy``) is the reference: same rules, same order,
