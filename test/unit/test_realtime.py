@@ -483,14 +483,11 @@ def test_threaded_chord_driver_gives_the_single_thread_results(parts):
                       path=path_check(chord.ocp), threads=2)
     x, _, z, params = _plans(transition, 300, seed=15)
     _, _, h = chord.ocp.derivatives_rows(z, params)
-    rows = np.zeros((300, one.step.n_in))
-    rows[:, one.step.inp['z']] = z
-    rows[:, one.step.inp['h']] = modified_hessian(h).reshape(300, -1)
-    rows[:, one.step.inp['x0']] = x
+    hm = modified_hessian(h)
     const = np.r_[chord.lower, chord.upper, 1.0 / 30.0, 1.0, chord.rho_max, chord.ztol,
                   chord.state_tol, chord.kkt_tol, chord.max_first_step, chord.descent_tol]
-    a = one(rows.copy(), params, const, 16, chord.give_up, False)
-    b = two(rows.copy(), params, const, 16, chord.give_up, False)
+    a = one(z, hm, x, None, params, const, 16, chord.give_up)
+    b = two(z, hm, x, None, params, const, 16, chord.give_up)
     assert two._pool is not None   # it did split the batch
     for u, v in zip(a, b):
         np.testing.assert_array_equal(u, v)

@@ -444,23 +444,17 @@ class ChordNewton:
     def _solve_fused(self, z0, p, hm, x0, dt, steps, j_max):
         """Run :meth:`solve` in one :class:`ChordDriver` call."""
         driver = self.fused
-        inp, nz = driver.step.inp, self.nz
-        z = np.clip(np.array(z0, dtype=float), self.lower, self.upper)
+        z = np.clip(np.asarray(z0, dtype=float), self.lower, self.upper)
         n = z.shape[0]
-        rows = np.zeros((n, driver.step.n_in))
-        rows[:, inp['z']] = z
-        rows[:, inp['h']] = np.asarray(hm, dtype=float).reshape(n, -1)
-        rows[:, inp['x0']] = x0
-        if j_max is not None:
-            rows[:, inp['cap'].start] = j_max
+        cap = None if j_max is None else np.broadcast_to(np.asarray(j_max, dtype=float), (n,))
         const = np.r_[self.lower, self.upper, float(dt), 1.0, self.rho_max, self.ztol,
                       self.state_tol, self.kkt_tol, self.max_first_step, self.descent_tol]
-        z, h, ok, error, evaluations = driver(rows, p, const, max(2, int(steps)),
-                                              self.give_up, j_max is not None)
+        z, h, ok, error, evaluations = driver(z, hm, x0, cap, p, const, max(2, int(steps)),
+                                              self.give_up)
         idx = np.flatnonzero(ok)
         if idx.size and not driver.has_path:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
-        return z, ok, h.reshape(n, nz, nz), error, evaluations
+        return z, ok, h.reshape(n, self.nz, self.nz), error, evaluations
 
 
 def nearest_donors(x0, modes, solved, index, scale, max_donors=1024):

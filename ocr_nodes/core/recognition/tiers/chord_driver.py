@@ -274,7 +274,9 @@ _DRIVER_C = r"""
 #include <string.h>
 
 CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
-                                         const casadi_real *p, casadi_real *rows,
+                                         const casadi_real *p, const casadi_real *z_in,
+                                         const casadi_real *h_in, const casadi_real *x0_in,
+                                         const casadi_real *cap_in,
                                          const casadi_real *cnst_in, casadi_real give_up,
                                          casadi_int has_cap, casadi_real *z_out,
                                          casadi_real *h_out, casadi_real *info,
@@ -304,7 +306,13 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
   }
   memcpy(cnst, cnst_in, sizeof(cnst));
   for (i = 0; i < n; ++i) {
-    casadi_real *col = rows + i * N_IN;
+    /* this problem's packed column: z, H~, x0 and the cap; the rest zero */
+    casadi_real col[N_IN];
+    memset(col, 0, sizeof(col));
+    memcpy(col + Z, z_in + i * NZ, sizeof(casadi_real) * NZ);
+    memcpy(col + H, h_in + i * NZ * NZ, sizeof(casadi_real) * NZ * NZ);
+    memcpy(col + X0, x0_in + i * 2 * NQ, sizeof(casadi_real) * 2 * NQ);
+    if (has_cap) col[CAP] = cap_in[i];
     const casadi_real *pi = p + i * NP;
     casadi_real cap = col[CAP], err = INFINITY;
     int ok = 0, go = 1, keep = 0;
@@ -455,8 +463,8 @@ class ChordDriver:
         if self.compiled:
             fun = self._lib.ocr_chord_solve
             ptr = ctypes.POINTER(ctypes.c_double)
-            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr,
-                            ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr, ptr]
+            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr, ptr, ptr,
+                            ptr, ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr, ptr]
             fun.restype = ctypes.c_int
             self._fun = fun
             only = self._lib.ocr_chord_step_only
@@ -489,15 +497,20 @@ class ChordDriver:
                         outs.ctypes.data_as(ptr))
         return outs
 
-    def __call__(self, rows, p, const, steps, give_up, has_cap):
+    def __call__(self, z0, hm, x0, cap, p, const, steps, give_up):
         """
-        Run the iteration on packed problem columns.
+        Run the iteration on every problem.
 
         Parameters
         ----------
-        rows : numpy.ndarray, shape (N, n_in)
-            One packed column per problem (``ChordStep.inp``: z, H~, x0 and, with
-            ``has_cap``, the cap set; the rest zero); overwritten.
+        z0 : numpy.ndarray, shape (N, nz)
+            Starts (in the box of z).
+        hm : numpy.ndarray, shape (N, nz, nz) or (N, nz * nz)
+            Newton matrices H~ (row-major).
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states.
+        cap : numpy.ndarray, shape (N,), or None
+            Largest accepted objective per problem (None: J at the start).
         p : numpy.ndarray, shape (N, n_params)
             Parameter rows.
         const : numpy.ndarray
@@ -506,8 +519,6 @@ class ChordDriver:
             Gradient evaluations at most.
         give_up : float
             ``ChordNewton.give_up``.
-        has_cap : bool
-            Whether ``rows`` carry the caps (else J at the start).
 
         Returns
         -------
@@ -516,17 +527,19 @@ class ChordDriver:
             number of gradient evaluations.
 
         """
-        n = rows.shape[0]
-        rows = np.ascontiguousarray(rows, dtype=float)
-        p = np.ascontiguousarray(p, dtype=float)
+        n = z0.shape[0]
+        arrays = [np.ascontiguousarray(a, dtype=float).reshape(n, -1) for a in (z0, hm, x0, p)]
+        has_cap = cap is not None
+        caps = np.ascontiguousarray(cap, dtype=float) if has_cap else np.zeros(1)
         const = np.ascontiguousarray(const, dtype=float)
         z, h, info = np.empty((n, self.nz)), np.empty((n, self.nz * self.nz)), np.empty((n, 3))
         ptr = ctypes.POINTER(ctypes.c_double)
 
         def run(a, b):
-            return self._fun(b - a, int(steps), p[a:b].ctypes.data_as(ptr),
-                             rows[a:b].ctypes.data_as(ptr), const.ctypes.data_as(ptr),
-                             float(give_up), int(bool(has_cap)), z[a:b].ctypes.data_as(ptr),
+            zi, hi, xi, pi = (arr[a:b].ctypes.data_as(ptr) for arr in arrays)
+            ci = (caps[a:b] if has_cap else caps).ctypes.data_as(ptr)
+            return self._fun(b - a, int(steps), pi, zi, hi, xi, ci, const.ctypes.data_as(ptr),
+                             float(give_up), int(has_cap), z[a:b].ctypes.data_as(ptr),
                              h[a:b].ctypes.data_as(ptr), info[a:b].ctypes.data_as(ptr),
                              self._path_const.ctypes.data_as(ptr))
         chunks = min(self.threads, n // self.MIN_CHUNK)
