@@ -40,7 +40,7 @@ C compiler the same derivatives are evaluated by CasADi's virtual machine.
 """
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import buffered, compile_fast
+from ocr_nodes.core.codegen import buffered, compile_fast_library, load_function
 from ocr_nodes.core.ocp.costs import cost_class, ParameterLayout, trapezoid_weights
 from ocr_nodes.core.ocp.newton import ExactSolver
 from ocr_nodes.core.ocp.path_bounds import PathBounds
@@ -288,11 +288,18 @@ class CubicOCP:
             zm, x0m, ca.DM(self.s_grid).T, ca.DM(self._energy_w).T)
         value_graph = ca.Function('ocr_cubic_objective', [zm, pm],
                                   [e_val + ca.Function('h', [z, p], [h])(zm, pm)])
+        #: J of (z, p) as the same kind of graph (the Newton tier's generated C)
+        self.objective_graph = value_graph
         self.f_derivatives = self.derivatives_graph
         self._objective_call = self._derivatives_call = None
+        #: paths of the compiled derivatives and objective (None: not compiled); other
+        #: generated code calls them there (the Newton tier's driver)
+        self.derivatives_library = self.objective_library = None
         if compile_mode:
-            derivatives = compile_fast(self.derivatives_graph)
-            value = compile_fast(value_graph)
+            self.derivatives_library = compile_fast_library(self.derivatives_graph)
+            self.objective_library = compile_fast_library(value_graph)
+            derivatives = load_function(self.derivatives_graph.name(), self.derivatives_library)
+            value = load_function(value_graph.name(), self.objective_library)
             if (derivatives is None or value is None) and compile_mode is True:
                 raise RuntimeError('could not compile the derivatives (no C compiler?)')
             if derivatives is not None and value is not None:
@@ -524,6 +531,30 @@ class CubicOCP:
         q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
         s = np.clip(float(t) / tf, 0.0, 1.0)[..., None]
         q, qd, _ = _evaluate_cubic(q0, v0, b2, b3, tf, s)
+        return np.concatenate([q, qd], axis=-1)
+
+    def states_along(self, x0, z, times):
+        """
+        States on one planned trajectory at many times (each clipped to [0, tf]).
+
+        Parameters
+        ----------
+        x0 : array_like
+            (2 nq,) start state.
+        z : array_like
+            (nz,) decision vector.
+        times : array_like
+            (n,) times after the start, s.
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, 2 nq) states (q, qd), those of :meth:`state_at` at each time.
+
+        """
+        q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
+        s = np.clip(np.atleast_1d(np.asarray(times, dtype=float)) / tf, 0.0, 1.0)[:, None]
+        q, qd, _ = _evaluate_cubic(q0, v0, b2, b3, np.asarray(tf), s)
         return np.concatenate([q, qd], axis=-1)
 
     def trajectory(self, x0, z, n_points=None):

@@ -112,7 +112,7 @@ def action_problems(ocp, library):
     return ocps
 
 
-def build_tiers(names, ocp, library, chord_steps, newton_iterations):
+def build_tiers(names, ocp, library, chord_steps, newton_iterations, threads=1):
     """
     Build solver tiers from their names (once per recognizer; they compile per action).
 
@@ -129,6 +129,8 @@ def build_tiers(names, ocp, library, chord_steps, newton_iterations):
     newton_iterations : int
         Newton iterations per solve (the ``'newton'`` tier; also the chord tier's
         representatives, which it solves when both are configured).
+    threads : int
+        Threads of the chord tier's solves (``RecognizerConfig.solver_threads``).
 
     Returns
     -------
@@ -141,7 +143,7 @@ def build_tiers(names, ocp, library, chord_steps, newton_iterations):
     tiers = []
     for name in names:
         if name == ChordTier.name:
-            tiers.append(ChordTier(ocps, chord_steps, newton=newton))
+            tiers.append(ChordTier(ocps, chord_steps, newton=newton, threads=threads))
         elif name == NewtonTier.name:
             tiers.append(newton)
         else:
@@ -355,16 +357,22 @@ class RecedingHorizonTransition:
 
     def _batch(self, action, ocp, index, states, modes, warm, memory, dt):
         """Collect the problems of the particles ``index`` (all of one action) in this step."""
+        if index.size == states.shape[0]:
+            # every particle (the common case): views, not copies; the batch's H~ is this
+            # step's memory itself, updated in place by the tiers (index is sorted, unique)
+            index = slice(None)
         x0, m = states[index], modes[index]
         return ActionBatch(action=action, ocp=ocp, x0=x0, modes=m,
                            params=self.params(ocp, x0, m), warm=warm[index],
-                           plan_mode=memory['plan_mode'][index], hess=memory['hess'][index],
-                           dt=dt)
+                           plan_mode=memory['plan_mode'][index],
+                           hess=memory['hess'] if isinstance(index, slice)
+                           else memory['hess'][index], dt=dt)
 
     @staticmethod
     def _store(batch, index, memory, x_next):
         """Apply the batch's plans for dt (eq. (4.4)) and remember them."""
-        memory['hess'][index] = batch.hess
+        if batch.hess is not memory['hess']:
+            memory['hess'][index] = batch.hess
         x_next[index] = batch.ocp.state_at(batch.x0, batch.z, float(batch.dt))
         memory['z'][index, batch.modes] = batch.z
         memory['origin'][index] = batch.x0
@@ -404,7 +412,5 @@ class RecedingHorizonTransition:
 
         """
         ocp = self.mode_ocps[int(mode)]
-        origin = np.asarray(origin, dtype=float)[None, :]
-        z = np.asarray(z, dtype=float)[None, :]
-        return np.stack([np.asarray(ocp.state_at(origin, z, float(t)))[0]
-                         for t in np.atleast_1d(times)])
+        return ocp.states_along(np.asarray(origin, dtype=float), np.asarray(z, dtype=float),
+                                times)

@@ -60,7 +60,7 @@ import math
 import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import BufferedFunction, compile_fast
-from ocr_nodes.core.ocp.path_bounds import path_violation
+from ocr_nodes.core.ocp.path_bounds import path_check, path_violation
 from ocr_nodes.core.recognition.tiers.base import SolverTier
 from ocr_nodes.core.recognition.tiers.chord_driver import ChordDriver, ChordStep
 
@@ -237,11 +237,13 @@ class ChordNewton:
         call per batch) instead of numpy; falls back to numpy without a C compiler. Same
         iterates up to rounding of the linear solve (about 1e-14), same acceptance
         tests.
+    threads : int
+        Threads of the fused iteration (``ChordDriver``; same results).
 
     """
 
     def __init__(self, ocp, gradient, rho_max=0.5, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 max_first_step=0.5, descent_tol=1e-9, give_up=1.0, fused=True):
+                 max_first_step=0.5, descent_tol=1e-9, give_up=1.0, fused=True, threads=1):
         self.ocp = ocp
         self.gradient = gradient
         self.nz = int(ocp.nz)
@@ -258,7 +260,8 @@ class ChordNewton:
         self.fused = None
         if fused and getattr(gradient, 'function', None) is not None:
             # generated C, compiled once per arm and cached on disk (None: no compiler)
-            driver = ChordDriver(gradient.function, ChordStep(self.nq), int(ocp.n_params))
+            driver = ChordDriver(gradient.function, ChordStep(self.nq), int(ocp.n_params),
+                                 path=path_check(ocp), threads=threads)
             self.fused = driver if driver.compiled else None
 
     def _step(self, z, g, hm):
@@ -441,23 +444,17 @@ class ChordNewton:
     def _solve_fused(self, z0, p, hm, x0, dt, steps, j_max):
         """Run :meth:`solve` in one :class:`ChordDriver` call."""
         driver = self.fused
-        inp, nz = driver.step.inp, self.nz
-        z = np.clip(np.array(z0, dtype=float), self.lower, self.upper)
+        z = np.clip(np.asarray(z0, dtype=float), self.lower, self.upper)
         n = z.shape[0]
-        rows = np.zeros((n, driver.step.n_in))
-        rows[:, inp['z']] = z
-        rows[:, inp['h']] = np.asarray(hm, dtype=float).reshape(n, -1)
-        rows[:, inp['x0']] = x0
-        if j_max is not None:
-            rows[:, inp['cap'].start] = j_max
+        cap = None if j_max is None else np.broadcast_to(np.asarray(j_max, dtype=float), (n,))
         const = np.r_[self.lower, self.upper, float(dt), 1.0, self.rho_max, self.ztol,
                       self.state_tol, self.kkt_tol, self.max_first_step, self.descent_tol]
-        z, h, ok, error, evaluations = driver(rows, p, const, max(2, int(steps)),
-                                              self.give_up, j_max is not None)
+        z, h, ok, error, evaluations = driver(z, hm, x0, cap, p, const, max(2, int(steps)),
+                                              self.give_up)
         idx = np.flatnonzero(ok)
-        if idx.size:
+        if idx.size and not driver.has_path:
             ok[idx[self.path_violation(z[idx], x0[idx]) > 1e-5]] = False
-        return z, ok, h.reshape(n, nz, nz), error, evaluations
+        return z, ok, h.reshape(n, self.nz, self.nz), error, evaluations
 
 
 def nearest_donors(x0, modes, solved, index, scale, max_donors=1024):
@@ -580,20 +577,24 @@ class ChordTier(SolverTier):
     cluster_size : int
         Particles per representative among those no own or donor start reached; 0 leaves
         the representatives out.
+    threads : int
+        Threads of the chord solves of a batch (``ChordDriver``): lower wall time for one
+        body per process on free cores, the same CPU time and results.
 
     """
 
     name = 'chord'
 
     def __init__(self, ocps, steps, newton=None, ztol=1e-3, state_tol=1e-6, kkt_tol=1e-5,
-                 cluster_size=16):
+                 cluster_size=16, threads=1):
         if int(steps) < 2:
             raise ValueError('chord_steps must be >= 2 (got %s)' % steps)
         self.steps = int(steps)
         self.newton = newton
         self.cluster_size = int(cluster_size)
         self.solvers = {action: ChordNewton(ocp, BatchGradient(ocp), ztol=ztol,
-                                            state_tol=state_tol, kkt_tol=kkt_tol)
+                                            state_tol=state_tol, kkt_tol=kkt_tol,
+                                            threads=threads)
                         for action, ocp in ocps.items()}
         # metric of the donor and representative searches: joint angles (rad) and a tenth of
         # the joint velocities (rad/s), the ratio of the process noise of eq. (4.6)

@@ -3,10 +3,12 @@ The chord iteration of :meth:`~ocr_nodes.core.recognition.tiers.chord.ChordNewto
 
 :class:`ChordStep` writes one iteration after the gradient (BFGS update of the Newton
 matrix H~, projected step, planned state at ``dt`` of eq. (4.4), the error estimates and the
-descent test) as a CasADi function; :class:`ChordDriver` generates C for it and for the
-problem's gradient, with a small hand-written loop that runs every iteration of every
-problem of a batch in one call.
+descent test) as a CasADi function; :class:`ChordDriver` generates C for the problem's
+gradient and runs the same step as hand-written C (``_STEP_C``, checked against the CasADi
+function), with a small loop that runs every iteration of every problem of a batch, and the
+path check of the accepted plans, in one call.
 """
+from concurrent.futures import ThreadPoolExecutor
 import ctypes
 
 import casadi as ca
@@ -128,16 +130,157 @@ class ChordStep:
         return ca.vertcat(q, qd)
 
 
+#: ``ChordStep.function`` written by hand (same packed columns, same arithmetic in the same
+#: order): the generated code of the symbolic step spends about twice the time of the
+#: gradient on its ~2200 scalar instructions (the BFGS update, the masked Newton matrix and
+#: the unrolled Cholesky solve), this loop a fraction of it
+_STEP_C = r"""
+#include <math.h>
+/* fmax / fmin with their NaN rule (the other argument), inlined: the library calls cost
+   a few ns each, ~50 a step */
+static inline casadi_real ocr_fmax(casadi_real a, casadi_real b) {
+  return a != a ? b : (b > a ? b : a);
+}
+static inline casadi_real ocr_fmin(casadi_real a, casadi_real b) {
+  return a != a ? b : (b < a ? b : a);
+}
+static void ocr_chord_step_c(const casadi_real *col, const casadi_real *cnst,
+                             casadi_real *out) {
+  const casadi_real *lo = cnst, *hi = cnst + NZ;
+  const casadi_real dt = cnst[2 * NZ], first = cnst[2 * NZ + 1], rho_max = cnst[2 * NZ + 2];
+  const casadi_real ztol = cnst[2 * NZ + 3], state_tol = cnst[2 * NZ + 4];
+  const casadi_real kkt_tol = cnst[2 * NZ + 5], max_first = cnst[2 * NZ + 6];
+  const casadi_real descent_tol = cnst[2 * NZ + 7];
+  const casadi_real *z = col + Z, *h = col + H, *g = col + G;
+  const casadi_real jv = col[J];
+  const int good = col[G_BAD] == 0.0, is_first = first != 0.0;
+  casadi_real sv[NZ], yv[NZ], hsv[NZ], gp[NZ], low[NZ * NZ], yl[NZ], d[NZ];
+  casadi_real sy = 0.0, ss = 0.0, yy = 0.0, shs = 0.0;
+  int free_[NZ];
+  int r, c, k;
+  casadi_real *trial = out + Z, *hn = out + H;
+  /* BFGS update with the secant pair (z_j - z_j-1, g_j - g_j-1), not on the first step */
+  for (k = 0; k < NZ; ++k) {
+    sv[k] = z[k] - col[Z_PREV + k];
+    yv[k] = g[k] - col[G_PREV + k];
+    sy += sv[k] * yv[k];
+    ss += sv[k] * sv[k];
+    yy += yv[k] * yv[k];
+  }
+  for (r = 0; r < NZ; ++r) {
+    casadi_real acc = 0.0;
+    for (c = 0; c < NZ; ++c) acc += h[r * NZ + c] * sv[c];
+    hsv[r] = acc;
+  }
+  for (k = 0; k < NZ; ++k) shs += sv[k] * hsv[k];
+  const int upd = !is_first && good && sy > 1e-10 * sqrt(ss) * sqrt(yy) && shs > 0.0;
+  if (upd) {
+    /* one division each, then products (rounding within an ulp of the divisions) */
+    const casadi_real isy = 1.0 / sy, ishs = 1.0 / shs;
+    for (r = 0; r < NZ; ++r) {
+      const casadi_real yr = yv[r] * isy, hr = hsv[r] * ishs;
+      for (c = 0; c < NZ; ++c) hn[r * NZ + c] = h[r * NZ + c] + (yr * yv[c] - hr * hsv[c]);
+    }
+  } else {
+    for (k = 0; k < NZ * NZ; ++k) hn[k] = h[k];
+  }
+  /* projected step: variables at a bound with an outward gradient are held */
+  for (k = 0; k < NZ; ++k) {
+    const casadi_real tol = 1e-12 * ocr_fmax(1.0, fabs(z[k]));
+    const int fixed = (z[k] <= lo[k] + tol && g[k] > 0.0) || (z[k] >= hi[k] - tol && g[k] < 0.0);
+    free_[k] = !fixed;
+    gp[k] = fixed ? 0.0 : g[k];
+  }
+  /* L L^T of the free block (unit diagonal on the held variables) */
+  casadi_real inv[NZ];   /* 1 / L_cc */
+  for (c = 0; c < NZ; ++c) {
+    casadi_real diag = free_[c] ? hn[c * NZ + c] : 1.0;
+    for (k = 0; k < c; ++k) diag -= low[c * NZ + k] * low[c * NZ + k];
+    low[c * NZ + c] = sqrt(diag);
+    inv[c] = 1.0 / low[c * NZ + c];
+    for (r = c + 1; r < NZ; ++r) {
+      casadi_real off = (free_[r] && free_[c]) ? hn[r * NZ + c] : 0.0;
+      for (k = 0; k < c; ++k) off -= low[r * NZ + k] * low[c * NZ + k];
+      low[r * NZ + c] = off * inv[c];
+    }
+  }
+  for (r = 0; r < NZ; ++r) {
+    casadi_real acc = gp[r];
+    for (k = 0; k < r; ++k) acc -= low[r * NZ + k] * yl[k];
+    yl[r] = acc * inv[r];
+  }
+  for (r = NZ - 1; r >= 0; --r) {
+    casadi_real acc = yl[r];
+    for (k = r + 1; k < NZ; ++k) acc -= low[k * NZ + r] * d[k];
+    d[r] = acc * inv[r];
+  }
+  casadi_real norm = 0.0, gmax = 0.0;
+  for (k = 0; k < NZ; ++k) {
+    trial[k] = ocr_fmin(ocr_fmax(z[k] - d[k], lo[k]), hi[k]);
+    norm = ocr_fmax(norm, fabs(trial[k] - z[k]));
+    gmax = ocr_fmax(gmax, fabs(gp[k]));
+  }
+  const int keep = is_first ? norm <= max_first : 1;
+  const casadi_real n_prev = col[N_PREV];
+  const casadi_real rho = n_prev > 0.0 ? norm / n_prev : (norm > 0.0 ? INFINITY : 0.0);
+  const casadi_real factor = rho < 1.0 ? rho / ocr_fmax(1.0 - rho, 1e-12) : INFINITY;
+  /* planned state at dt of the new iterate (eq. (4.4)) */
+  const casadi_real tf = exp(trial[NZ - 1]);
+  const casadi_real s = ocr_fmin(ocr_fmax(dt / tf, 0.0), 1.0);
+  casadi_real *x_new = out + X_CUR, change = 0.0;
+  const casadi_real *x0 = col + X0;
+  for (k = 0; k < NQ; ++k) {
+    const casadi_real v0 = x0[NQ + k] * tf, v1 = trial[NQ + k] * tf, dq = trial[k] - x0[k];
+    const casadi_real b2 = 3.0 * dq - 2.0 * v0 - v1, b3 = -2.0 * dq + v0 + v1;
+    x_new[k] = x0[k] + s * (v0 + s * (b2 + s * b3));
+    x_new[NQ + k] = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf;
+  }
+  for (k = 0; k < 2 * NQ; ++k) change = ocr_fmax(change, fabs(x_new[k] - col[X_CUR + k]));
+  const casadi_real est = factor * change, kkt = rho * gmax;
+  int done = rho <= rho_max && factor * norm <= ztol && est <= state_tol
+             && kkt <= kkt_tol * ocr_fmax(1.0, fabs(jv));
+  done = !is_first && done && col[J_NAN] == 0.0;
+  const casadi_real cap = col[CAP];
+  const int descent = jv <= cap + descent_tol * ocr_fmax(1.0, fabs(cap));
+  /* the next iteration's column (same layout), then the flags */
+  for (k = 0; k < NZ; ++k) {
+    out[G + k] = g[k];
+    out[Z_PREV + k] = z[k];
+    out[G_PREV + k] = g[k];
+  }
+  out[J] = jv;
+  out[G_BAD] = col[G_BAD];
+  out[J_NAN] = col[J_NAN];
+  out[N_PREV] = norm;
+  for (k = 0; k < 2 * NQ; ++k) out[X0 + k] = x0[k];
+  out[CAP] = cap;
+  out[KEEP] = keep && good;
+  out[DONE] = done;
+  out[DESCENT] = descent;
+  out[EST] = est;
+}
+
+/* the hand-written step alone, for its test against ChordStep.function */
+CASADI_SYMBOL_EXPORT void ocr_chord_step_only(casadi_int n, const casadi_real *cols,
+                                              const casadi_real *cnst, casadi_real *outs) {
+  casadi_int i;
+  for (i = 0; i < n; ++i) ocr_chord_step_c(cols + i * N_IN, cnst, outs + i * N_OUT);
+}
+"""
+
 _DRIVER_C = r"""
 /* ChordNewton.solve, per problem: gradient, ChordStep, acceptance (ChordDriver) */
 #include <stdlib.h>
 #include <string.h>
 
 CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
-                                         const casadi_real *p, casadi_real *rows,
+                                         const casadi_real *p, const casadi_real *z_in,
+                                         const casadi_real *h_in, const casadi_real *x0_in,
+                                         const casadi_real *cap_in,
                                          const casadi_real *cnst_in, casadi_real give_up,
                                          casadi_int has_cap, casadi_real *z_out,
-                                         casadi_real *h_out, casadi_real *info) {
+                                         casadi_real *h_out, casadi_real *info,
+                                         const casadi_real *path_cnst) {
   casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, j, k;
   casadi_real out[N_OUT], cnst[N_CONST], g[NZ], jv;
   GRAD_WORK(&sz_arg, &sz_res, &sz_iw, &sz_w);
@@ -146,6 +289,13 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
   if (r2 > sz_res) sz_res = r2;
   if (iw2 > sz_iw) sz_iw = iw2;
   if (w2 > sz_w) sz_w = w2;
+#ifdef PATH
+  PATH_WORK(&a2, &r2, &iw2, &w2);
+  if (a2 > sz_arg) sz_arg = a2;
+  if (r2 > sz_res) sz_res = r2;
+  if (iw2 > sz_iw) sz_iw = iw2;
+  if (w2 > sz_w) sz_w = w2;
+#endif
   const casadi_real **arg = malloc(sizeof(*arg) * (sz_arg + 2));
   casadi_real **res = malloc(sizeof(*res) * (sz_res + 2));
   casadi_int *iw = malloc(sizeof(*iw) * (sz_iw + 1));
@@ -156,7 +306,13 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
   }
   memcpy(cnst, cnst_in, sizeof(cnst));
   for (i = 0; i < n; ++i) {
-    casadi_real *col = rows + i * N_IN;
+    /* this problem's packed column: z, H~, x0 and the cap; the rest zero */
+    casadi_real col[N_IN];
+    memset(col, 0, sizeof(col));
+    memcpy(col + Z, z_in + i * NZ, sizeof(casadi_real) * NZ);
+    memcpy(col + H, h_in + i * NZ * NZ, sizeof(casadi_real) * NZ * NZ);
+    memcpy(col + X0, x0_in + i * 2 * NQ, sizeof(casadi_real) * 2 * NQ);
+    if (has_cap) col[CAP] = cap_in[i];
     const casadi_real *pi = p + i * NP;
     casadi_real cap = col[CAP], err = INFINITY;
     int ok = 0, go = 1, keep = 0;
@@ -174,8 +330,12 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
       for (k = 0; k < NZ; ++k) col[G + k] = good ? g[k] : 0.0;
       col[J] = jv; col[G_BAD] = !good; col[J_NAN] = isnan(jv); col[CAP] = cap;
       cnst[FIRST] = j == 0 ? 1.0 : 0.0;
+#ifdef OCR_HAND_STEP
+      ocr_chord_step_c(col, cnst, out);
+#else
       arg[0] = col; arg[1] = cnst; res[0] = out;
       STEP(arg, res, iw, w, 0);
+#endif
       /* one finiteness test of z and H~: a sum is non-finite iff an entry is */
       casadi_real sum = 0.0;
       for (k = 0; k < N_FIN; ++k) sum += out[k];
@@ -194,6 +354,17 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
     const casadi_real *zs = (go || keep) ? (go ? col + Z : out + Z) : col + Z;
     const casadi_real *hs = go ? col + H : out + H;
     memcpy(z_out + i * NZ, zs, sizeof(casadi_real) * NZ);
+#ifdef PATH
+    /* an accepted plan must meet the interior path bounds (PathCheck) */
+    if (ok) {
+      casadi_real pcol[NZ + 2 * NQ], viol = 0.0;
+      memcpy(pcol, zs, sizeof(casadi_real) * NZ);
+      memcpy(pcol + NZ, col + X0, sizeof(casadi_real) * 2 * NQ);
+      arg[0] = pcol; arg[1] = path_cnst; res[0] = &viol;
+      PATH(arg, res, iw, w, 0);
+      if (viol > 1e-5) ok = 0;
+    }
+#endif
     memcpy(h_out + i * NZ * NZ, hs, sizeof(casadi_real) * NZ * NZ);
     info[3 * i] = ok;
     info[3 * i + 1] = err;
@@ -227,13 +398,35 @@ class ChordDriver:
         The step function and its packed layout.
     n_params : int
         Length of a parameter row.
+    hand_step : bool
+        Run the step as the hand-written C of ``_STEP_C`` (the same arithmetic as
+        :attr:`ChordStep.function`, checked against it by :meth:`step_only`) instead of the
+        generated code of the symbolic step.
+    path : PathCheck, optional
+        The problem's path check (:func:`~ocr_nodes.core.ocp.path_bounds.path_check`): an
+        accepted plan whose largest violation of the interior path bounds exceeds 1e-5 is
+        rejected in the same call (else the caller checks).
+    threads : int
+        Threads a batch is split over (contiguous chunks, the same results as one call;
+        the calls release the GIL). For one body per process on an idle machine: it
+        lowers the step's wall time, not its CPU time, so several recognizers sharing the
+        cores (one per body) keep 1.
 
     """
 
-    def __init__(self, gradient, step, n_params):
+    #: fewest problems per thread worth a thread hand-off (~20 us)
+    MIN_CHUNK = 64
+
+    def __init__(self, gradient, step, n_params, hand_step=True, path=None, threads=1):
         self.step = step
+        self.threads = max(1, int(threads))
+        self._pool = None
+        self.has_path = path is not None
+        self._path_const = (np.ascontiguousarray(path.const, dtype=float) if self.has_path
+                            else np.zeros(1))
         self.nz = step.nz
         self.n_params = int(n_params)
+        self.hand_step = bool(hand_step)
         inp, out = step.inp, step.out
         defines = {'GRAD': gradient.name(), 'STEP': step.function.name(),
                    'GRAD_WORK': gradient.name() + '_work',
@@ -245,12 +438,21 @@ class ChordDriver:
                    'J': inp['j'].start, 'G_BAD': inp['g_bad'].start,
                    'J_NAN': inp['j_nan'].start, 'CAP': inp['cap'].start,
                    'KEEP': out['keep'].start, 'DONE': out['done'].start,
-                   'DESCENT': out['descent'].start, 'EST': out['est'].start}
+                   'DESCENT': out['descent'].start, 'EST': out['est'].start,
+                   'Z_PREV': inp['z_prev'].start, 'G_PREV': inp['g_prev'].start,
+                   'N_PREV': inp['n_prev'].start, 'X_CUR': inp['x_cur'].start,
+                   'X0': inp['x0'].start, 'NQ': step.nq}
+        if self.hand_step:
+            defines['OCR_HAND_STEP'] = 1
         gen = ca.CodeGenerator('ocr_chord.c', {'with_header': False})
         gen.add(gradient)
         gen.add(step.function)
+        if self.has_path:
+            gen.add(path.function)
+            defines['PATH'] = path.function.name()
+            defines['PATH_WORK'] = path.function.name() + '_work'
         source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
-                  + _DRIVER_C)
+                  + _STEP_C + _DRIVER_C)
         library = compile_fast_source('ocr_chord_' + gradient.name(), source)
         self._fun = None
         try:
@@ -261,20 +463,54 @@ class ChordDriver:
         if self.compiled:
             fun = self._lib.ocr_chord_solve
             ptr = ctypes.POINTER(ctypes.c_double)
-            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr,
-                            ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr]
+            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr, ptr, ptr,
+                            ptr, ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr, ptr]
             fun.restype = ctypes.c_int
             self._fun = fun
+            only = self._lib.ocr_chord_step_only
+            only.argtypes = [ctypes.c_longlong, ptr, ptr, ptr]
+            only.restype = None
+            self._step_only = only
 
-    def __call__(self, rows, p, const, steps, give_up, has_cap):
+    def step_only(self, cols, const):
         """
-        Run the iteration on packed problem columns.
+        Run the hand-written step of ``_STEP_C`` on packed columns (its test's entry point).
 
         Parameters
         ----------
-        rows : numpy.ndarray, shape (N, n_in)
-            One packed column per problem (``ChordStep.inp``: z, H~, x0 and, with
-            ``has_cap``, the cap set; the rest zero); overwritten.
+        cols : numpy.ndarray, shape (N, n_in)
+            Packed input columns (``ChordStep.inp``).
+        const : numpy.ndarray
+            Constants of :class:`ChordStep`.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n_out)
+            What ``ChordStep.function`` returns for each column.
+
+        """
+        cols = np.ascontiguousarray(cols, dtype=float)
+        const = np.ascontiguousarray(const, dtype=float)
+        outs = np.empty((cols.shape[0], self.step.n_out))
+        ptr = ctypes.POINTER(ctypes.c_double)
+        self._step_only(cols.shape[0], cols.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
+                        outs.ctypes.data_as(ptr))
+        return outs
+
+    def __call__(self, z0, hm, x0, cap, p, const, steps, give_up):
+        """
+        Run the iteration on every problem.
+
+        Parameters
+        ----------
+        z0 : numpy.ndarray, shape (N, nz)
+            Starts (in the box of z).
+        hm : numpy.ndarray, shape (N, nz, nz) or (N, nz * nz)
+            Newton matrices H~ (row-major).
+        x0 : numpy.ndarray, shape (N, 2 nq)
+            Start states.
+        cap : numpy.ndarray, shape (N,), or None
+            Largest accepted objective per problem (None: J at the start).
         p : numpy.ndarray, shape (N, n_params)
             Parameter rows.
         const : numpy.ndarray
@@ -283,8 +519,6 @@ class ChordDriver:
             Gradient evaluations at most.
         give_up : float
             ``ChordNewton.give_up``.
-        has_cap : bool
-            Whether ``rows`` carry the caps (else J at the start).
 
         Returns
         -------
@@ -293,15 +527,32 @@ class ChordDriver:
             number of gradient evaluations.
 
         """
-        n = rows.shape[0]
-        rows = np.ascontiguousarray(rows, dtype=float)
-        p = np.ascontiguousarray(p, dtype=float)
+        n = z0.shape[0]
+        arrays = [np.ascontiguousarray(a, dtype=float).reshape(n, -1) for a in (z0, hm, x0, p)]
+        has_cap = cap is not None
+        caps = np.ascontiguousarray(cap, dtype=float) if has_cap else np.zeros(1)
         const = np.ascontiguousarray(const, dtype=float)
         z, h, info = np.empty((n, self.nz)), np.empty((n, self.nz * self.nz)), np.empty((n, 3))
         ptr = ctypes.POINTER(ctypes.c_double)
-        if n and self._fun(n, int(steps), p.ctypes.data_as(ptr), rows.ctypes.data_as(ptr),
-                           const.ctypes.data_as(ptr), float(give_up), int(bool(has_cap)),
-                           z.ctypes.data_as(ptr), h.ctypes.data_as(ptr),
-                           info.ctypes.data_as(ptr)):
+
+        def run(a, b):
+            zi, hi, xi, pi = (arr[a:b].ctypes.data_as(ptr) for arr in arrays)
+            ci = (caps[a:b] if has_cap else caps).ctypes.data_as(ptr)
+            return self._fun(b - a, int(steps), pi, zi, hi, xi, ci, const.ctypes.data_as(ptr),
+                             float(give_up), int(has_cap), z[a:b].ctypes.data_as(ptr),
+                             h[a:b].ctypes.data_as(ptr), info[a:b].ctypes.data_as(ptr),
+                             self._path_const.ctypes.data_as(ptr))
+        chunks = min(self.threads, n // self.MIN_CHUNK)
+        if chunks > 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix='ocr_chord')
+            bounds = np.linspace(0, n, chunks + 1).astype(int)
+            futures = [self._pool.submit(run, a, b) for a, b in zip(bounds[1:-1], bounds[2:])]
+            failed = run(bounds[0], bounds[1])
+            results = [f.result() for f in futures]   # every chunk done before returning
+            failed = any(results) or failed
+        else:
+            failed = bool(n) and run(0, n)
+        if failed:
             raise MemoryError('the chord driver could not allocate its work arrays')
         return z, h, info[:, 0] > 0.5, info[:, 1], int(info[:, 2].sum())
