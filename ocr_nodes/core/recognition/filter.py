@@ -39,8 +39,17 @@ modes (N,), memory) -> (x_hat (N, nx), memory, info dict)``, ``observe(states (N
 (N, ny)`` and ``sample_initial(n, rng, y) -> (states, modes, memory)``. ``memory`` is
 ``None``, an array with leading dimension N, or a tuple/dict of such arrays (e.g. warm
 starts); the filter reorders it with the ancestors.
+
+Folded steps (:meth:`IMMAuxiliaryParticleFilter.step_many`): when frames arrive faster
+than a step can run, the K observations of one interval are folded into one step: one mode
+draw and one prediction over the interval, the states at the K observation times from
+``predict_path(states, modes, memory, offsets (K,)) -> (paths (N, K, nx), memory, info)``
+(the model's conditional expected path; its last column is ``predict``'s state), the
+process noise a Brownian motion along that path, and the likelihood of (4.15), (4.16) the
+product of the K observation likelihoods. Every observation enters the likelihood; the
+step costs one prediction.
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 
 import numpy as np
@@ -417,6 +426,13 @@ class FilterStep:
         This step initialised the filter from its first observation.
     info : dict
         Model diagnostics from ``predict`` (e.g. solver statistics).
+    observations : int
+        Observations in the likelihood of this step (0 on prediction-only steps; up to K
+        for :meth:`IMMAuxiliaryParticleFilter.step_many`; 1 when it (re-)initialised).
+    frames : int
+        Frames (observations, missing ones included) this step consumed.
+    rejected_observations : int
+        Observations of this step gated out as outliers.
 
     """
 
@@ -430,6 +446,9 @@ class FilterStep:
     reinitialised: bool = False
     initialised: bool = False
     info: dict = field(default_factory=dict)
+    observations: int = 0
+    frames: int = 1
+    rejected_observations: int = 0
 
 
 def take_memory(memory, index):
@@ -568,7 +587,8 @@ class IMMAuxiliaryParticleFilter:
         return self.weights @ self.states
 
     def _result(self, log_likelihood, prediction_only, rejected=False, reinitialised=False,
-                initialised=False, info=None):
+                initialised=False, info=None, observations=0, frames=1,
+                rejected_observations=None):
         probs = self.mode_probabilities()
         ess = (effective_sample_size(self.log_weights) if self.states is not None
                else float(self.n_particles))
@@ -577,7 +597,10 @@ class IMMAuxiliaryParticleFilter:
                           log_likelihood=float(log_likelihood),
                           prediction_only=bool(prediction_only), rejected=bool(rejected),
                           reinitialised=bool(reinitialised), initialised=bool(initialised),
-                          info=dict(info or {}))
+                          info=dict(info or {}), observations=int(observations),
+                          frames=int(frames),
+                          rejected_observations=int(rejected if rejected_observations is None
+                                                    else rejected_observations))
 
     # ---------------------------------------------------------------- stages
     def _initialise_from(self, y):
@@ -604,7 +627,7 @@ class IMMAuxiliaryParticleFilter:
         eps = self.rng.standard_normal(means.shape)
         return means + eps @ chol.T
 
-    def step(self, y):
+    def step(self, y, evidence_weight=1.0):
         """
         Consume one observation (or ``None`` / NaN for a missing frame).
 
@@ -612,69 +635,192 @@ class IMMAuxiliaryParticleFilter:
         ----------
         y : array_like, shape (ny,), or None
             Observation ``y_k``; ``None`` or any NaN means missing.
+        evidence_weight : float
+            Exponent lambda in (0, 1] of the observation likelihood, ``p(y | x)^lambda``
+            (1: eq. (4.7) as it is; below 1 for frames closer than the time over which
+            the residuals are independent, see ``RecognizerConfig.evidence_rate_hz``).
 
         Returns
         -------
         FilterStep
 
         """
+        return self._step(None, [y], [float(evidence_weight)])
+
+    def step_many(self, offsets, observations, evidence_weights=None):
+        """
+        Fold K observations at times within one interval into one step.
+
+        The particles are predicted once over the whole interval: ``model.predict_path``
+        gives each particle's conditional expected state at every offset (for the arm, its
+        receding-horizon plan evaluated there, eq. (4.12)). The process noise of the
+        interval is a Brownian motion W along the path, ``W(t_j) - W(t_j-1) ~ N(0, Sigma_w
+        (t_j - t_j-1) / T)`` with ``Sigma_w`` the model's for the interval ``T = t_K``
+        (so the state at ``T`` has the law of eq. (4.6) for a step of ``T``). The
+        likelihood of eqs. (4.15), (4.16) is the product of the K observation likelihoods,
+        each at its particle's noisy state at its time. With K = 1 and ``t_1 = T`` this is
+        :meth:`step`.
+
+        Each observation is gated on its own: one farther than the gate from every
+        particle's prediction at its time is left out of the likelihood (and counted in
+        ``rejected_observations``); when every present observation is missing or gated
+        out, the step is prediction-only.
+
+        Parameters
+        ----------
+        offsets : array_like, shape (K,)
+            Times of the observations after the previous step (s), non-decreasing, > 0;
+            the last is the step's interval (the model's ``dt``).
+        observations : sequence of K array_like (ny,) or None
+            ``y_1..y_K``; ``None`` or NaN = missing.
+        evidence_weights : array_like, shape (K,), optional
+            Exponents of the K likelihoods (see :meth:`step`; default all 1).
+
+        Returns
+        -------
+        FilterStep
+
+        """
+        offsets = np.asarray(offsets, dtype=float).reshape(-1)
+        if offsets.size != len(observations) or offsets.size == 0:
+            raise ValueError('need one offset per observation, got %d offsets for %d '
+                             'observations' % (offsets.size, len(observations)))
+        if not (offsets[0] > 0.0 and np.all(np.diff(offsets) >= 0.0)):
+            raise ValueError('offsets must be positive and non-decreasing')
+        weights = (np.ones(offsets.size) if evidence_weights is None
+                   else np.asarray(evidence_weights, dtype=float).reshape(-1))
+        if weights.size != offsets.size or not np.all((weights > 0.0) & (weights <= 1.0)):
+            raise ValueError('need one evidence weight in (0, 1] per observation')
+        return self._step(offsets, list(observations), list(weights))
+
+    def _predict(self, offsets, m_hat):
+        """Return the expected states at the observation times (N, K, nx), memory, info."""
+        if offsets is None:
+            x_hat, memory, info = self.model.predict(self.states, m_hat, self.memory)
+            return np.asarray(x_hat, dtype=float)[:, None, :], memory, info
+        paths, memory, info = self.model.predict_path(self.states, m_hat, self.memory,
+                                                      offsets)
+        return np.asarray(paths, dtype=float), memory, info
+
+    def _path_noise(self, paths, offsets):
+        """Add the Brownian process noise of the interval to the paths (N, K, nx)."""
+        if offsets is None:
+            return self._propagate_noise(paths[:, 0, :])[:, None, :]
+        chol = np.atleast_2d(np.asarray(self.model.process_noise_chol(), dtype=float))
+        if not np.any(chol):
+            return paths.copy()
+        scale = np.sqrt(np.diff(np.r_[0.0, offsets]) / offsets[-1])
+        eps = self.rng.standard_normal(paths.shape) * scale[None, :, None]
+        return paths + np.cumsum(eps, axis=1) @ chol.T
+
+    def _log_likelihoods(self, ys, used, paths, weights):
+        """Sum over the used observations of lambda_j log p(y_j | g(x(t_j))), shape (N,)."""
+        total = np.zeros(paths.shape[0])
+        for j in used:
+            log_lik = _finite_or_minus_inf(self.noise.logpdf(
+                ys[j][None, :] - self.model.observe(paths[:, j, :])))
+            total += log_lik if weights[j] == 1.0 else weights[j] * log_lik
+        return total
+
+    def _step(self, offsets, observations, weights):
         self.steps += 1
-        missing = _missing(y)
+        k = len(observations)
+        ys = [None if _missing(y) else np.asarray(y, dtype=float).reshape(-1)
+              for y in observations]
+        present = [j for j in range(k) if ys[j] is not None]
         if self.states is None:
-            if missing:
-                return self._result(np.nan, True)
-            log_lik = self._initialise_from(y)
-            return self._result(log_lik, False, initialised=True)
-        y = None if missing else np.asarray(y, dtype=float).reshape(-1)
-        # prediction stage: mode sampling (4.5) and conditional expected state (4.12)
+            if not present:
+                return self._result(np.nan, True, frames=k)
+            if offsets is not None and k > 1:
+                raise ValueError('the first observation initialises the filter: step it '
+                                 'alone')
+            log_lik = self._initialise_from(ys[present[-1]])
+            return self._result(log_lik, False, initialised=True, observations=1)
+        # prediction stage: mode sampling (4.5) and conditional expected states (4.12)
         m_hat = sample_modes(self.modes, self._switching(), self.rng)
-        x_hat, memory, info = self.model.predict(self.states, m_hat, self.memory)
-        x_hat = np.asarray(x_hat, dtype=float)
-        rejected = False
-        if y is not None:
-            residual_hat = y[None, :] - self.model.observe(x_hat)
-            d2 = self.noise.mahalanobis2(residual_hat)
+        paths, memory, info = self._predict(offsets, m_hat)
+        used, rejected = [], []
+        for j in present:
+            d2 = self.noise.mahalanobis2(ys[j][None, :] - self.model.observe(paths[:, j, :]))
             finite = np.isfinite(d2)
             if not np.any(finite):
                 # every prediction failed or is infinitely far: the weights vanish
-                log_lik = self._initialise_from(y)
-                return self._result(log_lik, False, reinitialised=True, info=info)
-            rejected = float(np.min(d2[finite])) > self.config.gate_mahalanobis2
-        if y is None or rejected:
-            reject = y is not None
-            self.rejections = self.rejections + 1 if reject else 0
-            if reject and self.rejections >= self.config.max_consecutive_rejections:
-                log_lik = self._initialise_from(y)
-                return self._result(log_lik, False, reinitialised=True, info=info)
+                log_lik = self._initialise_from(ys[present[-1]])
+                return self._result(log_lik, False, reinitialised=True, info=info,
+                                    observations=1, frames=k)
+            (rejected if float(np.min(d2[finite])) > self.config.gate_mahalanobis2
+             else used).append(j)
+        if not used:
+            self.rejections = self.rejections + len(rejected) if rejected else 0
+            if rejected and self.rejections >= self.config.max_consecutive_rejections:
+                log_lik = self._initialise_from(ys[rejected[-1]])
+                return self._result(log_lik, False, reinitialised=True, info=info,
+                                    observations=1, frames=k)
             # prediction-only step: x ~ N(F(x, m_hat), Sigma_w) (4.6), weights unchanged
-            self.states = self._propagate_noise(x_hat)
+            self.states = self._path_noise(paths, offsets)[:, -1, :]
             self.modes = m_hat
             self.memory = memory
             self.ancestors = np.arange(self.n_particles)
-            return self._result(np.nan, True, rejected=reject, info=info)
+            return self._result(np.nan, True, rejected=bool(rejected), info=info, frames=k,
+                                rejected_observations=len(rejected))
         self.rejections = 0
-        # update stage 1: auxiliary resampling, gamma ~ w p(y | x_hat) (4.15)
-        log_first = _finite_or_minus_inf(self.noise.logpdf(residual_hat))
+        # update stage 1: auxiliary resampling, gamma ~ w prod_j p(y_j | x_hat_j) (4.15)
+        log_first = self._log_likelihoods(ys, used, paths, weights)
         log_gamma, log_first_total = normalise_log_weights(self.log_weights + log_first)
         if not np.isfinite(log_first_total):
-            log_lik = self._initialise_from(y)
-            return self._result(log_lik, False, reinitialised=True, info=info)
+            log_lik = self._initialise_from(ys[used[-1]])
+            return self._result(log_lik, False, reinitialised=True, info=info,
+                                observations=1, frames=k)
         ancestors = resample(np.exp(log_gamma), self.n_particles, self.rng,
                              self.config.resampling)
-        # update stage 2: x ~ N(x_hat^a, Sigma_w)
-        states = self._propagate_noise(x_hat[ancestors])
-        # update stage 3: w ~ p(y | x) / p(y | x_hat^a) (4.16)
-        log_second = (_finite_or_minus_inf(
-            self.noise.logpdf(y[None, :] - self.model.observe(states)))
-            - log_first[ancestors])
+        # update stage 2: x ~ N(x_hat^a, Sigma_w) along the interval
+        noisy = self._path_noise(paths[ancestors], offsets)
+        # update stage 3: w ~ prod_j p(y_j | x_j) / p(y_j | x_hat_j^a) (4.16)
+        log_second = (self._log_likelihoods(ys, used, noisy, weights)
+                      - log_first[ancestors])
         log_weights, log_second_total = normalise_log_weights(log_second)
         if not np.isfinite(log_second_total):
-            log_lik = self._initialise_from(y)
-            return self._result(log_lik, False, reinitialised=True, info=info)
-        self.states = states
+            log_lik = self._initialise_from(ys[used[-1]])
+            return self._result(log_lik, False, reinitialised=True, info=info,
+                                observations=1, frames=k)
+        self.states = noisy[:, -1, :]
         self.modes = m_hat[ancestors]
         self.memory = take_memory(memory, ancestors)
         self.ancestors = ancestors
         self.log_weights = log_weights
         log_lik = log_first_total + log_second_total - math.log(self.n_particles)
-        return self._result(log_lik, False, info=info)
+        return self._result(log_lik, False, rejected=bool(rejected), info=info,
+                            observations=len(used), frames=k,
+                            rejected_observations=len(rejected))
+
+    def resize(self, n_particles):
+        """
+        Change the number of particles by resampling the current posterior.
+
+        ``n_particles`` ancestors are drawn from the weights with the configured scheme and
+        given equal weights, so the weighted particle approximation of the posterior (the
+        mode probabilities (4.11) and the state (4.10)) is kept in expectation: the way the
+        recognizer sheds particles when it cannot keep up, and takes them back.
+
+        Parameters
+        ----------
+        n_particles : int
+            New number of particles N_s (>= 1).
+
+        """
+        n_particles = int(n_particles)
+        if n_particles < 1:
+            raise ValueError('n_particles must be >= 1')
+        if n_particles == self.n_particles:
+            return
+        self.config = replace(self.config, n_particles=n_particles)
+        if self.states is None:
+            self.log_weights = np.full(n_particles, -math.log(n_particles))
+            self.ancestors = np.arange(n_particles)
+            return
+        ancestors = resample(self.weights, n_particles, self.rng, self.config.resampling)
+        self.states = self.states[ancestors]
+        self.modes = self.modes[ancestors]
+        self.memory = take_memory(self.memory, ancestors)
+        self.ancestors = ancestors
+        self.log_weights = np.full(n_particles, -math.log(n_particles))

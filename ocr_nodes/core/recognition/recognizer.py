@@ -115,6 +115,21 @@ class RecognizerConfig:
         Points of the predicted hand path under the MAP mode.
     path_horizon_s : float
         Look-ahead of the predicted hand path (s; clipped to the plan's tf).
+    evidence_rate_hz : float or None
+        Rate above which the hand residuals are not independent (tracker smoothing, the
+        person's plans differing from the primitives' for longer than a frame): a frame
+        ``dt`` after the previous one enters the likelihood with the exponent
+        ``min(1, evidence_rate_hz * dt)``, so that a second of 120 Hz frames carries the
+        evidence of a second at this rate, not four times it (unchanged at and below this
+        rate). None = every frame at full weight (eq. (4.7) as it is).
+    max_fold_frames : int
+        Real time: the most frames of a body folded into one filter step
+        (:meth:`Recognizer.step_frames`) when frames arrive while the previous step runs;
+        1 = one step per frame (frames wait in the queue).
+    min_particles : int
+        Real time: when even folded steps cannot keep up, the particles of a body are
+        reduced down to this (:class:`~ocr_nodes.core.recognition.realtime.ParticleGovernor`),
+        and restored when there is room again; ``n_particles`` or more = never reduced.
 
     """
 
@@ -143,6 +158,9 @@ class RecognizerConfig:
     newton_iterations: int = 20
     path_points: int = 20
     path_horizon_s: float = 1.5
+    evidence_rate_hz: float = 30.0
+    max_fold_frames: int = 8
+    min_particles: int = 200
 
     def __post_init__(self):
         """Check the solver tiers' names (the other settings are checked where used)."""
@@ -183,9 +201,17 @@ class StepResult:
         Hand positions (body frame, shoulder origin) along the plan of the most probable
         particle of the MAP mode; empty (0, 3) before a plan exists.
     rejected : bool
-        The observation was present but gated out as an outlier.
+        The observation was present but gated out as an outlier (in a folded step: one of
+        them was).
     initialised : bool
         This step initialised the filter (first observation).
+    frames : int
+        Frames this step consumed (more than one for a folded step,
+        :meth:`Recognizer.step_frames`).
+    observations : int
+        Observations in its likelihood (missing, gated-out and repeated frames are not).
+    particles : int
+        Particles N_s after the step.
 
     """
 
@@ -202,6 +228,9 @@ class StepResult:
     predicted_hand_path: np.ndarray
     rejected: bool = False
     initialised: bool = False
+    frames: int = 1
+    observations: int = 0
+    particles: int = 0
 
 
 def _unit(v):
@@ -363,6 +392,37 @@ class ArmSwitchingModel:
     def predict(self, states, modes, memory):
         """Conditional expected states F(x, m) (eq. (4.12)), memory and solver info."""
         return self.transition(states, modes, memory, self.dt)
+
+    def predict_path(self, states, modes, memory, offsets):
+        """
+        Conditional expected states at several times within one interval (eq. (4.12)).
+
+        One receding-horizon solve per particle for the interval ``dt`` (the last offset),
+        then its plan evaluated at every offset: the prediction of a folded step
+        (:meth:`IMMAuxiliaryParticleFilter.step_many`).
+
+        Parameters
+        ----------
+        states : numpy.ndarray, shape (N, 2 nq)
+            x_k.
+        modes : numpy.ndarray of int, shape (N,)
+            m_k+1.
+        memory : dict or None
+            Per-particle memory of the transition.
+        offsets : numpy.ndarray, shape (K,)
+            Times after the step's start (s); the last is ``self.dt``.
+
+        Returns
+        -------
+        (numpy.ndarray (N, K, 2 nq), dict, dict)
+            Paths (NaN rows where the transition failed), memory and solver info.
+
+        """
+        x_next, memory, info = self.transition(states, modes, memory, self.dt)
+        paths = self.transition.plan_states(memory, offsets)
+        paths[:, -1] = x_next
+        paths[~np.all(np.isfinite(x_next), axis=1)] = np.nan
+        return paths, memory, info
 
     def observe(self, states):
         """Return g(x), the hand relative to the shoulder (eq. (4.1), (A.5))."""
@@ -543,20 +603,105 @@ class Recognizer:
         dt = (1.0 / float(self.config.nominal_rate_hz) if self.t_prev is None
               else t - self.t_prev)
         self.model.dt = dt
-        result = self.filter.step(self._observation(y))
+        result = self.filter.step(self._observation(y), self._evidence_weights([dt])[0])
         if self.filter.initialised:
             self.t_prev = t
-        path = self._hand_path()
+        return self._finish(t, result, start)
+
+    def _finish(self, t, result, start, frames=1, observations=None, initialised=False):
         out = StepResult(
             t=t, probabilities=result.probabilities, map_index=result.map_index,
             ess=result.ess, log_likelihood=result.log_likelihood,
             step_time_ms=1e3 * (time.perf_counter() - start),
             prediction_only=result.prediction_only, reinitialised=result.reinitialised,
             exact_fallback_share=float(result.info.get('fallback_share', 0.0)),
-            state_estimate=result.state_mean, predicted_hand_path=path,
-            rejected=result.rejected, initialised=result.initialised)
+            state_estimate=result.state_mean, predicted_hand_path=self._hand_path(),
+            rejected=result.rejected, initialised=result.initialised or initialised,
+            frames=int(frames),
+            observations=int(result.observations if observations is None else observations),
+            particles=self.filter.n_particles)
         self.last = out
         return out
+
+    def step_frames(self, times, observations):
+        """
+        Consume several frames in one filter step (a folded step).
+
+        The frames after the previous step are folded into one step of the filter
+        (:meth:`IMMAuxiliaryParticleFilter.step_many`): one receding-horizon solve per
+        particle over the whole interval, every observation in the likelihood at its own
+        time. A single frame is :meth:`step`. Frames before the filter is initialised are
+        stepped one by one until one initialises it; frames whose time stamp does not
+        increase are repeats (not observations).
+
+        Parameters
+        ----------
+        times : array_like, shape (K,)
+            Frame times (s), in arrival order.
+        observations : sequence of K array_like (3,) or None
+            Hand relative to the shoulder per frame (``None`` or NaN = missing).
+
+        Returns
+        -------
+        StepResult
+            The posterior after the last frame; ``frames`` = K, ``observations`` those in the
+            likelihoods of the steps taken.
+
+        """
+        start = time.perf_counter()
+        times = [float(t) for t in np.atleast_1d(np.asarray(times, dtype=float))]
+        observations = list(observations)
+        if len(times) != len(observations) or not times:
+            raise ValueError('need one time per observation')
+        if len(times) == 1:
+            return self.step(times[0], observations[0])
+        used, initialised, i = 0, False, 0
+        while i < len(times) and not self.filter.initialised:
+            res = self.step(times[i], observations[i])
+            used, initialised, i = used + res.observations, initialised or res.initialised, i + 1
+        kept_t, kept_y = [], []
+        for t, y in zip(times[i:], observations[i:]):
+            if t > (kept_t[-1] if kept_t else self.t_prev):
+                kept_t.append(t)
+                kept_y.append(self._observation(y))
+        if not kept_t:
+            if self.last is None:
+                raise ValueError('time stamps must increase')
+            return replace(self.last, t=times[-1], frames=len(times), observations=used,
+                           initialised=initialised,
+                           step_time_ms=1e3 * (time.perf_counter() - start))
+        offsets = np.asarray(kept_t) - self.t_prev
+        self.model.dt = float(offsets[-1])
+        result = self.filter.step_many(offsets, kept_y,
+                                       self._evidence_weights(np.diff(np.r_[0.0, offsets])))
+        self.t_prev = kept_t[-1]
+        return self._finish(kept_t[-1], result, start, frames=len(times),
+                            observations=used + result.observations, initialised=initialised)
+
+    def _evidence_weights(self, intervals):
+        """Exponents min(1, evidence_rate_hz * interval) of the frames' likelihoods."""
+        rate = self.config.evidence_rate_hz
+        intervals = np.asarray(intervals, dtype=float)
+        if not rate:
+            return np.ones(intervals.size)
+        return np.clip(float(rate) * intervals, 1e-3, 1.0)
+
+    @property
+    def n_particles(self):
+        """Return the current number of particles N_s."""
+        return self.filter.n_particles
+
+    def resize(self, n_particles):
+        """
+        Change the number of particles, resampling the posterior (see ``filter.resize``).
+
+        Parameters
+        ----------
+        n_particles : int
+            New N_s.
+
+        """
+        self.filter.resize(n_particles)
 
     def run(self, times, observations):
         """

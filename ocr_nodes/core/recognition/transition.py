@@ -408,3 +408,37 @@ class RecedingHorizonTransition:
         z = np.asarray(z, dtype=float)[None, :]
         return np.stack([np.asarray(ocp.state_at(origin, z, float(t)))[0]
                          for t in np.atleast_1d(times)])
+
+    def plan_states(self, memory, times):
+        """
+        States of every particle's latest plan at several times after its start.
+
+        The plans :meth:`__call__` stored (``origin``, ``plan_mode`` and that mode's ``z``)
+        evaluated at each time by ``CubicOCP.state_at``: a folded filter step reads the
+        states at its observation times from them (eq. (4.12) over a longer interval).
+
+        Parameters
+        ----------
+        memory : dict
+            Per-particle memory after :meth:`__call__`.
+        times : array_like, shape (T,)
+            Times after the plans' start (s); clipped to each plan's tf.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, T, 2 nq)
+            NaN for particles without a plan.
+
+        """
+        times = np.atleast_1d(np.asarray(times, dtype=float))
+        origin, plan_mode = memory['origin'], memory['plan_mode']
+        n = plan_mode.size
+        out = np.full((n, times.size, self.state_dim), np.nan)
+        for action, ocp in self.ocps.items():
+            index = np.flatnonzero(np.isin(plan_mode, self.action_modes[action]))
+            if index.size == 0:
+                continue
+            z = memory['z'][index, plan_mode[index]]
+            for j, t in enumerate(times):
+                out[index, j] = ocp.state_at(origin[index], z, float(t))
+        return out
