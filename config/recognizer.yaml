@@ -25,3 +25,7 @@
     input_queue_depth: 5       # skeleton subscription depth
     input_reliable: false      # true (with a large depth) to replay bags without loss
     diagnostics_period: 1.0    # s between /diagnostics messages
+    max_fold: 8                # frames of a body folded into one filter step when they arrive
+                               #    while a step runs (all in the likelihood); 1 = step per frame
+    min_particles: 200         # particles a body may be cut to when folded steps cannot keep
+                               #    up (WARN on /diagnostics); >= particles = never cut

@@ -8,6 +8,7 @@ that is taken, and destroys the publishers when the body leaves, so a node that 
 thousands of ids holds the topics of the bodies present only.
 """
 from ocr_nodes.ros.params import printable_id, topic_safe
+from rclpy.event_handler import PublisherEventCallbacks
 
 #: a body whose share of rejected frames over the last period exceeds this is WARN
 REJECTED_SHARE_WARN = 0.05
@@ -65,8 +66,12 @@ class BodyTopics:
                 f'{printable_id(owner)} holds: not published', throttle_duration_sec=5.0)
             return None
         ns = f'humans/bodies/{name}'
-        pubs = {key: self.node.create_publisher(msg_type, f'{ns}/{suffix}', qos)
-                for key, msg_type, suffix, qos in self.topics}
+        # no QoS event handlers: they are waitables, and a body's publishers are destroyed
+        # at run time, which must not race a multi-threaded executor's wait set
+        pubs = {key: self.node.create_publisher(
+            msg_type, f'{ns}/{suffix}', qos,
+            event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+            for key, msg_type, suffix, qos in self.topics}
         self.names[body_id], self.owners[name], self.pubs[body_id] = name, body_id, pubs
         self.node.get_logger().info(
             f'body {printable_id(body_id)} -> {ns}/ '

@@ -20,9 +20,21 @@ body restarts (:class:`ocr_nodes.core.tracking.skeleton.FrameGate`). Publishes
   input's frame (the tracker's ``header.frame_id``), namespace ``ocr/<name>``, living a few
   frames; a DELETEALL of the namespace when the body leaves;
 * ``/diagnostics``: per body step time, ESS, solver fallbacks, frames rejected (WARN above
-  5 % over the last period), overruns (a step longer than the interval to the previous
-  frame) and failed steps (ERROR); the frame counts of all bodies (WARN when
-  ``max_bodies`` refused one).
+  5 % over the last period), overruns (a step longer than the interval its frames span),
+  frames received, stepped, folded, pending and dropped, observations per step, the
+  particles in use (WARN while the governor has reduced them) and failed steps or dropped
+  frames (ERROR); the frame counts of all bodies (WARN when ``max_bodies`` refused one).
+
+Real time (:mod:`ocr_nodes.core.recognition.realtime`): frames are taken off DDS by their
+own callback group and queued per body; each step takes every frame of its body that
+waited (up to ``max_fold``) and folds them into one filter step
+(:meth:`Recognizer.step_frames`: one prediction over the interval, every observation in the
+likelihood), so a slow step lowers the step rate, never the evidence; one posterior is
+published per step, stamped with its last frame. When even the folded steps fall behind,
+the body's particles are reduced (down to ``min_particles``, restored with hysteresis) and
+/diagnostics says so. Frames are dropped only when a body's queue overflows
+(``BACKLOG_FOLDS`` x ``max_fold`` frames, or ``input_queue_depth`` if larger), counted and
+reported as ERROR.
 
     ros2 run ocr_nodes recognizer --ros-args --params-file config/recognizer.yaml
 """
@@ -38,6 +50,7 @@ from ocr_nodes.core.model.human_description import (DEFAULT_JOINT_NAMING,
                                                     human_description_joint_names,
                                                     JOINT_NAMINGS, to_human_description)
 from ocr_nodes.core.recognition.primitives import default_library_path, load_library
+from ocr_nodes.core.recognition.realtime import ParticleGovernor
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest, body_seed
 from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
@@ -45,6 +58,8 @@ from ocr_nodes.ros import conversions
 from ocr_nodes.ros.bodies import BodyTopics, frames_verdict, worst
 from ocr_nodes.ros.params import input_qos, NodeParameters, printable_id, zero_or_at_least
 from ocr_nodes.ros.runner import spin
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
@@ -52,6 +67,9 @@ from visualization_msgs.msg import MarkerArray
 
 #: RViz markers live this many frame intervals of their body
 MARKER_LIFETIME_FRAMES = 3
+#: a body's queue holds at least this many folds of frames before the oldest are dropped
+#: (counted and reported as ERROR on /diagnostics; the particle governor acts long before)
+BACKLOG_FOLDS = 10
 #: filter settings that apply at run time (every body's filter restarts with them):
 #: parameter -> RecognizerConfig field
 FILTER_PARAMETERS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
@@ -130,10 +148,21 @@ class RecognizerNode(Node):
             '"model" (r_shoulder_z, ..., with velocities) or "ros4hri" (human_description: '
             'r_y_shoulder_<id>, ...; positions only)', choices=JOINT_NAMINGS,
             check=self._naming_refusal, apply=lambda v: setattr(self, 'joint_naming', v))
+        self.max_fold = params.declare(
+            'max_fold', defaults.max_fold_frames, 'most frames of a body folded into one '
+            'filter step when frames arrive while a step runs (all enter the likelihood); '
+            '1 = one step per frame', low=1, high=1000,
+            apply=lambda v: self._set_budget(max_fold=int(v)))
+        self.min_particles = params.declare(
+            'min_particles', defaults.min_particles, 'particles a body is reduced to at '
+            'most when folded steps cannot keep up (reported as WARN on /diagnostics); '
+            '>= particles = never reduced', low=1, high=1_000_000,
+            apply=lambda v: self._set_budget(min_particles=int(v)))
         self.period = float(params.declare('diagnostics_period', 1.0,
                                            'period of /diagnostics (s)', low=0.01,
                                            high=3600.0, read_only=True))
         qos = input_qos(params)
+        self.queue_depth = int(qos.depth)
         self.library = load_library(path or default_library_path())
         params.start()
         self.config = RecognizerConfig(
@@ -154,7 +183,14 @@ class RecognizerNode(Node):
         self.ingest = ArmIngest(side=s)
         self.bodies = {}
         self.stats = {}
-        self.create_subscription(Skeleton3D, 'skeleton', self.on_skeleton, qos)
+        self.pending = {}        # body id -> deque of admitted frames not yet stepped
+        self.governors = {}      # body id -> ParticleGovernor
+        self.inbox = deque()     # messages received, not yet admitted (input thread -> work)
+        # the input has its own callback group: with the multi-threaded executor of main()
+        # frames are taken off DDS while a step runs, and the next step folds them in
+        self.create_subscription(Skeleton3D, 'skeleton', self.receive, qos,
+                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self.wake = self.create_guard_condition(self.work)
         self.post_pub = self.create_publisher(ModePosterior, 'mode_posterior', 100)
         self.marker_pub = self.create_publisher(MarkerArray, 'recognizer/markers', 10)
         self.topics = BodyTopics(self, [('state', JointState, 'estimated_joint_states', 10)])
@@ -177,6 +213,7 @@ class RecognizerNode(Node):
             self.config = replace(self.config, **{field: value})
             for body_id in self.bodies:          # the filters restart with the new settings
                 self.bodies[body_id] = self._new_recognizer(body_id)
+                self.governors[body_id] = self._new_governor()
                 self.stats[body_id]['restart'] = True
         return apply
 
@@ -198,12 +235,62 @@ class RecognizerNode(Node):
                 'step_ms': deque(maxlen=300), 'ess': 0.0, 'fallback': 0.0,
                 'seen': time.monotonic(), 'last_t': None, 'sample': None, 'frame_id': '',
                 'overruns': 0, 'period_overruns': 0, 'period_steps': 0, 'errors': 0,
-                'period_errors': 0, 'restart': False}
+                'period_errors': 0, 'restart': False, 'received': 0, 'frames': 0,
+                'observations': 0, 'folded': 0, 'dropped': 0, 'period_frames_stepped': 0,
+                'period_dropped': 0, 'max_frames_per_step': 0, 'interval': None}
+            self.governors[body_id] = self._new_governor()
             self.get_logger().info(f'tracking body {printable_id(body_id)}')
         return self.bodies[body_id]
 
+    def _set_budget(self, **changes):
+        """Apply a new max_fold / min_particles to every body's governor (run time)."""
+        if 'max_fold' in changes:
+            self.max_fold = changes['max_fold']
+        if 'min_particles' in changes:
+            self.min_particles = changes['min_particles']
+        for body_id, rec in self.bodies.items():
+            self.governors[body_id] = self._new_governor()
+            rec.resize(self.particles)
+
+    def _new_governor(self):
+        return ParticleGovernor(full=int(self.particles), minimum=int(self.min_particles),
+                                max_fold=int(self.max_fold))
+
+    def receive(self, msg):
+        """Subscription callback: queue the message and wake the stepping callback."""
+        self.inbox.append(msg)
+        self.wake.trigger()
+
     def on_skeleton(self, msg):
-        """Handle one Skeleton3D message: validate, reduce to y_k, step the body's filter."""
+        """Handle one Skeleton3D message now: admit it and step what is pending."""
+        self.admit(msg)
+        self.work()
+
+    def work(self):
+        """
+        Admit the queued messages, then give every body with frames waiting one step.
+
+        A body's frames that arrived while the previous step ran are folded into this step
+        (up to ``max_fold``, :meth:`Recognizer.step_frames`); if frames are still waiting
+        afterwards, the callback wakes itself again (timers and parameter changes run in
+        between).
+        """
+        while self.inbox:
+            self.admit(self.inbox.popleft())
+        round_start = time.perf_counter()
+        stepped = []
+        for body_id in list(self.pending):
+            if self.pending.get(body_id):
+                stepped.append(body_id)
+                self.step_body(body_id)
+        round_s = time.perf_counter() - round_start
+        for body_id in stepped:
+            self.govern(body_id, round_s)
+        if self.inbox or any(self.pending.values()):
+            self.wake.trigger()
+
+    def admit(self, msg):
+        """Validate one message, reduce it to y_k and queue it for its body's next step."""
         body_id, stamp, frame_id, names, positions, conf = conversions.skeleton_fields(msg)
         if self.body_filter and body_id != self.body_filter:
             return
@@ -220,7 +307,7 @@ class RecognizerNode(Node):
         else:
             restarted = False
         try:
-            rec = self.recognizer_for(body_id)
+            self.recognizer_for(body_id)
         except Exception as exc:  # a body that cannot be set up must not take the node down
             self.gate.counts['step_error'] += 1
             self.gate.forget(body_id)
@@ -230,18 +317,37 @@ class RecognizerNode(Node):
             return
         st = self.stats[body_id]
         st['seen'] = time.monotonic()
-        if restarted:
+        st['received'] += 1
+        queue = self.pending.setdefault(body_id, deque())
+        queue.append((stamp, sample, frame_id, msg.header.stamp, restarted))
+        limit = max(self.queue_depth, BACKLOG_FOLDS * int(self.max_fold))
+        while len(queue) > limit:   # the governor could not keep up: announced (ERROR)
+            queue.popleft()
+            st['dropped'] += 1
+            st['period_dropped'] += 1
+
+    def step_body(self, body_id):
+        """Take the body's waiting frames (up to max_fold, up to a restart) and step them."""
+        queue = self.pending[body_id]
+        rec, st = self.bodies[body_id], self.stats[body_id]
+        batch = [queue.popleft()]
+        while queue and len(batch) < int(self.max_fold) and not queue[0][4]:
+            batch.append(queue.popleft())
+        if batch[0][4]:
             rec.reset()
             st['restarts'] += 1
             st['restart'] = True
             self.get_logger().info(f'body {printable_id(body_id)}: its clock jumped; '
                                    'the filter restarts', throttle_duration_sec=5.0)
-        if sample is not None:
-            st['sample'], st['frame_id'] = sample, frame_id
+        for _, sample, frame_id, _, _ in batch:
+            if sample is not None:
+                st['sample'], st['frame_id'] = sample, frame_id
+        t_before = rec.t_prev
         try:
-            result = rec.step(stamp, None if sample is None else sample.hand)
+            result = rec.step_frames([f[0] for f in batch],
+                                     [None if f[1] is None else f[1].hand for f in batch])
         except ValueError as exc:
-            self.gate.counts['step_refused'] += 1
+            self.gate.counts['step_refused'] += len(batch)
             self.get_logger().warning(f'body {printable_id(body_id)}: {exc}',
                                       throttle_duration_sec=5.0)
             return
@@ -257,7 +363,25 @@ class RecognizerNode(Node):
         if st['restart'] and not result.prediction_only:
             result = replace(result, reinitialised=True)   # the stream or settings restarted
             st['restart'] = False
-        self.publish(body_id, msg.header.stamp, rec, result)
+        st['interval'] = ((batch[-1][0] - t_before) / len(batch)
+                          if t_before is not None and batch[-1][0] > t_before else None)
+        self.publish(body_id, batch[-1][3], rec, result)
+
+    def govern(self, body_id, round_s):
+        """Let the body's governor set its particles after a step (reduce or restore)."""
+        rec, st = self.bodies.get(body_id), self.stats.get(body_id)
+        gov = self.governors.get(body_id)
+        if rec is None or gov is None or st.get('interval') is None:
+            return
+        before = gov.particles
+        after = gov.update(len(self.pending.get(body_id, ())), round_s, st['interval'])
+        if after != before:
+            rec.resize(after)
+            self.get_logger().warning(
+                f'body {printable_id(body_id)}: {"fewer" if after < before else "more"} '
+                f'particles, {before} -> {after} (steps folding up to {self.max_fold} '
+                'frames ' + ('could not keep up)' if after < before else 'have room again)'),
+                throttle_duration_sec=1.0)
 
     def publish(self, body_id, stamp, rec, result):
         """Publish the posterior, the state estimate and the RViz markers of one step."""
@@ -265,7 +389,7 @@ class RecognizerNode(Node):
         header = Header(stamp=stamp,  # the input's stamp, passed through exactly
                         frame_id=f'{body_id}/{self.side}_shoulder')
         self.post_pub.publish(conversions.mode_posterior(
-            header, body_id, list(rec.mode_names), result, self.particles))
+            header, body_id, list(rec.mode_names), result, rec.n_particles))
         nq = rec.arm.nq
         x = np.asarray(result.state_estimate)
         pubs = self.topics.publishers(body_id)
@@ -293,6 +417,11 @@ class RecognizerNode(Node):
             st['period_overruns'] += 1
         st['steps'] += 1
         st['period_steps'] += 1
+        st['frames'] += result.frames
+        st['period_frames_stepped'] += result.frames
+        st['observations'] += result.observations
+        st['folded'] += result.frames if result.frames > 1 else 0
+        st['max_frames_per_step'] = max(st['max_frames_per_step'], result.frames)
         st['prediction_only'] += int(result.prediction_only)
         st['reinitialised'] += int(result.reinitialised)
         st['step_ms'].append(result.step_time_ms)
@@ -303,6 +432,8 @@ class RecognizerNode(Node):
         """Drop a body: its filter, clock, ingest memory, publishers and RViz markers."""
         st = self.stats.pop(body_id, None)
         self.bodies.pop(body_id, None)
+        self.pending.pop(body_id, None)
+        self.governors.pop(body_id, None)
         self.gate.forget(body_id)
         self.ingest.forget(body_id)
         if st is not None and st['sample'] is not None:
@@ -339,17 +470,36 @@ class RecognizerNode(Node):
             ms = np.asarray(st['step_ms']) if st['step_ms'] else np.zeros(1)
             counts = frames.get(body_id, {})
             level, text = frames_verdict(counts, self.period)
-            if st['period_overruns'] or st['period_errors']:
+            gov = self.governors.get(body_id)
+            particles = self.bodies[body_id].n_particles
+            per_step = (st['period_frames_stepped'] / st['period_steps']
+                        if st['period_steps'] else 0.0)
+            if st['period_steps'] and per_step > 1.0:
+                text = (f'{per_step:.1f} frames per step (folded: every observation in the '
+                        'likelihood); ' + text)
+            if gov is not None and gov.degraded:
+                level = worst(level, 'WARN')
+                text = (f'degraded: {particles} of {gov.full} particles, steps fold up to '
+                        f'{self.max_fold} frames and still could not keep up; ' + text)
+            if st['period_errors'] or st['period_dropped']:
                 level = 'ERROR'
-                text = (f"{st['period_overruns']} of {st['period_steps']} steps overran the "
-                        f"frame interval, {st['period_errors']} failed; " + text)
+                text = (f"{st['period_errors']} of {st['period_steps']} steps failed, "
+                        f"{st['period_dropped']} frames dropped (queue full); " + text)
             values = {'body_id': printable_id(body_id, 80), 'steps': st['steps'],
                       'prediction_only': st['prediction_only'],
                       'reinitialised': st['reinitialised'], 'restarts': st['restarts'],
                       'step_ms_median': f'{np.median(ms):.2f}',
                       'step_ms_p99': f'{np.percentile(ms, 99):.2f}',
                       'ess': f"{st['ess']:.1f}", 'exact_fallback_share': st['fallback'],
-                      'particles': self.particles, 'overruns': st['overruns'],
+                      'particles': particles, 'particles_configured': self.particles,
+                      'particle_reductions': gov.reductions if gov else 0,
+                      'particle_restorations': gov.restorations if gov else 0,
+                      'observations_per_step': f'{per_step:.2f}',
+                      'max_frames_per_step': st['max_frames_per_step'],
+                      'frames_received': st['received'], 'frames_stepped': st['frames'],
+                      'frames_pending': len(self.pending.get(body_id, ())),
+                      'frames_folded': st['folded'], 'observations': st['observations'],
+                      'frames_dropped': st['dropped'], 'overruns': st['overruns'],
                       'period_overruns': st['period_overruns'], 'errors': st['errors'],
                       'period_errors': st['period_errors'],
                       'period_frames': counts.get('frames', 0),
@@ -358,6 +508,7 @@ class RecognizerNode(Node):
                 self, f'recognizer: body {self.topics.name(body_id)}', values, level,
                 f"{st['steps']} steps; " + text))
             st['period_overruns'] = st['period_steps'] = st['period_errors'] = 0
+            st['period_frames_stepped'] = st['period_dropped'] = 0
         counts = dict(self.gate.counts)
         counts.update(bodies=len(self.bodies), period_frames=total['frames'],
                       period_rejected=total['rejected'],
@@ -375,7 +526,9 @@ class RecognizerNode(Node):
 def main(args=None):
     """Entry point of ``ros2 run ocr_nodes recognizer``."""
     limit_process()   # one core per recognizer: no BLAS threads on the second
-    spin(RecognizerNode, args=args)
+    # two threads: one takes frames off DDS while the other steps (and folds what waited)
+    spin(RecognizerNode, args=args,
+         executor_factory=lambda: MultiThreadedExecutor(num_threads=2))
 
 
 if __name__ == '__main__':

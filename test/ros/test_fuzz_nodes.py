@@ -26,7 +26,10 @@ BAG = pathlib.Path(__file__).resolve().parents[2] / 'bags' / 'demo_reach_7hz'
 N_CLEAN = 24
 RECOGNIZER_ARGS = ['-p', 'particles:=40', '-p', 'seed:=5', '-p', 'input_reliable:=true',
                    '-p', 'input_queue_depth:=2000', '-p', 'diagnostics_period:=0.25',
-                   '-p', 'body_timeout:=1.0']
+                   '-p', 'body_timeout:=1.0',
+                   # frame by frame (a posterior per frame, comparable across runs): no
+                   # folded steps, no particle cuts under load
+                   '-p', 'max_fold:=1', '-p', 'min_particles:=40']
 
 
 def _start(name, args, env):

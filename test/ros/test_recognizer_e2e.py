@@ -35,7 +35,8 @@ def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rcl
     rec = subprocess.Popen(
         [console_script('recognizer'), '--ros-args', '-p', f'particles:={PARTICLES}',
          '-p', f'seed:={SEED}', '-p', f'height:={HEIGHT}', '-p', 'input_reliable:=true',
-         '-p', 'input_queue_depth:=5000'],
+         '-p', 'input_queue_depth:=5000', '-p', 'max_fold:=1',
+         '-p', f'min_particles:={PARTICLES}'],   # frame by frame, as offline: no real-time cuts
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     player = None
     try:
