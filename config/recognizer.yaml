@@ -18,7 +18,8 @@
     max_bodies: 4              # bodies tracked at once by this process
     side: r                    # arm modelled: r or l
     body_timeout: 5.0          # s; a body unseen this long (while the node runs) is dropped
-    min_interval: 0.01         # s; frames of a body closer than this are dropped as bursts
+    min_interval: 0.003        # s; frames of a body closer than this are dropped as bursts
+                               #    (120 Hz trackers send a frame every 8.3 ms)
     max_clock_jump: 5.0        # s; a frame further from its body's clock is rejected;
                                #    3 frames in a row that follow each other restart the body
     joint_naming: model        # model (r_shoulder_z, ...) or ros4hri (r_y_shoulder_<id>, ...)

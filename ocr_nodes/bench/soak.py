@@ -1,18 +1,25 @@
 """
-Soak benchmark: a 30 Hz live stream of several bodies into the running nodes for minutes.
+Soak benchmark: a live stream of several bodies into the running nodes for minutes.
 
 Starts ``skeleton_ingest`` and ``recognizer`` as processes (as ``ros2 run`` would), publishes
 the bundled 30 Hz demo motion for ``--bodies`` bodies (default 2; each its own phase of the
-motion) at 30 Hz with live time stamps (best-effort
+motion) at ``--rate`` Hz (default 30; other rates resample the motion by linear
+interpolation of the joints, so it keeps its speed) with live time stamps (best-effort
 sensor-data QoS, as a tracker does), and samples every ``--sample-s`` seconds the resident
 set size of both processes and the recognizer's step times (from ``ModePosterior``). Prints
 RSS over time, its growth after the warm-up, step-time percentiles in the first and the last
-minute, and frames received versus published (the recognizer drops frames it cannot keep
-up with, as a live system must). With ``--per-body`` each body gets its own recognizer
-process (namespace ``/body<id>``, parameter ``body_id``), as the ROS graph runs them across
-cores or machines.
+minute, and the recognizers' own frame counts from /diagnostics (after the stream, once
+their queues drained): frames stepped (every observation used, folded or not) versus
+published, frames dropped, observations per step and the fewest particles a body ran with
+(the recognizer folds the frames that wait into its next step and cuts particles only when
+that cannot keep up, :mod:`ocr_nodes.core.recognition.realtime`). One posterior is
+published per step, so posteriors / frames is the share of frames with a step of their own.
+With ``--per-body`` each body gets its own recognizer process (namespace ``/body<id>``,
+parameter ``body_id``), as the ROS graph runs them across cores or machines. Prints the CPU
+model and the load average (the figures depend on the host and on what else runs).
 
-    ocr bench soak [--duration 600] [--particles 50] [--bodies 2] [--per-body] [--json]
+    ocr bench soak [--duration 600] [--particles 50] [--bodies 2] [--per-body] [--rate 30]
+                   [--json]
 """
 import os
 import pathlib
@@ -45,6 +52,59 @@ def _script(name):
     raise FileNotFoundError(name)
 
 
+def cpu_model():
+    """Return the CPU model name from /proc/cpuinfo and the number of CPUs."""
+    name = 'unknown'
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('model name'):
+                    name = line.split(':', 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f'{name} x {os.cpu_count()}'
+
+
+def resample_frames(frames, source_hz, rate_hz, count):
+    """
+    Frames of a recorded stream at another rate, joints linearly interpolated in time.
+
+    Parameters
+    ----------
+    frames : list of ocr_msgs/Skeleton3D
+        The recording, one frame per ``1 / source_hz`` s, same joints in every frame.
+    source_hz, rate_hz : float
+        Its rate and the rate wanted.
+    count : int
+        Frames wanted (the recording loops).
+
+    Returns
+    -------
+    list of ocr_msgs/Skeleton3D
+        New messages (the input is not modified).
+
+    """
+    from ocr_msgs.msg import Skeleton3D
+    from rclpy.serialization import deserialize_message, serialize_message
+    if rate_hz == source_hz:
+        return [frames[k % len(frames)] for k in range(count)]
+    raw = [serialize_message(m) for m in frames]
+    out = []
+    for k in range(count):
+        x = k * source_hz / rate_hz
+        i, w = int(x) % len(frames), x - int(x)
+        j = (i + 1) % len(frames)
+        m = deserialize_message(raw[i], Skeleton3D)
+        b = frames[j]
+        if w > 0.0 and list(b.joint_names) == list(m.joint_names):
+            for p, q in zip(m.positions, b.positions):
+                p.x, p.y, p.z = ((1 - w) * p.x + w * q.x, (1 - w) * p.y + w * q.y,
+                                 (1 - w) * p.z + w * q.z)
+        out.append(m)
+    return out
+
+
 def _percentiles(values):
     v = np.asarray(values, dtype=float)
     if v.size == 0:
@@ -55,6 +115,7 @@ def _percentiles(values):
 
 def run_benchmark(args):
     """Run the soak; print the figures; return them as a dict."""
+    from diagnostic_msgs.msg import DiagnosticArray
     from ocr_msgs.msg import ModePosterior, Skeleton3D
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
@@ -72,6 +133,7 @@ def run_benchmark(args):
     bag = pathlib.Path(shipped_file('bags', 'demo_reach_30hz'))
     frames = [deserialize_message(raw, Skeleton3D)
               for _, _, _, raw in bags.iter_messages(bag, ['/skeleton'])]
+    frames = resample_frames(frames, 30.0, rate, int(round(len(frames) * rate / 30.0)))
     n_bodies = int(getattr(args, 'bodies', None) or 2)
     bodies = [(str(b), b * len(frames) // n_bodies) for b in range(n_bodies)]
     per_body = bool(getattr(args, 'per_body', False))
@@ -96,6 +158,20 @@ def run_benchmark(args):
     node.create_subscription(ModePosterior, 'mode_posterior',
                              lambda m: posts.append((time.monotonic(), m.body_id,
                                                      m.step_time_ms)), 1000)
+    diags = {}      # body id -> key/values of its latest recognizer status
+
+    def on_diagnostics(msg):
+        for st in msg.status:
+            if st.name.startswith('recognizer: body '):
+                values = {v.key: v.value for v in st.values}
+                values['level'] = int.from_bytes(st.level, 'little') if isinstance(
+                    st.level, bytes) else int(st.level)
+                diags[values.get('body_id', st.name).strip("'")] = values
+                low = min(int(values['particles']), lowest.get(values['body_id'], 10 ** 9))
+                lowest[values['body_id']] = low
+
+    lowest = {}
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 100)
     pub = node.create_publisher(Skeleton3D, 'skeleton', qos_profile_sensor_data)
     samples, published = [], 0
     try:
@@ -129,6 +205,15 @@ def run_benchmark(args):
             while time.monotonic() < due:
                 rclpy.spin_once(node, timeout_sec=max(0.0, due - time.monotonic()))
         end = time.monotonic() - t0
+        # let the recognizers drain their queues and report their counts once more
+        drain = time.monotonic() + 20.0
+        seen = len(diags)
+        while time.monotonic() < drain:
+            rclpy.spin_once(node, timeout_sec=0.1)
+            pending = [int(v.get('frames_pending', 0)) for v in diags.values()]
+            if len(diags) >= seen and pending and not any(pending) \
+                    and time.monotonic() > t0 + end + 2.5:
+                break
         alive = {n: p.poll() is None for n, p in procs.items()}
     finally:
         for p in procs.values():
@@ -150,8 +235,19 @@ def run_benchmark(args):
     window = min(60.0, duration / 3)
     start_ms = [ms for t, _, ms in posts if t - posts[0][0] < window] if posts else []
     end_ms = [ms for t, _, ms in posts if t > posts[0][0] + end - window] if posts else []
+    stepped = sum(int(v.get('frames_stepped', 0)) for v in diags.values())
+    per_body = {b: {k: diags.get(b, {}).get(k) for k in (
+        'frames_received', 'frames_stepped', 'frames_folded', 'frames_dropped',
+        'observations_per_step', 'max_frames_per_step', 'particles', 'particle_reductions',
+        'level')} for b, _ in bodies}
+    for b in per_body:
+        per_body[b]['fewest_particles'] = lowest.get(repr(b), lowest.get(b))
     result = {
+        'cpu': cpu_model(),
         'duration_s': end, 'rate_hz': rate, 'bodies': n_bodies, 'particles': particles,
+        'frames_stepped': stepped, 'stepped_share': stepped / max(published, 1),
+        'frames_dropped': sum(int(v.get('frames_dropped', 0)) for v in diags.values()),
+        'recognizer_counts': per_body,
         'recognizer_processes': len(recognizers),
         'published': published, 'posteriors': len(posts),
         'posteriors_per_body': {b: sum(1 for _, body, _ in posts if body == b)
@@ -165,10 +261,14 @@ def run_benchmark(args):
         'load_average': os.getloadavg(),
     }
     if not getattr(args, 'json', False):
-        print(f'soak: {end:.0f} s, {n_bodies} bodies at {rate:.0f} Hz, {particles} particles, '
-              f'{len(recognizers)} recognizer process(es); '
-              f'{len(posts)} posteriors for {published} frames '
-              f'({100 * result["received_share"]:.0f} % stepped)')
+        print(f'soak on {result["cpu"]}: {end:.0f} s, {n_bodies} bodies at {rate:.0f} Hz, '
+              f'{particles} particles, {len(recognizers)} recognizer process(es); '
+              f'{stepped} of {published} frames stepped '
+              f'({100 * result["stepped_share"]:.1f} %, {result["frames_dropped"]} dropped), '
+              f'{len(posts)} posteriors ({100 * result["received_share"]:.0f} % of the '
+              'frames had a step of their own, the others were folded)')
+        for b, c in per_body.items():
+            print(f'  body {b}: ' + ', '.join(f'{k} {v}' for k, v in c.items()))
         for name, g in growth.items():
             print(f'  RSS growth after warm-up, {name}: {g:+.2f} %')
         for label, key in (('first', 'step_ms_first_window'), ('last', 'step_ms_last_window')):

@@ -3,8 +3,9 @@ Run the benchmarks: forward solver, inverse fit, recognizer (figures and ratios)
 
 Each prints a table with a baseline measured in the same run; ``--json`` prints the figures
 as one JSON object instead (``all``: one object per benchmark; ``all`` leaves out the
-10-minute ``soak``, which runs the nodes on a live 2-body stream, and ``fit-batch``, which
-starts Dask clusters and a loop of ``ocr fit`` processes).
+10-minute ``soak``, which runs the nodes on a live 2-body stream, ``fit-batch``, which
+starts Dask clusters and a loop of ``ocr fit`` processes, and ``scaling``, the real-time
+table by particles, bodies and frame rate).
 """
 import importlib
 import json
@@ -12,7 +13,7 @@ import json
 from ocr_nodes.commands.recognize import _number, _TierNames
 
 BENCHMARKS = ('forward', 'ioc', 'recognizer')
-EXTRA = ('soak', 'fit-batch')
+EXTRA = ('soak', 'fit-batch', 'scaling')
 
 
 def add_arguments(parser):
@@ -46,6 +47,10 @@ def add_arguments(parser):
                         help='soak: number of bodies in the stream (default 2)')
     parser.add_argument('--per-body', action='store_true',
                         help='soak: one recognizer process per body (namespaced)')
+    parser.add_argument('--rates', type=float, nargs='+', default=None,
+                        help='scaling: frame rates, Hz (default 7 30 120)')
+    parser.add_argument('--bodies-list', type=int, nargs='+', default=None,
+                        help='scaling: numbers of bodies (default 1 2 4 8)')
 
 
 def run(args):

@@ -136,7 +136,8 @@ class RecognizerNode(Node):
             'body_timeout', 5.0, 'a body unseen this long (while the node runs) is dropped (s)',
             low=0.05, high=86400.0, apply=lambda v: setattr(self, 'body_timeout', float(v)))
         min_interval = params.declare(
-            'min_interval', 0.01, 'frames of a body closer than this are dropped as bursts (s)',
+            'min_interval', 0.003, 'frames of a body closer than this are dropped as bursts '
+            '(s; 120 Hz trackers send a frame every 8.3 ms)',
             low=0.0, high=60.0, apply=self._gate_setter('min_interval_s'))
         max_jump = params.declare(
             'max_clock_jump', gate.max_clock_jump_s,

@@ -29,7 +29,8 @@ RECOGNIZER_ARGS = ['-p', 'particles:=40', '-p', 'seed:=5', '-p', 'input_reliable
                    '-p', 'body_timeout:=1.0',
                    # frame by frame (a posterior per frame, comparable across runs): no
                    # folded steps, no particle cuts under load
-                   '-p', 'max_fold:=1', '-p', 'min_particles:=40']
+                   '-p', 'max_fold:=1', '-p', 'min_particles:=40',
+                   '-p', 'min_interval:=0.01']    # the 500 Hz bursts of _junk: 5 frames
 
 
 def _start(name, args, env):

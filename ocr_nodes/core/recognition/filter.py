@@ -713,14 +713,24 @@ class IMMAuxiliaryParticleFilter:
         eps = self.rng.standard_normal(paths.shape) * scale[None, :, None]
         return paths + np.cumsum(eps, axis=1) @ chol.T
 
+    def _residuals(self, ys, index, paths):
+        """Return y_j - g(x(t_j)) for the observations ``index``, shape (len(index) N, ny)."""
+        n, _, nx = paths.shape
+        predicted = self.model.observe(paths[:, index, :].reshape(-1, nx))
+        predicted = np.asarray(predicted, dtype=float).reshape(n, len(index), -1)
+        observed = np.stack([ys[j] for j in index])
+        return (observed[None, :, :] - predicted).transpose(1, 0, 2).reshape(
+            len(index) * n, -1)
+
     def _log_likelihoods(self, ys, used, paths, weights):
         """Sum over the used observations of lambda_j log p(y_j | g(x(t_j))), shape (N,)."""
-        total = np.zeros(paths.shape[0])
-        for j in used:
-            log_lik = _finite_or_minus_inf(self.noise.logpdf(
-                ys[j][None, :] - self.model.observe(paths[:, j, :])))
-            total += log_lik if weights[j] == 1.0 else weights[j] * log_lik
-        return total
+        n = paths.shape[0]
+        log_lik = _finite_or_minus_inf(self.noise.logpdf(
+            self._residuals(ys, used, paths))).reshape(len(used), n)
+        lam = np.asarray([weights[j] for j in used])
+        if np.all(lam == 1.0):
+            return log_lik[0] if len(used) == 1 else log_lik.sum(axis=0)
+        return lam @ log_lik
 
     def _step(self, offsets, observations, weights):
         self.steps += 1
@@ -740,8 +750,10 @@ class IMMAuxiliaryParticleFilter:
         m_hat = sample_modes(self.modes, self._switching(), self.rng)
         paths, memory, info = self._predict(offsets, m_hat)
         used, rejected = [], []
-        for j in present:
-            d2 = self.noise.mahalanobis2(ys[j][None, :] - self.model.observe(paths[:, j, :]))
+        d2_all = (self.noise.mahalanobis2(self._residuals(ys, present, paths)).reshape(
+            len(present), -1) if present else None)
+        for row, j in enumerate(present):
+            d2 = d2_all[row]
             finite = np.isfinite(d2)
             if not np.any(finite):
                 # every prediction failed or is infinitely far: the weights vanish
