@@ -122,6 +122,7 @@ def run_benchmark(args):
     from rclpy.serialization import deserialize_message
 
     from ocr_nodes.core.files import bags
+    from ocr_nodes.ros.conversions import seconds_to_stamp
 
     duration = float(getattr(args, 'duration', None) or (60.0 if args.quick else 600.0))
     particles = (args.particles or [50])[0]
@@ -162,6 +163,8 @@ def run_benchmark(args):
 
     def on_diagnostics(msg):
         for st in msg.status:
+            if st.name == 'recognizer: frames':
+                gates[st.hardware_id] = {v.key: v.value for v in st.values}
             if st.name.startswith('recognizer: body '):
                 values = {v.key: v.value for v in st.values}
                 values['level'] = int.from_bytes(st.level, 'little') if isinstance(
@@ -170,7 +173,7 @@ def run_benchmark(args):
                 low = min(int(values['particles']), lowest.get(values['body_id'], 10 ** 9))
                 lowest[values['body_id']] = low
 
-    lowest = {}
+    lowest, gates = {}, {}
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 100)
     pub = node.create_publisher(Skeleton3D, 'skeleton', qos_profile_sensor_data)
     samples, published = [], 0
@@ -180,7 +183,11 @@ def run_benchmark(args):
                or node.count_publishers('mode_posterior') < len(recognizers)) \
                 and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
+        settle = time.monotonic() + 2.0      # discovery completes on both sides
+        while time.monotonic() < settle:
+            rclpy.spin_once(node, timeout_sec=0.05)
         t0 = time.monotonic()
+        stamp0 = node.get_clock().now().nanoseconds * 1e-9
         next_sample, k = t0, 0
         while time.monotonic() - t0 < duration:
             now = time.monotonic()
@@ -193,7 +200,9 @@ def run_benchmark(args):
                     print(f'  t={now - t0:6.0f} s  RSS ' + '  '.join(
                         f'{n} {v:7.1f} MiB' for n, v in rs.items())
                         + f'  posteriors {len(posts)}', file=sys.stderr)
-            stamp = node.get_clock().now().to_msg()
+            # stamped at its due time, as a tracker stamps at capture: a late send (the
+            # driver shares the cores) must not look like a burst of frames
+            stamp = seconds_to_stamp(stamp0 + k / rate)
             for body, shift in bodies:
                 msg = frames[(k + shift) % len(frames)]
                 msg.header.stamp = stamp
@@ -248,6 +257,9 @@ def run_benchmark(args):
         'frames_stepped': stepped, 'stepped_share': stepped / max(published, 1),
         'frames_dropped': sum(int(v.get('frames_dropped', 0)) for v in diags.values()),
         'recognizer_counts': per_body,
+        'gate_counts': {h: {k: v for k, v in g.items() if k in (
+            'frames', 'accepted', 'rejected', 'burst', 'stale_stamp', 'clock_jump')}
+            for h, g in gates.items()},
         'recognizer_processes': len(recognizers),
         'published': published, 'posteriors': len(posts),
         'posteriors_per_body': {b: sum(1 for _, body, _ in posts if body == b)
@@ -269,6 +281,8 @@ def run_benchmark(args):
               'frames had a step of their own, the others were folded)')
         for b, c in per_body.items():
             print(f'  body {b}: ' + ', '.join(f'{k} {v}' for k, v in c.items()))
+        for h, g in result['gate_counts'].items():
+            print(f'  {h} frames at its gate: ' + ', '.join(f'{k} {v}' for k, v in g.items()))
         for name, g in growth.items():
             print(f'  RSS growth after warm-up, {name}: {g:+.2f} %')
         for label, key in (('first', 'step_ms_first_window'), ('last', 'step_ms_last_window')):

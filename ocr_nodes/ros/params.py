@@ -292,18 +292,25 @@ class NodeParameters:
                 self.node.get_logger().info(f'parameter {p.name} = {p.value!r} applied')
 
 
-def input_qos(params):
+#: the recognizer's default input depth: 0.4 s of a 120 Hz body, 0.2 s of 8 bodies at 30 Hz
+#: (its steps fold what waited; the sensor-data depth of 5 lost frames to DDS at 120 Hz)
+RECOGNIZER_INPUT_QUEUE_DEPTH = 50
+
+
+def input_qos(params, depth=qos_profile_sensor_data.depth):
     """
     Declare the input QoS parameters and return the QoS of the tracker input.
 
-    Sensor-data QoS (best effort, depth 5) for live streams; ``input_reliable`` with a large
-    ``input_queue_depth`` replays bags without loss. Both are read-only: the subscription's
-    QoS is fixed when it is created.
+    Sensor-data QoS (best effort, depth 5 unless ``depth`` says otherwise) for live streams;
+    ``input_reliable`` with a large ``input_queue_depth`` replays bags without loss. Both
+    are read-only: the subscription's QoS is fixed when it is created.
 
     Parameters
     ----------
     params : NodeParameters
         The node's parameters; ``input_queue_depth`` and ``input_reliable`` are declared.
+    depth : int
+        Default of ``input_queue_depth``.
 
     Returns
     -------
@@ -312,7 +319,7 @@ def input_qos(params):
         a keep-last profile of that depth, reliable or best effort.
 
     """
-    depth = params.declare('input_queue_depth', qos_profile_sensor_data.depth,
+    depth = params.declare('input_queue_depth', int(depth),
                            'skeleton subscription depth (large + input_reliable for replay)',
                            low=1, high=100000, read_only=True)
     reliable = params.declare('input_reliable', False,

@@ -25,8 +25,9 @@ body restarts (:class:`ocr_nodes.core.tracking.skeleton.FrameGate`). Publishes
   particles in use (WARN while the governor has reduced them) and failed steps or dropped
   frames (ERROR); the frame counts of all bodies (WARN when ``max_bodies`` refused one).
 
-Real time (:mod:`ocr_nodes.core.recognition.realtime`): frames are taken off DDS by their
-own callback group and queued per body; each step takes every frame of its body that
+Real time (:mod:`ocr_nodes.core.recognition.realtime`): the executor's thread only takes
+frames off DDS and queues them; a stepping thread admits them per body, and each step
+takes every frame of its body that
 waited (up to ``max_fold``) and folds them into one filter step
 (:meth:`Recognizer.step_frames`: one prediction over the interval, every observation in the
 likelihood), so a slow step lowers the step rate, never the evidence; one posterior is
@@ -40,6 +41,7 @@ reported as ERROR.
 """
 from collections import deque
 from dataclasses import replace
+import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -56,10 +58,9 @@ from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest, body_seed
 from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
 from ocr_nodes.ros import conversions
 from ocr_nodes.ros.bodies import BodyTopics, frames_verdict, worst
-from ocr_nodes.ros.params import input_qos, NodeParameters, printable_id, zero_or_at_least
+from ocr_nodes.ros.params import (input_qos, NodeParameters, printable_id,
+                                  RECOGNIZER_INPUT_QUEUE_DEPTH, zero_or_at_least)
 from ocr_nodes.ros.runner import spin
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
@@ -162,7 +163,7 @@ class RecognizerNode(Node):
         self.period = float(params.declare('diagnostics_period', 1.0,
                                            'period of /diagnostics (s)', low=0.01,
                                            high=3600.0, read_only=True))
-        qos = input_qos(params)
+        qos = input_qos(params, RECOGNIZER_INPUT_QUEUE_DEPTH)
         self.queue_depth = int(qos.depth)
         self.library = load_library(path or default_library_path())
         params.start()
@@ -173,6 +174,9 @@ class RecognizerNode(Node):
         t0 = time.perf_counter()
         prototype = Recognizer(self.library, self.config, np.random.default_rng(self.seed))
         self.arm, self.ocps = prototype.arm, prototype.ocps
+        # the first body gets this one (building a filter takes its nominal plans: with one
+        # recognizer per body, none is built while the body's first frames wait)
+        self.spare = prototype
         self.get_logger().info(
             f'{self.library.n_modes} primitives {list(self.library.mode_names)}, '
             f'{self.particles} particles; solvers built in '
@@ -186,12 +190,17 @@ class RecognizerNode(Node):
         self.stats = {}
         self.pending = {}        # body id -> deque of admitted frames not yet stepped
         self.governors = {}      # body id -> ParticleGovernor
-        self.inbox = deque()     # messages received, not yet admitted (input thread -> work)
-        # the input has its own callback group: with the multi-threaded executor of main()
-        # frames are taken off DDS while a step runs, and the next step folds them in
-        self.create_subscription(Skeleton3D, 'skeleton', self.receive, qos,
-                                 callback_group=MutuallyExclusiveCallbackGroup())
-        self.wake = self.create_guard_condition(self.work)
+        self.inbox = deque()     # messages received, not yet admitted (executor -> stepper)
+        # the executor's thread only takes frames off DDS (and runs the timer and the
+        # parameter callbacks); a stepping thread admits and steps them, so frames are taken
+        # while a step runs and the next step folds them in. ``lock`` guards the bodies.
+        self.lock = threading.RLock()
+        self.wakeup = threading.Event()
+        self.stopping = False
+        self.create_subscription(Skeleton3D, 'skeleton', self.receive, qos)
+        self.stepper = threading.Thread(target=self._stepping, name='recognizer_steps',
+                                        daemon=True)
+        self.stepper.start()
         self.post_pub = self.create_publisher(ModePosterior, 'mode_posterior', 100)
         self.marker_pub = self.create_publisher(MarkerArray, 'recognizer/markers', 10)
         self.topics = BodyTopics(self, [('state', JointState, 'estimated_joint_states', 10)])
@@ -207,24 +216,34 @@ class RecognizerNode(Node):
 
     def _filter_setter(self, name):
         def apply(value):
-            if name == 'particles':
-                self.particles = int(value)
-            field = FILTER_PARAMETERS[name]
-            value = (value or None) if name == 'mean_dwell_steps' else value
-            self.config = replace(self.config, **{field: value})
-            for body_id in self.bodies:          # the filters restart with the new settings
-                self.bodies[body_id] = self._new_recognizer(body_id)
-                self.governors[body_id] = self._new_governor()
-                self.stats[body_id]['restart'] = True
+            with self.lock:
+                self._apply_filter(name, value)
         return apply
+
+    def _apply_filter(self, name, value):
+        if name == 'particles':
+            self.particles = int(value)
+        field = FILTER_PARAMETERS[name]
+        value = (value or None) if name == 'mean_dwell_steps' else value
+        self.config = replace(self.config, **{field: value})
+        for body_id in self.bodies:          # the filters restart with the new settings
+            self.bodies[body_id] = self._new_recognizer(body_id)
+            self.governors[body_id] = self._new_governor()
+            self.stats[body_id]['restart'] = True
 
     def _gate_setter(self, field):
         def apply(value):
-            self.gate.config = replace(self.gate.config, **{field: value})
+            with self.lock:
+                self.gate.config = replace(self.gate.config, **{field: value})
         return apply
 
     def _new_recognizer(self, body_id):
         rng = np.random.default_rng(body_seed(self.seed, body_id))
+        spare, self.spare = self.spare, None
+        if spare is not None and spare.config == self.config:
+            spare.rng = spare.filter.rng = rng
+            spare.reset()
+            return spare
         return Recognizer(self.library, self.config, rng, arm=self.arm, ocps=self.ocps)
 
     def recognizer_for(self, body_id):
@@ -245,6 +264,10 @@ class RecognizerNode(Node):
 
     def _set_budget(self, **changes):
         """Apply a new max_fold / min_particles to every body's governor (run time)."""
+        with self.lock:
+            self._apply_budget(changes)
+
+    def _apply_budget(self, changes):
         if 'max_fold' in changes:
             self.max_fold = changes['max_fold']
         if 'min_particles' in changes:
@@ -258,14 +281,37 @@ class RecognizerNode(Node):
                                 max_fold=int(self.max_fold))
 
     def receive(self, msg):
-        """Subscription callback: queue the message and wake the stepping callback."""
+        """Subscription callback: queue the message and wake the stepping thread."""
+        if self.body_filter and msg.body_id != self.body_filter:
+            return      # another process's body (one recognizer per body)
         self.inbox.append(msg)
-        self.wake.trigger()
+        self.wakeup.set()
+
+    def _stepping(self):
+        """Body of the stepping thread: a round of steps whenever frames wait."""
+        while not self.stopping:
+            if not self.wakeup.wait(timeout=0.1):
+                continue
+            self.wakeup.clear()
+            try:
+                self.work()
+            except Exception as exc:  # the thread must survive what the node would
+                self.get_logger().error(f'stepping failed ({exc!r})',
+                                        throttle_duration_sec=5.0)
+
+    def destroy_node(self):
+        """Stop the stepping thread, then destroy the node."""
+        self.stopping = True
+        self.wakeup.set()
+        if self.stepper.is_alive() and threading.current_thread() is not self.stepper:
+            self.stepper.join(timeout=30.0)
+        return super().destroy_node()
 
     def on_skeleton(self, msg):
         """Handle one Skeleton3D message now: admit it and step what is pending."""
-        self.admit(msg)
-        self.work()
+        with self.lock:
+            self.admit(msg)
+            self.work()
 
     def work(self):
         """
@@ -273,22 +319,24 @@ class RecognizerNode(Node):
 
         A body's frames that arrived while the previous step ran are folded into this step
         (up to ``max_fold``, :meth:`Recognizer.step_frames`); if frames are still waiting
-        afterwards, the callback wakes itself again (timers and parameter changes run in
-        between).
+        afterwards, another round follows (the lock is released in between, so the timer
+        and parameter changes run between rounds).
         """
-        while self.inbox:
-            self.admit(self.inbox.popleft())
-        round_start = time.perf_counter()
-        stepped = []
-        for body_id in list(self.pending):
-            if self.pending.get(body_id):
-                stepped.append(body_id)
-                self.step_body(body_id)
-        round_s = time.perf_counter() - round_start
-        for body_id in stepped:
-            self.govern(body_id, round_s)
-        if self.inbox or any(self.pending.values()):
-            self.wake.trigger()
+        with self.lock:
+            while self.inbox:
+                self.admit(self.inbox.popleft())
+            round_start = time.perf_counter()
+            stepped = []
+            for body_id in list(self.pending):
+                if self.pending.get(body_id):
+                    stepped.append(body_id)
+                    self.step_body(body_id)
+            round_s = time.perf_counter() - round_start
+            for body_id in stepped:
+                self.govern(body_id, round_s)
+            more = bool(self.inbox) or any(self.pending.values())
+        if more:
+            self.wakeup.set()
 
     def admit(self, msg):
         """Validate one message, reduce it to y_k and queue it for its body's next step."""
@@ -452,6 +500,10 @@ class RecognizerNode(Node):
         meanwhile may still wait in the queue, so the stall is not held against the bodies
         (a stall longer than the timeout must not drop and re-initialise every body).
         """
+        with self.lock:
+            self._housekeeping()
+
+    def _housekeeping(self):
         now = time.monotonic()
         stalled = now - self.last_housekeeping - self.period
         self.last_housekeeping = now
@@ -527,9 +579,7 @@ class RecognizerNode(Node):
 def main(args=None):
     """Entry point of ``ros2 run ocr_nodes recognizer``."""
     limit_process()   # one core per recognizer: no BLAS threads on the second
-    # two threads: one takes frames off DDS while the other steps (and folds what waited)
-    spin(RecognizerNode, args=args,
-         executor_factory=lambda: MultiThreadedExecutor(num_threads=2))
+    spin(RecognizerNode, args=args)
 
 
 if __name__ == '__main__':

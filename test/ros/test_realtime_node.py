@@ -1,10 +1,10 @@
 """
 Issue 18 against the recognizer node: frames that wait are folded in, overload is stated.
 
-The node is built in this process; frames reach it through its subscription callback
-(``receive``, the path DDS takes) and it steps through its stepping callback (``work``, the
-one the guard condition runs), so the test decides how many frames arrive between two
-steps; what it publishes is received by a listener node over DDS on loopback. A short soak
+The node is built in this process; frames are admitted to its per-body queues (``admit``,
+what its stepping thread does with each frame the subscription took off DDS) and it steps
+through ``work`` (one round of its stepping thread), so the test decides how many frames
+arrive between two steps; what it publishes is received by a listener node over DDS on loopback. A short soak
 runs the nodes as processes (one recognizer per body) on a live 120 Hz stream.
 """
 import time
@@ -82,7 +82,7 @@ def test_frames_that_wait_are_folded_into_the_next_step(rclpy_context):
         node.on_skeleton(frames[0])                  # initialises the filter
         for k in range(1, 41, 4):                    # 4 frames arrive during each step
             for m in frames[k:k + 4]:
-                node.receive(m)
+                node.admit(m)
             node.work()
         listener.spin(3.0, until=lambda: len(listener.posts) >= 11)
         st = node.stats['0']
@@ -115,7 +115,7 @@ def test_overload_cuts_particles_says_so_and_loses_no_frame(rclpy_context):
         k = 1
         for arrive in [6] * 10:                      # more frames per step than max_fold
             for m in frames[k:k + arrive]:
-                node.receive(m)
+                node.admit(m)
             k += arrive
             node.work()
         gov = node.governors['0']
@@ -130,7 +130,7 @@ def test_overload_cuts_particles_says_so_and_loses_no_frame(rclpy_context):
         assert int(values['particle_reductions']) >= 1 and values['frames_dropped'] == '0'
         for arrive in [2] * 30:                      # the stream slows down: the backlog drains
             for m in frames[k:k + arrive]:
-                node.receive(m)
+                node.admit(m)
             k += arrive
             node.work()
         while any(node.pending.values()):
@@ -156,5 +156,7 @@ def test_soak_of_two_bodies_at_120_hz_uses_every_frame():
                                   rate=120.0, seed=0, bodies=2, per_body=True, json=True))
     assert all(out['nodes_alive_at_end'].values())
     assert out['frames_dropped'] == 0
+    gate = out['gate_counts']
+    assert sum(int(g['frames']) for g in gate.values()) == out['published'], gate
     assert out['frames_stepped'] == out['published'], out['recognizer_counts']
     assert out['posteriors'] <= out['published']
