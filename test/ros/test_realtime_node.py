@@ -4,8 +4,9 @@ Issue 18 against the recognizer node: frames that wait are folded in, overload i
 The node is built in this process; frames are admitted to its per-body queues (``admit``,
 what its stepping thread does with each frame the subscription took off DDS) and it steps
 through ``work`` (one round of its stepping thread), so the test decides how many frames
-arrive between two steps; what it publishes is received by a listener node over DDS on loopback. A short soak
-runs the nodes as processes (one recognizer per body) on a live 120 Hz stream.
+arrive between two steps; what it publishes is received by a listener node over DDS on
+loopback. A short soak runs the nodes as processes (one recognizer per body) on a live
+120 Hz stream.
 """
 import time
 
