@@ -23,7 +23,7 @@
     max_clock_jump: 5.0        # s; a frame further from its body's clock is rejected;
                                #    3 frames in a row that follow each other restart the body
     joint_naming: model        # model (r_shoulder_z, ...) or ros4hri (r_y_shoulder_<id>, ...)
-    input_queue_depth: 50      # skeleton subscription depth (0.4 s of a 120 Hz body)
+    input_queue_depth: 100     # skeleton subscription depth (0.8 s of a 120 Hz body)
     input_reliable: false      # true (with a large depth) to replay bags without loss
     diagnostics_period: 1.0    # s between /diagnostics messages
     max_fold: 8                # frames of a body folded into one filter step when they arrive

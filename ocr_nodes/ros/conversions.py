@@ -18,6 +18,40 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 
+def serialized_body_id(raw):
+    """
+    Read ``body_id`` from a serialized ocr_msgs/Skeleton3D without deserializing it.
+
+    A recognizer that runs one body skips the other bodies' frames so (deserializing one
+    costs ~0.1-0.4 ms; at 4 bodies x 120 Hz that is most of a process's input work). The
+    layout is CDR (XCDR1): a 4-byte encapsulation header, ``header.stamp`` (2 x 4 bytes),
+    ``header.frame_id`` (uint32 length with the NUL, bytes), padding to 4, then ``body_id``
+    alike; alignment counts from the end of the encapsulation header.
+
+    Parameters
+    ----------
+    raw : bytes
+        The serialized message.
+
+    Returns
+    -------
+    str or None
+        The id, or None when the bytes do not parse (then deserialize the message).
+
+    """
+    try:
+        order = 'little' if raw[1] & 1 else 'big'
+        n = int.from_bytes(raw[12:16], order)
+        at = 12 + n
+        at += -at % 4
+        m = int.from_bytes(raw[4 + at:8 + at], order)
+        if m < 1 or 8 + at + m > len(raw):
+            return None
+        return raw[8 + at:8 + at + m - 1].decode('utf-8', 'surrogatepass')
+    except (IndexError, UnicodeDecodeError):
+        return None
+
+
 def stamp_to_seconds(stamp):
     """Return a builtin_interfaces/Time as float seconds."""
     return stamp.sec + 1e-9 * stamp.nanosec

@@ -292,9 +292,10 @@ class NodeParameters:
                 self.node.get_logger().info(f'parameter {p.name} = {p.value!r} applied')
 
 
-#: the recognizer's default input depth: 0.4 s of a 120 Hz body, 0.2 s of 8 bodies at 30 Hz
-#: (its steps fold what waited; the sensor-data depth of 5 lost frames to DDS at 120 Hz)
-RECOGNIZER_INPUT_QUEUE_DEPTH = 50
+#: the recognizer's default input depth: 0.8 s of a 120 Hz body or of 4 bodies at 30 Hz
+#: (its steps fold what waited; the sensor-data depth of 5 lost frames to DDS at 120 Hz,
+#: and a process of a loaded host can stand still for a few tenths of a second)
+RECOGNIZER_INPUT_QUEUE_DEPTH = 100
 
 
 def input_qos(params, depth=qos_profile_sensor_data.depth):

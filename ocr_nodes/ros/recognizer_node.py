@@ -62,6 +62,7 @@ from ocr_nodes.ros.params import (input_qos, NodeParameters, printable_id,
                                   RECOGNIZER_INPUT_QUEUE_DEPTH, zero_or_at_least)
 from ocr_nodes.ros.runner import spin
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
@@ -197,7 +198,9 @@ class RecognizerNode(Node):
         self.lock = threading.RLock()
         self.wakeup = threading.Event()
         self.stopping = False
-        self.create_subscription(Skeleton3D, 'skeleton', self.receive, qos)
+        # raw: the executor's thread neither deserializes a frame nor, with body_id set,
+        # looks at more than the id of another body's frame
+        self.create_subscription(Skeleton3D, 'skeleton', self.receive, qos, raw=True)
         self.stepper = threading.Thread(target=self._stepping, name='recognizer_steps',
                                         daemon=True)
         self.stepper.start()
@@ -280,11 +283,13 @@ class RecognizerNode(Node):
         return ParticleGovernor(full=int(self.particles), minimum=int(self.min_particles),
                                 max_fold=int(self.max_fold))
 
-    def receive(self, msg):
-        """Subscription callback: queue the message and wake the stepping thread."""
-        if self.body_filter and msg.body_id != self.body_filter:
-            return      # another process's body (one recognizer per body)
-        self.inbox.append(msg)
+    def receive(self, raw):
+        """Subscription callback: queue the serialized frame and wake the stepping thread."""
+        if self.body_filter:
+            body_id = conversions.serialized_body_id(raw)
+            if body_id is not None and body_id != self.body_filter:
+                return      # another process's body (one recognizer per body)
+        self.inbox.append(raw)
         self.wakeup.set()
 
     def _stepping(self):
@@ -324,7 +329,7 @@ class RecognizerNode(Node):
         """
         with self.lock:
             while self.inbox:
-                self.admit(self.inbox.popleft())
+                self.admit(deserialize_message(self.inbox.popleft(), Skeleton3D))
             round_start = time.perf_counter()
             stepped = []
             for body_id in list(self.pending):
