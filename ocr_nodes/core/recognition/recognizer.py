@@ -116,12 +116,13 @@ class RecognizerConfig:
     path_horizon_s : float
         Look-ahead of the predicted hand path (s; clipped to the plan's tf).
     evidence_rate_hz : float or None
-        Rate above which the hand residuals are not independent (tracker smoothing, the
-        person's plans differing from the primitives' for longer than a frame): a frame
-        ``dt`` after the previous one enters the likelihood with the exponent
-        ``min(1, evidence_rate_hz * dt)``, so that a second of 120 Hz frames carries the
-        evidence of a second at this rate, not four times it (unchanged at and below this
-        rate). None = every frame at full weight (eq. (4.7) as it is).
+        Optional tempering for trackers whose residuals are correlated from frame to frame
+        (heavy smoothing): a frame ``dt`` after the previous one enters the likelihood with
+        the exponent ``min(1, evidence_rate_hz * dt)``, so that a second of fast frames
+        carries the evidence of a second at this rate. None (default) = every frame at full
+        weight, eq. (4.7) as it is: on simulated 120 Hz streams with white noise, tempering
+        at 30 Hz lowered the accuracy (6 motions, 500 particles, scored at the 30 Hz
+        instants: 95.4 % tempered, 95.9 % not, 95.6 % at 30 Hz).
     max_fold_frames : int
         Real time: the most frames of a body folded into one filter step
         (:meth:`Recognizer.step_frames`) when frames arrive while the previous step runs;
@@ -158,7 +159,7 @@ class RecognizerConfig:
     newton_iterations: int = 20
     path_points: int = 20
     path_horizon_s: float = 1.5
-    evidence_rate_hz: float = 30.0
+    evidence_rate_hz: float = None
     max_fold_frames: int = 8
     min_particles: int = 200
 
