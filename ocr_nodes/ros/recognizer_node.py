@@ -70,8 +70,9 @@ from visualization_msgs.msg import MarkerArray
 #: RViz markers live this many frame intervals of their body
 MARKER_LIFETIME_FRAMES = 3
 #: a body's queue holds at least this many folds of frames before the oldest are dropped
-#: (counted and reported as ERROR on /diagnostics; the particle governor acts long before)
-BACKLOG_FOLDS = 10
+#: (counted and reported as ERROR on /diagnostics; the particle governor acts long before:
+#: 400 frames are 3.3 s at 120 Hz, time for it to cut 1000 particles to 200 on a busy host)
+BACKLOG_FOLDS = 50
 #: filter settings that apply at run time (every body's filter restarts with them):
 #: parameter -> RecognizerConfig field
 FILTER_PARAMETERS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',

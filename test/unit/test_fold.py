@@ -191,6 +191,7 @@ def test_governor_reduces_while_the_backlog_grows_and_restores_with_hysteresis()
     assert gov.update(backlog=20, step_s=0.01, frame_interval_s=interval) == 200
     slow = 0.5 * gov.budget_s(interval) * 0.7 * 1.01     # just over the headroom at 285
     assert [gov.update(0, slow, interval) for _ in range(5)] == [200] * 5
+    assert [gov.update(3, 0.001, interval) for _ in range(5)] == [200] * 5   # frames wait
     fast = 0.01
     assert [gov.update(0, fast, interval) for _ in range(3)] == [200, 200, 286]
     assert gov.restorations == 1

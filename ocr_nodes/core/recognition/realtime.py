@@ -9,8 +9,9 @@ may then take up to ``budget_s`` = the time ``max_fold_frames`` frames span. Whe
 does not keep up (the backlog exceeds ``max_fold_frames`` and does not fall), the
 :class:`ParticleGovernor` reduces the particles N_s by a factor (the filter resamples its
 posterior, :meth:`IMMAuxiliaryParticleFilter.resize`), down to ``min_particles``; it gives
-them back, one factor at a time, after ``calm_steps`` steps in a row whose cost at the
-larger N_s (step time scaled by N_s) would have stayed under ``headroom`` x budget. The
+them back, one factor at a time, after ``calm_steps`` steps in a row that left at most one
+frame waiting and whose cost at the larger N_s (step time scaled by N_s) would have stayed
+under ``headroom`` x budget. The
 gap between the two thresholds (a backlog that grows vs. half the budget) is the
 hysteresis: the count does not flap between two values.
 """
@@ -106,8 +107,7 @@ class ParticleGovernor:
             return self.particles
         larger = min(self.full, max(self.particles + 1, int(round(self.particles / self.factor))))
         cost = float(step_s) * larger / self.particles
-        if backlog <= self.max_fold and cost <= self.headroom * self.budget_s(
-                frame_interval_s):
+        if backlog <= 1 and cost <= self.headroom * self.budget_s(frame_interval_s):
             self._calm += 1
         else:
             self._calm = 0
