@@ -385,8 +385,12 @@ class RecognizerNode(Node):
         """Take the body's waiting frames (up to max_fold, up to a restart) and step them."""
         queue = self.pending[body_id]
         rec, st = self.bodies[body_id], self.stats[body_id]
+        gov = self.governors.get(body_id)
+        # at the fewest particles a step folds every frame that waits: the last lever
+        fold = (len(queue) if gov is not None and gov.degraded
+                and gov.particles <= gov.minimum else int(self.max_fold))
         batch = [queue.popleft()]
-        while queue and len(batch) < int(self.max_fold) and not queue[0][4]:
+        while queue and len(batch) < fold and not queue[0][4]:
             batch.append(queue.popleft())
         if batch[0][4]:
             rec.reset()

@@ -8,7 +8,8 @@ in the likelihood of eqs. (4.15), (4.16)): the step rate falls, no evidence is l
 may then take up to ``budget_s`` = the time ``max_fold_frames`` frames span. When even that
 does not keep up (the backlog exceeds ``max_fold_frames`` and does not fall), the
 :class:`ParticleGovernor` reduces the particles N_s by a factor (the filter resamples its
-posterior, :meth:`IMMAuxiliaryParticleFilter.resize`), down to ``min_particles``; it gives
+posterior, :meth:`IMMAuxiliaryParticleFilter.resize`), down to ``min_particles`` (where
+the recognizer node folds every frame that waits into a step, whatever ``max_fold``); it gives
 them back, one factor at a time, after ``calm_steps`` steps in a row that left at most one
 frame waiting and whose cost at the larger N_s (step time scaled by N_s) would have stayed
 under ``headroom`` x budget. The
