@@ -11,7 +11,8 @@ step: a prediction-only posterior is never stamped before the last accepted fram
 far from the body's clock is rejected; when the body's stream jumps (a looped bag), the
 body restarts (:class:`ocr_nodes.core.tracking.skeleton.FrameGate`). Publishes
 
-* ``mode_posterior`` (ocr_msgs/ModePosterior, reliable): every observation of every body;
+* ``mode_posterior`` (ocr_msgs/ModePosterior, reliable): every step of every body (one per
+  frame while the node keeps up; a folded step is stamped with its last frame);
 * ``humans/bodies/<name>/estimated_joint_states`` (sensor_msgs/JointState): the state
   estimate of eq. (4.10), ``<name>`` the body id made topic-safe
   (:func:`ocr_nodes.ros.params.topic_safe`); the publisher is destroyed when the body leaves;
