@@ -66,8 +66,9 @@ class BodyTopics:
                 f'{printable_id(owner)} holds: not published', throttle_duration_sec=5.0)
             return None
         ns = f'humans/bodies/{name}'
-        # no QoS event handlers: they are waitables, and a body's publishers are destroyed
-        # at run time, which must not race a multi-threaded executor's wait set
+        # no QoS event handlers: they are waitables, and a body's publishers are created
+        # (by the recognizer's stepping thread) and destroyed at run time while the executor
+        # may be building its wait set from the node's waitables
         pubs = {key: self.node.create_publisher(
             msg_type, f'{ns}/{suffix}', qos,
             event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
