@@ -247,7 +247,7 @@ def test_gap_of_seconds_and_killed_node_recover(ros_env, rclpy_context):
                 for p in resumed]
         acc = np.mean(hits[10:])
         assert acc >= 0.8, acc
-        assert list(resumed[0].modes) == names
+        assert list(resumed[0].modes) == names + ['rest']     # the library's, then rest
     finally:
         codes = s.close()
     assert codes == (0, 0), codes
