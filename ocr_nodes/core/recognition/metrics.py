@@ -7,6 +7,8 @@ the segmentation boundaries". These functions compute that accuracy, the confusi
 how many errors lie within a few frames of a true switch, and the switch-detection latency
 (frames from a true switch until the MAP mode first equals the new mode).
 """
+import math
+
 import numpy as np
 
 
@@ -186,4 +188,202 @@ def score(predicted, truth, n_modes, times=None, window_frames=2):
         dt = float(np.median(np.diff(np.asarray(times, dtype=float))))
         out['latency_s_median'] = float(np.median(detected)) * dt
         out['latency_s_max'] = float(np.max(detected)) * dt
+    return out
+
+
+# ---------------------------------------------------------------- evaluation on held-out data
+# Truth convention of the evaluation streams (:mod:`ocr_nodes.core.sim.minjerk`,
+# :mod:`ocr_nodes.core.recognition.evaluation`): library mode index 0 .. K-1 from a reach's
+# outward onset to the end of its hold, a negative label on rest and return frames. A
+# recognizer may publish one more mode, 'rest' (index ``rest_index``), for those frames.
+
+def masked_accuracy(predicted, expected, mask):
+    """
+    Share of the frames in ``mask`` where ``predicted == expected``.
+
+    Parameters
+    ----------
+    predicted, expected : array_like of int, shape (T,)
+        Per-frame answers and the right answers.
+    mask : array_like of bool, shape (T,)
+        Frames that count.
+
+    Returns
+    -------
+    float
+        In [0, 1]; NaN when the mask selects no frame.
+
+    """
+    predicted = np.asarray(predicted, dtype=int)
+    expected = np.asarray(expected, dtype=int)
+    mask = np.asarray(mask, dtype=bool)
+    if not np.any(mask):
+        return float('nan')
+    return float(np.mean(predicted[mask] == expected[mask]))
+
+
+def onset_latencies(predicted, truth, times, run_frames=3):
+    """
+    Time from each labelled switch into a library mode to the first run of the right MAP.
+
+    Parameters
+    ----------
+    predicted, truth : array_like of int, shape (T,)
+        MAP mode and true label per frame (negative truth: rest / return).
+    times : array_like, shape (T,)
+        Frame times (s).
+    run_frames : int
+        The MAP must equal the new mode on this many consecutive frames, all before the
+        labelled segment ends.
+
+    Returns
+    -------
+    numpy.ndarray, shape (S,)
+        For every frame s >= 1 where the truth changes to a mode m >= 0: ``t[s + d] - t[s]``
+        for the smallest ``d >= 0`` with ``predicted[s + d : s + d + run_frames] == m``
+        inside the segment; NaN when there is none (undetected).
+
+    """
+    predicted = np.asarray(predicted, dtype=int)
+    truth = np.asarray(truth, dtype=int)
+    times = np.asarray(times, dtype=float)
+    changes = np.flatnonzero(truth[1:] != truth[:-1]) + 1
+    ends = np.r_[changes[1:], truth.size]
+    out = []
+    for s, end in zip(changes, ends):
+        mode = truth[s]
+        if mode < 0:
+            continue
+        hit = (predicted[s:end] == mode).astype(int)
+        found = math.nan
+        if hit.size >= run_frames:
+            runs = np.convolve(hit, np.ones(run_frames, dtype=int), mode='valid')
+            first = np.flatnonzero(runs == run_frames)
+            if first.size:
+                found = float(times[s + first[0]] - times[s])
+        out.append(found)
+    return np.asarray(out, dtype=float)
+
+
+def mean_log_probability(probabilities, truth, floor=1e-12):
+    """
+    Mean over the frames labelled with a library mode of log P(true mode).
+
+    Parameters
+    ----------
+    probabilities : array_like, shape (T, K') with K' >= K
+        Posterior per frame.
+    truth : array_like of int, shape (T,)
+        True mode (negative: not a library mode, skipped).
+    floor : float
+        Probabilities are clipped below at this (log 0 is -inf).
+
+    Returns
+    -------
+    float
+        NaN when no frame has a library mode.
+
+    """
+    probabilities = np.asarray(probabilities, dtype=float)
+    truth = np.asarray(truth, dtype=int)
+    sel = np.flatnonzero(truth >= 0)
+    if sel.size == 0:
+        return float('nan')
+    return float(np.mean(np.log(np.maximum(probabilities[sel, truth[sel]], floor))))
+
+
+def spread(values):
+    """
+    Return max - min of the finite values (NaN when there are none).
+
+    Parameters
+    ----------
+    values : array_like
+        E.g. one accuracy per seed.
+
+    Returns
+    -------
+    float
+
+    """
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(a.max() - a.min()) if a.size else float('nan')
+
+
+def _quantile(values, q):
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def evaluation_scores(predicted, truth, times, movement=None, settled=None,
+                      probabilities=None, rest_index=None, rejected=None, reinitialised=None,
+                      run_frames=3):
+    """
+    Scores of one run on one held-out stream.
+
+    Parameters
+    ----------
+    predicted : array_like of int, shape (T,)
+        MAP mode per frame (``rest_index`` = rest, when the recognizer has a rest mode).
+    truth : array_like of int, shape (T,)
+        Library mode, negative on rest and return frames.
+    times : array_like, shape (T,)
+        Frame times (s).
+    movement, settled : array_like of bool, shape (T,), optional
+        Outward-reach frames and hold frames.
+    probabilities : array_like, shape (T, K'), optional
+        Posterior (a probabilistic recognizer).
+    rest_index : int, optional
+        Index of the recognizer's rest mode; then rest and return frames are right when the
+        MAP is rest, and the accuracy over all frames is reported too.
+    rejected, reinitialised : array_like of bool, shape (T,), optional
+        The filter's per-frame flags; counted on rest and return frames.
+    run_frames : int
+        Run length of :func:`onset_latencies`.
+
+    Returns
+    -------
+    dict
+        ``frames``, ``mode_frames``, ``accuracy`` (library-mode frames), ``movement_accuracy``,
+        ``settled_accuracy``, ``rest_accuracy`` and ``all_accuracy`` (None without a rest
+        mode), ``latency_s`` (list, None = undetected), ``latency_s_median``,
+        ``latency_s_p90``, ``onsets``, ``undetected_onsets``, ``mean_log_p_true`` (None
+        without probabilities), ``rest_rejected`` and ``rest_reinitialised`` (None without
+        the flags).
+
+    """
+    predicted = np.asarray(predicted, dtype=int)
+    truth = np.asarray(truth, dtype=int)
+    mode = truth >= 0
+    rest = ~mode
+
+    def _finite(v):
+        return None if v is None or not np.isfinite(v) else float(v)
+
+    lat = onset_latencies(predicted, truth, times, run_frames=run_frames)
+    out = {
+        'frames': int(truth.size), 'mode_frames': int(mode.sum()),
+        'accuracy': _finite(masked_accuracy(predicted, truth, mode)),
+        'movement_accuracy': None if movement is None else _finite(
+            masked_accuracy(predicted, truth, mode & np.asarray(movement, dtype=bool))),
+        'settled_accuracy': None if settled is None else _finite(
+            masked_accuracy(predicted, truth, mode & np.asarray(settled, dtype=bool))),
+        'rest_accuracy': None, 'all_accuracy': None,
+        'latency_s': [None if not np.isfinite(v) else float(v) for v in lat],
+        'latency_s_median': _quantile(lat, 50), 'latency_s_p90': _quantile(lat, 90),
+        'onsets': int(lat.size), 'undetected_onsets': int(np.count_nonzero(~np.isfinite(lat))),
+        'mean_log_p_true': None if probabilities is None else _finite(
+            mean_log_probability(probabilities, truth)),
+        'rest_rejected': None if rejected is None else int(
+            np.count_nonzero(np.asarray(rejected, dtype=bool) & rest)),
+        'rest_reinitialised': None if reinitialised is None else int(
+            np.count_nonzero(np.asarray(reinitialised, dtype=bool) & rest)),
+    }
+    if rest_index is not None:
+        expected = np.where(mode, truth, int(rest_index))
+        out['rest_accuracy'] = _finite(masked_accuracy(predicted, expected, rest))
+        out['all_accuracy'] = _finite(masked_accuracy(predicted, expected,
+                                                      np.ones(truth.size, dtype=bool)))
     return out

@@ -155,6 +155,8 @@ class RecognitionRun:
         Number of particles.
     seed : int or None
         Seed of the filter's generator.
+    rejected : numpy.ndarray of bool, shape (T,) or None
+        Frames whose observation was present but gated out as an outlier.
 
     """
 
@@ -172,6 +174,7 @@ class RecognitionRun:
     subject: dict
     particles: int
     seed: int = None
+    rejected: np.ndarray = None
 
     def scores(self, window_frames=2):
         """
@@ -336,7 +339,8 @@ def recognize_track(track, library, config=None, rng=None, labels=None, seed=Non
         prediction_only=np.array([r.prediction_only for r in results]),
         reinitialised=np.array([r.reinitialised for r in results]),
         states=np.array([r.state_estimate for r in results]),
-        truth=truth, subject=subject, particles=recognizer.filter.n_particles, seed=seed)
+        truth=truth, subject=subject, particles=recognizer.filter.n_particles, seed=seed,
+        rejected=np.array([r.rejected for r in results], dtype=bool))
 
 
 def plot_run(run, path, title=None):
