@@ -7,6 +7,12 @@ accuracy of the MAP mode against the ground-truth ModeLabel topic (the thesis re
 on its data, sec. 4.3), how many errors lie within --window frames of a true switch, the
 confusion matrix, the switch-detection latency and the step time; writes the posterior plots
 (Figs. 4.3-4.4 style), a Markdown report and a JSON file into --out.
+
+With ``--generator`` and/or ``--real DIR`` it scores instead on streams the recognizer's own
+model did not make (:mod:`ocr_nodes.core.recognition.evaluation`): minimum-jerk reaches of
+subjects of several sizes through a noisy tracker, and real reaches concatenated four at a
+time, each at several rates, the recognizer over ``--seeds`` seeds beside the model-free
+nearest-target baseline (:mod:`ocr_nodes.core.recognition.baseline`).
 """
 import json
 import os
@@ -15,6 +21,20 @@ import sys
 import numpy as np
 
 DEFAULT_BAGS = ('bags/demo_reach_30hz', 'bags/demo_reach_7hz')
+#: rates of the oracle (--switch-information), the generator and the real streams
+SWITCH_RATES = (30.0, 7.0)
+GENERATOR_RATES = (7.0, 30.0, 120.0)
+REAL_RATES = (7.5, 30.0)
+#: held-out evaluation: minimum-jerk scenarios, filter seeds, seed of the scenarios
+EVAL_STREAMS = 4
+EVAL_SEEDS = 5
+GENERATOR_SEED = 15
+#: --quick: scenarios, their reaches, seeds, particles, real groups
+QUICK_STREAMS = 1
+QUICK_REACHES = 2
+QUICK_SEEDS = 2
+QUICK_PARTICLES = 30
+QUICK_GROUPS = 1
 
 
 def add_arguments(parser):
@@ -38,14 +58,33 @@ def add_arguments(parser):
         'demo person (ocr_nodes.core.sim.switch_oracle), at each rate')
     oracle.add_argument('--switch-information', action='store_true',
                         help='run the oracle on the demo person instead of scoring bags')
-    oracle.add_argument('--rates', type=float, nargs='+', default=[30.0, 7.0],
-                        help='frame rates (default 30 7)')
+    oracle.add_argument('--rates', type=float, nargs='+', default=None,
+                        help='frame rates (default %s; with --generator %s, with --real %s)'
+                        % tuple(' '.join('%g' % r for r in rates)
+                                for rates in (SWITCH_RATES, GENERATOR_RATES, REAL_RATES)))
     oracle.add_argument('--demo-seed', type=int, default=7,
                         help='seed of the simulated person (default 7, as make-demo-bags)')
     oracle.add_argument('--noise', type=float, default=0.015,
                         help='tracker noise per joint and axis, m (default 0.015)')
     oracle.add_argument('--draws', type=int, default=4000,
                         help='Monte Carlo draws of the noise per switch (default 4000)')
+    held = parser.add_argument_group(
+        'held-out streams', 'instead of scoring bags: streams the model did not make, the '
+        'recognizer beside the model-free nearest-target baseline (rates: --rates)')
+    held.add_argument('--generator', action='store_true',
+                      help='minimum-jerk reaches to the library targets (sim.minjerk)')
+    held.add_argument('--real', default=None, metavar='DIR',
+                      help='real reach clips with segments.json, concatenated 4 at a time')
+    held.add_argument('--streams', type=int, default=EVAL_STREAMS,
+                      help='minimum-jerk scenarios (default %(default)s)')
+    held.add_argument('--seeds', type=int, default=EVAL_SEEDS,
+                      help='recognizer seeds per stream, --seed onwards (default %(default)s)')
+    held.add_argument('--generator-seed', type=int, default=GENERATOR_SEED,
+                      help='seed of the scenarios (default %(default)s)')
+    held.add_argument('--quick', action='store_true',
+                      help='%d scenario of %d reaches, %d real stream, %d seeds, at most %d '
+                      'particles (tests)' % (QUICK_STREAMS, QUICK_REACHES, QUICK_GROUPS,
+                                             QUICK_SEEDS, QUICK_PARTICLES))
 
 
 def _score_result(result, window):
@@ -169,6 +208,10 @@ def run(args):
     from ocr_nodes.core.files import bags
     from ocr_nodes.core.recognition.primitives import load_library, PrimitiveLibraryError
     os.makedirs(args.out, exist_ok=True)
+    if getattr(args, 'generator', False) or getattr(args, 'real', None):
+        return held_out_report(args)
+    if args.rates is None:
+        args.rates = list(SWITCH_RATES)
     if getattr(args, 'switch_information', False):
         try:
             library = load_library(args.primitives)
@@ -252,3 +295,143 @@ def run(args):
             print('  %-*s %s' % (width, name, ' '.join('%5d' % v for v in row)))
     print('\nreport: %s' % os.path.join(args.out, 'recognition_report.md'))
     return 0
+
+
+def _held_out_streams(args, library):
+    from ocr_nodes.core.recognition.evaluation import generator_streams, real_streams
+    streams = []
+    if args.generator:
+        rates = args.rates or GENERATOR_RATES
+        streams += [('generator', s) for s in generator_streams(
+            library, rates, QUICK_STREAMS if args.quick else args.streams,
+            args.generator_seed, reaches=QUICK_REACHES if args.quick else None)]
+    if args.real:
+        rates = args.rates or REAL_RATES
+        streams += [('real', s) for s in real_streams(
+            args.real, library, rates=rates, groups=QUICK_GROUPS if args.quick else None)]
+    return streams
+
+
+def held_out_report(args):
+    """
+    Score the recognizer and the baseline on minimum-jerk and/or real streams.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``generator``, ``real``, ``rates``, ``streams``, ``seeds``, ``seed``,
+        ``generator_seed``, ``particles``, ``quick``, ``primitives``, ``out``, ``json``.
+
+    Returns
+    -------
+    int
+        Exit status.
+
+    """
+    from ocr_nodes.core.recognition.evaluation import evaluate_stream, pooled
+    from ocr_nodes.core.recognition.primitives import load_library, PrimitiveLibraryError
+    try:
+        library = load_library(args.primitives)
+    except PrimitiveLibraryError as exc:
+        print('ocr report-recognition: %s' % exc, file=sys.stderr)
+        return 2
+    seeds = QUICK_SEEDS if args.quick else args.seeds
+    particles = min(args.particles, QUICK_PARTICLES) if args.quick else args.particles
+    if (library.arm != '3d' or seeds < 1 or particles < 1 or args.streams < 1
+            or not all(r > 0.0 for r in (args.rates or ()))):
+        print('ocr report-recognition: --generator / --real need a 3d-arm library, '
+              '--seeds, --particles and --streams >= 1 and positive --rates', file=sys.stderr)
+        return 2
+    if args.real and not os.path.isdir(args.real):
+        print('ocr report-recognition: --real %s is not a folder' % args.real, file=sys.stderr)
+        return 2
+    try:
+        streams = _held_out_streams(args, library)
+    except (ValueError, OSError) as exc:
+        print('ocr report-recognition: %s' % exc, file=sys.stderr)
+        return 2
+
+    def progress(message):
+        if not args.json:
+            print('  ' + message, file=sys.stderr, flush=True)
+
+    rows = []
+    for source, stream in streams:
+        row = evaluate_stream(stream, particles, range(args.seed, args.seed + seeds),
+                              progress=progress)
+        row['source'] = source
+        rows.append(row)
+    report = {'particles': int(particles), 'seeds': list(range(args.seed, args.seed + seeds)),
+              'generator_seed': int(args.generator_seed), 'streams': rows,
+              'summary': {src: pooled([r for r in rows if r['source'] == src])
+                          for src in sorted({r['source'] for r in rows})}}
+    with open(os.path.join(args.out, 'held_out_report.json'), 'w', encoding='utf-8') as s:
+        json.dump(report, s, indent=1)
+    text = held_out_markdown(report)
+    with open(os.path.join(args.out, 'held_out_report.md'), 'w', encoding='utf-8') as s:
+        s.write(text)
+    if args.json:
+        json.dump(report, sys.stdout)
+        sys.stdout.write('\n')
+    else:
+        sys.stdout.write(text)
+        print('\nreport: %s' % os.path.join(args.out, 'held_out_report.md'))
+    return 0
+
+
+def _pct(value):
+    return '-' if value is None else '%.1f' % (100.0 * value)
+
+
+def _num(value, fmt='%.2f'):
+    return '-' if value is None else fmt % value
+
+
+_HEADER = ('| %s | Hz | who | acc %% | move %% | hold %% | rest %% | all %% | onset s med / p90 '
+           '| undetected / onsets | mean log P(true) | spread %% | rest rej / reinit |')
+
+
+def _score_row(first, rate, who, sc):
+    return '| %s | %g | %s | %s | %s | %s | %s | %s | %s / %s | %s / %d | %s | %s | %s |' % (
+        first, rate, who, _pct(sc['accuracy']), _pct(sc['movement_accuracy']),
+        _pct(sc['settled_accuracy']), _pct(sc['rest_accuracy']), _pct(sc['all_accuracy']),
+        _num(sc['latency_s_median']), _num(sc['latency_s_p90']),
+        _num(sc['undetected_onsets'], '%g'), sc['onsets'], _num(sc['mean_log_p_true']),
+        _pct(sc.get('accuracy_spread')),
+        '%s / %s' % (_num(sc.get('rest_rejected'), '%g'),
+                     _num(sc.get('rest_reinitialised'), '%g')))
+
+
+def held_out_markdown(report):
+    """
+    Markdown of a held-out report: pooled per source and rate, then per stream.
+
+    Parameters
+    ----------
+    report : dict
+        As written by :func:`held_out_report`.
+
+    Returns
+    -------
+    str
+
+    """
+    lines = ['# Recognition on held-out streams', '',
+             '%d particles, seeds %s; recognizer = mean over seeds (spread = max - min frame '
+             'accuracy), baseline = nearest target of the hand extrapolated 0-0.4 s.'
+             % (report['particles'], ' '.join(str(s) for s in report['seeds'])),
+             'acc = frames labelled with a library mode; move = outward reach, hold = '
+             'settled; rest / all only when the recognizer has a rest mode; onset = '
+             'labelled onset to the first 3-frame run of the right MAP.', '',
+             '## Summary (means over streams)', '', _HEADER % 'source',
+             '|---' * 13 + '|']
+    for source, by_rate in report['summary'].items():
+        for rate, entry in by_rate.items():
+            for who in ('recognizer', 'baseline'):
+                lines.append(_score_row('%s (%d)' % (source, entry['streams']), float(rate),
+                                        who, entry[who]))
+    lines += ['', '## Per stream', '', _HEADER % 'stream', '|---' * 13 + '|']
+    for r in report['streams']:
+        for who in ('recognizer', 'baseline'):
+            lines.append(_score_row(r['name'], r['rate_hz'], who, r[who]))
+    return '\n'.join(lines) + '\n'

@@ -1,0 +1,399 @@
+"""
+Evaluation of the recognizer on streams its own model did not make (issue #15).
+
+Two sources of labelled streams, both as :class:`~ocr_nodes.core.files.bags.SkeletonTrack`
+so that the recognizer sees exactly what ``ocr recognize`` sees
+(:func:`~ocr_nodes.core.recognition.offline.recognize_track`):
+
+* :func:`generator_streams`: minimum-jerk reaches (:mod:`ocr_nodes.core.sim.minjerk`) to the
+  library's targets, subjects of several sizes, noisy trackers with dropouts, any rate;
+* :func:`real_streams`: the real reaches of a motion-capture folder (``segments.json``,
+  :mod:`ocr_nodes.core.files.mocap`) concatenated in groups of clips with distinct targets,
+  each group with its own library: one reach primitive per clip, its target the clip's
+  annotated hand endpoint, the weights and switching model of the default library; 30 Hz
+  and every n-th frame. Labels: the clip's mode from ``outward_start_frame`` up to
+  ``hold_end_frame``, rest elsewhere (thesis sec. 3.3.2 data).
+
+:func:`evaluate_stream` runs the recognizer over a stream for several seeds, and the
+model-free baseline (:mod:`ocr_nodes.core.recognition.baseline`) once, and scores both with
+:func:`ocr_nodes.core.recognition.metrics.evaluation_scores`. When the recognizer's mode
+list has one more mode than the library, named ``REST_MODE``, rest and return frames count
+as right when the MAP is that mode, and the baseline answers rest by its rest rule.
+"""
+from dataclasses import dataclass
+import pathlib
+
+import numpy as np
+from ocr_nodes.core.files.bags import SkeletonTrack
+from ocr_nodes.core.files.mocap import read_mocap_csv, read_segments
+from ocr_nodes.core.recognition.baseline import nearest_target_map
+from ocr_nodes.core.recognition.metrics import evaluation_scores, spread
+from ocr_nodes.core.recognition.offline import recognize_track, track_observations
+from ocr_nodes.core.recognition.primitives import library_from_dict, library_to_dict
+from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+from ocr_nodes.core.sim.minjerk import (draw_scenario, PHASE_HOLD, PHASE_OUTWARD, PHASE_REST,
+                                        PHASE_RETURN, REST_LABEL, scenario_track, shortened)
+
+#: name of a recognizer's rest mode (after the library's modes)
+REST_MODE = 'rest'
+#: rate of the real clips and the clips of one real stream
+REAL_RATE_HZ = 30.0
+REAL_GROUP_SIZE = 4
+#: scores averaged over seeds and streams in the summaries
+SCORE_KEYS = ('accuracy', 'movement_accuracy', 'settled_accuracy', 'rest_accuracy',
+              'all_accuracy', 'mean_log_p_true')
+
+
+@dataclass(frozen=True)
+class EvaluationStream:
+    """
+    A labelled stream and the library it is scored against.
+
+    Attributes
+    ----------
+    name : str
+        Stream name.
+    track : SkeletonTrack
+        The skeleton stream.
+    truth : numpy.ndarray of int, shape (T,)
+        Library mode per frame, ``REST_LABEL`` on rest and return frames.
+    phase : numpy.ndarray of int, shape (T,)
+        ``PHASE_*`` of :mod:`ocr_nodes.core.sim.minjerk` per frame.
+    library : PrimitiveLibrary
+        The modes.
+    rate_hz : float
+        Nominal frame rate.
+
+    """
+
+    name: str
+    track: SkeletonTrack
+    truth: np.ndarray
+    phase: np.ndarray
+    library: object
+    rate_hz: float
+
+
+def generator_streams(library, rates, n_streams, seed, config=None, reaches=None):
+    """
+    Minimum-jerk streams to the library's targets, each sampled at every rate.
+
+    Parameters
+    ----------
+    library : PrimitiveLibrary
+        The modes (their targets are the reach targets).
+    rates : sequence of float
+        Frame rates (Hz).
+    n_streams : int
+        Number of scenarios (subjects).
+    seed : int
+        Scenario i is drawn from ``default_rng([seed, i])``.
+    config : MinJerkConfig, optional
+        Ranges of the generator.
+    reaches : int, optional
+        Keep only the first reaches of each scenario (quick runs).
+
+    Returns
+    -------
+    list of EvaluationStream
+
+    """
+    out = []
+    for i in range(int(n_streams)):
+        scenario = draw_scenario(library.targets, np.random.default_rng([int(seed), i]),
+                                 config)
+        if reaches is not None:
+            scenario = shortened(scenario, reaches)
+        for rate in rates:
+            stream = scenario_track(scenario, rate)
+            out.append(EvaluationStream(
+                name='minjerk%d (H %.2f m, noise %.1f cm)' % (
+                    i, scenario.height_m, 100 * scenario.noise_std_m),
+                track=stream.track, truth=stream.truth, phase=stream.phase, library=library,
+                rate_hz=float(rate)))
+    return out
+
+
+def clip_labels(n_frames, segment):
+    """
+    Truth and phase of one annotated reach clip.
+
+    Parameters
+    ----------
+    n_frames : int
+        Frames of the clip.
+    segment : dict
+        Its entry of ``segments.json``.
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+        ``0`` from ``outward_start_frame`` up to ``hold_end_frame`` (exclusive), else
+        ``REST_LABEL``; phases outward / hold / return (up to ``return_end_frame``,
+        inclusive) / rest.
+
+    """
+    start, end = int(segment['outward_start_frame']), int(segment['outward_end_frame'])
+    hold_end = int(segment['hold_end_frame'])
+    back = int(segment.get('return_end_frame', n_frames - 1))
+    k = np.arange(n_frames)
+    truth = np.where((k >= start) & (k < hold_end), 0, REST_LABEL)
+    phase = np.full(n_frames, PHASE_REST)
+    phase[(k >= start) & (k < end)] = PHASE_OUTWARD
+    phase[(k >= end) & (k < hold_end)] = PHASE_HOLD
+    phase[(k >= hold_end) & (k <= back)] = PHASE_RETURN
+    return truth, phase
+
+
+def real_groups(names, group_size=REAL_GROUP_SIZE):
+    """
+    Split clips into groups of distinct clips: group g takes clips g, g + G, g + 2G, ... (mod N).
+
+    Parameters
+    ----------
+    names : sequence of str
+        The clips, sorted (so that neighbours share a direction and a group mixes them).
+    group_size : int
+        Clips per group.
+
+    Returns
+    -------
+    list of list of str
+        ``G = ceil(N / group_size)`` groups; every clip is in one at least.
+
+    """
+    n = len(names)
+    groups = -(-n // int(group_size))
+    return [[names[(g + groups * j) % n] for j in range(int(group_size))]
+            for g in range(groups)]
+
+
+def clip_library(names, segments, template):
+    """
+    Library of one reach per clip, targets at the clips' hand endpoints.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Clips, in mode order.
+    segments : dict
+        ``segments.json`` entries by clip file name.
+    template : PrimitiveLibrary
+        Library whose subject, switching model and first mode's weights are used.
+
+    Returns
+    -------
+    PrimitiveLibrary
+
+    """
+    data = library_to_dict(template)
+    first = data['library']['modes'][0]
+    modes = []
+    for name in names:
+        mode = {key: value for key, value in first.items() if key not in ('name', 'target_m')}
+        mode['name'] = pathlib.Path(name).stem
+        mode['target_m'] = [float(v) for v in segments[name]['hand_endpoint_body_m']]
+        modes.append(mode)
+    data['library']['modes'] = modes
+    data['library']['name'] = 'clips'
+    return library_from_dict(data, source='clip library')
+
+
+def real_streams(folder, template, rates=(REAL_RATE_HZ,), group_size=REAL_GROUP_SIZE,
+                 groups=None):
+    """
+    Streams of concatenated real reach clips.
+
+    Each clip after the first is translated so that its first shoulder position is that of
+    the group's first clip (the clips share the actor but not the floor position).
+
+    Parameters
+    ----------
+    folder : str or pathlib.Path
+        Clips with ``segments.json``.
+    template : PrimitiveLibrary
+        Weights, subject and switching of the clip libraries (:func:`clip_library`).
+    rates : sequence of float
+        Rates; each is rounded to ``REAL_RATE_HZ`` over a whole number n, every n-th frame
+        (7 and 7.5 Hz: every 4th frame, 7.5 Hz).
+    group_size : int
+        Clips per stream.
+    groups : int, optional
+        Only the first groups (quick runs).
+
+    Returns
+    -------
+    list of EvaluationStream
+
+    Raises
+    ------
+    ValueError
+        No annotations.
+
+    """
+    folder = pathlib.Path(folder)
+    entries = read_segments(folder)
+    if not entries:
+        raise ValueError('%s: no segments.json with clips' % folder)
+    segments = {e['clip']: e for e in entries if (folder / e['clip']).is_file()}
+    steps = [max(1, int(round(REAL_RATE_HZ / float(rate)))) for rate in rates]
+    out = []
+    chosen = real_groups(sorted(segments), group_size)
+    for g, names in enumerate(chosen[:groups] if groups is not None else chosen):
+        library = clip_library(names, segments, template)
+        positions, truth, phase, joint_names, origin = [], [], [], None, None
+        for mode, name in enumerate(names):
+            track = read_mocap_csv(folder / name)
+            if joint_names is None:
+                joint_names = track.joint_names
+                origin = track.joint('r_shoulder')[0]
+            shift = origin - track.joint('r_shoulder')[0]
+            positions.append(track.positions[:, [track.joint_names.index(j)
+                                                 for j in joint_names]] + shift)
+            t, p = clip_labels(len(track), segments[name])
+            truth.append(np.where(t >= 0, mode, REST_LABEL))
+            phase.append(p)
+        positions, truth, phase = (np.concatenate(a) for a in (positions, truth, phase))
+        for step in steps:
+            pos = positions[::step]
+            times = np.arange(pos.shape[0]) * step / REAL_RATE_HZ
+            track = SkeletonTrack(times=times, stamps=times, joint_names=joint_names,
+                                  positions=pos, confidences=np.full(pos.shape[:2], np.nan),
+                                  body_id='0', frame_id='mocap', topic=str(folder))
+            out.append(EvaluationStream(
+                name='real%d (%s)' % (g, ', '.join(library.mode_names)), track=track,
+                truth=truth[::step], phase=phase[::step], library=library,
+                rate_hz=REAL_RATE_HZ / step))
+    return out
+
+
+def rest_index_of(mode_names, library):
+    """
+    Index of the recognizer's rest mode, or None when it has none.
+
+    Parameters
+    ----------
+    mode_names : sequence of str
+        The recognizer's modes.
+    library : PrimitiveLibrary
+        The library it was built from.
+
+    Returns
+    -------
+    int or None
+        ``K`` when the modes are the library's K modes followed by ``REST_MODE``.
+
+    """
+    k = library.n_modes
+    names = tuple(mode_names)
+    if len(names) == k + 1 and names[k] == REST_MODE and REST_MODE not in library.mode_names:
+        return k
+    return None
+
+
+def _summary(per_seed):
+    out = {}
+    for key in SCORE_KEYS + ('latency_s_median', 'latency_s_p90', 'rest_rejected',
+                             'rest_reinitialised', 'undetected_onsets'):
+        values = [r[key] for r in per_seed if r[key] is not None]
+        out[key] = float(np.mean(values)) if values else None
+    out['accuracy_spread'] = spread([r['accuracy'] if r['accuracy'] is not None else np.nan
+                                     for r in per_seed])
+    out['onsets'] = per_seed[0]['onsets']
+    out['latency_s'] = [v for r in per_seed for v in r['latency_s']]
+    return out
+
+
+def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None):
+    """
+    Recognizer (one run per seed) and baseline on one stream, scored.
+
+    Parameters
+    ----------
+    stream : EvaluationStream
+        The stream.
+    particles : int
+        Particles of the recognizer.
+    seeds : sequence of int
+        Filter seeds.
+    baseline_config : BaselineConfig, optional
+        Settings of the baseline.
+    progress : callable, optional
+        ``progress(message)`` after each run.
+
+    Returns
+    -------
+    dict
+        ``name``, ``rate_hz``, ``frames``, ``modes`` (the recognizer's), ``rest_mode``
+        (bool), ``recognizer`` (means over seeds, ``accuracy_spread`` = max - min,
+        ``per_seed``), ``baseline`` (its scores), ``step_ms_median``.
+
+    """
+    movement = stream.phase == PHASE_OUTWARD
+    settled = stream.phase == PHASE_HOLD
+    config = RecognizerConfig(n_particles=int(particles))
+    per_seed, steps, names = [], [], None
+    for seed in seeds:
+        run = recognize_track(stream.track, stream.library, config, seed=int(seed))
+        names = run.mode_names
+        rest = rest_index_of(names, stream.library)
+        per_seed.append(evaluation_scores(
+            run.map_index, stream.truth, run.times, movement=movement, settled=settled,
+            probabilities=run.probabilities, rest_index=rest, rejected=run.rejected,
+            reinitialised=run.reinitialised))
+        steps.append(float(np.median(run.step_time_ms)))
+        if progress is not None:
+            progress('%s %g Hz seed %d: accuracy %s'
+                     % (stream.name, stream.rate_hz, seed, per_seed[-1]['accuracy']))
+    rest = rest_index_of(names, stream.library)
+    obs = track_observations(stream.track)
+    base_map = nearest_target_map(obs.times, obs.hand, stream.library.targets,
+                                  baseline_config, with_rest=rest is not None)
+    baseline = evaluation_scores(base_map, stream.truth, obs.times, movement=movement,
+                                 settled=settled, rest_index=rest)
+    recognizer = _summary(per_seed)
+    recognizer['per_seed'] = per_seed
+    recognizer['seeds'] = [int(s) for s in seeds]
+    return {'name': stream.name, 'rate_hz': stream.rate_hz, 'frames': int(stream.truth.size),
+            'modes': list(names), 'rest_mode': rest is not None, 'particles': int(particles),
+            'recognizer': recognizer, 'baseline': baseline,
+            'step_ms_median': float(np.median(steps))}
+
+
+def pooled(rows):
+    """
+    Per rate: scores averaged over streams, latencies pooled.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Results of :func:`evaluate_stream`.
+
+    Returns
+    -------
+    dict
+        Rate (str) -> ``{'streams', 'recognizer': {...}, 'baseline': {...}}`` with the
+        means of ``SCORE_KEYS`` (and the recognizer's mean ``accuracy_spread``), the median
+        and p90 of all detected onset latencies, onsets and undetected onsets.
+
+    """
+    out = {}
+    for rate in sorted({r['rate_hz'] for r in rows}):
+        block = [r for r in rows if r['rate_hz'] == rate]
+        entry = {'streams': len(block)}
+        for who in ('recognizer', 'baseline'):
+            scores = [r[who] for r in block]
+            summary = {}
+            keys = SCORE_KEYS + (('accuracy_spread', 'rest_rejected', 'rest_reinitialised')
+                                 if who == 'recognizer' else ())
+            for key in keys:
+                values = [s[key] for s in scores if s.get(key) is not None]
+                summary[key] = float(np.mean(values)) if values else None
+            lat = np.array([v for s in scores for v in s['latency_s'] if v is not None])
+            summary['onsets'] = int(sum(s['onsets'] for s in scores))
+            summary['undetected_onsets'] = float(sum(s['undetected_onsets'] for s in scores))
+            summary['latency_s_median'] = float(np.median(lat)) if lat.size else None
+            summary['latency_s_p90'] = float(np.percentile(lat, 90)) if lat.size else None
+            entry[who] = summary
+        out['%g' % rate] = entry
+    return out
