@@ -9,6 +9,7 @@ import pathlib
 
 import numpy as np
 from ocr_nodes.cli import main as cli_main
+from ocr_nodes.commands.report_recognition import GENERATOR_SEED, QUICK_REACHES
 from ocr_nodes.core.recognition.baseline import (BaselineConfig, hand_velocity,
                                                  nearest_target_map)
 from ocr_nodes.core.recognition.evaluation import (clip_labels, generator_streams,
@@ -217,7 +218,7 @@ def test_report_command_on_a_quick_generator_stream(tmp_path, capsys):
     assert rec['mean_log_p_true'] <= 0.0
     # the baseline's figures are those of the baseline on the same stream
     library = load_library()
-    (stream,) = generator_streams(library, [30.0], 1, 15, reaches=2)
+    (stream,) = generator_streams(library, [30.0], 1, GENERATOR_SEED, reaches=QUICK_REACHES)
     obs = track_observations(stream.track)
     base_map = nearest_target_map(obs.times, obs.hand, library.targets,
                                   with_rest=row['rest_mode'])
