@@ -396,10 +396,10 @@ def _score_row(first, rate, who, sc):
         first, rate, who, _pct(sc['accuracy']), _pct(sc['movement_accuracy']),
         _pct(sc['settled_accuracy']), _pct(sc['rest_accuracy']), _pct(sc['all_accuracy']),
         _num(sc['latency_s_median']), _num(sc['latency_s_p90']),
-        _num(sc['undetected_onsets'], '%g'), sc['onsets'], _num(sc['mean_log_p_true']),
+        _num(sc['undetected_onsets'], '%.1f'), sc['onsets'], _num(sc['mean_log_p_true']),
         _pct(sc.get('accuracy_spread')),
-        '%s / %s' % (_num(sc.get('rest_rejected'), '%g'),
-                     _num(sc.get('rest_reinitialised'), '%g')))
+        '%s / %s' % (_num(sc.get('rest_rejected'), '%.1f'),
+                     _num(sc.get('rest_reinitialised'), '%.1f')))
 
 
 def held_out_markdown(report):
