@@ -336,7 +336,7 @@ def run_benchmark(args):
         _FAST_CHANGES['solver_threads'] = int(args.solver_threads)
     from ocr_nodes.core.blas import limit_process
     from ocr_nodes.core.model.arms import arm_model
-    from ocr_nodes.core.recognition.recognizer import build_ocps
+    from ocr_nodes.core.recognition.recognizer import build_ocps, RecognizerConfig
     limit_process()   # one core, as the recognizer node (the CPU columns show it)
     counts = sorted(getattr(args, 'particles', None) or [100, 1000])
     rate = float(getattr(args, 'rate', 30.0) or 30.0)
@@ -369,7 +369,8 @@ def run_benchmark(args):
     realtime = {'frame_interval_ms': interval_ms,
                 'median_within_interval': bool(top['median'] <= interval_ms),
                 'p99_within_1_5_intervals': bool(top['p99'] <= 1.5 * interval_ms)}
-    out = {'rate_hz': rate, 'modes': n_modes, 'frames': int(len(times)),
+    out = {'rate_hz': rate, 'modes': n_modes, 'rest_mode': bool(RecognizerConfig.rest_mode),
+           'frames': int(len(times)),
            'build_s': build_s, 'baseline_particles': int(counts[0]),
            'particles': {str(n): rows[n] for n in counts},
            'median_ms': top['median'], 'p99_ms': top['p99'],
@@ -389,9 +390,9 @@ def run_benchmark(args):
 
 def _print(out, counts, rate, n_modes, build_s):
     rows = out['particles']
-    print('recognizer: %d modes, %d frames at %g Hz (frame interval %.1f ms); solvers '
+    print('recognizer: %d modes%s, %d frames at %g Hz (frame interval %.1f ms); solvers '
           'built in %.1f s; load average %.2f before, %.2f after' % (
-              n_modes, out['frames'], rate, 1e3 / rate, build_s,
+              n_modes, ' + rest' if out['rest_mode'] else '', out['frames'], rate, 1e3 / rate, build_s,
               out['load_average']['before'][0], out['load_average']['after'][0]))
     print('cpu: %s, %d cores; solver threads %d (cpu columns: CPU time of the process per '
           'step)' % (out['cpu']['model'], out['cpu']['cores'] or 0,

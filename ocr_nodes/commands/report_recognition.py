@@ -81,6 +81,10 @@ def add_arguments(parser):
                       help='recognizer seeds per stream, --seed onwards (default %(default)s)')
     held.add_argument('--generator-seed', type=int, default=GENERATOR_SEED,
                       help='seed of the scenarios (default %(default)s)')
+    parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
+                        default=RecognizerConfig.rest_mode,
+                        help="the recognizer with the library's modes only (default: a rest "
+                             'mode is appended)')
     held.add_argument('--quick', action='store_true',
                       help='%d scenario of %d reaches, %d real stream, %d seeds, at most %d '
                       'particles (tests)' % (QUICK_STREAMS, QUICK_REACHES, QUICK_GROUPS,
@@ -102,7 +106,8 @@ def _recognize(bag, library, args):
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     track = bags.read_skeleton_bag(bag)
     labels = bags.read_labels(bag, body_id=track.body_id)
-    run_ = recognize_track(track, library, RecognizerConfig(n_particles=args.particles),
+    run_ = recognize_track(track, library, RecognizerConfig(n_particles=args.particles,
+                                                            rest_mode=args.rest_mode),
                            labels=labels, seed=args.seed)
     name = os.path.basename(os.path.normpath(bag))
     plot = os.path.join(args.out, name + '_posterior.png')
@@ -358,10 +363,11 @@ def held_out_report(args):
     rows = []
     for source, stream in streams:
         row = evaluate_stream(stream, particles, range(args.seed, args.seed + seeds),
-                              progress=progress)
+                              progress=progress, rest_mode=args.rest_mode)
         row['source'] = source
         rows.append(row)
     report = {'particles': int(particles), 'seeds': list(range(args.seed, args.seed + seeds)),
+              'rest_mode': bool(args.rest_mode),
               'generator_seed': int(args.generator_seed), 'streams': rows,
               'summary': {src: pooled([r for r in rows if r['source'] == src])
                           for src in sorted({r['source'] for r in rows})}}

@@ -304,7 +304,8 @@ def _summary(per_seed):
     return out
 
 
-def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None):
+def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None,
+                    rest_mode=RecognizerConfig.rest_mode):
     """
     Recognizer (one run per seed) and baseline on one stream, scored.
 
@@ -320,6 +321,8 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
         Settings of the baseline.
     progress : callable, optional
         ``progress(message)`` after each run.
+    rest_mode : bool
+        The recognizer's rest mode (``RecognizerConfig.rest_mode``).
 
     Returns
     -------
@@ -331,7 +334,7 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
     """
     movement = stream.phase == PHASE_OUTWARD
     settled = stream.phase == PHASE_HOLD
-    config = RecognizerConfig(n_particles=int(particles))
+    config = RecognizerConfig(n_particles=int(particles), rest_mode=bool(rest_mode))
     per_seed, steps, names = [], [], None
     for seed in seeds:
         run = recognize_track(stream.track, stream.library, config, seed=int(seed))
