@@ -392,7 +392,8 @@ def _print(out, counts, rate, n_modes, build_s):
     rows = out['particles']
     print('recognizer: %d modes%s, %d frames at %g Hz (frame interval %.1f ms); solvers '
           'built in %.1f s; load average %.2f before, %.2f after' % (
-              n_modes, ' + rest' if out['rest_mode'] else '', out['frames'], rate, 1e3 / rate, build_s,
+              n_modes, ' + rest' if out['rest_mode'] else '', out['frames'], rate,
+              1e3 / rate, build_s,
               out['load_average']['before'][0], out['load_average']['after'][0]))
     print('cpu: %s, %d cores; solver threads %d (cpu columns: CPU time of the process per '
           'step)' % (out['cpu']['model'], out['cpu']['cores'] or 0,
