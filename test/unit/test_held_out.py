@@ -185,7 +185,13 @@ def test_real_streams_follow_the_annotations():
         inside = (k >= seg['outward_start_frame']) & (k < seg['hold_end_frame'])
         np.testing.assert_array_equal(s30.truth[start:start + seg['frames']],
                                       np.where(inside, mode, REST_LABEL))
-        np.testing.assert_allclose(s30.library.targets[mode], seg['hand_endpoint_body_m'])
+        # the target: where the hand holds, in the recognizer's body frame (the shoulder line
+        # turns; segments.json's endpoint is in the rest pose's frame)
+        held = track_observations(s30.track).hand[start + seg['outward_end_frame']:
+                                                  start + seg['hold_end_frame'] + 1]
+        np.testing.assert_allclose(s30.library.targets[mode], np.median(held, axis=0),
+                                   atol=1e-12)
+        assert np.linalg.norm(s30.library.targets[mode] - seg['hand_endpoint_body_m']) < 0.25
         shoulder = s30.track.joint('r_shoulder')
         np.testing.assert_allclose(shoulder[start], shoulder[0], atol=1e-12)
         start += seg['frames']

@@ -168,16 +168,46 @@ def real_groups(names, group_size=REAL_GROUP_SIZE):
             for g in range(groups)]
 
 
-def clip_library(names, segments, template):
+def held_hand(hand, segment, start=0):
     """
-    Library of one reach per clip, targets at the clips' hand endpoints.
+    Where the hand holds in a clip, in the body frame the recognizer sees.
+
+    The median over the hold (``outward_end_frame`` to ``hold_end_frame``) of the
+    shoulder-relative hand of :func:`~ocr_nodes.core.recognition.offline.track_observations`
+    of the stream, whose body frame turns with the shoulder line. ``segments.json``'s
+    ``hand_endpoint_body_m`` is in the frame of the rest pose; the shoulder line of these
+    clips turns by up to 124 degrees, and the two differ by 2-22 cm at the hold, which a
+    recognizer whose modes plan to their targets cannot absorb and a nearest-target rule can.
+
+    Parameters
+    ----------
+    hand : numpy.ndarray, shape (T, 3)
+        Observed hand of the stream (``TrackObservations.hand``).
+    segment : dict
+        The clip's ``segments.json`` entry.
+    start : int
+        Frame of the stream where the clip starts.
+
+    Returns
+    -------
+    numpy.ndarray, shape (3,)
+
+    """
+    frames = slice(start + int(segment['outward_end_frame']),
+                   start + int(segment['hold_end_frame']) + 1)
+    return np.nanmedian(hand[frames], axis=0)
+
+
+def clip_library(names, targets, template):
+    """
+    Library of one reach per clip, with the clips' targets.
 
     Parameters
     ----------
     names : sequence of str
         Clips, in mode order.
-    segments : dict
-        ``segments.json`` entries by clip file name.
+    targets : sequence of array_like
+        The target of each clip (:func:`held_hand`), body frame (m).
     template : PrimitiveLibrary
         Library whose subject, switching model and first mode's weights are used.
 
@@ -189,10 +219,10 @@ def clip_library(names, segments, template):
     data = library_to_dict(template)
     first = data['library']['modes'][0]
     modes = []
-    for name in names:
+    for name, target in zip(names, targets):
         mode = {key: value for key, value in first.items() if key not in ('name', 'target_m')}
         mode['name'] = pathlib.Path(name).stem
-        mode['target_m'] = [float(v) for v in segments[name]['hand_endpoint_body_m']]
+        mode['target_m'] = [float(v) for v in target]
         modes.append(mode)
     data['library']['modes'] = modes
     data['library']['name'] = 'clips'
@@ -240,7 +270,6 @@ def real_streams(folder, template, rates=(REAL_RATE_HZ,), group_size=REAL_GROUP_
     out = []
     chosen = real_groups(sorted(segments), group_size)
     for g, names in enumerate(chosen[:groups] if groups is not None else chosen):
-        library = clip_library(names, segments, template)
         positions, truth, phase, joint_names, origin = [], [], [], None, None
         for mode, name in enumerate(names):
             track = read_mocap_csv(folder / name)
@@ -254,12 +283,20 @@ def real_streams(folder, template, rates=(REAL_RATE_HZ,), group_size=REAL_GROUP_
             truth.append(np.where(t >= 0, mode, REST_LABEL))
             phase.append(p)
         positions, truth, phase = (np.concatenate(a) for a in (positions, truth, phase))
-        for step in steps:
+        tracks = {}
+        for step in sorted(set(steps) | {1}):
             pos = positions[::step]
             times = np.arange(pos.shape[0]) * step / REAL_RATE_HZ
-            track = SkeletonTrack(times=times, stamps=times, joint_names=joint_names,
-                                  positions=pos, confidences=np.full(pos.shape[:2], np.nan),
-                                  body_id='0', frame_id='mocap', topic=str(folder))
+            tracks[step] = SkeletonTrack(
+                times=times, stamps=times, joint_names=joint_names, positions=pos,
+                confidences=np.full(pos.shape[:2], np.nan), body_id='0', frame_id='mocap',
+                topic=str(folder))
+        hand = track_observations(tracks[1]).hand
+        starts = np.cumsum([0] + [int(segments[name]['frames']) for name in names])
+        library = clip_library(names, [held_hand(hand, segments[name], start)
+                                       for name, start in zip(names, starts)], template)
+        for step in steps:
+            track = tracks[step]
             out.append(EvaluationStream(
                 name='real%d (%s)' % (g, ', '.join(library.mode_names)), track=track,
                 truth=truth[::step], phase=phase[::step], library=library,
