@@ -105,6 +105,7 @@ def run(args):
 
     from ocr_nodes.core.files import bags
     from ocr_nodes.core.recognition.primitives import default_library_path, load_library
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
 
     bag = pathlib.Path(args.bag).resolve()
     if not bag.exists():
@@ -120,8 +121,10 @@ def run(args):
                ROS_DOMAIN_ID=str(args.domain_id if args.domain_id is not None
                                  else 101 - os.getpid() % 50))
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    rest = ' and rest' if RecognizerConfig.rest_mode else ''
     print(f'demo: {bag.name}: {len(track)} frames, {track.times[-1]:.1f} s, modes '
-          f'{list(library.mode_names)}; ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]} (loopback only)')
+          f'{list(library.mode_names)}{rest}; ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]} '
+          '(loopback only)')
     procs = Processes(env, out / 'logs')
     procs.start('skeleton_ingest', ['--ros-args', '-p', 'diagnostics_period:=1.0'])
     procs.start('recognizer', ['--ros-args', '-p', f'particles:={args.particles}',

@@ -129,6 +129,10 @@ class RecognizerNode(Node):
         rest_mode = params.declare('rest_mode', defaults.rest_mode,
                                    'append the rest mode (a reach back to the relaxed stance) '
                                    "to the library's modes", read_only=True)
+        threads = params.declare('solver_threads', defaults.solver_threads,
+                                 'threads of the chord solves of a step: wall time, not CPU '
+                                 'time; > 1 only for one body per process on free cores',
+                                 low=1, high=64, read_only=True)
         self.body_filter = str(params.declare('body_id', '',
                                               'only this body (one recognizer process per '
                                               'body); empty = every body on the topic; '
@@ -176,7 +180,8 @@ class RecognizerNode(Node):
         self.config = RecognizerConfig(
             n_particles=int(self.particles), obs_std_m=obs_std, process_std_q=std_q,
             process_std_qd=std_qd, mean_dwell_steps=tau or None, height_m=height or None,
-            mass_kg=mass or None, nominal_rate_hz=rate, rest_mode=bool(rest_mode))
+            mass_kg=mass or None, nominal_rate_hz=rate, rest_mode=bool(rest_mode),
+            solver_threads=int(threads))
         t0 = time.perf_counter()
         prototype = Recognizer(self.library, self.config, np.random.default_rng(self.seed))
         self.arm, self.ocps = prototype.arm, prototype.ocps
