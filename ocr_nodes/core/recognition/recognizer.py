@@ -547,11 +547,12 @@ class Recognizer:
             library = with_rest_mode(library, rest_target(self.arm) if cfg.rest_target_m is None
                                      else cfg.rest_target_m)
         self.library = library
-        if ocps is None or any(p.action not in ocps for p in library.primitives):
-            ocps = dict(ocps or {})
-            ocps.update((action, ocp) for action, ocp in build_ocps(
-                self.arm, library, cfg.horizon_points, cfg.tf_min_s,
-                quadrature=cfg.quadrature).items() if action not in ocps)
+        # build the problems of the actions the caller's ocps lack (the rest mode's reach)
+        ocps = dict(ocps or {})
+        missing = tuple(p for p in library.primitives if p.action not in ocps)
+        if missing:
+            ocps.update(build_ocps(self.arm, replace(library, primitives=missing),
+                                   cfg.horizon_points, cfg.tf_min_s, quadrature=cfg.quadrature))
         self.ocps = ocps
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
