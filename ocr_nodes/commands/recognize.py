@@ -84,8 +84,14 @@ def add_arguments(parser):
                         default=defaults.chord_steps,
                         help='gradient evaluations per solve of the chord tier '
                              '(default %(default)s)')
+    add_rest_mode_argument(parser)
+
+
+def add_rest_mode_argument(parser):
+    """Declare ``--no-rest-mode`` (``args.rest_mode``; also ``ocr report-recognition``'s)."""
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
-                        default=defaults.rest_mode,
+                        default=RecognizerConfig.rest_mode,
                         help="only the library's modes (default: a rest mode is appended)")
 
 

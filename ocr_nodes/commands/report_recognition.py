@@ -39,6 +39,7 @@ QUICK_GROUPS = 1
 
 def add_arguments(parser):
     """Declare the command line of ``ocr report-recognition``."""
+    from ocr_nodes.commands.recognize import add_rest_mode_argument
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     parser.add_argument('bags', nargs='*', help='labelled bags (default: %s)'
                         % ' '.join(DEFAULT_BAGS))
@@ -47,6 +48,7 @@ def add_arguments(parser):
     parser.add_argument('--primitives', default=None, help='primitive library YAML')
     parser.add_argument('--particles', type=int, default=RecognizerConfig.n_particles,
                         help='particles (default %(default)s)')
+    add_rest_mode_argument(parser)
     parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     parser.add_argument('--window', type=int, default=2,
                         help='frames around a switch counted as boundary (default 2)')
@@ -81,10 +83,6 @@ def add_arguments(parser):
                       help='recognizer seeds per stream, --seed onwards (default %(default)s)')
     held.add_argument('--generator-seed', type=int, default=GENERATOR_SEED,
                       help='seed of the scenarios (default %(default)s)')
-    parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
-                        default=RecognizerConfig.rest_mode,
-                        help="the recognizer with the library's modes only (default: a rest "
-                             'mode is appended)')
     held.add_argument('--quick', action='store_true',
                       help='%d scenario of %d reaches, %d real stream, %d seeds, at most %d '
                       'particles (tests)' % (QUICK_STREAMS, QUICK_REACHES, QUICK_GROUPS,
