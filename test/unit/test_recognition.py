@@ -743,9 +743,9 @@ def test_rest_mode_is_a_reach_to_the_relaxed_stance_appended_last(library):
 
 
 def _min_jerk(p0, p1, duration, t):
-    """Minimum-jerk path (Flash & Hogan 1985) from p0 to p1 over ``duration``, at times t."""
-    s = np.clip(t / duration, 0.0, 1.0)[:, None]
-    return p0 + (p1 - p0) * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)
+    """Hand positions of the minimum-jerk path of ``sim.minjerk`` (not the model's motion)."""
+    from ocr_nodes.core.sim.minjerk import min_jerk
+    return min_jerk(p0, p1, duration, t)[0]
 
 
 def test_rest_mode_keeps_a_still_arm_without_rejections(library, recognizer_parts):
