@@ -137,6 +137,7 @@ def run(args):
     node.create_subscription(ModePosterior, 'mode_posterior', posts.append, 5000)
     node.create_subscription(ModeLabel, '/skeleton/ground_truth', truth.append, 5000)
     body = track.body_id
+    from ocr_nodes.ros.conversions import stamp_to_seconds
     from ocr_nodes.ros.params import topic_safe
     ns = f'humans/bodies/{topic_safe(body)}'
     node.create_subscription(JointState, f'{ns}/joint_states', ingest_js.append, 5000)
@@ -166,7 +167,9 @@ def run(args):
         last_line = 0.0
         deadline = t_play + track.times[-1] / args.rate + 90
         last_post, n_seen = time.monotonic(), 0
-        while len(posts) < len(track) and time.monotonic() < deadline:
+        last_stamp = round(float(track.stamps[-1]), 6)
+        while (not posts or round(stamp_to_seconds(posts[-1].header.stamp), 6) != last_stamp) \
+                and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
             if len(posts) != n_seen:
                 last_post, n_seen = time.monotonic(), len(posts)
@@ -240,6 +243,12 @@ def recognition_summary(posts, track, label_t, labels, library):
         k = stamp_of.get(round(stamp_to_seconds(p.header.stamp), 6))
         if k is not None:
             pred[k] = p.map_index
+    # a step that folded frames which waited is stamped with its last frame: the frames
+    # before it, back to the previous posterior, are in its likelihood and take its MAP;
+    # frames after the last posterior stay unanswered (-1, counted wrong)
+    for k in range(len(pred) - 2, -1, -1):
+        if pred[k] < 0:
+            pred[k] = pred[k + 1]
     truth = np.array([names.index(m) if m in names else -1 for m in labels])
     n = min(len(truth), len(pred))
     ok = (pred[:n] == truth[:n]) & (truth[:n] >= 0)
