@@ -7,7 +7,8 @@ compiler and flags (``$OCR_CACHE_DIR`` or ``~/.cache/ocr_nodes``); :func:`compil
 does so with ``-O3 -march=native`` and the CPU model in the cache key. Without a compiler
 the callers keep CasADi's virtual machine. :class:`BufferedFunction` calls a function on
 preallocated numpy arrays (``casadi.Function.buffer``), which avoids the ~30 us of the
-converting call for small problems.
+converting call for small problems. :func:`lane_source` writes an SX function as C that
+evaluates it for several problems at once in SIMD lanes.
 """
 import hashlib
 import os
@@ -114,7 +115,8 @@ def load_function(name, library):
         return None
 
 
-def compile_source(name, source, compiler=None, flags=None, key_extra='', directory=None):
+def compile_source(name, source, compiler=None, flags=None, key_extra='', directory=None,
+                   libraries=()):
     """
     Compile C source to a shared library, cached by a hash of source, compiler and flags.
 
@@ -132,6 +134,8 @@ def compile_source(name, source, compiler=None, flags=None, key_extra='', direct
         Extra text for the cache key (e.g. the CPU model for ``-march=native`` builds).
     directory : str, optional
         Cache directory (default :func:`cache_dir`).
+    libraries : tuple of str
+        Linker arguments after the source (``-lm`` is always there), e.g. ``('-lmvec',)``.
 
     Returns
     -------
@@ -143,7 +147,9 @@ def compile_source(name, source, compiler=None, flags=None, key_extra='', direct
     if not compiler:
         return None
     flags = COMPILER_FLAGS if flags is None else tuple(flags)
-    parts = [source, ca.__version__, compiler, *([key_extra] if key_extra else []), *flags]
+    libraries = tuple(libraries)
+    parts = [source, ca.__version__, compiler, *([key_extra] if key_extra else []), *flags,
+             *libraries]
     key = hashlib.sha1('\n'.join(parts).encode()).hexdigest()[:20]
     directory = directory or cache_dir()
     library = os.path.join(directory, f'{name}_{key}.so')
@@ -155,7 +161,7 @@ def compile_source(name, source, compiler=None, flags=None, key_extra='', direct
                 with open(src, 'w') as handle:
                     handle.write(source)
                 out = os.path.join(tmp, name + '.so')
-                subprocess.run([compiler, *flags, src, '-o', out, '-lm'], check=True,
+                subprocess.run([compiler, *flags, src, '-o', out, *libraries, '-lm'], check=True,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=300)
                 os.replace(out, library)
     except (OSError, subprocess.SubprocessError):
@@ -221,7 +227,7 @@ def compile_fast_library(fun, directory=None, flags=FAST_FLAGS):
     return compile_library(fun, directory=directory, flags=flags, key_extra=_cpu_model())
 
 
-def compile_fast_source(name, source, directory=None):
+def compile_fast_source(name, source, directory=None, libraries=()):
     """
     Compile C source as :func:`compile_fast` compiles a Function (flags, CPU-model key).
 
@@ -233,6 +239,8 @@ def compile_fast_source(name, source, directory=None):
         C source.
     directory : str, optional
         Cache directory (default :func:`cache_dir`).
+    libraries : tuple of str
+        Linker arguments after the source.
 
     Returns
     -------
@@ -241,7 +249,7 @@ def compile_fast_source(name, source, directory=None):
 
     """
     return compile_source(name, source, flags=FAST_FLAGS, key_extra=_cpu_model(),
-                          directory=directory)
+                          directory=directory, libraries=libraries)
 
 
 class BufferedFunction:
@@ -324,3 +332,118 @@ class BufferedFunction:
 def buffered(fun):
     """Return :class:`BufferedFunction` of ``fun``, or None if this CasADi has no buffers."""
     return BufferedFunction(fun) if hasattr(ca.Function, 'buffer') else None
+
+
+#: the lane count, vector types and vector maths of :func:`lane_source`'s code (once per
+#: file): as many doubles as the target's widest vectors hold; sin/cos/exp/log from glibc's
+#: libmvec where ``OCR_USE_MVEC`` is defined (link with ``-lmvec``), else lane by lane
+_LANE_PRELUDE = r"""
+#ifndef OCR_LANES
+#include <math.h>
+#if defined(__AVX512F__)
+#define OCR_LANES 8
+#define OCR_MVEC(f) _ZGVeN8v_##f
+#elif defined(__AVX2__)
+#define OCR_LANES 4
+#define OCR_MVEC(f) _ZGVdN4v_##f
+#elif defined(__x86_64__)
+#define OCR_LANES 2
+#define OCR_MVEC(f) _ZGVbN2v_##f
+#else
+#define OCR_LANES 2
+#endif
+typedef double ocr_vd __attribute__((vector_size(OCR_LANES * 8)));
+typedef double ocr_vdu __attribute__((vector_size(OCR_LANES * 8), aligned(8)));
+#define OCR_LANEWISE(name, fn) \
+  static inline ocr_vd name(ocr_vd x) { \
+    ocr_vd r; int l; for (l = 0; l < OCR_LANES; ++l) r[l] = fn(x[l]); return r; }
+#if defined(OCR_USE_MVEC) && defined(OCR_MVEC)
+extern ocr_vd OCR_MVEC(sin)(ocr_vd);
+extern ocr_vd OCR_MVEC(cos)(ocr_vd);
+extern ocr_vd OCR_MVEC(exp)(ocr_vd);
+extern ocr_vd OCR_MVEC(log)(ocr_vd);
+#define ocr_vsin OCR_MVEC(sin)
+#define ocr_vcos OCR_MVEC(cos)
+#define ocr_vexp OCR_MVEC(exp)
+#define ocr_vlog OCR_MVEC(log)
+#else
+OCR_LANEWISE(ocr_vsin, sin)
+OCR_LANEWISE(ocr_vcos, cos)
+OCR_LANEWISE(ocr_vexp, exp)
+OCR_LANEWISE(ocr_vlog, log)
+#endif
+OCR_LANEWISE(ocr_vsqrt, sqrt)
+OCR_LANEWISE(ocr_vfabs, fabs)
+#endif
+"""
+
+#: SX operations :func:`lane_source` writes, as C expressions of their work variables
+_LANE_OPS = {ca.OP_ASSIGN: '%s', ca.OP_NEG: '-%s', ca.OP_TWICE: '2.0*%s',
+             ca.OP_SQ: '%s*%s', ca.OP_INV: '1.0/%s', ca.OP_SIN: 'ocr_vsin(%s)',
+             ca.OP_COS: 'ocr_vcos(%s)', ca.OP_EXP: 'ocr_vexp(%s)',
+             ca.OP_LOG: 'ocr_vlog(%s)', ca.OP_SQRT: 'ocr_vsqrt(%s)',
+             ca.OP_FABS: 'ocr_vfabs(%s)', ca.OP_ADD: '%s+%s', ca.OP_SUB: '%s-%s',
+             ca.OP_MUL: '%s*%s', ca.OP_DIV: '%s/%s'}
+
+
+def lane_source(fun, name):
+    """
+    C source of an SX function evaluated for ``OCR_LANES`` problems at once (SIMD lanes).
+
+    Each instruction of ``fun``'s algorithm becomes one statement on vectors of
+    ``OCR_LANES`` doubles (GCC/Clang vector extensions; 8 with AVX-512, 4 with AVX2, else
+    2), so one call evaluates the function for that many problems with the work of about
+    one. Inputs and outputs are laid out by problem innermost: entry k of input i for lane
+    l is at ``ii[k * OCR_LANES + l]``. The arithmetic is that of the scalar code (the same
+    operations in the same order, per lane); sin, cos, exp and log come from libmvec where
+    ``OCR_USE_MVEC`` is defined (within a few ulp of libm's).
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        An SX function of dense inputs and outputs.
+    name : str
+        Name of the generated C function,
+        ``static void name(const double *i0, ..., double *o0, ...)``.
+
+    Returns
+    -------
+    str
+        The C source (the prelude with ``OCR_LANES`` and the vector types, then the
+        function).
+
+    Raises
+    ------
+    ValueError
+        For an MX function or an operation without a vector form here.
+
+    """
+    if not fun.is_a('SXFunction'):
+        raise ValueError('%s is not an SX function' % fun.name())
+    if any(fun.nnz_in(i) != fun.numel_in(i) for i in range(fun.n_in())) or any(
+            fun.nnz_out(i) != fun.numel_out(i) for i in range(fun.n_out())):
+        raise ValueError('%s has sparse inputs or outputs' % fun.name())
+    lines = []
+    for k in range(fun.n_instructions()):
+        op, arg, res = fun.instruction_id(k), fun.instruction_input(k), fun.instruction_output(k)
+        if op == ca.OP_INPUT:
+            lines.append('w%d = *(const ocr_vdu *)(i%d + %d * OCR_LANES);' % (res[0], *arg))
+        elif op == ca.OP_OUTPUT:
+            lines.append('*(ocr_vdu *)(o%d + %d * OCR_LANES) = w%d;' % (res[0], res[1], arg[0]))
+        elif op == ca.OP_CONST:
+            lines.append('w%d = zero + %r;' % (res[0], float(fun.instruction_constant(k))))
+        elif op in _LANE_OPS:
+            expr = _LANE_OPS[op]
+            names = ['w%d' % a for a in arg[:expr.count('%s')]]
+            if op == ca.OP_SQ:
+                names = names * 2
+            lines.append('w%d = %s;' % (res[0], expr % tuple(names)))
+        else:
+            raise ValueError('%s: operation %d has no vector form in lane_source'
+                             % (fun.name(), op))
+    params = (['const double *restrict i%d' % i for i in range(fun.n_in())]
+              + ['double *restrict o%d' % i for i in range(fun.n_out())])
+    work = ', '.join('w%d' % k for k in range(max(1, fun.sz_w())))
+    return (_LANE_PRELUDE + 'static void %s(%s) {\n  const ocr_vd zero = {0};\n  ocr_vd %s;\n'
+            % (name, ', '.join(params), work) + ''.join('  %s\n' % line for line in lines)
+            + '}\n')

@@ -492,3 +492,89 @@ def test_threaded_chord_driver_gives_the_single_thread_results(parts):
     for u, v in zip(a, b):
         np.testing.assert_array_equal(u, v)
     assert np.count_nonzero(a[2]) >= 100
+
+
+def _lane_library(fun, mvec):
+    """Compile ``lane_source(fun)`` with a loop over blocks of lanes; return (lib, lanes)."""
+    import ctypes
+
+    from ocr_nodes.core.codegen import compile_fast_source, lane_source
+    n_in, n_out = fun.n_in(), fun.n_out()
+    ins = ', '.join('const double *i%d' % i for i in range(n_in))
+    outs = ', '.join('double *o%d' % i for i in range(n_out))
+    call = ', '.join(['i%d + b * %d * OCR_LANES' % (i, fun.nnz_in(i)) for i in range(n_in)]
+                     + ['o%d + b * %d * OCR_LANES' % (i, fun.nnz_out(i)) for i in range(n_out)])
+    source = (('#define OCR_USE_MVEC 1\n' if mvec else '') + lane_source(fun, 'f_lanes')
+              + 'int lanes(void) { return OCR_LANES; }\n'
+              + 'void blocks(long n, %s, %s) {\n  long b;\n' % (ins, outs)
+              + '  for (b = 0; b < n; ++b) f_lanes(%s);\n}\n' % call)
+    path = compile_fast_source('test_lanes', source, libraries=('-lmvec',) if mvec else ())
+    if path is None:
+        return None, 0
+    lib = ctypes.CDLL(path)
+    return lib, int(lib.lanes())
+
+
+@pytest.mark.parametrize('mvec', [True, False])
+def test_lane_source_evaluates_the_function_in_every_lane(mvec):
+    # lane_source: one vector statement per SX instruction, problems in the lanes; against
+    # CasADi's own evaluation of the same function at random points (libmvec's sin / cos /
+    # exp / log within a few ulp of libm's, the rest the same operations per lane)
+    import ctypes
+    import casadi as ca
+    from ocr_nodes.core.codegen import lane_source
+    x, p = ca.SX.sym('x', 3), ca.SX.sym('p', 2)
+    expr = ca.vertcat(ca.sin(x[0]) * p[0] + 2.5 * ca.cos(x[1] - x[2]) / (1.0 + x[0] ** 2),
+                      ca.exp(-x[1]) * ca.log(1.5 + ca.fabs(x[2])) - ca.sqrt(2.0 + p[1] ** 2),
+                      -x[0] / (3.0 + p[1]) + 1.0 / (2.0 + x[2] ** 2))
+    fun = ca.Function('lane_test', [x, p], [expr, ca.dot(expr, expr)])
+    lib, lanes = _lane_library(fun, mvec)
+    if lib is None:
+        pytest.skip('no C compiler (or no libmvec) here')
+    assert lanes in (2, 4, 8)
+    rng = np.random.default_rng(3)
+    blocks = 5
+    xs = rng.uniform(-2.0, 2.0, (blocks * lanes, 3))
+    ps = rng.uniform(-1.0, 1.0, (blocks * lanes, 2))
+
+    def soa(a):     # (blocks * lanes, k) -> blocks of (k, lanes)
+        return np.ascontiguousarray(a.reshape(blocks, lanes, -1).transpose(0, 2, 1))
+    o0, o1 = np.empty((blocks, 3, lanes)), np.empty((blocks, 1, lanes))
+    ptr = ctypes.POINTER(ctypes.c_double)
+    xs_b, ps_b = soa(xs), soa(ps)
+    lib.blocks(ctypes.c_long(blocks), *(a.ctypes.data_as(ptr) for a in (xs_b, ps_b, o0, o1)))
+    got0 = o0.transpose(0, 2, 1).reshape(-1, 3)
+    got1 = o1.reshape(-1)
+    w0, w1 = (np.asarray(v) for v in fun.map(blocks * lanes)(xs.T, ps.T))
+    np.testing.assert_allclose(got0, w0.T, rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(got1, w1.ravel(), rtol=1e-13, atol=1e-14)
+    with pytest.raises(ValueError, match='not an SX'):
+        mx = ca.MX.sym('m')
+        lane_source(ca.Function('m', [mx], [2 * mx]), 'm_lanes')
+
+
+def test_lane_gradient_driver_reproduces_the_one_by_one_driver(parts):
+    # the chord driver with the gradient evaluated for OCR_LANES problems at once against
+    # the same driver evaluating it problem by problem: the same accepted problems and
+    # gradient counts, iterates equal up to the rounding of libmvec's sin / cos
+    from ocr_nodes.core.ocp.path_bounds import path_check
+    from ocr_nodes.core.recognition.tiers.chord_driver import ChordDriver
+    _, ocps, transition = parts
+    chord = transition.tier('chord').solvers['reach']
+    lanes = chord.fused
+    one = ChordDriver(chord.gradient.function, lanes.step, chord.ocp.n_params,
+                      path=path_check(chord.ocp), lanes=False)
+    assert lanes.lanes in (2, 4, 8) and one.lanes == 1
+    x, _, z, params = _plans(transition, 203, seed=16)   # not a multiple of the lanes
+    _, _, h = chord.ocp.derivatives_rows(z, params)
+    hm = modified_hessian(h)
+    rng = np.random.default_rng(17)
+    x = x + np.r_[np.full(4, 0.01), np.full(4, 0.1)] * rng.standard_normal(x.shape)
+    const = np.r_[chord.lower, chord.upper, 1.0 / 30.0, 1.0, chord.rho_max, chord.ztol,
+                  chord.state_tol, chord.kkt_tol, chord.max_first_step, chord.descent_tol]
+    a = lanes(z, hm, x, None, params, const, 16, chord.give_up)
+    b = one(z, hm, x, None, params, const, 16, chord.give_up)
+    np.testing.assert_array_equal(a[2], b[2])
+    assert a[4] == b[4]
+    np.testing.assert_allclose(a[0], b[0], rtol=0.0, atol=1e-10)
+    assert np.count_nonzero(a[2]) >= 100

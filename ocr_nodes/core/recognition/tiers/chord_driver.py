@@ -6,14 +6,17 @@ matrix H~, projected step, planned state at ``dt`` of eq. (4.4), the error estim
 descent test) as a CasADi function; :class:`ChordDriver` generates C for the problem's
 gradient and runs the same step as hand-written C (``_STEP_C``, checked against the CasADi
 function), with a small loop that runs every iteration of every problem of a batch, and the
-path check of the accepted plans, in one call.
+path check of the accepted plans, in one call. The gradient is evaluated for several
+problems at once, one per SIMD lane (:func:`~ocr_nodes.core.codegen.lane_source`).
 """
 from concurrent.futures import ThreadPoolExecutor
 import ctypes
+import platform
+import sys
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import compile_fast_source
+from ocr_nodes.core.codegen import compile_fast_source, lane_source
 from ocr_nodes.core.model.lagrangian import cholesky_solve
 
 
@@ -269,62 +272,96 @@ CASADI_SYMBOL_EXPORT void ocr_chord_step_only(casadi_int n, const casadi_real *c
 """
 
 _DRIVER_C = r"""
-/* ChordNewton.solve, per problem: gradient, ChordStep, acceptance (ChordDriver) */
+/* ChordNewton.solve over a batch (ChordDriver): every problem's iteration, in rounds. A
+   round evaluates the gradient of every problem still iterating (OCR_LANES at a time when
+   the lane gradient is there, else one by one), then runs each one's step and acceptance
+   rules; the rules and their order per problem are those of ChordNewton.solve_numpy. */
 #include <stdlib.h>
 #include <string.h>
 
-CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
-                                         const casadi_real *p, const casadi_real *z_in,
-                                         const casadi_real *h_in, const casadi_real *x0_in,
-                                         const casadi_real *cap_in,
-                                         const casadi_real *cnst_in, casadi_real give_up,
-                                         casadi_int has_cap, casadi_real *z_out,
-                                         casadi_real *h_out, casadi_real *info,
-                                         const casadi_real *path_cnst) {
-  casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, j, k;
-  casadi_real out[N_OUT], cnst[N_CONST], g[NZ], jv;
-  GRAD_WORK(&sz_arg, &sz_res, &sz_iw, &sz_w);
-  STEP_WORK(&a2, &r2, &iw2, &w2);
-  if (a2 > sz_arg) sz_arg = a2;
-  if (r2 > sz_res) sz_res = r2;
-  if (iw2 > sz_iw) sz_iw = iw2;
-  if (w2 > sz_w) sz_w = w2;
-#ifdef PATH
-  PATH_WORK(&a2, &r2, &iw2, &w2);
-  if (a2 > sz_arg) sz_arg = a2;
-  if (r2 > sz_res) sz_res = r2;
-  if (iw2 > sz_iw) sz_iw = iw2;
-  if (w2 > sz_w) sz_w = w2;
+/* problems per gradient call: OCR_LANES with the lane gradient, else 1 */
+CASADI_SYMBOL_EXPORT int ocr_chord_lanes(void) {
+#ifdef OCR_LANES_GRAD
+  return OCR_LANES;
+#else
+  return 1;
 #endif
-  const casadi_real **arg = malloc(sizeof(*arg) * (sz_arg + 2));
-  casadi_real **res = malloc(sizeof(*res) * (sz_res + 2));
-  casadi_int *iw = malloc(sizeof(*iw) * (sz_iw + 1));
-  casadi_real *w = malloc(sizeof(*w) * (sz_w + 1));
-  if (!arg || !res || !iw || !w) {
-    free(arg); free(res); free(iw); free(w);
-    return 1;
-  }
+}
+
+/* work arrays of one chunk of problems (ocr_chord_solve) */
+typedef struct {
+  const casadi_real **arg;
+  casadi_real **res, *w, *cols, *outs, *jvs, *gs, *errs;
+  casadi_int *iw, *active;
+  int *flags;
+} ocr_chord_work;
+
+static void ocr_chord_chunk(casadi_int n, casadi_int steps, const casadi_real *p,
+                            const casadi_real *z_in, const casadi_real *h_in,
+                            const casadi_real *x0_in, const casadi_real *cap_in,
+                            const casadi_real *cnst_in, casadi_real give_up,
+                            casadi_int has_cap, casadi_real *z_out, casadi_real *h_out,
+                            casadi_real *info, const casadi_real *path_cnst,
+                            ocr_chord_work *wk) {
+  casadi_int i, j, k, a, b, na;
+  casadi_real cnst[N_CONST];
+  const casadi_real **arg = wk->arg;
+  casadi_real **res = wk->res, *w = wk->w, *cols = wk->cols, *outs = wk->outs;
+  casadi_real *jvs = wk->jvs, *gs = wk->gs, *errs = wk->errs;
+  casadi_int *iw = wk->iw, *active = wk->active;
+  int *flags = wk->flags;
   memcpy(cnst, cnst_in, sizeof(cnst));
   for (i = 0; i < n; ++i) {
     /* this problem's packed column: z, H~, x0 and the cap; the rest zero */
-    casadi_real col[N_IN];
-    memset(col, 0, sizeof(col));
+    casadi_real *col = cols + i * N_IN;
+    memset(col, 0, sizeof(casadi_real) * N_IN);
     memcpy(col + Z, z_in + i * NZ, sizeof(casadi_real) * NZ);
     memcpy(col + H, h_in + i * NZ * NZ, sizeof(casadi_real) * NZ * NZ);
     memcpy(col + X0, x0_in + i * 2 * NQ, sizeof(casadi_real) * 2 * NQ);
     if (has_cap) col[CAP] = cap_in[i];
-    const casadi_real *pi = p + i * NP;
-    casadi_real cap = col[CAP], err = INFINITY;
-    int ok = 0, go = 1, keep = 0;
-    casadi_int evals = 0;
-    for (j = 0; j < steps && go; ++j) {
-      arg[0] = col + Z; arg[1] = pi; res[0] = &jv; res[1] = g;
-      if (GRAD(arg, res, iw, w, 0)) {
-        jv = NAN;
-        for (k = 0; k < NZ; ++k) g[k] = NAN;
+    errs[i] = INFINITY;
+    flags[4 * i] = 0; flags[4 * i + 1] = 1; flags[4 * i + 2] = 0; flags[4 * i + 3] = 0;
+    active[i] = i;
+  }
+  na = n;
+  for (j = 0; j < steps && na > 0; ++j) {
+#ifdef OCR_LANES_GRAD
+    /* J and g of the problems still iterating, OCR_LANES at a time (the last block padded
+       with its last problem) */
+    for (a = 0; a < na; a += OCR_LANES) {
+      casadi_real zl[NZ * OCR_LANES], pl[NP * OCR_LANES], jl[OCR_LANES], gl[NZ * OCR_LANES];
+      int l;
+      for (l = 0; l < OCR_LANES; ++l) {
+        const casadi_int q = active[a + l < na ? a + l : na - 1];
+        const casadi_real *zq = cols + q * N_IN + Z, *pq = p + q * NP;
+        for (k = 0; k < NZ; ++k) zl[k * OCR_LANES + l] = zq[k];
+        for (k = 0; k < NP; ++k) pl[k * OCR_LANES + l] = pq[k];
       }
-      ++evals;
-      int good = 1;
+      OCR_LANES_GRAD(zl, pl, jl, gl);
+      for (l = 0; l < OCR_LANES && a + l < na; ++l) {
+        const casadi_int q = active[a + l];
+        jvs[q] = jl[l];
+        for (k = 0; k < NZ; ++k) gs[q * NZ + k] = gl[k * OCR_LANES + l];
+      }
+    }
+#else
+    for (a = 0; a < na; ++a) {
+      const casadi_int q = active[a];
+      arg[0] = cols + q * N_IN + Z; arg[1] = p + q * NP; res[0] = jvs + q;
+      res[1] = gs + q * NZ;
+      if (GRAD(arg, res, iw, w, 0)) {
+        jvs[q] = NAN;
+        for (k = 0; k < NZ; ++k) gs[q * NZ + k] = NAN;
+      }
+    }
+#endif
+    /* each one's step, acceptance and stopping rules; the ones going on stay active */
+    for (a = 0, b = 0; a < na; ++a) {
+      const casadi_int q = active[a];
+      casadi_real *col = cols + q * N_IN, *out = outs + q * N_OUT;
+      const casadi_real jv = jvs[q], *g = gs + q * NZ;
+      casadi_real cap = col[CAP];
+      int good = 1, go, keep;
       for (k = 0; k < NZ; ++k) good = good && isfinite(g[k]);
       if (j == 0 && !has_cap) cap = isfinite(jv) ? jv : -INFINITY;
       for (k = 0; k < NZ; ++k) col[G + k] = good ? g[k] : 0.0;
@@ -342,14 +379,26 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
       keep = out[KEEP] > 0.5 && isfinite(sum);
       if (j > 0) {
         int done = keep && out[DONE] > 0.5;
-        err = isfinite(out[EST]) ? out[EST] : INFINITY;
-        if (done && out[DESCENT] > 0.5) ok = 1;
+        errs[q] = isfinite(out[EST]) ? out[EST] : INFINITY;
+        if (done && out[DESCENT] > 0.5) flags[4 * q] = 1;
         go = keep && !done && !(jv > cap + give_up * fmax(1.0, fabs(cap)));
       } else {
         go = keep;
       }
-      if (go) memcpy(col, out, sizeof(casadi_real) * N_IN);
+      flags[4 * q + 1] = go;
+      flags[4 * q + 2] = keep;
+      ++flags[4 * q + 3];
+      if (go) {
+        memcpy(col, out, sizeof(casadi_real) * N_IN);
+        active[b++] = q;
+      }
     }
+    na = b;
+  }
+  for (i = 0; i < n; ++i) {
+    const casadi_real *col = cols + i * N_IN, *out = outs + i * N_OUT;
+    const int go = flags[4 * i + 1], keep = flags[4 * i + 2];
+    int ok = flags[4 * i];
     /* leaving: z_j+1 where the step was kept, else z_j; H~ as updated */
     const casadi_real *zs = (go || keep) ? (go ? col + Z : out + Z) : col + Z;
     const casadi_real *hs = go ? col + H : out + H;
@@ -367,11 +416,62 @@ CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
 #endif
     memcpy(h_out + i * NZ * NZ, hs, sizeof(casadi_real) * NZ * NZ);
     info[3 * i] = ok;
-    info[3 * i + 1] = err;
-    info[3 * i + 2] = (casadi_real) evals;
+    info[3 * i + 1] = errs[i];
+    info[3 * i + 2] = (casadi_real) flags[4 * i + 3];
   }
-  free(arg); free(res); free(iw); free(w);
-  return 0;
+}
+
+/* problems per chunk: their columns and outputs (~3 kB a problem) stay in the L2 cache
+   through the rounds */
+#define OCR_CHUNK 128
+
+CASADI_SYMBOL_EXPORT int ocr_chord_solve(casadi_int n, casadi_int steps,
+                                         const casadi_real *p, const casadi_real *z_in,
+                                         const casadi_real *h_in, const casadi_real *x0_in,
+                                         const casadi_real *cap_in,
+                                         const casadi_real *cnst_in, casadi_real give_up,
+                                         casadi_int has_cap, casadi_real *z_out,
+                                         casadi_real *h_out, casadi_real *info,
+                                         const casadi_real *path_cnst) {
+  casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, c;
+  const casadi_int m = n < OCR_CHUNK ? n : OCR_CHUNK;
+  ocr_chord_work wk;
+  GRAD_WORK(&sz_arg, &sz_res, &sz_iw, &sz_w);
+  STEP_WORK(&a2, &r2, &iw2, &w2);
+  if (a2 > sz_arg) sz_arg = a2;
+  if (r2 > sz_res) sz_res = r2;
+  if (iw2 > sz_iw) sz_iw = iw2;
+  if (w2 > sz_w) sz_w = w2;
+#ifdef PATH
+  PATH_WORK(&a2, &r2, &iw2, &w2);
+  if (a2 > sz_arg) sz_arg = a2;
+  if (r2 > sz_res) sz_res = r2;
+  if (iw2 > sz_iw) sz_iw = iw2;
+  if (w2 > sz_w) sz_w = w2;
+#endif
+  wk.arg = malloc(sizeof(*wk.arg) * (sz_arg + 2));
+  wk.res = malloc(sizeof(*wk.res) * (sz_res + 2));
+  wk.iw = malloc(sizeof(*wk.iw) * (sz_iw + 1));
+  wk.w = malloc(sizeof(*wk.w) * (sz_w + 1));
+  wk.cols = malloc(sizeof(casadi_real) * (m * N_IN + 1));
+  wk.outs = malloc(sizeof(casadi_real) * (m * N_OUT + 1));
+  wk.jvs = malloc(sizeof(casadi_real) * (m + 1));
+  wk.gs = malloc(sizeof(casadi_real) * (m * NZ + 1));
+  wk.errs = malloc(sizeof(casadi_real) * (m + 1));
+  wk.active = malloc(sizeof(casadi_int) * (m + 1));
+  wk.flags = malloc(sizeof(int) * (4 * m + 1));   /* ok, go, keep, gradients */
+  const int failed = !wk.arg || !wk.res || !wk.iw || !wk.w || !wk.cols || !wk.outs
+                     || !wk.jvs || !wk.gs || !wk.errs || !wk.active || !wk.flags;
+  for (c = 0; c < n && !failed; c += m) {
+    const casadi_int k = n - c < m ? n - c : m;
+    ocr_chord_chunk(k, steps, p + c * NP, z_in + c * NZ, h_in + c * NZ * NZ,
+                    x0_in + c * 2 * NQ, has_cap ? cap_in + c : cap_in, cnst_in, give_up,
+                    has_cap, z_out + c * NZ, h_out + c * NZ * NZ, info + 3 * c, path_cnst,
+                    &wk);
+  }
+  free(wk.arg); free(wk.res); free(wk.iw); free(wk.w); free(wk.cols); free(wk.outs);
+  free(wk.jvs); free(wk.gs); free(wk.errs); free(wk.active); free(wk.flags);
+  return failed;
 }
 """
 
@@ -381,14 +481,17 @@ class ChordDriver:
     The whole chord iteration of ``ChordNewton.solve`` in generated C, one call a batch.
 
     The C code of the problem's gradient (``BatchGradient.function``) and of the step
-    (:attr:`ChordStep.function`) is generated into one file with a small hand-written loop:
-    per problem, up to ``steps`` times, evaluate J and g at z_j, run the step, and apply
-    the acceptance and stopping rules of ``ChordNewton.solve_numpy``. Each problem's
-    packed column stays in place through its iterations: nothing is copied in and out of
-    compiled calls between iterations, and there is no active set to re-index.
-    Compiled once per arm (the gradient depends on it) with the flags of
-    :func:`compile_fast`, cached on disk, called through ctypes (which releases the GIL;
-    the call allocates its own work arrays).
+    (:attr:`ChordStep.function`) is generated into one file with a small hand-written loop
+    that runs in rounds, over chunks of 128 problems: each round evaluates J and g at z_j
+    of every problem still iterating, then runs each one's step and the acceptance and
+    stopping rules of ``ChordNewton.solve_numpy`` (per problem the same sequence as there,
+    at most ``steps`` gradients). The gradients of a round are evaluated ``lanes``
+    problems at a time by the vector code of :func:`~ocr_nodes.core.codegen.lane_source`
+    (8 with AVX-512: 0.19 us a gradient against 0.7 us one by one on the development
+    host), with libmvec's sin and cos where glibc has them; without vector support the
+    driver evaluates them one by one. Compiled once per arm (the gradient depends on it)
+    with the flags of :func:`compile_fast`, cached on disk, called through ctypes (which
+    releases the GIL; the call allocates its own work arrays).
 
     Parameters
     ----------
@@ -411,13 +514,22 @@ class ChordDriver:
         the calls release the GIL). For one body per process on an idle machine: it
         lowers the step's wall time, not its CPU time, so several recognizers sharing the
         cores (one per body) keep 1.
+    lanes : bool
+        Evaluate the gradients in SIMD lanes where the compiler can (else one by one; the
+        same iterates up to the rounding of libmvec's functions).
+
+    Attributes
+    ----------
+    lanes : int
+        Problems per gradient call of the compiled driver (1: one by one; 0: not compiled).
 
     """
 
     #: fewest problems per thread worth a thread hand-off (~20 us)
     MIN_CHUNK = 64
 
-    def __init__(self, gradient, step, n_params, hand_step=True, path=None, threads=1):
+    def __init__(self, gradient, step, n_params, hand_step=True, path=None, threads=1,
+                 lanes=True):
         self.step = step
         self.threads = max(1, int(threads))
         self._pool = None
@@ -451,14 +563,21 @@ class ChordDriver:
             gen.add(path.function)
             defines['PATH'] = path.function.name()
             defines['PATH_WORK'] = path.function.name() + '_work'
-        source = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
-                  + _STEP_C + _DRIVER_C)
-        library = compile_fast_source('ocr_chord_' + gradient.name(), source)
-        self._fun = None
-        try:
-            self._lib = ctypes.CDLL(library) if library is not None else None
-        except OSError:
-            self._lib = None
+        base = gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
+        # the lane gradient with libmvec, without it, then the one-by-one gradient: the
+        # first that compiles and loads
+        self._lib, self._fun, self.lanes = None, None, 0
+        for prelude, libraries in self._builds(gradient, lanes):
+            library = compile_fast_source('ocr_chord_' + gradient.name(),
+                                          prelude + base + _STEP_C + _DRIVER_C,
+                                          libraries=libraries)
+            try:
+                self._lib = ctypes.CDLL(library) if library is not None else None
+            except OSError:
+                self._lib = None
+            if self._lib is not None:
+                self.lanes = int(self._lib.ocr_chord_lanes())
+                break
         self.compiled = self._lib is not None
         if self.compiled:
             fun = self._lib.ocr_chord_solve
@@ -471,6 +590,22 @@ class ChordDriver:
             only.argtypes = [ctypes.c_longlong, ptr, ptr, ptr]
             only.restype = None
             self._step_only = only
+
+    @staticmethod
+    def _builds(gradient, lanes):
+        """Return the sources to try, best first: (prelude of the source, libraries)."""
+        builds = []
+        try:
+            code = lane_source(gradient, 'ocr_grad_lanes') if lanes else None
+        except ValueError:
+            code = None
+        if code is not None:
+            code += '#define OCR_LANES_GRAD ocr_grad_lanes\n'
+            if sys.platform.startswith('linux') and platform.machine() == 'x86_64':
+                builds.append(('#define OCR_USE_MVEC 1\n' + code, ('-lmvec',)))
+            builds.append((code, ()))
+        builds.append(('', ()))
+        return builds
 
     def step_only(self, cols, const):
         """
