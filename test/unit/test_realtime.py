@@ -411,9 +411,10 @@ def test_recognizer_entry_points_use_one_blas_thread():
 
 
 def test_hand_written_chord_step_equals_the_symbolic_step(parts):
-    # ChordDriver's step in hand-written C against ChordStep.function (CasADi) on packed
-    # columns of real problems: first and later iterations, variables held at bounds, BFGS
-    # updates taken and skipped; same flags, numbers equal up to rounding
+    # ChordDriver's step in hand-written C (and its lane form) against ChordStep.function
+    # (CasADi) on packed columns of real problems: first and later iterations, variables
+    # held at bounds, BFGS updates taken and skipped; same flags, numbers equal up to
+    # rounding
     _, ocps, transition = parts
     chord = transition.tier('chord').solvers['reach']
     driver, step = chord.fused, chord.fused.step
@@ -442,6 +443,14 @@ def test_hand_written_chord_step_equals_the_symbolic_step(parts):
                       0.5, 1e-9]
         hand = driver.step_only(cols, const)
         symbolic = np.asarray(step.function.map(60)(cols.T, const)).T
+        if driver.lanes > 1:    # the lane step the driver runs: the same numbers
+            rows = 60 - 60 % driver.lanes
+            lanes = driver.step_lanes(cols[:rows], const)
+            np.testing.assert_array_equal(lanes[:, flags], hand[:rows, flags])
+            np.testing.assert_array_equal(np.isfinite(lanes), np.isfinite(hand[:rows]))
+            fin = np.isfinite(hand[:rows])
+            assert np.all(np.abs(lanes[fin] - hand[:rows][fin])
+                          <= 1e-12 * np.maximum(1.0, np.abs(hand[:rows][fin])))
         np.testing.assert_array_equal(hand[:, flags], symbolic[:, flags])
         finite = np.isfinite(symbolic)   # est is infinite where rho >= 1 (first steps)
         np.testing.assert_array_equal(np.isfinite(hand), finite)

@@ -7,7 +7,8 @@ descent test) as a CasADi function; :class:`ChordDriver` generates C for the pro
 gradient and runs the same step as hand-written C (``_STEP_C``, checked against the CasADi
 function), with a small loop that runs every iteration of every problem of a batch, and the
 path check of the accepted plans, in one call. The gradient is evaluated for several
-problems at once, one per SIMD lane (:func:`~ocr_nodes.core.codegen.lane_source`).
+problems at once, one per SIMD lane (:func:`~ocr_nodes.core.codegen.lane_source`), and so is
+the step (``_STEP_V_C``).
 """
 from concurrent.futures import ThreadPoolExecutor
 import ctypes
@@ -271,6 +272,171 @@ CASADI_SYMBOL_EXPORT void ocr_chord_step_only(casadi_int n, const casadi_real *c
 }
 """
 
+#: ``_STEP_C`` on OCR_LANES problems at once (the vector types of
+#: :func:`~ocr_nodes.core.codegen.lane_source`; compiled with the lane gradient): the same
+#: operations in the same order per lane, the branches as selections. The scalar step is
+#: bound by the latency of its Cholesky factorisation and triangular solves (one long chain
+#: of dependent divisions and square roots); in lanes the chains of OCR_LANES problems run
+#: side by side.
+_STEP_V_C = r"""
+#ifdef OCR_LANES_GRAD
+#define OCR_LANE_STEP 1
+typedef __INT64_TYPE__ ocr_vl __attribute__((vector_size(OCR_LANES * 8)));
+static inline ocr_vd ocr_vsel(ocr_vl m, ocr_vd a, ocr_vd b) {
+  return (ocr_vd)((m & (ocr_vl)a) | (~m & (ocr_vl)b));
+}
+/* ocr_fmax / ocr_fmin of _STEP_C: the other argument where one is NaN */
+static inline ocr_vd ocr_vmax(ocr_vd a, ocr_vd b) {
+  return ocr_vsel(a != a, b, ocr_vsel(b > a, b, a));
+}
+static inline ocr_vd ocr_vmin(ocr_vd a, ocr_vd b) {
+  return ocr_vsel(a != a, b, ocr_vsel(b < a, b, a));
+}
+static inline ocr_vd ocr_vabs(ocr_vd a) { return ocr_vsel(a < 0.0, -a, a); }
+static inline ocr_vd ocr_vsqrt_(ocr_vd a) {
+  ocr_vd r; int l; for (l = 0; l < OCR_LANES; ++l) r[l] = sqrt(a[l]); return r;
+}
+static inline ocr_vd ocr_vb(ocr_vl m) { return ocr_vsel(m, (ocr_vd){0} + 1.0, (ocr_vd){0}); }
+#define OCR_LOAD(v, off) for (l = 0; l < OCR_LANES; ++l) (v)[l] = col[l][off]
+#define OCR_STORE(off, v) for (l = 0; l < OCR_LANES; ++l) out[l][off] = (v)[l]
+
+static void ocr_chord_step_v(casadi_real *const *col, const casadi_real *cnst,
+                             casadi_real *const *out) {
+  const casadi_real *lo = cnst, *hi = cnst + NZ;
+  const casadi_real dt = cnst[2 * NZ], first = cnst[2 * NZ + 1], rho_max = cnst[2 * NZ + 2];
+  const casadi_real ztol = cnst[2 * NZ + 3], state_tol = cnst[2 * NZ + 4];
+  const casadi_real kkt_tol = cnst[2 * NZ + 5], max_first = cnst[2 * NZ + 6];
+  const casadi_real descent_tol = cnst[2 * NZ + 7];
+  const int is_first = first != 0.0;
+  const ocr_vd zero = {0}, one = zero + 1.0;
+  const ocr_vl none = {0};
+  ocr_vd z[NZ], h[NZ * NZ], g[NZ], jv, gbad, jnan, nprev, cap, x0[2 * NQ], xc[2 * NQ];
+  ocr_vd sv[NZ], yv[NZ], hsv[NZ], gp[NZ], low[NZ * NZ], yl[NZ], d[NZ], inv[NZ];
+  ocr_vd hn[NZ * NZ], trial[NZ], x_new[2 * NQ];
+  ocr_vd sy = zero, ss = zero, yy = zero, shs = zero;
+  ocr_vl free_[NZ];
+  int r, c, k, l;
+  for (k = 0; k < NZ; ++k) {
+    ocr_vd zp, gq;
+    OCR_LOAD(z[k], Z + k); OCR_LOAD(g[k], G + k);
+    OCR_LOAD(zp, Z_PREV + k); OCR_LOAD(gq, G_PREV + k);
+    sv[k] = z[k] - zp;
+    yv[k] = g[k] - gq;
+    sy += sv[k] * yv[k];
+    ss += sv[k] * sv[k];
+    yy += yv[k] * yv[k];
+  }
+  for (k = 0; k < NZ * NZ; ++k) OCR_LOAD(h[k], H + k);
+  OCR_LOAD(jv, J); OCR_LOAD(gbad, G_BAD); OCR_LOAD(jnan, J_NAN); OCR_LOAD(nprev, N_PREV);
+  OCR_LOAD(cap, CAP);
+  for (k = 0; k < 2 * NQ; ++k) { OCR_LOAD(x0[k], X0 + k); OCR_LOAD(xc[k], X_CUR + k); }
+  const ocr_vl good = gbad == 0.0;
+  /* BFGS update with the secant pair, not on the first step */
+  for (r = 0; r < NZ; ++r) {
+    ocr_vd acc = zero;
+    for (c = 0; c < NZ; ++c) acc += h[r * NZ + c] * sv[c];
+    hsv[r] = acc;
+  }
+  for (k = 0; k < NZ; ++k) shs += sv[k] * hsv[k];
+  const ocr_vl upd = (is_first ? none : ~none) & good
+                     & (sy > 1e-10 * ocr_vsqrt_(ss) * ocr_vsqrt_(yy)) & (shs > 0.0);
+  {
+    const ocr_vd isy = one / sy, ishs = one / shs;
+    for (r = 0; r < NZ; ++r) {
+      const ocr_vd yr = yv[r] * isy, hr = hsv[r] * ishs;
+      for (c = 0; c < NZ; ++c)
+        hn[r * NZ + c] = ocr_vsel(upd, h[r * NZ + c] + (yr * yv[c] - hr * hsv[c]),
+                                  h[r * NZ + c]);
+    }
+  }
+  /* projected step: variables at a bound with an outward gradient are held */
+  for (k = 0; k < NZ; ++k) {
+    const ocr_vd tol = 1e-12 * ocr_vmax(one, ocr_vabs(z[k]));
+    const ocr_vl fixed = ((z[k] <= lo[k] + tol) & (g[k] > 0.0))
+                         | ((z[k] >= hi[k] - tol) & (g[k] < 0.0));
+    free_[k] = ~fixed;
+    gp[k] = ocr_vsel(fixed, zero, g[k]);
+  }
+  /* L L^T of the free block (unit diagonal on the held variables) */
+  for (c = 0; c < NZ; ++c) {
+    ocr_vd diag = ocr_vsel(free_[c], hn[c * NZ + c], one);
+    for (k = 0; k < c; ++k) diag -= low[c * NZ + k] * low[c * NZ + k];
+    low[c * NZ + c] = ocr_vsqrt_(diag);
+    inv[c] = one / low[c * NZ + c];
+    for (r = c + 1; r < NZ; ++r) {
+      ocr_vd off = ocr_vsel(free_[r] & free_[c], hn[r * NZ + c], zero);
+      for (k = 0; k < c; ++k) off -= low[r * NZ + k] * low[c * NZ + k];
+      low[r * NZ + c] = off * inv[c];
+    }
+  }
+  for (r = 0; r < NZ; ++r) {
+    ocr_vd acc = gp[r];
+    for (k = 0; k < r; ++k) acc -= low[r * NZ + k] * yl[k];
+    yl[r] = acc * inv[r];
+  }
+  for (r = NZ - 1; r >= 0; --r) {
+    ocr_vd acc = yl[r];
+    for (k = r + 1; k < NZ; ++k) acc -= low[k * NZ + r] * d[k];
+    d[r] = acc * inv[r];
+  }
+  ocr_vd norm = zero, gmax = zero;
+  for (k = 0; k < NZ; ++k) {
+    trial[k] = ocr_vmin(ocr_vmax(z[k] - d[k], zero + lo[k]), zero + hi[k]);
+    norm = ocr_vmax(norm, ocr_vabs(trial[k] - z[k]));
+    gmax = ocr_vmax(gmax, ocr_vabs(gp[k]));
+  }
+  const ocr_vl keep = is_first ? (norm <= max_first) : ~none;
+  const ocr_vd inf = zero + INFINITY;
+  const ocr_vd rho = ocr_vsel(nprev > 0.0, norm / nprev, ocr_vsel(norm > 0.0, inf, zero));
+  const ocr_vd factor = ocr_vsel(rho < 1.0, rho / ocr_vmax(one - rho, zero + 1e-12), inf);
+  /* planned state at dt of the new iterate (eq. (4.4)) */
+  const ocr_vd tf = ocr_vexp(trial[NZ - 1]);
+  const ocr_vd s = ocr_vmin(ocr_vmax(dt / tf, zero), one);
+  ocr_vd change = zero;
+  for (k = 0; k < NQ; ++k) {
+    const ocr_vd v0 = x0[NQ + k] * tf, v1 = trial[NQ + k] * tf, dq = trial[k] - x0[k];
+    const ocr_vd b2 = 3.0 * dq - 2.0 * v0 - v1, b3 = -2.0 * dq + v0 + v1;
+    x_new[k] = x0[k] + s * (v0 + s * (b2 + s * b3));
+    x_new[NQ + k] = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf;
+  }
+  for (k = 0; k < 2 * NQ; ++k) change = ocr_vmax(change, ocr_vabs(x_new[k] - xc[k]));
+  const ocr_vd est = factor * change, kkt = rho * gmax;
+  ocr_vl done = (rho <= rho_max) & (factor * norm <= ztol) & (est <= state_tol)
+                & (kkt <= kkt_tol * ocr_vmax(one, ocr_vabs(jv)));
+  done = (is_first ? none : ~none) & done & (jnan == 0.0);
+  const ocr_vl descent = jv <= cap + descent_tol * ocr_vmax(one, ocr_vabs(cap));
+  /* the next iteration's column (same layout), then the flags */
+  for (k = 0; k < NZ; ++k) {
+    OCR_STORE(Z + k, trial[k]);
+    OCR_STORE(G + k, g[k]);
+    OCR_STORE(Z_PREV + k, z[k]);
+    OCR_STORE(G_PREV + k, g[k]);
+  }
+  for (k = 0; k < NZ * NZ; ++k) OCR_STORE(H + k, hn[k]);
+  OCR_STORE(J, jv); OCR_STORE(G_BAD, gbad); OCR_STORE(J_NAN, jnan); OCR_STORE(N_PREV, norm);
+  for (k = 0; k < 2 * NQ; ++k) { OCR_STORE(X_CUR + k, x_new[k]); OCR_STORE(X0 + k, x0[k]); }
+  OCR_STORE(CAP, cap);
+  OCR_STORE(KEEP, ocr_vb(keep & good)); OCR_STORE(DONE, ocr_vb(done));
+  OCR_STORE(DESCENT, ocr_vb(descent)); OCR_STORE(EST, est);
+}
+
+/* the lane step alone, for its test against the scalar step: n a multiple of OCR_LANES */
+CASADI_SYMBOL_EXPORT void ocr_chord_step_lanes(casadi_int n, casadi_real *cols,
+                                               const casadi_real *cnst, casadi_real *outs) {
+  casadi_int i;
+  int l;
+  for (i = 0; i + OCR_LANES <= n; i += OCR_LANES) {
+    casadi_real *cp[OCR_LANES], *op[OCR_LANES];
+    for (l = 0; l < OCR_LANES; ++l) {
+      cp[l] = cols + (i + l) * N_IN;
+      op[l] = outs + (i + l) * N_OUT;
+    }
+    ocr_chord_step_v(cp, cnst, op);
+  }
+}
+#endif
+"""
+
 _DRIVER_C = r"""
 /* ChordNewton.solve over a batch (ChordDriver): every problem's iteration, in rounds. A
    round evaluates the gradient of every problem still iterating (OCR_LANES at a time when
@@ -355,24 +521,48 @@ static void ocr_chord_chunk(casadi_int n, casadi_int steps, const casadi_real *p
       }
     }
 #endif
-    /* each one's step, acceptance and stopping rules; the ones going on stay active */
-    for (a = 0, b = 0; a < na; ++a) {
+    /* each one's column for its step */
+    for (a = 0; a < na; ++a) {
       const casadi_int q = active[a];
-      casadi_real *col = cols + q * N_IN, *out = outs + q * N_OUT;
+      casadi_real *col = cols + q * N_IN;
       const casadi_real jv = jvs[q], *g = gs + q * NZ;
       casadi_real cap = col[CAP];
-      int good = 1, go, keep;
+      int good = 1;
       for (k = 0; k < NZ; ++k) good = good && isfinite(g[k]);
       if (j == 0 && !has_cap) cap = isfinite(jv) ? jv : -INFINITY;
       for (k = 0; k < NZ; ++k) col[G + k] = good ? g[k] : 0.0;
       col[J] = jv; col[G_BAD] = !good; col[J_NAN] = isnan(jv); col[CAP] = cap;
-      cnst[FIRST] = j == 0 ? 1.0 : 0.0;
-#ifdef OCR_HAND_STEP
-      ocr_chord_step_c(col, cnst, out);
+    }
+    cnst[FIRST] = j == 0 ? 1.0 : 0.0;
+#if defined(OCR_LANE_STEP) && defined(OCR_HAND_STEP)
+    /* the steps, OCR_LANES at a time (the last block repeats its last problem) */
+    for (a = 0; a < na; a += OCR_LANES) {
+      casadi_real *cp[OCR_LANES], *op[OCR_LANES];
+      int l;
+      for (l = 0; l < OCR_LANES; ++l) {
+        const casadi_int q = active[a + l < na ? a + l : na - 1];
+        cp[l] = cols + q * N_IN;
+        op[l] = outs + q * N_OUT;
+      }
+      ocr_chord_step_v(cp, cnst, op);
+    }
 #else
-      arg[0] = col; arg[1] = cnst; res[0] = out;
+    for (a = 0; a < na; ++a) {
+      const casadi_int q = active[a];
+#ifdef OCR_HAND_STEP
+      ocr_chord_step_c(cols + q * N_IN, cnst, outs + q * N_OUT);
+#else
+      arg[0] = cols + q * N_IN; arg[1] = cnst; res[0] = outs + q * N_OUT;
       STEP(arg, res, iw, w, 0);
 #endif
+    }
+#endif
+    /* acceptance and stopping rules; the ones going on stay active */
+    for (a = 0, b = 0; a < na; ++a) {
+      const casadi_int q = active[a];
+      casadi_real *col = cols + q * N_IN, *out = outs + q * N_OUT;
+      const casadi_real jv = jvs[q], cap = col[CAP];
+      int go, keep;
       /* one finiteness test of z and H~: a sum is non-finite iff an entry is */
       casadi_real sum = 0.0;
       for (k = 0; k < N_FIN; ++k) sum += out[k];
@@ -488,8 +678,9 @@ class ChordDriver:
     at most ``steps`` gradients). The gradients of a round are evaluated ``lanes``
     problems at a time by the vector code of :func:`~ocr_nodes.core.codegen.lane_source`
     (8 with AVX-512: 0.19 us a gradient against 0.7 us one by one on the development
-    host), with libmvec's sin and cos where glibc has them; without vector support the
-    driver evaluates them one by one. Compiled once per arm (the gradient depends on it)
+    host), with libmvec's sin and cos where glibc has them, and the steps as well
+    (``_STEP_V_C``, the hand-written step in lanes); without vector support the driver
+    runs both one problem at a time. Compiled once per arm (the gradient depends on it)
     with the flags of :func:`compile_fast`, cached on disk, called through ctypes (which
     releases the GIL; the call allocates its own work arrays).
 
@@ -569,7 +760,7 @@ class ChordDriver:
         self._lib, self._fun, self.lanes = None, None, 0
         for prelude, libraries in self._builds(gradient, lanes):
             library = compile_fast_source('ocr_chord_' + gradient.name(),
-                                          prelude + base + _STEP_C + _DRIVER_C,
+                                          prelude + base + _STEP_C + _STEP_V_C + _DRIVER_C,
                                           libraries=libraries)
             try:
                 self._lib = ctypes.CDLL(library) if library is not None else None
@@ -590,6 +781,12 @@ class ChordDriver:
             only.argtypes = [ctypes.c_longlong, ptr, ptr, ptr]
             only.restype = None
             self._step_only = only
+            self._step_lanes = None
+            if self.lanes > 1:
+                lanes_step = self._lib.ocr_chord_step_lanes
+                lanes_step.argtypes = [ctypes.c_longlong, ptr, ptr, ptr]
+                lanes_step.restype = None
+                self._step_lanes = lanes_step
 
     @staticmethod
     def _builds(gradient, lanes):
@@ -624,12 +821,36 @@ class ChordDriver:
             What ``ChordStep.function`` returns for each column.
 
         """
+        return self._run_step(self._step_only, cols, const)
+
+    def step_lanes(self, cols, const):
+        """
+        Run the lane step of ``_STEP_V_C`` (the driver's step with ``lanes`` > 1).
+
+        Parameters
+        ----------
+        cols : numpy.ndarray, shape (N, n_in)
+            Packed input columns; N a multiple of ``lanes``.
+        const : numpy.ndarray
+            Constants of :class:`ChordStep`.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n_out)
+            What :meth:`step_only` returns for the same columns, up to rounding.
+
+        """
+        if self._step_lanes is None or cols.shape[0] % self.lanes:
+            raise ValueError('need the lane step and a multiple of %d columns' % self.lanes)
+        return self._run_step(self._step_lanes, cols, const)
+
+    def _run_step(self, fun, cols, const):
         cols = np.ascontiguousarray(cols, dtype=float)
         const = np.ascontiguousarray(const, dtype=float)
         outs = np.empty((cols.shape[0], self.step.n_out))
         ptr = ctypes.POINTER(ctypes.c_double)
-        self._step_only(cols.shape[0], cols.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
-                        outs.ctypes.data_as(ptr))
+        fun(cols.shape[0], cols.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
+            outs.ctypes.data_as(ptr))
         return outs
 
     def __call__(self, z0, hm, x0, cap, p, const, steps, give_up):
