@@ -354,6 +354,21 @@ _LANE_PRELUDE = r"""
 #endif
 typedef double ocr_vd __attribute__((vector_size(OCR_LANES * 8)));
 typedef double ocr_vdu __attribute__((vector_size(OCR_LANES * 8), aligned(8)));
+typedef __INT64_TYPE__ ocr_vl __attribute__((vector_size(OCR_LANES * 8)));
+/* m ? a : b per lane (m all ones or all zeros, as comparisons give) */
+static inline ocr_vd ocr_vsel(ocr_vl m, ocr_vd a, ocr_vd b) {
+  return (ocr_vd)((m & (ocr_vl)a) | (~m & (ocr_vl)b));
+}
+/* fmax / fmin of C99 (the other argument where one is NaN), fabs (the sign bit cleared) */
+static inline ocr_vd ocr_vfmax(ocr_vd a, ocr_vd b) {
+  return ocr_vsel(a != a, b, ocr_vsel(b > a, b, a));
+}
+static inline ocr_vd ocr_vfmin(ocr_vd a, ocr_vd b) {
+  return ocr_vsel(a != a, b, ocr_vsel(b < a, b, a));
+}
+static inline ocr_vd ocr_vfabs(ocr_vd a) {
+  return (ocr_vd)((ocr_vl)a & ((ocr_vl){0} + __INT64_MAX__));
+}
 #define OCR_LANEWISE(name, fn) \
   static inline ocr_vd name(ocr_vd x) { \
     ocr_vd r; int l; for (l = 0; l < OCR_LANES; ++l) r[l] = fn(x[l]); return r; }
@@ -373,7 +388,6 @@ OCR_LANEWISE(ocr_vexp, exp)
 OCR_LANEWISE(ocr_vlog, log)
 #endif
 OCR_LANEWISE(ocr_vsqrt, sqrt)
-OCR_LANEWISE(ocr_vfabs, fabs)
 #endif
 """
 
@@ -383,7 +397,8 @@ _LANE_OPS = {ca.OP_ASSIGN: '%s', ca.OP_NEG: '-%s', ca.OP_TWICE: '2.0*%s',
              ca.OP_COS: 'ocr_vcos(%s)', ca.OP_EXP: 'ocr_vexp(%s)',
              ca.OP_LOG: 'ocr_vlog(%s)', ca.OP_SQRT: 'ocr_vsqrt(%s)',
              ca.OP_FABS: 'ocr_vfabs(%s)', ca.OP_ADD: '%s+%s', ca.OP_SUB: '%s-%s',
-             ca.OP_MUL: '%s*%s', ca.OP_DIV: '%s/%s'}
+             ca.OP_MUL: '%s*%s', ca.OP_DIV: '%s/%s', ca.OP_FMIN: 'ocr_vfmin(%s, %s)',
+             ca.OP_FMAX: 'ocr_vfmax(%s, %s)'}
 
 
 def lane_source(fun, name):

@@ -528,14 +528,16 @@ def _lane_library(fun, mvec):
 def test_lane_source_evaluates_the_function_in_every_lane(mvec):
     # lane_source: one vector statement per SX instruction, problems in the lanes; against
     # CasADi's own evaluation of the same function at random points (libmvec's sin / cos /
-    # exp / log within a few ulp of libm's, the rest the same operations per lane)
+    # exp / log within a few ulp of libm's, the rest, fmin / fmax / fabs included, the same
+    # operations per lane)
     import ctypes
     import casadi as ca
     from ocr_nodes.core.codegen import lane_source
     x, p = ca.SX.sym('x', 3), ca.SX.sym('p', 2)
     expr = ca.vertcat(ca.sin(x[0]) * p[0] + 2.5 * ca.cos(x[1] - x[2]) / (1.0 + x[0] ** 2),
                       ca.exp(-x[1]) * ca.log(1.5 + ca.fabs(x[2])) - ca.sqrt(2.0 + p[1] ** 2),
-                      -x[0] / (3.0 + p[1]) + 1.0 / (2.0 + x[2] ** 2))
+                      -x[0] / (3.0 + p[1]) + 1.0 / (2.0 + x[2] ** 2),
+                      ca.fmin(x[0], p[0]) + ca.fmax(x[1] * p[1], -0.3))
     fun = ca.Function('lane_test', [x, p], [expr, ca.dot(expr, expr)])
     lib, lanes = _lane_library(fun, mvec)
     if lib is None:
@@ -548,11 +550,11 @@ def test_lane_source_evaluates_the_function_in_every_lane(mvec):
 
     def soa(a):     # (blocks * lanes, k) -> blocks of (k, lanes)
         return np.ascontiguousarray(a.reshape(blocks, lanes, -1).transpose(0, 2, 1))
-    o0, o1 = np.empty((blocks, 3, lanes)), np.empty((blocks, 1, lanes))
+    o0, o1 = np.empty((blocks, 4, lanes)), np.empty((blocks, 1, lanes))
     ptr = ctypes.POINTER(ctypes.c_double)
     xs_b, ps_b = soa(xs), soa(ps)
     lib.blocks(ctypes.c_long(blocks), *(a.ctypes.data_as(ptr) for a in (xs_b, ps_b, o0, o1)))
-    got0 = o0.transpose(0, 2, 1).reshape(-1, 3)
+    got0 = o0.transpose(0, 2, 1).reshape(-1, 4)
     got1 = o1.reshape(-1)
     w0, w1 = (np.asarray(v) for v in fun.map(blocks * lanes)(xs.T, ps.T))
     np.testing.assert_allclose(got0, w0.T, rtol=1e-13, atol=1e-14)

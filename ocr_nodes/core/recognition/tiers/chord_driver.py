@@ -281,21 +281,7 @@ CASADI_SYMBOL_EXPORT void ocr_chord_step_only(casadi_int n, const casadi_real *c
 _STEP_V_C = r"""
 #ifdef OCR_LANES_GRAD
 #define OCR_LANE_STEP 1
-typedef __INT64_TYPE__ ocr_vl __attribute__((vector_size(OCR_LANES * 8)));
-static inline ocr_vd ocr_vsel(ocr_vl m, ocr_vd a, ocr_vd b) {
-  return (ocr_vd)((m & (ocr_vl)a) | (~m & (ocr_vl)b));
-}
-/* ocr_fmax / ocr_fmin of _STEP_C: the other argument where one is NaN */
-static inline ocr_vd ocr_vmax(ocr_vd a, ocr_vd b) {
-  return ocr_vsel(a != a, b, ocr_vsel(b > a, b, a));
-}
-static inline ocr_vd ocr_vmin(ocr_vd a, ocr_vd b) {
-  return ocr_vsel(a != a, b, ocr_vsel(b < a, b, a));
-}
-static inline ocr_vd ocr_vabs(ocr_vd a) { return ocr_vsel(a < 0.0, -a, a); }
-static inline ocr_vd ocr_vsqrt_(ocr_vd a) {
-  ocr_vd r; int l; for (l = 0; l < OCR_LANES; ++l) r[l] = sqrt(a[l]); return r;
-}
+/* a mask as 1.0 / 0.0 */
 static inline ocr_vd ocr_vb(ocr_vl m) { return ocr_vsel(m, (ocr_vd){0} + 1.0, (ocr_vd){0}); }
 #define OCR_LOAD(v, off) for (l = 0; l < OCR_LANES; ++l) (v)[l] = col[l][off]
 #define OCR_STORE(off, v) for (l = 0; l < OCR_LANES; ++l) out[l][off] = (v)[l]
@@ -339,7 +325,7 @@ static void ocr_chord_step_v(casadi_real *const *col, const casadi_real *cnst,
   }
   for (k = 0; k < NZ; ++k) shs += sv[k] * hsv[k];
   const ocr_vl upd = (is_first ? none : ~none) & good
-                     & (sy > 1e-10 * ocr_vsqrt_(ss) * ocr_vsqrt_(yy)) & (shs > 0.0);
+                     & (sy > 1e-10 * ocr_vsqrt(ss) * ocr_vsqrt(yy)) & (shs > 0.0);
   {
     const ocr_vd isy = one / sy, ishs = one / shs;
     for (r = 0; r < NZ; ++r) {
@@ -351,7 +337,7 @@ static void ocr_chord_step_v(casadi_real *const *col, const casadi_real *cnst,
   }
   /* projected step: variables at a bound with an outward gradient are held */
   for (k = 0; k < NZ; ++k) {
-    const ocr_vd tol = 1e-12 * ocr_vmax(one, ocr_vabs(z[k]));
+    const ocr_vd tol = 1e-12 * ocr_vfmax(one, ocr_vfabs(z[k]));
     const ocr_vl fixed = ((z[k] <= lo[k] + tol) & (g[k] > 0.0))
                          | ((z[k] >= hi[k] - tol) & (g[k] < 0.0));
     free_[k] = ~fixed;
@@ -361,7 +347,7 @@ static void ocr_chord_step_v(casadi_real *const *col, const casadi_real *cnst,
   for (c = 0; c < NZ; ++c) {
     ocr_vd diag = ocr_vsel(free_[c], hn[c * NZ + c], one);
     for (k = 0; k < c; ++k) diag -= low[c * NZ + k] * low[c * NZ + k];
-    low[c * NZ + c] = ocr_vsqrt_(diag);
+    low[c * NZ + c] = ocr_vsqrt(diag);
     inv[c] = one / low[c * NZ + c];
     for (r = c + 1; r < NZ; ++r) {
       ocr_vd off = ocr_vsel(free_[r] & free_[c], hn[r * NZ + c], zero);
@@ -381,17 +367,17 @@ static void ocr_chord_step_v(casadi_real *const *col, const casadi_real *cnst,
   }
   ocr_vd norm = zero, gmax = zero;
   for (k = 0; k < NZ; ++k) {
-    trial[k] = ocr_vmin(ocr_vmax(z[k] - d[k], zero + lo[k]), zero + hi[k]);
-    norm = ocr_vmax(norm, ocr_vabs(trial[k] - z[k]));
-    gmax = ocr_vmax(gmax, ocr_vabs(gp[k]));
+    trial[k] = ocr_vfmin(ocr_vfmax(z[k] - d[k], zero + lo[k]), zero + hi[k]);
+    norm = ocr_vfmax(norm, ocr_vfabs(trial[k] - z[k]));
+    gmax = ocr_vfmax(gmax, ocr_vfabs(gp[k]));
   }
   const ocr_vl keep = is_first ? (norm <= max_first) : ~none;
   const ocr_vd inf = zero + INFINITY;
   const ocr_vd rho = ocr_vsel(nprev > 0.0, norm / nprev, ocr_vsel(norm > 0.0, inf, zero));
-  const ocr_vd factor = ocr_vsel(rho < 1.0, rho / ocr_vmax(one - rho, zero + 1e-12), inf);
+  const ocr_vd factor = ocr_vsel(rho < 1.0, rho / ocr_vfmax(one - rho, zero + 1e-12), inf);
   /* planned state at dt of the new iterate (eq. (4.4)) */
   const ocr_vd tf = ocr_vexp(trial[NZ - 1]);
-  const ocr_vd s = ocr_vmin(ocr_vmax(dt / tf, zero), one);
+  const ocr_vd s = ocr_vfmin(ocr_vfmax(dt / tf, zero), one);
   ocr_vd change = zero;
   for (k = 0; k < NQ; ++k) {
     const ocr_vd v0 = x0[NQ + k] * tf, v1 = trial[NQ + k] * tf, dq = trial[k] - x0[k];
@@ -399,12 +385,12 @@ static void ocr_chord_step_v(casadi_real *const *col, const casadi_real *cnst,
     x_new[k] = x0[k] + s * (v0 + s * (b2 + s * b3));
     x_new[NQ + k] = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf;
   }
-  for (k = 0; k < 2 * NQ; ++k) change = ocr_vmax(change, ocr_vabs(x_new[k] - xc[k]));
+  for (k = 0; k < 2 * NQ; ++k) change = ocr_vfmax(change, ocr_vfabs(x_new[k] - xc[k]));
   const ocr_vd est = factor * change, kkt = rho * gmax;
   ocr_vl done = (rho <= rho_max) & (factor * norm <= ztol) & (est <= state_tol)
-                & (kkt <= kkt_tol * ocr_vmax(one, ocr_vabs(jv)));
+                & (kkt <= kkt_tol * ocr_vfmax(one, ocr_vfabs(jv)));
   done = (is_first ? none : ~none) & done & (jnan == 0.0);
-  const ocr_vl descent = jv <= cap + descent_tol * ocr_vmax(one, ocr_vabs(cap));
+  const ocr_vl descent = jv <= cap + descent_tol * ocr_vfmax(one, ocr_vfabs(cap));
   /* the next iteration's column (same layout), then the flags */
   for (k = 0; k < NZ; ++k) {
     OCR_STORE(Z + k, trial[k]);
@@ -593,7 +579,7 @@ static void ocr_chord_chunk(casadi_int n, casadi_int steps, const casadi_real *p
     const casadi_real *zs = (go || keep) ? (go ? col + Z : out + Z) : col + Z;
     const casadi_real *hs = go ? col + H : out + H;
     memcpy(z_out + i * NZ, zs, sizeof(casadi_real) * NZ);
-#ifdef PATH
+#if defined(PATH) && !defined(OCR_LANES_PATH)
     /* an accepted plan must meet the interior path bounds (PathCheck) */
     if (ok) {
       casadi_real pcol[NZ + 2 * NQ], viol = 0.0;
@@ -609,6 +595,29 @@ static void ocr_chord_chunk(casadi_int n, casadi_int steps, const casadi_real *p
     info[3 * i + 1] = errs[i];
     info[3 * i + 2] = (casadi_real) flags[4 * i + 3];
   }
+#if defined(PATH) && defined(OCR_LANES_PATH)
+  /* the path check of the accepted plans, OCR_LANES at a time */
+  for (i = 0, na = 0; i < n; ++i)
+    if (info[3 * i] > 0.5) active[na++] = i;
+  {
+    casadi_real pc[N_PATH_CONST * OCR_LANES];
+    int l;
+    for (k = 0; k < N_PATH_CONST; ++k)
+      for (l = 0; l < OCR_LANES; ++l) pc[k * OCR_LANES + l] = path_cnst[k];
+    for (a = 0; a < na; a += OCR_LANES) {
+      casadi_real pin[(NZ + 2 * NQ) * OCR_LANES], viol[OCR_LANES];
+      for (l = 0; l < OCR_LANES; ++l) {
+        const casadi_int q = active[a + l < na ? a + l : na - 1];
+        for (k = 0; k < NZ; ++k) pin[k * OCR_LANES + l] = z_out[q * NZ + k];
+        for (k = 0; k < 2 * NQ; ++k)
+          pin[(NZ + k) * OCR_LANES + l] = cols[q * N_IN + X0 + k];
+      }
+      OCR_LANES_PATH(pin, pc, viol);
+      for (l = 0; l < OCR_LANES && a + l < na; ++l)
+        if (viol[l] > 1e-5) info[3 * active[a + l]] = 0.0;
+    }
+  }
+#endif
 }
 
 /* problems per chunk: their columns and outputs (~3 kB a problem) stay in the L2 cache
@@ -754,11 +763,12 @@ class ChordDriver:
             gen.add(path.function)
             defines['PATH'] = path.function.name()
             defines['PATH_WORK'] = path.function.name() + '_work'
+            defines['N_PATH_CONST'] = path.function.nnz_in(1)
         base = gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
         # the lane gradient with libmvec, without it, then the one-by-one gradient: the
         # first that compiles and loads
         self._lib, self._fun, self.lanes = None, None, 0
-        for prelude, libraries in self._builds(gradient, lanes):
+        for prelude, libraries in self._builds(gradient, path, lanes):
             library = compile_fast_source('ocr_chord_' + gradient.name(),
                                           prelude + base + _STEP_C + _STEP_V_C + _DRIVER_C,
                                           libraries=libraries)
@@ -789,15 +799,18 @@ class ChordDriver:
                 self._step_lanes = lanes_step
 
     @staticmethod
-    def _builds(gradient, lanes):
+    def _builds(gradient, path, lanes):
         """Return the sources to try, best first: (prelude of the source, libraries)."""
         builds = []
         try:
             code = lane_source(gradient, 'ocr_grad_lanes') if lanes else None
-        except ValueError:
+            code += '#define OCR_LANES_GRAD ocr_grad_lanes\n'
+            if path is not None:
+                code += (lane_source(path.function, 'ocr_path_lanes')
+                         + '#define OCR_LANES_PATH ocr_path_lanes\n')
+        except (TypeError, ValueError):
             code = None
         if code is not None:
-            code += '#define OCR_LANES_GRAD ocr_grad_lanes\n'
             if sys.platform.startswith('linux') and platform.machine() == 'x86_64':
                 builds.append(('#define OCR_USE_MVEC 1\n' + code, ('-lmvec',)))
             builds.append((code, ()))
