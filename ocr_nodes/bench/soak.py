@@ -16,7 +16,9 @@ that cannot keep up, :mod:`ocr_nodes.core.recognition.realtime`). One posterior 
 published per step, so posteriors / frames is the share of frames with a step of their own.
 With ``--per-body`` each body gets its own recognizer process (namespace ``/body<id>``,
 parameter ``body_id``), as the ROS graph runs them across cores or machines. Prints the CPU
-model and the load average (the figures depend on the host and on what else runs).
+time each process used while the stream ran (as a share of one core: with every core busy
+the step times are those of a shared machine), the CPU model and the load average (the
+figures depend on the host and on what else runs).
 
     ocr bench soak [--duration 600] [--particles 50] [--bodies 2] [--per-body] [--rate 30]
                    [--json]
@@ -42,6 +44,16 @@ def rss_mb(pid):
     except OSError:
         pass
     return float('nan')
+
+
+def cpu_seconds(pid):
+    """Return the CPU time (user + system) a process has used, s (NaN if it is gone)."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            fields = f.read().rsplit(')', 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+    except (OSError, IndexError, ValueError):
+        return float('nan')
 
 
 def _script(name):
@@ -187,6 +199,7 @@ def run_benchmark(args):
         while time.monotonic() < settle:
             rclpy.spin_once(node, timeout_sec=0.05)
         t0 = time.monotonic()
+        cpu0 = {n: cpu_seconds(p.pid) for n, p in procs.items()}
         stamp0 = node.get_clock().now().nanoseconds * 1e-9
         next_sample, k = t0, 0
         while time.monotonic() - t0 < duration:
@@ -214,6 +227,7 @@ def run_benchmark(args):
             while time.monotonic() < due:
                 rclpy.spin_once(node, timeout_sec=max(0.0, due - time.monotonic()))
         end = time.monotonic() - t0
+        cpu_share = {n: (cpu_seconds(p.pid) - cpu0[n]) / end for n, p in procs.items()}
         # let the recognizers drain their queues and report their counts once more
         drain = time.monotonic() + 20.0
         seen = len(diags)
@@ -251,6 +265,10 @@ def run_benchmark(args):
         'level')} for b, _ in bodies}
     for b in per_body:
         per_body[b]['fewest_particles'] = lowest.get(repr(b), lowest.get(b))
+        # the /diagnostics figure is per period (0 once the stream stopped): from the totals
+        steps = int(diags.get(b, {}).get('steps', 0) or 0)
+        per_body[b]['observations_per_step'] = (
+            f"{int(per_body[b]['frames_stepped'] or 0) / steps:.2f}" if steps else None)
     result = {
         'cpu': cpu_model(),
         'duration_s': end, 'rate_hz': rate, 'bodies': n_bodies, 'particles': particles,
@@ -270,6 +288,7 @@ def run_benchmark(args):
         'step_ms_first_window': _percentiles(start_ms),
         'step_ms_last_window': _percentiles(end_ms),
         'nodes_alive_at_end': alive,
+        'cpu_share_of_a_core': cpu_share,
         'load_average': os.getloadavg(),
     }
     if not getattr(args, 'json', False):
@@ -290,5 +309,8 @@ def run_benchmark(args):
             if st['n']:
                 print(f'  step time, {label} {window:.0f} s: median {st["median_ms"]:.1f} ms, '
                       f'p90 {st["p90_ms"]:.1f} ms, p99 {st["p99_ms"]:.1f} ms (n = {st["n"]})')
+        print('  CPU while streaming, share of one core: ' + ', '.join(
+            f'{n} {100 * v:.0f} %' for n, v in cpu_share.items())
+            + f' (all: {100 * sum(cpu_share.values()):.0f} % of {os.cpu_count()} cores)')
         print(f'  nodes alive at the end: {alive}; load average {result["load_average"]}')
     return result
