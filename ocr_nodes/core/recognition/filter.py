@@ -367,7 +367,22 @@ class ObservationNoise:
         numpy.ndarray, shape (N,)
 
         """
-        d2 = self.mahalanobis2(residuals)
+        return self.logpdf_mahalanobis2(self.mahalanobis2(residuals))
+
+    def logpdf_mahalanobis2(self, d2):
+        """
+        Log density of residuals given their squared Mahalanobis distances (:meth:`logpdf`).
+
+        Parameters
+        ----------
+        d2 : numpy.ndarray, shape (N,)
+            ``r^T Sigma_n^-1 r`` (:meth:`mahalanobis2`).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+
+        """
         ny = self.dim
         log_det = 2.0 * np.sum(np.log(np.diag(self._chol())))
         if self.kind == 'student_t':
@@ -748,11 +763,18 @@ class IMMAuxiliaryParticleFilter:
         return (observed[None, :, :] - predicted).transpose(1, 0, 2).reshape(
             len(index) * n, -1)
 
-    def _log_likelihoods(self, ys, used, paths, weights):
-        """Sum over the used observations of lambda_j log p(y_j | g(x(t_j))), shape (N,)."""
+    def _log_likelihoods(self, ys, used, paths, weights, d2=None):
+        """
+        Sum over the used observations of lambda_j log p(y_j | g(x(t_j))), shape (N,).
+
+        ``d2`` (len(used), N): the squared Mahalanobis distances of these residuals where
+        they are known already (the gate's).
+        """
         n = paths.shape[0]
-        log_lik = _finite_or_minus_inf(self.noise.logpdf(
-            self._residuals(ys, used, paths))).reshape(len(used), n)
+        if d2 is None:
+            d2 = self.noise.mahalanobis2(self._residuals(ys, used, paths))
+        log_lik = _finite_or_minus_inf(self.noise.logpdf_mahalanobis2(
+            np.reshape(d2, -1))).reshape(len(used), n)
         lam = np.asarray([weights[j] for j in used])
         if np.all(lam == 1.0):
             return log_lik[0] if len(used) == 1 else log_lik.sum(axis=0)
@@ -803,7 +825,8 @@ class IMMAuxiliaryParticleFilter:
                                 rejected_observations=len(rejected))
         self.rejections = 0
         # update stage 1: auxiliary resampling, gamma ~ w prod_j p(y_j | x_hat_j) (4.15)
-        log_first = self._log_likelihoods(ys, used, paths, weights)
+        log_first = self._log_likelihoods(ys, used, paths, weights,
+                                          d2=d2_all[[present.index(j) for j in used]])
         log_gamma, log_first_total = normalise_log_weights(self.log_weights + log_first)
         if not np.isfinite(log_first_total):
             log_lik = self._initialise_from(ys[used[-1]])
