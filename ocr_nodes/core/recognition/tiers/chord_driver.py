@@ -783,8 +783,9 @@ class ChordDriver:
         if self.compiled:
             fun = self._lib.ocr_chord_solve
             ptr = ctypes.POINTER(ctypes.c_double)
-            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ptr, ptr, ptr, ptr, ptr,
-                            ptr, ctypes.c_double, ctypes.c_longlong, ptr, ptr, ptr, ptr]
+            addr = ctypes.c_void_p
+            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, addr, addr, addr, addr, addr,
+                            addr, ctypes.c_double, ctypes.c_longlong, addr, addr, addr, addr]
             fun.restype = ctypes.c_int
             self._fun = fun
             only = self._lib.ocr_chord_step_only
@@ -902,15 +903,17 @@ class ChordDriver:
         caps = np.ascontiguousarray(cap, dtype=float) if has_cap else np.zeros(1)
         const = np.ascontiguousarray(const, dtype=float)
         z, h, info = np.empty((n, self.nz)), np.empty((n, self.nz * self.nz)), np.empty((n, 3))
-        ptr = ctypes.POINTER(ctypes.c_double)
+        # row-major arrays passed by address (a ctypes pointer object costs ~5 us to make)
+        rows = [(a.ctypes.data, a.strides[0]) for a in (*arrays, z, h, info)]
+        cap_at = caps.ctypes.data
+        fixed = (const.ctypes.data, float(give_up), int(has_cap))
 
         def run(a, b):
-            zi, hi, xi, pi = (arr[a:b].ctypes.data_as(ptr) for arr in arrays)
-            ci = (caps[a:b] if has_cap else caps).ctypes.data_as(ptr)
-            return self._fun(b - a, int(steps), pi, zi, hi, xi, ci, const.ctypes.data_as(ptr),
-                             float(give_up), int(has_cap), z[a:b].ctypes.data_as(ptr),
-                             h[a:b].ctypes.data_as(ptr), info[a:b].ctypes.data_as(ptr),
-                             self._path_const.ctypes.data_as(ptr))
+            a, b = int(a), int(b)
+            zi, hi, xi, pi, zo, ho, io = (addr + a * stride for addr, stride in rows)
+            ci = cap_at + (8 * a if has_cap else 0)
+            return self._fun(b - a, int(steps), pi, zi, hi, xi, ci, *fixed, zo, ho, io,
+                             self._path_const.ctypes.data)
         chunks = min(self.threads, n // self.MIN_CHUNK)
         if chunks > 1:
             if self._pool is None:

@@ -286,9 +286,8 @@ class NewtonDriver:
             lib = None
         if lib is not None:
             fun = lib.ocr_newton_solve
-            ptr = ctypes.POINTER(ctypes.c_double)
-            fun.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_longlong, ptr, ptr,
-                            ptr, ptr, ptr] + [ctypes.c_void_p] * 4
+            # arrays by address (a ctypes pointer object costs ~5 us to make)
+            fun.argtypes = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 9
             fun.restype = ctypes.c_int
             self._lib, self._fun, self._pointers = lib, fun, pointers
             self.compiled = True
@@ -324,10 +323,8 @@ class NewtonDriver:
         x0 = np.ascontiguousarray(x0, dtype=float)
         const = np.ascontiguousarray(const, dtype=float)
         info = np.empty((n, 2))
-        ptr = ctypes.POINTER(ctypes.c_double)
-        if n and self._fun(n, int(iterations), int(max_backtracks), p.ctypes.data_as(ptr),
-                           x0.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
-                           z.ctypes.data_as(ptr), info.ctypes.data_as(ptr),
+        if n and self._fun(n, int(iterations), int(max_backtracks), p.ctypes.data,
+                           x0.ctypes.data, const.ctypes.data, z.ctypes.data, info.ctypes.data,
                            *self._pointers):
             raise MemoryError('the Newton driver could not allocate its work arrays')
         return z, info[:, 0] > 0.5, int(info[:, 1].sum())
