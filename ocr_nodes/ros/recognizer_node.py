@@ -474,7 +474,8 @@ class RecognizerNode(Node):
                     else 1.0 / float(self.config.nominal_rate_hz))
         st['last_t'] = result.t
         sample = st['sample']
-        if sample is not None:
+        # RViz markers cost ~0.2 ms a step to build and send: only while someone listens
+        if sample is not None and self.marker_pub.get_subscription_count():
             lifetime = MARKER_LIFETIME_FRAMES * max(interval, 1.0 / 1000.0)
             self.marker_pub.publish(conversions.posterior_markers(
                 Header(stamp=stamp, frame_id=st['frame_id']),

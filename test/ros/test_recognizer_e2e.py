@@ -32,6 +32,7 @@ def offline(ros_env):
 def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rclpy_context):
     from ocr_msgs.msg import ModePosterior
     import rclpy
+    from visualization_msgs.msg import MarkerArray
     rec = subprocess.Popen(
         [console_script('recognizer'), '--ros-args', '-p', f'particles:={PARTICLES}',
          '-p', f'seed:={SEED}', '-p', f'height:={HEIGHT}', '-p', 'input_reliable:=true',
@@ -41,12 +42,19 @@ def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rcl
     player = None
     try:
         node = rclpy.create_node('e2e_listener')
-        posts = []
+        posts, markers = [], []
         node.create_subscription(ModePosterior, 'mode_posterior', posts.append, 5000)
+        # the markers are built only while the topic has a subscriber: this one
+        node.create_subscription(MarkerArray, 'recognizer/markers', markers.append, 5000)
         frames = offline['frames']
         n_frames = len(frames['t'])
         deadline = time.monotonic() + 60
-        while node.count_publishers('mode_posterior') < 1 and time.monotonic() < deadline:
+        while (node.count_publishers('mode_posterior') < 1
+               or node.count_publishers('recognizer/markers') < 1) \
+                and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        settle = time.monotonic() + 1.0     # the recognizer's side of the match as well
+        while time.monotonic() < settle:
             rclpy.spin_once(node, timeout_sec=0.05)
         player = subprocess.Popen([console_script('bag_player'), str(BAG), '--rate', '5',
                                    '--no-restamp', '--topics', '/skeleton',
@@ -69,6 +77,11 @@ def test_replayed_bag_posteriors_equal_offline_recognition(offline, ros_env, rcl
     online = np.array([p.probabilities for p in posts])
     ref = np.array(frames['probabilities'])
     assert list(posts[0].modes) == offline['modes']
+    # one MarkerArray a step: a sphere per mode (and the MAP path) in the input's frame
+    assert len(markers) >= n_frames // 2, f'{len(markers)} marker arrays for {n_frames} frames'
+    spheres = [m for m in markers[-1].markers if m.type == m.SPHERE]
+    assert len(spheres) == len(offline['modes'])
+    assert all(m.header.frame_id == markers[-1].markers[0].header.frame_id for m in spheres)
     np.testing.assert_allclose(online, ref, atol=1e-6)
     assert [p.map_index for p in posts] == frames['map']
     assert offline['accuracy'] > 0.8
