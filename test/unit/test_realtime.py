@@ -411,53 +411,44 @@ def test_recognizer_entry_points_use_one_blas_thread():
 
 
 def test_hand_written_chord_step_equals_the_symbolic_step(parts):
-    # ChordDriver's step in hand-written C (and its lane form) against ChordStep.function
-    # (CasADi) on packed columns of real problems: first and later iterations, variables
-    # held at bounds, BFGS updates taken and skipped; same flags, numbers equal up to
-    # rounding
+    # ChordDriver's step in hand-written C (in lanes) against ChordStep.function (CasADi)
+    # on packed columns of real problems: first and later iterations, variables held at
+    # bounds, BFGS updates taken and skipped; same flags, numbers equal up to rounding
     _, ocps, transition = parts
     chord = transition.tier('chord').solvers['reach']
     driver, step = chord.fused, chord.fused.step
-    assert driver is not None and driver.hand_step
-    x, _, z, params = _plans(transition, 60, seed=11)
+    assert driver is not None and driver.hand_step and driver.lanes > 1
+    x, _, z, params = _plans(transition, 64, seed=11)   # a multiple of 2, 4 and 8 lanes
     rng = np.random.default_rng(12)
     z_prev = chord.ocp.clip(z + 0.01 * rng.standard_normal(z.shape))
     z[:10, 0] = chord.lower[0]           # held where the gradient points out
     z[10:20, -1] = chord.upper[-1]
     _, g, h = chord.ocp.derivatives_rows(z, params)
     _, g_prev, _ = chord.ocp.derivatives_rows(z_prev, params)
-    cols = np.zeros((60, step.n_in))
+    cols = np.zeros((64, step.n_in))
     cols[:, step.inp['z']] = z
-    cols[:, step.inp['h']] = modified_hessian(h).reshape(60, -1)
+    cols[:, step.inp['h']] = modified_hessian(h).reshape(64, -1)
     cols[:, step.inp['g']] = g
     cols[:, step.inp['j']] = chord.gradient(z, params)[0][:, None]
     cols[:, step.inp['z_prev']] = z_prev
-    cols[:, step.inp['g_prev']] = np.where(np.arange(60)[:, None] % 3 == 0, g, g_prev)
-    cols[:, step.inp['n_prev']] = rng.uniform(0.0, 1.0, 60)[:, None]
+    cols[:, step.inp['g_prev']] = np.where(np.arange(64)[:, None] % 3 == 0, g, g_prev)
+    cols[:, step.inp['n_prev']] = rng.uniform(0.0, 1.0, 64)[:, None]
     cols[:, step.inp['x_cur']] = x + 1e-4 * rng.standard_normal(x.shape)
     cols[:, step.inp['x0']] = x
-    cols[:, step.inp['cap']] = cols[:, step.inp['j']] + rng.uniform(-1.0, 1.0, (60, 1))
+    cols[:, step.inp['cap']] = cols[:, step.inp['j']] + rng.uniform(-1.0, 1.0, (64, 1))
     flags = [step.out[k].start for k in ('keep', 'done', 'descent')]
     for first in (1.0, 0.0):
         const = np.r_[chord.lower, chord.upper, 1.0 / 30.0, first, 0.5, 10.0, 10.0, 1e3,
                       0.5, 1e-9]
-        hand = driver.step_only(cols, const)
-        symbolic = np.asarray(step.function.map(60)(cols.T, const)).T
-        if driver.lanes > 1:    # the lane step the driver runs: the same numbers
-            rows = 60 - 60 % driver.lanes
-            lanes = driver.step_lanes(cols[:rows], const)
-            np.testing.assert_array_equal(lanes[:, flags], hand[:rows, flags])
-            np.testing.assert_array_equal(np.isfinite(lanes), np.isfinite(hand[:rows]))
-            fin = np.isfinite(hand[:rows])
-            assert np.all(np.abs(lanes[fin] - hand[:rows][fin])
-                          <= 1e-12 * np.maximum(1.0, np.abs(hand[:rows][fin])))
+        hand = driver.step_lanes(cols, const)
+        symbolic = np.asarray(step.function.map(64)(cols.T, const)).T
         np.testing.assert_array_equal(hand[:, flags], symbolic[:, flags])
         finite = np.isfinite(symbolic)   # est is infinite where rho >= 1 (first steps)
         np.testing.assert_array_equal(np.isfinite(hand), finite)
         np.testing.assert_array_equal(hand[~finite], symbolic[~finite])
         scale = np.maximum(1.0, np.abs(symbolic[finite]))
         assert np.all(np.abs(hand[finite] - symbolic[finite]) <= 1e-9 * scale)
-    assert 0 < np.count_nonzero(hand[:, flags[1]]) < 60   # some done, some not
+    assert 0 < np.count_nonzero(hand[:, flags[1]]) < 64   # some done, some not
 
 
 def test_fused_newton_reproduces_the_numpy_iteration(parts):
@@ -565,9 +556,10 @@ def test_lane_source_evaluates_the_function_in_every_lane(mvec):
 
 
 def test_lane_gradient_driver_reproduces_the_one_by_one_driver(parts):
-    # the chord driver with the gradient evaluated for OCR_LANES problems at once against
-    # the same driver evaluating it problem by problem: the same accepted problems and
-    # gradient counts, iterates equal up to the rounding of libmvec's sin / cos
+    # the chord driver with the gradient, the step and the path check evaluated for
+    # OCR_LANES problems at once against the driver without lanes (the gradient problem by
+    # problem, the generated code of the symbolic step): the same accepted problems and
+    # gradient counts, iterates equal up to rounding (libmvec's sin / cos among it)
     from ocr_nodes.core.ocp.path_bounds import path_check
     from ocr_nodes.core.recognition.tiers.chord_driver import ChordDriver
     _, ocps, transition = parts

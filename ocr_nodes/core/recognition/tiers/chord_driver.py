@@ -6,9 +6,9 @@ matrix H~, projected step, planned state at ``dt`` of eq. (4.4), the error estim
 descent test) as a CasADi function; :class:`ChordDriver` generates C for the problem's
 gradient and runs the same step as hand-written C (``_STEP_C``, checked against the CasADi
 function), with a small loop that runs every iteration of every problem of a batch, and the
-path check of the accepted plans, in one call. The gradient is evaluated for several
-problems at once, one per SIMD lane (:func:`~ocr_nodes.core.codegen.lane_source`), and so is
-the step (``_STEP_V_C``).
+path check of the accepted plans, in one call. The gradient, the step and the path check
+are evaluated for several problems at once, one per SIMD lane
+(:func:`~ocr_nodes.core.codegen.lane_source`).
 """
 from concurrent.futures import ThreadPoolExecutor
 import ctypes
@@ -134,151 +134,15 @@ class ChordStep:
         return ca.vertcat(q, qd)
 
 
-#: ``ChordStep.function`` written by hand (same packed columns, same arithmetic in the same
-#: order): the generated code of the symbolic step spends about twice the time of the
-#: gradient on its ~2200 scalar instructions (the BFGS update, the masked Newton matrix and
-#: the unrolled Cholesky solve), this loop a fraction of it
-_STEP_C = r"""
-#include <math.h>
-/* fmax / fmin with their NaN rule (the other argument), inlined: the library calls cost
-   a few ns each, ~50 a step */
-static inline casadi_real ocr_fmax(casadi_real a, casadi_real b) {
-  return a != a ? b : (b > a ? b : a);
-}
-static inline casadi_real ocr_fmin(casadi_real a, casadi_real b) {
-  return a != a ? b : (b < a ? b : a);
-}
-static void ocr_chord_step_c(const casadi_real *col, const casadi_real *cnst,
-                             casadi_real *out) {
-  const casadi_real *lo = cnst, *hi = cnst + NZ;
-  const casadi_real dt = cnst[2 * NZ], first = cnst[2 * NZ + 1], rho_max = cnst[2 * NZ + 2];
-  const casadi_real ztol = cnst[2 * NZ + 3], state_tol = cnst[2 * NZ + 4];
-  const casadi_real kkt_tol = cnst[2 * NZ + 5], max_first = cnst[2 * NZ + 6];
-  const casadi_real descent_tol = cnst[2 * NZ + 7];
-  const casadi_real *z = col + Z, *h = col + H, *g = col + G;
-  const casadi_real jv = col[J];
-  const int good = col[G_BAD] == 0.0, is_first = first != 0.0;
-  casadi_real sv[NZ], yv[NZ], hsv[NZ], gp[NZ], low[NZ * NZ], yl[NZ], d[NZ];
-  casadi_real sy = 0.0, ss = 0.0, yy = 0.0, shs = 0.0;
-  int free_[NZ];
-  int r, c, k;
-  casadi_real *trial = out + Z, *hn = out + H;
-  /* BFGS update with the secant pair (z_j - z_j-1, g_j - g_j-1), not on the first step */
-  for (k = 0; k < NZ; ++k) {
-    sv[k] = z[k] - col[Z_PREV + k];
-    yv[k] = g[k] - col[G_PREV + k];
-    sy += sv[k] * yv[k];
-    ss += sv[k] * sv[k];
-    yy += yv[k] * yv[k];
-  }
-  for (r = 0; r < NZ; ++r) {
-    casadi_real acc = 0.0;
-    for (c = 0; c < NZ; ++c) acc += h[r * NZ + c] * sv[c];
-    hsv[r] = acc;
-  }
-  for (k = 0; k < NZ; ++k) shs += sv[k] * hsv[k];
-  const int upd = !is_first && good && sy > 1e-10 * sqrt(ss) * sqrt(yy) && shs > 0.0;
-  if (upd) {
-    /* one division each, then products (rounding within an ulp of the divisions) */
-    const casadi_real isy = 1.0 / sy, ishs = 1.0 / shs;
-    for (r = 0; r < NZ; ++r) {
-      const casadi_real yr = yv[r] * isy, hr = hsv[r] * ishs;
-      for (c = 0; c < NZ; ++c) hn[r * NZ + c] = h[r * NZ + c] + (yr * yv[c] - hr * hsv[c]);
-    }
-  } else {
-    for (k = 0; k < NZ * NZ; ++k) hn[k] = h[k];
-  }
-  /* projected step: variables at a bound with an outward gradient are held */
-  for (k = 0; k < NZ; ++k) {
-    const casadi_real tol = 1e-12 * ocr_fmax(1.0, fabs(z[k]));
-    const int fixed = (z[k] <= lo[k] + tol && g[k] > 0.0) || (z[k] >= hi[k] - tol && g[k] < 0.0);
-    free_[k] = !fixed;
-    gp[k] = fixed ? 0.0 : g[k];
-  }
-  /* L L^T of the free block (unit diagonal on the held variables) */
-  casadi_real inv[NZ];   /* 1 / L_cc */
-  for (c = 0; c < NZ; ++c) {
-    casadi_real diag = free_[c] ? hn[c * NZ + c] : 1.0;
-    for (k = 0; k < c; ++k) diag -= low[c * NZ + k] * low[c * NZ + k];
-    low[c * NZ + c] = sqrt(diag);
-    inv[c] = 1.0 / low[c * NZ + c];
-    for (r = c + 1; r < NZ; ++r) {
-      casadi_real off = (free_[r] && free_[c]) ? hn[r * NZ + c] : 0.0;
-      for (k = 0; k < c; ++k) off -= low[r * NZ + k] * low[c * NZ + k];
-      low[r * NZ + c] = off * inv[c];
-    }
-  }
-  for (r = 0; r < NZ; ++r) {
-    casadi_real acc = gp[r];
-    for (k = 0; k < r; ++k) acc -= low[r * NZ + k] * yl[k];
-    yl[r] = acc * inv[r];
-  }
-  for (r = NZ - 1; r >= 0; --r) {
-    casadi_real acc = yl[r];
-    for (k = r + 1; k < NZ; ++k) acc -= low[k * NZ + r] * d[k];
-    d[r] = acc * inv[r];
-  }
-  casadi_real norm = 0.0, gmax = 0.0;
-  for (k = 0; k < NZ; ++k) {
-    trial[k] = ocr_fmin(ocr_fmax(z[k] - d[k], lo[k]), hi[k]);
-    norm = ocr_fmax(norm, fabs(trial[k] - z[k]));
-    gmax = ocr_fmax(gmax, fabs(gp[k]));
-  }
-  const int keep = is_first ? norm <= max_first : 1;
-  const casadi_real n_prev = col[N_PREV];
-  const casadi_real rho = n_prev > 0.0 ? norm / n_prev : (norm > 0.0 ? INFINITY : 0.0);
-  const casadi_real factor = rho < 1.0 ? rho / ocr_fmax(1.0 - rho, 1e-12) : INFINITY;
-  /* planned state at dt of the new iterate (eq. (4.4)) */
-  const casadi_real tf = exp(trial[NZ - 1]);
-  const casadi_real s = ocr_fmin(ocr_fmax(dt / tf, 0.0), 1.0);
-  casadi_real *x_new = out + X_CUR, change = 0.0;
-  const casadi_real *x0 = col + X0;
-  for (k = 0; k < NQ; ++k) {
-    const casadi_real v0 = x0[NQ + k] * tf, v1 = trial[NQ + k] * tf, dq = trial[k] - x0[k];
-    const casadi_real b2 = 3.0 * dq - 2.0 * v0 - v1, b3 = -2.0 * dq + v0 + v1;
-    x_new[k] = x0[k] + s * (v0 + s * (b2 + s * b3));
-    x_new[NQ + k] = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf;
-  }
-  for (k = 0; k < 2 * NQ; ++k) change = ocr_fmax(change, fabs(x_new[k] - col[X_CUR + k]));
-  const casadi_real est = factor * change, kkt = rho * gmax;
-  int done = rho <= rho_max && factor * norm <= ztol && est <= state_tol
-             && kkt <= kkt_tol * ocr_fmax(1.0, fabs(jv));
-  done = !is_first && done && col[J_NAN] == 0.0;
-  const casadi_real cap = col[CAP];
-  const int descent = jv <= cap + descent_tol * ocr_fmax(1.0, fabs(cap));
-  /* the next iteration's column (same layout), then the flags */
-  for (k = 0; k < NZ; ++k) {
-    out[G + k] = g[k];
-    out[Z_PREV + k] = z[k];
-    out[G_PREV + k] = g[k];
-  }
-  out[J] = jv;
-  out[G_BAD] = col[G_BAD];
-  out[J_NAN] = col[J_NAN];
-  out[N_PREV] = norm;
-  for (k = 0; k < 2 * NQ; ++k) out[X0 + k] = x0[k];
-  out[CAP] = cap;
-  out[KEEP] = keep && good;
-  out[DONE] = done;
-  out[DESCENT] = descent;
-  out[EST] = est;
-}
-
-/* the hand-written step alone, for its test against ChordStep.function */
-CASADI_SYMBOL_EXPORT void ocr_chord_step_only(casadi_int n, const casadi_real *cols,
-                                              const casadi_real *cnst, casadi_real *outs) {
-  casadi_int i;
-  for (i = 0; i < n; ++i) ocr_chord_step_c(cols + i * N_IN, cnst, outs + i * N_OUT);
-}
-"""
-
-#: ``_STEP_C`` on OCR_LANES problems at once (the vector types of
+#: ``ChordStep.function`` written by hand for OCR_LANES problems at once (the vector types of
 #: :func:`~ocr_nodes.core.codegen.lane_source`; compiled with the lane gradient): the same
-#: operations in the same order per lane, the branches as selections. The scalar step is
-#: bound by the latency of its Cholesky factorisation and triangular solves (one long chain
-#: of dependent divisions and square roots); in lanes the chains of OCR_LANES problems run
-#: side by side.
-_STEP_V_C = r"""
+#: packed columns and the same arithmetic in the same order per lane, the branches as
+#: selections, fmax / fmin with CasADi's NaN rule (the other argument). The generated code of
+#: the symbolic step spends about twice the time of a gradient on its ~2200 scalar
+#: instructions, and one problem's step written in scalar C is bound by the latency of its
+#: Cholesky factorisation and triangular solves (a chain of dependent divisions and square
+#: roots); in lanes the chains of OCR_LANES problems run side by side.
+_STEP_C = r"""
 #ifdef OCR_LANES_GRAD
 #define OCR_LANE_STEP 1
 /* a mask as 1.0 / 0.0 */
@@ -533,14 +397,11 @@ static void ocr_chord_chunk(casadi_int n, casadi_int steps, const casadi_real *p
       ocr_chord_step_v(cp, cnst, op);
     }
 #else
+    /* the generated code of the symbolic step, one problem at a time */
     for (a = 0; a < na; ++a) {
       const casadi_int q = active[a];
-#ifdef OCR_HAND_STEP
-      ocr_chord_step_c(cols + q * N_IN, cnst, outs + q * N_OUT);
-#else
       arg[0] = cols + q * N_IN; arg[1] = cnst; res[0] = outs + q * N_OUT;
       STEP(arg, res, iw, w, 0);
-#endif
     }
 #endif
     /* acceptance and stopping rules; the ones going on stay active */
@@ -688,10 +549,11 @@ class ChordDriver:
     problems at a time by the vector code of :func:`~ocr_nodes.core.codegen.lane_source`
     (8 with AVX-512: 0.19 us a gradient against 0.7 us one by one on the development
     host), with libmvec's sin and cos where glibc has them, and the steps as well
-    (``_STEP_V_C``, the hand-written step in lanes); without vector support the driver
-    runs both one problem at a time. Compiled once per arm (the gradient depends on it)
-    with the flags of :func:`compile_fast`, cached on disk, called through ctypes (which
-    releases the GIL; the call allocates its own work arrays).
+    (``_STEP_C``, the hand-written step in lanes); without vector support the driver
+    runs the gradient and the generated code of the symbolic step one problem at a time.
+    Compiled once per arm (the gradient depends on it) with the flags of
+    :func:`compile_fast`, cached on disk, called through ctypes (which releases the GIL;
+    the call allocates its own work arrays).
 
     Parameters
     ----------
@@ -702,9 +564,10 @@ class ChordDriver:
     n_params : int
         Length of a parameter row.
     hand_step : bool
-        Run the step as the hand-written C of ``_STEP_C`` (the same arithmetic as
-        :attr:`ChordStep.function`, checked against it by :meth:`step_only`) instead of the
-        generated code of the symbolic step.
+        Run the step as the hand-written lane C of ``_STEP_C`` (the same arithmetic as
+        :attr:`ChordStep.function`, checked against it by :meth:`step_lanes`) instead of
+        the generated code of the symbolic step (which the driver also runs where the lanes
+        do not build).
     path : PathCheck, optional
         The problem's path check (:func:`~ocr_nodes.core.ocp.path_bounds.path_check`): an
         accepted plan whose largest violation of the interior path bounds exceeds 1e-5 is
@@ -770,7 +633,7 @@ class ChordDriver:
         self._lib, self._fun, self.lanes = None, None, 0
         for prelude, libraries in self._builds(gradient, path, lanes):
             library = compile_fast_source('ocr_chord_' + gradient.name(),
-                                          prelude + base + _STEP_C + _STEP_V_C + _DRIVER_C,
+                                          prelude + base + _STEP_C + _DRIVER_C,
                                           libraries=libraries)
             try:
                 self._lib = ctypes.CDLL(library) if library is not None else None
@@ -788,10 +651,6 @@ class ChordDriver:
                             addr, ctypes.c_double, ctypes.c_longlong, addr, addr, addr, addr]
             fun.restype = ctypes.c_int
             self._fun = fun
-            only = self._lib.ocr_chord_step_only
-            only.argtypes = [ctypes.c_longlong, ptr, ptr, ptr]
-            only.restype = None
-            self._step_only = only
             self._step_lanes = None
             if self.lanes > 1:
                 lanes_step = self._lib.ocr_chord_step_lanes
@@ -818,28 +677,9 @@ class ChordDriver:
         builds.append(('', ()))
         return builds
 
-    def step_only(self, cols, const):
-        """
-        Run the hand-written step of ``_STEP_C`` on packed columns (its test's entry point).
-
-        Parameters
-        ----------
-        cols : numpy.ndarray, shape (N, n_in)
-            Packed input columns (``ChordStep.inp``).
-        const : numpy.ndarray
-            Constants of :class:`ChordStep`.
-
-        Returns
-        -------
-        numpy.ndarray, shape (N, n_out)
-            What ``ChordStep.function`` returns for each column.
-
-        """
-        return self._run_step(self._step_only, cols, const)
-
     def step_lanes(self, cols, const):
         """
-        Run the lane step of ``_STEP_V_C`` (the driver's step with ``lanes`` > 1).
+        Run the hand-written lane step of ``_STEP_C`` (its test's entry point).
 
         Parameters
         ----------
@@ -851,20 +691,17 @@ class ChordDriver:
         Returns
         -------
         numpy.ndarray, shape (N, n_out)
-            What :meth:`step_only` returns for the same columns, up to rounding.
+            What ``ChordStep.function`` returns for each column, up to rounding.
 
         """
         if self._step_lanes is None or cols.shape[0] % self.lanes:
             raise ValueError('need the lane step and a multiple of %d columns' % self.lanes)
-        return self._run_step(self._step_lanes, cols, const)
-
-    def _run_step(self, fun, cols, const):
         cols = np.ascontiguousarray(cols, dtype=float)
         const = np.ascontiguousarray(const, dtype=float)
         outs = np.empty((cols.shape[0], self.step.n_out))
         ptr = ctypes.POINTER(ctypes.c_double)
-        fun(cols.shape[0], cols.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
-            outs.ctypes.data_as(ptr))
+        self._step_lanes(cols.shape[0], cols.ctypes.data_as(ptr), const.ctypes.data_as(ptr),
+                         outs.ctypes.data_as(ptr))
         return outs
 
     def __call__(self, z0, hm, x0, cap, p, const, steps, give_up):
