@@ -428,8 +428,10 @@ class RecognizerNode(Node):
                                     throttle_duration_sec=5.0)
             rec.reset()
             return
-        if st['restart'] and not result.prediction_only:
-            result = replace(result, reinitialised=True)   # the stream or settings restarted
+        if st['restart'] and (result.initialised or not result.prediction_only):
+            # the stream or settings restarted: flagged on the step that drew the particles
+            # anew, also when the frames folded after that one were all gated out
+            result = replace(result, reinitialised=True)
             st['restart'] = False
         st['interval'] = ((batch[-1][0] - t_before) / len(batch)
                           if t_before is not None and batch[-1][0] > t_before else None)

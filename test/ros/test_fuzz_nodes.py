@@ -438,7 +438,7 @@ def test_fuzz_live_nodes_with_random_ids_stamps_joints_sizes_and_bodies(
 
     def on_post(p):
         if p.body_id == 'good':
-            good_posts.append((time.monotonic(), _ns(p), p.prediction_only))
+            good_posts.append((time.monotonic(), _ns(p), p.prediction_only, p.reinitialised))
     node.create_subscription(ModePosterior, 'mode_posterior', on_post, 5000)
     node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 1000)
     pub = node.create_publisher(Skeleton3D, 'skeleton', QoSProfile(
@@ -524,7 +524,7 @@ def test_fuzz_live_nodes_with_random_ids_stamps_joints_sizes_and_bodies(
             assert int(c.get(reason, 0)) > 0, (prefix, reason, c)
     # after each bad frame of its own, the good body's posteriors flow again within 1 s
     send_of = {ns: w for w, ns in good_sent}
-    answered = [(r, send_of.get(ns)) for r, ns, _ in good_posts]
+    answered = [(r, send_of.get(ns)) for r, ns, _, _ in good_posts]
     assert len(bad_sent) > 30
     late = []
     for w_bad, kind in bad_sent:
@@ -532,6 +532,10 @@ def test_fuzz_live_nodes_with_random_ids_stamps_joints_sizes_and_bodies(
         if not after or min(after) - w_bad > 1.0:
             late.append((kind, min(after) - w_bad if after else None))
     assert not late, late
-    # a prediction-only posterior is never stamped before the step it follows
-    for (_, s0, _), (_, s1, prediction_only) in zip(good_posts, good_posts[1:]):
-        assert not prediction_only or s1 > s0, (s0, s1)
+    # a prediction-only posterior is never stamped before the step it follows, unless the
+    # body's clock restarted in between (a frame far ahead, then the stream's own frames:
+    # that posterior is flagged reinitialised, even when the frames folded into its step
+    # were all gated out, as happens under load)
+    for (_, s0, _, _), (_, s1, prediction_only, reinitialised) in zip(good_posts,
+                                                                      good_posts[1:]):
+        assert not prediction_only or reinitialised or s1 > s0, (s0, s1)
