@@ -323,7 +323,8 @@ def run_benchmark(args):
         ``cpu_p99_ms``); top level: ``median_ms``, ``p99_ms`` and
         ``exact_fallback_share`` of the largest count, ``control_rel_rms``,
         ``posterior_tv`` and ``speedup_vs_exact`` of the fidelity segment (``fidelity``),
-        the load average, the CPU model, core count and solver threads (``cpu``), and
+        the load average, the CPU model, core count, solver threads and the chord driver's
+        build (``cpu``: whether its SIMD lanes ran), and
         without ``quick`` the ``scaling`` table.
 
     """
@@ -381,8 +382,13 @@ def run_benchmark(args):
         out['scaling'] = scaling(seed, rate, 30)
     out['load_average'] = {'before': list(load_before), 'after': list(os.getloadavg())}
     from ocr_nodes.bench.fit_batch import _cpu_model
+    tiers = _recognizer(library, arm, ocps, 1, rate, seed).transition.tiers
+    drivers = [getattr(s, 'fused', None) for t in tiers if t.name == 'chord'
+               for s in t.solvers.values()]
     out['cpu'] = {'model': _cpu_model(), 'cores': os.cpu_count(),
-                  'solver_threads': int(_FAST_CHANGES.get('solver_threads', 1))}
+                  'solver_threads': int(_FAST_CHANGES.get('solver_threads', 1)),
+                  'chord_driver': ', '.join(sorted({d.build for d in drivers if d is not None})
+                                            ) or 'numpy'}
     if not getattr(args, 'json', False):
         _print(out, counts, rate, n_modes, build_s)
     return out
@@ -395,9 +401,9 @@ def _print(out, counts, rate, n_modes, build_s):
               n_modes, ' + rest' if out['rest_mode'] else '', out['frames'], rate,
               1e3 / rate, build_s,
               out['load_average']['before'][0], out['load_average']['after'][0]))
-    print('cpu: %s, %d cores; solver threads %d (cpu columns: CPU time of the process per '
-          'step)' % (out['cpu']['model'], out['cpu']['cores'] or 0,
-                     out['cpu']['solver_threads']))
+    print('cpu: %s, %d cores; solver threads %d; chord driver %s (cpu columns: CPU time of '
+          'the process per step)' % (out['cpu']['model'], out['cpu']['cores'] or 0,
+                                     out['cpu']['solver_threads'], out['cpu']['chord_driver']))
     print('%10s %10s %10s %10s %10s %12s %10s %9s %9s %9s %9s %9s %9s' % (
         'particles', 'median ms', 'p90 ms', 'p99 ms', 'max ms', 'x frame time',
         'vs %d' % counts[0], 'chord', 'newton', 'fallback', 'grad/sol', 'cpu med', 'cpu p99'))

@@ -638,6 +638,9 @@ def test_recognizer_benchmark_reports_step_times(capsys):
     for row in out['particles'].values():
         assert row['median'] > 0.0 and row['p99'] >= row['median']
     assert out['particles']['10']['ratio_to_baseline'] == pytest.approx(1.0)
+    # which chord driver ran (SIMD lanes or not) is part of the figures' context
+    assert 'chord driver ' + out['cpu']['chord_driver'] in text
+    assert 'lanes' in out['cpu']['chord_driver']    # a C compiler is part of the set-up
 
 
 @pytest.mark.parametrize('option, value, message', [

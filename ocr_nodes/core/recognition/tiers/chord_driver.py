@@ -585,6 +585,9 @@ class ChordDriver:
     ----------
     lanes : int
         Problems per gradient call of the compiled driver (1: one by one; 0: not compiled).
+    build : str
+        Which build loaded, for reports: '8 lanes, libmvec', '4 lanes', 'one problem at a
+        time' or 'not compiled'.
 
     """
 
@@ -630,7 +633,7 @@ class ChordDriver:
         base = gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
         # the lane gradient with libmvec, without it, then the one-by-one gradient: the
         # first that compiles and loads
-        self._lib, self._fun, self.lanes = None, None, 0
+        self._lib, self._fun, self.lanes, self.build = None, None, 0, 'not compiled'
         for prelude, libraries in self._builds(gradient, path, lanes):
             library = compile_fast_source('ocr_chord_' + gradient.name(),
                                           prelude + base + _STEP_C + _DRIVER_C,
@@ -641,6 +644,8 @@ class ChordDriver:
                 self._lib = None
             if self._lib is not None:
                 self.lanes = int(self._lib.ocr_chord_lanes())
+                self.build = ('one problem at a time' if self.lanes == 1 else
+                              '%d lanes%s' % (self.lanes, ', libmvec' * bool(libraries)))
                 break
         self.compiled = self._lib is not None
         if self.compiled:
