@@ -170,13 +170,25 @@ def compile_source(name, source, compiler=None, flags=None, key_extra='', direct
 
 
 def _cpu_model():
+    """
+    Return the CPU's model name and instruction-set flags: the cache key of native code.
+
+    Both, because virtual machines report generic model names ('Intel(R) Xeon(R)
+    Processor') over hosts with different vector units, and ``-march=native`` code (the
+    AVX-512 lanes of :func:`lane_source`) must not be loaded where the flags differ, e.g.
+    from a home directory shared between machines.
+    """
+    found = {}
     try:
         with open('/proc/cpuinfo') as handle:
             for line in handle:
-                if line.startswith('model name') or line.startswith('flags'):
-                    return line.strip()
+                key = line.split(':', 1)[0].strip()
+                if key in ('model name', 'flags', 'Features') and key not in found:
+                    found[key] = line.strip()
     except OSError:
         pass
+    if found:
+        return '\n'.join(found[k] for k in sorted(found))
     return platform.processor() or platform.machine()
 
 
