@@ -517,44 +517,22 @@ class CubicOCP:
             (2 nq,) or (N, 2 nq) start state(s).
         z : array_like
             (nz,) or (N, nz) decision vector(s).
-        t : float
-            Time after the start, s.
+        t : float or array_like
+            Time(s) after the start, s; an array broadcasts against the leading shape of
+            ``z`` (one plan at (n,) times gives (n, 2 nq) states).
 
         Returns
         -------
         numpy.ndarray
-            (2 nq,) or (N, 2 nq) states (q, qd).
+            (2 nq,) or (N, 2 nq) states (q, qd); (n, 2 nq) for one plan at n times.
 
         """
         z = np.asarray(z, dtype=float)
         x0 = np.broadcast_to(np.asarray(x0, dtype=float), z.shape[:-1] + (2 * self.nq,))
         q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
-        s = np.clip(float(t) / tf, 0.0, 1.0)[..., None]
+        tf = np.asarray(tf)
+        s = np.clip(np.asarray(t, dtype=float) / tf, 0.0, 1.0)[..., None]
         q, qd, _ = _evaluate_cubic(q0, v0, b2, b3, tf, s)
-        return np.concatenate([q, qd], axis=-1)
-
-    def states_along(self, x0, z, times):
-        """
-        States on one planned trajectory at many times (each clipped to [0, tf]).
-
-        Parameters
-        ----------
-        x0 : array_like
-            (2 nq,) start state.
-        z : array_like
-            (nz,) decision vector.
-        times : array_like
-            (n,) times after the start, s.
-
-        Returns
-        -------
-        numpy.ndarray
-            (n, 2 nq) states (q, qd), those of :meth:`state_at` at each time.
-
-        """
-        q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
-        s = np.clip(np.atleast_1d(np.asarray(times, dtype=float)) / tf, 0.0, 1.0)[:, None]
-        q, qd, _ = _evaluate_cubic(q0, v0, b2, b3, np.asarray(tf), s)
         return np.concatenate([q, qd], axis=-1)
 
     def trajectory(self, x0, z, n_points=None):

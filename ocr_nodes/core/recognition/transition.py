@@ -412,8 +412,7 @@ class RecedingHorizonTransition:
 
         """
         ocp = self.mode_ocps[int(mode)]
-        return ocp.states_along(np.asarray(origin, dtype=float), np.asarray(z, dtype=float),
-                                times)
+        return ocp.state_at(origin, z, np.atleast_1d(np.asarray(times, dtype=float)))
 
     def plan_states(self, memory, times):
         """
@@ -445,6 +444,6 @@ class RecedingHorizonTransition:
             if index.size == 0:
                 continue
             z = memory['z'][index, plan_mode[index]]
-            for j, t in enumerate(times):
-                out[index, j] = ocp.state_at(origin[index], z, float(t))
+            # every time of every plan at once: (T, n, 2 nq), then particles first
+            out[index] = np.swapaxes(ocp.state_at(origin[index], z, times[:, None]), 0, 1)
         return out
