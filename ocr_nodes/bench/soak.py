@@ -65,17 +65,9 @@ def _script(name):
 
 
 def cpu_model():
-    """Return the CPU model name from /proc/cpuinfo and the number of CPUs."""
-    name = 'unknown'
-    try:
-        with open('/proc/cpuinfo') as f:
-            for line in f:
-                if line.startswith('model name'):
-                    name = line.split(':', 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f'{name} x {os.cpu_count()}'
+    """Return the CPU model name (``bench.fit_batch``'s) and the number of CPUs."""
+    from ocr_nodes.bench.fit_batch import _cpu_model
+    return f'{_cpu_model()} x {os.cpu_count()}'
 
 
 def resample_frames(frames, source_hz, rate_hz, count):
