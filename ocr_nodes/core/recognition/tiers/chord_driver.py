@@ -144,7 +144,6 @@ class ChordStep:
 #: roots); in lanes the chains of OCR_LANES problems run side by side.
 _STEP_C = r"""
 #ifdef OCR_LANES_GRAD
-#define OCR_LANE_STEP 1
 /* a mask as 1.0 / 0.0 */
 static inline ocr_vd ocr_vb(ocr_vl m) { return ocr_vsel(m, (ocr_vd){0} + 1.0, (ocr_vd){0}); }
 #define OCR_LOAD(v, off) for (l = 0; l < OCR_LANES; ++l) (v)[l] = col[l][off]
@@ -270,7 +269,8 @@ static void ocr_chord_step_v(casadi_real *const *col, const casadi_real *cnst,
   OCR_STORE(DESCENT, ocr_vb(descent)); OCR_STORE(EST, est);
 }
 
-/* the lane step alone, for its test against the scalar step: n a multiple of OCR_LANES */
+/* the lane step alone, for its test against the symbolic step: n a multiple of
+   OCR_LANES */
 CASADI_SYMBOL_EXPORT void ocr_chord_step_lanes(casadi_int n, casadi_real *cols,
                                                const casadi_real *cnst, casadi_real *outs) {
   casadi_int i;
@@ -384,7 +384,7 @@ static void ocr_chord_chunk(casadi_int n, casadi_int steps, const casadi_real *p
       col[J] = jv; col[G_BAD] = !good; col[J_NAN] = isnan(jv); col[CAP] = cap;
     }
     cnst[FIRST] = j == 0 ? 1.0 : 0.0;
-#if defined(OCR_LANE_STEP) && defined(OCR_HAND_STEP)
+#if defined(OCR_LANES_GRAD) && defined(OCR_HAND_STEP)
     /* the steps, OCR_LANES at a time (the last block repeats its last problem) */
     for (a = 0; a < na; a += OCR_LANES) {
       casadi_real *cp[OCR_LANES], *op[OCR_LANES];
