@@ -31,6 +31,20 @@ KNOWN_JOINTS = frozenset((
 ))
 
 
+def _three_floats(point):
+    """Return a joint position as a tuple of three floats, or None if it is not three numbers."""
+    try:
+        if isinstance(point, (str, bytes)):
+            raise TypeError('text, not a point')
+        x, y, z = point
+        return float(x), float(y), float(z)
+    except (TypeError, ValueError):
+        # not three scalars (a wrong shape): numpy decides, as it always has, whether this
+        # is a counted bad joint (None) or an error (text that is not a number)
+        p = np.asarray(point, dtype=float)
+        return tuple(float(v) for v in p) if p.shape == (3,) else None
+
+
 @dataclass(frozen=True)
 class SkeletonFrame:
     """
@@ -287,11 +301,11 @@ class FrameGate:
         for k, name in enumerate(names):
             if name not in KNOWN_JOINTS:
                 self.counts['unknown_joint'] += 1
-            p = np.asarray(positions[k], dtype=float)
-            if p.shape != (3,) or not np.all(np.isfinite(p)):
+            xyz = _three_floats(positions[k])
+            if xyz is None or not all(map(math.isfinite, xyz)):
                 self.counts['nonfinite_joint'] += 1
                 continue
-            if np.max(np.abs(p)) > cfg.max_abs_coordinate_m:
+            if max(map(abs, xyz)) > cfg.max_abs_coordinate_m:
                 self.counts['implausible_joint'] += 1
                 continue
             if len(confidences):
@@ -303,7 +317,7 @@ class FrameGate:
                     self.counts['low_confidence'] += 1
                     continue
                 confs[name] = c
-            joints[name] = p
+            joints[name] = np.array(xyz)
         if any(r not in joints for r in cfg.required):
             return self._reject(body_id, 'missing_joint')
         clock = self.clocks.get(body_id)
