@@ -22,6 +22,7 @@ a subject standing still does not turn, and averaging removes the shoulder-marke
 the rotation); ``per_frame=True`` recomputes it at every frame.
 """
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
@@ -129,8 +130,12 @@ def _axes_from_lateral(y, up):
     return np.stack([x, y, z], axis=-2)
 
 
-def _tracker_rotation(up):
-    """Body axes when nothing fixes the heading: the tracker's y (or up x tracker x) as y."""
+def tracker_rotation(up):
+    """
+    Body axes (rows) when nothing fixes the heading: the tracker's y (or up x x) as y.
+
+    ``up`` is the tracker's unit vertical, a (3,) array.
+    """
     y = _horizontal(np.array([0.0, 1.0, 0.0]), up)
     if np.linalg.norm(y) < 1e-6:   # the tracker's y is vertical: left = up x forward
         y = np.cross(up, _unit(_horizontal(np.array([1.0, 0.0, 0.0]), up)))
@@ -179,7 +184,7 @@ def body_frame(joints, side='r', up=(0.0, 0.0, 1.0), per_frame=False, min_width=
         raise ValueError(f'joint {key!r} missing: the body frame needs the shoulder')
     origin = joints[key]
     n = origin.shape[0]
-    rot = np.broadcast_to(_tracker_rotation(up), (n, 3, 3)).copy()
+    rot = np.broadcast_to(tracker_rotation(up), (n, 3, 3)).copy()
     source = 'tracker'
     candidates = _lateral_candidates(joints, side, up)
     if per_frame:
@@ -213,6 +218,54 @@ def body_frame(joints, side='r', up=(0.0, 0.0, 1.0), per_frame=False, min_width=
                 source = src
                 break
     return BodyFrame(rotation=rot, origin=origin, source=source, side=side)
+
+
+def frame_lateral(joints, side, up, min_width=0.05):
+    """
+    Return the body's left in one frame, as :func:`body_frame` with ``per_frame=True``.
+
+    The online ingest's form, in plain floating point (a frame costs microseconds, not the
+    numpy overhead of the batch function); ``test_bodyframe`` checks it against
+    :func:`body_frame`.
+
+    Parameters
+    ----------
+    joints : mapping of str to sequence of 3 floats
+        One frame's finite joint positions in the tracker frame.
+    side : {'r', 'l'}
+        Arm whose shoulder is the origin.
+    up : sequence of 3 floats
+        The tracker's vertical, of unit length.
+    min_width : float
+        Shortest horizontal joint-pair distance (m) accepted as a heading.
+
+    Returns
+    -------
+    (source, left)
+        Which joints fixed the heading (see :data:`SOURCES`) and the unit horizontal
+        right-to-left direction; ``('tracker', None)`` when none does.
+
+    """
+    sh_r, sh_l = joints.get('r_shoulder'), joints.get('l_shoulder')
+    own, other = (sh_r, sh_l) if side == 'r' else (sh_l, sh_r)
+    sign = 1.0 if side == 'r' else -1.0
+    pairs = []      # (source, from, to, sign), in the order of _lateral_candidates
+    if sh_r is not None and sh_l is not None:
+        pairs.append(('shoulders', sh_r, sh_l, 1.0))
+    for name in ('neck', 'torso'):
+        centre = joints.get(name)
+        if centre is not None and own is not None:
+            pairs.append((name, own, centre, sign))
+        if centre is not None and other is not None:
+            pairs.append((name, centre, other, sign))
+    for source, a, b, sgn in pairs:
+        v = [sgn * (float(b[i]) - float(a[i])) for i in range(3)]
+        along = v[0] * up[0] + v[1] * up[1] + v[2] * up[2]
+        v = [v[i] - along * up[i] for i in range(3)]
+        width = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        if width > min_width and math.isfinite(width):
+            return source, (v[0] / width, v[1] / width, v[2] / width)
+    return 'tracker', None
 
 
 def track_joints(track):

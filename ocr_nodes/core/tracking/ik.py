@@ -209,6 +209,86 @@ def ik_arm3d(shoulder, elbow, hand, straight_tol=STRAIGHT_TOL, gimbal_tol=GIMBAL
     return q[0] if single else q
 
 
+def cross3(u, v):
+    """Cross product of two 3-vectors given as sequences of floats (a tuple)."""
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
+def dot3(u, v):
+    """Dot product of two 3-vectors given as sequences of floats."""
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def unit3(v):
+    """``v / |v|`` as a tuple, None when |v| is 0 or not finite."""
+    n = math.sqrt(dot3(v, v))
+    if not (n > 0.0 and math.isfinite(n)):
+        return None
+    return (v[0] / n, v[1] / n, v[2] / n)
+
+
+def ik_arm3d_frame(elbow, hand, q_prev=Q_REF_3D):
+    """
+    :func:`ik_arm3d` of one frame, shoulder at the origin: the online ingest's form.
+
+    The same closed form and the same choice among the angle sets (nearest ``q_prev``,
+    unwrapped to it; no hyperextension), in plain floating point, so that one frame costs
+    microseconds instead of the batch function's numpy overhead. At a straight arm the
+    upper-arm roll has no neighbouring frame to come from: as :func:`ik_arm3d` on a
+    one-frame track, the forearm-plane axis is the body's x made perpendicular to the
+    upper arm. ``test_ik`` checks it against :func:`ik_arm3d` frame by frame.
+
+    Parameters
+    ----------
+    elbow, hand : sequence of 3 floats
+        Body-frame elbow and hand (or wrist) relative to the shoulder (m).
+    q_prev : sequence of 4 floats
+        The previous frame's angles (the first frame: the reference posture).
+
+    Returns
+    -------
+    tuple of 4 floats or None
+        (thz, thy, thx, the), eq. (A.1); None when two points coincide or are not finite.
+
+    """
+    n_u = unit3(elbow)
+    n_f = unit3((hand[0] - elbow[0], hand[1] - elbow[1], hand[2] - elbow[2]))
+    if n_u is None or n_f is None:
+        return None
+    cos_e = min(max(dot3(n_u, n_f), -1.0), 1.0)
+    perp = tuple(f - cos_e * u for f, u in zip(n_f, n_u))
+    sin_e = math.sqrt(dot3(perp, perp))
+    the = math.atan2(sin_e, cos_e)
+    if sin_e >= STRAIGHT_TOL:
+        rx = (perp[0] / sin_e, perp[1] / sin_e, perp[2] / sin_e)
+    else:   # straight arm: the roll is unobservable (see _fill_roll)
+        rx = None
+        for trial in ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)):
+            d = dot3(n_u, trial)
+            alt = tuple(t - d * u for t, u in zip(trial, n_u))
+            if math.sqrt(dot3(alt, alt)) > 1e-6:
+                rx = unit3(alt)
+                break
+    ry = (-n_u[0], -n_u[1], -n_u[2])
+    rz = cross3(rx, ry)
+    horizontal = math.hypot(rx[0], rx[1])
+    a, b = math.atan2(rx[1], rx[0]), math.atan2(-rx[2], horizontal)
+    c = math.atan2(ry[2], rz[2])
+    prev = [float(v) for v in q_prev]
+    if horizontal < GIMBAL_TOL:
+        rot = np.array([rx, ry, rz]).T
+        options = [(prev[0], bb, _x_given_zy(rot, prev[0], bb)) for bb in (b, math.pi - b)]
+    else:
+        options = [(a, b, c), (a + math.pi, math.pi - b, c + math.pi)]
+    best, best_d = None, math.inf
+    for aa, bb, cc in options:
+        cand = (_near(aa, prev[0]), _near(bb, prev[1]), _near(cc, prev[2]), the)
+        d = sum((x - y) ** 2 for x, y in zip(cand, prev))
+        if d < best_d:
+            best, best_d = cand, d
+    return best
+
+
 def ik_arm2d(shoulder, elbow, hand, q_ref=Q_REF_2D):
     """
     Joint angles of the planar arm (appendix B) from body-frame arm points.

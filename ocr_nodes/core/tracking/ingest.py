@@ -14,12 +14,13 @@ centimetres of extra observation noise; the thesis fixed the frame per recording
 and ``ocr fit`` uses one heading per segment. The origin follows the shoulder every frame.
 """
 from dataclasses import dataclass
+import math
 import zlib
 
 import numpy as np
 
-from ocr_nodes.core.tracking.bodyframe import arm_points, body_frame, BodyFrame
-from ocr_nodes.core.tracking.ik import ik_arm3d, Q_REF_3D
+from ocr_nodes.core.tracking.bodyframe import frame_lateral, tracker_rotation
+from ocr_nodes.core.tracking.ik import cross3, dot3, ik_arm3d_frame, Q_REF_3D
 
 
 def body_seed(seed, body_id):
@@ -110,28 +111,35 @@ class ArmIngest:
     """
 
     def __init__(self, side='r', up=(0.0, 0.0, 1.0), heading_time_constant_s=2.0):
+        if side not in ('r', 'l'):
+            raise ValueError(f"side must be 'r' or 'l', got {side!r}")
+        up_unit = np.asarray(up, dtype=float)
+        if up_unit.shape != (3,) or not np.linalg.norm(up_unit) > 0.0:
+            raise ValueError(f'up must be a non-zero 3-vector, got {up!r}')
+        up_unit = up_unit / np.linalg.norm(up_unit)
         self.side = side
         self.up = tuple(float(u) for u in up)
+        self._up = tuple(float(u) for u in up_unit)
+        # the body's left when no joint pair gives a heading (body_frame's fallback)
+        self._tracker_left = tuple(float(v) for v in tracker_rotation(up_unit)[1])
         self.heading_tau = float(heading_time_constant_s)
         self.previous = {}
         self.heading = {}
 
-    def _filtered_frame(self, body_id, stamp, bf):
-        """Blend this frame's heading into the body's filtered heading; return the frame."""
-        rot = bf.rotation[0]
-        left, up = rot[1], rot[2]
+    def _filtered_left(self, body_id, stamp, left):
+        """Blend this frame's left into the body's filtered heading; return the blend."""
+        up = self._up
         prev = self.heading.get(body_id)
         if prev is not None and self.heading_tau > 0 and stamp > prev[0]:
-            a = np.exp(-(stamp - prev[0]) / self.heading_tau)
-            blend = a * prev[1] + (1.0 - a) * left
-            blend -= np.dot(blend, up) * up
-            norm = np.linalg.norm(blend)
+            a = math.exp(-(stamp - prev[0]) / self.heading_tau)
+            blend = [a * p + (1.0 - a) * v for p, v in zip(prev[1], left)]
+            along = dot3(blend, up)
+            blend = [b - along * u for b, u in zip(blend, up)]
+            norm = math.sqrt(dot3(blend, blend))
             if norm > 1e-9:
-                left = blend / norm
+                left = (blend[0] / norm, blend[1] / norm, blend[2] / norm)
         self.heading[body_id] = (stamp, left)
-        rotation = np.stack([np.cross(left, up), left, up])
-        return BodyFrame(rotation=rotation[None], origin=bf.origin, source=bf.source,
-                         side=bf.side)
+        return left
 
     def forget(self, body_id):
         """Drop a body's memory (it left the scene)."""
@@ -144,30 +152,46 @@ class ArmIngest:
 
         None when the arm's shoulder, elbow and hand/wrist are not all present or the
         points are degenerate (coincident).
+
+        The per-frame body frame of :func:`~ocr_nodes.core.tracking.bodyframe.body_frame`
+        (its heading low-pass filtered, see the module) and the closed-form inverse
+        kinematics of :func:`~ocr_nodes.core.tracking.ik.ik_arm3d`, in their one-frame
+        forms (:func:`~ocr_nodes.core.tracking.bodyframe.frame_lateral`,
+        :func:`~ocr_nodes.core.tracking.ik.ik_arm3d_frame`): tens of microseconds a frame
+        where the batch functions' numpy calls cost half a millisecond, paid by the ingest
+        node for every body and by every recognizer for its own.
         """
         s = self.side
         hand_name = f'{s}_hand' if frame.has(f'{s}_hand') else f'{s}_wrist'
         if not frame.has(f'{s}_shoulder', f'{s}_elbow', hand_name):
             return None
-        joints = {n: np.asarray(p, dtype=float)[None, :] for n, p in frame.joints.items()}
-        bf = self._filtered_frame(frame.body_id, frame.stamp,
-                                  body_frame(joints, side=s, up=self.up, per_frame=True))
-        pts, _ = arm_points(joints, side=s, frame=bf)
-        elbow, hand = pts['elbow'][0], pts[hand_name.split('_', 1)[1]][0]
+        joints = frame.joints
+        _, left = frame_lateral(joints, s, self._up)
+        left = self._filtered_left(frame.body_id, frame.stamp, left or self._tracker_left)
+        up = self._up
+        rows = (cross3(left, up), left, up)
+        origin = [float(v) for v in joints[f'{s}_shoulder']]
+
+        def in_body(point):
+            d = [float(p) - o for p, o in zip(point, origin)]
+            return tuple(dot3(r, d) for r in rows)
+
+        elbow, hand = in_body(joints[f'{s}_elbow']), in_body(joints[hand_name])
         prev = self.previous.get(frame.body_id)
-        q_ref = prev.q if prev is not None else Q_REF_3D
-        q = ik_arm3d(np.zeros(3), elbow, hand, q_ref=q_ref)
-        if not np.all(np.isfinite(q)):
+        q = ik_arm3d_frame(elbow, hand, prev.q if prev is not None else Q_REF_3D)
+        if q is None or not all(map(math.isfinite, q)):
             return None
+        q = np.array(q)
         if prev is not None and frame.stamp > prev.stamp:
             qd = (q - prev.q) / (frame.stamp - prev.stamp)
         else:
             qd = np.zeros(4)
+        forearm = [h - e for h, e in zip(hand, elbow)]
         sample = ArmSample(
-            stamp=frame.stamp, q=q, qd=qd, hand=hand, elbow=elbow,
-            upper_arm_length=float(np.linalg.norm(elbow)),
-            forearm_length=float(np.linalg.norm(hand - elbow)),
-            rotation=bf.rotation[0], shoulder=bf.origin[0])
+            stamp=frame.stamp, q=q, qd=qd, hand=np.array(hand), elbow=np.array(elbow),
+            upper_arm_length=math.sqrt(dot3(elbow, elbow)),
+            forearm_length=math.sqrt(dot3(forearm, forearm)),
+            rotation=np.array(rows), shoulder=np.array(origin))
         self.previous[frame.body_id] = sample
         return sample
 
