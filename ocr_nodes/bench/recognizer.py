@@ -109,8 +109,15 @@ def _recognizer(library, arm, ocps, n, rate, seed, exact=False):
     return Recognizer(library, cfg, np.random.default_rng(seed), arm=arm, ocps=ocps)
 
 
-def _timed_run(rec, times, hand):
-    """Run a recognizer: results, solver-tier info and CPU time (ms) of every step."""
+def _timed_run(rec, times, hand, pace_hz=None):
+    """
+    Run a recognizer: results, solver-tier info and CPU time (ms) of every step.
+
+    ``pace_hz``: step in real time, each step started at its frame's due time (the process
+    sleeps in between, as a live recognizer does); None: back to back. A paced step costs
+    more here (1.5-1.7x on the 2-core VMs of 2026-12-18): between frames the core runs other
+    work or idles, and the step starts with cold caches and branch predictors.
+    """
     tiers = []
     orig = rec.model.predict
 
@@ -121,7 +128,10 @@ def _timed_run(rec, times, hand):
 
     rec.model.predict = predict
     results, cpu_ms = [], []
-    for t, y in zip(times, np.asarray(hand, dtype=float)):
+    start = time.perf_counter()
+    for k, (t, y) in enumerate(zip(times, np.asarray(hand, dtype=float))):
+        if pace_hz:
+            time.sleep(max(0.0, start + k / pace_hz - time.perf_counter()))
         c0 = time.process_time()
         results.append(rec.step(t, y))
         cpu_ms.append(1e3 * (time.process_time() - c0))
@@ -219,9 +229,9 @@ def fidelity(library, arm, ocps, times, hand, n, rate, seed, samples_per_step=40
             'speedup_vs_exact': exact_ms / fast_ms if fast_ms > 0 else math.nan}
 
 
-def _row(rec, times, hand, rate):
+def _row(rec, times, hand, rate, paced=False):
     from ocr_nodes.core.recognition.offline import timing_stats
-    results, tiers, cpu_ms = _timed_run(rec, times, hand)
+    results, tiers, cpu_ms = _timed_run(rec, times, hand, pace_hz=rate if paced else None)
     steps = [r.step_time_ms for r in results[1:]]
     stats = timing_stats(steps)
     stats['median_ms'], stats['p99_ms'] = stats['median'], stats['p99']
@@ -357,6 +367,9 @@ def run_benchmark(args):
     rows = {}
     for n in counts:
         rows[int(n)] = _row(_recognizer(library, arm, ocps, n, rate, seed), times, hand, rate)
+        # the same stream in real time, as live: the figures the targets are checked on
+        rows[int(n)]['paced'] = _row(_recognizer(library, arm, ocps, n, rate, seed), times,
+                                     hand, rate, paced=True)
     base = rows[counts[0]]['median']
     for n in counts:
         rows[n]['ratio_to_baseline'] = rows[n]['median'] / base if base else math.nan
@@ -364,18 +377,21 @@ def run_benchmark(args):
     fid_frames = 6 if quick else 12
     fid = fidelity(library, arm, ocps, times[:fid_frames], hand[:fid_frames], fid_n, rate,
                    seed, samples_per_step=10 if quick else 40)
-    top = rows[counts[-1]]
+    top = rows[counts[-1]]['paced']
     interval_ms = 1e3 / rate
-    # the 30 Hz targets (33 / 50 ms) are one and 1.5 frame intervals: keeping up with the stream
-    realtime = {'frame_interval_ms': interval_ms,
+    # the 30 Hz targets (33 / 50 ms) are one and 1.5 frame intervals: keeping up with the
+    # stream, judged on the paced steps
+    realtime = {'frame_interval_ms': interval_ms, 'paced_median_ms': top['median'],
+                'paced_p99_ms': top['p99'],
                 'median_within_interval': bool(top['median'] <= interval_ms),
                 'p99_within_1_5_intervals': bool(top['p99'] <= 1.5 * interval_ms)}
     out = {'rate_hz': rate, 'modes': n_modes, 'rest_mode': bool(RecognizerConfig.rest_mode),
            'frames': int(len(times)),
            'build_s': build_s, 'baseline_particles': int(counts[0]),
            'particles': {str(n): rows[n] for n in counts},
-           'median_ms': top['median'], 'p99_ms': top['p99'],
-           'exact_fallback_share': top['fallback_share_mean'],
+           'median_ms': rows[counts[-1]]['median'], 'p99_ms': rows[counts[-1]]['p99'],
+           'paced_median_ms': top['median'], 'paced_p99_ms': top['p99'],
+           'exact_fallback_share': rows[counts[-1]]['fallback_share_mean'],
            'control_rel_rms': fid['control_rel_rms'], 'posterior_tv': fid['posterior_tv'],
            'speedup_vs_exact': fid['speedup_vs_exact'], 'fidelity': fid, 'realtime': realtime}
     if not quick:
@@ -408,15 +424,18 @@ def _print(out, counts, rate, n_modes, build_s):
         'particles', 'median ms', 'p90 ms', 'p99 ms', 'max ms', 'x frame time',
         'vs %d' % counts[0], 'chord', 'newton', 'fallback', 'grad/sol', 'cpu med', 'cpu p99'))
     for n in counts:
-        r = rows[str(n)]
-        print('%10d %10.1f %10.1f %10.1f %10.1f %12.2f %10.2f %9.3f %9.3f %9.4f %9.2f %9.1f '
-              '%9.1f' % (n, r['median'], r['p90'], r['p99'], r['max'], r['realtime_factor'],
-                         r['ratio_to_baseline'], r['chord_share'], r['newton_share'],
-                         r['fallback_share_mean'], r['gradients_per_solve'],
-                         r['cpu_median_ms'], r['cpu_p99_ms']))
-    rt, top = out['realtime'], rows[str(counts[-1])]
-    print('real time, %d particles at %g Hz: median %.1f ms %s the %.1f ms frame interval, '
-          'p99 %.1f ms %s 1.5 intervals (%.1f ms)' % (
+        for label, r in (('', rows[str(n)]), (' paced', rows[str(n)]['paced'])):
+            print('%10s %10.1f %10.1f %10.1f %10.1f %12.2f %10.2f %9.3f %9.3f %9.4f %9.2f '
+                  '%9.1f %9.1f' % (
+                      '%d%s' % (n, label), r['median'], r['p90'], r['p99'], r['max'],
+                      r['realtime_factor'], r['median'] / rows[str(counts[0])]['median'],
+                      r['chord_share'], r['newton_share'], r['fallback_share_mean'],
+                      r['gradients_per_solve'], r['cpu_median_ms'], r['cpu_p99_ms']))
+    print('(paced: each step started at its frame\'s due time, as live; the others back to '
+          'back, with warm caches)')
+    rt, top = out['realtime'], rows[str(counts[-1])]['paced']
+    print('real time, %d particles at %g Hz, paced: median %.1f ms %s the %.1f ms frame '
+          'interval, p99 %.1f ms %s 1.5 intervals (%.1f ms)' % (
               counts[-1], rate, top['median'], 'within' if rt['median_within_interval']
               else 'NOT within', rt['frame_interval_ms'], top['p99'],
               'within' if rt['p99_within_1_5_intervals'] else 'NOT within',

@@ -638,6 +638,11 @@ def test_recognizer_benchmark_reports_step_times(capsys):
     for row in out['particles'].values():
         assert row['median'] > 0.0 and row['p99'] >= row['median']
     assert out['particles']['10']['ratio_to_baseline'] == pytest.approx(1.0)
+    # the same stream paced at the frame rate, as live: it takes the stream's duration
+    paced = out['particles']['30']['paced']
+    assert paced['median'] > 0.0 and paced['p99'] >= paced['median']
+    assert out['realtime']['paced_median_ms'] == paced['median'] == out['paced_median_ms']
+    assert '30 paced' in text and 'paced: median' in text
     # which chord driver ran (SIMD lanes or not) is part of the figures' context
     assert 'chord driver ' + out['cpu']['chord_driver'] in text
     assert 'lanes' in out['cpu']['chord_driver']    # a C compiler is part of the set-up
