@@ -431,8 +431,8 @@ def _print(out, counts, rate, n_modes, build_s):
                       r['realtime_factor'], r['median'] / rows[str(counts[0])]['median'],
                       r['chord_share'], r['newton_share'], r['fallback_share_mean'],
                       r['gradients_per_solve'], r['cpu_median_ms'], r['cpu_p99_ms']))
-    print('(paced: each step started at its frame\'s due time, as live; the others back to '
-          'back, with warm caches)')
+    print('(paced: each step started at the due time of its frame, as live; the others back '
+          'to back, with warm caches)')
     rt, top = out['realtime'], rows[str(counts[-1])]['paced']
     print('real time, %d particles at %g Hz, paced: median %.1f ms %s the %.1f ms frame '
           'interval, p99 %.1f ms %s 1.5 intervals (%.1f ms)' % (
