@@ -427,3 +427,13 @@ def test_bad_start_up_values_exit_2_with_the_reason(exe, override, message, ros_
     assert proc.returncode == 2, proc.stderr
     assert f'{exe}: invalid configuration: {message}' in proc.stderr, proc.stderr
     assert 'Traceback' not in proc.stderr
+
+
+def test_an_unknown_executor_exits_2_with_the_reason(ros_env):
+    proc = subprocess.run([console_script('skeleton_ingest')],
+                          env=dict(ros_env, OCR_EXECUTOR='fast'), capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert ("skeleton_ingest: invalid configuration: OCR_EXECUTOR='fast': expected one of "
+            'events, single') in proc.stderr, proc.stderr
+    assert 'Traceback' not in proc.stderr

@@ -26,12 +26,13 @@ def _arm_frames(n=12):
     return arm, qs
 
 
-@pytest.fixture(scope='module')
-def ingest(ros_env):
+@pytest.fixture(scope='module', params=['events', 'single'])
+def ingest(ros_env, request):
+    # both executors of ocr_nodes.ros.runner: the default and its fallback
     proc = subprocess.Popen([console_script('skeleton_ingest'), '--ros-args', '-p',
                              'marker_topic:=markers', '-p', 'diagnostics_period:=0.2'],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+                            env=dict(ros_env, OCR_EXECUTOR=request.param),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield proc
     proc.terminate()
     proc.wait(timeout=20)
