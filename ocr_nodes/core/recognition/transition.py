@@ -184,6 +184,11 @@ class RecedingHorizonTransition:
         #: action -> its modes' indices
         self.action_modes = {action: [i for i, a in enumerate(self.mode_actions) if a == action]
                              for action in self.ocps}
+        #: action -> (K + 1,) bool, True at its modes: ``table[modes]`` is
+        #: ``np.isin(modes, action_modes[action])`` without its sort (the last entry, False,
+        #: is where the "no plan yet" mode -1 lands)
+        self.action_mask = {action: np.isin(np.arange(len(self.mode_actions) + 1), modes)
+                            for action, modes in self.action_modes.items()}
         self.library = library
         self.n_modes = library.n_modes
         self.targets = library.targets
@@ -275,7 +280,7 @@ class RecedingHorizonTransition:
         warm = memory['z'][np.arange(n), modes].copy()
         same = memory['plan_mode'] == modes
         for action, ocp in self.ocps.items():
-            sel = same & np.isin(modes, self.action_modes[action])
+            sel = same & self.action_mask[action][modes]
             if np.any(sel):
                 warm[sel] = ocp.shift(warm[sel], dt)
         missing = ~np.all(np.isfinite(warm), axis=1)
@@ -341,7 +346,7 @@ class RecedingHorizonTransition:
         warm = self.warm_starts(memory, modes, dt)
         counts = dict.fromkeys(COUNTERS, 0)
         for action, ocp in self.ocps.items():
-            index = np.flatnonzero(finite & np.isin(modes, self.action_modes[action]))
+            index = np.flatnonzero(finite & self.action_mask[action][modes])
             if index.size == 0:
                 continue
             batch = self._batch(action, ocp, index, states, modes, warm, memory, dt)
@@ -440,7 +445,7 @@ class RecedingHorizonTransition:
         n = plan_mode.size
         out = np.full((n, times.size, self.state_dim), np.nan)
         for action, ocp in self.ocps.items():
-            index = np.flatnonzero(np.isin(plan_mode, self.action_modes[action]))
+            index = np.flatnonzero(self.action_mask[action][plan_mode])
             if index.size == 0:
                 continue
             z = memory['z'][index, plan_mode[index]]
