@@ -411,6 +411,8 @@ class RecognizerNode(Node):
             if sample is not None:
                 st['sample'], st['frame_id'] = sample, frame_id
         t_before = rec.t_prev
+        # the hand path is for the RViz markers, which are built only while someone listens
+        rec.hand_paths = bool(self.marker_pub.get_subscription_count())
         try:
             result = rec.step_frames([f[0] for f in batch],
                                      [None if f[1] is None else f[1].hand for f in batch])

@@ -436,6 +436,11 @@ def test_noise_free_recognizer_follows_the_receding_horizon_rollout(library,
     assert path.shape == (cfg.path_points, 3)
     # the predicted path ends near the primitive's target (w_p = 10^3.5: within 3 cm)
     assert np.linalg.norm(path[-1] - prim.target_array) < 0.03
+    # without hand paths (the node's setting while no one listens to its markers) the step
+    # is the same, its result carries no path
+    rec.hand_paths = False
+    quiet = rec.step(out.t + dt, y0)
+    assert quiet.predicted_hand_path.shape == (0, 3) and quiet.probabilities.tolist() == [1.0]
 
 
 def _simulated_clip(library, seconds, rate, seed, modes=(0, 2)):

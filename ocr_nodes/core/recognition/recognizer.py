@@ -219,7 +219,8 @@ class StepResult:
         State estimate, eq. (4.10) (joint angles and velocities).
     predicted_hand_path : numpy.ndarray, shape (n, 3)
         Hand positions (body frame, shoulder origin) along the plan of the most probable
-        particle of the MAP mode; empty (0, 3) before a plan exists.
+        particle of the MAP mode; empty (0, 3) before a plan exists and while the
+        recognizer's ``hand_paths`` is off.
     rejected : bool
         The observation was present but gated out as an outlier (in a folded step: one of
         them was).
@@ -529,6 +530,13 @@ class Recognizer:
     ocps : dict, optional
         Prebuilt action -> CubicOCP for ``arm`` (building is the slow part; share them).
 
+    Attributes
+    ----------
+    hand_paths : bool
+        Whether each step's result carries ``predicted_hand_path`` (True; ~0.15 ms a step
+        at 1000 particles): the recognizer node turns it off while no one subscribes to its
+        markers.
+
     Notes
     -----
     Call :meth:`step` once per frame with the frame's time and the hand position relative
@@ -537,6 +545,7 @@ class Recognizer:
     """
 
     def __init__(self, library, config=None, rng=None, arm=None, ocps=None):
+        self.hand_paths = True
         self.config = RecognizerConfig() if config is None else config
         cfg = self.config
         self.rng = np.random.default_rng(0) if rng is None else rng
@@ -662,7 +671,8 @@ class Recognizer:
             step_time_ms=1e3 * (time.perf_counter() - start),
             prediction_only=result.prediction_only, reinitialised=result.reinitialised,
             exact_fallback_share=float(result.info.get('fallback_share', 0.0)),
-            state_estimate=result.state_mean, predicted_hand_path=self._hand_path(),
+            state_estimate=result.state_mean,
+            predicted_hand_path=self._hand_path() if self.hand_paths else np.zeros((0, 3)),
             rejected=result.rejected, initialised=result.initialised or initialised,
             frames=int(frames),
             observations=int(result.observations if observations is None else observations),
