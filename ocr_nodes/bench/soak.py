@@ -64,10 +64,15 @@ def _script(name):
     raise FileNotFoundError(name)
 
 
+def usable_cores():
+    """Return the number of CPUs this process may run on (``taskset`` narrows it)."""
+    return len(os.sched_getaffinity(0))
+
+
 def cpu_model():
-    """Return the CPU model name (``bench.fit_batch``'s) and the number of CPUs."""
+    """Return the CPU model name (``bench.fit_batch``'s) and the number of usable CPUs."""
     from ocr_nodes.bench.fit_batch import _cpu_model
-    return f'{_cpu_model()} x {os.cpu_count()}'
+    return f'{_cpu_model()} x {usable_cores()}'
 
 
 def resample_frames(frames, source_hz, rate_hz, count):
@@ -303,6 +308,6 @@ def run_benchmark(args):
                       f'p90 {st["p90_ms"]:.1f} ms, p99 {st["p99_ms"]:.1f} ms (n = {st["n"]})')
         print('  CPU while streaming, share of one core: ' + ', '.join(
             f'{n} {100 * v:.0f} %' for n, v in cpu_share.items())
-            + f' (all: {100 * sum(cpu_share.values()):.0f} % of {os.cpu_count()} cores)')
+            + f' (all: {100 * sum(cpu_share.values()):.0f} % of one core, {usable_cores()} usable)')
         print(f'  nodes alive at the end: {alive}; load average {result["load_average"]}')
     return result
