@@ -308,6 +308,7 @@ def run_benchmark(args):
                       f'p90 {st["p90_ms"]:.1f} ms, p99 {st["p99_ms"]:.1f} ms (n = {st["n"]})')
         print('  CPU while streaming, share of one core: ' + ', '.join(
             f'{n} {100 * v:.0f} %' for n, v in cpu_share.items())
-            + f' (all: {100 * sum(cpu_share.values()):.0f} % of one core, {usable_cores()} usable)')
+            + f' (all: {100 * sum(cpu_share.values()):.0f} % of one core, '
+            f'{usable_cores()} usable)')
         print(f'  nodes alive at the end: {alive}; load average {result["load_average"]}')
     return result
