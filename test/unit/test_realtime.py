@@ -581,3 +581,42 @@ def test_lane_gradient_driver_reproduces_the_one_by_one_driver(parts):
     assert a[4] == b[4]
     np.testing.assert_allclose(a[0], b[0], rtol=0.0, atol=1e-10)
     assert np.count_nonzero(a[2]) >= 100
+
+
+def _donors_by_loop(x0, modes, solved, index, scale, max_donors):
+    """nearest_donors by its definition, one particle and one candidate at a time."""
+    out = []
+    for i in index:
+        cand = [j for j in range(x0.shape[0]) if solved[j] and modes[j] == modes[i]]
+        if len(cand) > max_donors:
+            cand = [cand[k] for k in np.linspace(0, len(cand) - 1, max_donors).astype(int)]
+        d2 = [float(np.sum(((x0[i] - x0[j]) * scale) ** 2)) for j in cand]
+        out.append(cand[int(np.argmin(d2))] if cand else -1)
+    return np.array(out, dtype=int)
+
+
+@pytest.mark.parametrize('fused', [True, False])
+def test_nearest_donors_against_the_definition(fused, monkeypatch):
+    import ocr_nodes.core.recognition.tiers.chord as chord
+    # the one-block path for a step's few open particles, the per-mode blocks for many
+    monkeypatch.setattr(chord, '_FUSED_DONOR_PAIRS', 1 << 40 if fused else 0)
+    rng = np.random.default_rng(11)
+    scale = np.r_[np.ones(4), np.full(4, 0.1)]
+    for n, k, max_donors in ((40, 3, 1024), (300, 5, 16), (200, 1, 7), (50, 6, 1024)):
+        x0 = rng.standard_normal((n, 8))
+        modes = rng.integers(0, k, n)
+        solved = rng.random(n) < 0.6
+        solved[modes == k - 1] = False              # a mode without a donor
+        index = np.flatnonzero(~solved)
+        got = chord.nearest_donors(x0, modes, solved, index, scale, max_donors)
+        want = _donors_by_loop(x0, modes, solved, index, scale, max_donors)
+        # the expansion |a|^2 + |b|^2 - 2 a.b may order a near tie differently: compare the
+        # distances of the chosen donors
+        assert np.array_equal(got < 0, want < 0)
+        has = want >= 0
+        d_got = np.sum(((x0[index[has]] - x0[got[has]]) * scale) ** 2, axis=1)
+        d_want = np.sum(((x0[index[has]] - x0[want[has]]) * scale) ** 2, axis=1)
+        np.testing.assert_allclose(d_got, d_want, rtol=1e-12, atol=1e-14)
+        assert np.all(modes[got[has]] == modes[index[has]]) and np.all(solved[got[has]])
+    assert chord.nearest_donors(x0, modes, np.zeros(n, bool), index, scale).tolist() == \
+        [-1] * index.size

@@ -447,8 +447,10 @@ class ChordNewton:
         z = np.clip(np.asarray(z0, dtype=float), self.lower, self.upper)
         n = z.shape[0]
         cap = None if j_max is None else np.broadcast_to(np.asarray(j_max, dtype=float), (n,))
-        const = np.r_[self.lower, self.upper, float(dt), 1.0, self.rho_max, self.ztol,
-                      self.state_tol, self.kkt_tol, self.max_first_step, self.descent_tol]
+        # (np.r_ costs ~30 us a call here, np.concatenate ~2)
+        const = np.concatenate((self.lower, self.upper, (
+            float(dt), 1.0, self.rho_max, self.ztol, self.state_tol, self.kkt_tol,
+            self.max_first_step, self.descent_tol)))
         z, h, ok, error, evaluations = driver(z, hm, x0, cap, p, const, max(2, int(steps)),
                                               self.give_up)
         idx = np.flatnonzero(ok)
@@ -483,19 +485,46 @@ def nearest_donors(x0, modes, solved, index, scale, max_donors=1024):
 
     """
     donor = np.full(index.size, -1, dtype=int)
-    xs = x0 * scale
-    for mode in np.unique(modes[index]):
-        rows = np.flatnonzero(modes[index] == mode)
-        cand = np.flatnonzero(solved & (modes == mode))
-        if cand.size == 0:
-            continue
-        if cand.size > max_donors:
-            cand = cand[np.linspace(0, cand.size - 1, max_donors).astype(int)]
-        a, b = xs[index[rows]], xs[cand]
-        d2 = (np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :]
-              - 2.0 * a @ b.T)
-        donor[rows] = cand[np.argmin(d2, axis=1)]
+    cand = np.flatnonzero(solved)
+    if index.size == 0 or cand.size == 0:
+        return donor
+    cand_modes = modes[cand]
+    counts = np.bincount(cand_modes)
+    for mode in np.flatnonzero(counts > max_donors):     # evenly strided, per mode
+        at = np.flatnonzero(cand_modes == mode)
+        keep = np.ones(cand.size, dtype=bool)
+        keep[at] = False
+        keep[at[np.linspace(0, at.size - 1, max_donors).astype(int)]] = True
+        cand, cand_modes = cand[keep], cand_modes[keep]
+    row_modes = modes[index]
+    if index.size * cand.size > _FUSED_DONOR_PAIRS:
+        # many particles: one distance block per mode, not every mode's candidates per row
+        xs = x0 * scale
+        for mode in np.unique(row_modes):
+            rows = np.flatnonzero(row_modes == mode)
+            same = cand[cand_modes == mode]
+            if same.size:
+                donor[rows] = same[np.argmin(_squared_distances(xs[index[rows]], xs[same]),
+                                             axis=1)]
+        return donor
+    # one block for all modes (a step's few open particles): the other modes' distances
+    # are masked; the first nearest candidate wins ties, as in the per-mode blocks
+    d2 = _squared_distances(x0[index] * scale, x0[cand] * scale)
+    other = row_modes[:, None] != cand_modes[None, :]
+    d2[other] = np.inf
+    best = np.argmin(d2, axis=1)
+    has = ~other[np.arange(index.size), best]
+    donor[has] = cand[best[has]]
     return donor
+
+
+#: above this many (particle, candidate) pairs :func:`nearest_donors` works mode by mode
+_FUSED_DONOR_PAIRS = 1 << 18
+
+
+def _squared_distances(a, b):
+    """Return |a_i - b_j|^2, (len(a), len(b)), by the expansion |a|^2 + |b|^2 - 2 a.b."""
+    return np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :] - 2.0 * a @ b.T
 
 
 def farthest_point_representatives(x0, modes, index, size, scale):

@@ -108,8 +108,9 @@ class BatchedNewton:
             return self.clip(np.array(z0, dtype=float, copy=True)), np.zeros(0, dtype=bool), 0
         use_state = x0 is not None and dt is not None
         xs = np.asarray(x0, dtype=float) if x0 is not None else np.zeros((n, 2 * self.ocp.nq))
-        const = np.r_[self.lower, self.upper, float(dt) if use_state else 0.0, float(state_tol),
-                      float(gtol), 1.0 if use_state else 0.0]
+        const = np.concatenate((self.lower, self.upper, (
+            float(dt) if use_state else 0.0, float(state_tol), float(gtol),
+            1.0 if use_state else 0.0)))    # (np.r_ costs ~30 us a call here)
         z, ok, evaluations = self.fused(z0, p, xs, const, int(iterations), int(max_backtracks))
         if np.any(ok) and x0 is not None:
             idx = np.flatnonzero(ok)
