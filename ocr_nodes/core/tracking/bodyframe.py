@@ -103,24 +103,33 @@ def _horizontal(v, up):
     return v - np.einsum('...i,i->...', v, up)[..., None] * up
 
 
-def _lateral_candidates(joints, side, up):
-    """Right-to-left horizontal vectors per frame from the available joint pairs."""
-    sh_r = joints.get('r_shoulder')
-    sh_l = joints.get('l_shoulder')
-    own = sh_r if side == 'r' else sh_l
+def _lateral_pairs(joints, side):
+    """
+    Return the joint pairs that give the body's left, in order of preference.
+
+    Each is ``(source, a, b, sign)``: ``sign (b - a)`` points right to left (both shoulders,
+    then the neck and then the torso, each with the own and then the other shoulder).
+    """
+    sh_r, sh_l = joints.get('r_shoulder'), joints.get('l_shoulder')
+    own, other = (sh_r, sh_l) if side == 'r' else (sh_l, sh_r)
     sign = 1.0 if side == 'r' else -1.0
-    out = []
+    pairs = []
     if sh_r is not None and sh_l is not None:
-        out.append(('shoulders', sh_l - sh_r))
-    for name, source in (('neck', 'neck'), ('torso', 'torso')):
+        pairs.append(('shoulders', sh_r, sh_l, 1.0))
+    for name in ('neck', 'torso'):
         centre = joints.get(name)
         if centre is not None and own is not None:
             # own shoulder -> body centre points to the left for the right arm
-            out.append((source, sign * (centre - own)))
-        other = sh_l if side == 'r' else sh_r
+            pairs.append((name, own, centre, sign))
         if centre is not None and other is not None:
-            out.append((source, sign * (other - centre)))
-    return [(src, _horizontal(np.asarray(v, dtype=float), up)) for src, v in out]
+            pairs.append((name, centre, other, sign))
+    return pairs
+
+
+def _lateral_candidates(joints, side, up):
+    """Right-to-left horizontal vectors per frame from the available joint pairs."""
+    return [(src, _horizontal(np.asarray(sgn * (b - a), dtype=float), up))
+            for src, a, b, sgn in _lateral_pairs(joints, side)]
 
 
 def _axes_from_lateral(y, up):
@@ -246,19 +255,7 @@ def frame_lateral(joints, side, up, min_width=0.05):
         right-to-left direction; ``('tracker', None)`` when none does.
 
     """
-    sh_r, sh_l = joints.get('r_shoulder'), joints.get('l_shoulder')
-    own, other = (sh_r, sh_l) if side == 'r' else (sh_l, sh_r)
-    sign = 1.0 if side == 'r' else -1.0
-    pairs = []      # (source, from, to, sign), in the order of _lateral_candidates
-    if sh_r is not None and sh_l is not None:
-        pairs.append(('shoulders', sh_r, sh_l, 1.0))
-    for name in ('neck', 'torso'):
-        centre = joints.get(name)
-        if centre is not None and own is not None:
-            pairs.append((name, own, centre, sign))
-        if centre is not None and other is not None:
-            pairs.append((name, centre, other, sign))
-    for source, a, b, sgn in pairs:
+    for source, a, b, sgn in _lateral_pairs(joints, side):
         v = [sgn * (float(b[i]) - float(a[i])) for i in range(3)]
         along = v[0] * up[0] + v[1] * up[1] + v[2] * up[2]
         v = [v[i] - along * up[i] for i in range(3)]

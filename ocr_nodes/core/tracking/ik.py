@@ -88,6 +88,29 @@ def _x_given_zy(rot, a, b):
     return math.atan2(m[2, 1], m[2, 2])
 
 
+def _angle_sets(a, b, c, rot, locked, prev):
+    """
+    Return the two z-y-x angle sets (thz, thy, thx) of one shoulder rotation.
+
+    (a, b, c) and (a + pi, pi - b, c + pi); at gimbal lock thz is carried over from
+    ``prev`` and thx solved for, for thy = b and pi - b (``rot`` is needed only then).
+    """
+    if locked:
+        return [(prev[0], bb, _x_given_zy(rot, prev[0], bb)) for bb in (b, math.pi - b)]
+    return [(a, b, c), (a + math.pi, math.pi - b, c + math.pi)]
+
+
+def _nearest_set(candidates, prev):
+    """Return the (thz, thy, thx, the) candidate nearest ``prev``, unwrapped to it (first wins)."""
+    best, best_d = None, math.inf
+    for aa, bb, cc, el in candidates:
+        cand = (_near(aa, prev[0]), _near(bb, prev[1]), _near(cc, prev[2]), el)
+        d = sum((x - y) ** 2 for x, y in zip(cand, prev))
+        if d < best_d:
+            best, best_d = cand, d
+    return best
+
+
 def _fill_roll(rx, n_u, observed):
     """Forearm-plane axis R1 e_x at straight-arm frames from the nearest observed frame."""
     n = rx.shape[0]
@@ -187,22 +210,9 @@ def ik_arm3d(shoulder, elbow, hand, straight_tol=STRAIGHT_TOL, gimbal_tol=GIMBAL
     prev = [float(v) for v in q_ref]
     out = np.empty((n_u.shape[0], 4))
     for t in range(n_u.shape[0]):
-        best, best_d = None, math.inf
-        for a, b, c, el, r_mat in cands:
-            options = [(float(a[t]), float(b[t]), float(c[t]))]
-            options.append((options[0][0] + math.pi, math.pi - options[0][1],
-                            options[0][2] + math.pi))
-            if locked[t]:
-                options = []
-                for bb in (float(b[t]), math.pi - float(b[t])):
-                    aa = prev[0]
-                    options.append((aa, bb, _x_given_zy(r_mat[t], aa, bb)))
-            for aa, bb, cc in options:
-                cand = (_near(aa, prev[0]), _near(bb, prev[1]), _near(cc, prev[2]),
-                        float(el[t]))
-                d = sum((x - y) ** 2 for x, y in zip(cand, prev))
-                if d < best_d:
-                    best, best_d = cand, d
+        best = _nearest_set([(*angles, float(el[t])) for a, b, c, el, r_mat in cands
+                             for angles in _angle_sets(float(a[t]), float(b[t]), float(c[t]),
+                                                       r_mat[t], locked[t], prev)], prev)
         out[t] = best
         prev = list(best)
     q[valid] = out
@@ -275,18 +285,10 @@ def ik_arm3d_frame(elbow, hand, q_prev=Q_REF_3D):
     a, b = math.atan2(rx[1], rx[0]), math.atan2(-rx[2], horizontal)
     c = math.atan2(ry[2], rz[2])
     prev = [float(v) for v in q_prev]
-    if horizontal < GIMBAL_TOL:
-        rot = np.array([rx, ry, rz]).T
-        options = [(prev[0], bb, _x_given_zy(rot, prev[0], bb)) for bb in (b, math.pi - b)]
-    else:
-        options = [(a, b, c), (a + math.pi, math.pi - b, c + math.pi)]
-    best, best_d = None, math.inf
-    for aa, bb, cc in options:
-        cand = (_near(aa, prev[0]), _near(bb, prev[1]), _near(cc, prev[2]), the)
-        d = sum((x - y) ** 2 for x, y in zip(cand, prev))
-        if d < best_d:
-            best, best_d = cand, d
-    return best
+    locked = horizontal < GIMBAL_TOL
+    rot = np.array([rx, ry, rz]).T if locked else None
+    return _nearest_set([(*angles, the) for angles in _angle_sets(a, b, c, rot, locked, prev)],
+                        prev)
 
 
 def ik_arm2d(shoulder, elbow, hand, q_ref=Q_REF_2D):

@@ -118,8 +118,7 @@ class ArmIngest:
             raise ValueError(f'up must be a non-zero 3-vector, got {up!r}')
         up_unit = up_unit / np.linalg.norm(up_unit)
         self.side = side
-        self.up = tuple(float(u) for u in up)
-        self._up = tuple(float(u) for u in up_unit)
+        self.up = tuple(float(u) for u in up_unit)     # the unit vertical
         # the body's left when no joint pair gives a heading (body_frame's fallback)
         self._tracker_left = tuple(float(v) for v in tracker_rotation(up_unit)[1])
         self.heading_tau = float(heading_time_constant_s)
@@ -128,7 +127,7 @@ class ArmIngest:
 
     def _filtered_left(self, body_id, stamp, left):
         """Blend this frame's left into the body's filtered heading; return the blend."""
-        up = self._up
+        up = self.up
         prev = self.heading.get(body_id)
         if prev is not None and self.heading_tau > 0 and stamp > prev[0]:
             a = math.exp(-(stamp - prev[0]) / self.heading_tau)
@@ -166,9 +165,9 @@ class ArmIngest:
         if not frame.has(f'{s}_shoulder', f'{s}_elbow', hand_name):
             return None
         joints = frame.joints
-        _, left = frame_lateral(joints, s, self._up)
+        _, left = frame_lateral(joints, s, self.up)
         left = self._filtered_left(frame.body_id, frame.stamp, left or self._tracker_left)
-        up = self._up
+        up = self.up
         rows = (cross3(left, up), left, up)
         origin = [float(v) for v in joints[f'{s}_shoulder']]
 
