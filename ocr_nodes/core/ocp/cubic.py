@@ -62,6 +62,10 @@ DEFAULT_JOINT_BOUNDS = {
 #: value it does not give; with |qd_i| <= 5 rad/s the planar arm's fastest forward hand
 #: speed (straight arm, both joints at the bound) is 1.145 * 5 = 5.7 m/s for H = 1.65 m.
 DEFAULT_QD_BOUND = {'reach': 20.0, 'punch': 5.0}
+#: the families of plans between a start state and the end state z: 'joint' (the joints'
+#: cubics of sec. 2.1.1) and 'hand' (the hand's and the elbow swivel's cubics, the joints by
+#: inverse kinematics: :mod:`ocr_nodes.core.ocp.hand_path`, 3D arm only)
+PATH_FAMILIES = ('joint', 'hand')
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -131,6 +135,21 @@ def cubic_states(x0, z, s, nq):
     return q, qd, qdd, float(tf)
 
 
+def state_at_sx(x0, z, dt, nq):
+    """Planned state at dt (``CubicOCP.state_at``, clipped to tf) of the joints' cubic, SX."""
+    tf = ca.exp(z[-1])
+    q0, qd0 = x0[:nq], x0[nq:]
+    v0 = qd0 * tf
+    v1 = z[nq:2 * nq] * tf
+    dq = z[:nq] - q0
+    b2 = 3.0 * dq - 2.0 * v0 - v1
+    b3 = -2.0 * dq + v0 + v1
+    s = ca.fmin(ca.fmax(dt / tf, 0.0), 1.0)
+    q = q0 + s * (v0 + s * (b2 + s * b3))
+    qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf
+    return ca.vertcat(q, qd)
+
+
 def _cubic_sym(x0, z, s, nq):
     """Symbolic (SX) version of :func:`cubic_states` for one scalar s."""
     tf = ca.exp(z[2 * nq])
@@ -171,6 +190,14 @@ class CubicOCP:
         the same M interior nodes.
     tf_bounds : tuple of float
         Bounds (tf_min, tf_max) on the final time, s.
+    path : str
+        The family of plans between the start state and z (``PATH_FAMILIES``): 'joint',
+        the joints' cubics above (sec. 2.1.1), or 'hand': the hand position and the elbow's
+        swivel angle are the cubics and the joints follow by inverse kinematics
+        (:class:`~ocr_nodes.core.ocp.hand_path.HandPath`; 3D arm only; same z, costs,
+        torques and bounds, the path bounds at the same nodes). :meth:`shift` is then a warm
+        start, not the exact tail of the plan (the swivel is measured from each plan's start
+        posture).
     joint_bounds : tuple of array_like, optional
         (lower, upper) bounds on the final joint angles q_f, rad (default
         ``DEFAULT_JOINT_BOUNDS[nq]``); None entries mean unbounded.
@@ -196,12 +223,20 @@ class CubicOCP:
 
     def __init__(self, arm, action='reach', M=101, tf_bounds=DEFAULT_TF_BOUNDS,
                  joint_bounds=None, qd_bound=None, use_compiler='auto',
-                 max_iter=100, gtol=1e-8, quadrature='trapezoid'):
+                 max_iter=100, gtol=1e-8, quadrature='trapezoid', path='joint'):
         if M < 3:
             raise ValueError('M must be at least 3')
         if quadrature not in ('trapezoid', 'gauss'):
             raise ValueError("quadrature must be 'trapezoid' or 'gauss', not %r" % (quadrature,))
         self.quadrature = quadrature
+        if path not in PATH_FAMILIES:
+            raise ValueError('path must be one of %s, not %r' % (', '.join(PATH_FAMILIES), path))
+        #: the family of plans between the start and the end state (``PATH_FAMILIES``)
+        self.path_family = path
+        self._hand_path = None
+        if path == 'hand':
+            from ocr_nodes.core.ocp.hand_path import HandPath
+            self._hand_path = HandPath(arm)
         if not 0.0 < tf_bounds[0] < tf_bounds[1]:
             raise ValueError('tf bounds must satisfy 0 < tf_min < tf_max')
         self.arm = arm
@@ -230,11 +265,12 @@ class CubicOCP:
             self.s_grid = 0.5 * (nodes + 1.0)
             # the same normalisation as the trapezoid's (eq. (2.3): 1/2 int |u|^2 dt)
             self._energy_w = 0.25 * weights
-            self.path = PathBounds(self.s_grid, self.nq)
+            self.path = PathBounds(self.s_grid, self.nq, self._hand_path)
         else:
             self.s_grid = np.linspace(0.0, 1.0, self.M)
             self._energy_w = trapezoid_weights(self.M) / (2.0 * (self.M - 1))
-            self.path = PathBounds(self.s_grid[1:-1], self.nq)
+            self.path = PathBounds(self.s_grid[1:-1], self.nq, self._hand_path)
+        self.path.use_compiler = bool(use_compiler)
         self.nc = int(arm.f_fk.size1_out(0))
         #: the parameter vector p = (x0, c, w_p, w_v) of the compiled functions
         self.layout = ParameterLayout(self.nq, self.nc)
@@ -256,7 +292,10 @@ class CubicOCP:
         # energy of eq. (2.3), written per grid point: w_k tf |u_k|^2, w_k = c_k / (2 (M-1))
         s = ca.SX.sym('s')
         wk = ca.SX.sym('wk')
-        q, qd, qdd, tf = _cubic_sym(x0, z, s, nq)
+        if self._hand_path is None:
+            q, qd, qdd, tf = _cubic_sym(x0, z, s, nq)
+        else:
+            q, qd, qdd, tf = self._hand_path.states(x0, z, s)
         e_k = wk * tf * ca.sumsqr(self.arm.f_id(q, qd, qdd))
         point = ca.Function('ocr_cubic_point', [z, x0, s, wk],
                             [e_k, ca.gradient(e_k, z), ca.densify(ca.hessian(e_k, z)[0])])
@@ -295,6 +334,13 @@ class CubicOCP:
         #: paths of the compiled derivatives and objective (None: not compiled); other
         #: generated code calls them there (the Newton tier's driver)
         self.derivatives_library = self.objective_library = None
+        #: another family's planned state (x0, z, dt) -> x as a graph and its compiled
+        #: library (None for the joints' cubic, which the generated solvers write out)
+        self.state_graph = self.state_library = None
+        if self._hand_path is not None:
+            xs, zs, ts = ca.SX.sym('x0', 2 * nq), ca.SX.sym('z', nz), ca.SX.sym('dt')
+            self.state_graph = ca.Function('ocr_hand_state_at', [xs, zs, ts],
+                                           [self.state_at_sx(xs, zs, ts)])
         if compile_mode:
             self.derivatives_library = compile_fast_library(self.derivatives_graph)
             self.objective_library = compile_fast_library(value_graph)
@@ -310,6 +356,9 @@ class CubicOCP:
                 # the path term too, here and not in the first constrained solve (a timed
                 # loop, e.g. the inverse fit's budget, must not pay for a compile)
                 self.path._compiled_augmentation()
+                if self._hand_path is not None:
+                    self._hand_path.build_compiled()
+                    self.state_library = compile_fast_library(self.state_graph)
         qs = ca.SX.sym('q', nq)
         self._f_fk_jac = ca.Function('fk_jac', [qs], [self.arm.f_fk(qs),
                                                       ca.jacobian(self.arm.f_fk(qs), qs)])
@@ -529,11 +578,66 @@ class CubicOCP:
         """
         z = np.asarray(z, dtype=float)
         x0 = np.broadcast_to(np.asarray(x0, dtype=float), z.shape[:-1] + (2 * self.nq,))
+        if self._hand_path is not None:
+            s = np.clip(np.asarray(t, dtype=float) / np.exp(z[..., -1]), 0.0, 1.0)
+            q, qd, _ = self._hand_path.evaluate(x0, z, s)
+            return np.concatenate([q, qd], axis=-1)
         q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
         tf = np.asarray(tf)
         s = np.clip(np.asarray(t, dtype=float) / tf, 0.0, 1.0)[..., None]
         q, qd, _ = _evaluate_cubic(q0, v0, b2, b3, tf, s)
         return np.concatenate([q, qd], axis=-1)
+
+    def kinematics_at(self, x0, z, t):
+        """
+        Joint angles, velocities and accelerations of plans at time t (clipped to [0, tf]).
+
+        Parameters
+        ----------
+        x0 : numpy.ndarray
+            (N, 2 nq) start states.
+        z : numpy.ndarray
+            (N, nz) decision vectors.
+        t : float
+            Time after the start, s.
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            q, qd, qdd, each (N, nq).
+
+        """
+        z = np.asarray(z, dtype=float)
+        s = np.clip(float(t) / np.exp(z[:, -1]), 0.0, 1.0)
+        if self._hand_path is not None:
+            return self._hand_path.evaluate(np.asarray(x0, dtype=float), z, s)
+        q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
+        return _evaluate_cubic(q0, v0, b2, b3, tf, s[:, None])
+
+    def state_at_sx(self, x0, z, dt):
+        """
+        :meth:`state_at` in CasADi SX, for one plan (generated solver code).
+
+        Parameters
+        ----------
+        x0 : casadi.SX
+            (2 nq,) start state.
+        z : casadi.SX
+            (nz,) decision vector.
+        dt : casadi.SX or float
+            Time after the start, s (clipped to [0, tf]).
+
+        Returns
+        -------
+        casadi.SX
+            (2 nq,) state (q, qd).
+
+        """
+        if self._hand_path is None:
+            return state_at_sx(x0, z, dt, self.nq)
+        s = ca.fmin(ca.fmax(dt / ca.exp(z[-1]), 0.0), 1.0)
+        q, qd, _, _ = self._hand_path.states(x0, z, s)
+        return ca.vertcat(q, qd)
 
     def trajectory(self, x0, z, n_points=None):
         """
@@ -556,7 +660,13 @@ class CubicOCP:
         """
         n_points = self.M if n_points is None else int(n_points)
         s = np.linspace(0.0, 1.0, n_points)
-        q, qd, qdd, tf = cubic_states(x0, z, s, self.nq)
+        if self._hand_path is not None:
+            z = np.asarray(z, dtype=float)
+            x0 = np.broadcast_to(np.asarray(x0, dtype=float), (s.size, 2 * self.nq))
+            q, qd, qdd = self._hand_path.evaluate(x0, np.broadcast_to(z, (s.size, self.nz)), s)
+            tf = float(np.exp(z[-1]))
+        else:
+            q, qd, qdd, tf = cubic_states(x0, z, s, self.nq)
         tf = float(tf)
         u = np.asarray(self.arm.f_id_map(n_points)(q.T, qd.T, qdd.T)).T
         u = u.reshape(n_points, self.nq)

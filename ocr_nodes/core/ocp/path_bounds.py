@@ -34,12 +34,23 @@ class PathBounds:
         (K,) normalised times of the interior grid points.
     nq : int
         Number of joints.
+    family : HandPath, optional
+        Another family of plans than the joints' cubics
+        (:class:`~ocr_nodes.core.ocp.hand_path.HandPath`): the interior states are then its
+        ``states`` / ``evaluate``, and the PHR term and its derivatives the CasADi function
+        of :meth:`constraints_sx` (compiled, or CasADi's virtual machine above
+        ``COMPILED_MAX_POINTS``), instead of the closed forms above.
 
     """
 
-    def __init__(self, s_interior, nq):
+    def __init__(self, s_interior, nq, family=None):
         s = np.asarray(s_interior, dtype=float)[:, None]
         self.nq = int(nq)
+        self.family = family
+        self.s = s[:, 0]
+        #: whether :meth:`augmentation` may compile its term (``CubicOCP(use_compiler=False)``
+        #: keeps everything in numpy and CasADi's virtual machine)
+        self.use_compiler = True
         self.h1 = 3.0 * s ** 2 - 2.0 * s ** 3
         self.h2 = s - 2.0 * s ** 2 + s ** 3
         self.h3 = s ** 3 - s ** 2
@@ -50,6 +61,9 @@ class PathBounds:
     def states(self, z, x0):
         """Interior-point joint angles and velocities (K, nq) of a decision vector."""
         nq = self.nq
+        if self.family is not None:
+            q, qd, _ = self.family.evaluate(x0, z, self.s)
+            return q, qd
         tf = np.exp(z[-1])
         q0, qd0 = x0[:nq], x0[nq:2 * nq]
         d = z[:nq] - q0
@@ -82,11 +96,14 @@ class PathBounds:
 
         """
         nq = self.nq
-        tf = np.exp(z[:, -1])[:, None, None]
-        q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
-        d, qdf = z[:, None, :nq] - q0, z[:, None, nq:2 * nq]
-        q = q0 + self.h1 * d + tf * (qd0 * self.h2 + qdf * self.h3)
-        qd = self.dh1 * d / tf + qd0 * self.dh2 + qdf * self.dh3
+        if self.family is not None:
+            q, qd, _ = self.family.evaluate(x0[:, None, :], z[:, None, :], self.s[None, :])
+        else:
+            tf = np.exp(z[:, -1])[:, None, None]
+            q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
+            d, qdf = z[:, None, :nq] - q0, z[:, None, nq:2 * nq]
+            q = q0 + self.h1 * d + tf * (qd0 * self.h2 + qdf * self.h3)
+            qd = self.dh1 * d / tf + qd0 * self.dh2 + qdf * self.dh3
         lo, hi, vmax = lo[:, None, :], hi[:, None, :], vmax[:, None, :]
         return np.stack([q - lo, hi - q, vmax - qd, vmax + qd], axis=1)
 
@@ -97,8 +114,11 @@ class PathBounds:
         q0, qd0, d, qdf = x0[:nq], x0[nq:2 * nq], z[:nq] - x0[:nq], z[nq:2 * nq]
         rows = [[], [], [], []]
         for i in range(self.h1.shape[0]):
-            q = q0 + self.h1[i, 0] * d + tf * (qd0 * self.h2[i, 0] + qdf * self.h3[i, 0])
-            qd = self.dh1[i, 0] * d / tf + qd0 * self.dh2[i, 0] + qdf * self.dh3[i, 0]
+            if self.family is not None:
+                q, qd, _, _ = self.family.states(x0, z, float(self.s[i]))
+            else:
+                q = q0 + self.h1[i, 0] * d + tf * (qd0 * self.h2[i, 0] + qdf * self.h3[i, 0])
+                qd = self.dh1[i, 0] * d / tf + qd0 * self.dh2[i, 0] + qdf * self.dh3[i, 0]
             for r, c in zip(rows, (q - lo, hi - q, vmax - qd, vmax + qd)):
                 r.append(c)
         return ca.vertcat(*[ca.vertcat(*r) for r in rows])
@@ -119,27 +139,40 @@ class PathBounds:
         """
         if not hasattr(self, '_aug_call'):
             self._aug_call = None
-            nq, k = self.nq, self.h1.shape[0]
-            if k <= self.COMPILED_MAX_POINTS:
-                nz = 2 * nq + 1
-                n_in = nz + 2 * nq + 4 * k * nq + 1 + 3 * nq
-                col = ca.SX.sym('col', n_in)
-                z, x0 = col[:nz], col[nz:nz + 2 * nq]
-                lam = col[nz + 2 * nq:nz + 2 * nq + 4 * k * nq]
-                rest = col[nz + 2 * nq + 4 * k * nq:]
-                rho = rest[0]
-                lo, hi, vmax = (rest[1 + i * nq:1 + (i + 1) * nq] for i in range(3))
-                # the (4, K, nq) C-order layout of the multipliers
-                c = self.constraints_sx(z, x0, lo, hi, vmax)
-                r = ca.fmax(0.0, lam - rho * c)
-                value = (ca.sumsqr(r) - ca.sumsqr(lam)) / (2.0 * rho)
-                out = ca.vertcat(value, ca.densify(ca.gradient(value, z)),
-                                 ca.vec(ca.densify(ca.hessian(value, z)[0])))
-                fun = compile_function(ca.Function('ocr_path_phr_%d_%d' % (k, nq), [col],
-                                                   [out]))
+            if self.use_compiler and self.h1.shape[0] <= self.COMPILED_MAX_POINTS:
+                fun = compile_function(self._augmentation_function())
                 if fun is not None:
                     self._aug_call = buffered(fun)
         return self._aug_call
+
+    def _augmentation_function(self):
+        """Return the PHR term, its gradient and Hessian in z: one SX function of a column."""
+        nq, k = self.nq, self.h1.shape[0]
+        nz = 2 * nq + 1
+        n_in = nz + 2 * nq + 4 * k * nq + 1 + 3 * nq
+        col = ca.SX.sym('col', n_in)
+        z, x0 = col[:nz], col[nz:nz + 2 * nq]
+        lam = col[nz + 2 * nq:nz + 2 * nq + 4 * k * nq]
+        rest = col[nz + 2 * nq + 4 * k * nq:]
+        rho = rest[0]
+        lo, hi, vmax = (rest[1 + i * nq:1 + (i + 1) * nq] for i in range(3))
+        # the (4, K, nq) C-order layout of the multipliers
+        c = self.constraints_sx(z, x0, lo, hi, vmax)
+        r = ca.fmax(0.0, lam - rho * c)
+        value = (ca.sumsqr(r) - ca.sumsqr(lam)) / (2.0 * rho)
+        name = 'ocr_path_phr_%d_%d' % (k, nq)
+        if self.family is None:
+            hess = ca.hessian(value, z)[0]
+        else:
+            # Gauss-Newton: rho J^T J over the active constraints, without the curvature
+            # of the constraints themselves, whose exact second derivatives through the
+            # inverse kinematics are a graph of 340,000 nodes (77 s to compile)
+            jac = ca.jacobian(c, z)
+            active = r > 0.0
+            hess = rho * ca.mtimes(jac.T, ca.mtimes(ca.diag(active), jac))
+            name += '_' + self.family.name
+        out = ca.vertcat(value, ca.densify(ca.gradient(value, z)), ca.vec(ca.densify(hess)))
+        return ca.Function(name, [col], [out])
 
     def augmentation(self, z, x0, bounds, lam, rho, derivatives=True):
         """
@@ -168,11 +201,17 @@ class PathBounds:
 
         """
         call = self._compiled_augmentation()
-        if call is None:
-            return self.augmentation_numpy(z, x0, bounds, lam, rho, derivatives)
         nq = self.nq
         nz = 2 * nq + 1
-        res = call(np.concatenate([z, x0, np.ravel(lam), [rho], *bounds]))[0]
+        packed = np.concatenate([z, x0, np.ravel(lam), [rho], *bounds])
+        if call is not None:
+            res = call(packed)[0]
+        elif self.family is not None:   # no closed form: the function in CasADi's VM
+            if getattr(self, '_aug_vm', None) is None:
+                self._aug_vm = self._augmentation_function()
+            res = np.asarray(self._aug_vm(packed)).ravel()
+        else:
+            return self.augmentation_numpy(z, x0, bounds, lam, rho, derivatives)
         if not derivatives:
             return float(res[0])
         return float(res[0]), res[1:1 + nz].copy(), res[1 + nz:].reshape(nz, nz).copy()
@@ -200,6 +239,9 @@ class PathBounds:
             Value, or (value, gradient, Hessian).
 
         """
+        if self.family is not None:
+            raise ValueError("the closed forms are those of the joints' cubics; use "
+                             'augmentation() for another family of plans')
         c = self.constraints(z, x0, *bounds)
         r = np.maximum(0.0, lam - rho * c)
         value = float(np.sum(r ** 2 - lam ** 2) / (2.0 * rho))
@@ -315,16 +357,7 @@ def path_violation_numpy(ocp, z, x0):
     numpy.ndarray, shape (N,)
 
     """
-    path = ocp.path
-    nq = (z.shape[1] - 1) // 2
-    lo, hi, vmax = (b[:, None, :] for b in ocp.path_bounds_for(x0))
-    tf = np.exp(z[:, -1])[:, None, None]
-    q0, qd0 = x0[:, None, :nq], x0[:, None, nq:2 * nq]
-    d = z[:, None, :nq] - q0
-    qdf = z[:, None, nq:2 * nq]
-    q = q0 + path.h1[None] * d + tf * (qd0 * path.h2[None] + qdf * path.h3[None])
-    qd = path.dh1[None] * d / tf + qd0 * path.dh2[None] + qdf * path.dh3[None]
-    worst = np.min(np.stack([q - lo, hi - q, vmax - qd, vmax + qd]), axis=(0, 2, 3))
+    worst = np.min(ocp.path.constraints_rows(z, x0, *ocp.path_bounds_for(x0)), axis=(1, 2, 3))
     return np.maximum(0.0, -worst)
 
 
@@ -358,7 +391,10 @@ class PathCheck:
         hi = ca.fmax(box_hi, q0 + 0.05)
         vmax = ca.fmax(vbound, ca.fabs(qd0) + 0.05)
         worst = ca.mmin(path.constraints_sx(z, x0, lo, hi, vmax))
-        fun = ca.Function('ocr_path_check_%s_%d_%d' % (ocp.action, ocp.M, nq), [col, const],
+        name = 'ocr_path_check_%s_%d_%d' % (ocp.action, ocp.M, nq)
+        if path.family is not None:
+            name += '_' + path.family.name
+        fun = ca.Function(name, [col, const],
                           [ca.fmax(0.0, -worst)])
         #: (z | x0, const) -> largest violation of one plan (SX; the chord driver's C too)
         self.function = fun
