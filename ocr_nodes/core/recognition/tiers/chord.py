@@ -94,6 +94,8 @@ class BatchGradient:
         p = ca.SX.sym('p', self.n_params)
         objective = ocp.f_objective(z, p)
         tag = '%s_%d_%d' % (ocp.action, ocp.M, ocp.nq)
+        if getattr(ocp, 'path_family', 'joint') != 'joint':
+            tag += '_' + ocp.path_family
         fun = ca.Function('ocr_batch_grad_' + tag, [z, p],
                           [objective, ca.gradient(objective, z)])
         #: (z, p) -> (J, g) of one problem (SX), for :class:`ChordDriver`
@@ -260,8 +262,13 @@ class ChordNewton:
         self.fused = None
         if fused and getattr(gradient, 'function', None) is not None:
             # generated C, compiled once per arm and cached on disk (None: no compiler)
-            driver = ChordDriver(gradient.function, ChordStep(self.nq), int(ocp.n_params),
-                                 path=path_check(ocp), threads=threads)
+            # the hand-written lane step of _STEP_C plans on the joints' cubic; another
+            # family's planned state is generated from its SX (ChordStep.function)
+            joint = getattr(ocp, 'path_family', 'joint') == 'joint'
+            step = (ChordStep(self.nq) if joint else
+                    ChordStep(self.nq, ocp.state_at_sx, '_' + ocp.path_family))
+            driver = ChordDriver(gradient.function, step, int(ocp.n_params),
+                                 path=path_check(ocp), hand_step=joint, threads=threads)
             self.fused = driver if driver.compiled else None
 
     def _step(self, z, g, hm):

@@ -19,6 +19,7 @@ import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import compile_fast_source, lane_source
 from ocr_nodes.core.model.lagrangian import cholesky_solve
+from ocr_nodes.core.ocp.cubic import state_at_sx
 
 
 def _chord_step_layout(nz, nq):
@@ -57,10 +58,16 @@ class ChordStep:
     ----------
     nq : int
         Number of joints (nz = 2 nq + 1).
+    state_at : callable, optional
+        ``state_at(x0, z, dt)``: the planned state at dt in SX (``CubicOCP.state_at_sx``);
+        default the joints' cubic of sec. 2.1.1 (:func:`~ocr_nodes.core.ocp.cubic.state_at_sx`,
+        the arithmetic of the hand-written ``_STEP_C``).
+    name : str
+        Suffix of the function's name (the family of plans when ``state_at`` is another's).
 
     """
 
-    def __init__(self, nq):
+    def __init__(self, nq, state_at=None, name=''):
         self.nq = int(nq)
         self.nz = 2 * self.nq + 1
         nz, nq = self.nz, self.nq
@@ -102,7 +109,8 @@ class ChordStep:
         rho = ca.if_else(v['n_prev'][0] > 0.0, norm / v['n_prev'][0],
                          ca.if_else(norm > 0.0, ca.inf, 0.0))
         factor = ca.if_else(rho < 1.0, rho / ca.fmax(1.0 - rho, 1e-12), ca.inf)
-        x_new = self._state_at(v['x0'], trial, dt)
+        x_new = (state_at_sx(v['x0'], trial, dt, nq) if state_at is None
+                 else state_at(v['x0'], trial, dt))
         change = ca.mmax(ca.fabs(x_new - v['x_cur']))
         est = factor * change
         kkt = rho * ca.mmax(ca.fabs(gp))
@@ -116,22 +124,7 @@ class ChordStep:
         out = ca.vertcat(trial, ca.vec(h_new.T), g, v['j'], v['g_bad'], v['j_nan'], z, g,
                          norm, x_new, v['x0'], v['cap'], ca.logic_and(keep, good), done,
                          descent, est)
-        self.function = ca.Function('ocr_chord_step_%d' % nq, [col, const], [out])
-
-    def _state_at(self, x0, z, dt):
-        """Planned state at dt (``CubicOCP.state_at``, clipped to tf) in SX."""
-        nq = self.nq
-        tf = ca.exp(z[-1])
-        q0, qd0 = x0[:nq], x0[nq:]
-        v0 = qd0 * tf
-        v1 = z[nq:2 * nq] * tf
-        dq = z[:nq] - q0
-        b2 = 3.0 * dq - 2.0 * v0 - v1
-        b3 = -2.0 * dq + v0 + v1
-        s = ca.fmin(ca.fmax(dt / tf, 0.0), 1.0)
-        q = q0 + s * (v0 + s * (b2 + s * b3))
-        qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf
-        return ca.vertcat(q, qd)
+        self.function = ca.Function('ocr_chord_step_%d%s' % (nq, name), [col, const], [out])
 
 
 #: ``ChordStep.function`` written by hand for OCR_LANES problems at once (the vector types of

@@ -44,7 +44,11 @@ class BatchedNewton:
         self.lower = np.asarray(ocp.z_lower, dtype=float)
         self.upper = np.asarray(ocp.z_upper, dtype=float)
         self.fused = None
-        if fused and getattr(ocp, 'compiled', False) and hasattr(ocp, 'objective_graph'):
+        # the driver's C plans on the joints' cubic (its ocr_state_at) or calls the
+        # problem's compiled state function (another family of plans)
+        if (fused and getattr(ocp, 'compiled', False) and hasattr(ocp, 'objective_graph')
+                and (getattr(ocp, 'path_family', 'joint') == 'joint'
+                     or getattr(ocp, 'state_library', None) is not None)):
             # generated C, compiled once per problem and cached on disk (None: no compiler)
             driver = NewtonDriver(ocp)
             self.fused = driver if driver.compiled else None

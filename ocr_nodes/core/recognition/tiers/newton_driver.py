@@ -100,6 +100,19 @@ static void ocr_state_at(const casadi_real *x0, const casadi_real *z, casadi_rea
   }
 }
 
+/* planned state at dt: the problem's compiled state function (x0, z, dt) -> x where it has
+   one (another family of plans than the joints' cubic), else ocr_state_at */
+static void ocr_state(ocr_eval_t STATE, const casadi_real *x0, const casadi_real *z,
+                      casadi_real dt, casadi_real *x, const casadi_real **arg,
+                      casadi_real **res, casadi_int *iw, casadi_real *w) {
+  if (!STATE) {
+    ocr_state_at(x0, z, dt, x);
+    return;
+  }
+  arg[0] = x0; arg[1] = z; arg[2] = &dt; res[0] = x;
+  if (STATE(arg, res, iw, w, 0)) x[0] = NAN;
+}
+
 static int ocr_all_finite(const casadi_real *x, int n) {
   casadi_real sum = 0.0;
   int k;
@@ -110,14 +123,16 @@ static int ocr_all_finite(const casadi_real *x, int n) {
 }
 
 /* cnst: lower (NZ), upper (NZ), dt, state_tol, gtol, use_state; deriv: (z, p) -> (J, g, H),
-   obj: (z, p) -> J */
+   obj: (z, p) -> J, state (or NULL): (x0, z, dt) -> x */
 CASADI_SYMBOL_EXPORT int ocr_newton_solve(casadi_int n, casadi_int iterations,
                                           casadi_int max_backtracks, const casadi_real *p,
                                           const casadi_real *x0, const casadi_real *cnst,
                                           casadi_real *z_io, casadi_real *info,
                                           void *deriv_fn, void *deriv_work_fn, void *obj_fn,
-                                          void *obj_work_fn) {
+                                          void *obj_work_fn, void *state_fn,
+                                          void *state_work_fn) {
   ocr_eval_t DERIV = (ocr_eval_t) deriv_fn, OBJ = (ocr_eval_t) obj_fn;
+  ocr_eval_t STATE = (ocr_eval_t) state_fn;
   ocr_work_t DERIV_WORK = (ocr_work_t) deriv_work_fn, OBJ_WORK = (ocr_work_t) obj_work_fn;
   casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, iw2, w2, i, k, it, b;
   casadi_real jv, g[NZ], h[NZ * NZ], hs[NZ * NZ], eig[NZ], vec[NZ * NZ], gp[NZ], proj[NZ];
@@ -132,6 +147,13 @@ CASADI_SYMBOL_EXPORT int ocr_newton_solve(casadi_int n, casadi_int iterations,
   if (r2 > sz_res) sz_res = r2;
   if (iw2 > sz_iw) sz_iw = iw2;
   if (w2 > sz_w) sz_w = w2;
+  if (STATE) {
+    ((ocr_work_t) state_work_fn)(&a2, &r2, &iw2, &w2);
+    if (a2 > sz_arg) sz_arg = a2;
+    if (r2 > sz_res) sz_res = r2;
+    if (iw2 > sz_iw) sz_iw = iw2;
+    if (w2 > sz_w) sz_w = w2;
+  }
   const casadi_real **arg = malloc(sizeof(*arg) * (sz_arg + 3));
   casadi_real **res = malloc(sizeof(*res) * (sz_res + 3));
   casadi_int *iw = malloc(sizeof(*iw) * (sz_iw + 1));
@@ -208,8 +230,8 @@ CASADI_SYMBOL_EXPORT int ocr_newton_solve(casadi_int n, casadi_int iterations,
       }
       casadi_real change = 0.0;
       if (use_state) {
-        ocr_state_at(xi, trial, dt, x_new);
-        ocr_state_at(xi, z, dt, x_old);
+        ocr_state(STATE, xi, trial, dt, x_new, arg, res, iw, w);
+        ocr_state(STATE, xi, z, dt, x_old, arg, res, iw, w);
         for (k = 0; k < 2 * NQ; ++k) change = fmax(change, fabs(x_new[k] - x_old[k]));
       } else {
         for (k = 0; k < NZ; ++k) change = fmax(change, fabs(trial[k] - z[k]));
@@ -274,6 +296,15 @@ class NewtonDriver:
             for lib, graph in zip(self._problem_libs, graphs):
                 for symbol in (graph.name(), graph.name() + '_work'):
                     pointers.append(ctypes.cast(getattr(lib, symbol), ctypes.c_void_p))
+            # the planned state of another family of plans (CubicOCP.state_library)
+            state = getattr(ocp, 'state_library', None)
+            if state is not None:
+                self._problem_libs.append(ctypes.CDLL(state))
+                for symbol in (ocp.state_graph.name(), ocp.state_graph.name() + '_work'):
+                    pointers.append(ctypes.cast(getattr(self._problem_libs[-1], symbol),
+                                                ctypes.c_void_p))
+            else:
+                pointers += [ctypes.c_void_p(None), ctypes.c_void_p(None)]
         except (OSError, AttributeError):
             return
         defines = {'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params}
@@ -287,7 +318,7 @@ class NewtonDriver:
         if lib is not None:
             fun = lib.ocr_newton_solve
             # arrays by address (a ctypes pointer object costs ~5 us to make)
-            fun.argtypes = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 9
+            fun.argtypes = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 11
             fun.restype = ctypes.c_int
             self._lib, self._fun, self._pointers = lib, fun, pointers
             self.compiled = True
