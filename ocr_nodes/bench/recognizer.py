@@ -65,7 +65,7 @@ def plan_controls(ocp, arm, x0, z, dt, n_times=3):
     Parameters
     ----------
     ocp : CubicOCP
-        The problem (cubic of sec. 2.1.1).
+        The problem (its family of plans: ``CubicOCP.kinematics_at``).
     arm : Arm3D or Arm2D
         Arm model (``f_id``).
     x0 : numpy.ndarray, shape (N, 2 nq)
@@ -82,17 +82,10 @@ def plan_controls(ocp, arm, x0, z, dt, n_times=3):
     numpy.ndarray, shape (n_times, N, nq)
 
     """
-    from ocr_nodes.core.ocp.cubic import cubic_coefficients
-    nq = int(ocp.nq)
-    n = z.shape[0]
-    q0, v0, b2, b3, tf = cubic_coefficients(x0, z, nq)
-    f_id = arm.f_id.map(n)
+    f_id = arm.f_id.map(z.shape[0])
     out = []
     for t in np.linspace(0.0, float(dt), int(n_times)):
-        s = np.clip(t / tf, 0.0, 1.0)[:, None]
-        q = q0 + s * (v0 + s * (b2 + s * b3))
-        qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf[:, None]
-        qdd = (2.0 * b2 + 6.0 * s * b3) / tf[:, None] ** 2
+        q, qd, qdd = ocp.kinematics_at(x0, z, t)
         out.append(np.asarray(f_id(q.T, qd.T, qdd.T)).T)
     return np.stack(out)
 
@@ -104,7 +97,9 @@ _FAST_CHANGES = {}
 
 def _recognizer(library, arm, ocps, n, rate, seed, exact=False):
     from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
-    changes = {'solver_tiers': ('exact',)} if exact else _FAST_CHANGES
+    changes = dict(_FAST_CHANGES)
+    if exact:
+        changes = {'solver_tiers': ('exact',), 'plan_path': changes.get('plan_path', 'joint')}
     cfg = RecognizerConfig(n_particles=int(n), nominal_rate_hz=rate, **changes)
     return Recognizer(library, cfg, np.random.default_rng(seed), arm=arm, ocps=ocps)
 
@@ -322,7 +317,8 @@ def run_benchmark(args):
         ``particles`` (list of counts, default 100 1000), ``rate`` (Hz, default 30),
         ``modes`` (default 4), ``seed``, ``quick`` (fewer frames, no scaling table),
         ``json``, ``solver_tiers``, ``chord_steps`` and ``solver_threads`` of the fast
-        filter (None = the recognizer's defaults).
+        filter (None = the recognizer's defaults), ``plan_path`` (the family of plans of
+        both filters and of the simulated person; default 'joint').
 
     Returns
     -------
@@ -345,6 +341,8 @@ def run_benchmark(args):
         _FAST_CHANGES['chord_steps'] = int(args.chord_steps)
     if getattr(args, 'solver_threads', None) is not None:
         _FAST_CHANGES['solver_threads'] = int(args.solver_threads)
+    plan_path = getattr(args, 'plan_path', None) or 'joint'
+    _FAST_CHANGES['plan_path'] = plan_path
     from ocr_nodes.core.blas import limit_process
     from ocr_nodes.core.model.arms import arm_model
     from ocr_nodes.core.recognition.recognizer import build_ocps, RecognizerConfig
@@ -359,7 +357,7 @@ def run_benchmark(args):
     library = _library(n_modes)
     start = time.perf_counter()
     arm = arm_model(library.arm, library.subject.height_m, library.subject.mass_kg)
-    ocps = build_ocps(arm, library)
+    ocps = build_ocps(arm, library, path=plan_path)
     _recognizer(library, arm, ocps, 1, rate, seed)   # compiles the batch gradients
     build_s = time.perf_counter() - start
     rng = np.random.default_rng(seed)
@@ -403,6 +401,7 @@ def run_benchmark(args):
                for s in t.solvers.values()]
     out['cpu'] = {'model': _cpu_model(), 'cores': os.cpu_count(),
                   'solver_threads': int(_FAST_CHANGES.get('solver_threads', 1)),
+                  'plan_path': plan_path,
                   'chord_driver': ', '.join(sorted({d.build for d in drivers if d is not None})
                                             ) or 'numpy'}
     if not getattr(args, 'json', False):

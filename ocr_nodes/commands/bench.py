@@ -18,6 +18,7 @@ EXTRA = ('soak', 'fit-batch', 'scaling')
 
 def add_arguments(parser):
     """Add the bench options (the recognizer's defaults: ``RecognizerConfig``'s)."""
+    from ocr_nodes.core.ocp.cubic import PATH_FAMILIES
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     from ocr_nodes.core.recognition.transition import TIER_NAMES
     parser.add_argument('which', choices=BENCHMARKS + EXTRA + ('all',))
@@ -43,6 +44,9 @@ def add_arguments(parser):
                         help='recognizer: threads of the chord solves of the fast filter '
                              '(default %d; wall time of one body, not CPU time)'
                         % RecognizerConfig.solver_threads)
+    parser.add_argument('--plan-path', choices=PATH_FAMILIES, default=None,
+                        help='recognizer: family of the plans (default %s)'
+                        % RecognizerConfig.plan_path)
     parser.add_argument('--duration', type=float, default=None,
                         help='soak: seconds of stream (default 600; 60 with --quick)')
     parser.add_argument('--sample-s', type=float, default=None,

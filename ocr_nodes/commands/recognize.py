@@ -88,18 +88,23 @@ def add_arguments(parser):
 
 
 def add_rest_mode_argument(parser):
-    """Declare ``--no-rest-mode`` (``args.rest_mode``; also ``ocr report-recognition``'s)."""
+    """Declare ``--no-rest-mode`` and ``--plan-path`` (also ``ocr report-recognition``'s)."""
+    from ocr_nodes.core.ocp.cubic import PATH_FAMILIES
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
                         default=RecognizerConfig.rest_mode,
                         help="only the library's modes (default: a rest mode is appended)")
+    parser.add_argument('--plan-path', choices=PATH_FAMILIES, default=RecognizerConfig.plan_path,
+                        help='family of the receding-horizon plans: joint (the cubics of '
+                             'the joints) or hand (of the hand and the elbow swivel: straight '
+                             'hand paths from rest); default %(default)s')
 
 
 def _config(args):
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     changes = {'n_particles': int(args.particles), 'obs_std_m': float(args.obs_std),
                'solver_tiers': tuple(args.solver_tiers), 'chord_steps': int(args.chord_steps),
-               'rest_mode': bool(args.rest_mode)}
+               'rest_mode': bool(args.rest_mode), 'plan_path': args.plan_path}
     if args.height:
         changes['height_m'] = float(args.height)
     if args.mass:

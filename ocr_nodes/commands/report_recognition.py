@@ -105,7 +105,8 @@ def _recognize(bag, library, args):
     track = bags.read_skeleton_bag(bag)
     labels = bags.read_labels(bag, body_id=track.body_id)
     run_ = recognize_track(track, library, RecognizerConfig(n_particles=args.particles,
-                                                            rest_mode=args.rest_mode),
+                                                            rest_mode=args.rest_mode,
+                                                            plan_path=args.plan_path),
                            labels=labels, seed=args.seed)
     name = os.path.basename(os.path.normpath(bag))
     plot = os.path.join(args.out, name + '_posterior.png')
@@ -361,11 +362,12 @@ def held_out_report(args):
     rows = []
     for source, stream in streams:
         row = evaluate_stream(stream, particles, range(args.seed, args.seed + seeds),
-                              progress=progress, rest_mode=args.rest_mode)
+                              progress=progress, rest_mode=args.rest_mode,
+                              plan_path=args.plan_path)
         row['source'] = source
         rows.append(row)
     report = {'particles': int(particles), 'seeds': list(range(args.seed, args.seed + seeds)),
-              'rest_mode': bool(args.rest_mode),
+              'rest_mode': bool(args.rest_mode), 'plan_path': args.plan_path,
               'generator_seed': int(args.generator_seed), 'streams': rows,
               'summary': {src: pooled([r for r in rows if r['source'] == src])
                           for src in sorted({r['source'] for r in rows})}}

@@ -52,6 +52,7 @@ from ocr_nodes.core.blas import limit_process
 from ocr_nodes.core.model.human_description import (DEFAULT_JOINT_NAMING,
                                                     human_description_joint_names,
                                                     JOINT_NAMINGS, to_human_description)
+from ocr_nodes.core.ocp.cubic import PATH_FAMILIES
 from ocr_nodes.core.recognition.primitives import default_library_path, load_library
 from ocr_nodes.core.recognition.realtime import ParticleGovernor
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
@@ -129,6 +130,11 @@ class RecognizerNode(Node):
         rest_mode = params.declare('rest_mode', defaults.rest_mode,
                                    'append the rest mode (a reach back to the relaxed stance) '
                                    "to the library's modes", read_only=True)
+        plan_path = params.declare('plan_path', defaults.plan_path,
+                                   "family of the receding-horizon plans: 'joint' (the "
+                                   "joints' cubics) or 'hand' (the hand's and the elbow "
+                                   "swivel's: straight hand paths; ~10x the step cost)",
+                                   choices=PATH_FAMILIES, read_only=True)
         threads = params.declare('solver_threads', defaults.solver_threads,
                                  'threads of the chord solves of a step: wall time, not CPU '
                                  'time; > 1 only for one body per process on free cores',
@@ -181,7 +187,7 @@ class RecognizerNode(Node):
             n_particles=int(self.particles), obs_std_m=obs_std, process_std_q=std_q,
             process_std_qd=std_qd, mean_dwell_steps=tau or None, height_m=height or None,
             mass_kg=mass or None, nominal_rate_hz=rate, rest_mode=bool(rest_mode),
-            solver_threads=int(threads))
+            plan_path=str(plan_path), solver_threads=int(threads))
         t0 = time.perf_counter()
         prototype = Recognizer(self.library, self.config, np.random.default_rng(self.seed))
         self.arm, self.ocps = prototype.arm, prototype.ocps

@@ -342,7 +342,7 @@ def _summary(per_seed):
 
 
 def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None,
-                    rest_mode=RecognizerConfig.rest_mode):
+                    rest_mode=RecognizerConfig.rest_mode, plan_path=RecognizerConfig.plan_path):
     """
     Recognizer (one run per seed) and baseline on one stream, scored.
 
@@ -360,6 +360,8 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
         ``progress(message)`` after each run.
     rest_mode : bool
         The recognizer's rest mode (``RecognizerConfig.rest_mode``).
+    plan_path : str
+        The family of its plans (``RecognizerConfig.plan_path``).
 
     Returns
     -------
@@ -371,7 +373,8 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
     """
     movement = stream.phase == PHASE_OUTWARD
     settled = stream.phase == PHASE_HOLD
-    config = RecognizerConfig(n_particles=int(particles), rest_mode=bool(rest_mode))
+    config = RecognizerConfig(n_particles=int(particles), rest_mode=bool(rest_mode),
+                              plan_path=plan_path)
     per_seed, steps, names = [], [], None
     for seed in seeds:
         run = recognize_track(stream.track, stream.library, config, seed=int(seed))

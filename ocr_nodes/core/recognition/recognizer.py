@@ -99,6 +99,13 @@ class RecognizerConfig:
     quadrature : str
         'gauss' (Gauss-Legendre nodes and weights, the path bounds at the same nodes) or
         'trapezoid' (the thesis's rule on M uniform points); see ``CubicOCP``.
+    plan_path : str
+        The family of the receding-horizon plans (``CubicOCP(path=...)``): 'joint' (the
+        joints' cubics of sec. 2.1.1; from rest the hand moves on an arc) or 'hand' (the
+        hand's and the elbow swivel's cubics, the joints by inverse kinematics: straight hand
+        paths from rest; 3D arm only). 'hand' is about 10 times the cost of a step and
+        compiles for about 2.5 minutes per subject height on first use (cached); its chord
+        step is the generated one and its Newton tier runs in numpy.
     tf_min_s : float
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
@@ -169,6 +176,7 @@ class RecognizerConfig:
     init_angle_std: float = 0.02
     horizon_points: int = 6
     quadrature: str = 'gauss'
+    plan_path: str = 'joint'
     tf_min_s: float = 0.1
     solver_tiers: tuple = ('chord', 'newton', 'exact')
     chord_steps: int = 16
@@ -183,8 +191,12 @@ class RecognizerConfig:
     min_particles: int = 200
 
     def __post_init__(self):
-        """Check the solver tiers' names (the other settings are checked where used)."""
+        """Check the solver tiers' and the plan family's names (the rest where used)."""
         check_tier_names(self.solver_tiers)
+        from ocr_nodes.core.ocp.cubic import PATH_FAMILIES
+        if self.plan_path not in PATH_FAMILIES:
+            raise ValueError('plan_path must be one of %s, not %r'
+                             % (', '.join(PATH_FAMILIES), self.plan_path))
 
 
 @dataclass(frozen=True)
@@ -483,7 +495,7 @@ def rest_target(arm):
 
 def build_ocps(arm, library, horizon_points=RecognizerConfig.horizon_points,
                tf_min_s=RecognizerConfig.tf_min_s, tf_max_s=4.0,
-               quadrature=RecognizerConfig.quadrature):
+               quadrature=RecognizerConfig.quadrature, path=RecognizerConfig.plan_path):
     """
     Build the forward optimal control problems of a library's actions (once).
 
@@ -499,6 +511,8 @@ def build_ocps(arm, library, horizon_points=RecognizerConfig.horizon_points,
         Bounds of the planned duration tf (s).
     quadrature : str
         Quadrature of the energy integral ('gauss' or 'trapezoid', see ``CubicOCP``).
+    path : str
+        Family of the plans ('joint' or 'hand', see ``CubicOCP``).
 
     Returns
     -------
@@ -509,7 +523,7 @@ def build_ocps(arm, library, horizon_points=RecognizerConfig.horizon_points,
     from ocr_nodes.core.ocp.cubic import CubicOCP
     return {action: CubicOCP(arm, action=action, M=int(horizon_points),
                              tf_bounds=(float(tf_min_s), float(tf_max_s)),
-                             quadrature=quadrature)
+                             quadrature=quadrature, path=path)
             for action in sorted({p.action for p in library.primitives})}
 
 
@@ -561,7 +575,13 @@ class Recognizer:
         missing = tuple(p for p in library.primitives if p.action not in ocps)
         if missing:
             ocps.update(build_ocps(self.arm, replace(library, primitives=missing),
-                                   cfg.horizon_points, cfg.tf_min_s, quadrature=cfg.quadrature))
+                                   cfg.horizon_points, cfg.tf_min_s, quadrature=cfg.quadrature,
+                                   path=cfg.plan_path))
+        other = sorted({a for a, o in ocps.items()
+                        if getattr(o, 'path_family', 'joint') != cfg.plan_path})
+        if other:
+            raise ValueError('the problems given for %s plan on another family than '
+                             'plan_path=%r' % (', '.join(other), cfg.plan_path))
         self.ocps = ocps
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
