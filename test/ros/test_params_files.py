@@ -10,7 +10,8 @@ RECOGNIZER_CONFIG_KEYS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
                           'process_std_q': 'process_std_q', 'process_std_qd': 'process_std_qd',
                           'mean_dwell_steps': 'mean_dwell_steps', 'height': 'height_m',
                           'mass': 'mass_kg', 'nominal_rate': 'nominal_rate_hz',
-                          'rest_mode': 'rest_mode', 'solver_threads': 'solver_threads',
+                          'rest_mode': 'rest_mode', 'plan_path': 'plan_path',
+                          'solver_threads': 'solver_threads',
                           'max_fold': 'max_fold_frames', 'min_particles': 'min_particles'}
 
 pytestmark = pytest.mark.ros
