@@ -137,16 +137,7 @@ def cubic_states(x0, z, s, nq):
 
 def state_at_sx(x0, z, dt, nq):
     """Planned state at dt (``CubicOCP.state_at``, clipped to tf) of the joints' cubic, SX."""
-    tf = ca.exp(z[-1])
-    q0, qd0 = x0[:nq], x0[nq:]
-    v0 = qd0 * tf
-    v1 = z[nq:2 * nq] * tf
-    dq = z[:nq] - q0
-    b2 = 3.0 * dq - 2.0 * v0 - v1
-    b3 = -2.0 * dq + v0 + v1
-    s = ca.fmin(ca.fmax(dt / tf, 0.0), 1.0)
-    q = q0 + s * (v0 + s * (b2 + s * b3))
-    qd = (v0 + s * (2.0 * b2 + 3.0 * s * b3)) / tf
+    q, qd, _, _ = _cubic_sym(x0, z, ca.fmin(ca.fmax(dt / ca.exp(z[-1]), 0.0), 1.0), nq)
     return ca.vertcat(q, qd)
 
 
@@ -265,12 +256,12 @@ class CubicOCP:
             self.s_grid = 0.5 * (nodes + 1.0)
             # the same normalisation as the trapezoid's (eq. (2.3): 1/2 int |u|^2 dt)
             self._energy_w = 0.25 * weights
-            self.path = PathBounds(self.s_grid, self.nq, self._hand_path)
+            path_points = self.s_grid
         else:
             self.s_grid = np.linspace(0.0, 1.0, self.M)
             self._energy_w = trapezoid_weights(self.M) / (2.0 * (self.M - 1))
-            self.path = PathBounds(self.s_grid[1:-1], self.nq, self._hand_path)
-        self.path.use_compiler = bool(use_compiler)
+            path_points = self.s_grid[1:-1]
+        self.path = PathBounds(path_points, self.nq, self._hand_path, bool(use_compiler))
         self.nc = int(arm.f_fk.size1_out(0))
         #: the parameter vector p = (x0, c, w_p, w_v) of the compiled functions
         self.layout = ParameterLayout(self.nq, self.nc)
@@ -292,10 +283,7 @@ class CubicOCP:
         # energy of eq. (2.3), written per grid point: w_k tf |u_k|^2, w_k = c_k / (2 (M-1))
         s = ca.SX.sym('s')
         wk = ca.SX.sym('wk')
-        if self._hand_path is None:
-            q, qd, qdd, tf = _cubic_sym(x0, z, s, nq)
-        else:
-            q, qd, qdd, tf = self._hand_path.states(x0, z, s)
+        q, qd, qdd, tf = self._plan_sx(x0, z, s)
         e_k = wk * tf * ca.sumsqr(self.arm.f_id(q, qd, qdd))
         point = ca.Function('ocr_cubic_point', [z, x0, s, wk],
                             [e_k, ca.gradient(e_k, z), ca.densify(ca.hessian(e_k, z)[0])])
@@ -578,14 +566,8 @@ class CubicOCP:
         """
         z = np.asarray(z, dtype=float)
         x0 = np.broadcast_to(np.asarray(x0, dtype=float), z.shape[:-1] + (2 * self.nq,))
-        if self._hand_path is not None:
-            s = np.clip(np.asarray(t, dtype=float) / np.exp(z[..., -1]), 0.0, 1.0)
-            q, qd, _ = self._hand_path.evaluate(x0, z, s)
-            return np.concatenate([q, qd], axis=-1)
-        q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
-        tf = np.asarray(tf)
-        s = np.clip(np.asarray(t, dtype=float) / tf, 0.0, 1.0)[..., None]
-        q, qd, _ = _evaluate_cubic(q0, v0, b2, b3, tf, s)
+        s = np.clip(np.asarray(t, dtype=float) / np.exp(z[..., -1]), 0.0, 1.0)
+        q, qd, _ = self._plan_states(x0, z, s)
         return np.concatenate([q, qd], axis=-1)
 
     def kinematics_at(self, x0, z, t):
@@ -609,10 +591,20 @@ class CubicOCP:
         """
         z = np.asarray(z, dtype=float)
         s = np.clip(float(t) / np.exp(z[:, -1]), 0.0, 1.0)
+        return self._plan_states(np.asarray(x0, dtype=float), z, s)
+
+    def _plan_states(self, x0, z, s):
+        """q, qd, qdd (..., nq) of plans at normalised times s (..., broadcast), numpy."""
         if self._hand_path is not None:
-            return self._hand_path.evaluate(np.asarray(x0, dtype=float), z, s)
+            return self._hand_path.evaluate(x0, z, s)
         q0, v0, b2, b3, tf = cubic_coefficients(x0, z, self.nq)
-        return _evaluate_cubic(q0, v0, b2, b3, tf, s[:, None])
+        return _evaluate_cubic(q0, v0, b2, b3, np.asarray(tf), np.asarray(s)[..., None])
+
+    def _plan_sx(self, x0, z, s):
+        """q, qd, qdd and tf of a plan at normalised time s, SX (the family's)."""
+        if self._hand_path is not None:
+            return self._hand_path.states(x0, z, s)
+        return _cubic_sym(x0, z, s, self.nq)
 
     def state_at_sx(self, x0, z, dt):
         """
@@ -633,10 +625,7 @@ class CubicOCP:
             (2 nq,) state (q, qd).
 
         """
-        if self._hand_path is None:
-            return state_at_sx(x0, z, dt, self.nq)
-        s = ca.fmin(ca.fmax(dt / ca.exp(z[-1]), 0.0), 1.0)
-        q, qd, _, _ = self._hand_path.states(x0, z, s)
+        q, qd, _, _ = self._plan_sx(x0, z, ca.fmin(ca.fmax(dt / ca.exp(z[-1]), 0.0), 1.0))
         return ca.vertcat(q, qd)
 
     def trajectory(self, x0, z, n_points=None):
@@ -660,14 +649,9 @@ class CubicOCP:
         """
         n_points = self.M if n_points is None else int(n_points)
         s = np.linspace(0.0, 1.0, n_points)
-        if self._hand_path is not None:
-            z = np.asarray(z, dtype=float)
-            x0 = np.broadcast_to(np.asarray(x0, dtype=float), (s.size, 2 * self.nq))
-            q, qd, qdd = self._hand_path.evaluate(x0, np.broadcast_to(z, (s.size, self.nz)), s)
-            tf = float(np.exp(z[-1]))
-        else:
-            q, qd, qdd, tf = cubic_states(x0, z, s, self.nq)
-        tf = float(tf)
+        z = np.asarray(z, dtype=float)
+        q, qd, qdd = self._plan_states(np.asarray(x0, dtype=float), z, s)
+        tf = float(np.exp(z[-1]))
         u = np.asarray(self.arm.f_id_map(n_points)(q.T, qd.T, qdd.T)).T
         u = u.reshape(n_points, self.nq)
         return {'t': s * tf, 'q': q, 'qd': qd, 'qdd': qdd, 'u': u, 'tf': tf}

@@ -196,8 +196,26 @@ class HandPath:
         self._call = buffered(compiled) if compiled is not None else None
         return self._call is not None
 
-    #: plans per call of the compiled evaluation
+    #: plans per call of the compiled evaluation (and most per call of the VM's)
     WIDTH = 256
+
+    def _evaluate_block(self, rows):
+        """(q, qd, qdd) rows (m, 3 nq) of at most WIDTH packed rows (t, x0, z)."""
+        m = rows.shape[0]
+        if self._call is None:   # the VM's map of m plans, one per size (at most WIDTH)
+            mapped = self._mapped.get(m)
+            if mapped is None:
+                mapped = self._mapped[m] = self.function.map(m, 'serial')
+            nq = self.nq
+            return np.vstack([np.asarray(o) for o in mapped(rows[:, 0][None, :],
+                                                            rows[:, 1:1 + 2 * nq].T,
+                                                            rows[:, 1 + 2 * nq:].T)]).T
+        ins, outs, trigger = self._call.arrays()
+        cols = ins[0].reshape(self.WIDTH, rows.shape[1])
+        cols[:m] = rows
+        cols[m:] = rows[-1]
+        trigger()
+        return outs[0].reshape(self.WIDTH, -1)[:m]
 
     def evaluate(self, x0, z, s):
         """
@@ -230,22 +248,8 @@ class HandPath:
         rows[:, 0] = np.broadcast_to(s, shape).reshape(n)
         rows[:, 1:1 + 2 * nq] = np.broadcast_to(x0, shape + (2 * nq,)).reshape(n, 2 * nq)
         rows[:, 1 + 2 * nq:] = np.broadcast_to(z, shape + (2 * nq + 1,)).reshape(n, -1)
-        if self._call is None:
-            mapped = self._mapped.get(n)
-            if mapped is None:
-                mapped = self._mapped[n] = self.function.map(n, 'serial')
-            out = np.vstack([np.asarray(o) for o in mapped(rows[:, 0][None, :],
-                                                           rows[:, 1:1 + 2 * nq].T,
-                                                           rows[:, 1 + 2 * nq:].T)]).T
-        else:
-            out = np.empty((n, 3 * nq))
-            ins, outs, trigger = self._call.arrays()
-            cols = ins[0].reshape(self.WIDTH, rows.shape[1])
-            res = outs[0].reshape(self.WIDTH, 3 * nq)
-            for a in range(0, n, self.WIDTH):
-                b = min(n, a + self.WIDTH)
-                cols[:b - a] = rows[a:b]
-                cols[b - a:] = rows[b - 1]
-                trigger()
-                out[a:b] = res[:b - a]
+        out = np.empty((n, 3 * nq))
+        for a in range(0, n, self.WIDTH):
+            b = min(n, a + self.WIDTH)
+            out[a:b] = self._evaluate_block(rows[a:b])
         return tuple(out[:, k * nq:(k + 1) * nq].reshape(shape + (nq,)) for k in range(3))

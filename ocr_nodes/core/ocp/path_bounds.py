@@ -40,17 +40,18 @@ class PathBounds:
         ``states`` / ``evaluate``, and the PHR term and its derivatives the CasADi function
         of :meth:`constraints_sx` (compiled, or CasADi's virtual machine above
         ``COMPILED_MAX_POINTS``), instead of the closed forms above.
+    use_compiler : bool
+        Whether :meth:`augmentation` may compile its term (``CubicOCP(use_compiler=False)``
+        keeps everything in numpy and CasADi's virtual machine).
 
     """
 
-    def __init__(self, s_interior, nq, family=None):
+    def __init__(self, s_interior, nq, family=None, use_compiler=True):
         s = np.asarray(s_interior, dtype=float)[:, None]
         self.nq = int(nq)
         self.family = family
         self.s = s[:, 0]
-        #: whether :meth:`augmentation` may compile its term (``CubicOCP(use_compiler=False)``
-        #: keeps everything in numpy and CasADi's virtual machine)
-        self.use_compiler = True
+        self.use_compiler = bool(use_compiler)
         self.h1 = 3.0 * s ** 2 - 2.0 * s ** 3
         self.h2 = s - 2.0 * s ** 2 + s ** 3
         self.h3 = s ** 3 - s ** 2

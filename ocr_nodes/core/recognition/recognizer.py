@@ -105,7 +105,7 @@ class RecognizerConfig:
         hand's and the elbow swivel's cubics, the joints by inverse kinematics: straight hand
         paths from rest; 3D arm only). 'hand' is about 10 times the cost of a step and
         compiles for about 2.5 minutes per subject height on first use (cached); its chord
-        step is the generated one and its Newton tier runs in numpy.
+        step is the generated one, not the hand-written lane step.
     tf_min_s : float
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
