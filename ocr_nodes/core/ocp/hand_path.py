@@ -16,9 +16,10 @@ The swivel is measured in a frame carried along with the shoulder-hand axis n: t
 posture's elbow direction (perpendicular to n_0) turned by the smallest rotation that takes
 n_0 to n. That frame is smooth everywhere but at n = -n_0 (a reach to the opposite
 direction), unlike a swivel measured from a fixed direction, which is singular wherever n
-meets it, and psi(0) = 0. It is ill-conditioned well before: the rotation has the factor
-1 / (1 + n_0 . n), and from rest to an overhead target (n_0 . n = -0.8) the solves slow by
-two orders of magnitude (README, hand plans).
+meets it, and psi(0) = 0. The rotation has the factor 1 / (1 + n_0 . n) (5 for a target
+143 degrees from the rest direction); carrying the frame in two halves, through the middle
+direction, keeps it below 0.76 there but did not speed up such reaches: their straight line
+passes near the shoulder, at the elbow's flexion bound (README, hand plans).
 
 Inverse kinematics (the forms of :mod:`ocr_nodes.core.tracking.ik`): the elbow angle from
 |p| (law of cosines; |p| held inside the reachable shell), the elbow on its circle at the
