@@ -89,15 +89,15 @@ def add_arguments(parser):
 
 def add_rest_mode_argument(parser):
     """Declare ``--no-rest-mode`` and ``--plan-path`` (also ``ocr report-recognition``'s)."""
-    from ocr_nodes.core.ocp.cubic import PATH_FAMILIES
-    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+    from ocr_nodes.core.recognition.recognizer import PLAN_PATHS, RecognizerConfig
     parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
                         default=RecognizerConfig.rest_mode,
                         help="only the library's modes (default: a rest mode is appended)")
-    parser.add_argument('--plan-path', choices=PATH_FAMILIES, default=RecognizerConfig.plan_path,
+    parser.add_argument('--plan-path', choices=PLAN_PATHS, default=RecognizerConfig.plan_path,
                         help='family of the receding-horizon plans: joint (the cubics of '
-                             'the joints) or hand (of the hand and the elbow swivel: straight '
-                             'hand paths from rest); default %(default)s')
+                             'the joints), hand (of the hand and the elbow swivel: straight '
+                             'hand paths from rest) or auto (each mode the family of its '
+                             'cheaper optimal plan from rest); default %(default)s')
 
 
 def _config(args):

@@ -52,10 +52,9 @@ from ocr_nodes.core.blas import limit_process
 from ocr_nodes.core.model.human_description import (DEFAULT_JOINT_NAMING,
                                                     human_description_joint_names,
                                                     JOINT_NAMINGS, to_human_description)
-from ocr_nodes.core.ocp.cubic import PATH_FAMILIES
 from ocr_nodes.core.recognition.primitives import default_library_path, load_library
 from ocr_nodes.core.recognition.realtime import ParticleGovernor
-from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
+from ocr_nodes.core.recognition.recognizer import PLAN_PATHS, Recognizer, RecognizerConfig
 from ocr_nodes.core.tracking.ingest import arm_joint_names, ArmIngest, body_seed
 from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
 from ocr_nodes.ros import conversions
@@ -134,7 +133,7 @@ class RecognizerNode(Node):
                                    "family of the receding-horizon plans: 'joint' (the "
                                    "joints' cubics) or 'hand' (the hand's and the elbow "
                                    "swivel's: straight hand paths; ~10x the step cost)",
-                                   choices=PATH_FAMILIES, read_only=True)
+                                   choices=PLAN_PATHS, read_only=True)
         threads = params.declare('solver_threads', defaults.solver_threads,
                                  'threads of the chord solves of a step: wall time, not CPU '
                                  'time; > 1 only for one body per process on free cores',

@@ -5,8 +5,8 @@ from ocr_nodes.core.model.arms import arm_model
 from ocr_nodes.core.ocp.cubic import cubic_states, CubicOCP, DEFAULT_JOINT_BOUNDS
 from ocr_nodes.core.ocp.hand_path import HandPath
 from ocr_nodes.core.recognition.primitives import load_library
-from ocr_nodes.core.recognition.recognizer import (build_ocps, Recognizer, RecognizerConfig,
-                                                   REST_Q_3D)
+from ocr_nodes.core.recognition.recognizer import (build_ocps, HAND_KEY, Recognizer,
+                                                   RecognizerConfig, REST_Q_3D)
 from ocr_nodes.core.recognition.tiers.chord_driver import ChordStep
 import pytest
 
@@ -186,6 +186,37 @@ def test_recognizer_runs_on_hand_plans(arm, hand_ocp):
         result = rec.step(k / 30.0, hand + (k / 8.0) * (target - hand))
         assert np.all(np.isfinite(result.probabilities))
         assert result.probabilities.sum() == pytest.approx(1.0)
+
+
+def test_auto_plans_each_mode_on_its_cheaper_family(arm, hand_ocp):
+    """
+    plan_path='auto': a reach behind and overhead on the joints' arc, one in front straight.
+
+    From rest the straight line to the first target passes the shoulder at the elbow's
+    flexion bound (its optimal hand plan runs to tf's upper bound, at 4 times the cost).
+    """
+    from dataclasses import replace
+    joint_ocp = CubicOCP(arm, 'reach', M=6, quadrature='gauss', tf_bounds=(0.1, 4.0),
+                         use_compiler=False)
+    base = load_library()
+    first = base.primitives[0]
+    library = replace(base, primitives=(
+        replace(first, name='behind_high', target=(-0.25, -0.15, 0.45)),
+        replace(first, name='front', target=(0.45, -0.15, -0.05))))
+    config = RecognizerConfig(n_particles=24, plan_path='auto', solver_tiers=('exact',),
+                              rest_mode=False)
+    rec = Recognizer(library, config, rng=np.random.default_rng(0), arm=arm,
+                     ocps={'reach': joint_ocp, HAND_KEY % 'reach': hand_ocp})
+    assert rec.mode_families == ('joint', 'hand')
+    assert rec.transition.mode_ocps[0] is joint_ocp and rec.transition.mode_ocps[1] is hand_ocp
+    hand = arm.fk(np.asarray(REST_Q_3D, dtype=float))
+    for k in range(6):
+        result = rec.step(k / 30.0, hand + (k / 6.0) * (library.targets[1] - hand))
+        assert np.all(np.isfinite(result.probabilities))
+    with pytest.raises(ValueError, match='3D arm'):
+        Recognizer(library, RecognizerConfig(plan_path='auto'), arm=arm_model('2d', 1.75, 70.0))
+    with pytest.raises(ValueError, match='another family'):
+        Recognizer(library, config, arm=arm, ocps={'reach': hand_ocp})
 
 
 def test_plan_path_is_checked(arm):

@@ -43,6 +43,13 @@ REST_Q_2D = (0.5 * math.pi, 0.1)
 #: is the hand there (:func:`~ocr_nodes.core.recognition.primitives.with_rest_mode`)
 REST_POSE_Q_3D = (0.0, 0.0, 0.5 * math.pi, math.radians(20.0))
 REST_POSE_Q_2D = (0.5 * math.pi, math.radians(20.0))
+#: ``RecognizerConfig.plan_path``: a family of plans (``CubicOCP(path=...)``) for every
+#: mode, or 'auto', each mode the family of its cheaper optimal plan from rest
+PLAN_PATHS = ('joint', 'hand', 'auto')
+#: 'auto' takes hand plans for a mode whose optimal plan from rest is cheaper by this share
+AUTO_MARGIN = 0.01
+#: problem key of an action's hand plans beside its joint plans (``plan_path='auto'``)
+HAND_KEY = '%s:hand'
 
 
 @dataclass(frozen=True)
@@ -105,7 +112,13 @@ class RecognizerConfig:
         hand's and the elbow swivel's cubics, the joints by inverse kinematics: straight hand
         paths from rest; 3D arm only). 'hand' is about 10 times the cost of a step and
         compiles for about 2.5 minutes per subject height on first use (cached); its chord
-        step is the generated one, not the hand-written lane step.
+        step is the generated one, not the hand-written lane step. 'auto' (3D arm): each
+        mode plans on the family whose optimal plan from the rest pose
+        (``REST_POSE_Q_3D``) costs less (eq. (2.3)/(2.7); a failed solve counts as
+        infinite; hand plans only when cheaper by ``AUTO_MARGIN``, 1 %, not for a tie): a
+        straight line where it is cheap, the joints' arc for a reach around the shoulder
+        (behind and overhead, where the straight line passes the shoulder at the elbow's
+        flexion bound); ``Recognizer.mode_families`` lists the choice.
     tf_min_s : float
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
@@ -193,10 +206,9 @@ class RecognizerConfig:
     def __post_init__(self):
         """Check the solver tiers' and the plan family's names (the rest where used)."""
         check_tier_names(self.solver_tiers)
-        from ocr_nodes.core.ocp.cubic import PATH_FAMILIES
-        if self.plan_path not in PATH_FAMILIES:
+        if self.plan_path not in PLAN_PATHS:
             raise ValueError('plan_path must be one of %s, not %r'
-                             % (', '.join(PATH_FAMILIES), self.plan_path))
+                             % (', '.join(PLAN_PATHS), self.plan_path))
 
 
 @dataclass(frozen=True)
@@ -570,25 +582,21 @@ class Recognizer:
             library = with_rest_mode(library, rest_target(self.arm) if cfg.rest_target_m is None
                                      else cfg.rest_target_m)
         self.library = library
-        # build the problems of the actions the caller's ocps lack (the rest mode's reach)
-        ocps = dict(ocps or {})
-        missing = tuple(p for p in library.primitives if p.action not in ocps)
-        if missing:
-            ocps.update(build_ocps(self.arm, replace(library, primitives=missing),
-                                   cfg.horizon_points, cfg.tf_min_s, quadrature=cfg.quadrature,
-                                   path=cfg.plan_path))
-        other = sorted({a for a, o in ocps.items()
-                        if getattr(o, 'path_family', 'joint') != cfg.plan_path})
-        if other:
-            raise ValueError('the problems given for %s plan on another family than '
-                             'plan_path=%r' % (', '.join(other), cfg.plan_path))
-        self.ocps = ocps
+        if cfg.plan_path == 'auto' and self.arm.nq != 4:
+            raise ValueError("plan_path='auto' needs the 3D arm (hand plans are 3D only)")
+        self.ocps = self._problems(library, ocps)
+        self.mode_families = self._mode_families(library)
+        keys = [p.action if f == 'joint' or cfg.plan_path == 'hand' else HAND_KEY % p.action
+                for p, f in zip(library.primitives, self.mode_families)]
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
-        tiers = build_tiers(cfg.solver_tiers, self.ocps, library, chord_steps=cfg.chord_steps,
+        used = {k: self.ocps[k]
+                for k in dict.fromkeys([p.action for p in library.primitives] + keys)}
+        tiers = build_tiers(cfg.solver_tiers, used, library, chord_steps=cfg.chord_steps,
                             newton_iterations=cfg.newton_iterations,
                             threads=cfg.solver_threads)
-        self.transition = RecedingHorizonTransition(self.ocps, library, reference, tiers)
+        self.transition = RecedingHorizonTransition(used, library, reference, tiers,
+                                                    mode_keys=keys)
         tau = cfg.mean_dwell_steps or library.mean_dwell_steps
         self.model = ArmSwitchingModel(
             self.arm, self.transition,
@@ -604,6 +612,49 @@ class Recognizer:
                          max_consecutive_rejections=cfg.max_consecutive_rejections),
             self.rng)
         self.reset()
+
+    def _problems(self, library, ocps):
+        """
+        Return the problems by key, the caller's and those it lacks (the rest mode's reach).
+
+        Keyed by action, with the family ``plan_path`` names; for 'auto' an action's
+        joint plans under its name and its hand plans under ``HAND_KEY % action``.
+        """
+        cfg = self.config
+        ocps = dict(ocps or {})
+        families = ({'': 'joint', HAND_KEY: 'hand'} if cfg.plan_path == 'auto'
+                    else {'': cfg.plan_path})
+        for pattern, family in families.items():
+            key = (lambda a: HAND_KEY % a) if pattern else (lambda a: a)
+            missing = tuple(p for p in library.primitives if key(p.action) not in ocps)
+            if missing:
+                built = build_ocps(self.arm, replace(library, primitives=missing),
+                                   cfg.horizon_points, cfg.tf_min_s, quadrature=cfg.quadrature,
+                                   path=family)
+                ocps.update({key(a): o for a, o in built.items()})
+            other = sorted({key(p.action) for p in library.primitives
+                            if getattr(ocps[key(p.action)], 'path_family', 'joint') != family})
+            if other:
+                raise ValueError('the problems given for %s plan on another family than '
+                                 'plan_path=%r' % (', '.join(other), cfg.plan_path))
+        return ocps
+
+    def _mode_families(self, library):
+        """Each mode's family of plans: ``plan_path``, or for 'auto' the cheaper from rest."""
+        cfg = self.config
+        if cfg.plan_path != 'auto':
+            return tuple(cfg.plan_path for _ in library.primitives)
+        rest = np.r_[np.asarray(REST_POSE_Q_3D, dtype=float), np.zeros(4)]
+        out = []
+        for p in library.primitives:
+            costs = []
+            for key in (p.action, HAND_KEY % p.action):
+                sol = self.ocps[key].solve(rest, np.asarray(p.target, dtype=float), p.w_p,
+                                           p.w_v)
+                costs.append(float(sol.cost) if sol.success else np.inf)
+            # hand plans cost ~10x the compute: only where clearly cheaper (not for rest)
+            out.append('hand' if costs[1] < (1.0 - AUTO_MARGIN) * costs[0] else 'joint')
+        return tuple(out)
 
     @property
     def mode_names(self):

@@ -169,22 +169,31 @@ class RecedingHorizonTransition:
     tiers : sequence of SolverTier
         The solver tiers in the order they run (:func:`build_tiers`); the last must be the
         exact tier.
+    mode_keys : sequence of str, optional
+        The key of each mode's problem in ``ocp`` (a dict); default: the mode's action.
+        Modes of one action may plan on different problems (e.g. families of plans,
+        ``Recognizer`` with ``plan_path='auto'``).
 
     """
 
-    def __init__(self, ocp, library, reference_state, tiers):
+    def __init__(self, ocp, library, reference_state, tiers, mode_keys=None):
         self.ocps = action_problems(ocp, library)
         self.tiers = tuple(tiers)
         if not self.tiers or not isinstance(self.tiers[-1], ExactTier):
             raise ValueError('the last solver tier must be the exact tier (it solves every '
                              'particle left), got %s'
                              % ', '.join(str(t.name) for t in self.tiers))
-        self.mode_ocps = [self.ocps[p.action] for p in library.primitives]
-        self.mode_actions = [p.action for p in library.primitives]
-        #: action -> its modes' indices
+        keys = ([p.action for p in library.primitives] if mode_keys is None
+                else [str(k) for k in mode_keys])
+        if len(keys) != library.n_modes or any(k not in self.ocps for k in keys):
+            raise ValueError('mode_keys must name a problem of %s for each of the %d modes, '
+                             'got %s' % (sorted(self.ocps), library.n_modes, keys))
+        self.mode_ocps = [self.ocps[k] for k in keys]
+        self.mode_actions = keys
+        #: problem key (the action, unless ``mode_keys``) -> its modes' indices
         self.action_modes = {action: [i for i, a in enumerate(self.mode_actions) if a == action]
                              for action in self.ocps}
-        #: action -> (K + 1,) bool, True at its modes: ``table[modes]`` is
+        #: problem key -> (K + 1,) bool, True at its modes: ``table[modes]`` is
         #: ``np.isin(modes, action_modes[action])`` without its sort (the last entry, False,
         #: is where the "no plan yet" mode -1 lands)
         self.action_mask = {action: np.isin(np.arange(len(self.mode_actions) + 1), modes)
