@@ -131,8 +131,9 @@ class RecognizerNode(Node):
                                    "to the library's modes", read_only=True)
         plan_path = params.declare('plan_path', defaults.plan_path,
                                    "family of the receding-horizon plans: 'joint' (the "
-                                   "joints' cubics) or 'hand' (the hand's and the elbow "
-                                   "swivel's: straight hand paths; ~10x the step cost)",
+                                   "joints' cubics), 'hand' (the hand's and the elbow "
+                                   "swivel's: straight hand paths; ~10x the step cost) or "
+                                   "'auto' (each mode the family of its cheaper plan from rest)",
                                    choices=PLAN_PATHS, read_only=True)
         threads = params.declare('solver_threads', defaults.solver_threads,
                                  'threads of the chord solves of a step: wall time, not CPU '

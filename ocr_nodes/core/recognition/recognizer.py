@@ -586,10 +586,10 @@ class Recognizer:
             raise ValueError("plan_path='auto' needs the 3D arm (hand plans are 3D only)")
         self.ocps = self._problems(library, ocps)
         self.mode_families = self._mode_families(library)
-        keys = [p.action if f == 'joint' or cfg.plan_path == 'hand' else HAND_KEY % p.action
-                for p, f in zip(library.primitives, self.mode_families)]
+        keys = [self._key(p.action, f) for p, f in zip(library.primitives, self.mode_families)]
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
+        # every action's own key too: the tiers and the transition expect one per action
         used = {k: self.ocps[k]
                 for k in dict.fromkeys([p.action for p in library.primitives] + keys)}
         tiers = build_tiers(cfg.solver_tiers, used, library, chord_steps=cfg.chord_steps,
@@ -613,27 +613,32 @@ class Recognizer:
             self.rng)
         self.reset()
 
-    def _problems(self, library, ocps):
+    def _key(self, action, family):
         """
-        Return the problems by key, the caller's and those it lacks (the rest mode's reach).
+        Return the key of an action's problem on a family of plans.
 
-        Keyed by action, with the family ``plan_path`` names; for 'auto' an action's
-        joint plans under its name and its hand plans under ``HAND_KEY % action``.
+        The action itself, except the hand plans beside the joint plans of 'auto'
+        (``HAND_KEY % action``).
         """
+        if self.config.plan_path == 'auto' and family == 'hand':
+            return HAND_KEY % action
+        return action
+
+    def _problems(self, library, ocps):
+        """Return the problems by key: the caller's and those it lacks (the rest mode's)."""
         cfg = self.config
         ocps = dict(ocps or {})
-        families = ({'': 'joint', HAND_KEY: 'hand'} if cfg.plan_path == 'auto'
-                    else {'': cfg.plan_path})
-        for pattern, family in families.items():
-            key = (lambda a: HAND_KEY % a) if pattern else (lambda a: a)
-            missing = tuple(p for p in library.primitives if key(p.action) not in ocps)
+        families = ('joint', 'hand') if cfg.plan_path == 'auto' else (cfg.plan_path,)
+        for family in families:
+            missing = tuple(p for p in library.primitives
+                            if self._key(p.action, family) not in ocps)
             if missing:
                 built = build_ocps(self.arm, replace(library, primitives=missing),
                                    cfg.horizon_points, cfg.tf_min_s, quadrature=cfg.quadrature,
                                    path=family)
-                ocps.update({key(a): o for a, o in built.items()})
-            other = sorted({key(p.action) for p in library.primitives
-                            if getattr(ocps[key(p.action)], 'path_family', 'joint') != family})
+                ocps.update({self._key(a, family): o for a, o in built.items()})
+            other = sorted({k for k in (self._key(p.action, family) for p in library.primitives)
+                            if getattr(ocps[k], 'path_family', 'joint') != family})
             if other:
                 raise ValueError('the problems given for %s plan on another family than '
                                  'plan_path=%r' % (', '.join(other), cfg.plan_path))
@@ -648,9 +653,9 @@ class Recognizer:
         out = []
         for p in library.primitives:
             costs = []
-            for key in (p.action, HAND_KEY % p.action):
-                sol = self.ocps[key].solve(rest, np.asarray(p.target, dtype=float), p.w_p,
-                                           p.w_v)
+            for family in ('joint', 'hand'):
+                ocp = self.ocps[self._key(p.action, family)]
+                sol = ocp.solve(rest, np.asarray(p.target, dtype=float), p.w_p, p.w_v)
                 costs.append(float(sol.cost) if sol.success else np.inf)
             # hand plans cost ~10x the compute: only where clearly cheaper (not for rest)
             out.append('hand' if costs[1] < (1.0 - AUTO_MARGIN) * costs[0] else 'joint')
