@@ -17,7 +17,8 @@
     rest_mode: true            # append the rest mode ("rest": a reach back to the relaxed stance)
     plan_path: joint           # plans: joint (the joints' cubics), hand (straight hand
                                #    paths; ~10x the step cost, compiles ~2.5 min per height)
-                               #    or auto (each mode the family of its cheaper plan from rest)
+                               #    auto (each mode the family of its cheaper plan from rest)
+                               #    or both (each mode on both families, summed)
     solver_threads: 1          # threads of a step's chord solves (wall time only; > 1 for one
                                #    body per process on free cores)
     body_id: ""                # only this body (one recognizer per body); "" = all bodies

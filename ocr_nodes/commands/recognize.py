@@ -96,8 +96,10 @@ def add_rest_mode_argument(parser):
     parser.add_argument('--plan-path', choices=PLAN_PATHS, default=RecognizerConfig.plan_path,
                         help='family of the receding-horizon plans: joint (the cubics of '
                              'the joints), hand (of the hand and the elbow swivel: straight '
-                             'hand paths from rest) or auto (each mode the family of its '
-                             'cheaper optimal plan from rest); default %(default)s')
+                             'hand paths from rest), auto (each mode the family of its '
+                             'cheaper optimal plan from rest) or both (each mode on both '
+                             'families where its hand plan from rest is an interior '
+                             'optimum, summed in the posterior); default %(default)s')
 
 
 def _config(args):

@@ -132,8 +132,9 @@ class RecognizerNode(Node):
         plan_path = params.declare('plan_path', defaults.plan_path,
                                    "family of the receding-horizon plans: 'joint' (the "
                                    "joints' cubics), 'hand' (the hand's and the elbow "
-                                   "swivel's: straight hand paths; ~10x the step cost) or "
-                                   "'auto' (each mode the family of its cheaper plan from rest)",
+                                   "swivel's: straight hand paths; ~10x the step cost), "
+                                   "'auto' (each mode the family of its cheaper plan from "
+                                   "rest) or 'both' (each mode on both families, summed)",
                                    choices=PLAN_PATHS, read_only=True)
         threads = params.declare('solver_threads', defaults.solver_threads,
                                  'threads of the chord solves of a step: wall time, not CPU '
@@ -191,6 +192,8 @@ class RecognizerNode(Node):
         t0 = time.perf_counter()
         prototype = Recognizer(self.library, self.config, np.random.default_rng(self.seed))
         self.arm, self.ocps = prototype.arm, prototype.ocps
+        # the modes' families of plans: only the filter's parameters change at run time
+        self.mode_families = prototype.mode_families
         # the first body gets this one (building a filter takes its nominal plans: with one
         # recognizer per body, none is built while the body's first frames wait)
         self.spare = prototype
@@ -263,7 +266,8 @@ class RecognizerNode(Node):
             spare.rng = spare.filter.rng = rng
             spare.reset()
             return spare
-        return Recognizer(self.library, self.config, rng, arm=self.arm, ocps=self.ocps)
+        return Recognizer(self.library, self.config, rng, arm=self.arm, ocps=self.ocps,
+                          mode_families=self.mode_families)
 
     def recognizer_for(self, body_id):
         """Return the body's recognizer, creating it (sharing the built solvers)."""

@@ -5,8 +5,8 @@ from ocr_nodes.core.model.arms import arm_model
 from ocr_nodes.core.ocp.cubic import cubic_states, CubicOCP, DEFAULT_JOINT_BOUNDS
 from ocr_nodes.core.ocp.hand_path import HandPath
 from ocr_nodes.core.recognition.primitives import load_library
-from ocr_nodes.core.recognition.recognizer import (build_ocps, HAND_KEY, Recognizer,
-                                                   RecognizerConfig, REST_Q_3D)
+from ocr_nodes.core.recognition.recognizer import (build_ocps, family_switching, HAND_KEY,
+                                                   Recognizer, RecognizerConfig, REST_Q_3D)
 from ocr_nodes.core.recognition.tiers.chord_driver import ChordStep
 import pytest
 
@@ -207,7 +207,7 @@ def test_auto_plans_each_mode_on_its_cheaper_family(arm, hand_ocp):
                               rest_mode=False)
     rec = Recognizer(library, config, rng=np.random.default_rng(0), arm=arm,
                      ocps={'reach': joint_ocp, HAND_KEY % 'reach': hand_ocp})
-    assert rec.mode_families == ('joint', 'hand')
+    assert rec.mode_families == (('joint',), ('hand',))
     assert rec.transition.mode_ocps[0] is joint_ocp and rec.transition.mode_ocps[1] is hand_ocp
     hand = arm.fk(np.asarray(REST_Q_3D, dtype=float))
     for k in range(6):
@@ -217,6 +217,64 @@ def test_auto_plans_each_mode_on_its_cheaper_family(arm, hand_ocp):
         Recognizer(library, RecognizerConfig(plan_path='auto'), arm=arm_model('2d', 1.75, 70.0))
     with pytest.raises(ValueError, match='another family'):
         Recognizer(library, config, arm=arm, ocps={'reach': hand_ocp})
+
+
+def test_both_plans_a_mode_on_each_family_and_sums_them(arm, hand_ocp):
+    """
+    plan_path='both': a mode on each family where its hand plan is an interior optimum.
+
+    The front target plans on both families, the one behind and overhead (whose hand plan
+    from rest runs to tf's bound) on the joints' alone; the posterior sums the families.
+    """
+    from dataclasses import replace
+    joint_ocp = CubicOCP(arm, 'reach', M=6, quadrature='gauss', tf_bounds=(0.1, 4.0),
+                         use_compiler=False)
+    base = load_library()
+    first = base.primitives[0]
+    library = replace(base, primitives=(
+        replace(first, name='behind_high', target=(-0.25, -0.15, 0.45)),
+        replace(first, name='front', target=(0.45, -0.15, -0.05))))
+    config = RecognizerConfig(n_particles=24, plan_path='both', solver_tiers=('exact',),
+                              rest_mode=False)
+    rec = Recognizer(library, config, rng=np.random.default_rng(0), arm=arm,
+                     ocps={'reach': joint_ocp, HAND_KEY % 'reach': hand_ocp})
+    assert rec.mode_families == (('joint',), ('joint', 'hand'))
+    assert rec.filter_modes.tolist() == [0, 1, 1]
+    assert rec.transition.library.mode_names == ('behind_high', 'front', 'front:hand')
+    assert [o.path_family for o in rec.transition.mode_ocps] == ['joint', 'joint', 'hand']
+    # the initial particles give each library mode the same share
+    _, modes, _ = rec.model.sample_initial(24, np.random.default_rng(1), library.targets[1])
+    assert np.bincount(rec.filter_modes[modes]).tolist() == [12, 12]
+    hand = arm.fk(np.asarray(REST_Q_3D, dtype=float))
+    for k in range(6):
+        result = rec.step(k / 30.0, hand + (k / 6.0) * (library.targets[1] - hand))
+        inner = rec.filter.mode_probabilities()
+        assert result.probabilities.shape == (2,)
+        np.testing.assert_allclose(result.probabilities, [inner[0], inner[1] + inner[2]])
+        assert result.map_index == int(np.argmax(result.probabilities))
+        assert result.predicted_hand_path.shape[1] == 3
+    # a second body's recognizer takes the first's families instead of solving them again
+    again = Recognizer(library, config, arm=arm, ocps=rec.ocps, mode_families=rec.mode_families)
+    assert again.filter_modes.tolist() == [0, 1, 1]
+    with pytest.raises(ValueError, match='mode_families'):
+        Recognizer(library, config, arm=arm, ocps=rec.ocps, mode_families=(('joint',),))
+    with pytest.raises(ValueError, match='3D arm'):
+        Recognizer(library, RecognizerConfig(plan_path='both'), arm=arm_model('2d', 1.75, 70.0))
+
+
+def test_family_switching_keeps_the_modes_chain():
+    """Pairs (mode, family): rows sum to one, the modes' marginal chain is eq. (4.2)'s."""
+    from ocr_nodes.core.recognition.primitives import switching_matrix
+    matrix = switching_matrix(3, 10.0, 2.5)
+    public = np.array([0, 1, 2, 1, 2])
+    pairs = family_switching(matrix, public)
+    np.testing.assert_allclose(pairs.sum(axis=1), 1.0)
+    lumped = np.stack([np.bincount(public, weights=row, minlength=3) for row in pairs])
+    np.testing.assert_allclose(lumped, matrix[public])
+    assert pairs[1, 3] == 0.0 and pairs[3, 1] == 0.0
+    assert pairs[1, 1] == matrix[1, 1]
+    assert pairs[0, 1] == pytest.approx(matrix[0, 1] / 2)
+    np.testing.assert_array_equal(family_switching(matrix, np.arange(3)), matrix)
 
 
 def test_plan_path_is_checked(arm):

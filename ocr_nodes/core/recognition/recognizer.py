@@ -44,11 +44,16 @@ REST_Q_2D = (0.5 * math.pi, 0.1)
 REST_POSE_Q_3D = (0.0, 0.0, 0.5 * math.pi, math.radians(20.0))
 REST_POSE_Q_2D = (0.5 * math.pi, math.radians(20.0))
 #: ``RecognizerConfig.plan_path``: a family of plans (``CubicOCP(path=...)``) for every
-#: mode, or 'auto', each mode the family of its cheaper optimal plan from rest
-PLAN_PATHS = ('joint', 'hand', 'auto')
+#: mode; 'auto', each mode the family of its cheaper optimal plan from rest; or 'both',
+#: each mode on both families where its hand plan from rest is an interior optimum
+PLAN_PATHS = ('joint', 'hand', 'auto', 'both')
 #: 'auto' takes hand plans for a mode whose optimal plan from rest is cheaper by this share
 AUTO_MARGIN = 0.01
-#: problem key of an action's hand plans beside its joint plans (``plan_path='auto'``)
+#: 'both' drops a mode's hand plans when its optimal hand plan from rest runs to within this
+#: share of tf's upper bound (no interior optimum: the straight line is not a way to go there)
+BOTH_TF_MARGIN = 0.05
+#: problem key of an action's hand plans beside its joint plans ('auto', 'both'), and the
+#: filter's name of a mode's hand plans ('both')
 HAND_KEY = '%s:hand'
 
 
@@ -118,7 +123,13 @@ class RecognizerConfig:
         infinite; hand plans only when cheaper by ``AUTO_MARGIN``, 1 %, not for a tie): a
         straight line where it is cheap, the joints' arc for a reach around the shoulder
         (behind and overhead, where the straight line passes the shoulder at the elbow's
-        flexion bound); ``Recognizer.mode_families`` lists the choice.
+        flexion bound); ``Recognizer.mode_families`` lists the choice. 'both' (3D arm):
+        the family as a second discrete state beside the mode: each mode plans on both
+        families, except where its optimal hand plan from rest fails or runs to within
+        ``BOTH_TF_MARGIN`` of tf's upper bound (no interior optimum), and the published
+        posterior of a mode is the sum over its families; a switch into a mode draws its
+        family uniformly, and a mode keeps its family while it lasts (eq. (4.2) over
+        modes, :func:`family_switching`).
     tf_min_s : float
         Lower bound on the planned duration tf. Near the target the free-final-time
         optimum runs into this bound; 0.1 s (rather than the 0.05 s of ch. 2) keeps the
@@ -408,16 +419,22 @@ class ArmSwitchingModel:
         an interval dt (s) between frames.
     config : RecognizerConfig
         Noise and initialisation settings.
+    initial_modes : sequence of int, optional
+        The modes (re-)initialised particles take in turn; default every mode in turn
+        (``Recognizer`` passes one family at a time of each mode, so that a mode planned on
+        two families starts with the prior of a mode planned on one).
 
     """
 
-    def __init__(self, arm, transition, switching, config):
+    def __init__(self, arm, transition, switching, config, initial_modes=None):
         self.arm = arm
         self.transition = transition
         self.config = config
         self.nq = int(arm.nq)
         self.state_dim = 2 * self.nq
         self.n_modes = int(transition.n_modes)
+        self.initial_modes = (np.arange(self.n_modes) if initial_modes is None
+                              else np.asarray(initial_modes, dtype=int))
         self._switching = switching
         self._switching_cache = (None, None)
         self.dt = 1.0 / float(config.nominal_rate_hz)
@@ -482,7 +499,7 @@ class ArmSwitchingModel:
         else:
             q = sample_postures_2d(self.arm.params, y, n, rng, cfg.init_angle_std)
         qd = float(cfg.init_std_qd) * rng.standard_normal((n, self.nq))
-        modes = np.arange(n) % self.n_modes
+        modes = self.initial_modes[np.arange(n) % self.initial_modes.size]
         return np.hstack([q, qd]), modes, self.transition.initial_memory(n)
 
 
@@ -503,6 +520,41 @@ def rest_target(arm):
     """
     pose = REST_POSE_Q_3D if arm.nq == 4 else REST_POSE_Q_2D
     return np.asarray(arm.fk(np.asarray([pose], dtype=float)), dtype=float).reshape(-1)
+
+
+def family_switching(matrix, mode_of):
+    """
+    Switching matrix over (mode, family) pairs from the modes' matrix of eq. (4.2).
+
+    A switch into mode i draws one of its families uniformly; staying in a mode keeps the
+    family (a person does not change how they move to a goal halfway there). With
+    ``P`` the modes' matrix over the interval, the pair (j, f) goes to (i, g) with
+    probability ``P[j, i] / n_i`` for i != j, to itself with ``P[j, j]``, and never to
+    (j, g != f); rows sum to one. (Over an interval of several steps this is not the power
+    of the one-step pair matrix, which would let a switch away and back change the family;
+    it keeps the modes' marginal chain exactly eq. (4.2)'s.)
+
+    Parameters
+    ----------
+    matrix : numpy.ndarray, shape (K, K)
+        ``P[j, i] = P(m_k = i | m_k-1 = j)`` of the modes.
+    mode_of : numpy.ndarray of int, shape (K2,)
+        The mode of each pair, every mode at least once.
+
+    Returns
+    -------
+    numpy.ndarray, shape (K2, K2)
+        Row-stochastic matrix over the pairs.
+
+    """
+    matrix = np.asarray(matrix, dtype=float)
+    mode_of = np.asarray(mode_of, dtype=int)
+    counts = np.bincount(mode_of, minlength=matrix.shape[0]).astype(float)
+    out = matrix[np.ix_(mode_of, mode_of)] / counts[mode_of][None, :]
+    same = mode_of[:, None] == mode_of[None, :]
+    out[same] = 0.0
+    out[np.diag_indices_from(out)] = matrix[mode_of, mode_of]
+    return out
 
 
 def build_ocps(arm, library, horizon_points=RecognizerConfig.horizon_points,
@@ -555,6 +607,10 @@ class Recognizer:
         Prebuilt arm (must match the subject settings); built from the config otherwise.
     ocps : dict, optional
         Prebuilt action -> CubicOCP for ``arm`` (building is the slow part; share them).
+    mode_families : tuple, optional
+        Each mode's families of plans, as :attr:`mode_families` of a recognizer of the same
+        library, config and arm (choosing them for 'auto' and 'both' solves each mode's
+        plans from rest); chosen here otherwise.
 
     Attributes
     ----------
@@ -570,7 +626,8 @@ class Recognizer:
 
     """
 
-    def __init__(self, library, config=None, rng=None, arm=None, ocps=None):
+    def __init__(self, library, config=None, rng=None, arm=None, ocps=None,
+                 mode_families=None):
         self.hand_paths = True
         self.config = RecognizerConfig() if config is None else config
         cfg = self.config
@@ -582,25 +639,47 @@ class Recognizer:
             library = with_rest_mode(library, rest_target(self.arm) if cfg.rest_target_m is None
                                      else cfg.rest_target_m)
         self.library = library
-        if cfg.plan_path == 'auto' and self.arm.nq != 4:
-            raise ValueError("plan_path='auto' needs the 3D arm (hand plans are 3D only)")
+        if cfg.plan_path in ('auto', 'both') and self.arm.nq != 4:
+            raise ValueError('plan_path=%r needs the 3D arm (hand plans are 3D only)'
+                             % cfg.plan_path)
         self.ocps = self._problems(library, ocps)
-        self.mode_families = self._mode_families(library)
-        keys = [self._key(p.action, f) for p, f in zip(library.primitives, self.mode_families)]
+        self.mode_families = (self._mode_families(library) if mode_families is None
+                              else tuple(tuple(f) for f in mode_families))
+        if len(self.mode_families) != library.n_modes or not all(self.mode_families):
+            raise ValueError('mode_families must give the families of each of the %d modes, '
+                             'got %r' % (library.n_modes, self.mode_families))
+        # the filter's modes: every mode on its first family, then the modes' second ones
+        pairs = ([(i, fams[0]) for i, fams in enumerate(self.mode_families)]
+                 + [(i, f) for i, fams in enumerate(self.mode_families) for f in fams[1:]])
+        #: the library mode of each of the filter's modes (more than one per mode: 'both')
+        self.filter_modes = np.array([i for i, _ in pairs], dtype=int)
+        filter_library = replace(library, primitives=tuple(
+            replace(library.primitives[i], name=HAND_KEY % library.primitives[i].name)
+            if k >= library.n_modes else library.primitives[i]
+            for k, (i, _) in enumerate(pairs)))
+        keys = [self._key(library.primitives[i].action, f) for i, f in pairs]
         rest = REST_Q_3D if self.arm.nq == 4 else REST_Q_2D
         reference = np.r_[np.asarray(rest, dtype=float), np.zeros(self.arm.nq)]
         # every action's own key too: the tiers and the transition expect one per action
         used = {k: self.ocps[k]
                 for k in dict.fromkeys([p.action for p in library.primitives] + keys)}
-        tiers = build_tiers(cfg.solver_tiers, used, library, chord_steps=cfg.chord_steps,
+        tiers = build_tiers(cfg.solver_tiers, used, filter_library,
+                            chord_steps=cfg.chord_steps,
                             newton_iterations=cfg.newton_iterations,
                             threads=cfg.solver_threads)
-        self.transition = RecedingHorizonTransition(used, library, reference, tiers,
+        self.transition = RecedingHorizonTransition(used, filter_library, reference, tiers,
                                                     mode_keys=keys)
         tau = cfg.mean_dwell_steps or library.mean_dwell_steps
-        self.model = ArmSwitchingModel(
-            self.arm, self.transition,
-            lambda dt: library.switching_matrix(tau, dt), cfg)
+        if len(pairs) == library.n_modes:
+            switching = lambda dt: library.switching_matrix(tau, dt)  # noqa: E731
+        else:
+            switching = lambda dt: family_switching(  # noqa: E731
+                library.switching_matrix(tau, dt), self.filter_modes)
+        rounds = max(len(fams) for fams in self.mode_families)
+        initial = [pairs.index((i, fams[r % len(fams)]))
+                   for r in range(rounds) for i, fams in enumerate(self.mode_families)]
+        self.model = ArmSwitchingModel(self.arm, self.transition, switching, cfg,
+                                       initial_modes=initial)
         obs_dim = 3 if self.arm.nq == 4 else 2
         noise = ObservationNoise.isotropic(cfg.obs_std_m, obs_dim, kind=cfg.likelihood,
                                            outlier_prob=cfg.outlier_prob,
@@ -617,10 +696,10 @@ class Recognizer:
         """
         Return the key of an action's problem on a family of plans.
 
-        The action itself, except the hand plans beside the joint plans of 'auto'
-        (``HAND_KEY % action``).
+        The action itself, except the hand plans beside the joint plans of 'auto' and
+        'both' (``HAND_KEY % action``).
         """
-        if self.config.plan_path == 'auto' and family == 'hand':
+        if self.config.plan_path in ('auto', 'both') and family == 'hand':
             return HAND_KEY % action
         return action
 
@@ -628,7 +707,8 @@ class Recognizer:
         """Return the problems by key: the caller's and those it lacks (the rest mode's)."""
         cfg = self.config
         ocps = dict(ocps or {})
-        families = ('joint', 'hand') if cfg.plan_path == 'auto' else (cfg.plan_path,)
+        families = (('joint', 'hand') if cfg.plan_path in ('auto', 'both')
+                    else (cfg.plan_path,))
         for family in families:
             missing = tuple(p for p in library.primitives
                             if self._key(p.action, family) not in ocps)
@@ -645,21 +725,43 @@ class Recognizer:
         return ocps
 
     def _mode_families(self, library):
-        """Each mode's family of plans: ``plan_path``, or for 'auto' the cheaper from rest."""
+        """
+        Each mode's families of plans, a tuple per mode.
+
+        ``(plan_path,)``; for 'auto' the one whose optimal plan from rest costs less; for
+        'both' the joints' and, where the optimal hand plan from rest is an interior
+        optimum (solved, tf short of its bound by ``BOTH_TF_MARGIN``), the hand's.
+        """
         cfg = self.config
-        if cfg.plan_path != 'auto':
-            return tuple(cfg.plan_path for _ in library.primitives)
+        if cfg.plan_path not in ('auto', 'both'):
+            return tuple((cfg.plan_path,) for _ in library.primitives)
         rest = np.r_[np.asarray(REST_POSE_Q_3D, dtype=float), np.zeros(4)]
+        families = ('hand',) if cfg.plan_path == 'both' else ('joint', 'hand')
         out = []
         for p in library.primitives:
-            costs = []
-            for family in ('joint', 'hand'):
+            sols = {}
+            for family in families:
                 ocp = self.ocps[self._key(p.action, family)]
-                sol = ocp.solve(rest, np.asarray(p.target, dtype=float), p.w_p, p.w_v)
-                costs.append(float(sol.cost) if sol.success else np.inf)
+                sols[family] = ocp.solve(rest, np.asarray(p.target, dtype=float), p.w_p, p.w_v)
+            hand = sols['hand']
+            if cfg.plan_path == 'both':
+                tf_max = self.ocps[self._key(p.action, 'hand')].tf_bounds[1]
+                interior = bool(hand.success) and hand.tf < (1.0 - BOTH_TF_MARGIN) * tf_max
+                out.append(('joint', 'hand') if interior else ('joint',))
+                continue
+            costs = [float(s.cost) if s.success else np.inf for s in (sols['joint'], hand)]
             # hand plans cost ~10x the compute: only where clearly cheaper (not for rest)
-            out.append('hand' if costs[1] < (1.0 - AUTO_MARGIN) * costs[0] else 'joint')
+            out.append(('hand',) if costs[1] < (1.0 - AUTO_MARGIN) * costs[0] else ('joint',))
         return tuple(out)
+
+    def _library_probabilities(self, probabilities):
+        """Posterior of the library's modes: the filter's summed over each mode's families."""
+        k = self.library.n_modes
+        if self.filter_modes.size == k:
+            return probabilities
+        if self.filter.modes is None:
+            return np.full(k, 1.0 / k)
+        return np.bincount(self.filter_modes, weights=probabilities, minlength=k)
 
     @property
     def mode_names(self):
@@ -691,12 +793,12 @@ class Recognizer:
         memory = self.filter.memory
         if memory is None or self.filter.modes is None:
             return empty
-        probs = self.filter.mode_probabilities()
-        mode = int(np.argmax(probs))
-        members = np.flatnonzero(self.filter.modes == mode)
+        probs = self._library_probabilities(self.filter.mode_probabilities())
+        members = np.flatnonzero(self.filter_modes[self.filter.modes] == int(np.argmax(probs)))
         if members.size == 0:
             return empty
         best = members[np.argmax(self.filter.log_weights[members])]
+        mode = int(self.filter.modes[best])
         origin = memory['origin'][best]
         z = memory['z'][best, mode]
         if memory['plan_mode'][best] != mode or not np.all(np.isfinite(origin)) \
@@ -741,8 +843,9 @@ class Recognizer:
         return self._finish(t, result, start)
 
     def _finish(self, t, result, start, frames=1, observations=None, initialised=False):
+        probabilities = self._library_probabilities(result.probabilities)
         out = StepResult(
-            t=t, probabilities=result.probabilities, map_index=result.map_index,
+            t=t, probabilities=probabilities, map_index=int(np.argmax(probabilities)),
             ess=result.ess, log_likelihood=result.log_likelihood,
             step_time_ms=1e3 * (time.perf_counter() - start),
             prediction_only=result.prediction_only, reinitialised=result.reinitialised,
