@@ -3,7 +3,8 @@ The recognizer's observation and process noise by maximum likelihood on recorded
 
 Runs ``ocr recognize``'s filter over every BAG for each combination of the candidate
 settings (--obs-std, --process-std-q, --process-std-qd; Sigma_n and Sigma_w of eqs.
-(4.6)-(4.7)) with the same seed, and ranks them by the total log p(y_1:T), the sum of the
+(4.6)-(4.7); --mean-dwell-steps, tau of the switching chain (4.2)) with the same seed, and
+ranks them by the total log p(y_1:T), the sum of the
 filter's per-frame log p(y_k | y_1:k-1) (rejected frames scored at the outlier floor;
 ocr_nodes.core.recognition.tuning). Prints the table and the recognizer.yaml lines of the
 best setting. The subject is the median of the tracks' heights (from the tracked arm)
@@ -33,6 +34,9 @@ def add_arguments(parser):
     parser.add_argument('--process-std-qd', type=float, nargs='+',
                         default=[defaults.process_std_qd],
                         help='candidates of process_std_qd, rad/s/sqrt(s)')
+    parser.add_argument('--mean-dwell-steps', type=float, nargs='+', default=None,
+                        help="candidates of tau (> 1, steps of the library's step_rate_hz; "
+                             "default: the library's, not varied)")
     parser.add_argument('--height', type=float, default=None,
                         help='subject height, m (default: the median of the tracks)')
     parser.add_argument('--json', action='store_true', help='print the ranking as JSON')
@@ -53,6 +57,8 @@ def run(args):
         return 2
     grid = {'obs_std_m': args.obs_std, 'process_std_q': args.process_std_q,
             'process_std_qd': args.process_std_qd}
+    if args.mean_dwell_steps:
+        grid['mean_dwell_steps'] = args.mean_dwell_steps
     try:
         library = load_library(args.primitives)
         observations = [track_observations(read_skeleton_bag(bag)) for bag in args.bags]
@@ -68,15 +74,17 @@ def run(args):
     if args.json:
         print(json.dumps({'rows': rows, 'best': best, 'height_m': height}, indent=2))
         return 0
-    header = ('obs_std', 'process_std_q', 'process_std_qd', 'log p(y_1:T)', 'per frame',
-              'frames', 'rejected')
-    print('%10s %14s %15s %14s %12s %8s %9s' % header)
+    tau = library.mean_dwell_steps
+    header = ('obs_std', 'process_std_q', 'process_std_qd', 'tau', 'log p(y_1:T)',
+              'per frame', 'frames', 'rejected')
+    print('%10s %14s %15s %6s %14s %12s %8s %9s' % header)
     for r in rows:
-        print('%10.4g %14.4g %15.4g %14.1f %12.3f %8d %9d' % (
-            r['obs_std_m'], r['process_std_q'], r['process_std_qd'], r['log_likelihood'],
-            r['per_frame'], r['frames'], r['rejected']))
-    print('best (recognizer.yaml): obs_std: %g, process_std_q: %g, process_std_qd: %g '
-          '(subject H = %s m, %d particles, seed %d)'
-          % (best['obs_std_m'], best['process_std_q'], best['process_std_qd'], height,
-             args.particles, args.seed))
+        print('%10.4g %14.4g %15.4g %6.3g %14.1f %12.3f %8d %9d' % (
+            r['obs_std_m'], r['process_std_q'], r['process_std_qd'],
+            r.get('mean_dwell_steps', tau), r['log_likelihood'], r['per_frame'], r['frames'],
+            r['rejected']))
+    print('best (recognizer.yaml): obs_std: %g, process_std_q: %g, process_std_qd: %g, '
+          'mean_dwell_steps: %g (subject H = %s m, %d particles, seed %d)'
+          % (best['obs_std_m'], best['process_std_q'], best['process_std_qd'],
+             best.get('mean_dwell_steps', tau), height, args.particles, args.seed))
     return 0

@@ -837,8 +837,34 @@ def test_noise_by_maximum_likelihood_finds_the_tracker_noise(library, recognizer
     assert outlier_floor(config) == pytest.approx(math.log(0.01 / 8.0))
     with pytest.raises(ValueError, match='unknown noise field'):
         noise_grid_search([stream], library, {'n_particles': [1]})
-    with pytest.raises(ValueError, match='positive'):
+    with pytest.raises(ValueError, match='> 0'):
         noise_grid_search([stream], library, {'obs_std_m': [0.0]})
+    with pytest.raises(ValueError, match='> 1'):
+        noise_grid_search([stream], library, {'mean_dwell_steps': [1.0]})
+
+
+def test_mean_dwell_by_maximum_likelihood_scores_each_setting_as_a_run(
+        library, recognizer_parts):
+    """Each tau's total is that of a recognizer run with it, the same seed (tuning.py)."""
+    from dataclasses import replace
+    from ocr_nodes.core.recognition.recognizer import Recognizer, rest_target
+    from ocr_nodes.core.recognition.tuning import (noise_grid_search, outlier_floor,
+                                                   stream_log_likelihood)
+    arm = recognizer_parts[0]
+    config = RecognizerConfig(n_particles=60, height_m=1.75)
+    stream = _rest_reach_return(rest_target(arm), library.primitives[1].target_array, 15.0,
+                                np.random.default_rng(4), 0.015)
+    rows = noise_grid_search([stream], library, {'mean_dwell_steps': [2.0, 10.0, 40.0]},
+                             config=config, seed=2)
+    assert sorted(r['mean_dwell_steps'] for r in rows) == [2.0, 10.0, 40.0]
+    ocps = None
+    for row in rows:
+        cfg = replace(config, mean_dwell_steps=row['mean_dwell_steps'])
+        rec = Recognizer(library, cfg, np.random.default_rng(2), arm=arm, ocps=ocps)
+        ocps = rec.ocps
+        total, _, _ = stream_log_likelihood(rec.run(*stream), outlier_floor(cfg))
+        assert row['log_likelihood'] == pytest.approx(total, rel=1e-12)
+    assert len({round(r['log_likelihood'], 6) for r in rows}) == 3
 
 
 def test_fit_noise_command_on_the_demo_bag(capsys):
@@ -851,4 +877,10 @@ def test_fit_noise_command_on_the_demo_bag(capsys):
     assert out['best']['obs_std_m'] == 0.025 and len(out['rows']) == 2
     assert abs(out['height_m'] - 1.82) < 0.05
     rc, cap = _cli(['fit-noise', SHIPPED_7HZ, '--obs-std', '-1'], capsys)
-    assert rc == 2 and 'positive' in cap.err
+    assert rc == 2 and '> 0' in cap.err
+    rc, cap = _cli(['fit-noise', SHIPPED_7HZ, '--mean-dwell-steps', '1'], capsys)
+    assert rc == 2 and '> 1' in cap.err
+    rc, cap = _cli(['fit-noise', SHIPPED_7HZ, '--particles', '40', '--mean-dwell-steps', '4',
+                    '20'], capsys)
+    assert rc == 0 and 'mean_dwell_steps: ' in cap.out
+    assert sorted(float(line.split()[3]) for line in cap.out.splitlines()[1:3]) == [4.0, 20.0]

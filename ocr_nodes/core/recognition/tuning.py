@@ -1,6 +1,9 @@
 """
 Observation and process noise of the recognizer by maximum likelihood (thesis sec. 4.2).
 
+The switching chain's mean dwell tau (eq. (4.2), ``mean_dwell_steps``) can be chosen the same
+way.
+
 The particle filter estimates the marginal likelihood of the data as it goes:
 log p(y_1:T) = sum_k log p(y_k | y_1:k-1), each term reported by
 :meth:`~ocr_nodes.core.recognition.recognizer.Recognizer.step` (``log_likelihood``). For a
@@ -19,8 +22,8 @@ import math
 import numpy as np
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 
-#: RecognizerConfig fields the grid may vary
-NOISE_FIELDS = ('obs_std_m', 'process_std_q', 'process_std_qd')
+#: RecognizerConfig fields the grid may vary: Sigma_n, Sigma_w and tau of eq. (4.2)
+NOISE_FIELDS = ('obs_std_m', 'process_std_q', 'process_std_qd', 'mean_dwell_steps')
 
 
 def outlier_floor(config):
@@ -111,8 +114,9 @@ def noise_grid_search(streams, library, grid, config=None, seed=0):
         raise ValueError('unknown noise field(s) %s (known: %s)'
                          % (', '.join(unknown), ', '.join(NOISE_FIELDS)))
     for field, values in grid.items():
-        if not len(values) or not all(float(v) > 0.0 for v in values):
-            raise ValueError('%s needs positive candidate values, got %r' % (field, values))
+        low = 1.0 if field == 'mean_dwell_steps' else 0.0
+        if not len(values) or not all(float(v) > low for v in values):
+            raise ValueError('%s needs candidate values > %g, got %r' % (field, low, values))
     if not streams:
         raise ValueError('no streams to score')
     fields = list(grid)
