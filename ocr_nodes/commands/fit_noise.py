@@ -3,7 +3,8 @@ The recognizer's observation and process noise by maximum likelihood on recorded
 
 Runs ``ocr recognize``'s filter over every BAG for each combination of the candidate
 settings (--obs-std, --process-std-q, --process-std-qd; Sigma_n and Sigma_w of eqs.
-(4.6)-(4.7); --mean-dwell-steps, tau of the switching chain (4.2)) with the same seed, and
+(4.6)-(4.7); --mean-dwell-steps, tau of the switching chain (4.2); --likelihood, the form
+of p(y | x)) with the same seed, and
 ranks them by the total log p(y_1:T), the sum of the
 filter's per-frame log p(y_k | y_1:k-1) (rejected frames scored at the outlier floor;
 ocr_nodes.core.recognition.tuning). Prints the table and the recognizer.yaml lines of the
@@ -18,6 +19,7 @@ import sys
 
 def add_arguments(parser):
     """Declare the options of ``ocr fit-noise``."""
+    from ocr_nodes.core.recognition.filter import LIKELIHOODS
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     defaults = RecognizerConfig()
     parser.add_argument('bags', nargs='+', help='bags with a Skeleton3D stream')
@@ -37,6 +39,9 @@ def add_arguments(parser):
     parser.add_argument('--mean-dwell-steps', type=float, nargs='+', default=None,
                         help="candidates of tau (> 1, steps of the library's step_rate_hz; "
                              "default: the library's, not varied)")
+    parser.add_argument('--likelihood', nargs='+', choices=LIKELIHOODS,
+                        default=[defaults.likelihood],
+                        help="candidates of the likelihood's form (default: the recognizer's)")
     parser.add_argument('--height', type=float, default=None,
                         help='subject height, m (default: the median of the tracks)')
     parser.add_argument('--json', action='store_true', help='print the ranking as JSON')
@@ -56,7 +61,7 @@ def run(args):
         print('ocr fit-noise: --particles must be >= 1', file=sys.stderr)
         return 2
     grid = {'obs_std_m': args.obs_std, 'process_std_q': args.process_std_q,
-            'process_std_qd': args.process_std_qd}
+            'process_std_qd': args.process_std_qd, 'likelihood': args.likelihood}
     if args.mean_dwell_steps:
         grid['mean_dwell_steps'] = args.mean_dwell_steps
     try:
@@ -75,16 +80,17 @@ def run(args):
         print(json.dumps({'rows': rows, 'best': best, 'height_m': height}, indent=2))
         return 0
     tau = library.mean_dwell_steps
-    header = ('obs_std', 'process_std_q', 'process_std_qd', 'tau', 'log p(y_1:T)',
-              'per frame', 'frames', 'rejected')
-    print('%10s %14s %15s %6s %14s %12s %8s %9s' % header)
+    header = ('obs_std', 'process_std_q', 'process_std_qd', 'tau', 'likelihood',
+              'log p(y_1:T)', 'per frame', 'frames', 'rejected')
+    print('%10s %14s %15s %6s %10s %14s %12s %8s %9s' % header)
     for r in rows:
-        print('%10.4g %14.4g %15.4g %6.3g %14.1f %12.3f %8d %9d' % (
+        print('%10.4g %14.4g %15.4g %6.3g %10s %14.1f %12.3f %8d %9d' % (
             r['obs_std_m'], r['process_std_q'], r['process_std_qd'],
-            r.get('mean_dwell_steps', tau), r['log_likelihood'], r['per_frame'], r['frames'],
-            r['rejected']))
+            r.get('mean_dwell_steps', tau), r['likelihood'], r['log_likelihood'],
+            r['per_frame'], r['frames'], r['rejected']))
     print('best (recognizer.yaml): obs_std: %g, process_std_q: %g, process_std_qd: %g, '
-          'mean_dwell_steps: %g (subject H = %s m, %d particles, seed %d)'
+          'mean_dwell_steps: %g, likelihood: %s (subject H = %s m, %d particles, seed %d)'
           % (best['obs_std_m'], best['process_std_q'], best['process_std_qd'],
-             best.get('mean_dwell_steps', tau), height, args.particles, args.seed))
+             best.get('mean_dwell_steps', tau), best['likelihood'], height, args.particles,
+             args.seed))
     return 0

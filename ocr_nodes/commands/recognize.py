@@ -88,7 +88,8 @@ def add_arguments(parser):
 
 
 def add_rest_mode_argument(parser):
-    """Declare ``--no-rest-mode`` and ``--plan-path`` (also ``ocr report-recognition``'s)."""
+    """Declare --no-rest-mode, --plan-path and --likelihood (ocr report-recognition's too)."""
+    from ocr_nodes.core.recognition.filter import LIKELIHOODS
     from ocr_nodes.core.recognition.recognizer import PLAN_PATHS, RecognizerConfig
     parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
                         default=RecognizerConfig.rest_mode,
@@ -100,13 +101,18 @@ def add_rest_mode_argument(parser):
                              'cheaper optimal plan from rest) or both (each mode on both '
                              'families where its hand plan from rest is an interior '
                              'optimum, summed in the posterior); default %(default)s')
+    parser.add_argument('--likelihood', choices=LIKELIHOODS,
+                        default=RecognizerConfig.likelihood,
+                        help='p(y | x) of eq. (4.7): mixture (Gaussian + uniform outliers), '
+                             'student_t (multivariate t) or gaussian; default %(default)s')
 
 
 def _config(args):
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     changes = {'n_particles': int(args.particles), 'obs_std_m': float(args.obs_std),
                'solver_tiers': tuple(args.solver_tiers), 'chord_steps': int(args.chord_steps),
-               'rest_mode': bool(args.rest_mode), 'plan_path': args.plan_path}
+               'rest_mode': bool(args.rest_mode), 'plan_path': args.plan_path,
+               'likelihood': args.likelihood}
     if args.height:
         changes['height_m'] = float(args.height)
     if args.mass:

@@ -106,7 +106,8 @@ def _recognize(bag, library, args):
     labels = bags.read_labels(bag, body_id=track.body_id)
     run_ = recognize_track(track, library, RecognizerConfig(n_particles=args.particles,
                                                             rest_mode=args.rest_mode,
-                                                            plan_path=args.plan_path),
+                                                            plan_path=args.plan_path,
+                                                            likelihood=args.likelihood),
                            labels=labels, seed=args.seed)
     name = os.path.basename(os.path.normpath(bag))
     plot = os.path.join(args.out, name + '_posterior.png')
@@ -363,12 +364,13 @@ def held_out_report(args):
     for source, stream in streams:
         row = evaluate_stream(stream, particles, range(args.seed, args.seed + seeds),
                               progress=progress, rest_mode=args.rest_mode,
-                              plan_path=args.plan_path)
+                              plan_path=args.plan_path, likelihood=args.likelihood)
         row['source'] = source
         rows.append(row)
     report = {'particles': int(particles), 'seeds': list(range(args.seed, args.seed + seeds)),
               'rest_mode': bool(args.rest_mode), 'plan_path': args.plan_path,
-              'generator_seed': int(args.generator_seed), 'streams': rows,
+              'likelihood': args.likelihood, 'generator_seed': int(args.generator_seed),
+              'streams': rows,
               'summary': {src: pooled([r for r in rows if r['source'] == src])
                           for src in sorted({r['source'] for r in rows})}}
     with open(os.path.join(args.out, 'held_out_report.json'), 'w', encoding='utf-8') as s:

@@ -841,6 +841,10 @@ def test_noise_by_maximum_likelihood_finds_the_tracker_noise(library, recognizer
         noise_grid_search([stream], library, {'obs_std_m': [0.0]})
     with pytest.raises(ValueError, match='> 1'):
         noise_grid_search([stream], library, {'mean_dwell_steps': [1.0]})
+    with pytest.raises(ValueError, match='likelihood candidates'):
+        noise_grid_search([stream], library, {'likelihood': ['cauchy']})
+    with pytest.raises(ValueError, match='likelihood must be one of'):
+        RecognizerConfig(likelihood='cauchy')
 
 
 def test_mean_dwell_by_maximum_likelihood_scores_each_setting_as_a_run(
@@ -884,3 +888,9 @@ def test_fit_noise_command_on_the_demo_bag(capsys):
                     '20'], capsys)
     assert rc == 0 and 'mean_dwell_steps: ' in cap.out
     assert sorted(float(line.split()[3]) for line in cap.out.splitlines()[1:3]) == [4.0, 20.0]
+    # the likelihood's form: the demo bag's noise is Gaussian, the mixture's bulk
+    rc, cap = _cli(['fit-noise', SHIPPED_7HZ, '--particles', '40', '--likelihood', 'mixture',
+                    'student_t', '--json'], capsys)
+    out = json.loads(cap.out)
+    assert rc == 0 and sorted(r['likelihood'] for r in out['rows']) == ['mixture', 'student_t']
+    assert out['best']['likelihood'] == 'mixture'

@@ -342,7 +342,8 @@ def _summary(per_seed):
 
 
 def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None,
-                    rest_mode=RecognizerConfig.rest_mode, plan_path=RecognizerConfig.plan_path):
+                    rest_mode=RecognizerConfig.rest_mode, plan_path=RecognizerConfig.plan_path,
+                    likelihood=RecognizerConfig.likelihood):
     """
     Recognizer (one run per seed) and baseline on one stream, scored.
 
@@ -362,6 +363,8 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
         The recognizer's rest mode (``RecognizerConfig.rest_mode``).
     plan_path : str
         The family of its plans (``RecognizerConfig.plan_path``).
+    likelihood : str
+        Its observation likelihood (``RecognizerConfig.likelihood``).
 
     Returns
     -------
@@ -374,7 +377,7 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
     movement = stream.phase == PHASE_OUTWARD
     settled = stream.phase == PHASE_HOLD
     config = RecognizerConfig(n_particles=int(particles), rest_mode=bool(rest_mode),
-                              plan_path=plan_path)
+                              plan_path=plan_path, likelihood=likelihood)
     per_seed, steps, names = [], [], None
     for seed in seeds:
         run = recognize_track(stream.track, stream.library, config, seed=int(seed))

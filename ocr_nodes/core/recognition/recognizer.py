@@ -30,7 +30,7 @@ import numpy as np
 from ocr_nodes.core.model.arm2d import lift_to_3d
 from ocr_nodes.core.model.arms import arm_model
 from ocr_nodes.core.recognition.filter import (FilterConfig, IMMAuxiliaryParticleFilter,
-                                               ObservationNoise)
+                                               LIKELIHOODS, ObservationNoise)
 from ocr_nodes.core.recognition.primitives import with_rest_mode
 from ocr_nodes.core.recognition.transition import (build_tiers, check_tier_names,
                                                    RecedingHorizonTransition)
@@ -215,8 +215,11 @@ class RecognizerConfig:
     min_particles: int = 200
 
     def __post_init__(self):
-        """Check the solver tiers' and the plan family's names (the rest where used)."""
+        """Check the solver tiers', the plan family's and the likelihood's names."""
         check_tier_names(self.solver_tiers)
+        if self.likelihood not in LIKELIHOODS:
+            raise ValueError('likelihood must be one of %s, not %r'
+                             % (', '.join(LIKELIHOODS), self.likelihood))
         if self.plan_path not in PLAN_PATHS:
             raise ValueError('plan_path must be one of %s, not %r'
                              % (', '.join(PLAN_PATHS), self.plan_path))

@@ -1,8 +1,9 @@
 """
 Observation and process noise of the recognizer by maximum likelihood (thesis sec. 4.2).
 
-The switching chain's mean dwell tau (eq. (4.2), ``mean_dwell_steps``) can be chosen the same
-way.
+The switching chain's mean dwell tau (eq. (4.2), ``mean_dwell_steps``) and the form of the
+likelihood (``likelihood``: Gaussian + uniform outliers, Student t, Gaussian) can be chosen
+the same way: all are densities of the same observations.
 
 The particle filter estimates the marginal likelihood of the data as it goes:
 log p(y_1:T) = sum_k log p(y_k | y_1:k-1), each term reported by
@@ -20,10 +21,12 @@ import itertools
 import math
 
 import numpy as np
+from ocr_nodes.core.recognition.filter import LIKELIHOODS
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 
-#: RecognizerConfig fields the grid may vary: Sigma_n, Sigma_w and tau of eq. (4.2)
-NOISE_FIELDS = ('obs_std_m', 'process_std_q', 'process_std_qd', 'mean_dwell_steps')
+#: RecognizerConfig fields the grid may vary: Sigma_n, Sigma_w, tau of eq. (4.2), p(y | x)
+NOISE_FIELDS = ('obs_std_m', 'process_std_q', 'process_std_qd', 'mean_dwell_steps',
+                'likelihood')
 
 
 def outlier_floor(config):
@@ -114,6 +117,11 @@ def noise_grid_search(streams, library, grid, config=None, seed=0):
         raise ValueError('unknown noise field(s) %s (known: %s)'
                          % (', '.join(unknown), ', '.join(NOISE_FIELDS)))
     for field, values in grid.items():
+        if field == 'likelihood':
+            if not len(values) or any(v not in LIKELIHOODS for v in values):
+                raise ValueError('likelihood candidates must be among %s, got %r'
+                                 % (', '.join(LIKELIHOODS), values))
+            continue
         low = 1.0 if field == 'mean_dwell_steps' else 0.0
         if not len(values) or not all(float(v) > low for v in values):
             raise ValueError('%s needs candidate values > %g, got %r' % (field, low, values))
@@ -123,7 +131,7 @@ def noise_grid_search(streams, library, grid, config=None, seed=0):
     floor = outlier_floor(config)
     rows, solvers = [], ()
     for values in itertools.product(*(grid[f] for f in fields)):
-        setting = dict(zip(fields, (float(v) for v in values)))
+        setting = {f: v if f == 'likelihood' else float(v) for f, v in zip(fields, values)}
         cfg = replace(config, **setting)
         total, frames, rejected = 0.0, 0, 0
         for times, hand in streams:
