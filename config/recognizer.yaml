@@ -1,8 +1,8 @@
 # Parameters of the recognizer (ros2 run ocr_nodes recognizer --ros-args --params-file ...)
 # Ranges are in the parameter descriptors (ros2 param describe); out-of-range values are
 # refused at start-up (exit 2) and at run time. particles, obs_std, likelihood,
-# process_std_*, mean_dwell_steps and nominal_rate apply at run time (every body's filter
-# restarts).
+# mode_proposal, process_std_*, mean_dwell_steps and nominal_rate apply at run time (every
+# body's filter restarts).
 /**:   # any node that loads this file, in any namespace (-r __ns:=/lab1)
   ros__parameters:
     primitives_file: ""        # primitive library YAML; "" = the shipped config/primitives.yaml
@@ -11,6 +11,8 @@
     obs_std: 0.025             # m; hand observation noise per axis (Sigma_n = obs_std^2 I)
     likelihood: mixture        # p(y | x): mixture (Gaussian + uniform outliers), student_t
                                #    (multivariate t, 4 dof) or gaussian; ocr fit-noise ranks them
+    mode_proposal: prior       # next modes: prior (drawn from the switching chain) or all
+                               #    (every mode of every particle, chosen with the frame; K x solves)
     process_std_q: 0.05        # rad/sqrt(s); joint-angle process noise (Sigma_w)
     process_std_qd: 0.6        # rad/s/sqrt(s); joint-velocity process noise (Sigma_w)
     mean_dwell_steps: 0.0      # tau of eq. (4.2), steps at the library's step_rate_hz; 0 = library (10)

@@ -11,6 +11,7 @@ with --json) a progress line on stderr tells how far it got; a bag whose labels 
 mode of the library gets no accuracy (rather than "nan %").
 """
 import argparse
+from dataclasses import replace
 import json
 import math
 import sys
@@ -89,7 +90,7 @@ def add_arguments(parser):
 
 def add_rest_mode_argument(parser):
     """Declare --no-rest-mode, --plan-path and --likelihood (ocr report-recognition's too)."""
-    from ocr_nodes.core.recognition.filter import LIKELIHOODS
+    from ocr_nodes.core.recognition.filter import LIKELIHOODS, MODE_PROPOSALS
     from ocr_nodes.core.recognition.recognizer import PLAN_PATHS, RecognizerConfig
     parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
                         default=RecognizerConfig.rest_mode,
@@ -105,21 +106,32 @@ def add_rest_mode_argument(parser):
                         default=RecognizerConfig.likelihood,
                         help='p(y | x) of eq. (4.7): mixture (Gaussian + uniform outliers), '
                              'student_t (multivariate t) or gaussian; default %(default)s')
+    parser.add_argument('--mode-proposal', choices=MODE_PROPOSALS,
+                        default=RecognizerConfig.mode_proposal,
+                        help="the filter's next modes: prior (drawn from the switching chain, "
+                             'sec. 4.2) or all (every mode of every particle predicted, the '
+                             'pairs resampled with the observation; K times the solves); '
+                             'default %(default)s')
+
+
+def filter_config(args):
+    """Return the RecognizerConfig of --particles and add_rest_mode_argument's options."""
+    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
+    return RecognizerConfig(n_particles=int(args.particles), rest_mode=bool(args.rest_mode),
+                            plan_path=args.plan_path, likelihood=args.likelihood,
+                            mode_proposal=args.mode_proposal)
 
 
 def _config(args):
-    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
-    changes = {'n_particles': int(args.particles), 'obs_std_m': float(args.obs_std),
-               'solver_tiers': tuple(args.solver_tiers), 'chord_steps': int(args.chord_steps),
-               'rest_mode': bool(args.rest_mode), 'plan_path': args.plan_path,
-               'likelihood': args.likelihood}
+    changes = {'obs_std_m': float(args.obs_std), 'solver_tiers': tuple(args.solver_tiers),
+               'chord_steps': int(args.chord_steps)}
     if args.height:
         changes['height_m'] = float(args.height)
     if args.mass:
         changes['mass_kg'] = float(args.mass)
     if args.tau:
         changes['mean_dwell_steps'] = float(args.tau)
-    return RecognizerConfig(**changes)
+    return replace(filter_config(args), **changes)
 
 
 def summary_lines(result):

@@ -100,14 +100,11 @@ def _score_result(result, window):
 
 def _recognize(bag, library, args):
     from ocr_nodes.core.files import bags
+    from ocr_nodes.commands.recognize import filter_config
     from ocr_nodes.core.recognition.offline import plot_run, recognize_track
-    from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     track = bags.read_skeleton_bag(bag)
     labels = bags.read_labels(bag, body_id=track.body_id)
-    run_ = recognize_track(track, library, RecognizerConfig(n_particles=args.particles,
-                                                            rest_mode=args.rest_mode,
-                                                            plan_path=args.plan_path,
-                                                            likelihood=args.likelihood),
+    run_ = recognize_track(track, library, filter_config(args),
                            labels=labels, seed=args.seed)
     name = os.path.basename(os.path.normpath(bag))
     plot = os.path.join(args.out, name + '_posterior.png')
@@ -333,6 +330,7 @@ def held_out_report(args):
         Exit status.
 
     """
+    from ocr_nodes.commands.recognize import filter_config
     from ocr_nodes.core.recognition.evaluation import evaluate_stream, pooled
     from ocr_nodes.core.recognition.primitives import load_library, PrimitiveLibraryError
     try:
@@ -363,13 +361,13 @@ def held_out_report(args):
     rows = []
     for source, stream in streams:
         row = evaluate_stream(stream, particles, range(args.seed, args.seed + seeds),
-                              progress=progress, rest_mode=args.rest_mode,
-                              plan_path=args.plan_path, likelihood=args.likelihood)
+                              progress=progress, config=filter_config(args))
         row['source'] = source
         rows.append(row)
     report = {'particles': int(particles), 'seeds': list(range(args.seed, args.seed + seeds)),
               'rest_mode': bool(args.rest_mode), 'plan_path': args.plan_path,
-              'likelihood': args.likelihood, 'generator_seed': int(args.generator_seed),
+              'likelihood': args.likelihood, 'mode_proposal': args.mode_proposal,
+              'generator_seed': int(args.generator_seed),
               'streams': rows,
               'summary': {src: pooled([r for r in rows if r['source'] == src])
                           for src in sorted({r['source'] for r in rows})}}

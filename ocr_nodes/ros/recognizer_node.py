@@ -52,7 +52,7 @@ from ocr_nodes.core.blas import limit_process
 from ocr_nodes.core.model.human_description import (DEFAULT_JOINT_NAMING,
                                                     human_description_joint_names,
                                                     JOINT_NAMINGS, to_human_description)
-from ocr_nodes.core.recognition.filter import LIKELIHOODS
+from ocr_nodes.core.recognition.filter import LIKELIHOODS, MODE_PROPOSALS
 from ocr_nodes.core.recognition.primitives import default_library_path, load_library
 from ocr_nodes.core.recognition.realtime import ParticleGovernor
 from ocr_nodes.core.recognition.recognizer import PLAN_PATHS, Recognizer, RecognizerConfig
@@ -80,7 +80,7 @@ BACKLOG_FOLDS = 50
 FILTER_PARAMETERS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
                      'process_std_q': 'process_std_q', 'process_std_qd': 'process_std_qd',
                      'mean_dwell_steps': 'mean_dwell_steps', 'nominal_rate': 'nominal_rate_hz',
-                     'likelihood': 'likelihood'}
+                     'likelihood': 'likelihood', 'mode_proposal': 'mode_proposal'}
 
 
 def _dwell_refusal(value):
@@ -114,6 +114,12 @@ class RecognizerNode(Node):
                                     "freedom) or 'gaussian'; ocr fit-noise ranks them",
                                     choices=LIKELIHOODS,
                                     apply=self._filter_setter('likelihood'))
+        proposal = params.declare('mode_proposal', defaults.mode_proposal,
+                                  "the filter's next modes: 'prior' (drawn from the switching "
+                                  "chain, sec. 4.2) or 'all' (every mode of every particle "
+                                  'predicted, the pairs resampled with the observation; K '
+                                  'times the solves of a step)', choices=MODE_PROPOSALS,
+                                  apply=self._filter_setter('mode_proposal'))
         std_q = params.declare('process_std_q', defaults.process_std_q,
                                'joint-angle process noise sigma_q (rad per sqrt(s))',
                                low=1e-6, high=100.0, apply=self._filter_setter('process_std_q'))
@@ -196,7 +202,7 @@ class RecognizerNode(Node):
             n_particles=int(self.particles), obs_std_m=obs_std, process_std_q=std_q,
             process_std_qd=std_qd, mean_dwell_steps=tau or None, height_m=height or None,
             mass_kg=mass or None, nominal_rate_hz=rate, rest_mode=bool(rest_mode),
-            likelihood=str(likelihood),
+            likelihood=str(likelihood), mode_proposal=str(proposal),
             plan_path=str(plan_path), solver_threads=int(threads))
         t0 = time.perf_counter()
         prototype = Recognizer(self.library, self.config, np.random.default_rng(self.seed))

@@ -11,7 +11,7 @@ RECOGNIZER_CONFIG_KEYS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
                           'mean_dwell_steps': 'mean_dwell_steps', 'height': 'height_m',
                           'mass': 'mass_kg', 'nominal_rate': 'nominal_rate_hz',
                           'rest_mode': 'rest_mode', 'plan_path': 'plan_path',
-                          'likelihood': 'likelihood',
+                          'likelihood': 'likelihood', 'mode_proposal': 'mode_proposal',
                           'solver_threads': 'solver_threads',
                           'max_fold': 'max_fold_frames', 'min_particles': 'min_particles'}
 

@@ -248,6 +248,47 @@ def test_two_mode_posterior_identifies_mode_and_matches_grid_filter():
         assert np.all(maps[s + 3:s + 13] == truth[s + 3:s + 13])
 
 
+def test_all_modes_proposal_keeps_the_posterior_and_the_evidence():
+    """
+    mode_proposal='all' targets the same posterior: against the grid filter, and log p(y).
+
+    Every particle is predicted under both modes and the pairs are resampled with the
+    observation; the mode posterior must still be the exact filter's and the evidence
+    estimate that of the grid (sum of its per-frame normalisers).
+    """
+    std_w, std_n = 0.03, 0.1
+    truth, ys, offsets = two_mode_data(seed=4, std_w=std_w, std_n=std_n)
+    model = LinearSwitchingModel(np.eye(1), [[std_w ** 2]], np.eye(1), offsets=offsets)
+    grid = np.linspace(-2.0, 4.5, 1301)
+    exact = grid_filter(ys, offsets, std_w, std_n, model.switching_matrix(), grid)
+    # the grid's log p(y_2:T | y_1): its normalisers, the same recursion as grid_filter
+    dx, belief, evidence = grid[1] - grid[0], np.zeros((2, grid.size)), 0.0
+    belief[:, np.argmin(np.abs(grid))] = 0.5
+    kernels = [stats.norm.pdf(grid[:, None], grid[None, :] + offsets[i, 0], std_w) * dx
+               for i in range(2)]
+    for t, y in enumerate(ys):
+        new = np.stack([kernels[i] @ (model.switching_matrix()[:, i] @ belief)
+                        for i in range(2)])
+        new *= stats.norm.pdf(y[0], grid, std_n)[None, :]
+        evidence += math.log(new.sum()) if t else 0.0
+        belief = new / new.sum()
+    errors, totals = [], []
+    for seed in range(4):
+        _, steps = run_pf(model, ObservationNoise.isotropic(std_n, 1), ys, 200, seed=seed,
+                          init=lambda rng, n: np.zeros((n, 1)), gate_mahalanobis2=math.inf,
+                          mode_proposal='all')
+        probs = np.array([s.probabilities for s in steps])
+        errors.append(np.mean(np.abs(probs - exact)))
+        totals.append(sum(s.log_likelihood for s in steps[1:]))
+        maps = probs.argmax(axis=1)
+        for s in np.nonzero(np.diff(truth))[0] + 1:
+            assert np.all(maps[s + 3:s + 13] == truth[s + 3:s + 13])
+    assert max(errors) < 0.025
+    assert abs(np.mean(totals) - evidence) < 1.5
+    with pytest.raises(ValueError, match='mode proposal'):
+        filter_config(10, mode_proposal='best')
+
+
 def test_same_seed_same_output_and_other_seed_differs():
     truth, ys, offsets = two_mode_data(seed=2)
     ys[7] = None

@@ -477,13 +477,14 @@ def test_simulated_person_reaches_the_targets(library):
     np.testing.assert_allclose(stream.hand_body, arm.fk(stream.states[:, :4]), atol=1e-12)
 
 
-def test_recognizer_identifies_modes_of_a_simulated_clip(library, recognizer_parts):
+@pytest.mark.parametrize('proposal', ['prior', 'all'])
+def test_recognizer_identifies_modes_of_a_simulated_clip(library, recognizer_parts, proposal):
     from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     stream, truth, arm = _simulated_clip(library, 6.0, 7.0, seed=2, modes=(1, 3, 0))
     hand = stream.hand_body + 0.02 * np.random.default_rng(5).standard_normal(
         stream.hand_body.shape)
-    rec = Recognizer(library, RecognizerConfig(n_particles=150, nominal_rate_hz=7.0),
-                     np.random.default_rng(0), arm=recognizer_parts[0],
+    config = RecognizerConfig(n_particles=150, nominal_rate_hz=7.0, mode_proposal=proposal)
+    rec = Recognizer(library, config, np.random.default_rng(0), arm=recognizer_parts[0],
                      ocps=recognizer_parts[1])
     results = rec.run(stream.times, hand)
     maps = np.array([r.map_index for r in results])

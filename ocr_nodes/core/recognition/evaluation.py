@@ -20,7 +20,7 @@ model-free baseline (:mod:`ocr_nodes.core.recognition.baseline`) once, and score
 list has one more mode than the library, named ``REST_MODE``, rest and return frames count
 as right when the MAP is that mode, and the baseline answers rest by its rest rule.
 """
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import pathlib
 
 import numpy as np
@@ -342,8 +342,7 @@ def _summary(per_seed):
 
 
 def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None,
-                    rest_mode=RecognizerConfig.rest_mode, plan_path=RecognizerConfig.plan_path,
-                    likelihood=RecognizerConfig.likelihood):
+                    config=None):
     """
     Recognizer (one run per seed) and baseline on one stream, scored.
 
@@ -359,12 +358,9 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
         Settings of the baseline.
     progress : callable, optional
         ``progress(message)`` after each run.
-    rest_mode : bool
-        The recognizer's rest mode (``RecognizerConfig.rest_mode``).
-    plan_path : str
-        The family of its plans (``RecognizerConfig.plan_path``).
-    likelihood : str
-        Its observation likelihood (``RecognizerConfig.likelihood``).
+    config : RecognizerConfig, optional
+        The recognizer's settings (default: the defaults); ``particles`` replaces its
+        ``n_particles``.
 
     Returns
     -------
@@ -376,8 +372,8 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
     """
     movement = stream.phase == PHASE_OUTWARD
     settled = stream.phase == PHASE_HOLD
-    config = RecognizerConfig(n_particles=int(particles), rest_mode=bool(rest_mode),
-                              plan_path=plan_path, likelihood=likelihood)
+    config = replace(RecognizerConfig() if config is None else config,
+                     n_particles=int(particles))
     per_seed, steps, names = [], [], None
     for seed in seeds:
         run = recognize_track(stream.track, stream.library, config, seed=int(seed))

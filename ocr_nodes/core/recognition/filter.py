@@ -19,6 +19,15 @@ Update / resampling stage (auxiliary particle filter of Pitt and Shephard)
     2. ``x_k+1^r ~ N(x_hat^(a^r), Sigma_w)``;
     3. ``w_k+1^r ~ p(y | x_k+1^r) / p(y | x_hat^(a^r))`` (4.16).
 
+With ``mode_proposal='all'`` the prediction stage does not sample the mode: every particle
+is predicted under every mode, ``x_hat^(p,i) = F(x_k^p, i)`` (N K solves), and stage 1
+resamples the N K pairs with ``gamma^(p,i) ~ w_k^p P[m_k^p, i] p(y | x_hat^(p,i))``; stages 2
+and 3 are as above. The target posterior is the same (the chain's probability moves from the
+proposal into the weights); what changes is that a switch needs no lucky draw: the pairs
+whose mode explains the observation are the ones kept, whatever the prior's share of them,
+so the mode posterior has less Monte Carlo noise and follows a switch sooner, at K times the
+predictions.
+
 Estimates: state ``sum_p w^p x^p`` (4.10), mode posterior
 ``sum_{p: m^p = i} w^p`` (4.11), effective sample size ``1 / sum_p (w^p)^2`` and the
 predictive log-likelihood ``log p(y_k | y_1:k-1)``, estimated without bias (on the linear
@@ -56,6 +65,9 @@ import numpy as np
 from scipy.special import gammaln
 
 RESAMPLING_SCHEMES = ('systematic', 'multinomial', 'stratified')
+#: ``FilterConfig.mode_proposal``: the next mode drawn from the chain (4.5) alone, or every
+#: mode of every particle predicted and the pairs chosen with the observation (4.15)
+MODE_PROPOSALS = ('prior', 'all')
 LIKELIHOODS = ('gaussian', 'mixture', 'student_t')
 
 
@@ -418,6 +430,10 @@ class FilterConfig:
         ``inf`` disables gating.
     max_consecutive_rejections : int
         Re-initialise from the observation after this many rejected frames in a row.
+    mode_proposal : str
+        'prior' (the next mode sampled from the chain, sec. 4.2; the default) or 'all' (every
+        mode predicted for every particle, the pairs resampled with the observation; see the
+        module docstring).
 
     """
 
@@ -425,6 +441,7 @@ class FilterConfig:
     resampling: str
     gate_mahalanobis2: float
     max_consecutive_rejections: int
+    mode_proposal: str = 'prior'
 
     def __post_init__(self):
         """Validate the settings."""
@@ -437,6 +454,9 @@ class FilterConfig:
             raise ValueError('gate_mahalanobis2 must be > 0')
         if int(self.max_consecutive_rejections) < 1:
             raise ValueError('max_consecutive_rejections must be >= 1')
+        if self.mode_proposal not in MODE_PROPOSALS:
+            raise ValueError('unknown mode proposal %r (use one of %s)'
+                             % (self.mode_proposal, ', '.join(MODE_PROPOSALS)))
 
 
 @dataclass(frozen=True)
@@ -734,14 +754,42 @@ class IMMAuxiliaryParticleFilter:
             raise ValueError('need one evidence weight in (0, 1] per observation')
         return self._step(offsets, list(observations), list(weights))
 
-    def _predict(self, offsets, m_hat):
-        """Return the expected states at the observation times (N, K, nx), memory, info."""
+    def _predict(self, offsets, m_hat, parents=None):
+        """
+        Return the expected states at the observation times (M, K, nx), memory, info.
+
+        For the particles ``parents`` (M,; default all, in order) under the modes ``m_hat``.
+        """
+        states, memory = self.states, self.memory
+        if parents is not None:
+            states, memory = states[parents], take_memory(memory, parents)
         if offsets is None:
-            x_hat, memory, info = self.model.predict(self.states, m_hat, self.memory)
+            x_hat, memory, info = self.model.predict(states, m_hat, memory)
             return np.asarray(x_hat, dtype=float)[:, None, :], memory, info
-        paths, memory, info = self.model.predict_path(self.states, m_hat, self.memory,
-                                                      offsets)
+        paths, memory, info = self.model.predict_path(states, m_hat, memory, offsets)
         return np.asarray(paths, dtype=float), memory, info
+
+    def _candidates(self, offsets, present):
+        """
+        Run the prediction stage: the candidates and their predictions.
+
+        Returns their parents, modes and log prior weights, and their paths, memory and
+        info. 'prior': one candidate per particle, its mode drawn from the chain (4.5). 'all' (with
+        an observation): every particle under every mode, weighted by P[m^p, i].
+        """
+        n = self.n_particles
+        matrix = self._switching()
+        if self.config.mode_proposal == 'all' and present:
+            k = int(self.model.n_modes)
+            parents = np.repeat(np.arange(n), k)
+            modes = np.tile(np.arange(k), n)
+            with np.errstate(divide='ignore'):
+                log_prior = np.log(matrix[self.modes]).reshape(-1)
+            paths, memory, info = self._predict(offsets, modes, parents)
+            return parents, modes, self.log_weights[parents] + log_prior, paths, memory, info
+        m_hat = sample_modes(self.modes, matrix, self.rng)
+        paths, memory, info = self._predict(offsets, m_hat)
+        return np.arange(n), m_hat, self.log_weights, paths, memory, info
 
     def _path_noise(self, paths, offsets):
         """Add the Brownian process noise of the interval to the paths (N, K, nx)."""
@@ -795,14 +843,16 @@ class IMMAuxiliaryParticleFilter:
             log_lik = self._initialise_from(ys[present[-1]])
             return self._result(log_lik, False, initialised=True, observations=1)
         # prediction stage: mode sampling (4.5) and conditional expected states (4.12)
-        m_hat = sample_modes(self.modes, self._switching(), self.rng)
-        paths, memory, info = self._predict(offsets, m_hat)
+        parents, m_hat, log_prior, paths, memory, info = self._candidates(offsets, present)
         used, rejected = [], []
         d2_all = (self.noise.mahalanobis2(self._residuals(ys, present, paths)).reshape(
             len(present), -1) if present else None)
+        # 'all': the pairs the chain rules out (a zero P[m^p, i]) do not count for the gate
+        possible = (np.isfinite(log_prior) if parents.size != self.n_particles
+                    else np.ones(parents.size, dtype=bool))
         for row, j in enumerate(present):
             d2 = d2_all[row]
-            finite = np.isfinite(d2)
+            finite = np.isfinite(d2) & possible
             if not np.any(finite):
                 # every prediction failed or is infinitely far: the weights vanish
                 log_lik = self._initialise_from(ys[present[-1]])
@@ -817,9 +867,13 @@ class IMMAuxiliaryParticleFilter:
                 return self._result(log_lik, False, reinitialised=True, info=info,
                                     observations=1, frames=k)
             # prediction-only step: x ~ N(F(x, m_hat), Sigma_w) (4.6), weights unchanged
-            self.states = self._path_noise(paths, offsets)[:, -1, :]
-            self.modes = m_hat
-            self.memory = memory
+            pick = np.arange(self.n_particles)
+            if parents.size != pick.size:      # 'all': each particle's mode from the chain
+                pick = pick * int(self.model.n_modes) + sample_modes(
+                    self.modes, self._switching(), self.rng)
+            self.states = self._path_noise(paths[pick], offsets)[:, -1, :]
+            self.modes = m_hat[pick]
+            self.memory = take_memory(memory, pick) if parents.size != pick.size else memory
             self.ancestors = np.arange(self.n_particles)
             return self._result(np.nan, True, rejected=bool(rejected), info=info, frames=k,
                                 rejected_observations=len(rejected))
@@ -827,7 +881,7 @@ class IMMAuxiliaryParticleFilter:
         # update stage 1: auxiliary resampling, gamma ~ w prod_j p(y_j | x_hat_j) (4.15)
         log_first = self._log_likelihoods(ys, used, paths, weights,
                                           d2=d2_all[[present.index(j) for j in used]])
-        log_gamma, log_first_total = normalise_log_weights(self.log_weights + log_first)
+        log_gamma, log_first_total = normalise_log_weights(log_prior + log_first)
         if not np.isfinite(log_first_total):
             log_lik = self._initialise_from(ys[used[-1]])
             return self._result(log_lik, False, reinitialised=True, info=info,
@@ -847,7 +901,7 @@ class IMMAuxiliaryParticleFilter:
         self.states = noisy[:, -1, :]
         self.modes = m_hat[ancestors]
         self.memory = take_memory(memory, ancestors)
-        self.ancestors = ancestors
+        self.ancestors = parents[ancestors]
         self.log_weights = log_weights
         log_lik = log_first_total + log_second_total - math.log(self.n_particles)
         return self._result(log_lik, False, rejected=bool(rejected), info=info,

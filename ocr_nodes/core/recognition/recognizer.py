@@ -72,6 +72,10 @@ class RecognizerConfig:
         Particles N_s (1000 in sec. 4.3).
     resampling : str
         'systematic', 'stratified' or 'multinomial'.
+    mode_proposal : str
+        'prior' (each particle's next mode drawn from the chain (4.5), sec. 4.2) or 'all'
+        (every particle predicted under every mode, the pairs resampled with the
+        observation: a switch needs no lucky draw; K times the receding-horizon solves).
     height_m, mass_kg : float or None
         Subject model; None = the library's defaults (sec. 4.3 fixes the mass at 70 kg).
     mean_dwell_steps : float or None
@@ -183,6 +187,7 @@ class RecognizerConfig:
 
     n_particles: int = 1000
     resampling: str = 'systematic'
+    mode_proposal: str = 'prior'
     height_m: float = None
     mass_kg: float = None
     mean_dwell_steps: float = None
@@ -690,6 +695,7 @@ class Recognizer:
         self.filter = IMMAuxiliaryParticleFilter(
             self.model, noise,
             FilterConfig(n_particles=cfg.n_particles, resampling=cfg.resampling,
+                         mode_proposal=cfg.mode_proposal,
                          gate_mahalanobis2=cfg.gate_mahalanobis2,
                          max_consecutive_rejections=cfg.max_consecutive_rejections),
             self.rng)
