@@ -188,6 +188,18 @@ def test_recognizer_runs_on_hand_plans(arm, hand_ocp):
         assert result.probabilities.sum() == pytest.approx(1.0)
 
 
+def _behind_and_front(arm):
+    """Joint plans (M = 6) and two reaches: behind and overhead, and in front."""
+    from dataclasses import replace
+    joint_ocp = CubicOCP(arm, 'reach', M=6, quadrature='gauss', tf_bounds=(0.1, 4.0),
+                         use_compiler=False)
+    base = load_library()
+    first = base.primitives[0]
+    return joint_ocp, replace(base, primitives=(
+        replace(first, name='behind_high', target=(-0.25, -0.15, 0.45)),
+        replace(first, name='front', target=(0.45, -0.15, -0.05))))
+
+
 def test_auto_plans_each_mode_on_its_cheaper_family(arm, hand_ocp):
     """
     plan_path='auto': a reach behind and overhead on the joints' arc, one in front straight.
@@ -195,14 +207,7 @@ def test_auto_plans_each_mode_on_its_cheaper_family(arm, hand_ocp):
     From rest the straight line to the first target passes the shoulder at the elbow's
     flexion bound (its optimal hand plan runs to tf's upper bound, at 4 times the cost).
     """
-    from dataclasses import replace
-    joint_ocp = CubicOCP(arm, 'reach', M=6, quadrature='gauss', tf_bounds=(0.1, 4.0),
-                         use_compiler=False)
-    base = load_library()
-    first = base.primitives[0]
-    library = replace(base, primitives=(
-        replace(first, name='behind_high', target=(-0.25, -0.15, 0.45)),
-        replace(first, name='front', target=(0.45, -0.15, -0.05))))
+    joint_ocp, library = _behind_and_front(arm)
     config = RecognizerConfig(n_particles=24, plan_path='auto', solver_tiers=('exact',),
                               rest_mode=False)
     rec = Recognizer(library, config, rng=np.random.default_rng(0), arm=arm,
@@ -226,14 +231,7 @@ def test_both_plans_a_mode_on_each_family_and_sums_them(arm, hand_ocp):
     The front target plans on both families, the one behind and overhead (whose hand plan
     from rest runs to tf's bound) on the joints' alone; the posterior sums the families.
     """
-    from dataclasses import replace
-    joint_ocp = CubicOCP(arm, 'reach', M=6, quadrature='gauss', tf_bounds=(0.1, 4.0),
-                         use_compiler=False)
-    base = load_library()
-    first = base.primitives[0]
-    library = replace(base, primitives=(
-        replace(first, name='behind_high', target=(-0.25, -0.15, 0.45)),
-        replace(first, name='front', target=(0.45, -0.15, -0.05))))
+    joint_ocp, library = _behind_and_front(arm)
     config = RecognizerConfig(n_particles=24, plan_path='both', solver_tiers=('exact',),
                               rest_mode=False)
     rec = Recognizer(library, config, rng=np.random.default_rng(0), arm=arm,
