@@ -408,6 +408,31 @@ def _score_row(first, rate, who, sc):
                      _num(sc.get('rest_reinitialised'), '%.1f')))
 
 
+def _position_table(summary):
+    """Lines of the outward frames' accuracy by position after the onset (pooled)."""
+    rows = [(source, rate, entry) for source, by_rate in summary.items()
+            for rate, entry in by_rate.items()
+            if entry['recognizer'].get('outward_frames') is not None]
+    if not rows:
+        return []
+    n = len(rows[0][2]['recognizer']['outward_frames'])
+    lines = ['', '## Outward frames by position', '',
+             'k-th frame after the labelled outward onset (k / rate s); % right, '
+             'recognizer / baseline, frames pooled over streams and seeds.', '',
+             '| source | Hz | ' + ' | '.join('k = %d' % k for k in range(n)) + ' |',
+             '|---|---|' + '---|' * n]
+    for source, rate, entry in rows:
+        cells = []
+        for k in range(n):
+            pair = []
+            for who in ('recognizer', 'baseline'):
+                right, total = entry[who]['outward_right'][k], entry[who]['outward_frames'][k]
+                pair.append('%.0f' % (100.0 * right / total) if total else '-')
+            cells.append(' / '.join(pair))
+        lines.append('| %s | %s | %s |' % (source, rate, ' | '.join(cells)))
+    return lines
+
+
 def held_out_markdown(report):
     """
     Markdown of a held-out report: pooled per source and rate, then per stream.
@@ -436,6 +461,7 @@ def held_out_markdown(report):
             for who in ('recognizer', 'baseline'):
                 lines.append(_score_row('%s (%d)' % (source, entry['streams']), float(rate),
                                         who, entry[who]))
+    lines += _position_table(report['summary'])
     lines += ['', '## Per stream', '', _HEADER % 'stream', '|---' * 13 + '|']
     for r in report['streams']:
         for who in ('recognizer', 'baseline'):

@@ -133,9 +133,23 @@ def test_evaluation_scores_with_and_without_a_rest_mode():
     assert sc['latency_s'] == [pytest.approx(0.1)] and sc['undetected_onsets'] == 0
     assert sc['rest_rejected'] == 2 and sc['rest_reinitialised'] == 0
     assert sc['mean_log_p_true'] is None
+    # outward frames 2, 3: position 0 wrong (1 for 0), position 1 right
+    assert sc['outward_right'][:3] == [0, 1, 0] and sc['outward_frames'][:3] == [1, 1, 0]
     plain = evaluation_scores(pred, truth, t)
     assert plain['rest_accuracy'] is None and plain['all_accuracy'] is None
     assert plain['movement_accuracy'] is None and plain['rest_rejected'] is None
+    assert plain['outward_frames'] is None
+
+
+def test_outward_positions_count_each_movement_from_its_onset():
+    """Two movements (one straight after the other's mode), positions past the cap dropped."""
+    from ocr_nodes.core.recognition.metrics import outward_positions
+    truth = np.array([-1, 0, 0, 0, 1, 1, -1, 2, 2, 2, 2])
+    moving = np.array([0, 1, 1, 1, 1, 1, 0, 1, 1, 1, 1], dtype=bool)
+    pred = np.array([0, 3, 0, 0, 1, 0, 0, 2, 2, 2, 2])
+    right, total = outward_positions(pred, truth, moving, positions=3)
+    # runs: mode 0 at frames 1-3, mode 1 at 4-5, mode 2 at 7-10 (frame 10 past the cap)
+    assert total == [3, 3, 2] and right == [2, 2, 2]
 
 
 def test_rest_mode_is_recognised_only_after_the_library():
@@ -234,6 +248,12 @@ def test_report_command_on_a_quick_generator_stream(tmp_path, capsys):
     assert report['summary']['generator']['30']['baseline']['accuracy'] == base['accuracy']
     text = (tmp_path / 'held_out_report.md').read_text()
     assert 'recognizer' in text and 'baseline' in text
+    # the by-position counts pool: the seeds' sum in the row, the row's in the summary
+    assert rec['outward_frames'] == list(np.sum([s['outward_frames'] for s in rec['per_seed']],
+                                                axis=0))
+    pooled = report['summary']['generator']['30']['recognizer']
+    assert pooled['outward_right'] == rec['outward_right'] and sum(rec['outward_frames']) > 0
+    assert '## Outward frames by position' in text
     assert cli_main(['report-recognition', '--generator', '--seeds', '0',
                      '--out', str(tmp_path)]) == 2
     assert cli_main(['report-recognition', '--real', str(tmp_path / 'nope'),

@@ -338,7 +338,17 @@ def _summary(per_seed):
                                      for r in per_seed])
     out['onsets'] = per_seed[0]['onsets']
     out['latency_s'] = [v for r in per_seed for v in r['latency_s']]
+    out.update(_position_counts(per_seed))
     return out
+
+
+def _position_counts(scores):
+    """Outward frames right and scored by position, summed over runs (or {})."""
+    counted = [s for s in scores if s.get('outward_frames') is not None]
+    if not counted:
+        return {}
+    return {key: np.sum([s[key] for s in counted], axis=0).astype(int).tolist()
+            for key in ('outward_right', 'outward_frames')}
 
 
 def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None,
@@ -436,6 +446,7 @@ def pooled(rows):
             summary['undetected_onsets'] = float(sum(s['undetected_onsets'] for s in scores))
             summary['latency_s_median'] = float(np.median(lat)) if lat.size else None
             summary['latency_s_p90'] = float(np.percentile(lat, 90)) if lat.size else None
+            summary.update(_position_counts(scores))
             entry[who] = summary
         out['%g' % rate] = entry
     return out

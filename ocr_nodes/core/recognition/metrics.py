@@ -317,6 +317,47 @@ def _quantile(values, q):
     return float(np.percentile(a, q)) if a.size else None
 
 
+#: outward frames scored by their position after the onset (:func:`outward_positions`)
+OUTWARD_POSITIONS = 8
+
+
+def outward_positions(predicted, truth, movement, positions=OUTWARD_POSITIONS):
+    """
+    Right and scored frames by their position in the outward movement.
+
+    The k-th frame of each run of outward frames (k = 0 at the first, its onset) is counted
+    at k; frames from ``positions`` on are not counted. Counts (not rates) so that streams
+    and seeds pool by adding them. Where a model-free rule is right from the third or fourth
+    frame on and a recognizer is not, this shows it (a mean over the movement hides it).
+
+    Parameters
+    ----------
+    predicted, truth : array_like of int, shape (T,)
+        MAP mode and library mode per frame (truth negative off the library's modes).
+    movement : array_like of bool, shape (T,)
+        Outward-reach frames.
+    positions : int
+        Positions counted.
+
+    Returns
+    -------
+    (list of int, list of int)
+        Right and scored frames at positions 0 .. positions - 1.
+
+    """
+    predicted = np.asarray(predicted, dtype=int)
+    truth = np.asarray(truth, dtype=int)
+    outward = np.asarray(movement, dtype=bool) & (truth >= 0)
+    right, total = np.zeros(positions, dtype=int), np.zeros(positions, dtype=int)
+    k = -1
+    for t in range(truth.size):
+        k = k + 1 if outward[t] and t and outward[t - 1] and truth[t] == truth[t - 1] else 0
+        if outward[t] and k < positions:
+            total[k] += 1
+            right[k] += int(predicted[t] == truth[t])
+    return right.tolist(), total.tolist()
+
+
 def evaluation_scores(predicted, truth, times, movement=None, settled=None,
                       probabilities=None, rest_index=None, rejected=None, reinitialised=None,
                       run_frames=3):
@@ -351,7 +392,8 @@ def evaluation_scores(predicted, truth, times, movement=None, settled=None,
         mode), ``latency_s`` (list, None = undetected), ``latency_s_median``,
         ``latency_s_p90``, ``onsets``, ``undetected_onsets``, ``mean_log_p_true`` (None
         without probabilities), ``rest_rejected`` and ``rest_reinitialised`` (None without
-        the flags).
+        the flags), ``outward_right`` and ``outward_frames`` (:func:`outward_positions`;
+        None without ``movement``).
 
     """
     predicted = np.asarray(predicted, dtype=int)
@@ -381,6 +423,8 @@ def evaluation_scores(predicted, truth, times, movement=None, settled=None,
         'rest_reinitialised': None if reinitialised is None else int(
             np.count_nonzero(np.asarray(reinitialised, dtype=bool) & rest)),
     }
+    out['outward_right'], out['outward_frames'] = (
+        (None, None) if movement is None else outward_positions(predicted, truth, movement))
     if rest_index is not None:
         expected = np.where(mode, truth, int(rest_index))
         out['rest_accuracy'] = _finite(masked_accuracy(predicted, expected, rest))
