@@ -239,8 +239,11 @@ def test_gap_of_seconds_and_killed_node_recover(ros_env, rclpy_context):
             s.send([msgs[k]], pause=0.2)
             k += 1
         assert len(s.posts) > n0, 'restarted recognizer never answered'
-        s.send(msgs[k:k + 40])
-        s.spin_until(lambda: len(s.posts) >= n0 + 40, 90)
+        # 60 frames: where the new filter starts depends on when it answered (40 particles),
+        # so its accuracy over 30 frames ranged 0.73-1.0 in 14 runs under load; over 50 it
+        # varies less
+        s.send(msgs[k:k + 60])
+        s.spin_until(lambda: len(s.posts) >= n0 + 60, 90)
         index = {(m.header.stamp.sec, m.header.stamp.nanosec): i for i, m in enumerate(msgs)}
         resumed = s.posts[n0:]
         hits = [p.map_mode == truth[index[(p.header.stamp.sec, p.header.stamp.nanosec)]]
