@@ -47,6 +47,8 @@ REST_POSE_Q_2D = (0.5 * math.pi, math.radians(20.0))
 #: mode; 'auto', each mode the family of its cheaper optimal plan from rest; or 'both',
 #: each mode on both families where its hand plan from rest is an interior optimum
 PLAN_PATHS = ('joint', 'hand', 'auto', 'both')
+#: the plan_paths that plan on both families, the hand plans under ``HAND_KEY``
+MIXED_PLAN_PATHS = ('auto', 'both')
 #: 'auto' takes hand plans for a mode whose optimal plan from rest is cheaper by this share
 AUTO_MARGIN = 0.01
 #: 'both' drops a mode's hand plans when its optimal hand plan from rest runs to within this
@@ -647,7 +649,7 @@ class Recognizer:
             library = with_rest_mode(library, rest_target(self.arm) if cfg.rest_target_m is None
                                      else cfg.rest_target_m)
         self.library = library
-        if cfg.plan_path in ('auto', 'both') and self.arm.nq != 4:
+        if cfg.plan_path in MIXED_PLAN_PATHS and self.arm.nq != 4:
             raise ValueError('plan_path=%r needs the 3D arm (hand plans are 3D only)'
                              % cfg.plan_path)
         self.ocps = self._problems(library, ocps)
@@ -708,7 +710,7 @@ class Recognizer:
         The action itself, except the hand plans beside the joint plans of 'auto' and
         'both' (``HAND_KEY % action``).
         """
-        if self.config.plan_path in ('auto', 'both') and family == 'hand':
+        if self.config.plan_path in MIXED_PLAN_PATHS and family == 'hand':
             return HAND_KEY % action
         return action
 
@@ -716,8 +718,7 @@ class Recognizer:
         """Return the problems by key: the caller's and those it lacks (the rest mode's)."""
         cfg = self.config
         ocps = dict(ocps or {})
-        families = (('joint', 'hand') if cfg.plan_path in ('auto', 'both')
-                    else (cfg.plan_path,))
+        families = ('joint', 'hand') if cfg.plan_path in MIXED_PLAN_PATHS else (cfg.plan_path,)
         for family in families:
             missing = tuple(p for p in library.primitives
                             if self._key(p.action, family) not in ocps)
@@ -742,7 +743,7 @@ class Recognizer:
         optimum (solved, tf short of its bound by ``BOTH_TF_MARGIN``), the hand's.
         """
         cfg = self.config
-        if cfg.plan_path not in ('auto', 'both'):
+        if cfg.plan_path not in MIXED_PLAN_PATHS:
             return tuple((cfg.plan_path,) for _ in library.primitives)
         rest = np.r_[np.asarray(REST_POSE_Q_3D, dtype=float), np.zeros(4)]
         families = ('hand',) if cfg.plan_path == 'both' else ('joint', 'hand')
@@ -796,14 +797,14 @@ class Recognizer:
             return y[[0, 2]]
         return y
 
-    def _hand_path(self):
-        """Hand path of the best particle of the MAP mode along its latest plan."""
+    def _hand_path(self, probabilities):
+        """Hand path of the best particle of the MAP mode (of ``probabilities``) along its plan."""
         empty = np.zeros((0, 3))
         memory = self.filter.memory
         if memory is None or self.filter.modes is None:
             return empty
-        probs = self._library_probabilities(self.filter.mode_probabilities())
-        members = np.flatnonzero(self.filter_modes[self.filter.modes] == int(np.argmax(probs)))
+        members = np.flatnonzero(
+            self.filter_modes[self.filter.modes] == int(np.argmax(probabilities)))
         if members.size == 0:
             return empty
         best = members[np.argmax(self.filter.log_weights[members])]
@@ -860,7 +861,8 @@ class Recognizer:
             prediction_only=result.prediction_only, reinitialised=result.reinitialised,
             exact_fallback_share=float(result.info.get('fallback_share', 0.0)),
             state_estimate=result.state_mean,
-            predicted_hand_path=self._hand_path() if self.hand_paths else np.zeros((0, 3)),
+            predicted_hand_path=(self._hand_path(probabilities) if self.hand_paths
+                                 else np.zeros((0, 3))),
             rejected=result.rejected, initialised=result.initialised or initialised,
             frames=int(frames),
             observations=int(result.observations if observations is None else observations),
