@@ -85,11 +85,11 @@ def add_arguments(parser):
                         default=defaults.chord_steps,
                         help='gradient evaluations per solve of the chord tier '
                              '(default %(default)s)')
-    add_rest_mode_argument(parser)
+    add_filter_arguments(parser)
 
 
-def add_rest_mode_argument(parser):
-    """Declare --no-rest-mode, --plan-path and --likelihood (ocr report-recognition's too)."""
+def add_filter_arguments(parser):
+    """Declare --no-rest-mode, --plan-path, --likelihood, --mode-proposal (report's too)."""
     from ocr_nodes.core.recognition.filter import LIKELIHOODS, MODE_PROPOSALS
     from ocr_nodes.core.recognition.recognizer import PLAN_PATHS, RecognizerConfig
     parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
@@ -115,7 +115,7 @@ def add_rest_mode_argument(parser):
 
 
 def filter_config(args):
-    """Return the RecognizerConfig of --particles and add_rest_mode_argument's options."""
+    """Return the RecognizerConfig of --particles and the add_filter_arguments options."""
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     return RecognizerConfig(n_particles=int(args.particles), rest_mode=bool(args.rest_mode),
                             plan_path=args.plan_path, likelihood=args.likelihood,

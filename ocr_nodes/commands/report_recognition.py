@@ -39,7 +39,7 @@ QUICK_GROUPS = 1
 
 def add_arguments(parser):
     """Declare the command line of ``ocr report-recognition``."""
-    from ocr_nodes.commands.recognize import add_rest_mode_argument
+    from ocr_nodes.commands.recognize import add_filter_arguments
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     parser.add_argument('bags', nargs='*', help='labelled bags (default: %s)'
                         % ' '.join(DEFAULT_BAGS))
@@ -48,7 +48,7 @@ def add_arguments(parser):
     parser.add_argument('--primitives', default=None, help='primitive library YAML')
     parser.add_argument('--particles', type=int, default=RecognizerConfig.n_particles,
                         help='particles (default %(default)s)')
-    add_rest_mode_argument(parser)
+    add_filter_arguments(parser)
     parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     parser.add_argument('--window', type=int, default=2,
                         help='frames around a switch counted as boundary (default 2)')

@@ -847,9 +847,9 @@ class IMMAuxiliaryParticleFilter:
         used, rejected = [], []
         d2_all = (self.noise.mahalanobis2(self._residuals(ys, present, paths)).reshape(
             len(present), -1) if present else None)
-        # 'all': the pairs the chain rules out (a zero P[m^p, i]) do not count for the gate
-        possible = (np.isfinite(log_prior) if parents.size != self.n_particles
-                    else np.ones(parents.size, dtype=bool))
+        pairs = parents.size != self.n_particles       # 'all': every mode of every particle
+        # the pairs the chain rules out (a zero P[m^p, i]) do not count for the gate
+        possible = np.isfinite(log_prior) if pairs else np.ones(parents.size, dtype=bool)
         for row, j in enumerate(present):
             d2 = d2_all[row]
             finite = np.isfinite(d2) & possible
@@ -868,12 +868,12 @@ class IMMAuxiliaryParticleFilter:
                                     observations=1, frames=k)
             # prediction-only step: x ~ N(F(x, m_hat), Sigma_w) (4.6), weights unchanged
             pick = np.arange(self.n_particles)
-            if parents.size != pick.size:      # 'all': each particle's mode from the chain
+            if pairs:                          # each particle's pair: its mode from the chain
                 pick = pick * int(self.model.n_modes) + sample_modes(
                     self.modes, self._switching(), self.rng)
             self.states = self._path_noise(paths[pick], offsets)[:, -1, :]
             self.modes = m_hat[pick]
-            self.memory = take_memory(memory, pick) if parents.size != pick.size else memory
+            self.memory = take_memory(memory, pick) if pairs else memory
             self.ancestors = np.arange(self.n_particles)
             return self._result(np.nan, True, rejected=bool(rejected), info=info, frames=k,
                                 rejected_observations=len(rejected))
