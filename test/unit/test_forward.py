@@ -219,6 +219,34 @@ def test_compiled_path_term_equals_the_numpy_one(reach_ocp):
             active += int(np.any(h_n != 0.0))
         assert active >= 5
     assert reach_ocp.path._compiled_augmentation() is None   # 99 points: numpy
+    # there, its gradient and Hessian (summed over the active constraints only) against
+    # central differences of its value and gradient
+    path = reach_ocp.path
+    bounds = reach_ocp.path_bounds_for(x0)
+    k = path.h1.shape[0]
+    checked = 0
+    for _ in range(6):
+        z = np.r_[rng.normal(0.0, 1.5, 4), rng.normal(0.0, 3.0, 4),
+                  np.log(rng.uniform(0.1, 1.0))]
+        lam = np.abs(rng.normal(0.0, 1.0, (4, k, 4))) * (rng.random((4, k, 4)) < 0.05)
+        v, g, h = path.augmentation(z, x0, bounds, lam, 100.0)
+        eps = 1e-6
+        g_fd = np.array([(path.augmentation(z + eps * e, x0, bounds, lam, 100.0, False)
+                          - path.augmentation(z - eps * e, x0, bounds, lam, 100.0, False))
+                         / (2 * eps) for e in np.eye(9)])
+        h_fd = np.array([(path.augmentation(z + eps * e, x0, bounds, lam, 100.0)[1]
+                          - path.augmentation(z - eps * e, x0, bounds, lam, 100.0)[1])
+                         / (2 * eps) for e in np.eye(9)])
+        scale = max(1.0, np.max(np.abs(h)))
+        np.testing.assert_allclose(g, g_fd, rtol=1e-5, atol=1e-5 * max(1.0, np.max(np.abs(g))))
+        np.testing.assert_allclose(h, h_fd, rtol=1e-4, atol=1e-4 * scale)
+        checked += int(np.any(h != 0.0))
+    assert checked >= 4
+    # no multiplier and no bound violated: exactly zero, without the constraint array
+    sol = reach_ocp.solve(HANG_3D, REACH_TARGET, 1e3, 1e2)
+    v, g, h = path.augmentation(sol.z, HANG_3D, reach_ocp.path_bounds_for(HANG_3D),
+                                np.zeros((4, k, 4)), 100.0)
+    assert v == 0.0 and not g.any() and not h.any()
 
 
 def test_invalid_problem_data_is_rejected(reach_ocp):
@@ -286,6 +314,17 @@ def test_batched_exact_solves_are_the_single_solves(punch_ocp):
         zi, oki = punch_ocp.solve_batch(X[i:i + 1], PUNCH_TARGET, wp[i], 10.0 ** 2.5,
                                         warm=warm[i:i + 1])
         assert oki[0] and np.allclose(zi[0], Z[i], rtol=0.0, atol=1e-12)
+    # a single problem takes the one-row method (ExactSolver._solve_one): the same iterates,
+    # iteration counts, status and multipliers' result as its row in a batch
+    solver = punch_ocp.solver
+    P = np.stack([punch_ocp.params_vector(X[i], PUNCH_TARGET, wp[i], 10.0 ** 2.5)
+                  for i in range(5)])
+    batch = solver.solve_rows(warm, P, solver.max_iter)
+    for i in range(5):
+        one = solver.solve_rows(warm[i:i + 1], P[i:i + 1], solver.max_iter)
+        np.testing.assert_allclose(one[0][0], batch[0][i], rtol=0.0, atol=1e-12)
+        assert one[3][0] == batch[3][i] and one[4][0] == batch[4][i]
+        assert one[5][0] == pytest.approx(batch[5][i], abs=1e-12)
     lo, hi, vmax = punch_ocp.path_bounds_for(X)
     c = punch_ocp.path.constraints_rows(Z, X, lo, hi, vmax)
     for i in range(5):

@@ -219,6 +219,9 @@ class ExactSolver:
         nq = ocp.nq
         p = np.atleast_2d(np.asarray(p, dtype=float))
         n = p.shape[0]
+        if n == 1:
+            return self._solve_one(np.asarray(z0, dtype=float).reshape(ocp.nz), p[0],
+                                   max_iter)
         x0 = p[:, :2 * nq]
         bounds = ocp.path_bounds_for(x0)
         lam = np.zeros((n, 4, ocp.path.h1.shape[0], nq))
@@ -265,6 +268,112 @@ class ExactSolver:
         for i in np.flatnonzero((status == 'converged') & (violation > self.ctol)):
             status[i] = f'path bounds violated by {violation[i]:.2e}'
         return z, ocp.objective_rows(z, p), kkt, iters, status, violation
+
+    # ------------------------------------------------------------------ one problem
+    # The same method as minimise_rows / solve_rows, written for a single row: a warm
+    # solve of the inverse fit (ch. 3) is one problem, and the batch's masks and index
+    # arrays cost more than its evaluations there. The tests hold the two to the same
+    # iterates.
+    def _minimise_one(self, z, p, max_iter, aug=None):
+        """:meth:`minimise_rows` of one problem: (z (nz,), kkt, iterations, status)."""
+        ocp = self.ocp
+        inf = float('inf')
+
+        def evaluate(zz):
+            j, g, h = ocp._derivatives(zz, p)
+            if aug is not None:
+                ja, ga, ha = aug(zz, True)
+                j, g, h = j + ja, g + ga, h + ha
+            return j, g, h, bool(np.isfinite(j) and np.isfinite(g).all()
+                                 and np.isfinite(h).all())
+
+        def value(zz):
+            j = ocp._objective(zz, p)
+            return j + aug(zz, False) if aug is not None else j
+
+        z = ocp.clip(np.array(z, dtype=float, copy=True))
+        j, g, h, finite = evaluate(z)
+        if not finite:
+            return z, inf, 0, 'non-finite objective at the initial guess'
+        mu = 0.0
+        for it in range(1, max_iter + 1):
+            gp = ocp._project(z, g)
+            kkt = float(np.max(np.abs(gp)))
+            free = (gp != 0.0) | (g == 0.0)
+            mask = free.astype(float)
+            hf = 0.5 * (h + h.T) * mask[:, None] * mask[None, :]
+            eig, vec = np.linalg.eigh(hf)
+            scale = max(float(np.max(np.abs(eig))), 1e-12)
+            small = kkt <= self.gtol * max(1.0, abs(j))
+            if small or not free.any():
+                saddle = small and eig[0] < -1e-6 * scale
+                return z, kkt, it - 1, ('saddle point (negative curvature)' if saddle
+                                        else 'converged')
+            proj = np.einsum('ij,i->j', vec, gp)
+            while True:
+                modified = np.maximum(np.abs(eig), 1e-10 * scale) + mu
+                d = -np.einsum('ij,j->i', vec, proj / modified)
+                d[~free] = 0.0
+                trial = ocp.clip(z + d)
+                step = trial - z
+                slope = float(np.sum(g * step))
+                predicted = -(slope + 0.5 * float(np.einsum('i,ij,j->', step, h, step)))
+                j_trial = value(trial)
+                if np.isfinite(j_trial) and j_trial < j + 1e-4 * min(slope, 0.0):
+                    break
+                # no decrease is resolvable in floating point any more
+                if abs(predicted) <= 1e-13 * max(1.0, abs(j)) or mu > 1e10 * scale:
+                    flat = kkt <= self.gtol_floor * max(1.0, abs(j))
+                    return z, kkt, it, 'converged' if flat else 'line search failed'
+                mu = max(4.0 * mu, 1e-4 * scale)
+            z = trial
+            j, g, h, finite = evaluate(z)
+            if not finite:
+                return z, inf, it, 'non-finite objective'
+            mu = 0.0 if mu < 1e-6 * scale else mu / 8.0
+        kkt = float(np.max(np.abs(ocp._project(z, g))))
+        return z, kkt, max_iter, f'iteration limit ({max_iter}) reached'
+
+    def _solve_one(self, z0, p, max_iter):
+        """:meth:`solve_rows` of one problem (p (n_params,)), its outputs as rows of one."""
+        ocp = self.ocp
+        nq = ocp.nq
+        path = ocp.path
+        x0 = p[:2 * nq]
+        bounds = ocp.path_bounds_for(x0)
+        lam = np.zeros((4, path.h1.shape[0], nq))
+        z = ocp.clip(np.array(z0, dtype=float))
+        rho = self.rho0 * max(1.0, abs(ocp._objective(z, p)))
+        iters = 0
+        kkt = inf = float('inf')
+        status = f'path bounds not met after {self.max_outer} outer iterations'
+        prev = inf
+        met = False
+        for _ in range(self.max_outer):
+            def aug(zz, derivatives, lam=lam, rho=rho):
+                return path.augmentation(zz, x0, bounds, lam, rho, derivatives)
+
+            z, kkt, it, status = self._minimise_one(z, p, max_iter, aug)
+            iters += it
+            if status != 'converged':
+                break
+            c = path.constraints(z, x0, *bounds)
+            violation = max(0.0, -float(np.min(c)))
+            measure = float(np.max(np.abs(np.minimum(c, lam / rho))))
+            lam = np.maximum(0.0, lam - rho * c)
+            met = measure <= self.ctol
+            if met:
+                break
+            if violation > 0.25 * prev and rho < self.rho_max:
+                rho *= 10.0
+            prev = violation
+        if status == 'converged' and not met:
+            status = f'path bounds not met after {self.max_outer} outer iterations'
+        violation = max(0.0, -float(np.min(path.constraints(z, x0, *bounds))))
+        if status == 'converged' and violation > self.ctol:
+            status = f'path bounds violated by {violation:.2e}'
+        return (z[None, :], np.array([ocp._objective(z, p)]), np.array([kkt]),
+                np.array([iters]), np.array([status], dtype=object), np.array([violation]))
 
     def solve(self, x0, target, w_p, w_v, warm=None, starts=None, n_random=0, rng=None):
         """
