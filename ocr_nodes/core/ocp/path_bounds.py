@@ -243,48 +243,64 @@ class PathBounds:
         if self.family is not None:
             raise ValueError("the closed forms are those of the joints' cubics; use "
                              'augmentation() for another family of plans')
-        c = self.constraints(z, x0, *bounds)
+        nq = self.nq
+        nz = 2 * nq + 1
+        q, qd = self.states(z, x0)
+        lo, hi, vmax = bounds
+        if (not lam.any() and not (q < lo).any() and not (q > hi).any()
+                and not (np.abs(qd) > vmax).any()):
+            # no multiplier and every bound met: the term and its derivatives are zero
+            # (the common case, decided without the (4, K, nq) constraint array)
+            return (0.0, np.zeros(nz), np.zeros((nz, nz))) if derivatives else 0.0
+        c = np.stack([q - lo, hi - q, vmax - qd, vmax + qd])
         r = np.maximum(0.0, lam - rho * c)
         value = float(np.sum(r ** 2 - lam ** 2) / (2.0 * rho))
         if not derivatives:
             return value
-        nq = self.nq
-        nz = 2 * nq + 1
         grad = np.zeros(nz)
         hess = np.zeros((nz, nz))
-        if not np.any(r > 0.0):
+        # only the constraints with r > 0 contribute (few: the active ones)
+        a, k, j = np.nonzero(r > 0.0)
+        if a.size == 0:
             return value, grad, hess
         tf = np.exp(z[-1])
-        q0, qd0 = x0[:nq], x0[nq:2 * nq]
-        d = z[:nq] - q0
-        qdf = z[nq:2 * nq]
-        # d psi / d q and d psi / d qd per point and joint, and the Gauss-Newton weights
-        gq = r[1] - r[0]
-        gv = r[2] - r[3]
-        wq = rho * ((r[0] > 0.0).astype(float) + (r[1] > 0.0))
-        wv = rho * ((r[2] > 0.0).astype(float) + (r[3] > 0.0))
-        # gradients of q_j and qd_j with respect to (q_f,j, qd_f,j, log tf), (K, nq, 3)
-        dq = np.stack(np.broadcast_arrays(self.h1, tf * self.h3,
-                                          tf * (qd0 * self.h2 + qdf * self.h3)), axis=-1)
-        dv = np.stack(np.broadcast_arrays(self.dh1 / tf, self.dh3, -self.dh1 * d / tf), axis=-1)
-        g3 = np.einsum('kj,kja->ja', gq, dq) + np.einsum('kj,kja->ja', gv, dv)
-        h3 = (np.einsum('kj,kja,kjb->jab', wq, dq, dq)
-              + np.einsum('kj,kja,kjb->jab', wv, dv, dv))
-        # second derivatives of q_j: (qd_f, tau) = tf h3, (tau, tau) = dq[..., 2];
-        # of qd_j: (q_f, tau) = -dh1 / tf, (tau, tau) = dh1 D / tf
-        cross_q = np.einsum('kj,kj->j', gq, np.broadcast_to(tf * self.h3, gq.shape))
-        tt_q = np.einsum('kj,kj->j', gq, dq[..., 2])
-        cross_v = np.einsum('kj,kj->j', gv, np.broadcast_to(-self.dh1 / tf, gv.shape))
-        tt_v = np.einsum('kj,kj->j', gv, self.dh1 * d / tf)
-        h3[:, 1, 2] += cross_q
-        h3[:, 2, 1] += cross_q
-        h3[:, 0, 2] += cross_v
-        h3[:, 2, 0] += cross_v
-        h3[:, 2, 2] += tt_q + tt_v
-        for j in range(nq):
-            idx = (j, nq + j, 2 * nq)
-            grad[list(idx)] += g3[j]
-            hess[np.ix_(idx, idx)] += h3[j]
+        d = z[:nq] - x0[:nq]
+        qd0, qdf = x0[nq:2 * nq][j], z[nq:2 * nq][j]
+        h1, h2, h3 = self.h1[k, 0], self.h2[k, 0], self.h3[k, 0]
+        dh1, dh3 = self.dh1[k, 0], self.dh3[k, 0]
+        # each c is +-q_j or +-qd_j at one point; its gradient in (q_f,j, qd_f,j, log tf)
+        # and its second derivatives: of q_j (qd_f, tau) = tf h3, (tau, tau) = dq/dtau;
+        # of qd_j (q_f, tau) = -dh1 / tf, (tau, tau) = dh1 D / tf
+        is_q = a < 2
+        sign = np.where((a == 0) | (a == 3), 1.0, -1.0)
+        dq_tau = tf * (qd0 * h2 + qdf * h3)
+        dv_tau = -dh1 * d[j] / tf
+        dc = sign[:, None] * np.where(is_q[:, None],
+                                      np.stack([h1, tf * h3, dq_tau], axis=1),
+                                      np.stack([dh1 / tf, dh3, dv_tau], axis=1))
+        re = r[a, k, j]
+        # psi'(c) = -r, psi''(c) = rho on the active constraints
+        g3 = np.zeros((nq, 3))
+        np.add.at(g3, j, -re[:, None] * dc)
+        h3e = rho * dc[:, :, None] * dc[:, None, :]
+        w = -re * sign
+        cross = np.where(is_q, tf * h3, -dh1 / tf) * w
+        rows = np.arange(a.size)
+        other = np.where(is_q, 1, 0)
+        h3e[rows, other, 2] += cross
+        h3e[rows, 2, other] += cross
+        h3e[:, 2, 2] += w * np.where(is_q, dq_tau, -dv_tau)
+        hj = np.zeros((nq, 3, 3))
+        np.add.at(hj, j, h3e)
+        jj = np.arange(nq)
+        grad[:nq], grad[nq:2 * nq], grad[2 * nq] = g3[:, 0], g3[:, 1], np.sum(g3[:, 2])
+        blocks = (jj, nq + jj)
+        for u in range(2):
+            for v in range(2):
+                hess[blocks[u], blocks[v]] = hj[:, u, v]
+            hess[blocks[u], 2 * nq] = hj[:, u, 2]
+            hess[2 * nq, blocks[u]] = hj[:, 2, u]
+        hess[2 * nq, 2 * nq] = np.sum(hj[:, 2, 2])
         return value, grad, hess
 
 
