@@ -491,6 +491,27 @@ def test_a_turning_torso_is_flagged(reach):
     assert turning.segment['torso_turn_deg'] == pytest.approx(30.0, abs=2.0)
 
 
+def test_a_movement_slower_than_the_model_is_flagged(reach):
+    # the model's duration is set by gravity and inertia, not by its weights: the same
+    # reach played 1.6 times slower cannot be explained by any (w_p, w_v) of eq. (2.7)
+    arm, ocp, _ = reach
+    _, fit, target = forward_cubic(ocp, 'reach', 3.0, 2.0)
+    track, _ = track_of(arm, fit, rate=60.0)
+    own = fit_track(track, 'reach', target, *REACH_SUBJECT)
+    assert not any('timing' in w for w in own.warnings)
+    assert 0.8 < own.segment['tf'] / own.segment['model_tf'] < 1.1
+    t0 = track.times[0]
+    slow = dataclasses.replace(track, times=t0 + 1.6 * (track.times - t0),
+                               stamps=track.stamps[0] + 1.6 * (track.stamps - track.stamps[0]))
+    res = fit_track(slow, 'reach', target, *REACH_SUBJECT)
+    assert res.segment['tf'] / res.segment['model_tf'] > 1.3
+    assert any('timing is not explained' in w for w in res.warnings)
+    assert 'timing is not explained' in res.message
+    # the linear methods fit a free cubic: no model plan to compare with
+    assert fit_track(slow, 'reach', target, *REACH_SUBJECT, method='cubic').segment[
+        'model_tf'] is None
+
+
 def test_a_fit_to_the_rounding_of_the_data_is_converged(tmp_path, capsys):
     # this noise-free reach, cut to its motion, is fitted to 1e-10 m; the damped steps
     # then cannot lower the misfit, which once left the fit 'not converged' and failed

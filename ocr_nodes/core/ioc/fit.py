@@ -379,11 +379,16 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
             extra['cubic_rms'] = cfit.rms.tolist()
             if method == 'ml':
                 opts = {'global_check': action == 'punch', **(ml_options or {})}
-                fit_ml, psi, info = MLRefinement(cubic, t, dirs, cfit, target,
-                                                 **opts).solve([est.w_p, est.w_v])
+                refinement = MLRefinement(cubic, t, dirs, cfit, target, **opts)
+                fit_ml, psi, info = refinement.solve([est.w_p, est.w_v])
                 if info['failed']:
                     est = _failed(est, 'ml: no forward solution converged')
                 else:
+                    # how long the forward model takes from the tracked start state at the
+                    # estimate (the fit moves the start state too, and can buy the
+                    # movement's duration with it and with weights at their bounds)
+                    zs, _, ok = refinement.cold_solve(np.r_[qg[0], qdg[0]], psi[0], psi[1])
+                    info['model_tf'] = float(np.exp(zs[-1])) if ok else None
                     diag = ml_diagnostics(info['jacobian'], info['residual'], psi,
                                           info['at_bound'], info['relative_residual'])
                     if info.get('globally_optimal') is False:

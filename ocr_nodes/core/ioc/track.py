@@ -47,6 +47,11 @@ TORSO_TURN_WARNING_DEG = 15.0
 PLANE_OFFSET_WARNING_M = 0.05
 #: a target farther from the shoulder than this share of the model's arm length is refused
 REACH_MARGIN = 1.2
+#: a movement that lasts more than this factor longer or shorter than the forward model's
+#: optimal plan from the movement's tracked start at the estimated weights is flagged: the
+#: weights of eq. (2.7) barely change the model's duration (gravity and the arm's inertia
+#: set it), so the movement's timing then goes unexplained
+TEMPO_WARNING_RATIO = 1.3
 #: resolution of a height derived from the track: solvers are built once a centimetre
 HEIGHT_RESOLUTION_M = 0.01
 
@@ -399,6 +404,11 @@ def fit_window_movement(window, mv, action, target, subject, method=DEFAULT_METH
                         mass=subject.mass_kg, method=method, n_points=n_points,
                         smoothing=smoothing, noise_std=noise_std, points=pts,
                         ml_options=ml_options, build_map=build_map)
+    model_tf = (result.extra.get('ml') or {}).get('model_tf')
+    if model_tf and not 1.0 / TEMPO_WARNING_RATIO <= tf / model_tf <= TEMPO_WARNING_RATIO:
+        warnings.append(f'the movement takes {tf:.2f} s, the model from its start '
+                        f'{model_tf:.2f} s at these weights ({tf / model_tf:.1f}x); the '
+                        f'weights barely change that duration, so the timing is not explained')
     movements = list(movements)
     end_s = float(window.bag_s[i1]) if mv is not None else float(window.bag_s[i0]) + tf
     segment = {'start_s': float(window.bag_s[i0]), 'end_s': end_s,
@@ -406,7 +416,7 @@ def fit_window_movement(window, mv, action, target, subject, method=DEFAULT_METH
                'movement': movements.index(mv) if mv in movements else None,
                'kind': 'window' if mv is None else mv.kind,
                'ended_by': 'window' if mv is None else mv.ended_by,
-               'torso_turn_deg': turn, 'punch_plane_deg': plane_deg}
+               'torso_turn_deg': turn, 'punch_plane_deg': plane_deg, 'model_tf': model_tf}
     message = result.message + ''.join(f'; warning: {w}' for w in warnings)
     extra = dict(result.extra, body_frame_source=window.frame_source,
                  dropped_frames=window.dropped)
