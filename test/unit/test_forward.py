@@ -193,6 +193,13 @@ def test_gauss_quadrature_integrates_the_energy_of_a_cubic(reach_ocp):
         CubicOCP(arm, action='reach', M=6, quadrature='simpson')
 
 
+def _random_plan_and_multipliers(rng, k, share):
+    """Draw a decision vector of the 3D reach and path multipliers, a share of them set."""
+    z = np.r_[rng.normal(0.0, 1.5, 4), rng.normal(0.0, 3.0, 4), np.log(rng.uniform(0.1, 1.0))]
+    lam = np.abs(rng.normal(0.0, 1.0, (4, k, 4))) * (rng.random((4, k, 4)) < share)
+    return z, lam
+
+
 def test_compiled_path_term_equals_the_numpy_one(reach_ocp):
     # the PHR term of the path bounds (value, gradient, Hessian) of the augmented-Lagrangian
     # solver: compiled for few interior points, numpy for the 99 of M = 101
@@ -206,9 +213,7 @@ def test_compiled_path_term_equals_the_numpy_one(reach_ocp):
         k = path.h1.shape[0]
         active = 0
         for _ in range(10):
-            z = np.r_[rng.normal(0.0, 1.5, 4), rng.normal(0.0, 3.0, 4),
-                      np.log(rng.uniform(0.1, 1.0))]
-            lam = np.abs(rng.normal(0.0, 1.0, (4, k, 4))) * (rng.random((4, k, 4)) < 0.3)
+            z, lam = _random_plan_and_multipliers(rng, k, 0.3)
             rho = 10.0 ** rng.uniform(1.0, 4.0)
             v, g, h = path.augmentation(z, x0, bounds, lam, rho)
             v_n, g_n, h_n = path.augmentation_numpy(z, x0, bounds, lam, rho)
@@ -226,9 +231,7 @@ def test_compiled_path_term_equals_the_numpy_one(reach_ocp):
     k = path.h1.shape[0]
     checked = 0
     for _ in range(6):
-        z = np.r_[rng.normal(0.0, 1.5, 4), rng.normal(0.0, 3.0, 4),
-                  np.log(rng.uniform(0.1, 1.0))]
-        lam = np.abs(rng.normal(0.0, 1.0, (4, k, 4))) * (rng.random((4, k, 4)) < 0.05)
+        z, lam = _random_plan_and_multipliers(rng, k, 0.05)
         v, g, h = path.augmentation(z, x0, bounds, lam, 100.0)
         eps = 1e-6
         g_fd = np.array([(path.augmentation(z + eps * e, x0, bounds, lam, 100.0, False)
