@@ -387,8 +387,8 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
                     # how long the forward model takes from the tracked start state at the
                     # estimate (the fit moves the start state too, and can buy the
                     # movement's duration with it and with weights at their bounds)
-                    zs, _, ok = refinement.cold_solve(np.r_[qg[0], qdg[0]], psi[0], psi[1])
-                    info['model_tf'] = float(np.exp(zs[-1])) if ok else None
+                    info['model_tf'] = refinement.duration_from(np.r_[qg[0], qdg[0]], psi,
+                                                                fit_ml)
                     diag = ml_diagnostics(info['jacobian'], info['residual'], psi,
                                           info['at_bound'], info['relative_residual'])
                     if info.get('globally_optimal') is False:

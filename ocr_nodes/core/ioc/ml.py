@@ -154,6 +154,38 @@ class MLRefinement:
             return z, math.nan, False
         return self.ocp.solve_z(x0, self.target, w_p, w_v, warm=z)[:3]
 
+    def duration_from(self, x0, psi, fit):
+        """
+        Duration of the forward model's optimal plan from a start state, at weights psi.
+
+        Solved warm from the end state and duration of ``fit`` (a fitted plan: its endpoint
+        form does not depend on the start), cold (:meth:`cold_solve`) when that fails; not
+        counted against the budget.
+
+        Parameters
+        ----------
+        x0 : numpy.ndarray
+            (2 nq,) start state.
+        psi : numpy.ndarray
+            (2,) weights.
+        fit : CubicFit
+            A plan of this refinement's family (``q0``, ``qd0``, ``z`` = (b2, b3, t_f)).
+
+        Returns
+        -------
+        float or None
+            t_f (s), None when no solve converged.
+
+        """
+        try:
+            warm = self._to_solver_z(fit.q0, fit.qd0, fit.z)
+            zs, _, ok = self.ocp.solve_z(x0, self.target, psi[0], psi[1], warm=warm)[:3]
+            if not ok:
+                zs, _, ok = self.cold_solve(x0, psi[0], psi[1])
+        except (ValueError, FloatingPointError):
+            return None
+        return float(np.exp(zs[-1])) if ok else None
+
     def forward(self, q0, qd0, z_guess, theta):
         """
         Forward solution from a start state at weights exp(theta), or None.
