@@ -384,11 +384,13 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
                 if info['failed']:
                     est = _failed(est, 'ml: no forward solution converged')
                 else:
-                    # how long the forward model takes from the tracked start state at the
-                    # estimate (the fit moves the start state too, and can buy the
-                    # movement's duration with it and with weights at their bounds)
-                    info['model_tf'] = refinement.duration_from(np.r_[qg[0], qdg[0]], psi,
-                                                                fit_ml)
+                    # how long the forward model takes at the estimate from the start state
+                    # of the free cubic of the tracked directions (the fit moves the start
+                    # state too, and can buy the movement's duration with it and with
+                    # weights at their bounds; the splined angles themselves are no start
+                    # near the hanging arm, where the shoulder's angles are singular)
+                    info['model_tf'] = refinement.duration_from(np.r_[cfit.q0, cfit.qd0],
+                                                                psi, fit_ml)
                     diag = ml_diagnostics(info['jacobian'], info['residual'], psi,
                                           info['at_bound'], info['relative_residual'])
                     if info.get('globally_optimal') is False:
