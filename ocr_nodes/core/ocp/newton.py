@@ -349,6 +349,7 @@ class ExactSolver:
         status = f'path bounds not met after {self.max_outer} outer iterations'
         prev = inf
         met = False
+        violation = None        # of the constraints at the current z, once computed
         for _ in range(self.max_outer):
             def aug(zz, derivatives, lam=lam, rho=rho):
                 return path.augmentation(zz, x0, bounds, lam, rho, derivatives)
@@ -356,6 +357,7 @@ class ExactSolver:
             z, kkt, it, status = self._minimise_one(z, p, max_iter, aug)
             iters += it
             if status != 'converged':
+                violation = None
                 break
             c = path.constraints(z, x0, *bounds)
             violation = max(0.0, -float(np.min(c)))
@@ -369,7 +371,8 @@ class ExactSolver:
             prev = violation
         if status == 'converged' and not met:
             status = f'path bounds not met after {self.max_outer} outer iterations'
-        violation = max(0.0, -float(np.min(path.constraints(z, x0, *bounds))))
+        if violation is None:
+            violation = max(0.0, -float(np.min(path.constraints(z, x0, *bounds))))
         if status == 'converged' and violation > self.ctol:
             status = f'path bounds violated by {violation:.2e}'
         return (z[None, :], np.array([ocp._objective(z, p)]), np.array([kkt]),

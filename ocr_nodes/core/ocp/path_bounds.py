@@ -75,8 +75,7 @@ class PathBounds:
 
     def constraints(self, z, x0, lo, hi, vmax):
         """Constraint values (4, K, nq): q - lo, hi - q, vmax - qd, vmax + qd (>= 0)."""
-        q, qd = self.states(z, x0)
-        return np.stack([q - lo, hi - q, vmax - qd, vmax + qd])
+        return _stacked(*self.states(z, x0), lo, hi, vmax)
 
     def constraints_rows(self, z, x0, lo, hi, vmax):
         """
@@ -105,8 +104,7 @@ class PathBounds:
             d, qdf = z[:, None, :nq] - q0, z[:, None, nq:2 * nq]
             q = q0 + self.h1 * d + tf * (qd0 * self.h2 + qdf * self.h3)
             qd = self.dh1 * d / tf + qd0 * self.dh2 + qdf * self.dh3
-        lo, hi, vmax = lo[:, None, :], hi[:, None, :], vmax[:, None, :]
-        return np.stack([q - lo, hi - q, vmax - qd, vmax + qd], axis=1)
+        return _stacked(q, qd, lo[:, None, :], hi[:, None, :], vmax[:, None, :], axis=1)
 
     def constraints_sx(self, z, x0, lo, hi, vmax):
         """Return :meth:`constraints` in CasADi SX: one column, the (4, K, nq) in C order."""
@@ -252,7 +250,7 @@ class PathBounds:
             # no multiplier and every bound met: the term and its derivatives are zero
             # (the common case, decided without the (4, K, nq) constraint array)
             return (0.0, np.zeros(nz), np.zeros((nz, nz))) if derivatives else 0.0
-        c = np.stack([q - lo, hi - q, vmax - qd, vmax + qd])
+        c = _stacked(q, qd, lo, hi, vmax)
         r = np.maximum(0.0, lam - rho * c)
         value = float(np.sum(r ** 2 - lam ** 2) / (2.0 * rho))
         if not derivatives:
@@ -302,6 +300,11 @@ class PathBounds:
             hess[2 * nq, blocks[u]] = hj[:, 2, u]
         hess[2 * nq, 2 * nq] = np.sum(hj[:, 2, 2])
         return value, grad, hess
+
+
+def _stacked(q, qd, lo, hi, vmax, axis=0):
+    """Stack the four constraint families q - lo, hi - q, vmax - qd, vmax + qd (>= 0)."""
+    return np.stack([q - lo, hi - q, vmax - qd, vmax + qd], axis=axis)
 
 
 def path_violation(ocp, z, x0):
