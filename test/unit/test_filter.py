@@ -482,3 +482,70 @@ def test_observation_noise_densities():
         ObservationNoise(cov=((1.0, 0.0), (0.0, -1.0)))
     with pytest.raises(ValueError, match='unknown likelihood'):
         ObservationNoise(cov=((1.0,),), kind='cauchy')
+
+
+def test_marginal_noise_is_the_density_of_the_present_components():
+    cov = np.array([[0.04, 0.01, 0.0], [0.01, 0.09, 0.02], [0.0, 0.02, 0.01]])
+    cov_t = tuple(tuple(row) for row in cov)
+    present = np.array([True, False, True])
+    sub = cov[np.ix_(present, present)]
+    r = np.array([[0.1, 0.05], [0.0, 0.0], [-0.3, 0.2]])
+    g = ObservationNoise(cov=cov_t).marginal(present)
+    np.testing.assert_allclose(g.logpdf(r), stats.multivariate_normal(np.zeros(2), sub)
+                               .logpdf(r))
+    t = ObservationNoise(cov=cov_t, kind='student_t', dof=3.0).marginal(present)
+    np.testing.assert_allclose(t.logpdf(r), stats.multivariate_t(np.zeros(2), sub, df=3.0)
+                               .logpdf(r))
+    # the uniform outliers of a cube of volume 8 (side 2): 1 / 4 on a face
+    m = ObservationNoise(cov=cov_t, kind='mixture', outlier_prob=0.05,
+                         outlier_volume=8.0).marginal(present)
+    expected = np.log(0.95 * stats.multivariate_normal(np.zeros(2), sub).pdf(r) + 0.05 / 4)
+    np.testing.assert_allclose(m.logpdf(r), expected)
+    for bad in ([False, False, False], [True, True]):
+        with pytest.raises(ValueError, match='one present'):
+            ObservationNoise(cov=cov_t).marginal(bad)
+
+
+def kalman_filter_partial(a, q, c, r, mean0, cov0, observations):
+    """Kalman filter whose update uses only the finite components of each observation."""
+    mean, cov = mean0.copy(), cov0.copy()
+    means, log_liks = [], []
+    for y in observations:
+        mean, cov = a @ mean, a @ cov @ a.T + q
+        seen = np.isfinite(y)
+        cs, rs = c[seen], r[np.ix_(seen, seen)]
+        s = cs @ cov @ cs.T + rs
+        gain = cov @ cs.T @ np.linalg.inv(s)
+        resid = y[seen] - cs @ mean
+        log_liks.append(stats.multivariate_normal(np.zeros(seen.sum()), s).logpdf(resid))
+        mean, cov = mean + gain @ resid, cov - gain @ cs @ cov
+        means.append(mean)
+    return np.array(means), np.array(log_liks)
+
+
+def test_partly_missing_observations_use_the_marginal_like_kalman():
+    # position and velocity observed; on some frames the velocity (or the position) is missing
+    rng = np.random.default_rng(7)
+    x, ys = np.array([0.0, 1.0]), []
+    std = np.array([STD_N, 0.3])
+    for k in range(40):
+        x = A_CV @ x + np.linalg.cholesky(Q_CV) @ rng.standard_normal(2)
+        y = x + std * rng.standard_normal(2)
+        if k in (0, 5, 6, 20):
+            y[1] = np.nan
+        if k == 30:
+            y[0] = np.nan
+        ys.append(y)
+    r = np.diag(std ** 2)
+    km, kll = kalman_filter_partial(A_CV, Q_CV, np.eye(2), r, np.zeros(2), np.eye(2), ys)
+    model = LinearSwitchingModel(A_CV, Q_CV, np.eye(2))
+    noise = ObservationNoise(cov=tuple(tuple(row) for row in r))
+    _, steps = run_pf(model, noise, ys, 5000, seed=3, init=prior_sampler,
+                      gate_mahalanobis2=math.inf)
+    assert not any(s.prediction_only for s in steps)
+    means = np.array([s.state_mean for s in steps])
+    # 0.02-0.035 over seeds 3-5; leaving the partial frames out entirely is off by 0.32
+    assert np.max(np.abs(means - km)) < 0.06
+    ll = np.array([s.log_likelihood for s in steps])
+    assert np.max(np.abs(ll - kll)) < 0.2
+    assert abs(ll.sum() - kll.sum()) < 0.6

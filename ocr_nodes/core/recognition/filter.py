@@ -34,8 +34,9 @@ predictive log-likelihood ``log p(y_k | y_1:k-1)``, estimated without bias (on t
 scale) by ``log sum_p w_k^p p(y | x_hat^p) + log mean_r w~^r`` with ``w~`` the unnormalised
 second-stage weights (4.16).
 
-Robustness: a missing (``None``) or non-finite observation is a prediction-only step
-(particles propagated through (4.6), weights kept); an observation farther than a gate from
+Robustness: a missing (``None``, or no finite component) observation is a prediction-only
+step (particles propagated through (4.6), weights kept); one with some components missing
+is scored by the marginal likelihood of the others; an observation farther than a gate from
 every particle's prediction is rejected the same way (and flagged); after
 ``max_consecutive_rejections`` rejections in a row, or if all weights vanish, the filter is
 re-initialised from the observation by the model's ``sample_initial``.
@@ -293,6 +294,9 @@ class ObservationNoise:
     dof : float
         Degrees of freedom of the Student-t.
 
+    An observation with some components missing (NaN) is scored by the marginal of the
+    others (:meth:`marginal`).
+
     """
 
     cov: tuple
@@ -344,6 +348,40 @@ class ObservationNoise:
 
     def _chol(self):
         return np.linalg.cholesky(np.atleast_2d(np.asarray(self.cov, dtype=float)))
+
+    def marginal(self, present):
+        """
+        Noise of the present components of an observation (the others missing).
+
+        The Gaussian's and the Student t's marginals keep the sub-block of Sigma_n (and the
+        degrees of freedom); the mixture's uniform outliers, spread over a cube of
+        ``outlier_volume`` in ny dimensions, have the marginal density over the cube's
+        k-dimensional face, ``1 / outlier_volume^(k / ny)``.
+
+        Parameters
+        ----------
+        present : array_like of bool, shape (ny,)
+            The components observed.
+
+        Returns
+        -------
+        ObservationNoise
+            Over the k present components.
+
+        Raises
+        ------
+        ValueError
+            When no component is present, or ``present`` has not ny entries.
+
+        """
+        present = np.asarray(present, dtype=bool).reshape(-1)
+        if present.size != self.dim or not np.any(present):
+            raise ValueError('need a mask of %d components with one present at least, got %s'
+                             % (self.dim, present.tolist()))
+        cov = np.atleast_2d(np.asarray(self.cov, dtype=float))[np.ix_(present, present)]
+        return replace(self, cov=tuple(tuple(row) for row in cov.tolist()),
+                       outlier_volume=float(self.outlier_volume) ** (
+                           np.count_nonzero(present) / present.size))
 
     def mahalanobis2(self, residuals):
         """
@@ -543,10 +581,16 @@ def _finite_or_minus_inf(log_values):
 
 
 def _missing(y):
+    """Whether an observation is missing: None, empty, or without a finite component."""
     if y is None:
         return True
     y = np.asarray(y, dtype=float)
-    return y.size == 0 or not np.all(np.isfinite(y))
+    return y.size == 0 or not np.any(np.isfinite(y))
+
+
+def _complete(y):
+    """Whether every component of a present observation is finite."""
+    return bool(np.all(np.isfinite(y)))
 
 
 class IMMAuxiliaryParticleFilter:
@@ -568,6 +612,7 @@ class IMMAuxiliaryParticleFilter:
     def __init__(self, model, noise, config, rng):
         self.model = model
         self.noise = noise
+        self._marginals = {}
         self.config = config
         self.rng = rng
         self._switching()
@@ -672,8 +717,11 @@ class IMMAuxiliaryParticleFilter:
         self.memory = memory
         self.ancestors = np.arange(n)
         self.rejections = 0
-        log_lik = _finite_or_minus_inf(self.noise.logpdf(
-            np.asarray(y, dtype=float)[None, :] - self.model.observe(self.states)))
+        y = np.asarray(y, dtype=float).reshape(-1)
+        present = np.isfinite(y)
+        predicted = np.asarray(self.model.observe(self.states), dtype=float)
+        log_lik = _finite_or_minus_inf(self._noise_of(y).logpdf(
+            y[present][None, :] - predicted[:, present]))
         self.log_weights, total = normalise_log_weights(log_lik)
         if not np.all(np.isfinite(self.log_weights)):
             self.log_weights = np.full(n, -math.log(n))
@@ -695,7 +743,8 @@ class IMMAuxiliaryParticleFilter:
         Parameters
         ----------
         y : array_like, shape (ny,), or None
-            Observation ``y_k``; ``None`` or any NaN means missing.
+            Observation ``y_k``; ``None`` or all NaN means missing; NaN components are
+            missing components (the likelihood of the others, :meth:`ObservationNoise.marginal`).
         evidence_weight : float
             Exponent lambda in (0, 1] of the observation likelihood, ``p(y | x)^lambda``
             (1: eq. (4.7) as it is; below 1 for frames closer than the time over which
@@ -733,7 +782,7 @@ class IMMAuxiliaryParticleFilter:
             Times of the observations after the previous step (s), non-decreasing, > 0;
             the last is the step's interval (the model's ``dt``).
         observations : sequence of K array_like (ny,) or None
-            ``y_1..y_K``; ``None`` or NaN = missing.
+            ``y_1..y_K``; ``None`` or all NaN = missing, NaN components as in :meth:`step`.
         evidence_weights : array_like, shape (K,), optional
             Exponents of the K likelihoods (see :meth:`step`; default all 1).
 
@@ -802,6 +851,35 @@ class IMMAuxiliaryParticleFilter:
         eps = self.rng.standard_normal(paths.shape) * scale[None, :, None]
         return paths + np.cumsum(eps, axis=1) @ chol.T
 
+    def _noise_of(self, y):
+        """Return the noise of the present components of ``y`` (``self.noise`` when all are)."""
+        present = np.isfinite(y)
+        if present.all():
+            return self.noise
+        key = present.tobytes()
+        if key not in self._marginals:
+            self._marginals[key] = self.noise.marginal(present)
+        return self._marginals[key]
+
+    def _distances(self, ys, index, paths):
+        """
+        Squared Mahalanobis distances of the observations ``index`` at the paths.
+
+        Shape (len(index), N); an observation with missing components by the marginal of
+        the present ones (:meth:`ObservationNoise.marginal`).
+        """
+        n = paths.shape[0]
+        if all(_complete(ys[j]) for j in index):
+            return self.noise.mahalanobis2(self._residuals(ys, index, paths)).reshape(
+                len(index), n)
+        rows = []
+        for j in index:
+            present = np.isfinite(ys[j])
+            predicted = np.asarray(self.model.observe(paths[:, j, :]), dtype=float)
+            rows.append(self._noise_of(ys[j]).mahalanobis2(
+                ys[j][present][None, :] - predicted[:, present]))
+        return np.stack(rows)
+
     def _residuals(self, ys, index, paths):
         """Return y_j - g(x(t_j)) for the observations ``index``, shape (len(index) N, ny)."""
         n, _, nx = paths.shape
@@ -819,10 +897,13 @@ class IMMAuxiliaryParticleFilter:
         they are known already (the gate's).
         """
         n = paths.shape[0]
-        if d2 is None:
-            d2 = self.noise.mahalanobis2(self._residuals(ys, used, paths))
-        log_lik = _finite_or_minus_inf(self.noise.logpdf_mahalanobis2(
-            np.reshape(d2, -1))).reshape(len(used), n)
+        d2 = np.reshape(self._distances(ys, used, paths) if d2 is None else d2, (len(used), n))
+        if all(_complete(ys[j]) for j in used):
+            log_lik = _finite_or_minus_inf(self.noise.logpdf_mahalanobis2(
+                d2.reshape(-1))).reshape(len(used), n)
+        else:
+            log_lik = np.stack([_finite_or_minus_inf(self._noise_of(ys[j]).logpdf_mahalanobis2(
+                d2[row])) for row, j in enumerate(used)])
         lam = np.asarray([weights[j] for j in used])
         if np.all(lam == 1.0):
             return log_lik[0] if len(used) == 1 else log_lik.sum(axis=0)
@@ -845,8 +926,7 @@ class IMMAuxiliaryParticleFilter:
         # prediction stage: mode sampling (4.5) and conditional expected states (4.12)
         parents, m_hat, log_prior, paths, memory, info = self._candidates(offsets, present)
         used, rejected = [], []
-        d2_all = (self.noise.mahalanobis2(self._residuals(ys, present, paths)).reshape(
-            len(present), -1) if present else None)
+        d2_all = self._distances(ys, present, paths) if present else None
         pairs = parents.size != self.n_particles       # 'all': every mode of every particle
         # the pairs the chain rules out (a zero P[m^p, i]) do not count for the gate
         possible = np.isfinite(log_prior) if pairs else np.ones(parents.size, dtype=bool)
