@@ -178,6 +178,9 @@ def test_jacobian_and_hand_velocity(arm3d):
                                    jac[i] @ qd[i], rtol=0, atol=1e-12)
     np.testing.assert_allclose(arm3d.hand_velocity(q, qd), np.einsum('nij,nj->ni', jac, qd),
                                rtol=0, atol=1e-13)
+    hand, velocity = arm3d.hand_and_velocity(q, qd)
+    np.testing.assert_allclose(hand, arm3d.fk(q), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(velocity, arm3d.hand_velocity(q, qd))
 
 
 # ---------------------------------------------------------------------- 3D dynamics

@@ -211,6 +211,62 @@ class Arm3D(ArmModel):
         q = np.asarray(q, dtype=float)
         return np.stack(self._along_forearm(q, self.params.L2), axis=-1)
 
+    def hand_velocity(self, q, qd):
+        """
+        Hand velocity e_dot = J(q) qd (see :meth:`hand_and_velocity`).
+
+        Parameters
+        ----------
+        q, qd : array_like, shape (..., 4)
+            Joint angles (rad) and velocities (rad/s).
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., 3)
+            Hand velocity in the base (shoulder) frame, m/s.
+
+        """
+        return self.hand_and_velocity(q, qd)[1]
+
+    def hand_and_velocity(self, q, qd):
+        """
+        Hand position, eq. (A.5), and velocity e_dot = J(q) qd, from the joints' rates.
+
+        The shoulder turns the arm at omega = z qd_z + (Rz y) qd_y + (Rz Ry x) qd_x, the
+        elbow the forearm about R1 z (the axes of :meth:`joint_axes`): e_dot = omega x e +
+        R1 (L2 cos the, L2 sin the, 0) qd_e, the product :meth:`jacobian` @ qd without
+        forming J (a fifth of its cost for a batch).
+
+        Parameters
+        ----------
+        q, qd : array_like, shape (..., 4)
+            Joint angles (rad) and velocities (rad/s).
+
+        Returns
+        -------
+        tuple of numpy.ndarray, shape (..., 3) each
+            Hand position (m) and velocity (m/s) in the base (shoulder) frame.
+
+        """
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
+        L1, L2 = self.params.L1, self.params.L2
+        cz, sz = np.cos(q[..., 0]), np.sin(q[..., 0])
+        cy, sy = np.cos(q[..., 1]), np.sin(q[..., 1])
+        cx, sx = np.cos(q[..., 2]), np.sin(q[..., 2])
+        ce, se = np.cos(q[..., 3]), np.sin(q[..., 3])
+        zero = np.zeros(q.shape[:-1])
+
+        def shoulder(v):
+            return _rz(cz, sz, _ry(cy, sy, _rx(cx, sx, v)))
+        e = shoulder((L2 * se, -L1 - L2 * ce, zero))
+        turn = shoulder((L2 * ce * qd[..., 3], L2 * se * qd[..., 3], zero))
+        w = (-sz * qd[..., 1] + cz * cy * qd[..., 2], cz * qd[..., 1] + sz * cy * qd[..., 2],
+             qd[..., 0] - sy * qd[..., 2])
+        velocity = (w[1] * e[2] - w[2] * e[1] + turn[0], w[2] * e[0] - w[0] * e[2] + turn[1],
+                    w[0] * e[1] - w[1] * e[0] + turn[2])
+        return np.stack(e, axis=-1), np.stack(velocity, axis=-1)
+
     def elbow(self, q):
         """Elbow position (..., 3) for joint angles q (..., 4)."""
         q = np.asarray(q, dtype=float)

@@ -101,3 +101,20 @@ class ArmModel:
         """
         qd = np.asarray(qd, dtype=float)
         return np.einsum('...ij,...j->...i', self.jacobian(q), qd)
+
+    def hand_and_velocity(self, q, qd):
+        """
+        Hand position and velocity together: ``(fk(q), hand_velocity(q, qd))``.
+
+        Parameters
+        ----------
+        q, qd : array_like, shape (..., nq)
+            Joint angles (rad) and velocities (rad/s).
+
+        Returns
+        -------
+        tuple of numpy.ndarray, shape (..., nc) each
+            Hand position (m) and velocity (m/s).
+
+        """
+        return self.fk(q), self.hand_velocity(q, qd)
