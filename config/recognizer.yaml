@@ -11,6 +11,8 @@
     obs_std: 0.025             # m; hand observation noise per axis (Sigma_n = obs_std^2 I)
     likelihood: mixture        # p(y | x): mixture (Gaussian + uniform outliers), student_t
                                #    (multivariate t, 4 dof) or gaussian; ocr fit-noise ranks them
+    velocity_window: 0.0       # s; observe the hand's mean velocity over this window beside its
+                               #    position (noise sqrt(2) obs_std / window); 0 = position only
     mode_proposal: prior       # next modes: prior (drawn from the switching chain) or all
                                #    (every mode of every particle, chosen with the frame; K x solves)
     process_std_q: 0.05        # rad/sqrt(s); joint-angle process noise (Sigma_w)

@@ -91,7 +91,8 @@ def plan_controls(ocp, arm, x0, z, dt, n_times=3):
 
 
 #: RecognizerConfig changes of the fast filter measured here (``--solver-tiers``,
-#: ``--chord-steps``, ``--solver-threads``; none = the recognizer's defaults)
+#: ``--chord-steps``, ``--solver-threads``, ``--velocity-window``; none = the recognizer's
+#: defaults)
 _FAST_CHANGES = {}
 
 
@@ -99,7 +100,8 @@ def _recognizer(library, arm, ocps, n, rate, seed, exact=False):
     from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     changes = dict(_FAST_CHANGES)
     if exact:
-        changes = {'solver_tiers': ('exact',), 'plan_path': changes.get('plan_path', 'joint')}
+        changes = {'solver_tiers': ('exact',), 'plan_path': changes.get('plan_path', 'joint'),
+                   'velocity_window_s': changes.get('velocity_window_s', 0.0)}
     cfg = RecognizerConfig(n_particles=int(n), nominal_rate_hz=rate, **changes)
     return Recognizer(library, cfg, np.random.default_rng(seed), arm=arm, ocps=ocps)
 
@@ -318,7 +320,8 @@ def run_benchmark(args):
         ``modes`` (default 4), ``seed``, ``quick`` (fewer frames, no scaling table),
         ``json``, ``solver_tiers``, ``chord_steps`` and ``solver_threads`` of the fast
         filter (None = the recognizer's defaults), ``plan_path`` (the family of plans of
-        both filters and of the simulated person; default 'joint').
+        both filters and of the simulated person; default 'joint'), ``velocity_window``
+        (both filters' ``velocity_window_s``; None = the default).
 
     Returns
     -------
@@ -341,6 +344,8 @@ def run_benchmark(args):
         _FAST_CHANGES['chord_steps'] = int(args.chord_steps)
     if getattr(args, 'solver_threads', None) is not None:
         _FAST_CHANGES['solver_threads'] = int(args.solver_threads)
+    if getattr(args, 'velocity_window', None) is not None:
+        _FAST_CHANGES['velocity_window_s'] = float(args.velocity_window)
     plan_path = getattr(args, 'plan_path', None) or 'joint'
     _FAST_CHANGES['plan_path'] = plan_path
     from ocr_nodes.core.blas import limit_process
@@ -402,6 +407,8 @@ def run_benchmark(args):
     out['cpu'] = {'model': _cpu_model(), 'cores': os.cpu_count(),
                   'solver_threads': int(_FAST_CHANGES.get('solver_threads', 1)),
                   'plan_path': plan_path,
+                  'velocity_window_s': float(_FAST_CHANGES.get(
+                      'velocity_window_s', RecognizerConfig.velocity_window_s)),
                   'chord_driver': ', '.join(sorted({d.build for d in drivers if d is not None})
                                             ) or 'numpy'}
     if not getattr(args, 'json', False):
@@ -416,9 +423,10 @@ def _print(out, counts, rate, n_modes, build_s):
               n_modes, ' + rest' if out['rest_mode'] else '', out['frames'], rate,
               1e3 / rate, build_s,
               out['load_average']['before'][0], out['load_average']['after'][0]))
-    print('cpu: %s, %d cores; solver threads %d; chord driver %s (cpu columns: CPU time of '
-          'the process per step)' % (out['cpu']['model'], out['cpu']['cores'] or 0,
-                                     out['cpu']['solver_threads'], out['cpu']['chord_driver']))
+    print('cpu: %s, %d cores; solver threads %d; chord driver %s; velocity window %g s (cpu '
+          'columns: CPU time of the process per step)' % (
+              out['cpu']['model'], out['cpu']['cores'] or 0, out['cpu']['solver_threads'],
+              out['cpu']['chord_driver'], out['cpu']['velocity_window_s']))
     print('%10s %10s %10s %10s %10s %12s %10s %9s %9s %9s %9s %9s %9s' % (
         'particles', 'median ms', 'p90 ms', 'p99 ms', 'max ms', 'x frame time',
         'vs %d' % counts[0], 'chord', 'newton', 'fallback', 'grad/sol', 'cpu med', 'cpu p99'))

@@ -47,6 +47,9 @@ def add_arguments(parser):
     parser.add_argument('--plan-path', choices=PATH_FAMILIES, default=None,
                         help='recognizer: family of the plans (default %s)'
                         % RecognizerConfig.plan_path)
+    parser.add_argument('--velocity-window', type=_number(float, at_least=0.0), default=None,
+                        metavar='S', help="recognizer: observe the hand's velocity over S "
+                        'seconds (default %g)' % RecognizerConfig.velocity_window_s)
     parser.add_argument('--duration', type=float, default=None,
                         help='soak: seconds of stream (default 600; 60 with --quick)')
     parser.add_argument('--sample-s', type=float, default=None,

@@ -89,7 +89,7 @@ def add_arguments(parser):
 
 
 def add_filter_arguments(parser):
-    """Declare --no-rest-mode, --plan-path, --likelihood, --mode-proposal (report's too)."""
+    """Declare --no-rest-mode, --plan-path, --likelihood, --mode-proposal, --velocity-window."""
     from ocr_nodes.core.recognition.filter import LIKELIHOODS, MODE_PROPOSALS
     from ocr_nodes.core.recognition.recognizer import PLAN_PATHS, RecognizerConfig
     parser.add_argument('--no-rest-mode', dest='rest_mode', action='store_false',
@@ -112,6 +112,11 @@ def add_filter_arguments(parser):
                              'sec. 4.2) or all (every mode of every particle predicted, the '
                              'pairs resampled with the observation; K times the solves); '
                              'default %(default)s')
+    parser.add_argument('--velocity-window', type=_number(float, at_least=0.0), metavar='S',
+                        default=RecognizerConfig.velocity_window_s,
+                        help="observe the hand's mean velocity over the last S seconds of "
+                             'tracked frames beside its position (0 = the position only, '
+                             'default %(default)s)')
 
 
 def filter_config(args):
@@ -119,7 +124,8 @@ def filter_config(args):
     from ocr_nodes.core.recognition.recognizer import RecognizerConfig
     return RecognizerConfig(n_particles=int(args.particles), rest_mode=bool(args.rest_mode),
                             plan_path=args.plan_path, likelihood=args.likelihood,
-                            mode_proposal=args.mode_proposal)
+                            mode_proposal=args.mode_proposal,
+                            velocity_window_s=float(args.velocity_window))
 
 
 def _config(args):

@@ -367,6 +367,7 @@ def held_out_report(args):
     report = {'particles': int(particles), 'seeds': list(range(args.seed, args.seed + seeds)),
               'rest_mode': bool(args.rest_mode), 'plan_path': args.plan_path,
               'likelihood': args.likelihood, 'mode_proposal': args.mode_proposal,
+              'velocity_window_s': float(args.velocity_window),
               'generator_seed': int(args.generator_seed),
               'streams': rows,
               'summary': {src: pooled([r for r in rows if r['source'] == src])

@@ -80,7 +80,8 @@ BACKLOG_FOLDS = 50
 FILTER_PARAMETERS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
                      'process_std_q': 'process_std_q', 'process_std_qd': 'process_std_qd',
                      'mean_dwell_steps': 'mean_dwell_steps', 'nominal_rate': 'nominal_rate_hz',
-                     'likelihood': 'likelihood', 'mode_proposal': 'mode_proposal'}
+                     'likelihood': 'likelihood', 'mode_proposal': 'mode_proposal',
+                     'velocity_window': 'velocity_window_s'}
 
 
 def _dwell_refusal(value):
@@ -114,6 +115,10 @@ class RecognizerNode(Node):
                                     "freedom) or 'gaussian'; ocr fit-noise ranks them",
                                     choices=LIKELIHOODS,
                                     apply=self._filter_setter('likelihood'))
+        window = params.declare('velocity_window', defaults.velocity_window_s,
+                                "observe the hand's mean velocity over this window of tracked "
+                                'frames beside its position (s); 0 = the position only',
+                                low=0.0, high=10.0, apply=self._filter_setter('velocity_window'))
         proposal = params.declare('mode_proposal', defaults.mode_proposal,
                                   "the filter's next modes: 'prior' (drawn from the switching "
                                   "chain, sec. 4.2) or 'all' (every mode of every particle "
@@ -203,7 +208,8 @@ class RecognizerNode(Node):
             process_std_qd=std_qd, mean_dwell_steps=tau or None, height_m=height or None,
             mass_kg=mass or None, nominal_rate_hz=rate, rest_mode=bool(rest_mode),
             likelihood=str(likelihood), mode_proposal=str(proposal),
-            plan_path=str(plan_path), solver_threads=int(threads))
+            velocity_window_s=float(window), plan_path=str(plan_path),
+            solver_threads=int(threads))
         t0 = time.perf_counter()
         prototype = Recognizer(self.library, self.config, np.random.default_rng(self.seed))
         self.arm, self.ocps = prototype.arm, prototype.ocps

@@ -339,7 +339,8 @@ def test_recognizer_parameters_refuse_bad_values_and_apply_good_ones(clean_frame
 
         for name, value in (('particles', -5), ('particles', 0), ('nominal_rate', 0.0),
                             ('obs_std', float('nan')), ('mean_dwell_steps', 0.5),
-                            ('max_bodies', 0), ('joint_naming', 'bogus'),
+                            ('velocity_window', -0.1), ('max_bodies', 0),
+                            ('joint_naming', 'bogus'),
                             ('body_timeout', -1.0)):
             result = set_one(name, value)
             assert not result.successful, (name, value)
@@ -361,6 +362,16 @@ def test_recognizer_parameters_refuse_bad_values_and_apply_good_ones(clean_frame
         assert node.config.mean_dwell_steps == 20.0
         assert set_one('mean_dwell_steps', 0.0).successful
         assert node.config.mean_dwell_steps is None
+        # the hand's velocity observed: the bodies' filters restart on six components
+        assert set_one('velocity_window', 0.13).successful
+        assert node.bodies['0'].filter.noise.dim == 6
+        assert set_one('min_interval', 0.003).successful
+        before = dict(node.stats['0'])
+        for m in clean_frames[4:8]:
+            node.on_skeleton(m)
+        st = node.stats['0']
+        assert st['reinitialised'] == 2 and st['observations'] - before['observations'] == 4
+        assert st['prediction_only'] == before['prediction_only']
     finally:
         node.destroy_node()
 

@@ -12,6 +12,7 @@ RECOGNIZER_CONFIG_KEYS = {'particles': 'n_particles', 'obs_std': 'obs_std_m',
                           'mass': 'mass_kg', 'nominal_rate': 'nominal_rate_hz',
                           'rest_mode': 'rest_mode', 'plan_path': 'plan_path',
                           'likelihood': 'likelihood', 'mode_proposal': 'mode_proposal',
+                          'velocity_window': 'velocity_window_s',
                           'solver_threads': 'solver_threads',
                           'max_fold': 'max_fold_frames', 'min_particles': 'min_particles'}
 

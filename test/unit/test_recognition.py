@@ -505,6 +505,52 @@ def arm_hand(arm, state):
     return arm.fk(np.asarray(state)[:4])
 
 
+def test_velocity_observation_is_the_windowed_difference_quotient(library, recognizer_parts):
+    from dataclasses import replace as dc_replace
+
+    from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
+    arm, ocps = recognizer_parts
+    cfg = RecognizerConfig(n_particles=40, velocity_window_s=0.13)
+    rec = Recognizer(library, cfg, np.random.default_rng(0), arm=arm, ocps=ocps)
+    assert rec.filter.noise.dim == 6
+    std = np.sqrt(np.diag(np.asarray(rec.filter.noise.cov)))
+    np.testing.assert_allclose(std, [0.025] * 3 + [np.sqrt(2.0) * 0.025 / 0.13] * 3)
+    # the hand moving at 0.3 m/s along x at 30 Hz; frame 10 is lost, 20-29 too
+    times = np.arange(40) / 30.0
+    hand = arm.fk(REST[:4]) + np.outer(0.3 * times, [1.0, 0.0, 0.0])
+    seen = []
+    for k, (t, y) in enumerate(zip(times, hand)):
+        lost = k == 10 or 20 <= k < 30
+        seen.append(rec._observation(t, None if lost else y))
+    assert seen[10] is None
+    for k in (0, 1, 2, 3, 30, 31, 32, 33):   # no frame 4 (0.13 s) to 8 (0.27 s) back
+        np.testing.assert_array_equal(seen[k][:3], hand[k])
+        assert np.all(np.isnan(seen[k][3:])), k
+    for k in (4, 9, 11, 14, 19, 34, 39):     # 4 frames back, or 5 where frame k - 4 is lost
+        back = 5 if k == 14 else 4
+        np.testing.assert_allclose(seen[k][3:], (hand[k] - hand[k - back]) / (back / 30.0))
+    # g(x) of a state: its hand and the hand's velocity J(q) qd
+    state = REST + np.r_[np.zeros(4), 0.4, -0.2, 0.3, 0.5]
+    g = rec.model.observe(state[None, :])[0]
+    h = 1e-6
+    np.testing.assert_allclose(g[3:], (arm.fk(state[:4] + h * state[4:])
+                                       - arm.fk(state[:4] - h * state[4:])) / (2 * h),
+                               atol=1e-8)
+    # a first frame without a velocity initialises the filter on its position
+    rec.reset()
+    first = rec.step(0.0, hand[0])
+    assert first.initialised and np.isfinite(first.log_likelihood)
+    assert rec.step(1 / 30.0, hand[1]).observations == 1
+    # folded frames: each with its own velocity, all in the likelihood
+    for k in range(2, 8):
+        rec.step(times[k], hand[k])
+    folded = rec.step_frames(times[8:12], list(hand[8:12]))
+    assert folded.frames == 4 and folded.observations == 4
+    assert np.isfinite(folded.log_likelihood) and not folded.prediction_only
+    with pytest.raises(ValueError, match='velocity_window_s'):
+        dc_replace(cfg, velocity_window_s=-0.1)
+
+
 def test_recognizer_robustness_and_determinism(library, recognizer_parts):
     from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
     stream, _, _ = _simulated_clip(library, 3.0, 7.0, seed=4, modes=(2,))
@@ -658,7 +704,8 @@ def test_recognizer_benchmark_reports_step_times(capsys):
     ('--tau', '0.5', 'must be > 1'), ('--particles', '0', 'must be >= 1'),
     ('--obs-std', '0', 'must be > 0'), ('--chord-steps', '1', 'must be >= 2'),
     ('--solver-tiers', 'bogus', 'invalid choice'),
-    ('--solver-tiers', 'chord', "the last solver tier must be 'exact'")])
+    ('--solver-tiers', 'chord', "the last solver tier must be 'exact'"),
+    ('--velocity-window', '-0.1', 'must be >= 0')])
 def test_recognize_command_rejects_bad_settings_with_a_message(option, value, message,
                                                                capsys):
     with pytest.raises(SystemExit) as exit_info:

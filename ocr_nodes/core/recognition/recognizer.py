@@ -14,7 +14,10 @@ Online recognition of cost-function primitives from the hand trajectory, thesis 
   configured standard deviations are per square root of a second;
 * observation y = g(x) + n, eq. (4.1): g is the forward kinematics e(q) of eq. (A.5), the
   hand relative to the shoulder in the body frame; n is Gaussian with an outlier component
-  (Gaussian + uniform mixture) so that a tracker glitch does not collapse the filter.
+  (Gaussian + uniform mixture) so that a tracker glitch does not collapse the filter. With
+  ``velocity_window_s`` the observation also holds the hand's mean velocity over the last
+  window of tracked frames, and g the state's hand velocity J(q) qd (see
+  :class:`RecognizerConfig`).
 
 The subject model follows sec. 4.3: the body height (hence the segment lengths used by g and
 the dynamics) from the track or the library's default, the mass fixed (70 kg by default).
@@ -86,6 +89,16 @@ class RecognizerConfig:
         Frame rate assumed for the first step and for duplicate time stamps.
     obs_std_m : float
         Standard deviation of the hand observation noise per axis (Sigma_n), m.
+    velocity_window_s : float
+        0 (default): the observation is the hand position, as in sec. 4.3. Above 0: it is
+        the hand position and the hand's mean velocity since the latest earlier frame at
+        least this long before (the tracked positions' difference quotient; none when
+        that frame is more than twice the window back or missing, and the frame is then
+        scored on its position alone), and g(x) = (e(q), J(q) qd), eq. (4.1) with the
+        velocity of the state (the window's mean lags it by about half the window). The
+        velocity's noise per axis is that of a difference of two positions,
+        sqrt(2) obs_std_m / velocity_window_s, and its outliers are spread over the
+        position's volume (numerically, in (m/s)^3).
     likelihood : str
         'mixture' (Gaussian + uniform outliers), 'student_t' or 'gaussian' (eq. (4.7)).
     outlier_prob : float
@@ -195,6 +208,7 @@ class RecognizerConfig:
     mean_dwell_steps: float = None
     nominal_rate_hz: float = 30.0
     obs_std_m: float = 0.025
+    velocity_window_s: float = 0.0
     likelihood: str = 'mixture'
     outlier_prob: float = 0.01
     outlier_volume_m3: float = 8.0
@@ -230,6 +244,9 @@ class RecognizerConfig:
         if self.plan_path not in PLAN_PATHS:
             raise ValueError('plan_path must be one of %s, not %r'
                              % (', '.join(PLAN_PATHS), self.plan_path))
+        if not (math.isfinite(self.velocity_window_s) and self.velocity_window_s >= 0.0):
+            raise ValueError('velocity_window_s must be >= 0 (0 = positions only), not %r'
+                             % (self.velocity_window_s,))
 
 
 @dataclass(frozen=True)
@@ -497,12 +514,21 @@ class ArmSwitchingModel:
         return paths, memory, info
 
     def observe(self, states):
-        """Return g(x), the hand relative to the shoulder (eq. (4.1), (A.5))."""
-        return self.arm.fk(np.asarray(states)[:, :self.nq])
+        """
+        Return g(x): the hand relative to the shoulder (eq. (4.1), (A.5)).
+
+        With ``velocity_window_s`` also the hand's velocity J(q) qd, after the position.
+        """
+        states = np.asarray(states)
+        q = states[:, :self.nq]
+        if not self.config.velocity_window_s:
+            return self.arm.fk(q)
+        return np.hstack(self.arm.hand_and_velocity(q, states[:, self.nq:]))
 
     def sample_initial(self, n, rng, y):
         """Particles from the observation: IK with a plausible elbow, velocities near 0."""
         cfg = self.config
+        y = np.asarray(y, dtype=float)[:2 if self.nq == 2 else 3]     # the hand position
         if self.nq == 4:
             q = sample_postures_3d(self.arm.params, y, n, rng, cfg.init_swivel_std,
                                    cfg.init_angle_std)
@@ -601,6 +627,36 @@ def build_ocps(arm, library, horizon_points=RecognizerConfig.horizon_points,
             for action in sorted({p.action for p in library.primitives})}
 
 
+def observation_noise(config, hand_dim):
+    """
+    Build the observation noise of eq. (4.1) for a recognizer's settings.
+
+    Parameters
+    ----------
+    config : RecognizerConfig
+        ``obs_std_m``, ``likelihood``, ``outlier_prob``, ``outlier_volume_m3`` and
+        ``velocity_window_s``.
+    hand_dim : int
+        3 (3D arm) or 2 (planar arm).
+
+    Returns
+    -------
+    ObservationNoise
+        Isotropic on the hand position; with ``velocity_window_s`` on the position and the
+        window's velocity, whose noise is that of a difference of two positions.
+
+    """
+    std = float(config.obs_std_m)
+    kwargs = {'kind': config.likelihood, 'outlier_prob': config.outlier_prob}
+    window = float(config.velocity_window_s)
+    if not window:
+        return ObservationNoise.isotropic(std, hand_dim, outlier_volume=config.outlier_volume_m3,
+                                          **kwargs)
+    variances = [std ** 2] * hand_dim + [2.0 * (std / window) ** 2] * hand_dim
+    return ObservationNoise(cov=tuple(tuple(row) for row in np.diag(variances).tolist()),
+                            outlier_volume=float(config.outlier_volume_m3) ** 2, **kwargs)
+
+
 class Recognizer:
     """
     Online mode recognizer: the particle filter of sec. 4.2 on the arm model.
@@ -690,10 +746,7 @@ class Recognizer:
                    for r in range(rounds) for i, fams in enumerate(self.mode_families)]
         self.model = ArmSwitchingModel(self.arm, self.transition, switching, cfg,
                                        initial_modes=initial)
-        obs_dim = 3 if self.arm.nq == 4 else 2
-        noise = ObservationNoise.isotropic(cfg.obs_std_m, obs_dim, kind=cfg.likelihood,
-                                           outlier_prob=cfg.outlier_prob,
-                                           outlier_volume=cfg.outlier_volume_m3)
+        noise = observation_noise(cfg, 3 if self.arm.nq == 4 else 2)
         self.filter = IMMAuxiliaryParticleFilter(
             self.model, noise,
             FilterConfig(n_particles=cfg.n_particles, resampling=cfg.resampling,
@@ -788,14 +841,30 @@ class Recognizer:
         self.filter.reset()
         self.t_prev = None
         self.last = None
+        self._positions = []    # (t, hand) of the frames within the velocity's reach
 
-    def _observation(self, y):
+    def _observation(self, t, y):
+        """Return the filter's observation of a frame at time t (None when the hand is missing)."""
         if y is None:
             return None
         y = np.asarray(y, dtype=float).reshape(-1)
         if self.arm.nq == 2 and y.size == 3:
-            return y[[0, 2]]
-        return y
+            y = y[[0, 2]]
+        window = float(self.config.velocity_window_s)
+        if not window:
+            return y
+        if not np.all(np.isfinite(y)):
+            return None
+        velocity = np.full(y.size, np.nan)
+        # the latest earlier frame at least a window back, if it lies within two windows
+        for t_j, y_j in reversed(self._positions):
+            if t - t_j >= window * (1.0 - 1e-9):
+                if t - t_j <= 2.0 * window:
+                    velocity = (y - y_j) / (t - t_j)
+                break
+        self._positions = [(t_j, y_j) for t_j, y_j in self._positions
+                           if 0.0 < t - t_j <= 2.0 * window] + [(t, y)]
+        return np.concatenate([y, velocity])
 
     def _hand_path(self, probabilities):
         """Hand path of the best particle of the MAP mode (of ``probabilities``) along its plan."""
@@ -847,7 +916,7 @@ class Recognizer:
         dt = (1.0 / float(self.config.nominal_rate_hz) if self.t_prev is None
               else t - self.t_prev)
         self.model.dt = dt
-        result = self.filter.step(self._observation(y), self._evidence_weights([dt])[0])
+        result = self.filter.step(self._observation(t, y), self._evidence_weights([dt])[0])
         if self.filter.initialised:
             self.t_prev = t
         return self._finish(t, result, start)
@@ -910,7 +979,7 @@ class Recognizer:
         for t, y in zip(times[i:], observations[i:]):
             if t > (kept_t[-1] if kept_t else self.t_prev):
                 kept_t.append(t)
-                kept_y.append(self._observation(y))
+                kept_y.append(self._observation(t, y))
         if not kept_t:
             if self.last is None:
                 raise ValueError('time stamps must increase')
