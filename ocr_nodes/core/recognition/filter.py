@@ -60,6 +60,7 @@ product of the K observation likelihoods. Every observation enters the likelihoo
 step costs one prediction.
 """
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 import math
 
 import numpy as np
@@ -341,13 +342,16 @@ class ObservationNoise:
         cov = (float(std) ** 2 * np.eye(int(dim))).tolist()
         return cls(cov=tuple(tuple(row) for row in cov), **kwargs)
 
-    @property
+    @cached_property
     def dim(self):
         """Observation dimension ny."""
         return int(np.atleast_2d(np.asarray(self.cov)).shape[0])
 
-    def _chol(self):
-        return np.linalg.cholesky(np.atleast_2d(np.asarray(self.cov, dtype=float)))
+    @cached_property
+    def _factors(self):
+        """L^-T and log det Sigma_n for L L^T = Sigma_n, once (asked at every step)."""
+        chol = np.linalg.cholesky(np.atleast_2d(np.asarray(self.cov, dtype=float)))
+        return np.linalg.inv(chol).T, 2.0 * np.sum(np.log(np.diag(chol)))
 
     def marginal(self, present):
         """
@@ -400,7 +404,7 @@ class ObservationNoise:
         residuals = np.atleast_2d(np.asarray(residuals, dtype=float))
         # L^-1 r for every row, as one (N, ny) @ (ny, ny) product (np.linalg.solve on the
         # transposed residuals takes ~120 us for 1000 particles, this ~10 us)
-        solved = residuals @ np.linalg.inv(self._chol()).T
+        solved = residuals @ self._factors[0]
         return np.sum(solved * solved, axis=1)
 
     def logpdf(self, residuals):
@@ -434,7 +438,7 @@ class ObservationNoise:
 
         """
         ny = self.dim
-        log_det = 2.0 * np.sum(np.log(np.diag(self._chol())))
+        log_det = self._factors[1]
         if self.kind == 'student_t':
             nu = float(self.dof)
             return (gammaln(0.5 * (nu + ny)) - gammaln(0.5 * nu)
@@ -613,6 +617,7 @@ class IMMAuxiliaryParticleFilter:
         self.model = model
         self.noise = noise
         self._marginals = {}
+        self._checked = None            # the switching matrix last checked (_switching)
         self.config = config
         self.rng = rng
         self._switching()
@@ -620,13 +625,18 @@ class IMMAuxiliaryParticleFilter:
 
     def _switching(self):
         """Return the model's mode transition matrix for this step, checked."""
-        matrix = np.asarray(self.model.switching_matrix(), dtype=float)
+        raw = self.model.switching_matrix()
+        if raw is self._checked:        # the model's cached array, checked before
+            return raw
+        matrix = np.asarray(raw, dtype=float)
         k = int(self.model.n_modes)
         if matrix.shape != (k, k):
             raise ValueError('switching matrix has shape %s, expected (%d, %d)'
                              % (matrix.shape, k, k))
         if not np.allclose(matrix.sum(axis=1), 1.0, atol=1e-9):
             raise ValueError('switching matrix rows must sum to 1')
+        if matrix is raw:
+            self._checked = raw
         return matrix
 
     # ---------------------------------------------------------------- state access
