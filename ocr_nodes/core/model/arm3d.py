@@ -211,26 +211,9 @@ class Arm3D(ArmModel):
         q = np.asarray(q, dtype=float)
         return np.stack(self._along_forearm(q, self.params.L2), axis=-1)
 
-    def hand_velocity(self, q, qd):
-        """
-        Hand velocity e_dot = J(q) qd (see :meth:`hand_and_velocity`).
-
-        Parameters
-        ----------
-        q, qd : array_like, shape (..., 4)
-            Joint angles (rad) and velocities (rad/s).
-
-        Returns
-        -------
-        numpy.ndarray, shape (..., 3)
-            Hand velocity in the base (shoulder) frame, m/s.
-
-        """
-        return self.hand_and_velocity(q, qd)[1]
-
     def hand_and_velocity(self, q, qd):
         """
-        Hand position, eq. (A.5), and velocity e_dot = J(q) qd, from the joints' rates.
+        Hand position, eq. (A.5), and velocity e_dot = J(q) qd from the joints' rates.
 
         The shoulder turns the arm at omega = z qd_z + (Rz y) qd_y + (Rz Ry x) qd_x, the
         elbow the forearm about R1 z (the axes of :meth:`joint_axes`): e_dot = omega x e +

@@ -85,26 +85,12 @@ class ArmModel:
         return self._maps[key]
 
     def hand_velocity(self, q, qd):
-        """
-        Hand velocity e_dot = J(q) qd.
-
-        Parameters
-        ----------
-        q, qd : array_like, shape (..., nq)
-            Joint angles (rad) and velocities (rad/s).
-
-        Returns
-        -------
-        numpy.ndarray, shape (..., nc)
-            Hand velocity in m/s (for the planar arm the x entry is eq. (B.2)).
-
-        """
-        qd = np.asarray(qd, dtype=float)
-        return np.einsum('...ij,...j->...i', self.jacobian(q), qd)
+        """Return the hand velocity e_dot = J(q) qd (m/s): :meth:`hand_and_velocity`'s second."""
+        return self.hand_and_velocity(q, qd)[1]
 
     def hand_and_velocity(self, q, qd):
         """
-        Hand position and velocity together: ``(fk(q), hand_velocity(q, qd))``.
+        Hand position and velocity e_dot = J(q) qd (here ``fk(q)`` and ``jacobian(q) @ qd``).
 
         Parameters
         ----------
@@ -114,7 +100,8 @@ class ArmModel:
         Returns
         -------
         tuple of numpy.ndarray, shape (..., nc) each
-            Hand position (m) and velocity (m/s).
+            Hand position (m) and velocity (m/s; for the planar arm the x entry is eq. (B.2)).
 
         """
-        return self.fk(q), self.hand_velocity(q, qd)
+        qd = np.asarray(qd, dtype=float)
+        return self.fk(q), np.einsum('...ij,...j->...i', self.jacobian(q), qd)
