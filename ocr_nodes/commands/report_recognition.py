@@ -81,6 +81,10 @@ def add_arguments(parser):
                       help='minimum-jerk scenarios (default %(default)s)')
     held.add_argument('--seeds', type=int, default=EVAL_SEEDS,
                       help='recognizer seeds per stream, --seed onwards (default %(default)s)')
+    held.add_argument('--state-known', action='store_true',
+                      help='also score the state-known recognizer: the plan of every mode '
+                           'from the tracked arm state (IK), the forward algorithm over the '
+                           'modes, no filter (what the model alone can tell)')
     held.add_argument('--generator-seed', type=int, default=GENERATOR_SEED,
                       help='seed of the scenarios (default %(default)s)')
     held.add_argument('--quick', action='store_true',
@@ -361,7 +365,8 @@ def held_out_report(args):
     rows = []
     for source, stream in streams:
         row = evaluate_stream(stream, particles, range(args.seed, args.seed + seeds),
-                              progress=progress, config=filter_config(args))
+                              progress=progress, config=filter_config(args),
+                              state_known=bool(getattr(args, 'state_known', False)))
         row['source'] = source
         rows.append(row)
     report = {'particles': int(particles), 'seeds': list(range(args.seed, args.seed + seeds)),
@@ -369,6 +374,7 @@ def held_out_report(args):
               'likelihood': args.likelihood, 'mode_proposal': args.mode_proposal,
               'velocity_window_s': float(args.velocity_window),
               'generator_seed': int(args.generator_seed),
+              'state_known': bool(getattr(args, 'state_known', False)),
               'streams': rows,
               'summary': {src: pooled([r for r in rows if r['source'] == src])
                           for src in sorted({r['source'] for r in rows})}}
@@ -398,6 +404,12 @@ _HEADER = ('| %s | Hz | who | acc %% | move %% | hold %% | rest %% | all %% | on
            '| undetected / onsets | mean log P(true) | spread %% | rest rej / reinit |')
 
 
+def _whos(entry):
+    """Return the scored (key, label) pairs present in a row or summary entry, in report order."""
+    from ocr_nodes.core.recognition.evaluation import WHO
+    return [(w, w.replace('_', '-')) for w in WHO if w in entry]
+
+
 def _score_row(first, rate, who, sc):
     return '| %s | %g | %s | %s | %s | %s | %s | %s | %s / %s | %s / %d | %s | %s | %s |' % (
         first, rate, who, _pct(sc['accuracy']), _pct(sc['movement_accuracy']),
@@ -418,15 +430,16 @@ def _position_table(summary):
         return []
     n = len(rows[0][2]['recognizer']['outward_frames'])
     lines = ['', '## Outward frames by position', '',
-             'k-th frame after the labelled outward onset (k / rate s); % right, '
-             'recognizer / baseline, frames pooled over streams and seeds.', '',
+             'k-th frame after the labelled outward onset (k / rate s); %% right, '
+             '%s, frames pooled over streams and seeds.'
+             % ' / '.join(label for _, label in _whos(rows[0][2])), '',
              '| source | Hz | ' + ' | '.join('k = %d' % k for k in range(n)) + ' |',
              '|---|---|' + '---|' * n]
     for source, rate, entry in rows:
         cells = []
         for k in range(n):
             pair = []
-            for who in ('recognizer', 'baseline'):
+            for who, _ in _whos(entry):
                 right, total = entry[who]['outward_right'][k], entry[who]['outward_frames'][k]
                 pair.append('%.0f' % (100.0 * right / total) if total else '-')
             cells.append(' / '.join(pair))
@@ -457,14 +470,26 @@ def held_out_markdown(report):
              'labelled onset to the first 3-frame run of the right MAP.', '',
              '## Summary (means over streams)', '', _HEADER % 'source',
              '|---' * 13 + '|']
+    if report.get('state_known'):
+        lines[3:3] = ['state-known = the receding-horizon plan of every mode from the tracked '
+                      'arm state (IK, centred velocities), the forward algorithm over the modes, '
+                      'no filter; one-step = its outward frames whose best one-frame prediction '
+                      'is the true mode.']
     for source, by_rate in report['summary'].items():
         for rate, entry in by_rate.items():
-            for who in ('recognizer', 'baseline'):
+            for who, label in _whos(entry):
                 lines.append(_score_row('%s (%d)' % (source, entry['streams']), float(rate),
-                                        who, entry[who]))
+                                        label, entry[who]))
+    one_step = ['| %s | %s | %s |'
+                % (source, rate, _pct(entry['state_known']['one_step_accuracy']))
+                for source, by_rate in report['summary'].items()
+                for rate, entry in by_rate.items() if 'state_known' in entry]
+    if one_step:
+        lines += ['', '## State-known one-step predictions (outward frames)', '',
+                  '| source | Hz | one-step % |', '|---|---|---|'] + one_step
     lines += _position_table(report['summary'])
     lines += ['', '## Per stream', '', _HEADER % 'stream', '|---' * 13 + '|']
     for r in report['streams']:
-        for who in ('recognizer', 'baseline'):
-            lines.append(_score_row(r['name'], r['rate_hz'], who, r[who]))
+        for who, label in _whos(r):
+            lines.append(_score_row(r['name'], r['rate_hz'], label, r[who]))
     return '\n'.join(lines) + '\n'

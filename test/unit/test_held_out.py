@@ -19,6 +19,7 @@ from ocr_nodes.core.recognition.metrics import (evaluation_scores, masked_accura
                                                 mean_log_probability, onset_latencies,
                                                 spread)
 from ocr_nodes.core.recognition.offline import track_observations
+from ocr_nodes.core.recognition.oracle import state_known_run
 from ocr_nodes.core.recognition.primitives import load_library
 from ocr_nodes.core.sim.minjerk import (PHASE_HOLD, PHASE_OUTWARD, PHASE_REST, PHASE_RETURN,
                                         REST_LABEL)
@@ -226,7 +227,7 @@ def _report(tmp_path, capsys, extra):
 
 
 def test_report_command_on_a_quick_generator_stream(tmp_path, capsys):
-    report = _report(tmp_path, capsys, ['--generator', '--rates', '30'])
+    report = _report(tmp_path, capsys, ['--generator', '--rates', '30', '--state-known'])
     assert report['particles'] == 30 and report['seeds'] == [0, 1]
     (row,) = report['streams']
     assert row['rate_hz'] == 30.0 and row['source'] == 'generator'
@@ -254,6 +255,14 @@ def test_report_command_on_a_quick_generator_stream(tmp_path, capsys):
     pooled = report['summary']['generator']['30']['recognizer']
     assert pooled['outward_right'] == rec['outward_right'] and sum(rec['outward_frames']) > 0
     assert '## Outward frames by position' in text
+    # the state-known recognizer: its scores are those of its run on the same stream
+    run = state_known_run(stream.track, stream.library)
+    known = row['state_known']
+    assert report['state_known'] and known['accuracy'] == pytest.approx(masked_accuracy(
+        run.map_index, stream.truth, stream.truth >= 0))
+    assert 0.0 <= known['one_step_accuracy'] <= 1.0
+    assert report['summary']['generator']['30']['state_known']['accuracy'] == known['accuracy']
+    assert '| state-known |' in text and '## State-known one-step predictions' in text
     assert cli_main(['report-recognition', '--generator', '--seeds', '0',
                      '--out', str(tmp_path)]) == 2
     assert cli_main(['report-recognition', '--real', str(tmp_path / 'nope'),

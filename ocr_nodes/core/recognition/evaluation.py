@@ -15,7 +15,9 @@ so that the recognizer sees exactly what ``ocr recognize`` sees
   ``hold_end_frame``, rest elsewhere (thesis sec. 3.3.2 data).
 
 :func:`evaluate_stream` runs the recognizer over a stream for several seeds, and the
-model-free baseline (:mod:`ocr_nodes.core.recognition.baseline`) once, and scores both with
+model-free baseline (:mod:`ocr_nodes.core.recognition.baseline`) once, optionally the
+state-known recognizer (:mod:`ocr_nodes.core.recognition.oracle`: the model's one-step
+predictions from the tracked arm state, no filter) once, and scores each with
 :func:`ocr_nodes.core.recognition.metrics.evaluation_scores`. When the recognizer's mode
 list has one more mode than the library, named ``REST_MODE``, rest and return frames count
 as right when the MAP is that mode, and the baseline answers rest by its rest rule.
@@ -39,6 +41,9 @@ REST_MODE = 'rest'
 #: rate of the real clips and the clips of one real stream
 REAL_RATE_HZ = 30.0
 REAL_GROUP_SIZE = 4
+#: who is scored, in report order: the recognizer, the model-free baseline and (optional) the
+#: state-known recognizer
+WHO = ('recognizer', 'baseline', 'state_known')
 #: scores averaged over seeds and streams in the summaries
 SCORE_KEYS = ('accuracy', 'movement_accuracy', 'settled_accuracy', 'rest_accuracy',
               'all_accuracy', 'mean_log_p_true')
@@ -352,7 +357,7 @@ def _position_counts(scores):
 
 
 def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None,
-                    config=None):
+                    config=None, state_known=False):
     """
     Recognizer (one run per seed) and baseline on one stream, scored.
 
@@ -371,13 +376,18 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
     config : RecognizerConfig, optional
         The recognizer's settings (default: the defaults); ``particles`` replaces its
         ``n_particles``.
+    state_known : bool
+        Also run the state-known recognizer
+        (:func:`~ocr_nodes.core.recognition.oracle.state_known_run`, same settings).
 
     Returns
     -------
     dict
         ``name``, ``rate_hz``, ``frames``, ``modes`` (the recognizer's), ``rest_mode``
         (bool), ``recognizer`` (means over seeds, ``accuracy_spread`` = max - min,
-        ``per_seed``), ``baseline`` (its scores), ``step_ms_median``.
+        ``per_seed``), ``baseline`` (its scores), ``step_ms_median``; with
+        ``state_known`` also ``state_known`` (its scores, and ``one_step_accuracy``: the
+        share of scored outward frames whose best one-frame prediction is the true mode's).
 
     """
     movement = stream.phase == PHASE_OUTWARD
@@ -406,10 +416,24 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
     recognizer = _summary(per_seed)
     recognizer['per_seed'] = per_seed
     recognizer['seeds'] = [int(s) for s in seeds]
-    return {'name': stream.name, 'rate_hz': stream.rate_hz, 'frames': int(stream.truth.size),
-            'modes': list(names), 'rest_mode': rest is not None, 'particles': int(particles),
-            'recognizer': recognizer, 'baseline': baseline,
-            'step_ms_median': float(np.median(steps))}
+    row = {'name': stream.name, 'rate_hz': stream.rate_hz, 'frames': int(stream.truth.size),
+           'modes': list(names), 'rest_mode': rest is not None, 'particles': int(particles),
+           'recognizer': recognizer, 'baseline': baseline,
+           'step_ms_median': float(np.median(steps))}
+    if state_known:
+        from ocr_nodes.core.recognition.oracle import state_known_run
+        run = state_known_run(stream.track, stream.library, config)
+        row['state_known'] = evaluation_scores(
+            run.map_index, stream.truth, run.times, movement=movement, settled=settled,
+            probabilities=run.probabilities, rest_index=rest)
+        scored = movement & run.scored
+        row['state_known']['one_step_accuracy'] = (
+            float(np.mean(run.one_step_index[scored] == stream.truth[scored]))
+            if np.any(scored) else None)
+        if progress is not None:
+            progress('%s %g Hz state-known: accuracy %s'
+                     % (stream.name, stream.rate_hz, row['state_known']['accuracy']))
+    return row
 
 
 def pooled(rows):
@@ -424,20 +448,23 @@ def pooled(rows):
     Returns
     -------
     dict
-        Rate (str) -> ``{'streams', 'recognizer': {...}, 'baseline': {...}}`` with the
-        means of ``SCORE_KEYS`` (and the recognizer's mean ``accuracy_spread``), the median
-        and p90 of all detected onset latencies, onsets and undetected onsets.
+        Rate (str) -> ``{'streams', 'recognizer': {...}, 'baseline': {...}}`` (and
+        ``'state_known'`` where every row has it) with the means of ``SCORE_KEYS`` (and
+        the recognizer's mean ``accuracy_spread``, the state-known one's
+        ``one_step_accuracy``), the median and p90 of all detected onset latencies, onsets
+        and undetected onsets.
 
     """
     out = {}
     for rate in sorted({r['rate_hz'] for r in rows}):
         block = [r for r in rows if r['rate_hz'] == rate]
         entry = {'streams': len(block)}
-        for who in ('recognizer', 'baseline'):
+        for who in [w for w in WHO if all(w in r for r in block)]:
             scores = [r[who] for r in block]
             summary = {}
             keys = SCORE_KEYS + (('accuracy_spread', 'rest_rejected', 'rest_reinitialised')
-                                 if who == 'recognizer' else ())
+                                 if who == 'recognizer' else ('one_step_accuracy',)
+                                 if who == 'state_known' else ())
             for key in keys:
                 values = [s[key] for s in scores if s.get(key) is not None]
                 summary[key] = float(np.mean(values)) if values else None

@@ -195,7 +195,7 @@ class ArmIngest:
         return sample
 
 
-def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
+def replay_samples(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
     """
     Replay a recorded track through the online path (gate + ingest), frame by frame.
 
@@ -216,9 +216,9 @@ def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
 
     Returns
     -------
-    stamps : (T,) header stamps (s)
-    hands : (T, 3) shoulder-relative hand in the body frame; NaN rows for frames the gate
-        rejected or the ingest could not process (prediction-only steps)
+    list
+        One :class:`ArmSample` per frame of the track, None for frames the gate rejected
+        or the ingest could not process (prediction-only steps).
 
     """
     from ocr_nodes.core.tracking.skeleton import FrameGate, GateConfig
@@ -226,7 +226,7 @@ def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
         gate = FrameGate(GateConfig(required=(f'{side}_shoulder', f'{side}_elbow',
                                               f'{side}_hand')))
     ingest = ArmIngest(side=side, up=up)
-    hands = np.full((len(track), 3), np.nan)
+    samples = []
     names = list(track.joint_names)
     for k in range(len(track)):
         present = [j for j in range(len(names)) if np.all(np.isfinite(track.positions[k, j]))]
@@ -237,7 +237,28 @@ def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
                                [track.positions[k, j] for j in present], conf)
         if frame is not None and frame.restarted:
             ingest.forget(track.body_id)      # the stream started again (as the nodes do)
-        sample = ingest.process(frame) if frame is not None else None
+        samples.append(ingest.process(frame) if frame is not None else None)
+    return samples
+
+
+def track_observations(track, side='r', gate=None, up=(0.0, 0.0, 1.0)):
+    """
+    Shoulder-relative hands of a recorded track, through the online path (:func:`replay_samples`).
+
+    Parameters
+    ----------
+    track, side, gate, up
+        As :func:`replay_samples`.
+
+    Returns
+    -------
+    stamps : (T,) header stamps (s)
+    hands : (T, 3) shoulder-relative hand in the body frame; NaN rows for frames the gate
+        rejected or the ingest could not process (prediction-only steps)
+
+    """
+    hands = np.full((len(track), 3), np.nan)
+    for k, sample in enumerate(replay_samples(track, side=side, gate=gate, up=up)):
         if sample is not None:
             hands[k] = sample.hand
     return np.asarray(track.stamps, dtype=float), hands

@@ -1,0 +1,79 @@
+"""The state-known recognizer (recognition.oracle): its pieces and its run on the model's bag."""
+import pathlib
+
+import numpy as np
+from ocr_nodes.core.files import bags
+from ocr_nodes.core.recognition.offline import align_labels
+from ocr_nodes.core.recognition.oracle import chain_step, state_known_run, tracked_states
+from ocr_nodes.core.recognition.primitives import load_library
+from ocr_nodes.core.tracking.ingest import ArmSample
+import pytest
+
+DEMO_7HZ = pathlib.Path(__file__).resolve().parents[2] / 'bags' / 'demo_reach_7hz'
+
+
+def _sample(t, q):
+    zero = np.zeros(3)
+    return ArmSample(stamp=float(t), q=np.asarray(q, dtype=float), qd=np.zeros(4), hand=zero,
+                     elbow=zero, upper_arm_length=0.3, forearm_length=0.3,
+                     rotation=np.eye(3), shoulder=zero)
+
+
+def test_tracked_states_are_centred_differences():
+    # a motion linear in time: every difference, centred or one-sided, is its slope
+    rng = np.random.default_rng(3)
+    q0, v = rng.normal(size=4), rng.normal(size=4)
+    times = np.cumsum(rng.uniform(0.02, 0.05, size=30))
+    samples = [_sample(t, q0 + v * t) for t in times]
+    samples[10] = None
+    states = tracked_states(samples, window_s=0.13)
+    assert np.all(np.isnan(states[10]))
+    rows = np.r_[0:10, 11:30]
+    np.testing.assert_allclose(states[rows, :4], q0 + v * times[rows, None], atol=1e-12)
+    np.testing.assert_allclose(states[rows, 4:], np.tile(v, (rows.size, 1)), atol=1e-9)
+    # on a parabola the centred difference is exact at the middle of its span
+    a = rng.normal(size=4)
+    times = np.arange(12) / 30.0
+    states = tracked_states([_sample(t, a * t * t) for t in times], window_s=4 / 30.0)
+    np.testing.assert_allclose(states[5, 4:], 2.0 * a * times[5], atol=1e-9)
+    # one frame alone has no velocity
+    assert np.all(np.isnan(tracked_states([_sample(0.0, q0)])))
+
+
+def test_chain_step_is_the_prediction_of_the_forward_algorithm():
+    rng = np.random.default_rng(4)
+    alpha = rng.dirichlet(np.ones(5))
+    matrix = rng.dirichlet(np.ones(5), size=5)
+    matrix[2, 3] = 0.0
+    matrix[2] /= matrix[2].sum()
+    np.testing.assert_allclose(np.exp(chain_step(np.log(alpha), matrix)), alpha @ matrix,
+                               rtol=1e-12)
+    alpha[1:] = 0.0
+    alpha[0] = 1.0
+    with np.errstate(divide='ignore'):
+        np.testing.assert_allclose(np.exp(chain_step(np.log(alpha), matrix)), matrix[0],
+                                   rtol=1e-12)
+
+
+@pytest.mark.skipif(not DEMO_7HZ.exists(), reason='demo bag not built')
+def test_state_known_recognizer_follows_the_models_own_bag():
+    # the demo bag is made by the recognizer's own model (1.5 cm tracker noise): from the
+    # tracked state its plans must name the mode nearly everywhere (94.8 / 95.7 % measured)
+    library = load_library()
+    track = bags.read_skeleton_bag(str(DEMO_7HZ))
+    labels = bags.read_labels(str(DEMO_7HZ), body_id=track.body_id)
+    runs = {rel: state_known_run(track, library, relative=rel) for rel in (False, True)}
+    for run in runs.values():
+        truth = align_labels(track.times, labels[0], labels[1], run.mode_names)
+        ok = truth >= 0
+        assert run.mode_names[-1] == 'rest' and run.probabilities.shape == (
+            len(track.times), len(run.mode_names))
+        np.testing.assert_allclose(run.probabilities.sum(axis=1), 1.0, atol=1e-9)
+        assert np.mean(run.map_index[ok] == truth[ok]) > 0.9
+        scored = ok & run.scored
+        assert scored.sum() > 0.9 * ok.sum()
+        assert np.mean(run.one_step_index[scored] == truth[scored]) > 0.8
+        assert not run.scored[0] and np.all(run.one_step_index[~run.scored] == -1)
+        # the model's hand of the IK state lies within the tracker's noise of the track
+        assert 0.005 < np.nanmedian(run.offset_m) < 0.04
+    assert not np.array_equal(runs[True].probabilities, runs[False].probabilities)
