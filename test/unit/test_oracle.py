@@ -4,7 +4,8 @@ import pathlib
 import numpy as np
 from ocr_nodes.core.files import bags
 from ocr_nodes.core.recognition.offline import align_labels
-from ocr_nodes.core.recognition.oracle import chain_step, state_known_run, tracked_states
+from ocr_nodes.core.recognition.oracle import (chain_step, library_posterior, state_known_run,
+                                              tracked_states)
 from ocr_nodes.core.recognition.primitives import load_library
 from ocr_nodes.core.tracking.ingest import ArmSample
 import pytest
@@ -53,6 +54,16 @@ def test_chain_step_is_the_prediction_of_the_forward_algorithm():
     with np.errstate(divide='ignore'):
         np.testing.assert_allclose(np.exp(chain_step(np.log(alpha), matrix)), matrix[0],
                                    rtol=1e-12)
+
+
+def test_library_posterior_sums_the_families_of_a_mode():
+    # filter modes 0..3 on their first family, then mode 0 and 2 on their second
+    probs = np.random.default_rng(5).dirichlet(np.ones(6), size=3)
+    out = library_posterior(probs, np.array([0, 1, 2, 3, 0, 2]), 4)
+    np.testing.assert_allclose(out[:, 0], probs[:, 0] + probs[:, 4], rtol=1e-12)
+    np.testing.assert_allclose(out[:, 2], probs[:, 2] + probs[:, 5], rtol=1e-12)
+    np.testing.assert_allclose(out[:, [1, 3]], probs[:, [1, 3]], rtol=1e-12)
+    np.testing.assert_allclose(out.sum(axis=1), 1.0, rtol=1e-12)
 
 
 @pytest.mark.skipif(not DEMO_7HZ.exists(), reason='demo bag not built')

@@ -189,13 +189,37 @@ def state_known_run(track, library, config=None, relative=False,
             log_alpha = log_alpha + log_lik
         log_alpha = log_alpha - logsumexp(log_alpha)
         filter_probs[f] = np.exp(log_alpha)
-    probabilities = np.array([recognizer._library_probabilities(p) for p in filter_probs])
     library_of = recognizer.filter_modes
+    probabilities = library_posterior(filter_probs, library_of, recognizer.n_modes)
     one_step = np.where(one_step >= 0, library_of[np.maximum(one_step, 0)], -1)
     return OracleRun(mode_names=tuple(recognizer.mode_names), times=obs.times,
                      probabilities=probabilities,
                      map_index=np.argmax(probabilities, axis=1).astype(int),
                      one_step_index=one_step, scored=scored, offset_m=offset)
+
+
+def library_posterior(probabilities, library_of, n_modes):
+    """
+    Posterior of the library's modes: the filter modes' summed over each mode's families.
+
+    Parameters
+    ----------
+    probabilities : numpy.ndarray, shape (T, K_filter)
+        Posterior of the filter's modes (a mode planned on two families is two of them,
+        ``plan_path='both'``).
+    library_of : numpy.ndarray of int, shape (K_filter,)
+        The library mode of each filter mode (``Recognizer.filter_modes``).
+    n_modes : int
+        Modes of the library (rest included).
+
+    Returns
+    -------
+    numpy.ndarray, shape (T, n_modes)
+
+    """
+    out = np.zeros((probabilities.shape[0], int(n_modes)))
+    np.add.at(out, (slice(None), np.asarray(library_of, dtype=int)), probabilities)
+    return out
 
 
 def chain_step(log_alpha, matrix):
