@@ -216,6 +216,10 @@ def run(args):
     os.makedirs(args.out, exist_ok=True)
     if getattr(args, 'generator', False) or getattr(args, 'real', None):
         return held_out_report(args)
+    if getattr(args, 'state_known', False):
+        print('ocr report-recognition: --state-known scores the held-out streams: give '
+              '--generator and/or --real DIR', file=sys.stderr)
+        return 2
     if args.rates is None:
         args.rates = list(SWITCH_RATES)
     if getattr(args, 'switch_information', False):

@@ -263,6 +263,7 @@ def test_report_command_on_a_quick_generator_stream(tmp_path, capsys):
     assert 0.0 <= known['one_step_accuracy'] <= 1.0
     assert report['summary']['generator']['30']['state_known']['accuracy'] == known['accuracy']
     assert '| state-known |' in text and '## State-known one-step predictions' in text
+    assert cli_main(['report-recognition', '--state-known', '--out', str(tmp_path)]) == 2
     assert cli_main(['report-recognition', '--generator', '--seeds', '0',
                      '--out', str(tmp_path)]) == 2
     assert cli_main(['report-recognition', '--real', str(tmp_path / 'nope'),
