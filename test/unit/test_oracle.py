@@ -4,8 +4,8 @@ import pathlib
 import numpy as np
 from ocr_nodes.core.files import bags
 from ocr_nodes.core.recognition.offline import align_labels
-from ocr_nodes.core.recognition.oracle import (chain_step, library_posterior, state_known_run,
-                                              tracked_states)
+from ocr_nodes.core.recognition.oracle import (chain_step, library_posterior,
+                                               state_known_run, tracked_states)
 from ocr_nodes.core.recognition.primitives import load_library
 from ocr_nodes.core.tracking.ingest import ArmSample
 import pytest
