@@ -451,6 +451,33 @@ def _position_table(summary):
     return lines
 
 
+def _turning_table(summary):
+    """Lines of the state-known turning table (planned against observed accelerations)."""
+    rows = [(source, rate, part) for source, by_rate in summary.items()
+            for rate, entry in by_rate.items() if 'state_known' in entry
+            for part in entry['state_known'].get('turning', ())]
+    if not rows:
+        return []
+    lines = ['', '## Turning: the plan of the true mode against the track (outward frames)',
+             '', 'Hand acceleration at the start of the plan of the true mode from the tracked '
+             'state, and that of the track, along the observed velocity and across it (m/s^2, '
+             'medians); the duration of the plan, the time left to the end of the movement, '
+             'and the angle of the heading to the target. The figures of the track need a '
+             'low-noise track (motion capture): with tracker noise sigma its second '
+             'difference over +-2 frames at 30 Hz has noise of sigma sqrt(6) / (1/15 s)^2, '
+             '8.8 m/s^2 for 1.6 cm.', '',
+             '| source | Hz | part of the movement | frames | along: plan / track | across: '
+             'plan / track | plan tf / time left s | heading off target deg |',
+             '|---|---|---|---|---|---|---|---|']
+    for source, rate, p in rows:
+        lines.append('| %s | %s | %.0f-%.0f %% | %d | %s / %s | %s / %s | %s / %s | %s |' % (
+            source, rate, 100 * p['from'], 100 * p['to'], p['frames'],
+            _num(p['along_plan']), _num(p['along_observed']), _num(p['across_plan']),
+            _num(p['across_observed']), _num(p['plan_tf_s']), _num(p['remaining_s']),
+            _num(p['heading_deg'], '%.0f')))
+    return lines
+
+
 def held_out_markdown(report):
     """
     Markdown of a held-out report: pooled per source and rate, then per stream.
@@ -491,6 +518,7 @@ def held_out_markdown(report):
     if one_step:
         lines += ['', '## State-known one-step predictions (outward frames)', '',
                   '| source | Hz | one-step % |', '|---|---|---|'] + one_step
+    lines += _turning_table(report['summary'])
     lines += _position_table(report['summary'])
     lines += ['', '## Per stream', '', _HEADER % 'stream', '|---' * 13 + '|']
     for r in report['streams']:

@@ -261,6 +261,10 @@ def test_report_command_on_a_quick_generator_stream(tmp_path, capsys):
     assert report['state_known'] and known['accuracy'] == pytest.approx(masked_accuracy(
         run.map_index, stream.truth, stream.truth >= 0))
     assert 0.0 <= known['one_step_accuracy'] <= 1.0
+    parts = report['summary']['generator']['30']['state_known']['turning']
+    assert len(parts) == 3 and sum(p['frames'] for p in parts) == len(
+        known['turning']['position']) > 0
+    assert '## Turning' in text
     assert report['summary']['generator']['30']['state_known']['accuracy'] == known['accuracy']
     assert '| state-known |' in text and '## State-known one-step predictions' in text
     assert cli_main(['report-recognition', '--state-known', '--out', str(tmp_path)]) == 2

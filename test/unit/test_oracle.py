@@ -5,8 +5,12 @@ import numpy as np
 from ocr_nodes.core.files import bags
 from ocr_nodes.core.recognition.offline import align_labels
 from ocr_nodes.core.recognition.oracle import (chain_step, library_posterior,
-                                               state_known_run, tracked_states)
+                                               state_known_run, tracked_states,
+                                               TURNING_KEYS, turning_samples,
+                                               turning_summary)
 from ocr_nodes.core.recognition.primitives import load_library
+from ocr_nodes.core.sim.minjerk import (draw_scenario, PHASE_OUTWARD, scenario_track,
+                                        shortened)
 from ocr_nodes.core.tracking.ingest import ArmSample
 import pytest
 
@@ -88,3 +92,26 @@ def test_state_known_recognizer_follows_the_models_own_bag():
         # the model's hand of the IK state lies within the tracker's noise of the track
         assert 0.005 < np.nanmedian(run.offset_m) < 0.04
     assert not np.array_equal(runs[True].probabilities, runs[False].probabilities)
+
+
+def test_turning_of_a_straight_minimum_jerk_reach():
+    # the track's side: a minimum-jerk reach is a straight line to its endpoint, so the
+    # observed hand does not turn, speeds up in the first third and slows down in the last;
+    # the plan's side: finite accelerations and durations from the recognizer's transition
+    library = load_library()
+    scenario = shortened(draw_scenario(library.targets, np.random.default_rng([15, 0])), 2)
+    stream = scenario_track(scenario, 30.0, noise=False)
+    movement = stream.phase == PHASE_OUTWARD
+    samples = turning_samples(stream.track, library, stream.truth, movement)
+    assert set(samples) == set(TURNING_KEYS)
+    n = len(samples['position'])
+    assert 20 < n <= int(movement.sum()) and all(len(v) == n for v in samples.values())
+    assert max(samples['across_observed']) < 0.1
+    first, _, last = turning_summary(samples)
+    assert first['along_observed'] > 0.5 and last['along_observed'] < -0.5
+    assert first['frames'] + _['frames'] + last['frames'] == n
+    for key in ('along_plan', 'across_plan', 'plan_tf_s', 'remaining_s', 'heading_deg'):
+        assert np.all(np.isfinite(samples[key]))
+    assert min(samples['plan_tf_s']) > 0.0 and min(samples['remaining_s']) >= 0.0
+    # the endpoints lie 1-8 cm off the targets: early on the hand heads nearly at its target
+    assert first['heading_deg'] < 20.0

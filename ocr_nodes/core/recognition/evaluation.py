@@ -386,8 +386,9 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
         ``name``, ``rate_hz``, ``frames``, ``modes`` (the recognizer's), ``rest_mode``
         (bool), ``recognizer`` (means over seeds, ``accuracy_spread`` = max - min,
         ``per_seed``), ``baseline`` (its scores), ``step_ms_median``; with
-        ``state_known`` also ``state_known`` (its scores, and ``one_step_accuracy``: the
-        share of scored outward frames whose best one-frame prediction is the true mode's).
+        ``state_known`` also ``state_known`` (its scores; ``one_step_accuracy``: the
+        share of scored outward frames whose best one-frame prediction is the true mode's;
+        ``turning``: :func:`~ocr_nodes.core.recognition.oracle.turning_samples`).
 
     """
     movement = stream.phase == PHASE_OUTWARD
@@ -421,7 +422,7 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
            'recognizer': recognizer, 'baseline': baseline,
            'step_ms_median': float(np.median(steps))}
     if state_known:
-        from ocr_nodes.core.recognition.oracle import state_known_run
+        from ocr_nodes.core.recognition.oracle import state_known_run, turning_samples
         run = state_known_run(stream.track, stream.library, config)
         row['state_known'] = evaluation_scores(
             run.map_index, stream.truth, run.times, movement=movement, settled=settled,
@@ -430,6 +431,8 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
         row['state_known']['one_step_accuracy'] = (
             float(np.mean(run.one_step_index[scored] == stream.truth[scored]))
             if np.any(scored) else None)
+        row['state_known']['turning'] = turning_samples(stream.track, stream.library,
+                                                        stream.truth, movement, config)
         if progress is not None:
             progress('%s %g Hz state-known: accuracy %s'
                      % (stream.name, stream.rate_hz, row['state_known']['accuracy']))
@@ -451,7 +454,8 @@ def pooled(rows):
         Rate (str) -> ``{'streams', 'recognizer': {...}, 'baseline': {...}}`` (and
         ``'state_known'`` where every row has it) with the means of ``SCORE_KEYS`` (and
         the recognizer's mean ``accuracy_spread``, the state-known one's
-        ``one_step_accuracy``), the median and p90 of all detected onset latencies, onsets
+        ``one_step_accuracy`` and ``turning``, :func:`oracle.turning_summary` of the
+        streams' frames together), the median and p90 of all detected onset latencies, onsets
         and undetected onsets.
 
     """
@@ -474,6 +478,11 @@ def pooled(rows):
             summary['latency_s_median'] = float(np.median(lat)) if lat.size else None
             summary['latency_s_p90'] = float(np.percentile(lat, 90)) if lat.size else None
             summary.update(_position_counts(scores))
+            if who == 'state_known':
+                from ocr_nodes.core.recognition.oracle import TURNING_KEYS, turning_summary
+                summary['turning'] = turning_summary(
+                    {key: [v for s in scores for v in s['turning'][key]]
+                     for key in TURNING_KEYS})
             entry[who] = summary
         out['%g' % rate] = entry
     return out

@@ -137,16 +137,8 @@ def state_known_run(track, library, config=None, relative=False,
     OracleRun
 
     """
-    config = RecognizerConfig() if config is None else config
     obs = track_observations(track)
-    if recognizer is None:
-        if (config.height_m is None and np.isfinite(obs.height_m)
-                and 1.0 < obs.height_m < 2.5):
-            config = replace(config, height_m=round(float(obs.height_m), 3))
-        recognizer = Recognizer(library, replace(config, velocity_window_s=0.0),
-                                np.random.default_rng(0))
-    if recognizer.arm.nq != 4:
-        raise ValueError('the state-known recognizer needs the 3D arm')
+    recognizer = _recognizer_for(obs, library, config, recognizer)
     model, noise = recognizer.model, observation_noise_of(recognizer)
     states = tracked_states(replay_samples(track), velocity_window_s)
     hand = np.asarray(obs.hand, dtype=float)
@@ -196,6 +188,151 @@ def state_known_run(track, library, config=None, relative=False,
                      probabilities=probabilities,
                      map_index=np.argmax(probabilities, axis=1).astype(int),
                      one_step_index=one_step, scored=scored, offset_m=offset)
+
+
+def _recognizer_for(obs, library, config, recognizer):
+    """Return ``recognizer``, or one for the track's subject (its limbs) and ``config``."""
+    config = RecognizerConfig() if config is None else config
+    if recognizer is None:
+        if (config.height_m is None and np.isfinite(obs.height_m)
+                and 1.0 < obs.height_m < 2.5):
+            config = replace(config, height_m=round(float(obs.height_m), 3))
+        recognizer = Recognizer(library, replace(config, velocity_window_s=0.0),
+                                np.random.default_rng(0))
+    if recognizer.arm.nq != 4:
+        raise ValueError('the state-known recognizer needs the 3D arm')
+    return recognizer
+
+
+#: the keys of :func:`turning_samples`, one value per scored outward frame
+TURNING_KEYS = ('position', 'along_plan', 'along_observed', 'across_plan', 'across_observed',
+                'plan_tf_s', 'remaining_s', 'heading_deg')
+#: half the span of the observed hand's second difference (s): two frames at 30 Hz
+ACCELERATION_HALF_SPAN_S = 1.0 / 15.0
+#: step of the planned hand's second difference (s); the plans are smooth
+PLAN_STEP_S = 0.01
+
+
+def turning_samples(track, library, truth, movement, config=None, recognizer=None,
+                    velocity_window_s=VELOCITY_WINDOW_S):
+    """
+    Compare the true mode's planned hand acceleration with the track's on outward frames.
+
+    At each outward frame k, the plan of the labelled mode from the tracked state x_k (as in
+    :func:`state_known_run`) gives the hand's acceleration at the plan's start (a second
+    difference of its hand over ``PLAN_STEP_S``); the track gives the observed one (a
+    second difference over ``ACCELERATION_HALF_SPAN_S`` either side, at least a frame).
+    Both are split along the observed velocity (speeding up, slowing down) and across it
+    (turning): where the model and the person differ in the one-step predictions of
+    eq. (4.12) (``docs/recognition-on-people.md``). The observed figures need a low-noise
+    track: with tracker noise sigma the second difference has noise sigma sqrt(6) /
+    (``ACCELERATION_HALF_SPAN_S``)^2, 8.8 m/s^2 for 1.6 cm.
+
+    Parameters
+    ----------
+    track : SkeletonTrack
+        The skeleton stream (3D arm).
+    library : PrimitiveLibrary
+        Modes.
+    truth : numpy.ndarray of int, shape (T,)
+        The library mode of each frame (negative: none).
+    movement : numpy.ndarray of bool, shape (T,)
+        Outward frames; each run of them is one movement.
+    config, recognizer, velocity_window_s
+        As :func:`state_known_run`.
+
+    Returns
+    -------
+    dict
+        ``TURNING_KEYS`` -> list of float, one entry per outward frame whose state and
+        differences exist: its position in its movement (0 at the onset, 1 at the end),
+        the accelerations along and across the motion (m/s^2, the across ones as
+        magnitudes), the plan's duration and the time left to the movement's end (s),
+        and the angle between the observed velocity and the direction to the target (deg).
+
+    """
+    obs = track_observations(track)
+    recognizer = _recognizer_for(obs, library, config, recognizer)
+    model, arm = recognizer.model, recognizer.arm
+    states = tracked_states(replay_samples(track), velocity_window_s)
+    hand, times = np.asarray(obs.hand, dtype=float), np.asarray(obs.times, dtype=float)
+    truth = np.asarray(truth, dtype=int)
+    movement = np.asarray(movement, dtype=bool)
+    n = hand.shape[0]
+    out = {key: [] for key in TURNING_KEYS}
+    if n < 3:
+        return out
+    span = max(1, int(round(ACCELERATION_HALF_SPAN_S / max(np.median(np.diff(times)), 1e-9))))
+    starts = np.flatnonzero(movement & ~np.r_[False, movement[:-1]])
+    memory = {}
+    for a in starts:
+        b = a
+        while b + 1 < n and movement[b + 1]:
+            b += 1
+        for k in range(max(a, span), min(b, n - 1 - span) + 1):
+            m = int(truth[k])
+            near = hand[[k - span, k - 1, k, k + 1, k + span]]
+            if m < 0 or not (np.all(np.isfinite(states[k])) and np.all(np.isfinite(near))):
+                continue
+            model.dt = float(times[k + 1] - times[k])
+            _, memory[m], _ = model.predict(states[k][None, :], np.array([m]), memory.get(m))
+            z = memory[m]['z'][0, m]
+            if not np.all(np.isfinite(z)):
+                memory.pop(m)
+                continue
+            h = PLAN_STEP_S
+            plan = arm.fk(recognizer.transition.planned_states(
+                m, states[k], z, np.array([0.0, h, 2.0 * h]))[:, :arm.nq])
+            a_plan = (plan[2] - 2.0 * plan[1] + plan[0]) / h ** 2
+            a_obs = (hand[k + span] - 2.0 * hand[k] + hand[k - span]) / (
+                0.5 * (times[k + span] - times[k - span])) ** 2
+            v_obs = (hand[k + 1] - hand[k - 1]) / (times[k + 1] - times[k - 1])
+            speed = float(np.linalg.norm(v_obs))
+            if speed <= 0.0:
+                continue
+            u = v_obs / speed
+            to_target = recognizer.transition.targets[m] - hand[k]
+            cos = float(to_target @ u) / max(float(np.linalg.norm(to_target)), 1e-12)
+            along_plan, along_obs = float(a_plan @ u), float(a_obs @ u)
+            values = ((k - a) / float(b - a + 1), along_plan, along_obs,
+                      float(np.linalg.norm(a_plan - along_plan * u)),
+                      float(np.linalg.norm(a_obs - along_obs * u)), float(np.exp(z[-1])),
+                      float(times[b] - times[k]),
+                      float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
+            for key, value in zip(TURNING_KEYS, values):
+                out[key].append(value)
+    return out
+
+
+def turning_summary(samples, parts=3):
+    """
+    Medians of :func:`turning_samples` by part of the movement (thirds by default).
+
+    Parameters
+    ----------
+    samples : dict
+        ``TURNING_KEYS`` -> list (several streams' lists may be joined).
+    parts : int
+        Equal parts of the movement by position.
+
+    Returns
+    -------
+    list of dict
+        Per part: ``from``, ``to`` (positions), ``frames`` and the median of every other
+        key (None without frames).
+
+    """
+    position = np.asarray(samples['position'], dtype=float)
+    rows = []
+    for i in range(int(parts)):
+        lo, hi = i / parts, (i + 1) / parts
+        sel = (position >= lo) & ((position < hi) if i + 1 < parts else (position <= hi))
+        row = {'from': lo, 'to': hi, 'frames': int(np.count_nonzero(sel))}
+        for key in TURNING_KEYS[1:]:
+            values = np.asarray(samples[key], dtype=float)[sel]
+            row[key] = float(np.median(values)) if values.size else None
+        rows.append(row)
+    return rows
 
 
 def library_posterior(probabilities, library_of, n_modes):
