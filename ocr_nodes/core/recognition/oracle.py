@@ -230,10 +230,8 @@ def turning_samples(track, library, truth, movement, config=None, recognizer=Non
 
     Parameters
     ----------
-    track : SkeletonTrack
-        The skeleton stream (3D arm).
-    library : PrimitiveLibrary
-        Modes.
+    track, library
+        As :func:`state_known_run`.
     truth : numpy.ndarray of int, shape (T,)
         The library mode of each frame (negative: none).
     movement : numpy.ndarray of bool, shape (T,)
