@@ -272,6 +272,29 @@ def timing_stats(step_time_ms):
             'max': float(np.max(a)), 'n': int(a.size)}
 
 
+def config_for_track(config, obs):
+    """
+    Return ``config`` with the subject height of the tracked limbs (sec. 4.3), unless it fixes one.
+
+    Parameters
+    ----------
+    config : RecognizerConfig
+        Settings; a set ``height_m`` is kept.
+    obs : TrackObservations
+        The track's limb lengths (:func:`track_observations`).
+
+    Returns
+    -------
+    RecognizerConfig
+        ``height_m`` = the track's, to a millimetre, when it is known and 1-2.5 m.
+
+    """
+    if (config.height_m is None and np.isfinite(obs.height_m)
+            and 1.0 < obs.height_m < 2.5):
+        return replace(config, height_m=round(float(obs.height_m), 3))
+    return config
+
+
 def recognize_track(track, library, config=None, rng=None, labels=None, seed=None,
                     use_track_lengths=True, recognizer=None, progress=None):
     """
@@ -307,9 +330,8 @@ def recognize_track(track, library, config=None, rng=None, labels=None, seed=Non
     """
     config = RecognizerConfig() if config is None else config
     obs = track_observations(track)
-    if (config.height_m is None and use_track_lengths and np.isfinite(obs.height_m)
-            and 1.0 < obs.height_m < 2.5):
-        config = replace(config, height_m=round(float(obs.height_m), 3))
+    if use_track_lengths:
+        config = config_for_track(config, obs)
     if recognizer is None:
         rng = (np.random.default_rng(body_seed(seed or 0, track.body_id))
                if rng is None else rng)

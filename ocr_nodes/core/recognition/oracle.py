@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ocr_nodes.core.recognition.filter import logsumexp
-from ocr_nodes.core.recognition.offline import track_observations
+from ocr_nodes.core.recognition.offline import config_for_track, track_observations
 from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.tracking.ingest import replay_samples
 
@@ -192,11 +192,8 @@ def state_known_run(track, library, config=None, relative=False,
 
 def _recognizer_for(obs, library, config, recognizer):
     """Return ``recognizer``, or one for the track's subject (its limbs) and ``config``."""
-    config = RecognizerConfig() if config is None else config
     if recognizer is None:
-        if (config.height_m is None and np.isfinite(obs.height_m)
-                and 1.0 < obs.height_m < 2.5):
-            config = replace(config, height_m=round(float(obs.height_m), 3))
+        config = config_for_track(RecognizerConfig() if config is None else config, obs)
         recognizer = Recognizer(library, replace(config, velocity_window_s=0.0),
                                 np.random.default_rng(0))
     if recognizer.arm.nq != 4:
