@@ -3,12 +3,14 @@ import pathlib
 
 import numpy as np
 from ocr_nodes.core.files import bags
-from ocr_nodes.core.recognition.offline import align_labels
+from ocr_nodes.core.recognition.offline import (align_labels, config_for_track,
+                                                track_observations)
 from ocr_nodes.core.recognition.oracle import (chain_step, library_posterior,
                                                state_known_run, tracked_states,
                                                TURNING_KEYS, turning_samples,
                                                turning_summary)
 from ocr_nodes.core.recognition.primitives import load_library
+from ocr_nodes.core.recognition.recognizer import Recognizer, RecognizerConfig
 from ocr_nodes.core.sim.minjerk import (draw_scenario, PHASE_OUTWARD, scenario_track,
                                         shortened)
 from ocr_nodes.core.tracking.ingest import ArmSample
@@ -92,6 +94,13 @@ def test_state_known_recognizer_follows_the_models_own_bag():
         # the model's hand of the IK state lies within the tracker's noise of the track
         assert 0.005 < np.nanmedian(run.offset_m) < 0.04
     assert not np.array_equal(runs[True].probabilities, runs[False].probabilities)
+    # a recognizer that also observes the hand's velocity: the oracle scores the position by
+    # the marginal of its noise, which is the position-only recognizer's noise
+    config = config_for_track(RecognizerConfig(velocity_window_s=0.13),
+                              track_observations(track))
+    windowed = Recognizer(library, config)
+    run = state_known_run(track, library, recognizer=windowed)
+    np.testing.assert_allclose(run.probabilities, runs[False].probabilities, atol=1e-9)
 
 
 def test_turning_of_a_straight_minimum_jerk_reach():

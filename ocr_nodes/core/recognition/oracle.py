@@ -147,7 +147,7 @@ def state_known_run(track, library, config=None, relative=False,
     model_hand = np.full_like(hand, np.nan)
     finite = np.all(np.isfinite(states), axis=1)
     if np.any(finite):
-        model_hand[finite] = model.observe(states[finite])
+        model_hand[finite] = _hand(recognizer, states[finite])
     offset = np.linalg.norm(hand - model_hand, axis=1)
     log_alpha = np.log(np.bincount(model.initial_modes, minlength=k) / model.initial_modes.size)
     memory = None
@@ -156,14 +156,15 @@ def state_known_run(track, library, config=None, relative=False,
     scored = np.zeros(n_frames, dtype=bool)
     for f in range(n_frames):
         log_lik = None
-        if f > 0 and finite[f - 1] and np.all(np.isfinite(hand[f])):
+        if f > 0:
             model.dt = float(obs.times[f] - obs.times[f - 1])
+        if f > 0 and finite[f - 1] and np.all(np.isfinite(hand[f])):
             x_next, memory, _ = model.predict(np.repeat(states[f - 1][None, :], k, axis=0),
                                               modes, memory)
             predicted = np.full((k, hand.shape[1]), np.nan)
             ok = np.all(np.isfinite(x_next), axis=1)
             if np.any(ok):
-                predicted[ok] = model.observe(x_next[ok])
+                predicted[ok] = _hand(recognizer, x_next[ok])
             if relative:
                 base = hand[f - 1] - model_hand[f - 1]
                 predicted = predicted + (base if np.all(np.isfinite(base)) else np.nan)
@@ -175,7 +176,6 @@ def state_known_run(track, library, config=None, relative=False,
                 one_step[f] = int(np.argmax(log_lik))
                 scored[f] = True
         if f > 0:
-            model.dt = float(obs.times[f] - obs.times[f - 1])
             log_alpha = chain_step(log_alpha, model.switching_matrix())
         if log_lik is not None and np.isfinite(logsumexp(log_alpha + log_lik)):
             log_alpha = log_alpha + log_lik
@@ -188,6 +188,11 @@ def state_known_run(track, library, config=None, relative=False,
                      probabilities=probabilities,
                      map_index=np.argmax(probabilities, axis=1).astype(int),
                      one_step_index=one_step, scored=scored, offset_m=offset)
+
+
+def _hand(recognizer, states):
+    """Return the hand position of states (N, 2 nq): g of eq. (4.1) without a velocity."""
+    return recognizer.arm.fk(np.asarray(states)[:, :recognizer.arm.nq])
 
 
 def _recognizer_for(obs, library, config, recognizer):
@@ -248,7 +253,7 @@ def turning_samples(track, library, truth, movement, config=None, recognizer=Non
     """
     obs = track_observations(track)
     recognizer = _recognizer_for(obs, library, config, recognizer)
-    model, arm = recognizer.model, recognizer.arm
+    model = recognizer.model
     states = tracked_states(replay_samples(track), velocity_window_s)
     hand, times = np.asarray(obs.hand, dtype=float), np.asarray(obs.times, dtype=float)
     truth = np.asarray(truth, dtype=int)
@@ -276,8 +281,8 @@ def turning_samples(track, library, truth, movement, config=None, recognizer=Non
                 memory.pop(m)
                 continue
             h = PLAN_STEP_S
-            plan = arm.fk(recognizer.transition.planned_states(
-                m, states[k], z, np.array([0.0, h, 2.0 * h]))[:, :arm.nq])
+            plan = _hand(recognizer, recognizer.transition.planned_states(
+                m, states[k], z, np.array([0.0, h, 2.0 * h])))
             a_plan = (plan[2] - 2.0 * plan[1] + plan[0]) / h ** 2
             a_obs = (hand[k + span] - 2.0 * hand[k] + hand[k - span]) / (
                 0.5 * (times[k + span] - times[k - span])) ** 2
