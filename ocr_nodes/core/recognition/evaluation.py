@@ -422,8 +422,10 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
            'recognizer': recognizer, 'baseline': baseline,
            'step_ms_median': float(np.median(steps))}
     if state_known:
-        from ocr_nodes.core.recognition.oracle import state_known_run, turning_samples
-        run = state_known_run(stream.track, stream.library, config)
+        from ocr_nodes.core.recognition.oracle import (state_known_recognizer,
+                                                       state_known_run, turning_samples)
+        known = state_known_recognizer(stream.track, stream.library, config)
+        run = state_known_run(stream.track, stream.library, recognizer=known)
         row['state_known'] = evaluation_scores(
             run.map_index, stream.truth, run.times, movement=movement, settled=settled,
             probabilities=run.probabilities, rest_index=rest)
@@ -432,7 +434,8 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
             float(np.mean(run.one_step_index[scored] == stream.truth[scored]))
             if np.any(scored) else None)
         row['state_known']['turning'] = turning_samples(stream.track, stream.library,
-                                                        stream.truth, movement, config)
+                                                        stream.truth, movement,
+                                                        recognizer=known)
         if progress is not None:
             progress('%s %g Hz state-known: accuracy %s'
                      % (stream.name, stream.rate_hz, row['state_known']['accuracy']))

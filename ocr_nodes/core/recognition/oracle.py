@@ -195,6 +195,28 @@ def _hand(recognizer, states):
     return recognizer.arm.fk(np.asarray(states)[:, :recognizer.arm.nq])
 
 
+def state_known_recognizer(track, library, config=None):
+    """
+    Build the recognizer whose model, transition and noise the state-known runs use.
+
+    Parameters
+    ----------
+    track : SkeletonTrack
+        The skeleton stream: its tracked limbs give the subject unless ``config`` fixes
+        ``height_m`` (:func:`~ocr_nodes.core.recognition.offline.config_for_track`).
+    library : PrimitiveLibrary
+        Modes.
+    config : RecognizerConfig, optional
+        Settings (its ``velocity_window_s`` is not used: the oracle scores positions).
+
+    Returns
+    -------
+    Recognizer
+
+    """
+    return _recognizer_for(track_observations(track), library, config, None)
+
+
 def _recognizer_for(obs, library, config, recognizer):
     """Return ``recognizer``, or one for the track's subject (its limbs) and ``config``."""
     if recognizer is None:
