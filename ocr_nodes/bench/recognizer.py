@@ -167,7 +167,10 @@ def fidelity(library, arm, ocps, times, hand, n, rate, seed, samples_per_step=40
         per-particle relative error), ``exact_resolve_success`` (share of the converged
         re-solves that met the solver's tolerance), ``posterior_tv`` (largest total
         variation distance between the two filters' mode posteriors over the segment),
-        ``posterior_tv_mean``, ``fast_median_ms``, ``exact_median_ms``,
+        ``posterior_tv_mean``, ``posterior_tv_seeds`` / ``posterior_tv_seeds_mean`` (the
+        same between the exact filter and the exact filter of seed + 1: the Monte-Carlo
+        spread of the posteriors, which a TV between two filters that have left lockstep
+        measures too), ``fast_median_ms``, ``exact_median_ms``,
         ``speedup_vs_exact`` and ``frames``, ``particles``.
 
     """
@@ -187,8 +190,14 @@ def fidelity(library, arm, ocps, times, hand, n, rate, seed, samples_per_step=40
     fast.model.predict = orig
     exact = _recognizer(library, arm, ocps, n, rate, seed, exact=True)
     exact_results = exact.run(times, hand)
-    tv = [0.5 * float(np.sum(np.abs(a.probabilities - b.probabilities)))
-          for a, b in zip(fast_results, exact_results)]
+    other_seed = _recognizer(library, arm, ocps, n, rate, seed + 1, exact=True)
+    other_seed = other_seed.run(times, hand)
+
+    def distances(first, second):
+        return [0.5 * float(np.sum(np.abs(a.probabilities - b.probabilities)))
+                for a, b in zip(first, second)]
+    tv = distances(fast_results, exact_results)
+    tv_seeds = distances(exact_results, other_seed)
     num = den = 0.0
     worst = 0.0
     solved = total = 0
@@ -222,6 +231,8 @@ def fidelity(library, arm, ocps, times, hand, n, rate, seed, samples_per_step=40
             'control_rel_max': worst,
             'exact_resolve_success': solved / total if total else math.nan,
             'posterior_tv': float(np.max(tv)), 'posterior_tv_mean': float(np.mean(tv)),
+            'posterior_tv_seeds': float(np.max(tv_seeds)),
+            'posterior_tv_seeds_mean': float(np.mean(tv_seeds)),
             'fast_median_ms': fast_ms, 'exact_median_ms': exact_ms,
             'speedup_vs_exact': exact_ms / fast_ms if fast_ms > 0 else math.nan}
 
@@ -357,7 +368,9 @@ def run_benchmark(args):
     n_modes = int(getattr(args, 'modes', 4) or 4)
     seed = int(getattr(args, 'seed', 0) or 0)
     quick = bool(getattr(args, 'quick', False))
-    frames = 12 if quick else 150
+    # 10 s: the stream reaches the joint bounds (frames 190-198), where a few particles
+    # need the exact solver; the p99 must include such frames
+    frames = 12 if quick else 300
     load_before = os.getloadavg()
     library = _library(n_modes)
     start = time.perf_counter()
@@ -389,6 +402,7 @@ def run_benchmark(args):
                 'median_within_interval': bool(top['median'] <= interval_ms),
                 'p99_within_1_5_intervals': bool(top['p99'] <= 1.5 * interval_ms)}
     out = {'rate_hz': rate, 'modes': n_modes, 'rest_mode': bool(RecognizerConfig.rest_mode),
+           'seed': seed,
            'frames': int(len(times)),
            'build_s': build_s, 'baseline_particles': int(counts[0]),
            'particles': {str(n): rows[n] for n in counts},
@@ -454,6 +468,9 @@ def _print(out, counts, rate, n_modes, build_s):
               f['particles'], f['frames'], f['control_rel_rms'], f['control_rel_max'],
               f['exact_resolve_success'], f['posterior_tv'], f['posterior_tv_mean'],
               f['fast_median_ms'], f['exact_median_ms'], f['speedup_vs_exact']))
+    print('  (the Monte-Carlo spread: two exact filters, seeds %d and %d, posterior TV max %.4f, '
+          'mean %.4f)' % (out.get('seed', 0), out.get('seed', 0) + 1, f['posterior_tv_seeds'],
+                          f['posterior_tv_seeds_mean']))
     if 'scaling' in out:
         for name, scan in out['scaling'].items():
             print('scaling in %s (growth exponent %.2f):' % (name, scan['growth_exponent']))

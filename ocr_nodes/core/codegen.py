@@ -28,6 +28,83 @@ COMPILER_FLAGS = ('-O1', '-fPIC', '-shared')
 FAST_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared')
 
 
+#: the start of the hand-written C drivers that call a problem's compiled functions
+#: through pointers (the Newton tier's, the exact solver's): CasADi's C types and
+#: function signatures, a symmetric eigen-decomposition by cyclic Jacobi rotations and
+#: a finiteness test
+DRIVER_PRELUDE_C = r"""
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef double casadi_real;
+typedef long long int casadi_int;
+#define CASADI_SYMBOL_EXPORT __attribute__ ((visibility ("default")))
+/* the problem's compiled functions, called through pointers (CasADi's C interface) */
+typedef int (*ocr_eval_t)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *,
+                          int);
+typedef int (*ocr_work_t)(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
+
+/* eigen-decomposition of a symmetric n x n matrix (row-major, destroyed) by cyclic Jacobi
+   rotations: eigenvalues in eig, eigenvector k in column k of v (row-major) */
+static void ocr_jacobi_eigh(int n, casadi_real *a, casadi_real *eig, casadi_real *v) {
+  int i, p, q, k, sweep;
+  for (i = 0; i < n * n; ++i) v[i] = 0.0;
+  for (i = 0; i < n; ++i) v[i * n + i] = 1.0;
+  for (sweep = 0; sweep < 100; ++sweep) {
+    casadi_real off = 0.0;
+    for (p = 0; p < n; ++p)
+      for (q = p + 1; q < n; ++q) off += fabs(a[p * n + q]);
+    if (off == 0.0) break;
+    for (p = 0; p < n; ++p) {
+      for (q = p + 1; q < n; ++q) {
+        casadi_real apq = a[p * n + q];
+        if (apq == 0.0) continue;
+        casadi_real app = a[p * n + p], aqq = a[q * n + q];
+        /* negligible against both diagonal entries: zero it (Numerical Recipes' test) */
+        if (sweep > 3 && fabs(app) + 1e2 * fabs(apq) == fabs(app)
+            && fabs(aqq) + 1e2 * fabs(apq) == fabs(aqq)) {
+          a[p * n + q] = a[q * n + p] = 0.0;
+          continue;
+        }
+        casadi_real theta = (aqq - app) / (2.0 * apq);
+        casadi_real t = 1.0 / (fabs(theta) + sqrt(theta * theta + 1.0));
+        if (theta < 0.0) t = -t;
+        casadi_real c = 1.0 / sqrt(t * t + 1.0), s = t * c;
+        for (k = 0; k < n; ++k) {          /* columns p, q */
+          casadi_real akp = a[k * n + p], akq = a[k * n + q];
+          a[k * n + p] = c * akp - s * akq;
+          a[k * n + q] = s * akp + c * akq;
+        }
+        for (k = 0; k < n; ++k) {          /* rows p, q */
+          casadi_real apk = a[p * n + k], aqk = a[q * n + k];
+          a[p * n + k] = c * apk - s * aqk;
+          a[q * n + k] = s * apk + c * aqk;
+        }
+        a[p * n + q] = a[q * n + p] = 0.0;
+        for (k = 0; k < n; ++k) {
+          casadi_real vkp = v[k * n + p], vkq = v[k * n + q];
+          v[k * n + p] = c * vkp - s * vkq;
+          v[k * n + q] = s * vkp + c * vkq;
+        }
+      }
+    }
+  }
+  for (i = 0; i < n; ++i) eig[i] = a[i * n + i];
+}
+
+static int ocr_all_finite(const casadi_real *x, int n) {
+  casadi_real sum = 0.0;
+  int k;
+  for (k = 0; k < n; ++k) sum += x[k];   /* non-finite iff an entry is (or overflow) */
+  if (isfinite(sum)) return 1;
+  for (k = 0; k < n; ++k) if (!isfinite(x[k])) return 0;
+  return 1;
+}
+
+"""
+
+
 def cache_dir():
     """Directory of compiled CasADi code: ``$OCR_CACHE_DIR`` or ``~/.cache/ocr_nodes``."""
     path = os.environ.get('OCR_CACHE_DIR')

@@ -338,6 +338,50 @@ def test_batched_exact_solves_are_the_single_solves(punch_ocp):
     assert np.any(margin < 1e-6) and np.any(margin > 1e-2)
 
 
+@pytest.mark.parametrize('which', ['reach', 'punch'])
+def test_exact_solver_in_c_follows_the_numpy_reference(which, reach_ocp, punch_ocp):
+    # the C driver (ExactDriver) runs the numpy methods' rules in their order: the same
+    # statuses, iteration counts and violations, iterates equal up to the rounding of the
+    # eigen-decomposition (Jacobi rotations against LAPACK); a path bound active in some
+    # rows, a poor start, and an iteration limit that stops some rows
+    ocp = reach_ocp if which == 'reach' else punch_ocp
+    x_rest, target = (HANG_3D, REACH_TARGET) if which == 'reach' else (HANG_2D, PUNCH_TARGET)
+    solver = ocp.solver
+    assert solver.driver() is not None
+    rng = np.random.default_rng(11)
+    n = 12
+    X = x_rest + np.r_[np.full(ocp.nq, 0.05), np.full(ocp.nq, 1.5)] * rng.standard_normal(
+        (n, 2 * ocp.nq))
+    wp = 10.0 ** rng.uniform(1.0, 4.5, n)
+    P = np.stack([ocp.params_vector(X[i], target, wp[i], 10.0 ** 2.5) for i in range(n)])
+    warm = np.stack([initial_guesses(ocp, X[i], target)[0] for i in range(n)])
+    warm[0] = ocp.z_upper - 1e-3
+    for max_iter in (solver.max_iter, 3):
+        fast = solver.solve_rows(warm, P, max_iter)
+        ref = solver.solve_rows_numpy(warm, P, max_iter)
+        assert list(fast[4]) == list(ref[4])
+        np.testing.assert_array_equal(fast[3], ref[3])
+        np.testing.assert_allclose(fast[0], ref[0], rtol=0.0, atol=1e-6)
+        np.testing.assert_allclose(fast[1], ref[1], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(fast[5], ref[5], rtol=0.0, atol=1e-8)
+        if max_iter == 3:
+            assert any(s.startswith('iteration limit (3)') for s in fast[4])
+        else:
+            assert all(s == 'converged' for s in fast[4])
+            # some solutions sit on a path bound, others do not
+            assert np.any(fast[5] > 0.0) or np.any(
+                np.min(ocp.path.constraints_rows(fast[0], X, *ocp.path_bounds_for(X)),
+                       axis=(1, 2, 3)) < 1e-6)
+    # one row takes the same C (the numpy one-row method is its reference too)
+    one = solver.solve_rows(warm[1:2], P[1:2], solver.max_iter)
+    ref_one = solver.solve_rows_numpy(warm[1:2], P[1:2], solver.max_iter)
+    assert one[4][0] == ref_one[4][0] and one[3][0] == ref_one[3][0]
+    np.testing.assert_allclose(one[0], ref_one[0], rtol=0.0, atol=1e-6)
+    # without the driver the solver is the numpy reference
+    plain = CubicOCP(ocp.arm, action=ocp.action, use_compiler=False)
+    assert plain.solver.driver() is None
+
+
 def test_path_bounds_hold_at_every_grid_point(punch_ocp):
     sol = punch_ocp.solve(HANG_2D, PUNCH_TARGET, 1e4, 10.0 ** 2.5)
     assert sol.success

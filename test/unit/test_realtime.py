@@ -185,6 +185,8 @@ def test_fast_filter_posteriors_follow_the_exact_filter(library, parts):
     assert out['exact_resolve_success'] == 1.0
     assert out['control_rel_rms'] < 1e-2 and out['control_rel_max'] < 5e-2
     assert out['posterior_tv'] <= 0.02
+    # the Monte-Carlo spread beside it: two exact filters of different seeds
+    assert 0.0 <= out['posterior_tv_seeds_mean'] <= out['posterior_tv_seeds'] <= 1.0
     assert out['speedup_vs_exact'] > 1.0
 
 

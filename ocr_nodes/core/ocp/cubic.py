@@ -270,6 +270,9 @@ class CubicOCP:
         self._build(use_compiler)
         #: the method that solves this problem (:class:`ExactSolver`)
         self.solver = ExactSolver(self, max_iter=max_iter, gtol=gtol)
+        if self.compiled:
+            # its C driver now, not in the first solve (a timed loop must not compile)
+            self.solver.driver()
 
     # ------------------------------------------------------------------ construction
     def _build(self, compile_mode):

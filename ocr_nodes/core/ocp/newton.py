@@ -12,7 +12,10 @@ that costs nothing while they are inactive. A converged solution satisfies the K
 conditions of the bounded problem. Every row of a batch is its own problem, with its own
 iteration, damping, multipliers and penalty; only the evaluations are batched. This is the
 solver of ch. 2 (multi-start solves from :mod:`~ocr_nodes.core.ocp.starts`) and the exact
-tier of the recognizer's receding-horizon solves (eq. (4.3)).
+tier of the recognizer's receding-horizon solves (eq. (4.3)). The same method runs in C
+(:class:`~ocr_nodes.core.ocp.exact_driver.ExactDriver`, one call a batch) for a compiled
+problem on the joints' cubics; the numpy methods here are its reference and the path
+everywhere else.
 """
 import time
 
@@ -44,11 +47,16 @@ class ExactSolver:
         Newton iterations per inner solve (per start).
     gtol : float
         Convergence tolerance on the projected gradient, relative to max(1, |J|).
+    fused : bool
+        Solve in C (:class:`~ocr_nodes.core.ocp.exact_driver.ExactDriver`) where the
+        problem allows (compiled, the joints' cubics); False keeps numpy (the reference).
 
     """
 
-    def __init__(self, ocp, max_iter=100, gtol=1e-8):
+    def __init__(self, ocp, max_iter=100, gtol=1e-8, fused=True):
         self.ocp = ocp
+        self.fused = bool(fused)
+        self._driver = None
         self.max_iter = int(max_iter)
         self.gtol = float(gtol)
         #: augmented-Lagrangian outer iterations, constraint tolerance (rad, rad/s) and
@@ -59,6 +67,24 @@ class ExactSolver:
         self.rho_max = 1e9
         #: projected-gradient level accepted when rounding stops any further decrease
         self.gtol_floor = 1e-5
+
+    def driver(self):
+        """
+        Return the C driver of this solver, built on the first call (None: numpy).
+
+        Returns
+        -------
+        ExactDriver or None
+            None when ``fused`` is False or the problem has no compiled derivatives or
+            plans on another family than the joints' cubics.
+
+        """
+        if not self.fused:
+            return None
+        if self._driver is None:
+            from ocr_nodes.core.ocp.exact_driver import ExactDriver
+            self._driver = ExactDriver(self.ocp, self)
+        return self._driver if self._driver.compiled else None
 
     def minimise_rows(self, z, p, max_iter, aug=None):
         """
@@ -195,7 +221,8 @@ class ExactSolver:
         Every row is its own problem with its own multipliers and penalty parameter (the
         PHR method: multipliers updated after each converged inner solve, the penalty
         multiplied by 10 when the violation has not fallen to a quarter); only the
-        evaluations are batched.
+        evaluations are batched. Runs in C where the solver has a :meth:`driver`, else
+        :meth:`solve_rows_numpy`.
 
         Parameters
         ----------
@@ -213,6 +240,27 @@ class ExactSolver:
             violation (N,)); J is the objective of eq. (2.3) without the augmentation, kkt
             the projected gradient of the Lagrangian and violation the largest bound
             violation on the grid (rad or rad/s).
+
+        """
+        p = np.atleast_2d(np.asarray(p, dtype=float))
+        driver = self.driver()
+        if driver is not None:
+            return driver(z0, p, max_iter)
+        return self.solve_rows_numpy(z0, p, max_iter)
+
+    def solve_rows_numpy(self, z0, p, max_iter):
+        """
+        Run :meth:`solve_rows` in numpy (the reference of the C driver).
+
+        Parameters
+        ----------
+        z0, p, max_iter
+            As for :meth:`solve_rows`.
+
+        Returns
+        -------
+        tuple
+            As :meth:`solve_rows`.
 
         """
         ocp = self.ocp
