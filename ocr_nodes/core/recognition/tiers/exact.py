@@ -3,7 +3,8 @@ The exact tier of the receding-horizon solves: every particle left, to full tole
 
 Each open particle's problem of eq. (4.3) is solved by the forward solver
 (``CubicOCP.solve_batch``, the augmented-Lagrangian projected Newton method of
-:class:`~ocr_nodes.core.ocp.newton.ExactSolver`, path bounds included), one batch per mode,
+:class:`~ocr_nodes.core.ocp.newton.ExactSolver`, path bounds included; in C,
+:class:`~ocr_nodes.core.ocp.exact_driver.ExactDriver`, ~0.26 ms a particle), one batch per mode,
 from the particle's last iterate where it is finite, else its warm start. It is the last
 tier: every particle leaves it with a plan. A failed solve keeps its last finite iterate,
 otherwise the warm start. The particles it solves are counted as ``fallbacks`` (the
