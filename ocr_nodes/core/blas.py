@@ -54,9 +54,15 @@ def limit_process():
 
     """
     if not _PROCESS_LIMIT:
-        import numpy  # noqa: F401  (threadpoolctl limits the BLAS libraries loaded now)
-        controller = _controller()
-        if controller is None:
+        # threadpoolctl limits the BLAS libraries loaded when it looks: numpy's and scipy's
+        # (scipy wheels bring their own OpenBLAS, which the filter loads with
+        # scipy.special), so both are loaded first
+        import numpy  # noqa: F401
+        try:
+            import scipy.linalg  # noqa: F401
+        except ImportError:  # pragma: no cover - scipy is a dependency
+            pass
+        if ThreadpoolController is None:
             return False
-        _PROCESS_LIMIT.append(controller.limit(limits=1, user_api='blas'))
+        _PROCESS_LIMIT.append(ThreadpoolController().limit(limits=1, user_api='blas'))
     return True

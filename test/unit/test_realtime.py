@@ -406,7 +406,12 @@ def test_recognizer_entry_points_use_one_blas_thread():
             'after = [i["num_threads"] for i in threadpoolctl.threadpool_info() '
             'if i["user_api"] == "blas"]\n'
             'print(before, after)\n'
-            'assert after and all(n == 1 for n in after)\n')
+            'assert after and all(n == 1 for n in after)\n'
+            # the libraries the filter loads later (scipy's own OpenBLAS) are limited too
+            'import ocr_nodes.core.recognition.filter\n'
+            'late = [i["num_threads"] for i in threadpoolctl.threadpool_info() '
+            'if i["user_api"] == "blas"]\n'
+            'assert len(late) >= len(after) and all(n == 1 for n in late), late\n')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
