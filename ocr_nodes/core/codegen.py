@@ -10,6 +10,7 @@ preallocated numpy arrays (``casadi.Function.buffer``), which avoids the ~30 us 
 converting call for small problems. :func:`lane_source` writes an SX function as C that
 evaluates it for several problems at once in SIMD lanes.
 """
+import ctypes
 import hashlib
 import os
 import platform
@@ -339,6 +340,64 @@ def compile_fast_source(name, source, directory=None, libraries=()):
     """
     return compile_source(name, source, flags=FAST_FLAGS, key_extra=_cpu_model(),
                           directory=directory, libraries=libraries)
+
+
+def function_pointers(libraries, graphs):
+    """
+    Load compiled CasADi functions for hand-written C that calls them through pointers.
+
+    Parameters
+    ----------
+    libraries : sequence of str
+        Paths of the compiled libraries, one per graph.
+    graphs : sequence of casadi.Function
+        The functions (their names are the symbols).
+
+    Returns
+    -------
+    tuple or None
+        (the loaded libraries, which must stay referenced, and the pointers: each
+        function's evaluation and work-size entry points, in order), or None when a library
+        is missing or does not load.
+
+    """
+    if any(path is None for path in libraries):
+        return None
+    try:
+        libs = [ctypes.CDLL(path) for path in libraries]
+        pointers = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p)
+                    for lib, graph in zip(libs, graphs)
+                    for symbol in (graph.name(), graph.name() + '_work')]
+    except (OSError, AttributeError):
+        return None
+    return libs, pointers
+
+
+def load_driver(name, source, defines):
+    """
+    Compile a hand-written C driver with its ``#define`` lines (cached) and load it.
+
+    Parameters
+    ----------
+    name : str
+        Library name.
+    source : str
+        C source.
+    defines : dict
+        Macro -> value, written before the source.
+
+    Returns
+    -------
+    ctypes.CDLL or None
+        None without a working C compiler.
+
+    """
+    text = ''.join('#define %s %s\n' % kv for kv in defines.items()) + source
+    library = compile_fast_source(name, text)
+    try:
+        return ctypes.CDLL(library) if library is not None else None
+    except OSError:
+        return None
 
 
 class BufferedFunction:

@@ -24,7 +24,7 @@ bounds) took 20-45 ms in a step, and a forward solve of the inverse fit ~9 ms.
 import ctypes
 
 import numpy as np
-from ocr_nodes.core.codegen import compile_fast_source, DRIVER_PRELUDE_C
+from ocr_nodes.core.codegen import DRIVER_PRELUDE_C, function_pointers, load_driver
 
 #: the solver's status codes, in the order of the C enum below
 STATUSES = ('converged', 'saddle point (negative curvature)', 'line search failed',
@@ -356,28 +356,17 @@ class ExactDriver:
         self.ocp, self.solver = ocp, solver
         self.nz, self.nq, self.n_params = int(ocp.nz), int(ocp.nq), int(ocp.n_params)
         self.compiled = False
-        libraries = (getattr(ocp, 'derivatives_library', None),
-                     getattr(ocp, 'objective_library', None))
         graphs = (ocp.derivatives_graph, ocp.objective_graph)
-        if (None in libraries or getattr(ocp.path, 'family', None) is not None
+        if (getattr(ocp.path, 'family', None) is not None
                 or not all(graphs[0].nnz_out(i) == graphs[0].numel_out(i) for i in range(3))):
             return
-        pointers = []
-        try:
-            self._problem_libs = [ctypes.CDLL(path) for path in libraries]
-            for lib, graph in zip(self._problem_libs, graphs):
-                for symbol in (graph.name(), graph.name() + '_work'):
-                    pointers.append(ctypes.cast(getattr(lib, symbol), ctypes.c_void_p))
-        except (OSError, AttributeError):
+        loaded = function_pointers((getattr(ocp, 'derivatives_library', None),
+                                    getattr(ocp, 'objective_library', None)), graphs)
+        if loaded is None:
             return
-        defines = {'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params}
-        source = ''.join('#define %s %s\n' % kv for kv in defines.items()) + _DRIVER_C
-        library = compile_fast_source('ocr_exact_driver_%d_%d' % (self.nq, self.n_params),
-                                      source)
-        try:
-            lib = ctypes.CDLL(library) if library is not None else None
-        except OSError:
-            lib = None
+        self._problem_libs, pointers = loaded
+        lib = load_driver('ocr_exact_driver_%d_%d' % (self.nq, self.n_params), _DRIVER_C,
+                          {'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params})
         if lib is None:
             return
         fun = lib.ocr_exact_solve

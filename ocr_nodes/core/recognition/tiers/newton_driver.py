@@ -19,7 +19,7 @@ is most of its time.
 import ctypes
 
 import numpy as np
-from ocr_nodes.core.codegen import compile_fast_source, DRIVER_PRELUDE_C
+from ocr_nodes.core.codegen import DRIVER_PRELUDE_C, function_pointers, load_driver
 
 
 _DRIVER_C = DRIVER_PRELUDE_C + r"""
@@ -213,39 +213,25 @@ class NewtonDriver:
         self.nz, self.nq, self.n_params = int(ocp.nz), int(ocp.nq), int(ocp.n_params)
         self.compiled = False
         self._fun = None
-        libraries = (getattr(ocp, 'derivatives_library', None),
-                     getattr(ocp, 'objective_library', None))
         graphs = (ocp.derivatives_graph, ocp.objective_graph)
-        if None in libraries or not all(graphs[0].nnz_out(i) == graphs[0].numel_out(i)
-                                        for i in range(3)):
+        if not all(graphs[0].nnz_out(i) == graphs[0].numel_out(i) for i in range(3)):
             return
         # the problem's own compiled derivatives and objective (cubic.CubicOCP), by pointer:
-        # the driver's C does not depend on the arm and compiles once, in about a second
-        pointers = []
-        try:
-            self._problem_libs = [ctypes.CDLL(path) for path in libraries]
-            for lib, graph in zip(self._problem_libs, graphs):
-                for symbol in (graph.name(), graph.name() + '_work'):
-                    pointers.append(ctypes.cast(getattr(lib, symbol), ctypes.c_void_p))
-            # the planned state of another family of plans (CubicOCP.state_library)
-            state = getattr(ocp, 'state_library', None)
-            if state is not None:
-                self._problem_libs.append(ctypes.CDLL(state))
-                for symbol in (ocp.state_graph.name(), ocp.state_graph.name() + '_work'):
-                    pointers.append(ctypes.cast(getattr(self._problem_libs[-1], symbol),
-                                                ctypes.c_void_p))
-            else:
-                pointers += [ctypes.c_void_p(None), ctypes.c_void_p(None)]
-        except (OSError, AttributeError):
+        # the driver's C does not depend on the arm and compiles once, in about a second;
+        # and the planned state of another family of plans (CubicOCP.state_library)
+        state = getattr(ocp, 'state_library', None)
+        if state is not None:
+            graphs += (ocp.state_graph,)
+        loaded = function_pointers((getattr(ocp, 'derivatives_library', None),
+                                    getattr(ocp, 'objective_library', None))
+                                   + ((state,) if state is not None else ()), graphs)
+        if loaded is None:
             return
-        defines = {'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params}
-        source = ''.join('#define %s %s\n' % kv for kv in defines.items()) + _DRIVER_C
-        library = compile_fast_source('ocr_newton_driver_%d_%d' % (self.nq, self.n_params),
-                                      source)
-        try:
-            lib = ctypes.CDLL(library) if library is not None else None
-        except OSError:
-            lib = None
+        self._problem_libs, pointers = loaded
+        if state is None:
+            pointers += [ctypes.c_void_p(None), ctypes.c_void_p(None)]
+        lib = load_driver('ocr_newton_driver_%d_%d' % (self.nq, self.n_params), _DRIVER_C,
+                          {'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params})
         if lib is not None:
             fun = lib.ocr_newton_solve
             # arrays by address (a ctypes pointer object costs ~5 us to make)
