@@ -339,6 +339,26 @@ def test_batched_exact_solves_are_the_single_solves(punch_ocp):
 
 
 @pytest.mark.parametrize('which', ['reach', 'punch'])
+def test_lane_derivatives_are_the_compiled_ones(which, reach_ocp, punch_ocp):
+    # the grid points in SIMD lanes (grid_lanes.LaneDerivatives) give the serial map's J, g
+    # and H up to the order of the sums, at starts all over the box
+    ocp = reach_ocp if which == 'reach' else punch_ocp
+    x_rest, target = (HANG_3D, REACH_TARGET) if which == 'reach' else (HANG_2D, PUNCH_TARGET)
+    lanes = ocp.lane_derivatives
+    assert lanes is not None and lanes.compiled
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        z = rng.uniform(ocp.z_lower, ocp.z_upper)
+        x0 = x_rest + 0.3 * rng.standard_normal(x_rest.size)
+        p = ocp.params_vector(x0, target, 10.0 ** rng.uniform(0, 5), 10.0 ** rng.uniform(0, 4))
+        j, g, h = ocp._derivatives(z, p)
+        jl, gl, hl = lanes(z, p)
+        assert jl == pytest.approx(j, rel=1e-12)
+        np.testing.assert_allclose(gl, g, rtol=1e-11, atol=1e-11 * np.max(np.abs(g)))
+        np.testing.assert_allclose(hl, h, rtol=1e-11, atol=1e-11 * np.max(np.abs(h)))
+
+
+@pytest.mark.parametrize('which', ['reach', 'punch'])
 def test_exact_solver_in_c_follows_the_numpy_reference(which, reach_ocp, punch_ocp):
     # the C driver (ExactDriver) runs the numpy methods' rules in their order: the same
     # statuses, iteration counts and violations, iterates equal up to the rounding of the

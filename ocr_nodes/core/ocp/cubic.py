@@ -42,6 +42,7 @@ import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import buffered, compile_fast_library, load_function
 from ocr_nodes.core.ocp.costs import cost_class, ParameterLayout, trapezoid_weights
+from ocr_nodes.core.ocp.grid_lanes import LaneDerivatives
 from ocr_nodes.core.ocp.newton import ExactSolver
 from ocr_nodes.core.ocp.path_bounds import PathBounds
 from ocr_nodes.core.ocp.solution import ForwardSolution
@@ -270,7 +271,10 @@ class CubicOCP:
         self._build(use_compiler)
         #: the method that solves this problem (:class:`ExactSolver`)
         self.solver = ExactSolver(self, max_iter=max_iter, gtol=gtol)
+        #: J, g, H with the grid points in SIMD lanes, for the C drivers (None: not built)
+        self.lane_derivatives = None
         if self.compiled:
+            self.lane_derivatives = LaneDerivatives(self)
             # its C driver now, not in the first solve (a timed loop must not compile)
             self.solver.driver()
 
@@ -300,6 +304,9 @@ class CubicOCP:
                                    ['z', 'p'], ['position', 'velocity', 'energy'])
         terminal = ca.Function('cubic_terminal', [z, p],
                                [h, ca.gradient(h, z), ca.densify(ca.hessian(h, z)[0])])
+        #: the per-point energy term and the terminal term with their derivatives in z, as
+        #: SX functions (the lane derivatives, :mod:`~ocr_nodes.core.ocp.grid_lanes`)
+        self.point_graph, self.terminal_graph = point, terminal
         # derivatives: the per-point function mapped over the grid (a loop in the generated
         # C, so its size does not grow with M) plus the terminal term
         mapped = point.map('ocr_cubic_points', 'serial', self.M, [0, 1], [0, 1, 2])

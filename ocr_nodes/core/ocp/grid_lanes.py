@@ -1,0 +1,176 @@
+"""
+The objective of the cubic problem with its gradient and Hessian, the grid points in SIMD lanes.
+
+The energy of eq. (2.3) is a sum over the M grid points of one function of (z, x0, s_k, w_k)
+(``CubicOCP.point_graph``: the torque of the cubic at s_k by the inverse dynamics, squared,
+with its gradient and Hessian in z), plus the terminal term h(x_M) of eq. (2.7)
+(``CubicOCP.terminal_graph``). The compiled derivatives of the problem evaluate the points
+one after the other (CasADi's serial map). :class:`LaneDerivatives` evaluates them
+``OCR_LANES`` at a time, one point per SIMD lane (:func:`~ocr_nodes.core.codegen.lane_source`:
+4 lanes with AVX2, 8 with AVX-512), and adds the lanes up: the same function, summed in
+another order (the values agree to rounding; a test compares them). It exports the C
+interface of a CasADi function, ``(z, p) -> (J, g, H)``, for the hand-written drivers that
+call the problem's derivatives through a pointer (the exact solver's); at M = 101 one
+evaluation costs about a third of the serial one.
+"""
+import ctypes
+import platform
+import sys
+
+import casadi as ca
+import numpy as np
+from ocr_nodes.core.codegen import compile_fast_source, function_pointers, lane_source
+
+_GRID_C = r"""
+/* J, g, H of (z, p): the terminal term, then the grid points OCR_LANES at a time (a padded
+   lane has weight 0) */
+CASADI_SYMBOL_EXPORT int ocr_grid_derivatives(const casadi_real **arg, casadi_real **res,
+                                              casadi_int *iw, casadi_real *w, int mem) {
+  const casadi_real *z = arg[0], *p = arg[1];
+  casadi_real zl[NZ * OCR_LANES], xl[2 * NQ * OCR_LANES], sl[OCR_LANES], wl[OCR_LANES];
+  casadi_real el[OCR_LANES], gl[NZ * OCR_LANES], hl[NZ * NZ * OCR_LANES];
+  casadi_real sum_e[OCR_LANES] = {0}, sum_g[NZ * OCR_LANES] = {0};
+  casadi_real sum_h[NZ * NZ * OCR_LANES];
+  int i, k, l;
+  if (TERMINAL(arg, res, iw, w, mem)) return 1;
+  for (k = 0; k < NZ; ++k) for (l = 0; l < OCR_LANES; ++l) zl[k * OCR_LANES + l] = z[k];
+  for (k = 0; k < 2 * NQ; ++k) for (l = 0; l < OCR_LANES; ++l) xl[k * OCR_LANES + l] = p[k];
+  for (i = 0; i < NZ * NZ * OCR_LANES; ++i) sum_h[i] = 0.0;
+  for (k = 0; k < OCR_M; k += OCR_LANES) {
+    for (l = 0; l < OCR_LANES; ++l) {
+      const int idx = k + l < OCR_M ? k + l : OCR_M - 1;
+      sl[l] = ocr_grid_s[idx];
+      wl[l] = k + l < OCR_M ? ocr_grid_w[idx] : 0.0;
+    }
+    ocr_point_lanes(zl, xl, sl, wl, el, gl, hl);
+    for (l = 0; l < OCR_LANES; ++l) sum_e[l] += el[l];
+    for (i = 0; i < NZ * OCR_LANES; ++i) sum_g[i] += gl[i];
+    for (i = 0; i < NZ * NZ * OCR_LANES; ++i) sum_h[i] += hl[i];
+  }
+  for (l = 0; l < OCR_LANES; ++l) {
+    res[0][0] += sum_e[l];
+    for (i = 0; i < NZ; ++i) res[1][i] += sum_g[i * OCR_LANES + l];
+    for (i = 0; i < NZ * NZ; ++i) res[2][i] += sum_h[i * OCR_LANES + l];
+  }
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int ocr_grid_derivatives_work(casadi_int *sz_arg, casadi_int *sz_res,
+                                                   casadi_int *sz_iw, casadi_int *sz_w) {
+  return TERMINAL_WORK(sz_arg, sz_res, sz_iw, sz_w);
+}
+"""
+
+
+def _dense(fun, name):
+    """Return ``fun`` with its outputs densified, as one SX function called ``name``."""
+    args = [ca.SX.sym('a%d' % i, fun.size1_in(i), fun.size2_in(i)) for i in range(fun.n_in())]
+    return ca.Function(name, args, [ca.densify(o) for o in fun(*args)])
+
+
+class LaneDerivatives:
+    """
+    (z, p) -> (J, g, H) of a :class:`~ocr_nodes.core.ocp.cubic.CubicOCP` in SIMD lanes.
+
+    Built once per problem (cached on disk); ``compiled`` is False where the lane code does
+    not build (another architecture, no compiler) or the problem has no per-point graph.
+
+    Parameters
+    ----------
+    ocp : CubicOCP
+        The problem (``point_graph``, ``terminal_graph``, ``s_grid``, its energy weights).
+
+    Attributes
+    ----------
+    pointers : list of ctypes.c_void_p
+        The evaluation and work-size entry points (``CubicOCP.derivatives_graph``'s
+        C interface), None until compiled.
+
+    """
+
+    def __init__(self, ocp):
+        self.compiled = False
+        self.pointers = None
+        self.nz = int(ocp.nz)
+        point = getattr(ocp, 'point_graph', None)
+        terminal = getattr(ocp, 'terminal_graph', None)
+        if point is None or terminal is None:
+            return
+        point = _dense(point, 'ocr_grid_point')
+        terminal = _dense(terminal, 'ocr_grid_terminal')
+        try:
+            lanes = lane_source(point, 'ocr_point_lanes')
+        except (TypeError, ValueError):
+            return
+        gen = ca.CodeGenerator('ocr_grid.c', {'with_header': False})
+        gen.add(terminal)
+        s, weights = ocp.s_grid, ocp._energy_w
+        defines = {'NZ': ocp.nz, 'NQ': ocp.nq, 'OCR_M': ocp.M, 'TERMINAL': terminal.name(),
+                   'TERMINAL_WORK': terminal.name() + '_work'}
+        grid = ('static const casadi_real ocr_grid_s[%d] = {%s};\n'
+                'static const casadi_real ocr_grid_w[%d] = {%s};\n'
+                % (len(s), ', '.join(repr(float(v)) for v in s),
+                   len(weights), ', '.join(repr(float(v)) for v in weights)))
+        body = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
+                + grid + _GRID_C)
+        builds = []
+        if sys.platform.startswith('linux') and platform.machine() == 'x86_64':
+            builds.append(('#define OCR_USE_MVEC 1\n' + lanes, ('-lmvec',)))
+        builds.append((lanes, ()))
+        name = 'ocr_grid_derivatives_%d_%d' % (ocp.nq, ocp.M)
+        for prelude, libraries in builds:
+            library = compile_fast_source(name, prelude + body, libraries=libraries)
+            loaded = function_pointers((library,), (_Named('ocr_grid_derivatives'),))
+            if loaded is not None:
+                self._libs, self.pointers = loaded
+                self.compiled = True
+                break
+
+    def __call__(self, z, p):
+        """
+        Evaluate J, g, H at one point (the tests' entry; the drivers call the pointer).
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (nz,)
+            Decision vector.
+        p : numpy.ndarray, shape (n_params,)
+            Parameter row.
+
+        Returns
+        -------
+        tuple
+            J (float), g (nz,), H (nz, nz).
+
+        """
+        nz = self.nz
+        z = np.ascontiguousarray(z, dtype=float)
+        p = np.ascontiguousarray(p, dtype=float)
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        work = ctypes.CFUNCTYPE(ctypes.c_int, *[ctypes.POINTER(ctypes.c_longlong)] * 4)(
+            self.pointers[1].value)
+        work(*[ctypes.byref(v) for v in sizes])
+        n_arg, n_res, n_iw, n_w = (max(v.value, 3) + 3 for v in sizes)
+        j, g, h = np.zeros(1), np.zeros(nz), np.zeros(nz * nz)
+        dp = ctypes.POINTER(ctypes.c_double)
+        arg = (dp * n_arg)(z.ctypes.data_as(dp), p.ctypes.data_as(dp))
+        res = (dp * n_res)(j.ctypes.data_as(dp), g.ctypes.data_as(dp), h.ctypes.data_as(dp))
+        iw = (ctypes.c_longlong * n_iw)()
+        w = (ctypes.c_double * n_w)()
+        fun = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(dp), ctypes.POINTER(dp),
+                               ctypes.POINTER(ctypes.c_longlong), dp, ctypes.c_int)(
+            self.pointers[0].value)
+        if fun(arg, res, iw, w, 0):
+            raise FloatingPointError('the lane derivatives failed')
+        return float(j[0]), g, h.reshape(nz, nz)
+
+
+class _Named:
+    """A stand-in with a ``name()``, for :func:`function_pointers` on a hand-written symbol."""
+
+    def __init__(self, name):
+        self._name = name
+
+    def name(self):
+        """Return the symbol."""
+        return self._name
