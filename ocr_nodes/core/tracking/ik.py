@@ -373,6 +373,13 @@ def _rot_zyx(q):
         np.stack([-sy, cy * sx, cy * cx], axis=-1)], axis=-2)
 
 
+def _cross(a, b):
+    """Return a x b over the last axis: numpy.cross's arithmetic, without its dispatch."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def segment_directions_3d(q):
     """
     Upper-arm and forearm unit vectors of the 3D arm and their joint-angle Jacobians.
@@ -398,14 +405,14 @@ def segment_directions_3d(q):
     n_f = se[:, None] * rot[:, :, 0] - ce[:, None] * rot[:, :, 1]
     cz, sz = np.cos(q[:, 0]), np.sin(q[:, 0])
     cy, sy = np.cos(q[:, 1]), np.sin(q[:, 1])
-    zero, one = np.zeros_like(cz), np.ones_like(cz)
-    axes = np.stack([np.stack([zero, zero, one], axis=-1),
-                     np.stack([-sz, cz, zero], axis=-1),
-                     np.stack([cz * cy, sz * cy, -sy], axis=-1),
-                     rot[:, :, 2]], axis=1)                         # (T, 4, 3)
-    dn_u = np.cross(axes[:, :3], n_u[:, None, :])                   # (T, 3, 3)
+    axes = np.zeros((q.shape[0], 4, 3))                             # (T, 4, 3)
+    axes[:, 0, 2] = 1.0
+    axes[:, 1, 0], axes[:, 1, 1] = -sz, cz
+    axes[:, 2, 0], axes[:, 2, 1], axes[:, 2, 2] = cz * cy, sz * cy, -sy
+    axes[:, 3] = rot[:, :, 2]
+    dn_u = _cross(axes[:, :3], n_u[:, None, :])                     # (T, 3, 3)
     dn_u = np.concatenate([np.swapaxes(dn_u, 1, 2), np.zeros((q.shape[0], 3, 1))], axis=2)
-    dn_f = np.swapaxes(np.cross(axes, n_f[:, None, :]), 1, 2)       # (T, 3, 4)
+    dn_f = np.swapaxes(_cross(axes, n_f[:, None, :]), 1, 2)         # (T, 3, 4)
     return n_u, n_f, dn_u, dn_f
 
 
