@@ -341,7 +341,7 @@ def test_batched_exact_solves_are_the_single_solves(punch_ocp):
 @pytest.mark.parametrize('which', ['reach', 'punch'])
 def test_lane_derivatives_are_the_compiled_ones(which, reach_ocp, punch_ocp):
     # the grid points in SIMD lanes (grid_lanes.LaneDerivatives) give the serial map's J, g
-    # and H up to the order of the sums, at starts all over the box
+    # and H, and its objective, up to the order of the sums, at starts all over the box
     ocp = reach_ocp if which == 'reach' else punch_ocp
     x_rest, target = (HANG_3D, REACH_TARGET) if which == 'reach' else (HANG_2D, PUNCH_TARGET)
     lanes = ocp.lane_derivatives
@@ -354,6 +354,7 @@ def test_lane_derivatives_are_the_compiled_ones(which, reach_ocp, punch_ocp):
         j, g, h = ocp._derivatives(z, p)
         jl, gl, hl = lanes(z, p)
         assert jl == pytest.approx(j, rel=1e-12)
+        assert lanes.value(z, p) == pytest.approx(ocp._objective(z, p), rel=1e-12)
         np.testing.assert_allclose(gl, g, rtol=1e-11, atol=1e-11 * np.max(np.abs(g)))
         np.testing.assert_allclose(hl, h, rtol=1e-11, atol=1e-11 * np.max(np.abs(h)))
 

@@ -7,8 +7,8 @@ to the free variables, its eigenvalues replaced by max(|lambda|, 1e-10 max|lambd
 Levenberg damping mu raised until the Armijo test holds, the projected-gradient and
 negative-curvature tests, multipliers lam <- max(0, lam - rho c) and the penalty raised
 tenfold when the violation has not fallen to a quarter) for every problem of a batch in one
-call. It calls the problem's compiled derivatives (with the grid points in SIMD lanes,
-:class:`~ocr_nodes.core.ocp.grid_lanes.LaneDerivatives`, where they build) and objective
+call. It calls the problem's compiled derivatives and objective (with the grid points in SIMD
+lanes, :class:`~ocr_nodes.core.ocp.grid_lanes.LaneDerivatives`, where they build)
 through pointers into their libraries (``CubicOCP.derivatives_library`` /
 ``objective_library``), as the Newton tier's driver does, and writes the path term of
 :class:`~ocr_nodes.core.ocp.path_bounds.PathBounds` for the joints' cubics in closed form
@@ -368,8 +368,8 @@ class ExactDriver:
         self._problem_libs, pointers = loaded
         lanes = getattr(ocp, 'lane_derivatives', None)
         if lanes is not None and lanes.compiled:
-            # the same derivatives with the grid points in SIMD lanes
-            pointers = list(lanes.pointers) + pointers[2:]
+            # the same derivatives and objective with the grid points in SIMD lanes
+            pointers = list(lanes.pointers)
         lib = load_driver('ocr_exact_driver_%d_%d' % (self.nq, self.n_params), _DRIVER_C,
                           {'NZ': self.nz, 'NQ': self.nq, 'NP': self.n_params})
         if lib is None:

@@ -59,7 +59,41 @@ CASADI_SYMBOL_EXPORT int ocr_grid_derivatives_work(casadi_int *sz_arg, casadi_in
                                                    casadi_int *sz_iw, casadi_int *sz_w) {
   return TERMINAL_WORK(sz_arg, sz_res, sz_iw, sz_w);
 }
+
+/* J alone of (z, p), the same way */
+CASADI_SYMBOL_EXPORT int ocr_grid_objective(const casadi_real **arg, casadi_real **res,
+                                            casadi_int *iw, casadi_real *w, int mem) {
+  const casadi_real *z = arg[0], *p = arg[1];
+  casadi_real zl[NZ * OCR_LANES], xl[2 * NQ * OCR_LANES], sl[OCR_LANES], wl[OCR_LANES];
+  casadi_real el[OCR_LANES], sum_e[OCR_LANES] = {0};
+  int k, l;
+  if (TERMINAL_VALUE(arg, res, iw, w, mem)) return 1;
+  for (k = 0; k < NZ; ++k) for (l = 0; l < OCR_LANES; ++l) zl[k * OCR_LANES + l] = z[k];
+  for (k = 0; k < 2 * NQ; ++k) for (l = 0; l < OCR_LANES; ++l) xl[k * OCR_LANES + l] = p[k];
+  for (k = 0; k < OCR_M; k += OCR_LANES) {
+    for (l = 0; l < OCR_LANES; ++l) {
+      const int idx = k + l < OCR_M ? k + l : OCR_M - 1;
+      sl[l] = ocr_grid_s[idx];
+      wl[l] = k + l < OCR_M ? ocr_grid_w[idx] : 0.0;
+    }
+    ocr_point_value_lanes(zl, xl, sl, wl, el);
+    for (l = 0; l < OCR_LANES; ++l) sum_e[l] += el[l];
+  }
+  for (l = 0; l < OCR_LANES; ++l) res[0][0] += sum_e[l];
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int ocr_grid_objective_work(casadi_int *sz_arg, casadi_int *sz_res,
+                                                 casadi_int *sz_iw, casadi_int *sz_w) {
+  return TERMINAL_VALUE_WORK(sz_arg, sz_res, sz_iw, sz_w);
+}
 """
+
+
+def _first(fun, name):
+    """Return the first output of ``fun`` alone, as one SX function called ``name``."""
+    args = [ca.SX.sym('a%d' % i, fun.size1_in(i), fun.size2_in(i)) for i in range(fun.n_in())]
+    return ca.Function(name, args, [fun(*args)[0]])
 
 
 def _dense(fun, name):
@@ -83,8 +117,9 @@ class LaneDerivatives:
     Attributes
     ----------
     pointers : list of ctypes.c_void_p
-        The evaluation and work-size entry points (``CubicOCP.derivatives_graph``'s
-        C interface), None until compiled.
+        The evaluation and work-size entry points of (z, p) -> (J, g, H) and of
+        (z, p) -> J (``CubicOCP.derivatives_graph``'s and ``objective_graph``'s C
+        interface), None until compiled.
 
     """
 
@@ -98,15 +133,21 @@ class LaneDerivatives:
             return
         point = _dense(point, 'ocr_grid_point')
         terminal = _dense(terminal, 'ocr_grid_terminal')
+        point_value = _first(point, 'ocr_grid_point_value')
+        terminal_value = _first(terminal, 'ocr_grid_terminal_value')
         try:
-            lanes = lane_source(point, 'ocr_point_lanes')
+            lanes = (lane_source(point, 'ocr_point_lanes')
+                     + lane_source(point_value, 'ocr_point_value_lanes'))
         except (TypeError, ValueError):
             return
         gen = ca.CodeGenerator('ocr_grid.c', {'with_header': False})
         gen.add(terminal)
+        gen.add(terminal_value)
         s, weights = ocp.s_grid, ocp._energy_w
         defines = {'NZ': ocp.nz, 'NQ': ocp.nq, 'OCR_M': ocp.M, 'TERMINAL': terminal.name(),
-                   'TERMINAL_WORK': terminal.name() + '_work'}
+                   'TERMINAL_WORK': terminal.name() + '_work',
+                   'TERMINAL_VALUE': terminal_value.name(),
+                   'TERMINAL_VALUE_WORK': terminal_value.name() + '_work'}
         grid = ('static const casadi_real ocr_grid_s[%d] = {%s};\n'
                 'static const casadi_real ocr_grid_w[%d] = {%s};\n'
                 % (len(s), ', '.join(repr(float(v)) for v in s),
@@ -120,7 +161,9 @@ class LaneDerivatives:
         name = 'ocr_grid_derivatives_%d_%d' % (ocp.nq, ocp.M)
         for prelude, libraries in builds:
             library = compile_fast_source(name, prelude + body, libraries=libraries)
-            loaded = function_pointers((library,), (_Named('ocr_grid_derivatives'),))
+            loaded = function_pointers((library, library),
+                                       (_Named('ocr_grid_derivatives'),
+                                        _Named('ocr_grid_objective')))
             if loaded is not None:
                 self._libs, self.pointers = loaded
                 self.compiled = True
@@ -128,7 +171,7 @@ class LaneDerivatives:
 
     def __call__(self, z, p):
         """
-        Evaluate J, g, H at one point (the tests' entry; the drivers call the pointer).
+        Evaluate J, g, H at one point (the tests' entry; the drivers call the pointers).
 
         Parameters
         ----------
@@ -143,26 +186,43 @@ class LaneDerivatives:
             J (float), g (nz,), H (nz, nz).
 
         """
-        nz = self.nz
+        j, g, h = self._evaluate(0, z, p, (1, self.nz, self.nz * self.nz))
+        return float(j[0]), g, h.reshape(self.nz, self.nz)
+
+    def value(self, z, p):
+        """
+        Evaluate J alone at one point.
+
+        Parameters
+        ----------
+        z, p : numpy.ndarray
+            As for :meth:`__call__`.
+
+        Returns
+        -------
+        float
+
+        """
+        return float(self._evaluate(2, z, p, (1,))[0][0])
+
+    def _evaluate(self, entry, z, p, sizes):
+        """Call the entry point ``entry`` (its work size at ``entry + 1``) on (z, p)."""
         z = np.ascontiguousarray(z, dtype=float)
         p = np.ascontiguousarray(p, dtype=float)
-        sizes = [ctypes.c_longlong() for _ in range(4)]
-        work = ctypes.CFUNCTYPE(ctypes.c_int, *[ctypes.POINTER(ctypes.c_longlong)] * 4)(
-            self.pointers[1].value)
-        work(*[ctypes.byref(v) for v in sizes])
-        n_arg, n_res, n_iw, n_w = (max(v.value, 3) + 3 for v in sizes)
-        j, g, h = np.zeros(1), np.zeros(nz), np.zeros(nz * nz)
+        dims = [ctypes.c_longlong() for _ in range(4)]
+        ll = ctypes.POINTER(ctypes.c_longlong)
+        ctypes.CFUNCTYPE(ctypes.c_int, ll, ll, ll, ll)(self.pointers[entry + 1].value)(
+            *[ctypes.byref(v) for v in dims])
+        n_arg, n_res, n_iw, n_w = (max(v.value, 3) + 3 for v in dims)
+        outs = [np.zeros(n) for n in sizes]
         dp = ctypes.POINTER(ctypes.c_double)
         arg = (dp * n_arg)(z.ctypes.data_as(dp), p.ctypes.data_as(dp))
-        res = (dp * n_res)(j.ctypes.data_as(dp), g.ctypes.data_as(dp), h.ctypes.data_as(dp))
-        iw = (ctypes.c_longlong * n_iw)()
-        w = (ctypes.c_double * n_w)()
-        fun = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(dp), ctypes.POINTER(dp),
-                               ctypes.POINTER(ctypes.c_longlong), dp, ctypes.c_int)(
-            self.pointers[0].value)
-        if fun(arg, res, iw, w, 0):
+        res = (dp * n_res)(*[o.ctypes.data_as(dp) for o in outs])
+        fun = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(dp), ctypes.POINTER(dp), ll, dp,
+                               ctypes.c_int)(self.pointers[entry].value)
+        if fun(arg, res, (ctypes.c_longlong * n_iw)(), (ctypes.c_double * n_w)(), 0):
             raise FloatingPointError('the lane derivatives failed')
-        return float(j[0]), g, h.reshape(nz, nz)
+        return outs
 
 
 class _Named:
