@@ -42,7 +42,7 @@ import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import buffered, compile_fast_library, load_function
 from ocr_nodes.core.ocp.costs import cost_class, ParameterLayout, trapezoid_weights
-from ocr_nodes.core.ocp.grid_lanes import LaneDerivatives
+from ocr_nodes.core.ocp.grid_lanes import LaneDerivatives, MIN_POINTS as LANES_MIN_POINTS
 from ocr_nodes.core.ocp.newton import ExactSolver
 from ocr_nodes.core.ocp.path_bounds import PathBounds
 from ocr_nodes.core.ocp.solution import ForwardSolution
@@ -271,10 +271,12 @@ class CubicOCP:
         self._build(use_compiler)
         #: the method that solves this problem (:class:`ExactSolver`)
         self.solver = ExactSolver(self, max_iter=max_iter, gtol=gtol)
-        #: J, g, H with the grid points in SIMD lanes, for the C drivers (None: not built)
+        #: J, g, H with the grid points in SIMD lanes, for the C drivers (None: not built,
+        #: as for fewer than ``grid_lanes.MIN_POINTS`` points)
         self.lane_derivatives = None
         if self.compiled:
-            self.lane_derivatives = LaneDerivatives(self)
+            if self.M >= LANES_MIN_POINTS:
+                self.lane_derivatives = LaneDerivatives(self)
             # its C driver now, not in the first solve (a timed loop must not compile)
             self.solver.driver()
 

@@ -102,6 +102,12 @@ def _dense(fun, name):
     return ca.Function(name, args, [ca.densify(o) for o in fun(*args)])
 
 
+#: fewest grid points for which a problem builds its lane derivatives: they cost a compile
+#: per subject (~2 s, cached on disk) and pay where the points are many (M = 101 of the
+#: inverse fit: 2x); the recognizer's M = 6 (its exact tier runs rarely) keeps the serial ones
+MIN_POINTS = 32
+
+
 class LaneDerivatives:
     """
     (z, p) -> (J, g, H) of a :class:`~ocr_nodes.core.ocp.cubic.CubicOCP` in SIMD lanes.
