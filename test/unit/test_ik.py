@@ -124,6 +124,11 @@ def test_segment_directions_jacobians():
             up, down = fun(q + dq), fun(q - dq)
             np.testing.assert_allclose((up[0] - down[0]) / 2e-6, dn_u[:, :, j], atol=1e-8)
             np.testing.assert_allclose((up[1] - down[1]) / 2e-6, dn_f[:, :, j], atol=1e-8)
+        # the directions alone (the inverse fit's trial steps): the same numbers, bit for bit
+        n_u, n_f, none_u, none_f = fun(q, derivatives=False)
+        full = fun(q)
+        assert none_u is None and none_f is None
+        assert np.array_equal(n_u, full[0]) and np.array_equal(n_f, full[1])
 
 
 def test_segment_directions_match_model(arm, arm2):

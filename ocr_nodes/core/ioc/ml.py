@@ -96,6 +96,7 @@ class MLRefinement:
         self.ocp = ioc.forward_solver()
         self.coarse = ioc.coarse_solver()
         self.dfun = direction_function(self.nq)
+        self._observed = None
         self.t = np.asarray(t, dtype=float)
         self.dirs = dirs
         self.fit = fit
@@ -261,15 +262,17 @@ class MLRefinement:
         s = tc / tf
         b2, b3 = z[:nq], z[nq:2 * nq]
         q = q0 + qd0 * tc[:, None] + b2 * s[:, None] ** 2 + b3 * s[:, None] ** 3
-        n_u, n_f, dn_u, dn_f = self.dfun(q)
-        factors = np.stack([np.ones_like(t), tc, s ** 2, s ** 3], axis=1)
-        # d q(t_c) / d t_f: through s = t / t_f before t_f, through t_c = t_f after it
-        dq_dtf = np.where(late[:, None], qd0[None, :],
-                          -(2.0 * b2 * s[:, None] ** 2 + 3.0 * b3 * s[:, None] ** 3) / tf)
+        n_u, n_f, dn_u, dn_f = self.dfun(q, derivatives=jac)
+        if jac:
+            factors = np.stack([np.ones_like(t), tc, s ** 2, s ** 3], axis=1)
+            # d q(t_c) / d t_f: through s = t / t_f before t_f, through t_c = t_f after it
+            dq_dtf = np.where(late[:, None], qd0[None, :],
+                              -(2.0 * b2 * s[:, None] ** 2 + 3.0 * b3 * s[:, None] ** 3) / tf)
+        if self._observed is None:   # the frames where each segment was tracked
+            self._observed = [np.all(np.isfinite(n_obs), axis=1) for n_obs, _, _ in self.dirs]
         res, jacs = [], []
-        for n_obs, length, which in self.dirs:
+        for (n_obs, length, which), ok in zip(self.dirs, self._observed):
             model, dmod = (n_u, dn_u) if which == 'upper' else (n_f, dn_f)
-            ok = np.all(np.isfinite(n_obs), axis=1)
             res.append((length * (model - n_obs))[ok].ravel())
             if jac:    # columns: q0, qd0, b2, b3 (nq each), tf
                 dm = length * dmod[ok]                                      # (T, d, nq)

@@ -380,7 +380,7 @@ def _cross(a, b):
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
-def segment_directions_3d(q):
+def segment_directions_3d(q, derivatives=True):
     """
     Upper-arm and forearm unit vectors of the 3D arm and their joint-angle Jacobians.
 
@@ -388,6 +388,8 @@ def segment_directions_3d(q):
     ----------
     q : array_like
         (T, 4) angles (thz, thy, thx, the), eq. (A.1).
+    derivatives : bool
+        Also the Jacobians (else None in their place).
 
     Returns
     -------
@@ -403,6 +405,8 @@ def segment_directions_3d(q):
     n_u = -rot[:, :, 1]
     ce, se = np.cos(q[:, 3]), np.sin(q[:, 3])
     n_f = se[:, None] * rot[:, :, 0] - ce[:, None] * rot[:, :, 1]
+    if not derivatives:
+        return n_u, n_f, None, None
     cz, sz = np.cos(q[:, 0]), np.sin(q[:, 0])
     cy, sy = np.cos(q[:, 1]), np.sin(q[:, 1])
     axes = np.zeros((q.shape[0], 4, 3))                             # (T, 4, 3)
@@ -416,7 +420,7 @@ def segment_directions_3d(q):
     return n_u, n_f, dn_u, dn_f
 
 
-def segment_directions_2d(q):
+def segment_directions_2d(q, derivatives=True):
     """
     Upper-arm and forearm unit vectors of the planar arm, eq. (B.1), and their Jacobians.
 
@@ -424,6 +428,8 @@ def segment_directions_2d(q):
     ----------
     q : array_like
         (T, 2) angles (th1, th2).
+    derivatives : bool
+        Also the Jacobians (else None in their place).
 
     Returns
     -------
@@ -437,6 +443,8 @@ def segment_directions_2d(q):
     th1, phi = q[:, 0], q[:, 0] + q[:, 1]
     n_u = np.stack([-np.cos(th1), -np.sin(th1)], axis=-1)
     n_f = np.stack([-np.cos(phi), -np.sin(phi)], axis=-1)
+    if not derivatives:
+        return n_u, n_f, None, None
     d_u = np.stack([np.sin(th1), -np.cos(th1)], axis=-1)
     d_f = np.stack([np.sin(phi), -np.cos(phi)], axis=-1)
     dn_u = np.stack([d_u, np.zeros_like(d_u)], axis=-1)
