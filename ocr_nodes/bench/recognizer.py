@@ -469,7 +469,7 @@ def _print(out, counts, rate, n_modes, build_s):
               f['exact_resolve_success'], f['posterior_tv'], f['posterior_tv_mean'],
               f['fast_median_ms'], f['exact_median_ms'], f['speedup_vs_exact']))
     print('  (the Monte-Carlo spread: two exact filters, seeds %d and %d, posterior TV max %.4f, '
-          'mean %.4f)' % (out.get('seed', 0), out.get('seed', 0) + 1, f['posterior_tv_seeds'],
+          'mean %.4f)' % (out['seed'], out['seed'] + 1, f['posterior_tv_seeds'],
                           f['posterior_tv_seeds_mean']))
     if 'scaling' in out:
         for name, scan in out['scaling'].items():

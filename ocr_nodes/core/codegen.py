@@ -16,6 +16,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 
@@ -31,8 +32,8 @@ FAST_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared')
 
 #: the start of the hand-written C drivers that call a problem's compiled functions
 #: through pointers (the Newton tier's, the exact solver's): CasADi's C types and
-#: function signatures, a symmetric eigen-decomposition by cyclic Jacobi rotations and
-#: a finiteness test
+#: function signatures, a symmetric eigen-decomposition by cyclic Jacobi rotations, the box
+#: of z (clip, projected gradient; ``NZ`` defined before) and a finiteness test
 DRIVER_PRELUDE_C = r"""
 #include <math.h>
 #include <stdlib.h>
@@ -92,6 +93,27 @@ static void ocr_jacobi_eigh(int n, casadi_real *a, casadi_real *eig, casadi_real
     }
   }
   for (i = 0; i < n; ++i) eig[i] = a[i * n + i];
+}
+
+/* the NZ entries of z clipped to the box [lo, hi] */
+static void ocr_clip_box(const casadi_real *lo, const casadi_real *hi, casadi_real *z) {
+  int k;
+  for (k = 0; k < NZ; ++k) z[k] = z[k] < lo[k] ? lo[k] : (z[k] > hi[k] ? hi[k] : z[k]);
+}
+
+/* the projected gradient gp: zero where z sits at a bound of the box and g points out of
+   it; returns its largest magnitude */
+static casadi_real ocr_projected(const casadi_real *lo, const casadi_real *hi,
+                                 const casadi_real *z, const casadi_real *g, casadi_real *gp) {
+  casadi_real gmax = 0.0;
+  int k;
+  for (k = 0; k < NZ; ++k) {
+    const casadi_real tol = 1e-12 * fmax(1.0, fabs(z[k]));
+    const int out = (z[k] <= lo[k] + tol && g[k] > 0.0) || (z[k] >= hi[k] - tol && g[k] < 0.0);
+    gp[k] = out ? 0.0 : g[k];
+    if (fabs(gp[k]) > gmax) gmax = fabs(gp[k]);
+  }
+  return gmax;
 }
 
 static int ocr_all_finite(const casadi_real *x, int n) {
@@ -342,16 +364,17 @@ def compile_fast_source(name, source, directory=None, libraries=()):
                           directory=directory, libraries=libraries)
 
 
-def function_pointers(libraries, graphs):
+def function_pointers(libraries, names):
     """
     Load compiled CasADi functions for hand-written C that calls them through pointers.
 
     Parameters
     ----------
     libraries : sequence of str
-        Paths of the compiled libraries, one per graph.
-    graphs : sequence of casadi.Function
-        The functions (their names are the symbols).
+        Paths of the compiled libraries, one per function.
+    names : sequence of str
+        The functions' names (``casadi.Function.name``: their symbols; ``name + '_work'``
+        gives the work sizes).
 
     Returns
     -------
@@ -366,11 +389,33 @@ def function_pointers(libraries, graphs):
     try:
         libs = [ctypes.CDLL(path) for path in libraries]
         pointers = [ctypes.cast(getattr(lib, symbol), ctypes.c_void_p)
-                    for lib, graph in zip(libs, graphs)
-                    for symbol in (graph.name(), graph.name() + '_work')]
+                    for lib, name in zip(libs, names) for symbol in (name, name + '_work')]
     except (OSError, AttributeError):
         return None
     return libs, pointers
+
+
+def lane_builds(code):
+    """
+    Return the builds of lane code (:func:`lane_source`) to try, best first.
+
+    Parameters
+    ----------
+    code : str
+        The lane functions' source.
+
+    Returns
+    -------
+    list of tuple
+        (prelude of the source, libraries to link): with glibc's libmvec where there is one
+        (x86-64 Linux), then without it (sin and cos lane by lane).
+
+    """
+    builds = []
+    if sys.platform.startswith('linux') and platform.machine() == 'x86_64':
+        builds.append(('#define OCR_USE_MVEC 1\n' + code, ('-lmvec',)))
+    builds.append((code, ()))
+    return builds
 
 
 def load_driver(name, source, defines):

@@ -96,9 +96,10 @@ class MLRefinement:
         self.ocp = ioc.forward_solver()
         self.coarse = ioc.coarse_solver()
         self.dfun = direction_function(self.nq)
-        self._observed = None
         self.t = np.asarray(t, dtype=float)
         self.dirs = dirs
+        #: the frames where each segment was tracked
+        self._observed = [np.all(np.isfinite(n_obs), axis=1) for n_obs, _, _ in dirs]
         self.fit = fit
         self.max_iter = max_iter
         self.tol = tol
@@ -268,8 +269,6 @@ class MLRefinement:
             # d q(t_c) / d t_f: through s = t / t_f before t_f, through t_c = t_f after it
             dq_dtf = np.where(late[:, None], qd0[None, :],
                               -(2.0 * b2 * s[:, None] ** 2 + 3.0 * b3 * s[:, None] ** 3) / tf)
-        if self._observed is None:   # the frames where each segment was tracked
-            self._observed = [np.all(np.isfinite(n_obs), axis=1) for n_obs, _, _ in self.dirs]
         res, jacs = [], []
         for (n_obs, length, which), ok in zip(self.dirs, self._observed):
             model, dmod = (n_u, dn_u) if which == 'upper' else (n_f, dn_f)

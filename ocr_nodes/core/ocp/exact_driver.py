@@ -54,11 +54,6 @@ typedef struct {
   casadi_real *lam, rho;
 } ocr_row;
 
-static void ocr_clip(const ocr_problem *P, casadi_real *z) {
-  int k;
-  for (k = 0; k < NZ; ++k) z[k] = z[k] < P->lo[k] ? P->lo[k] : (z[k] > P->hi[k] ? P->hi[k] : z[k]);
-}
-
 /* the constraints c >= 0 (4, K, NQ) in C order: q - lo, hi - q, vmax - qd, vmax + qd at the
    interior points (PathBounds.constraints) */
 static void ocr_constraints(const ocr_problem *P, const ocr_row *R, const casadi_real *z,
@@ -145,20 +140,6 @@ static casadi_real ocr_objective(const ocr_problem *P, const casadi_real *p,
   return j;
 }
 
-static casadi_real ocr_projected_max(const ocr_problem *P, const casadi_real *z,
-                                     const casadi_real *g, casadi_real *gp) {
-  casadi_real gmax = 0.0;
-  int k;
-  for (k = 0; k < NZ; ++k) {
-    const casadi_real tol = 1e-12 * fmax(1.0, fabs(z[k]));
-    const int out = (z[k] <= P->lo[k] + tol && g[k] > 0.0)
-                    || (z[k] >= P->hi[k] - tol && g[k] < 0.0);
-    gp[k] = out ? 0.0 : g[k];
-    if (fabs(gp[k]) > gmax) gmax = fabs(gp[k]);
-  }
-  return gmax;
-}
-
 /* ExactSolver._minimise_one with the path term: z in place; the status, kkt and iterations */
 static int ocr_minimise(const ocr_problem *P, const ocr_row *R, casadi_real *z,
                         casadi_real *kkt_out, casadi_int *it_out) {
@@ -167,14 +148,14 @@ static int ocr_minimise(const ocr_problem *P, const ocr_row *R, casadi_real *z,
   int free_[NZ];
   casadi_int it;
   int r, c, k;
-  ocr_clip(P, z);
+  ocr_clip_box(P->lo, P->hi, z);
   if (!ocr_evaluate(P, R, z, &jv, g, h)) {
     *kkt_out = INFINITY; *it_out = 0;
     return ST_NONFINITE_START;
   }
   casadi_real mu = 0.0;
   for (it = 1; it <= P->max_iter; ++it) {
-    const casadi_real kkt = ocr_projected_max(P, z, g, gp);
+    const casadi_real kkt = ocr_projected(P->lo, P->hi, z, g, gp);
     int any_free = 0;
     for (k = 0; k < NZ; ++k) {
       free_[k] = gp[k] != 0.0 || g[k] == 0.0;
@@ -210,7 +191,7 @@ static int ocr_minimise(const ocr_problem *P, const ocr_row *R, casadi_real *z,
         d[r] = free_[r] ? -sum : 0.0;
         trial[r] = z[r] + d[r];
       }
-      ocr_clip(P, trial);
+      ocr_clip_box(P->lo, P->hi, trial);
       for (r = 0; r < NZ; ++r) {
         step[r] = trial[r] - z[r];
         slope += g[r] * step[r];
@@ -235,7 +216,7 @@ static int ocr_minimise(const ocr_problem *P, const ocr_row *R, casadi_real *z,
     }
     mu = mu < 1e-6 * scale ? 0.0 : mu / 8.0;
   }
-  *kkt_out = ocr_projected_max(P, z, g, gp);
+  *kkt_out = ocr_projected(P->lo, P->hi, z, g, gp);
   *it_out = P->max_iter;
   return ST_ITERATIONS;
 }
@@ -291,7 +272,7 @@ CASADI_SYMBOL_EXPORT int ocr_exact_solve(casadi_int n, casadi_int max_iter,
     casadi_real kkt = INFINITY, prev = INFINITY, violation = NAN;
     int status = ST_NOT_MET, met = 0, known = 0;
     for (m = 0; m < nc; ++m) lam[m] = 0.0;
-    ocr_clip(&P, z);
+    ocr_clip_box(P.lo, P.hi, z);
     R.rho = rho0 * fmax(1.0, fabs(ocr_objective(&P, R.p, z)));
     for (outer = 0; outer < max_outer; ++outer) {
       status = ocr_minimise(&P, &R, z, &kkt, &it);
@@ -362,7 +343,8 @@ class ExactDriver:
                 or not all(graphs[0].nnz_out(i) == graphs[0].numel_out(i) for i in range(3))):
             return
         loaded = function_pointers((getattr(ocp, 'derivatives_library', None),
-                                    getattr(ocp, 'objective_library', None)), graphs)
+                                    getattr(ocp, 'objective_library', None)),
+                                   [graph.name() for graph in graphs])
         if loaded is None:
             return
         self._problem_libs, pointers = loaded

@@ -14,34 +14,43 @@ call the problem's derivatives through a pointer (the exact solver's); at M = 10
 evaluation costs about a third of the serial one.
 """
 import ctypes
-import platform
-import sys
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import compile_fast_source, function_pointers, lane_source
+from ocr_nodes.core.codegen import (compile_fast_source, function_pointers, lane_builds,
+                                    lane_source)
 
 _GRID_C = r"""
-/* J, g, H of (z, p): the terminal term, then the grid points OCR_LANES at a time (a padded
-   lane has weight 0) */
+/* z and the start state x0 (the head of p) in every lane */
+static void ocr_grid_broadcast(const casadi_real *z, const casadi_real *p, casadi_real *zl,
+                               casadi_real *xl) {
+  int k, l;
+  for (k = 0; k < NZ; ++k) for (l = 0; l < OCR_LANES; ++l) zl[k * OCR_LANES + l] = z[k];
+  for (k = 0; k < 2 * NQ; ++k) for (l = 0; l < OCR_LANES; ++l) xl[k * OCR_LANES + l] = p[k];
+}
+
+/* the grid points k, k + 1, ... of one block, a lane past the grid padded with weight 0 */
+static void ocr_grid_block(int k, casadi_real *sl, casadi_real *wl) {
+  int l;
+  for (l = 0; l < OCR_LANES; ++l) {
+    const int idx = k + l < OCR_M ? k + l : OCR_M - 1;
+    sl[l] = ocr_grid_s[idx];
+    wl[l] = k + l < OCR_M ? ocr_grid_w[idx] : 0.0;
+  }
+}
+
+/* J, g, H of (z, p): the terminal term, then the grid points OCR_LANES at a time */
 CASADI_SYMBOL_EXPORT int ocr_grid_derivatives(const casadi_real **arg, casadi_real **res,
                                               casadi_int *iw, casadi_real *w, int mem) {
-  const casadi_real *z = arg[0], *p = arg[1];
   casadi_real zl[NZ * OCR_LANES], xl[2 * NQ * OCR_LANES], sl[OCR_LANES], wl[OCR_LANES];
   casadi_real el[OCR_LANES], gl[NZ * OCR_LANES], hl[NZ * NZ * OCR_LANES];
   casadi_real sum_e[OCR_LANES] = {0}, sum_g[NZ * OCR_LANES] = {0};
-  casadi_real sum_h[NZ * NZ * OCR_LANES];
+  casadi_real sum_h[NZ * NZ * OCR_LANES] = {0};
   int i, k, l;
   if (TERMINAL(arg, res, iw, w, mem)) return 1;
-  for (k = 0; k < NZ; ++k) for (l = 0; l < OCR_LANES; ++l) zl[k * OCR_LANES + l] = z[k];
-  for (k = 0; k < 2 * NQ; ++k) for (l = 0; l < OCR_LANES; ++l) xl[k * OCR_LANES + l] = p[k];
-  for (i = 0; i < NZ * NZ * OCR_LANES; ++i) sum_h[i] = 0.0;
+  ocr_grid_broadcast(arg[0], arg[1], zl, xl);
   for (k = 0; k < OCR_M; k += OCR_LANES) {
-    for (l = 0; l < OCR_LANES; ++l) {
-      const int idx = k + l < OCR_M ? k + l : OCR_M - 1;
-      sl[l] = ocr_grid_s[idx];
-      wl[l] = k + l < OCR_M ? ocr_grid_w[idx] : 0.0;
-    }
+    ocr_grid_block(k, sl, wl);
     ocr_point_lanes(zl, xl, sl, wl, el, gl, hl);
     for (l = 0; l < OCR_LANES; ++l) sum_e[l] += el[l];
     for (i = 0; i < NZ * OCR_LANES; ++i) sum_g[i] += gl[i];
@@ -63,19 +72,13 @@ CASADI_SYMBOL_EXPORT int ocr_grid_derivatives_work(casadi_int *sz_arg, casadi_in
 /* J alone of (z, p), the same way */
 CASADI_SYMBOL_EXPORT int ocr_grid_objective(const casadi_real **arg, casadi_real **res,
                                             casadi_int *iw, casadi_real *w, int mem) {
-  const casadi_real *z = arg[0], *p = arg[1];
   casadi_real zl[NZ * OCR_LANES], xl[2 * NQ * OCR_LANES], sl[OCR_LANES], wl[OCR_LANES];
   casadi_real el[OCR_LANES], sum_e[OCR_LANES] = {0};
   int k, l;
   if (TERMINAL_VALUE(arg, res, iw, w, mem)) return 1;
-  for (k = 0; k < NZ; ++k) for (l = 0; l < OCR_LANES; ++l) zl[k * OCR_LANES + l] = z[k];
-  for (k = 0; k < 2 * NQ; ++k) for (l = 0; l < OCR_LANES; ++l) xl[k * OCR_LANES + l] = p[k];
+  ocr_grid_broadcast(arg[0], arg[1], zl, xl);
   for (k = 0; k < OCR_M; k += OCR_LANES) {
-    for (l = 0; l < OCR_LANES; ++l) {
-      const int idx = k + l < OCR_M ? k + l : OCR_M - 1;
-      sl[l] = ocr_grid_s[idx];
-      wl[l] = k + l < OCR_M ? ocr_grid_w[idx] : 0.0;
-    }
+    ocr_grid_block(k, sl, wl);
     ocr_point_value_lanes(zl, xl, sl, wl, el);
     for (l = 0; l < OCR_LANES; ++l) sum_e[l] += el[l];
   }
@@ -160,16 +163,11 @@ class LaneDerivatives:
                    len(weights), ', '.join(repr(float(v)) for v in weights)))
         body = (gen.dump() + ''.join('#define %s %s\n' % kv for kv in defines.items())
                 + grid + _GRID_C)
-        builds = []
-        if sys.platform.startswith('linux') and platform.machine() == 'x86_64':
-            builds.append(('#define OCR_USE_MVEC 1\n' + lanes, ('-lmvec',)))
-        builds.append((lanes, ()))
         name = 'ocr_grid_derivatives_%d_%d' % (ocp.nq, ocp.M)
-        for prelude, libraries in builds:
+        for prelude, libraries in lane_builds(lanes):
             library = compile_fast_source(name, prelude + body, libraries=libraries)
             loaded = function_pointers((library, library),
-                                       (_Named('ocr_grid_derivatives'),
-                                        _Named('ocr_grid_objective')))
+                                       ('ocr_grid_derivatives', 'ocr_grid_objective'))
             if loaded is not None:
                 self._libs, self.pointers = loaded
                 self.compiled = True
@@ -229,14 +227,3 @@ class LaneDerivatives:
         if fun(arg, res, (ctypes.c_longlong * n_iw)(), (ctypes.c_double * n_w)(), 0):
             raise FloatingPointError('the lane derivatives failed')
         return outs
-
-
-class _Named:
-    """A stand-in with a ``name()``, for :func:`function_pointers` on a hand-written symbol."""
-
-    def __init__(self, name):
-        self._name = name
-
-    def name(self):
-        """Return the symbol."""
-        return self._name

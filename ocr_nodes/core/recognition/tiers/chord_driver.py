@@ -12,12 +12,10 @@ are evaluated for several problems at once, one per SIMD lane
 """
 from concurrent.futures import ThreadPoolExecutor
 import ctypes
-import platform
-import sys
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.codegen import compile_fast_source, lane_source
+from ocr_nodes.core.codegen import compile_fast_source, lane_builds, lane_source
 from ocr_nodes.core.model.lagrangian import cholesky_solve
 from ocr_nodes.core.ocp.cubic import state_at_sx
 
@@ -659,21 +657,17 @@ class ChordDriver:
     @staticmethod
     def _builds(gradient, path, lanes):
         """Return the sources to try, best first: (prelude of the source, libraries)."""
-        builds = []
-        try:
-            code = lane_source(gradient, 'ocr_grad_lanes') if lanes else None
-            code += '#define OCR_LANES_GRAD ocr_grad_lanes\n'
-            if path is not None:
-                code += (lane_source(path.function, 'ocr_path_lanes')
-                         + '#define OCR_LANES_PATH ocr_path_lanes\n')
-        except (TypeError, ValueError):
-            code = None
-        if code is not None:
-            if sys.platform.startswith('linux') and platform.machine() == 'x86_64':
-                builds.append(('#define OCR_USE_MVEC 1\n' + code, ('-lmvec',)))
-            builds.append((code, ()))
-        builds.append(('', ()))
-        return builds
+        code = None
+        if lanes:
+            try:
+                code = (lane_source(gradient, 'ocr_grad_lanes')
+                        + '#define OCR_LANES_GRAD ocr_grad_lanes\n')
+                if path is not None:
+                    code += (lane_source(path.function, 'ocr_path_lanes')
+                             + '#define OCR_LANES_PATH ocr_path_lanes\n')
+            except (TypeError, ValueError):
+                code = None
+        return (lane_builds(code) if code is not None else []) + [('', ())]
 
     def step_lanes(self, cols, const):
         """

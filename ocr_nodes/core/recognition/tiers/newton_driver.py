@@ -98,19 +98,12 @@ CASADI_SYMBOL_EXPORT int ocr_newton_solve(casadi_int n, casadi_int iterations,
     const casadi_real *pi = p + i * NP, *xi = x0 + i * 2 * NQ;
     int converged = 0, failed = 0;
     casadi_int evals = 1;
-    for (k = 0; k < NZ; ++k) z[k] = z[k] < lo[k] ? lo[k] : (z[k] > hi[k] ? hi[k] : z[k]);
+    ocr_clip_box(lo, hi, z);
     arg[0] = z; arg[1] = pi; res[0] = &jv; res[1] = g; res[2] = h;
     if (DERIV(arg, res, iw, w, 0) || !isfinite(jv) || !ocr_all_finite(g, NZ)
         || !ocr_all_finite(h, NZ * NZ)) failed = 1;
     for (it = 0; it < iterations && !failed; ++it) {
-      /* projected gradient: zero where z sits at a bound and g points out of the box */
-      casadi_real gmax = 0.0;
-      for (k = 0; k < NZ; ++k) {
-        casadi_real tol = 1e-12 * fmax(1.0, fabs(z[k]));
-        int out = (z[k] <= lo[k] + tol && g[k] > 0.0) || (z[k] >= hi[k] - tol && g[k] < 0.0);
-        gp[k] = out ? 0.0 : g[k];
-        if (fabs(gp[k]) > gmax) gmax = fabs(gp[k]);
-      }
+      const casadi_real gmax = ocr_projected(lo, hi, z, g, gp);
       if (gmax <= gtol * fmax(1.0, fabs(jv))) {
         converged = 1;
         break;
@@ -224,7 +217,8 @@ class NewtonDriver:
             graphs += (ocp.state_graph,)
         loaded = function_pointers((getattr(ocp, 'derivatives_library', None),
                                     getattr(ocp, 'objective_library', None))
-                                   + ((state,) if state is not None else ()), graphs)
+                                   + ((state,) if state is not None else ()),
+                                   [graph.name() for graph in graphs])
         if loaded is None:
             return
         self._problem_libs, pointers = loaded
