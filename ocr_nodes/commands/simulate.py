@@ -24,6 +24,7 @@ import math
 import sys
 
 import numpy as np
+from ocr_nodes.core.ocp.costs import QUADRATURES
 
 #: default subjects: the thesis's reach trends (sec. 2.2.3) are for H 1.6-1.8 m, m 65-85 kg;
 #: its punch results are for H = 1.65 m, m = 60 kg (sec. 2.3)
@@ -58,6 +59,10 @@ def add_arguments(parser):
     parser.add_argument('--tf-max', type=float, default=None,
                         help='upper bound on the final time, s (default 4)')
     parser.add_argument('--points', type=int, default=101, help='grid points M (default 101)')
+    parser.add_argument('--quadrature', choices=QUADRATURES, default='trapezoid',
+                        help="the cubic method's energy quadrature on its M points: the "
+                             "thesis's trapezoid (default) or Gauss-Legendre (the rule of "
+                             "ocr fit's 'cubic' and 'ml')")
     parser.add_argument('--max-iter', type=int, default=100,
                         help='Newton iterations per start (default 100)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
@@ -161,7 +166,8 @@ def run(args):
     w_p, w_v = weights_from_log10(log_wp, log_wv)
     if args.method == 'cubic':
         ocp = CubicOCP(arm, action=args.action, M=args.points,
-                       tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max), max_iter=args.max_iter)
+                       tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max), max_iter=args.max_iter,
+                       quadrature=args.quadrature)
         sol = ocp.solve(start, target, w_p, w_v)
     else:
         cubic = CubicOCP(arm, action=args.action, M=args.points,

@@ -12,6 +12,7 @@ import json
 
 import numpy as np
 from ocr_nodes.core.files.bags import read_skeleton_bag, SkeletonTrack, write_skeleton_bag
+from ocr_nodes.core.ioc.defaults import CUBIC_POINTS, CUBIC_QUADRATURE
 from ocr_nodes.core.ioc.diagnostics import diagnostics, nnls_small
 from ocr_nodes.core.ioc.fit import fit_angles, FitError, models
 from ocr_nodes.core.ioc.kkt import KKTIOC
@@ -160,12 +161,21 @@ def test_cubic_method_recovers_punch_weights(log_w, punch):
 
 def test_ml_method_noise_free_equals_truth_and_noisy_recovers_wp(reach):
     arm, ocp, _ = reach
+    # the fit's own forward model (Gauss-Legendre energy): the weights come back exactly
+    _, own, target = forward_cubic(models('reach', *REACH_SUBJECT)[1].forward_solver(),
+                                   'reach', 3.0, 2.0)
+    track, hold = track_of(arm, own, rate=60.0)
+    res = fit_track(track, 'reach', target, *REACH_SUBJECT, movement='window', start=hold,
+                    end=hold + own.tf)
+    assert res.method == 'ml'
+    assert abs(res.log10_wp - 3.0) < 2e-3 and abs(res.log10_wv - 2.0) < 2e-3
+    # the thesis's discretisation (101-point trapezoid, 6e-5 off the integral the fit's
+    # rule computes to 1e-8): within issue #14's 0.05 decade
     _, fit, target = forward_cubic(ocp, 'reach', 3.0, 2.0)
     track, hold = track_of(arm, fit, rate=60.0)
     res = fit_track(track, 'reach', target, *REACH_SUBJECT, movement='window', start=hold,
                     end=hold + fit.tf)
-    assert res.method == 'ml'
-    assert abs(res.log10_wp - 3.0) < 2e-3 and abs(res.log10_wv - 2.0) < 2e-3
+    assert abs(res.log10_wp - 3.0) < 0.05 and abs(res.log10_wv - 2.0) < 0.05
     rng = np.random.default_rng(11)
     track, hold = track_of(arm, fit, rate=60.0, noise=0.01, rng=rng)
     noisy = fit_track(track, 'reach', target, *REACH_SUBJECT, movement='window', start=hold,
@@ -176,23 +186,27 @@ def test_ml_method_noise_free_equals_truth_and_noisy_recovers_wp(reach):
 
 def test_ml_punch_refits_on_the_branch_the_forward_model_predicts(punch):
     # Table 3.6's (10^4, 10^3): the optimal punch ends with both joint velocities at -qd_max;
-    # the linear estimate (and the local fit from it) explains the same motion to < 1 um
-    # with weights (~10^2.5, 10^1.5) at which that motion is only a local optimum (the
-    # forward model predicts the +qd_max branch there). The global check must catch that
-    # and refit on the predicted branch.
-    arm, ocp, _ = punch
+    # the linear estimate explains the same motion to < 1 um with weights (~10^2.5, 10^1.5)
+    # at which that motion is only a local optimum (the forward model predicts the +qd_max
+    # branch there). The fit must end on the predicted branch, and say that the weights
+    # are not identifiable: with every final velocity and a path bound at its limit the
+    # motion does not change with them.
+    arm = punch[0]
+    ocp = models('punch', *PUNCH_SUBJECT)[1].forward_solver()     # the fit's own model
     sol, fit, target = forward_cubic(ocp, 'punch', 4.0, 3.0)
     assert np.all(sol.z[2:4] < 0.0)
     track, hold = track_of(arm, fit, rate=60.0)
     target3 = [target[0], 0.0, target[1]]
-    common = {'start': hold, 'end': hold + fit.tf, 'method': 'ml', 'movement': 'window'}
-    local = fit_track(track, 'punch', target3, *PUNCH_SUBJECT, **common,
-                      ml_options={'global_check': False})
-    assert abs(local.log10_wp - 4.0) > 0.5            # the wrong branch
-    res = fit_track(track, 'punch', target3, *PUNCH_SUBJECT, **common)   # checked default
+    res = fit_track(track, 'punch', target3, *PUNCH_SUBJECT, start=hold, end=hold + fit.tf,
+                    method='ml', movement='window')
+    lin = res.extra['linear']
+    assert abs(lin['log10_wp'] - 4.0) > 0.5                         # the wrong branch's
+    other = ocp.solve(sol.x0, target, 10.0 ** lin['log10_wp'], 10.0 ** lin['log10_wv'])
+    assert other.success and np.all(other.z[2:4] > 0.0)
     assert res.extra['ml']['globally_optimal'] is True
     assert res.extra['ml']['restarts'] >= 1
     assert abs(res.log10_wp - 4.0) < 0.02 and abs(res.log10_wv - 3.0) < 0.02
+    assert 'not identifiable: w_p, w_v' in res.message
 
 
 def test_identifiability_flag_when_the_hand_ends_on_the_target(reach):
@@ -513,16 +527,48 @@ def test_a_movement_slower_than_the_model_is_flagged(reach):
 
 
 def test_a_fit_to_the_rounding_of_the_data_is_converged(tmp_path, capsys):
-    # this noise-free reach, cut to its motion, is fitted to 1e-10 m; the damped steps
-    # then cannot lower the misfit, which once left the fit 'not converged' and failed
+    # this noise-free reach of the fit's own model, cut to its motion, is fitted to 1e-10
+    # m; the damped steps then cannot lower the misfit, which once left the fit 'not
+    # converged' and failed
     from ocr_nodes.cli import main
     target = (0.40, -0.05, -0.20)
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         assert main(['simulate', 'reach', '--log-wp', '1.5', '--log-wv', '1.5', '--target',
-                     *map(str, target), '--bag', str(tmp_path / 'b'), '--json']) == 0
+                     *map(str, target), '--bag', str(tmp_path / 'b'), '--json',
+                     '--quadrature', CUBIC_QUADRATURE, '--points', str(CUBIC_POINTS)]) == 0
     tf = json.loads(out.getvalue())['tf']
     track = read_skeleton_bag(tmp_path / 'b')
     res = fit_track(track, 'reach', target, start=0.5, end=0.5 + tf)
     assert res.extra['ml']['misfit_rms'] < 1e-9 and res.extra['ml']['converged']
     assert res.success and abs(res.log10_wp - 1.5) < 1e-3 and abs(res.log10_wv - 1.5) < 1e-3
+
+
+@pytest.mark.parametrize('action,log_w', [('reach', (3.0, 2.0)), ('punch', (4.0, 3.0))])
+def test_ml_sensitivities_equal_finite_differences_of_forward_solves(action, log_w):
+    # dz*/dp of the fit's outer Jacobian against re-solved forward problems: the optimal
+    # punch ends at its velocity bounds and a path bound (the implicit-function theorem
+    # must hold them; without them it was off by O(1) in every column), the reach at none
+    from ocr_nodes.core.ioc.ml import MLRefinement
+    subject = REACH_SUBJECT if action == 'reach' else PUNCH_SUBJECT
+    cubic = models(action, *subject)[1]
+    ocp = cubic.forward_solver()
+    _, fit, target = forward_cubic(ocp, action, *log_w)
+    ref = MLRefinement(cubic, np.linspace(0.0, fit.tf, 20), [], fit, target)
+    theta = np.log(10.0) * np.asarray(log_w)
+    z = ref.forward(fit.q0, fit.qd0, fit.z, theta)
+    n_active = ref.active_constraints(np.r_[fit.q0, fit.qd0,
+                                            ref._to_solver_z(fit.q0, fit.qd0, z)])[0].shape[0]
+    assert (n_active > 0) == (action == 'punch')
+    jr = np.zeros((1, 4 * ocp.nq + 1))
+    _, dz_dp = ref.outer_jacobian(ref.derivatives(fit.q0, fit.qd0, z, theta), theta, jr,
+                                  fit.q0, fit.qd0, z)
+    nq, h = ocp.nq, 1e-6
+    fd = np.zeros_like(dz_dp)
+    for k in range(dz_dp.shape[1]):
+        dp = np.zeros(dz_dp.shape[1])
+        dp[k] = h
+        z_p = ref.forward(fit.q0 + dp[2:2 + nq], fit.qd0 + dp[2 + nq:], z, theta + dp[:2])
+        z_m = ref.forward(fit.q0 - dp[2:2 + nq], fit.qd0 - dp[2 + nq:], z, theta - dp[:2])
+        fd[:, k] = (z_p - z_m) / (2.0 * h)
+    np.testing.assert_allclose(dz_dp, fd, atol=2e-3 * np.max(np.abs(fd)))

@@ -12,10 +12,10 @@ import time
 
 import casadi as ca
 import numpy as np
-from ocr_nodes.core.ioc.defaults import N_POINTS
+from ocr_nodes.core.ioc.defaults import CUBIC_POINTS, CUBIC_QUADRATURE
 from ocr_nodes.core.ioc.diagnostics import (cartesian_target, diagnostics, drop_negligible,
                                             make_estimate, nnls_small, W_MAX)
-from ocr_nodes.core.ocp.costs import cost_class, trapezoid_weights
+from ocr_nodes.core.ocp.costs import cost_class, energy_quadrature
 
 
 class CubicIOC:
@@ -29,19 +29,24 @@ class CubicIOC:
     action : {'reach', 'punch'}
         Cost structure, eq. (2.7)/(3.11) or (2.8)/(3.12).
     n_points : int
-        Grid size M on which the torques and the energy of eq. (2.3) are evaluated (must
-        match the forward solver's).
+        Number of nodes M on which the torques and the energy of eq. (2.3) are evaluated
+        (the forward solver's, which this class builds with the same rule).
+    quadrature : {'trapezoid', 'gauss'}
+        The energy's quadrature (:func:`ocr_nodes.core.ocp.costs.energy_quadrature`).
     compile_mode : {'auto', True, False}
         Compile the per-grid-point derivatives to C (as the forward solver does, cached on
         disk); 'auto' falls back to CasADi's virtual machine without a compiler.
 
     """
 
-    def __init__(self, arm, action, n_points=N_POINTS, compile_mode='auto'):
+    def __init__(self, arm, action, n_points=CUBIC_POINTS, compile_mode='auto',
+                 quadrature=CUBIC_QUADRATURE):
         self.arm = arm
         self.action = action
         self.cost = cost_class(action)
         self.n_points = m = int(n_points)
+        self.quadrature = quadrature
+        s_nodes, w_nodes, _ = energy_quadrature(m, quadrature)
         self.compiled = False
         nq = arm.nq
         nw = 4 * nq + 1
@@ -78,8 +83,8 @@ class CubicIOC:
             if compiled is None and compile_mode is True:
                 raise RuntimeError('could not compile the per-point derivatives')
         self.compiled = compiled is not None
-        s_row = ca.DM(np.linspace(0.0, 1.0, m)).T
-        w_row = ca.DM(trapezoid_weights(m) / (2.0 * (m - 1))).T
+        s_row = ca.DM(s_nodes).T
+        w_row = ca.DM(w_nodes).T
         wm = ca.MX.sym('w', nw)
         cm = ca.MX.sym('c', ncart)
         psi = ca.MX.sym('psi', 2)
@@ -92,6 +97,28 @@ class CubicIOC:
         #: (w, psi, c) -> L, grad_w L, hess_w L, G = dh/dz (nz x 2), grad_z E, E, h
         self.f_all = ca.Function('cubic_ioc', [wm, psi, cm],
                                  [lag, grad, hess, jh[:, 2 * nq:].T, g_e[2 * nq:], energy, hv])
+        # the forward solver's endpoint form v = (q0, qd0, q_f, qd_f, log t_f), whose box
+        # bounds hold the solver's active constraints: w(v), its Jacobian and the curvature
+        # of lam . z(v), for the sensitivities of a solution at its bounds
+        v = ca.SX.sym('v', nw)
+        lam = ca.SX.sym('lam', 2 * nq + 1)
+        vq0, vqd0, qf, qdf = (v[i * nq:(i + 1) * nq] for i in range(4))
+        vtf = ca.exp(v[4 * nq])
+        a_end = qf - vq0 - vqd0 * vtf            # b2 + b3
+        b_end = (qdf - vqd0) * vtf              # 2 b2 + 3 b3
+        z_of_v = ca.vertcat(3.0 * a_end - b_end, b_end - 2.0 * a_end, vtf)
+        w_of_v = ca.vertcat(vq0, vqd0, z_of_v)
+        #: (v, lam) -> dw/dv, hess_v (lam . z(v))
+        self.f_endpoint = ca.Function('ioc_endpoint', [v, lam], [
+            ca.jacobian(w_of_v, v), ca.hessian(ca.dot(lam, z_of_v), v)[0]])
+        # the joint angles and velocities at a path node s, as the path bounds see them
+        pb2, pb3 = z_of_v[:nq], z_of_v[nq:2 * nq]
+        state_s = ca.vertcat(vq0 + vqd0 * vtf * sk + pb2 * sk ** 2 + pb3 * sk ** 3,
+                             vqd0 + (2.0 * pb2 * sk + 3.0 * pb3 * sk ** 2) / vtf)
+        mu = ca.SX.sym('mu', 2 * nq)
+        #: (v, s, mu) -> (q(s), qd(s)), its Jacobian in v, hess_v (mu . (q(s), qd(s)))
+        self.f_path_state = ca.Function('ioc_path_state', [v, sk, mu], [
+            state_s, ca.jacobian(state_s, v), ca.hessian(ca.dot(mu, state_s), v)[0]])
 
     @staticmethod
     def _w(q0, qd0, z):
@@ -189,7 +216,8 @@ class CubicIOC:
         b2, b3, tf = fit.z[:nq], fit.z[nq:2 * nq], fit.z[2 * nq]
         q0, qd0 = fit.q0, fit.qd0
         lo_p, hi_p, vmax = ocp.path_bounds_for(np.concatenate([q0, qd0]))
-        s = ocp.s_grid[1:, None]                                       # (K, 1), k = 2..M
+        # the path bounds' nodes, then the final posture (s = 1)
+        s = np.r_[ocp.path.s, 1.0][:, None]                            # (K, 1)
         final = np.zeros((s.shape[0], 1), dtype=bool)
         final[-1] = True
         lo = np.where(final, ocp.z_lower[:nq], lo_p)
@@ -274,7 +302,8 @@ class CubicIOC:
         """Return the forward solver (:class:`ocr_nodes.core.ocp.cubic.CubicOCP`), built once."""
         if getattr(self, '_ocp', None) is None:
             from ocr_nodes.core.ocp.cubic import CubicOCP
-            self._ocp = CubicOCP(self.arm, self.action, M=self.n_points)
+            self._ocp = CubicOCP(self.arm, self.action, M=self.n_points,
+                                 quadrature=self.quadrature)
         return self._ocp
 
     def coarse_solver(self):
@@ -282,7 +311,8 @@ class CubicIOC:
         Return the 21-point forward problem of the multi-start solves (built once).
 
         :meth:`ocr_nodes.core.ioc.ml.MLRefinement.cold_solve` runs the solver's starting
-        guesses on it and polishes the best on :meth:`forward_solver`'s grid.
+        guesses on it and polishes the best on :meth:`forward_solver`'s grid; a forward
+        solver of at most 21 nodes (the default Gauss rule) is its own coarse problem.
         """
         if getattr(self, '_coarse', None) is None:
             from ocr_nodes.core.ocp.cubic import CubicOCP

@@ -201,7 +201,7 @@ _BUILD_LOCK = threading.Lock()
 def _models(action, height, mass, n_points):
     arm = arm_for(action, height, mass)
     # the estimators and their forward solvers keep work memory: one fit at a time uses them
-    return arm, CubicIOC(arm, action, n_points), KKTIOC(arm, action, n_points), \
+    return arm, CubicIOC(arm, action), KKTIOC(arm, action, n_points), \
         threading.Lock()
 
 

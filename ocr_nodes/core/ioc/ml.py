@@ -13,9 +13,11 @@ upper arm and forearm (lengths L_s) best; tracker noise enters through positions
 this is the maximum-likelihood estimate under isotropic position noise.
 
 The forward solutions are warm-started Newton solves of the project's forward solver; their
-sensitivities follow from the implicit-function theorem, dz*/dp = -H_zz^-1 d(grad_z J)/dp
-(J the Lagrangian of :meth:`ocr_nodes.core.ioc.cubic.CubicIOC.evaluate`), so the outer
-problem is a 2 + 2 nq parameter Levenberg-Marquardt fit over p = (theta, q0, qd0). It
+sensitivities follow from the implicit-function theorem on the forward problem with its
+active bounds held (:meth:`MLRefinement.outer_jacobian`; without active bounds dz*/dp =
+-H_zz^-1 d(grad_z J)/dp, J the Lagrangian of
+:meth:`ocr_nodes.core.ioc.cubic.CubicIOC.evaluate`), so the outer problem is a 2 + 2 nq
+parameter Levenberg-Marquardt fit over p = (theta, q0, qd0). It
 starts from the linear ('cubic') estimate; for data on the optimal family that is already
 the solution. The optimal cubic cannot fit better than the unconstrained cubic of the
 directions: when the solution misfits clearly more (20 %), the misfit is scanned on a coarse
@@ -283,9 +285,24 @@ class MLRefinement:
         r = np.concatenate(res)
         return r, (np.concatenate(jacs) if jac else None)
 
-    def outer_jacobian(self, ev, theta, jr):
+    def outer_jacobian(self, ev, theta, jr, q0, qd0, z):
         """
         Jacobian of the misfit with respect to p = (theta, q0, qd0) through z*(p).
+
+        The implicit-function theorem on the forward solver's own problem: its variables
+        v = (q_f, qd_f, log t_f) (the endpoint form of z), its box on v and its path bounds
+        at the interior nodes (:meth:`active_constraints`). With the active constraints
+        c_a >= 0 (gradients A = dc/dv, multipliers mu >= 0 from grad_v J = A^T mu) the
+        solution moves as
+
+            [H - sum mu_a hess c_a, -A^T] [dv ]   [-d(grad_v J - A^T mu)/dp]
+            [A,                      0  ] [dmu] = [-dc/dp                  ] dp,
+
+        H the Hessian of the Lagrangian J of :meth:`ocr_nodes.core.ioc.cubic.CubicIOC.evaluate`
+        in v (the chain rule through z(v), with its curvature against grad_z J, which is
+        not zero at a bound). Without active constraints this is -H_zz^-1 d(grad_z J)/dp;
+        with them (every optimal punch ends with its joint velocities at qd_max) the fit's
+        steps follow the solutions along their bounds.
 
         Parameters
         ----------
@@ -295,28 +312,105 @@ class MLRefinement:
             (2,) log weights.
         jr : numpy.ndarray
             Jacobian of :meth:`residual` at the forward solution.
+        q0, qd0, z : numpy.ndarray
+            The start state and the solution (b2, b3, t_f).
 
         Returns
         -------
         jp : numpy.ndarray
             (len(r), 2 + 2 nq) d r / d p.
         dz_dp : numpy.ndarray
-            (2 nq + 1, 2 + 2 nq) implicit-function sensitivities -H_zz^-1 d(grad_z J)/dp.
+            (2 nq + 1, 2 + 2 nq) sensitivities of (b2, b3, t_f).
 
         Raises
         ------
         numpy.linalg.LinAlgError
-            When H_zz is singular.
+            When the system is singular.
 
         """
         nq = self.nq
-        hzz = ev['hess'][2 * nq:, 2 * nq:]
-        ds_dp = np.concatenate([ev['G'] * np.exp(theta)[None, :],
-                                ev['hess'][2 * nq:, :2 * nq]], axis=1)
-        dz_dp = -np.linalg.solve(hzz, ds_dp)                       # (nz, 2 + 2nq)
+        nx = 2 * nq
+        zs = self._to_solver_z(q0, qd0, z)
+        v = np.r_[q0, qd0, zs]
+        d_w, curv = (np.asarray(a) for a in self.ioc.f_endpoint(v, ev['grad'][nx:]))
+        hess_v = d_w.T @ ev['hess'] @ d_w + curv
+        dz_dzs = d_w[nx:, nx:]
+        grad_zs = dz_dzs.T @ ev['grad'][nx:]
+        rows, curvature = self.active_constraints(v)
+        n_a = rows.shape[0]
+        if n_a:
+            from scipy.optimize import nnls
+            mu = nnls(rows[:, nx:].T, grad_zs)[0]
+            keep = mu > 1e-10 * max(float(np.max(mu)), 1e-300)
+            rows, mu = rows[keep], mu[keep]
+            curvature = [c for c, k in zip(curvature, keep) if k]
+            for m_a, hess_c in zip(mu, curvature):
+                if hess_c is not None:
+                    hess_v = hess_v - m_a * hess_c
+            n_a = rows.shape[0]
+        nz = zs.size
+        kkt = np.zeros((nz + n_a, nz + n_a))
+        kkt[:nz, :nz] = hess_v[nx:, nx:]
+        kkt[:nz, nz:] = -rows[:, nx:].T
+        kkt[nz:, :nz] = rows[:, nx:]
+        rhs = np.zeros((nz + n_a, 2 + nx))
+        rhs[:nz, :2] = dz_dzs.T @ ev['G'] * np.exp(theta)[None, :]
+        rhs[:nz, 2:] = hess_v[nx:, :nx]
+        rhs[nz:, 2:] = rows[:, :nx]
+        dzs_dp = -np.linalg.solve(kkt, rhs)[:nz]
+        dz_dp = dz_dzs @ dzs_dp
+        dz_dp[:, 2:] += d_w[nx:, :nx]
         jp = jr[:, 2 * nq:] @ dz_dp
         jp[:, 2:] += jr[:, :2 * nq]
         return jp, dz_dp
+
+    def active_constraints(self, v, tol=1e-4):
+        """
+        Return the forward solver's constraints c >= 0 that hold with equality at a solution.
+
+        Parameters
+        ----------
+        v : numpy.ndarray
+            (4 nq + 1,) (q0, qd0, q_f, qd_f, log t_f).
+        tol : float
+            A constraint counts as active below this value (rad, rad/s, log s; the
+            solver meets its path bounds to 1e-5).
+
+        Returns
+        -------
+        rows : numpy.ndarray
+            (n, 4 nq + 1) their gradients dc/dv.
+        curvature : list
+            Per constraint None (linear in v) or hess_v c.
+
+        """
+        nq, nx = self.nq, 2 * self.nq
+        ocp = self.ocp
+        x0, zs = v[:nx], v[nx:]
+        rows, curvature = [], []
+        for i in np.flatnonzero(zs - ocp.z_lower <= tol):
+            rows.append(np.eye(v.size)[nx + i])
+            curvature.append(None)
+        for i in np.flatnonzero(ocp.z_upper - zs <= tol):
+            rows.append(-np.eye(v.size)[nx + i])
+            curvature.append(None)
+        lo, hi, vmax = ocp.path_bounds_for(x0)
+        q, qd = ocp.path.states(zs, x0)
+        margins = (q - lo, hi - q, vmax - qd, vmax + qd)
+        signs = (1.0, -1.0, -1.0, 1.0)
+        offsets = (0, 0, nq, nq)
+        for (kind, j), sign, off in zip(((c, j) for c in range(4) for j in range(nq)),
+                                        np.repeat(signs, nq), np.repeat(offsets, nq)):
+            for k in np.flatnonzero(margins[kind][:, j] <= tol):
+                s_k = float(ocp.path.s[k])
+                weight = np.zeros(nx)
+                weight[off + j] = sign
+                _, jac, hess = self.ioc.f_path_state(v, s_k, weight)
+                rows.append(sign * np.asarray(jac)[off + j])
+                curvature.append(np.asarray(hess))
+        if not rows:
+            return np.zeros((0, v.size)), []
+        return np.stack(rows), curvature
 
     def misfit_floor(self):
         """RMS direction misfit of the unconstrained cubic ``fit``, m."""
@@ -381,7 +475,7 @@ class MLRefinement:
         rel_tol = (0.01 / max(r.size - 2 - 2 * nq, 1)) if self.tol is None else float(self.tol)
         for it in range(1, self.max_iter + 1):
             try:
-                jp, dz_dp = self.outer_jacobian(ev, theta, jr)
+                jp, dz_dp = self.outer_jacobian(ev, theta, jr, q0, qd0, z)
             except np.linalg.LinAlgError:
                 break
             jtj = jp.T @ jp
@@ -426,7 +520,7 @@ class MLRefinement:
         # whatever the damping says
         converged = converged or misfit <= ROUNDING_MISFIT_M
         try:
-            jp = self.outer_jacobian(ev, theta, jr)[0]
+            jp = self.outer_jacobian(ev, theta, jr, q0, qd0, z)[0]
         except np.linalg.LinAlgError:
             jp = np.full((r.size, 2 + 2 * nq), np.nan)
         return {'q0': q0, 'qd0': qd0, 'z': z, 'theta': theta, 'misfit': misfit,

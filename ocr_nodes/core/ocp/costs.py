@@ -53,6 +53,49 @@ def trapezoid_weights(n_points):
     return c
 
 
+#: energy quadratures of the cubic plans: the thesis's rule on M uniform points, or Gauss-Legendre
+QUADRATURES = ('trapezoid', 'gauss')
+
+
+def energy_quadrature(n_points, quadrature='trapezoid'):
+    """
+    Return the nodes and weights of the energy integral 1/2 int_0^tf |u|^2 dt of eq. (2.3).
+
+    With s = t / tf in [0, 1] the energy is tf sum_k w_k |u(s_k)|^2: for the thesis's
+    trapezoid on M uniform points w_k = c_k / (2 (M - 1)) (:func:`trapezoid_weights`), for
+    M-point Gauss-Legendre quadrature (exact for polynomials of degree 2M - 1) w_k is a quarter
+    of the rule's weight on [-1, 1].
+
+    Parameters
+    ----------
+    n_points : int
+        Number of nodes M.
+    quadrature : {'trapezoid', 'gauss'}
+        The rule.
+
+    Returns
+    -------
+    s : numpy.ndarray
+        (M,) nodes in [0, 1] (for the trapezoid 0 and 1 included).
+    weights : numpy.ndarray
+        (M,) w_k.
+    interior : numpy.ndarray
+        The nodes strictly inside (0, 1), where the path bounds of a plan are imposed.
+
+    """
+    if quadrature not in QUADRATURES:
+        raise ValueError(f'quadrature must be one of {QUADRATURES}, not {quadrature!r}')
+    m = int(n_points)
+    if quadrature == 'gauss':
+        if m < 1:
+            raise ValueError('Gauss-Legendre quadrature needs at least one node')
+        nodes, weights = np.polynomial.legendre.leggauss(m)
+        s = 0.5 * (nodes + 1.0)
+        return s, 0.25 * weights, s
+    s = np.linspace(0.0, 1.0, m)
+    return s, trapezoid_weights(m) / (2.0 * (m - 1)), s[1:-1]
+
+
 def energy_term(u, tf):
     """
     Evaluate the discretised control energy of eq. (2.3) with R = I.

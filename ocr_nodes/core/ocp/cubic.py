@@ -41,7 +41,7 @@ C compiler the same derivatives are evaluated by CasADi's virtual machine.
 import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import buffered, compile_fast_library, load_function
-from ocr_nodes.core.ocp.costs import cost_class, ParameterLayout, trapezoid_weights
+from ocr_nodes.core.ocp.costs import cost_class, energy_quadrature, ParameterLayout
 from ocr_nodes.core.ocp.grid_lanes import LaneDerivatives, MIN_POINTS as LANES_MIN_POINTS
 from ocr_nodes.core.ocp.newton import ExactSolver
 from ocr_nodes.core.ocp.path_bounds import PathBounds
@@ -218,8 +218,7 @@ class CubicOCP:
                  max_iter=100, gtol=1e-8, quadrature='trapezoid', path='joint'):
         if M < 3:
             raise ValueError('M must be at least 3')
-        if quadrature not in ('trapezoid', 'gauss'):
-            raise ValueError("quadrature must be 'trapezoid' or 'gauss', not %r" % (quadrature,))
+        self.s_grid, self._energy_w, path_points = energy_quadrature(M, quadrature)
         self.quadrature = quadrature
         if path not in PATH_FAMILIES:
             raise ValueError('path must be one of %s, not %r' % (', '.join(PATH_FAMILIES), path))
@@ -252,16 +251,6 @@ class CubicOCP:
                                        [np.log(self.tf_bounds[0])]])
         self.z_upper = np.concatenate([q_hi, np.full(self.nq, self.qd_bound),
                                        [np.log(self.tf_bounds[1])]])
-        if quadrature == 'gauss':
-            nodes, weights = np.polynomial.legendre.leggauss(self.M)
-            self.s_grid = 0.5 * (nodes + 1.0)
-            # the same normalisation as the trapezoid's (eq. (2.3): 1/2 int |u|^2 dt)
-            self._energy_w = 0.25 * weights
-            path_points = self.s_grid
-        else:
-            self.s_grid = np.linspace(0.0, 1.0, self.M)
-            self._energy_w = trapezoid_weights(self.M) / (2.0 * (self.M - 1))
-            path_points = self.s_grid[1:-1]
         self.path = PathBounds(path_points, self.nq, self._hand_path, bool(use_compiler))
         self.nc = int(arm.f_fk.size1_out(0))
         #: the parameter vector p = (x0, c, w_p, w_v) of the compiled functions
