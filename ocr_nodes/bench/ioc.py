@@ -1,5 +1,5 @@
 """
-Benchmark of the inverse fit (thesis ch. 3): one M = 101 fit from a skeleton track.
+Benchmark of the inverse fit (thesis ch. 3): one fit from a skeleton track.
 
 Measured in one run, on one core (BLAS limited to one thread inside the fit):
 
@@ -74,7 +74,8 @@ def run_benchmark(args):
         track, hold = skeleton_track(arm, fit, 60.0, noise, rng, rest_s=0.5)
         cases.append((f'{action} {log_w[0]:g}/{log_w[1]:g}, {noise * 100:g} cm, 60 Hz',
                       action, track, hold, fit, target, height, mass, sol))
-    print('IOC benchmark: a warm M = 101 fit of a whole recording (median wall-clock, ms)')
+    print('IOC benchmark: a warm fit of a whole recording (median wall-clock, ms; kkt on the '
+          "thesis's 101-point grid, cubic and ml on their Gauss rule)")
     print(f'{"case":>32} | {"ml":>8} {"cubic":>8} {"kkt":>8} | estimates (log10 w_p / w_v)')
     for name, action, track, hold, fit, target, h, m, _ in cases:
         row = {}

@@ -39,7 +39,7 @@ import time
 
 import numpy as np
 from ocr_nodes.core.ioc.defaults import DEFAULT_METHOD, METHODS
-from ocr_nodes.core.sim.cubic_motion import MAP_SUBJECT, optimal_motion
+from ocr_nodes.core.sim.cubic_motion import MAP_SUBJECT, optimal_motion, solver_for
 from ocr_nodes.core.sim.tracker import skeleton_track
 
 #: Table 3.1 (reach): actual log10 (w_p, w_v) and the thesis's estimates
@@ -156,13 +156,17 @@ def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
     for lwp, lwv in pairs:
         sol, fit, target, _ = optimal_motion('reach', lwp, lwv, height, mass)
         row = {'actual': (lwp, lwv)}
-        x = np.concatenate([sol.q, sol.qd], axis=1)
-        est = kkt.estimate(x, sol.u, sol.tf, target)
+        # the cubic sampled on the thesis's grid of the KKT conditions
+        grid = solver_for('reach', height, mass)[1].trajectory(sol.x0, sol.z,
+                                                               n_points=kkt.n_points)
+        x = np.concatenate([grid['q'], grid['qd']], axis=1)
+        est = kkt.estimate(x, grid['u'], sol.tf, target)
         row['kkt_on_cubic'] = (est.log10_wp, est.log10_wv, est.residuals)
         if trapezoidal:
             t0 = time.perf_counter()
-            trap = TrapezoidalOCP(arm, 'reach', tf_max=4.0).solve(
-                x0, target, *weights_from_log10(lwp, lwv), warm=sol)
+            trap_ocp = TrapezoidalOCP(arm, 'reach', tf_max=4.0)
+            trap = trap_ocp.solve(x0, target, *weights_from_log10(lwp, lwv),
+                                  warm=trap_ocp.pack(grid['q'], grid['qd'], grid['u'], sol.tf))
             est = kkt.estimate(np.concatenate([trap.q, trap.qd], axis=1), trap.u, trap.tf,
                                target)
             row['kkt_on_trapezoidal'] = (est.log10_wp, est.log10_wv, est.residuals,

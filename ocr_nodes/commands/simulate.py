@@ -2,9 +2,11 @@
 Solve one forward optimal control problem (reach, eq. (2.7); punch, eq. (2.8)) and report it.
 
 Reaching uses the 3D arm of appendix A (q = thz, thy, thx, the), punching the planar arm of
-appendix B (q = th1, th2); both with the cubic joint-angle parameterisation of sec. 2.1.1 on
-M = 101 grid points (``--method trapezoidal`` solves the full transcription (2.3)-(2.4) with
-IPOPT instead, with tf <= --tf-max). The default problem is the one of ``ocr sweep`` (so
+appendix B (q = th1, th2); both with the cubic joint-angle parameterisation of sec. 2.1.1,
+its energy by the quadrature of ``ocr fit`` ('cubic' and 'ml': the model the estimator
+inverts; ``--quadrature trapezoid --points 101`` is the thesis's grid), or with
+``--method trapezoidal`` the full transcription (2.3)-(2.4) on M = 101 points with IPOPT,
+with tf <= --tf-max. The default problem is the one of ``ocr sweep`` (so
 that the cluster of the shipped cluster map applies): reach from the arm hanging at rest at
 the side to (0.35, -0.1, -0.25) m from the shoulder (0.63 m from the start hand position for
 H = 1.75 m); punch from a guard posture (th1 = 100 deg, th2 = 140 deg) to (0.6, 0.0) m.
@@ -24,6 +26,7 @@ import math
 import sys
 
 import numpy as np
+from ocr_nodes.core.ioc.defaults import CUBIC_POINTS, CUBIC_QUADRATURE, N_POINTS
 from ocr_nodes.core.ocp.costs import QUADRATURES
 
 #: default subjects: the thesis's reach trends (sec. 2.2.3) are for H 1.6-1.8 m, m 65-85 kg;
@@ -58,11 +61,12 @@ def add_arguments(parser):
                              'transcription with IPOPT')
     parser.add_argument('--tf-max', type=float, default=None,
                         help='upper bound on the final time, s (default 4)')
-    parser.add_argument('--points', type=int, default=101, help='grid points M (default 101)')
-    parser.add_argument('--quadrature', choices=QUADRATURES, default='trapezoid',
-                        help="the cubic method's energy quadrature on its M points: the "
-                             "thesis's trapezoid (default) or Gauss-Legendre (the rule of "
-                             "ocr fit's 'cubic' and 'ml')")
+    parser.add_argument('--points', type=int, default=None,
+                        help=f"grid points M (default: cubic {CUBIC_POINTS}, the fit's; "
+                             f"trapezoidal {N_POINTS}, the thesis's)")
+    parser.add_argument('--quadrature', choices=QUADRATURES, default=CUBIC_QUADRATURE,
+                        help="the cubic method's energy quadrature on its M points: "
+                             "Gauss-Legendre (default, ocr fit's) or the thesis's trapezoid")
     parser.add_argument('--max-iter', type=int, default=100,
                         help='Newton iterations per start (default 100)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
@@ -165,15 +169,16 @@ def run(args):
     tf_max = args.tf_max if args.tf_max is not None else DEFAULT_TF_BOUNDS[1]
     w_p, w_v = weights_from_log10(log_wp, log_wv)
     if args.method == 'cubic':
-        ocp = CubicOCP(arm, action=args.action, M=args.points,
+        ocp = CubicOCP(arm, action=args.action, M=args.points or CUBIC_POINTS,
                        tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max), max_iter=args.max_iter,
                        quadrature=args.quadrature)
         sol = ocp.solve(start, target, w_p, w_v)
     else:
-        cubic = CubicOCP(arm, action=args.action, M=args.points,
+        points = args.points or N_POINTS
+        cubic = CubicOCP(arm, action=args.action, M=points,
                          tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max))
         guess = cubic.solve(start, target, w_p, w_v)
-        ocp = TrapezoidalOCP(arm, action=args.action, M=args.points, tf_max=tf_max,
+        ocp = TrapezoidalOCP(arm, action=args.action, M=points, tf_max=tf_max,
                              ipopt_options={'ipopt.max_iter': args.max_iter * 30})
         sol = ocp.solve(start, target, w_p, w_v, warm=guess)
     try:

@@ -158,6 +158,10 @@ def _cubic_sym(x0, z, s, nq):
 
 
 # ---------------------------------------------------------------------------- cubic OCP
+#: points of a solution's reported trajectory under a Gauss rule (the thesis's grid)
+TRAJECTORY_POINTS = 101
+
+
 class CubicOCP:
     """
     Forward optimal control with cubic joint-angle trajectories (sec. 2.1.1).
@@ -640,7 +644,9 @@ class CubicOCP:
         z : array_like
             (nz,) decision vector.
         n_points : int, optional
-            Number of equally spaced points (default M).
+            Number of equally spaced points (default: M for the trapezoid, whose grid
+            points they are; ``TRAJECTORY_POINTS`` for a Gauss rule, whose few nodes would
+            miss the peak speed).
 
         Returns
         -------
@@ -648,7 +654,9 @@ class CubicOCP:
             t, q, qd, qdd, u (n, nq) and tf.
 
         """
-        n_points = self.M if n_points is None else int(n_points)
+        if n_points is None:
+            n_points = self.M if self.quadrature == 'trapezoid' else TRAJECTORY_POINTS
+        n_points = int(n_points)
         s = np.linspace(0.0, 1.0, n_points)
         z = np.asarray(z, dtype=float)
         q, qd, qdd = self._plan_states(np.asarray(x0, dtype=float), z, s)

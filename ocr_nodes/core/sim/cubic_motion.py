@@ -35,10 +35,12 @@ def solver_for(action, height, mass, cache={}):
     """
     key = (action, float(height), float(mass))
     if key not in cache:
+        from ocr_nodes.core.ioc.defaults import CUBIC_POINTS, CUBIC_QUADRATURE
         from ocr_nodes.core.model.arms import arm_for
         from ocr_nodes.core.ocp.cubic import CubicOCP
         arm = arm_for(action, height, mass)
-        cache[key] = (arm, CubicOCP(arm, action))
+        # the estimator's own forward model (its energy quadrature)
+        cache[key] = (arm, CubicOCP(arm, action, M=CUBIC_POINTS, quadrature=CUBIC_QUADRATURE))
     return cache[key]
 
 
