@@ -394,14 +394,12 @@ class MLRefinement:
         for i in np.flatnonzero(ocp.z_upper - zs <= tol):
             rows.append(-np.eye(v.size)[nx + i])
             curvature.append(None)
-        lo, hi, vmax = ocp.path_bounds_for(x0)
-        q, qd = ocp.path.states(zs, x0)
-        margins = (q - lo, hi - q, vmax - qd, vmax + qd)
+        # (4, K, nq): q - lo, hi - q, vmax - qd, vmax + qd at the path nodes
+        margins = ocp.path.constraints(zs, x0, *ocp.path_bounds_for(x0))
         signs = (1.0, -1.0, -1.0, 1.0)
         offsets = (0, 0, nq, nq)
-        for (kind, j), sign, off in zip(((c, j) for c in range(4) for j in range(nq)),
-                                        np.repeat(signs, nq), np.repeat(offsets, nq)):
-            for k in np.flatnonzero(margins[kind][:, j] <= tol):
+        for kind, (sign, off) in enumerate(zip(signs, offsets)):
+            for j, k in zip(*np.nonzero(margins[kind].T <= tol)):     # by joint, then node
                 s_k = float(ocp.path.s[k])
                 weight = np.zeros(nx)
                 weight[off + j] = sign
