@@ -168,19 +168,25 @@ def run(args):
         return 2
     tf_max = args.tf_max if args.tf_max is not None else DEFAULT_TF_BOUNDS[1]
     w_p, w_v = weights_from_log10(log_wp, log_wv)
+    default_points = CUBIC_POINTS if args.method == 'cubic' else N_POINTS
+    points = default_points if args.points is None else args.points
+    try:      # the solvers check M, tf's bounds and the quadrature
+        if args.method == 'cubic':
+            ocp = CubicOCP(arm, action=args.action, M=points,
+                           tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max), max_iter=args.max_iter,
+                           quadrature=args.quadrature)
+        else:
+            cubic = CubicOCP(arm, action=args.action, M=points,
+                             tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max))
+            ocp = TrapezoidalOCP(arm, action=args.action, M=points, tf_max=tf_max,
+                                 ipopt_options={'ipopt.max_iter': args.max_iter * 30})
+    except ValueError as exc:
+        print(f'ocr simulate: {exc}', file=sys.stderr)
+        return 2
     if args.method == 'cubic':
-        ocp = CubicOCP(arm, action=args.action, M=args.points or CUBIC_POINTS,
-                       tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max), max_iter=args.max_iter,
-                       quadrature=args.quadrature)
         sol = ocp.solve(start, target, w_p, w_v)
     else:
-        points = args.points or N_POINTS
-        cubic = CubicOCP(arm, action=args.action, M=points,
-                         tf_bounds=(DEFAULT_TF_BOUNDS[0], tf_max))
-        guess = cubic.solve(start, target, w_p, w_v)
-        ocp = TrapezoidalOCP(arm, action=args.action, M=points, tf_max=tf_max,
-                             ipopt_options={'ipopt.max_iter': args.max_iter * 30})
-        sol = ocp.solve(start, target, w_p, w_v, warm=guess)
+        sol = ocp.solve(start, target, w_p, w_v, warm=cubic.solve(start, target, w_p, w_v))
     try:
         cluster = lookup_cluster(args.action, log_wp, log_wv)
     except ClusterMapError as exc:

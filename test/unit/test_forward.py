@@ -554,6 +554,10 @@ def test_simulate_json_and_exit_status(capsys, tmp_path):
     assert np.array(out['model']['I1']).shape == (3, 3)
     assert _simulate(['reach', '--max-iter', '1', '--json']) == 1
     assert json.loads(capsys.readouterr().out)['success'] is False
+    for bad in (['--points', '0'], ['--points', '2'], ['--tf-max', '-1'],
+                ['--method', 'trapezoidal', '--points', '2']):      # a usage error, no trace
+        assert _simulate(['reach', *bad]) == 2
+        assert capsys.readouterr().err.startswith('ocr simulate: ')
     bag = tmp_path / 'reach_bag'
     assert _simulate(['punch', '--bag', str(bag), '--rate', '30', '--hold', '0.2']) == 0
     from ocr_nodes.core.files.bags import read_skeleton_bag
