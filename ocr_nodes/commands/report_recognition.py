@@ -85,6 +85,11 @@ def add_arguments(parser):
                       help='also score the state-known recognizer: the plan of every mode '
                            'from the tracked arm state (IK), the forward algorithm over the '
                            'modes, no filter (what the model alone can tell)')
+    held.add_argument('--references', action='store_true',
+                      help='also score the minimum-jerk path reference (on outward frames '
+                           'the target whose minimum-jerk path from the labelled onset fits '
+                           "the hand's path best: knowledge no recognizer has) and print the "
+                           'onset ceiling')
     held.add_argument('--generator-seed', type=int, default=GENERATOR_SEED,
                       help='seed of the scenarios (default %(default)s)')
     held.add_argument('--quick', action='store_true',
@@ -216,10 +221,11 @@ def run(args):
     os.makedirs(args.out, exist_ok=True)
     if getattr(args, 'generator', False) or getattr(args, 'real', None):
         return held_out_report(args)
-    if getattr(args, 'state_known', False):
-        print('ocr report-recognition: --state-known scores the held-out streams: give '
-              '--generator and/or --real DIR', file=sys.stderr)
-        return 2
+    for flag in ('state_known', 'references'):
+        if getattr(args, flag, False):
+            print('ocr report-recognition: --%s scores the held-out streams: give '
+                  '--generator and/or --real DIR' % flag.replace('_', '-'), file=sys.stderr)
+            return 2
     if args.rates is None:
         args.rates = list(SWITCH_RATES)
     if getattr(args, 'switch_information', False):
@@ -370,7 +376,8 @@ def held_out_report(args):
     for source, stream in streams:
         row = evaluate_stream(stream, particles, range(args.seed, args.seed + seeds),
                               progress=progress, config=filter_config(args),
-                              state_known=bool(getattr(args, 'state_known', False)))
+                              state_known=bool(getattr(args, 'state_known', False)),
+                              references=bool(getattr(args, 'references', False)))
         row['source'] = source
         rows.append(row)
     report = {'particles': int(particles), 'seeds': list(range(args.seed, args.seed + seeds)),
@@ -379,6 +386,7 @@ def held_out_report(args):
               'velocity_window_s': float(args.velocity_window),
               'generator_seed': int(args.generator_seed),
               'state_known': bool(getattr(args, 'state_known', False)),
+              'references': bool(getattr(args, 'references', False)),
               'streams': rows,
               'summary': {src: pooled([r for r in rows if r['source'] == src])
                           for src in sorted({r['source'] for r in rows})}}
@@ -451,6 +459,31 @@ def _position_table(summary):
     return lines
 
 
+def _ceiling_table(summary):
+    """Lines of the onset ceiling: library-mode frames within w s of a labelled onset."""
+    rows = [(source, rate, entry['onset_ceiling']) for source, by_rate in summary.items()
+            for rate, entry in by_rate.items() if 'onset_ceiling' in entry]
+    if not rows:
+        return []
+    windows = list(rows[0][2])
+    columns = ' | '.join('w = %s s: share / travel cm / ceiling %%' % w for w in windows)
+    lines = ['', '## Onset ceiling', '',
+             'Share of the library-mode frames within w s of a labelled outward onset, the '
+             "hand's median travel from its onset position there, and the accuracy of a "
+             'recognizer wrong on just those frames (means over streams).', '',
+             '| source | Hz | %s |' % columns,
+             '|---|---|' + '---|' * len(windows)]
+    for source, rate, ceil in rows:
+        cells = []
+        for w in windows:
+            travel = ceil[w]['travel_m_median']
+            cells.append('%s / %s / %s' % (
+                _pct(ceil[w]['share']), _num(None if travel is None else 100.0 * travel, '%.1f'),
+                _pct(ceil[w]['ceiling'])))
+        lines.append('| %s | %s | %s |' % (source, rate, ' | '.join(cells)))
+    return lines
+
+
 def _turning_table(summary):
     """Lines of the state-known turning table (planned against observed accelerations)."""
     rows = [(source, rate, part) for source, by_rate in summary.items()
@@ -501,6 +534,11 @@ def held_out_markdown(report):
              'labelled onset to the first 3-frame run of the right MAP.', '',
              '## Summary (means over streams)', '', _HEADER % 'source',
              '|---' * 13 + '|']
+    if report.get('references'):
+        lines[3:3] = ['minjerk-path = the baseline, except on outward frames: there the mode '
+                      'whose minimum-jerk path from the hand at the labelled onset (any '
+                      "duration) fits the hand's path since the onset best (knowledge of the "
+                      'onset no recognizer has).']
     if report.get('state_known'):
         lines[3:3] = ['state-known = the receding-horizon plan of every mode from the tracked '
                       'arm state (IK, centred velocities), the forward algorithm over the modes, '
@@ -518,6 +556,7 @@ def held_out_markdown(report):
     if one_step:
         lines += ['', '## State-known one-step predictions (outward frames)', '',
                   '| source | Hz | one-step % |', '|---|---|---|'] + one_step
+    lines += _ceiling_table(report['summary'])
     lines += _turning_table(report['summary'])
     lines += _position_table(report['summary'])
     lines += ['', '## Per stream', '', _HEADER % 'stream', '|---' * 13 + '|']

@@ -276,9 +276,21 @@ def test_report_command_on_a_quick_generator_stream(tmp_path, capsys):
 
 @needs_real
 def test_report_command_on_a_quick_real_stream(tmp_path, capsys):
-    report = _report(tmp_path, capsys, ['--real', str(REAL), '--rates', '7.5'])
+    report = _report(tmp_path, capsys, ['--real', str(REAL), '--rates', '7.5',
+                                        '--references'])
     (row,) = report['streams']
     assert row['rate_hz'] == 7.5 and row['source'] == 'real'
     assert row['modes'][:4] == row['name'].split('(')[1][:-1].split(', ')
     assert 0.0 <= row['baseline']['accuracy'] <= 1.0
     assert row['recognizer']['onsets'] == 4
+    # the path reference is the baseline off outward frames: the same hold frames
+    path, base = row['minjerk_path'], row['baseline']
+    assert report['references'] and path['settled_accuracy'] == base['settled_accuracy']
+    assert path['rest_accuracy'] == base['rest_accuracy']
+    ceiling = report['summary']['real']['7.5']['onset_ceiling']
+    # at 7.5 Hz the onset frame is the only one within 0.1 s: 4 of the mode frames
+    assert ceiling['0.1']['share'] == pytest.approx(4 / row['baseline']['mode_frames'])
+    assert ceiling['0.1']['travel_m_median'] == 0.0
+    text = (tmp_path / 'held_out_report.md').read_text()
+    assert '## Onset ceiling' in text and '| minjerk-path |' in text
+    assert cli_main(['report-recognition', '--references', '--out', str(tmp_path)]) == 2

@@ -17,7 +17,8 @@ so that the recognizer sees exactly what ``ocr recognize`` sees
 :func:`evaluate_stream` runs the recognizer over a stream for several seeds, and the
 model-free baseline (:mod:`ocr_nodes.core.recognition.baseline`) once, optionally the
 state-known recognizer (:mod:`ocr_nodes.core.recognition.oracle`: the model's one-step
-predictions from the tracked arm state, no filter) once, and scores each with
+predictions from the tracked arm state, no filter) and the minimum-jerk path reference
+(:mod:`ocr_nodes.core.recognition.references`) once, and scores each with
 :func:`ocr_nodes.core.recognition.metrics.evaluation_scores`. When the recognizer's mode
 list has one more mode than the library, named ``REST_MODE``, rest and return frames count
 as right when the MAP is that mode, and the baseline answers rest by its rest rule.
@@ -42,8 +43,8 @@ REST_MODE = 'rest'
 REAL_RATE_HZ = 30.0
 REAL_GROUP_SIZE = 4
 #: who is scored, in report order: the recognizer, the model-free baseline and (optional) the
-#: state-known recognizer
-WHO = ('recognizer', 'baseline', 'state_known')
+#: state-known recognizer and the minimum-jerk path reference (:mod:`.references`)
+WHO = ('recognizer', 'baseline', 'state_known', 'minjerk_path')
 #: scores averaged over seeds and streams in the summaries
 SCORE_KEYS = ('accuracy', 'movement_accuracy', 'settled_accuracy', 'rest_accuracy',
               'all_accuracy', 'mean_log_p_true')
@@ -357,7 +358,7 @@ def _position_counts(scores):
 
 
 def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=None,
-                    config=None, state_known=False):
+                    config=None, state_known=False, references=False):
     """
     Recognizer (one run per seed) and baseline on one stream, scored.
 
@@ -379,6 +380,11 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
     state_known : bool
         Also run the state-known recognizer
         (:func:`~ocr_nodes.core.recognition.oracle.state_known_run`, same settings).
+    references : bool
+        Also score the minimum-jerk path reference
+        (:func:`~ocr_nodes.core.recognition.references.minjerk_path`, the baseline's answer
+        off outward frames) and the onset ceiling
+        (:func:`~ocr_nodes.core.recognition.references.onset_ceiling`).
 
     Returns
     -------
@@ -388,7 +394,8 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
         ``per_seed``), ``baseline`` (its scores), ``step_ms_median``; with
         ``state_known`` also ``state_known`` (its scores; ``one_step_accuracy``: the
         share of scored outward frames whose best one-frame prediction is the true mode's;
-        ``turning``: :func:`~ocr_nodes.core.recognition.oracle.turning_samples`).
+        ``turning``: :func:`~ocr_nodes.core.recognition.oracle.turning_samples`); with
+        ``references`` also ``minjerk_path`` (its scores) and ``onset_ceiling``.
 
     """
     movement = stream.phase == PHASE_OUTWARD
@@ -421,6 +428,15 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
            'modes': list(names), 'rest_mode': rest is not None, 'particles': int(particles),
            'recognizer': recognizer, 'baseline': baseline,
            'step_ms_median': float(np.median(steps))}
+    if references:
+        from ocr_nodes.core.recognition.references import minjerk_path, onset_ceiling
+        hand = np.asarray(obs.hand, dtype=float)
+        path_map = minjerk_path(obs.times, hand, stream.library.targets, stream.phase,
+                                base_map)
+        row['minjerk_path'] = evaluation_scores(path_map, stream.truth, obs.times,
+                                                movement=movement, settled=settled,
+                                                rest_index=rest)
+        row['onset_ceiling'] = onset_ceiling(obs.times, stream.truth, stream.phase, hand)
     if state_known:
         from ocr_nodes.core.recognition.oracle import (state_known_recognizer,
                                                        state_known_run, turning_samples)
@@ -442,6 +458,11 @@ def evaluate_stream(stream, particles, seeds, baseline_config=None, progress=Non
     return row
 
 
+def _mean(values):
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
 def pooled(rows):
     """
     Per rate: scores averaged over streams, latencies pooled.
@@ -459,7 +480,7 @@ def pooled(rows):
         the recognizer's mean ``accuracy_spread``, the state-known one's
         ``one_step_accuracy`` and ``turning``, :func:`oracle.turning_summary` of the
         streams' frames together), the median and p90 of all detected onset latencies, onsets
-        and undetected onsets.
+        and undetected onsets; ``onset_ceiling`` (means over streams) where every row has it.
 
     """
     out = {}
@@ -487,5 +508,11 @@ def pooled(rows):
                     {key: [v for s in scores for v in s['turning'][key]]
                      for key in TURNING_KEYS})
             entry[who] = summary
+        ceilings = [r['onset_ceiling'] for r in block if 'onset_ceiling' in r]
+        if len(ceilings) == len(block):
+            entry['onset_ceiling'] = {
+                w: {key: _mean([c[w][key] for c in ceilings])
+                    for key in ('share', 'ceiling', 'travel_m_median')}
+                for w in ceilings[0]}
         out['%g' % rate] = entry
     return out
