@@ -10,7 +10,7 @@ from ocr_nodes.core.recognition.baseline import nearest_target_map
 from ocr_nodes.core.recognition.metrics import evaluation_scores
 from ocr_nodes.core.recognition.offline import track_observations
 from ocr_nodes.core.recognition.primitives import load_library
-from ocr_nodes.core.recognition.references import minjerk_path, onset_ceiling
+from ocr_nodes.core.recognition.references import minjerk_path, onset_ceiling, onsets
 from ocr_nodes.core.sim.minjerk import (draw_scenario, min_jerk, PHASE_HOLD, PHASE_OUTWARD,
                                         PHASE_REST, PHASE_RETURN, REST_LABEL, scenario_track)
 import pytest
@@ -30,6 +30,14 @@ def test_onset_ceiling_counts_the_frames_after_each_onset():
     assert out['0.1'] == {'share': 2 / 16, 'ceiling': 14 / 16, 'travel_m_median': 0.0}
     assert out['0.3']['share'] == pytest.approx(6 / 16)
     assert out['0.3']['travel_m_median'] == pytest.approx(0.01)
+
+
+def test_onsets_start_each_movement_at_its_first_observed_frame():
+    phase = np.array([PHASE_REST, PHASE_OUTWARD, PHASE_OUTWARD, PHASE_HOLD, PHASE_OUTWARD,
+                      PHASE_OUTWARD, PHASE_OUTWARD])
+    np.testing.assert_array_equal(onsets(phase), [-1, 1, 1, -1, 4, 4, 4])
+    seen = np.array([True, True, True, True, False, True, True])
+    np.testing.assert_array_equal(onsets(phase, seen), [-1, 1, 1, -1, -1, 5, 5])
 
 
 def test_minjerk_path_names_the_goal_of_its_own_models_reaches():

@@ -29,6 +29,36 @@ PATH_DURATIONS_S = tuple(np.linspace(0.3, 2.5, 45))
 CEILING_WINDOWS_S = (0.1, 0.2, 0.3)
 
 
+def onsets(phase, seen=None):
+    """
+    Per frame the first frame of its outward movement (observed, with ``seen``), else -1.
+
+    Parameters
+    ----------
+    phase : numpy.ndarray of int, shape (T,)
+        ``PHASE_*`` of :mod:`ocr_nodes.core.sim.minjerk` per frame.
+    seen : numpy.ndarray of bool, shape (T,), optional
+        Frames with an observation: the onset is then the first observed outward frame
+        (and -1 until there is one).
+
+    Returns
+    -------
+    numpy.ndarray of int, shape (T,)
+
+    """
+    outward = np.asarray(phase) == PHASE_OUTWARD
+    seen = np.ones(outward.size, dtype=bool) if seen is None else np.asarray(seen, dtype=bool)
+    out = np.full(outward.size, -1)
+    onset = -1
+    for k in np.flatnonzero(outward):
+        if k == 0 or not outward[k - 1]:
+            onset = -1
+        if onset < 0 and seen[k]:
+            onset = k
+        out[k] = onset
+    return out
+
+
 def onset_ceiling(times, truth, phase, hand, windows=CEILING_WINDOWS_S):
     """
     Library-mode frames close to a labelled outward onset, and the hand's travel there.
@@ -54,18 +84,12 @@ def onset_ceiling(times, truth, phase, hand, windows=CEILING_WINDOWS_S):
         on those frames (None without any)}.
 
     """
-    outward = np.asarray(phase) == PHASE_OUTWARD
+    onset = onsets(phase)
+    moving = onset >= 0
     since = np.full(times.size, np.nan)
     travel = np.full(times.size, np.nan)
-    onset = None
-    for k in range(times.size):
-        if not outward[k]:
-            onset = None
-            continue
-        if onset is None:
-            onset = k
-        since[k] = times[k] - times[onset]
-        travel[k] = np.linalg.norm(hand[k] - hand[onset])
+    since[moving] = times[moving] - times[onset[moving]]
+    travel[moving] = np.linalg.norm(hand[moving] - hand[onset[moving]], axis=1)
     n_mode = max(int(np.count_nonzero(np.asarray(truth) >= 0)), 1)
     out = {}
     for w in windows:
@@ -104,23 +128,16 @@ def minjerk_path(times, hand, goals, phase, fallback, durations_s=PATH_DURATIONS
     """
     goals = np.asarray(goals, dtype=float)
     durations = np.asarray(durations_s, dtype=float)[:, None]
-    outward = np.asarray(phase) == PHASE_OUTWARD
     seen = np.all(np.isfinite(hand), axis=1)
+    onset = onsets(phase, seen)
     out = np.array(fallback, dtype=int, copy=True)
-    onset = None
-    for k in range(times.size):
-        if not outward[k]:
-            onset = None
-            continue
-        if onset is None:
-            if seen[k]:
-                onset = k
-            continue           # the onset frame alone fits every template: no evidence
-        idx = np.arange(onset, k + 1)
+    # the onset frame alone fits every template: no evidence there
+    for k in np.flatnonzero((onset >= 0) & (np.arange(times.size) > onset)):
+        idx = np.arange(onset[k], k + 1)
         idx = idx[seen[idx]]
-        u = np.clip((times[idx] - times[onset])[None, :] / durations, 0.0, 1.0)
+        start = hand[onset[k]]
+        u = np.clip((times[idx] - times[onset[k]])[None, :] / durations, 0.0, 1.0)
         s = u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)                      # (D, n)
-        start = hand[onset]
         # (K, D, n, d): every mode's template at every duration
         paths = start + s[None, :, :, None] * (goals - start)[:, None, None, :]
         err = np.sum((paths - hand[idx][None, None]) ** 2, axis=(2, 3))     # (K, D)
