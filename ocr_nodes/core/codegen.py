@@ -521,10 +521,59 @@ class BufferedFunction:
         trigger()
         return outs
 
+    def matrices(self, *args):
+        """
+        Evaluate and return copies of the outputs in the function's shapes.
+
+        The numbers of the converting call ``np.asarray(fun(*args)[i])``, without its DM
+        conversions (a ~300-number Hessian costs ~0.3 ms through them).
+
+        Parameters
+        ----------
+        *args : array_like
+            One per input, with its number of entries.
+
+        Returns
+        -------
+        list of numpy.ndarray
+            Output i with shape ``fun.size_out(i)``, owned by the caller.
+
+        """
+        outs = self(*args)
+        return [out.reshape(self.fun.size_out(i), order='F').copy()
+                for i, out in enumerate(outs)]
+
 
 def buffered(fun):
     """Return :class:`BufferedFunction` of ``fun``, or None if this CasADi has no buffers."""
     return BufferedFunction(fun) if hasattr(ca.Function, 'buffer') else None
+
+
+def numeric(fun):
+    """
+    Return a call of ``fun`` that gives its outputs as numpy arrays of their shapes.
+
+    :meth:`BufferedFunction.matrices` where CasADi has buffers and the function is dense,
+    else the converting call.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        The function (compiled, or any other).
+
+    Returns
+    -------
+    callable
+        ``call(*args) -> list of numpy.ndarray``, arrays the caller owns.
+
+    """
+    try:
+        buf = buffered(fun)
+    except ValueError:                  # sparse inputs or outputs
+        buf = None
+    if buf is not None:
+        return buf.matrices
+    return lambda *args: [np.asarray(v) for v in fun.call(list(args))]
 
 
 #: the lane count, vector types and vector maths of :func:`lane_source`'s code (once per

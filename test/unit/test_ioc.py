@@ -321,6 +321,32 @@ def test_ioc_benchmark_runs_and_reports_its_figures(capsys):
     assert out['least_squares_ms']
 
 
+def test_the_estimators_numeric_calls_are_its_casadi_functions():
+    # the fit calls its CasADi functions on preallocated buffers (codegen.numeric): the
+    # same numbers as the converting call, in arrays the caller owns
+    import casadi as ca
+    from ocr_nodes.core.codegen import numeric
+    _, cubic, _ = models('reach', *REACH_SUBJECT)
+    rng = np.random.default_rng(3)
+    v = np.r_[rng.normal(0.0, 0.3, 16), np.log(0.8)]
+    cases = [(cubic.f_all, (v, np.array([1e3, 10.0]), np.array([0.3, -0.2, 0.1]))),
+             (cubic.f_endpoint, (v, rng.normal(size=9))),
+             (cubic.f_path_state, (v, 0.3, rng.normal(size=8)))]
+    for fun, args in cases:
+        call = cubic._numeric[fun.name()]
+        first = call(*args)
+        expected = [np.asarray(out) for out in fun(*args)]
+        assert all(np.array_equal(a, b) and a.shape == b.shape
+                   for a, b in zip(first, expected))
+        call(*[np.asarray(a) * 1.1 for a in args])           # does not overwrite `first`
+        assert all(np.array_equal(a, b) for a, b in zip(first, expected))
+    # a sparse output falls back to the converting call
+    x = ca.SX.sym('x', 2)
+    sparse = ca.Function('sparse', [x], [ca.jacobian(ca.vertcat(x[0] ** 2, x[1]), x)])
+    np.testing.assert_array_equal(numeric(sparse)(np.array([3.0, 1.0]))[0],
+                                  [[6.0, 0.0], [0.0, 1.0]])
+
+
 def test_concurrent_fits_are_those_of_one_fit_alone(reach):
     # the estimator node serves requests from several threads; the fits share solvers
     # (CasADi functions and their work memory) and must answer as each would alone

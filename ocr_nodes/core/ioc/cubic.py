@@ -12,6 +12,7 @@ import time
 
 import casadi as ca
 import numpy as np
+from ocr_nodes.core.codegen import numeric as _numeric
 from ocr_nodes.core.ioc.defaults import CUBIC_POINTS, CUBIC_QUADRATURE
 from ocr_nodes.core.ioc.diagnostics import (cartesian_target, diagnostics, drop_negligible,
                                             make_estimate, nnls_small, W_MAX)
@@ -110,7 +111,8 @@ class CubicIOC:
         w_of_v = ca.vertcat(vq0, vqd0, z_of_v)
         #: (v, lam) -> dw/dv, hess_v (lam . z(v))
         self.f_endpoint = ca.Function('ioc_endpoint', [v, lam], [
-            ca.jacobian(w_of_v, v), ca.hessian(ca.dot(lam, z_of_v), v)[0]])
+            ca.densify(ca.jacobian(w_of_v, v)),
+            ca.densify(ca.hessian(ca.dot(lam, z_of_v), v)[0])])
         # the joint angles and velocities at a path node s, as the path bounds see them
         pb2, pb3 = z_of_v[:nq], z_of_v[nq:2 * nq]
         state_s = ca.vertcat(vq0 + vqd0 * vtf * sk + pb2 * sk ** 2 + pb3 * sk ** 3,
@@ -118,7 +120,20 @@ class CubicIOC:
         mu = ca.SX.sym('mu', 2 * nq)
         #: (v, s, mu) -> (q(s), qd(s)), its Jacobian in v, hess_v (mu . (q(s), qd(s)))
         self.f_path_state = ca.Function('ioc_path_state', [v, sk, mu], [
-            state_s, ca.jacobian(state_s, v), ca.hessian(ca.dot(mu, state_s), v)[0]])
+            state_s, ca.densify(ca.jacobian(state_s, v)),
+            ca.densify(ca.hessian(ca.dot(mu, state_s), v)[0])])
+        # numeric calls on preallocated arrays: the converting call's DM round trips cost
+        # more than these small functions (the 'ml' fit calls them ~100 times)
+        self._numeric = {f.name(): _numeric(f)
+                         for f in (self.f_all, self.f_endpoint, self.f_path_state)}
+
+    def endpoint(self, v, lam):
+        """Return :attr:`f_endpoint` at (v, lam) as numpy arrays (dw/dv, hess_v lam.z(v))."""
+        return self._numeric['ioc_endpoint'](v, lam)
+
+    def path_state(self, v, s, mu):
+        """Return :attr:`f_path_state` at (v, s, mu) as numpy arrays."""
+        return self._numeric['ioc_path_state'](v, s, mu)
 
     @staticmethod
     def _w(q0, qd0, z):
@@ -147,9 +162,8 @@ class CubicIOC:
 
         """
         c = cartesian_target(self.arm, target)
-        out = self.f_all(self._w(q0, qd0, z), np.asarray(psi, dtype=float), c)
+        vals = self._numeric['cubic_ioc'](self._w(q0, qd0, z), np.asarray(psi, dtype=float), c)
         keys = ('J', 'grad', 'hess', 'G', 'grad_energy_z', 'energy', 'features')
-        vals = [np.asarray(v) for v in out]
         res = dict(zip(keys, vals))
         res['J'] = float(res['J'].ravel()[0])
         res['energy'] = float(res['energy'].ravel()[0])

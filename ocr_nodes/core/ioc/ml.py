@@ -332,7 +332,7 @@ class MLRefinement:
         nx = 2 * nq
         zs = self._to_solver_z(q0, qd0, z)
         v = np.r_[q0, qd0, zs]
-        d_w, curv = (np.asarray(a) for a in self.ioc.f_endpoint(v, ev['grad'][nx:]))
+        d_w, curv = self.ioc.endpoint(v, ev['grad'][nx:])
         hess_v = d_w.T @ ev['hess'] @ d_w + curv
         dz_dzs = d_w[nx:, nx:]
         grad_zs = dz_dzs.T @ ev['grad'][nx:]
@@ -403,9 +403,9 @@ class MLRefinement:
                 s_k = float(ocp.path.s[k])
                 weight = np.zeros(nx)
                 weight[off + j] = sign
-                _, jac, hess = self.ioc.f_path_state(v, s_k, weight)
-                rows.append(sign * np.asarray(jac)[off + j])
-                curvature.append(np.asarray(hess))
+                _, jac, hess = self.ioc.path_state(v, s_k, weight)
+                rows.append(sign * jac[off + j])
+                curvature.append(hess)
         if not rows:
             return np.zeros((0, v.size)), []
         return np.stack(rows), curvature

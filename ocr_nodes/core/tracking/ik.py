@@ -362,22 +362,24 @@ def arm_angles(points, action, **kwargs):
     raise ValueError(f"unknown action {action!r}; expected 'reach' or 'punch'")
 
 
-def _rot_zyx(q):
-    """R1 = Rz(thz) Ry(thy) Rx(thx) for q (T, >= 3), shape (T, 3, 3)."""
-    cz, sz = np.cos(q[:, 0]), np.sin(q[:, 0])
-    cy, sy = np.cos(q[:, 1]), np.sin(q[:, 1])
-    cx, sx = np.cos(q[:, 2]), np.sin(q[:, 2])
-    return np.stack([
-        np.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], axis=-1),
-        np.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], axis=-1),
-        np.stack([-sy, cy * sx, cy * cx], axis=-1)], axis=-2)
+def _rot_zyx(cz, sz, cy, sy, cx, sx):
+    """R1 = Rz(thz) Ry(thy) Rx(thx) from the angles' cosines and sines (T,), shape (T, 3, 3)."""
+    rot = np.empty(cz.shape + (3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 0, 2] = cz * cy, cz * sy * sx - sz * cx, \
+        cz * sy * cx + sz * sx
+    rot[:, 1, 0], rot[:, 1, 1], rot[:, 1, 2] = sz * cy, sz * sy * sx + cz * cx, \
+        sz * sy * cx - cz * sx
+    rot[:, 2, 0], rot[:, 2, 1], rot[:, 2, 2] = -sy, cy * sx, cy * cx
+    return rot
 
 
 def _cross(a, b):
     """Return a x b over the last axis: numpy.cross's arithmetic, without its dispatch."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 def segment_directions_3d(q, derivatives=True):
@@ -401,14 +403,14 @@ def segment_directions_3d(q, derivatives=True):
 
     """
     q = np.atleast_2d(np.asarray(q, dtype=float))
-    rot = _rot_zyx(q)
+    cos, sin = np.cos(q), np.sin(q)
+    cz, cy, sz, sy = cos[:, 0], cos[:, 1], sin[:, 0], sin[:, 1]
+    rot = _rot_zyx(cz, sz, cy, sy, cos[:, 2], sin[:, 2])
     n_u = -rot[:, :, 1]
-    ce, se = np.cos(q[:, 3]), np.sin(q[:, 3])
+    ce, se = cos[:, 3], sin[:, 3]
     n_f = se[:, None] * rot[:, :, 0] - ce[:, None] * rot[:, :, 1]
     if not derivatives:
         return n_u, n_f, None, None
-    cz, sz = np.cos(q[:, 0]), np.sin(q[:, 0])
-    cy, sy = np.cos(q[:, 1]), np.sin(q[:, 1])
     axes = np.zeros((q.shape[0], 4, 3))                             # (T, 4, 3)
     axes[:, 0, 2] = 1.0
     axes[:, 1, 0], axes[:, 1, 1] = -sz, cz
