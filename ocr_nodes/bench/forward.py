@@ -29,6 +29,7 @@ import numpy as np
 from ocr_nodes.core.model.anthropometrics import arm_params
 from ocr_nodes.core.model.arm2d import Arm2D
 from ocr_nodes.core.model.arm3d import Arm3D
+from ocr_nodes.core.ocp import THESIS_GRID_POINTS
 from ocr_nodes.core.ocp.costs import cost_class, trapezoid_weights
 from ocr_nodes.core.ocp.costs import weights_from_log10
 from ocr_nodes.core.ocp.cubic import CubicOCP, DEFAULT_TF_BOUNDS
@@ -44,7 +45,7 @@ PUNCH_PROBLEMS = [((0.6, 0.0), 4.0, -1.0), ((0.6, 0.0), 3.0, 0.5)]
 OPTI_MAX_CPU_S = 8.0
 
 
-def opti_baseline(arm, action, n_points=101):
+def opti_baseline(arm, action, n_points=THESIS_GRID_POINTS):
     """
     Build the trapezoidal transcription with ``casadi.Opti`` (as a user would write it).
 

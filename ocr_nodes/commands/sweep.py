@@ -16,6 +16,7 @@ import os
 import sys
 
 import numpy as np
+from ocr_nodes.core.ocp import THESIS_GRID_POINTS
 
 DEFAULTS = {
     'reach': {'log_wp': (0.0, 4.0, 0.5), 'log_wv': (0.0, 3.0, 0.5), 'k': '6'},
@@ -52,8 +53,8 @@ def add_arguments(parser):
                              'auto)')
     parser.add_argument('--k-max', type=int, default=10,
                         help='largest k of the variance curve (default 10)')
-    parser.add_argument('--points', type=int, default=101,
-                        help='time grid points M of the transcription (default 101)')
+    parser.add_argument('--points', type=int, default=THESIS_GRID_POINTS,
+                        help='time grid points M of the transcription (default %(default)s)')
     parser.add_argument('--samples', type=int, default=25,
                         help='normalised-time samples of the hand path per feature vector')
     parser.add_argument('--duration-weight', type=float, default=1.0,

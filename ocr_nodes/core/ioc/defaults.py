@@ -7,13 +7,14 @@ is the one of the arm model (:mod:`ocr_nodes.core.model.anthropometrics`). This 
 imports nothing heavy, so the node can read it at start-up.
 """
 from ocr_nodes.core.model.anthropometrics import DEFAULT_HEIGHT_M, DEFAULT_MASS_KG
+from ocr_nodes.core.ocp import THESIS_GRID_POINTS
 
 #: estimators (:mod:`ocr_nodes.core.ioc`): maximum likelihood, cubic stationarity, KKT
 METHODS = ('ml', 'cubic', 'kkt')
 DEFAULT_METHOD = 'ml'
 #: grid size M of eq. (3.1) on which torques, the energy of eq. (2.3) and the KKT
 #: conditions (3.8)-(3.10) are evaluated (101 in the thesis)
-N_POINTS = 101
+N_POINTS = THESIS_GRID_POINTS
 #: the energy quadrature of the cubic plans that 'cubic' and 'ml' fit (their forward solver,
 #: :func:`ocr_nodes.core.ocp.costs.energy_quadrature`), and its number of nodes
 CUBIC_QUADRATURE = 'gauss'

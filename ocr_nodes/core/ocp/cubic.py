@@ -41,6 +41,7 @@ C compiler the same derivatives are evaluated by CasADi's virtual machine.
 import casadi as ca
 import numpy as np
 from ocr_nodes.core.codegen import buffered, compile_fast_library, load_function
+from ocr_nodes.core.ocp import THESIS_GRID_POINTS
 from ocr_nodes.core.ocp.costs import cost_class, energy_quadrature, ParameterLayout
 from ocr_nodes.core.ocp.grid_lanes import LaneDerivatives, MIN_POINTS as LANES_MIN_POINTS
 from ocr_nodes.core.ocp.newton import ExactSolver
@@ -159,7 +160,7 @@ def _cubic_sym(x0, z, s, nq):
 
 # ---------------------------------------------------------------------------- cubic OCP
 #: points of a solution's reported trajectory under a Gauss rule (the thesis's grid)
-TRAJECTORY_POINTS = 101
+TRAJECTORY_POINTS = THESIS_GRID_POINTS
 
 
 class CubicOCP:
@@ -217,7 +218,7 @@ class CubicOCP:
 
     """
 
-    def __init__(self, arm, action='reach', M=101, tf_bounds=DEFAULT_TF_BOUNDS,
+    def __init__(self, arm, action='reach', M=THESIS_GRID_POINTS, tf_bounds=DEFAULT_TF_BOUNDS,
                  joint_bounds=None, qd_bound=None, use_compiler='auto',
                  max_iter=100, gtol=1e-8, quadrature='trapezoid', path='joint'):
         if M < 3:

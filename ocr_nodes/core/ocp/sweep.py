@@ -31,6 +31,7 @@ import sys
 import time
 
 import numpy as np
+from ocr_nodes.core.ocp import THESIS_GRID_POINTS
 from ocr_nodes.core.ocp.costs import weights_from_log10
 
 
@@ -165,7 +166,7 @@ class SweepSpec:
     subjects: tuple
     start: tuple
     target: tuple
-    n_points: int = 101
+    n_points: int = THESIS_GRID_POINTS
     solver_tag: str = ''
 
     def __post_init__(self):

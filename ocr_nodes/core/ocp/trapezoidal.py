@@ -12,6 +12,7 @@ import time
 
 import casadi as ca
 import numpy as np
+from ocr_nodes.core.ocp import THESIS_GRID_POINTS
 from ocr_nodes.core.ocp.costs import cost_class, ParameterLayout, trapezoid_weights
 from ocr_nodes.core.ocp.cubic import DEFAULT_TF_BOUNDS
 from ocr_nodes.core.ocp.solution import ForwardSolution
@@ -47,7 +48,7 @@ class TrapezoidalOCP:
 
     """
 
-    def __init__(self, arm, action='reach', M=101, tf_max=DEFAULT_TF_BOUNDS[1],
+    def __init__(self, arm, action='reach', M=THESIS_GRID_POINTS, tf_max=DEFAULT_TF_BOUNDS[1],
                  tf_min=DEFAULT_TF_BOUNDS[0], q_bound=2 * np.pi, qd_bound=50.0,
                  u_bound=500.0, ipopt_options=None):
         self.arm = arm

@@ -22,6 +22,7 @@ import math
 
 import numpy as np
 from ocr_nodes.core.model.anthropometrics import arm_params
+from ocr_nodes.core.ocp import THESIS_GRID_POINTS
 from ocr_nodes.core.sim.tracker import body_points, tracker_frames
 
 
@@ -56,7 +57,7 @@ class PersonConfig:
     dwell_s: tuple = (2.2, 3.6)
     weight_scatter_log10: float = 0.1
     initial_q: tuple = (0.0, 0.0, 0.5 * math.pi, 0.1)
-    horizon_points: int = 101
+    horizon_points: int = THESIS_GRID_POINTS
 
 
 @dataclass(frozen=True)
