@@ -469,8 +469,9 @@ def _ceiling_table(summary):
     columns = ' | '.join('w = %s s: share / travel cm / ceiling %%' % w for w in windows)
     lines = ['', '## Onset ceiling', '',
              'Share of the library-mode frames within w s of a labelled outward onset, the '
-             "hand's median travel from its onset position there, and the accuracy of a "
-             'recognizer wrong on just those frames (means over streams).', '',
+             "hand's median travel from its onset position there (on a noisy track the "
+             "tracker's noise is in it), and the accuracy of a recognizer wrong on just "
+             'those frames (means over streams).', '',
              '| source | Hz | %s |' % columns,
              '|---|---|' + '---|' * len(windows)]
     for source, rate, ceil in rows:
