@@ -21,7 +21,7 @@ real streams it is a model that did not make the data, as the arm's optimal cont
 """
 import numpy as np
 
-from ocr_nodes.core.sim.minjerk import PHASE_OUTWARD
+from ocr_nodes.core.sim.minjerk import min_jerk_fraction, PHASE_OUTWARD
 
 #: durations tried by :func:`minjerk_path`, s
 PATH_DURATIONS_S = tuple(np.linspace(0.3, 2.5, 45))
@@ -137,7 +137,7 @@ def minjerk_path(times, hand, goals, phase, fallback, durations_s=PATH_DURATIONS
         idx = idx[seen[idx]]
         start = hand[onset[k]]
         u = np.clip((times[idx] - times[onset[k]])[None, :] / durations, 0.0, 1.0)
-        s = u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)                      # (D, n)
+        s = min_jerk_fraction(u)                                           # (D, n)
         # (K, D, n, d): every mode's template at every duration
         paths = start + s[None, :, :, None] * (goals - start)[:, None, None, :]
         err = np.sum((paths - hand[idx][None, None]) ** 2, axis=(2, 3))     # (K, D)

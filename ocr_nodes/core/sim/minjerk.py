@@ -172,6 +172,25 @@ class Scenario:
         return Arm3D(arm_params(self.height_m, self.mass_kg))
 
 
+def min_jerk_fraction(tau):
+    """
+    Share s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 of the way a minimum-jerk path has covered.
+
+    Parameters
+    ----------
+    tau : array_like
+        Normalised time t / T in [0, 1].
+
+    Returns
+    -------
+    numpy.ndarray
+        s(tau), the same shape.
+
+    """
+    tau = np.asarray(tau, dtype=float)
+    return tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+
+
 def min_jerk(x0, x1, duration_s, t):
     """
     Minimum-jerk path from rest at x0 to rest at x1 (Flash & Hogan 1985).
@@ -195,7 +214,7 @@ def min_jerk(x0, x1, duration_s, t):
     duration_s = float(duration_s)
     tau = np.clip(np.asarray(t, dtype=float) / duration_s, 0.0, 1.0)[:, None]
     d = (x1 - x0)[None, :]
-    s = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+    s = min_jerk_fraction(tau)
     ds = 30.0 * tau ** 2 * (1.0 - tau) ** 2 / duration_s
     dds = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / duration_s ** 2
     return x0 + d * s, d * ds, d * dds
