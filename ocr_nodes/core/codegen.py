@@ -472,6 +472,8 @@ class BufferedFunction:
             if fun.nnz_out(i) != fun.numel_out(i):
                 raise ValueError('output %d of %s is sparse' % (i, fun.name()))
         self.fun = fun
+        #: the outputs' shapes, for :meth:`matrices`
+        self.shapes = tuple(fun.size_out(i) for i in range(fun.n_out()))
         self._local = threading.local()
 
     def arrays(self):
@@ -539,9 +541,8 @@ class BufferedFunction:
             Output i with shape ``fun.size_out(i)``, owned by the caller.
 
         """
-        outs = self(*args)
-        return [out.reshape(self.fun.size_out(i), order='F').copy()
-                for i, out in enumerate(outs)]
+        return [out.reshape(shape, order='F').copy()
+                for out, shape in zip(self(*args), self.shapes)]
 
 
 def buffered(fun):
