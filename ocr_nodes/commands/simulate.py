@@ -26,7 +26,8 @@ import math
 import sys
 
 import numpy as np
-from ocr_nodes.core.ioc.defaults import CUBIC_POINTS, CUBIC_QUADRATURE, N_POINTS
+from ocr_nodes.core.ioc.defaults import CUBIC_POINTS, CUBIC_QUADRATURE
+from ocr_nodes.core.ocp import THESIS_GRID_POINTS
 from ocr_nodes.core.ocp.costs import QUADRATURES
 
 #: default subjects: the thesis's reach trends (sec. 2.2.3) are for H 1.6-1.8 m, m 65-85 kg;
@@ -63,7 +64,7 @@ def add_arguments(parser):
                         help='upper bound on the final time, s (default 4)')
     parser.add_argument('--points', type=int, default=None,
                         help=f"grid points M (default: cubic {CUBIC_POINTS}, the fit's; "
-                             f"trapezoidal {N_POINTS}, the thesis's)")
+                             f"trapezoidal {THESIS_GRID_POINTS}, the thesis's)")
     parser.add_argument('--quadrature', choices=QUADRATURES, default=CUBIC_QUADRATURE,
                         help="the cubic method's energy quadrature on its M points: "
                              "Gauss-Legendre (default, ocr fit's) or the thesis's trapezoid")
@@ -168,7 +169,7 @@ def run(args):
         return 2
     tf_max = args.tf_max if args.tf_max is not None else DEFAULT_TF_BOUNDS[1]
     w_p, w_v = weights_from_log10(log_wp, log_wv)
-    default_points = CUBIC_POINTS if args.method == 'cubic' else N_POINTS
+    default_points = CUBIC_POINTS if args.method == 'cubic' else THESIS_GRID_POINTS
     points = default_points if args.points is None else args.points
     try:      # the solvers check M, tf's bounds and the quadrature
         if args.method == 'cubic':
