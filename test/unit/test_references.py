@@ -49,8 +49,8 @@ def test_minjerk_path_names_the_goal_of_its_own_models_reaches():
     base = nearest_target_map(obs.times, hand, library.targets, with_rest=True)
     path = minjerk_path(obs.times, hand, library.targets, stream.phase, base)
     outward = stream.phase == PHASE_OUTWARD
-    onsets = outward & ~np.r_[False, outward[:-1]]
-    np.testing.assert_array_equal(path[~outward | onsets], base[~outward | onsets])
+    first = outward & ~np.r_[False, outward[:-1]]         # each movement's onset frame
+    np.testing.assert_array_equal(path[~outward | first], base[~outward | first])
     scores = evaluation_scores(path, stream.truth, obs.times, movement=outward)
     right, frames = scores['outward_right'], scores['outward_frames']
     # from the second outward frame (33 ms in) on, every reach is named (its endpoint lies
