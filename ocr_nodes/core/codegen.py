@@ -525,21 +525,11 @@ class BufferedFunction:
 
     def matrices(self, *args):
         """
-        Evaluate and return copies of the outputs in the function's shapes.
+        Evaluate as :meth:`__call__` and return copies of the outputs in their shapes.
 
         The numbers of the converting call ``np.asarray(fun(*args)[i])``, without its DM
-        conversions (a ~300-number Hessian costs ~0.3 ms through them).
-
-        Parameters
-        ----------
-        *args : array_like
-            One per input, with its number of entries.
-
-        Returns
-        -------
-        list of numpy.ndarray
-            Output i with shape ``fun.size_out(i)``, owned by the caller.
-
+        conversions (a ~300-number Hessian costs ~0.3 ms through them): a list of arrays,
+        output i of shape ``fun.size_out(i)``, owned by the caller.
         """
         return [out.reshape(shape, order='F').copy()
                 for out, shape in zip(self(*args), self.shapes)]
