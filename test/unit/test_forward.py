@@ -398,6 +398,16 @@ def test_exact_solver_in_c_follows_the_numpy_reference(which, reach_ocp, punch_o
     ref_one = solver.solve_rows_numpy(warm[1:2], P[1:2], solver.max_iter)
     assert one[4][0] == ref_one[4][0] and one[3][0] == ref_one[3][0]
     np.testing.assert_allclose(one[0], ref_one[0], rtol=0.0, atol=1e-6)
+    # a single problem skips the batch's arrays (solve_z's warm solves): the same numbers
+    for max_iter in (solver.max_iter, 3):
+        batch = solver.driver()(warm, P, max_iter)
+        for i in range(n):
+            row = solver.driver().solve_one(warm[i], P[i], max_iter)
+            np.testing.assert_array_equal(row[0], batch[0][i])
+            assert row[1:] == (batch[1][i], batch[2][i], batch[3][i], batch[4][i], batch[5][i])
+    z, j, ok, status, iters = solver.solve_z(X[1], target, wp[1], 10.0 ** 2.5, warm=warm[1])[:5]
+    np.testing.assert_array_equal(z, one[0][0])
+    assert (j, status, iters) == (one[1][0], one[4][0], one[3][0]) and ok
     # without the driver the solver is the numpy reference
     plain = CubicOCP(ocp.arm, action=ocp.action, use_compiler=False)
     assert plain.solver.driver() is None

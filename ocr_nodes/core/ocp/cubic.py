@@ -38,7 +38,10 @@ Gauss points, against 48 and 31 us through CasADi's converting call of the mappe
 interpreted graph (the exact solver's Newton iterations are mostly these calls). Without a
 C compiler the same derivatives are evaluated by CasADi's virtual machine.
 """
+import math
+
 import casadi as ca
+
 import numpy as np
 from ocr_nodes.core.codegen import buffered, compile_fast_library, load_function
 from ocr_nodes.core.ocp import THESIS_GRID_POINTS
@@ -383,9 +386,9 @@ class CubicOCP:
             raise ValueError(f'x0 must have {2 * self.nq} entries, got {x0.shape[0]}')
         if target.shape[0] != self.nc:
             raise ValueError(f'target must have {self.nc} entries, got {target.shape[0]}')
-        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(target))):
+        if not (np.isfinite(x0).all() and np.isfinite(target).all()):
             raise ValueError('start state and target must be finite')
-        if not (np.isfinite(w_p) and np.isfinite(w_v)) or w_p < 0 or w_v < 0:
+        if not (math.isfinite(w_p) and math.isfinite(w_v)) or w_p < 0 or w_v < 0:
             raise ValueError('weights must be finite and non-negative')
         return self.layout.rows(x0[None, :], target[None, :], [float(w_p)], [float(w_v)])[0]
 

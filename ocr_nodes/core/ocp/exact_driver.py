@@ -405,6 +405,45 @@ class ExactDriver:
                           dtype=object)
         return z, out[:, 0], out[:, 1], out[:, 2].astype(int), status, out[:, 4]
 
+    def solve_one(self, z0, p, max_iter):
+        """
+        Solve one problem: :meth:`__call__` for a single row, without its batch arrays.
+
+        The inverse fit's warm solves (:class:`ocr_nodes.core.ioc.ml.MLRefinement`, ~100 a
+        fit) are single problems, where the batch's conversions cost twice the C call of a
+        converged warm start.
+
+        Parameters
+        ----------
+        z0 : numpy.ndarray
+            (nz,) starting point.
+        p : numpy.ndarray
+            (n_params,) parameter row.
+        max_iter : int
+            Newton iterations per inner solve.
+
+        Returns
+        -------
+        tuple
+            (z (nz,), J, kkt, iterations, status, violation), the row of :meth:`__call__`.
+
+        """
+        ocp, solver = self.ocp, self.solver
+        p = np.ascontiguousarray(p, dtype=float)
+        z = np.array(z0, dtype=float, copy=True)
+        bounds = np.concatenate(ocp.path_bounds_for(p[:2 * self.nq]))
+        key = (solver.gtol, solver.gtol_floor, solver.ctol, solver.rho0, solver.rho_max)
+        if getattr(self, '_const_key', None) != key:
+            self._const = np.concatenate((ocp.z_lower, ocp.z_upper, key)).astype(float)
+            self._const_key = key
+        out = np.empty(5)
+        if self._fun(1, int(max_iter), int(solver.max_outer), self._k, p.ctypes.data,
+                     bounds.ctypes.data, self._const.ctypes.data, self._basis.ctypes.data,
+                     z.ctypes.data, out.ctypes.data, *self._pointers):
+            raise MemoryError('the exact driver could not allocate its work arrays')
+        return (z, float(out[0]), float(out[1]), int(out[2]),
+                self._message(int(out[3]), out[4], max_iter), float(out[4]))
+
     def _message(self, code, violation, max_iter):
         """Return the status string of ``ExactSolver`` for a code of the C enum."""
         name = STATUSES[code]

@@ -495,6 +495,10 @@ class ExactSolver:
             if rng is None:
                 raise ValueError('random starts need a numpy Generator (rng)')
             candidates = np.concatenate([candidates, random_starts(self.ocp, int(n_random), rng)])
+        driver = self.driver() if len(candidates) == 1 else None
+        if driver is not None:
+            z, j, kkt, it, status, _ = driver.solve_one(candidates[0], p, self.max_iter)
+            return z, j, status == 'converged', status, it, kkt, 1
         zs, js, kkts, iters, statuses, _ = self.solve_rows(
             candidates, np.repeat(p[None, :], len(candidates), axis=0), self.max_iter)
         best = None
