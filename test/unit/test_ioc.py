@@ -598,3 +598,48 @@ def test_ml_sensitivities_equal_finite_differences_of_forward_solves(action, log
         z_m = ref.forward(fit.q0 - dp[2:2 + nq], fit.qd0 - dp[2 + nq:], z, theta - dp[:2])
         fd[:, k] = (z_p - z_m) / (2.0 * h)
     np.testing.assert_allclose(dz_dp, fd, atol=2e-3 * np.max(np.abs(fd)))
+
+
+@pytest.mark.parametrize('action', ['reach', 'punch'])
+def test_ml_direction_residual_jacobian_equals_finite_differences(action):
+    # d r / d (q0, qd0, b2, b3, t_f) of the direction misfit against central differences,
+    # with frames after the plan's t_f (they see the end posture), a segment lost in some
+    # frames (its rows left out) and the planar arm's 2-vectors; the residual rows are the
+    # stacked per-segment misfits L (n(q(t)) - n_obs) of the tracked frames
+    from ocr_nodes.core.ioc.cubic_fit import direction_function
+    from ocr_nodes.core.ioc.ml import MLRefinement
+    subject = REACH_SUBJECT if action == 'reach' else PUNCH_SUBJECT
+    cubic = models(action, *subject)[1]
+    ocp = cubic.forward_solver()
+    _, fit, target = forward_cubic(ocp, action, 3.0, 2.0)
+    nq = ocp.nq
+    rng = np.random.default_rng(5)
+    t = np.linspace(0.0, 1.3 * fit.tf, 23)
+    n_u, n_f = direction_function(nq)(rng.standard_normal((t.size, nq)), derivatives=False)[:2]
+    lost = n_f.copy()
+    lost[[2, 9, 10]] = np.nan
+    dirs = [(n_u, 0.3, 'upper'), (lost, 0.25, 'fore'), (n_f, 0.27, 'fore')]
+    ref = MLRefinement(cubic, t, dirs, fit, target)
+    z = fit.z.copy()
+    r, jac = ref.residual(fit.q0, fit.qd0, z)
+    assert r.shape == ((3 * t.size - 3) * n_u.shape[1],) and jac.shape == (r.size, 4 * nq + 1)
+    assert np.array_equal(ref.residual(fit.q0, fit.qd0, z, jac=False)[0], r)
+    dfun = direction_function(nq)
+    s = np.minimum(t, z[-1]) / z[-1]
+    q = fit.q0 + fit.qd0 * np.minimum(t, z[-1])[:, None] + z[:nq] * s[:, None] ** 2 \
+        + z[nq:2 * nq] * s[:, None] ** 3
+    m_u, m_f = dfun(q, derivatives=False)[:2]
+    keep = ~np.isnan(lost[:, 0])
+    np.testing.assert_allclose(r, np.concatenate([(0.3 * (m_u - n_u)).ravel(),
+                                                  (0.25 * (m_f - lost))[keep].ravel(),
+                                                  (0.27 * (m_f - n_f)).ravel()]), atol=1e-14)
+    x = np.concatenate([fit.q0, fit.qd0, z])
+    h = 1e-6
+    fd = np.zeros_like(jac)
+    for k in range(x.size):
+        xp, xm = x.copy(), x.copy()
+        xp[k] += h
+        xm[k] -= h
+        fd[:, k] = (ref.residual(xp[:nq], xp[nq:2 * nq], xp[2 * nq:], jac=False)[0]
+                    - ref.residual(xm[:nq], xm[nq:2 * nq], xm[2 * nq:], jac=False)[0]) / (2 * h)
+    np.testing.assert_allclose(jac, fd, atol=1e-7)

@@ -100,8 +100,19 @@ class MLRefinement:
         self.dfun = direction_function(self.nq)
         self.t = np.asarray(t, dtype=float)
         self.dirs = dirs
-        #: the frames where each segment was tracked
-        self._observed = [np.all(np.isfinite(n_obs), axis=1) for n_obs, _, _ in dirs]
+        #: per segment: the frames where it was tracked, its observed directions there, its
+        #: length, whether it is the upper arm, and its rows in the stacked residual
+        self._segments = []
+        row = 0
+        for n_obs, length, which in dirs:
+            ok = np.flatnonzero(np.all(np.isfinite(n_obs), axis=1))
+            rows = slice(row, row + ok.size * n_obs.shape[1])
+            row = rows.stop
+            n_ok = n_obs[ok]
+            if ok.size == n_obs.shape[0]:
+                ok = slice(None)    # tracked throughout: views instead of copies
+            self._segments.append((ok, n_ok, length, which == 'upper', rows))
+        self._n_residuals = row
         self.fit = fit
         self.max_iter = max_iter
         self.tol = tol
@@ -263,27 +274,27 @@ class MLRefinement:
         late = t > tf
         tc = np.where(late, tf, t)
         s = tc / tf
+        s2, s3 = s[:, None] ** 2, s[:, None] ** 3
         b2, b3 = z[:nq], z[nq:2 * nq]
-        q = q0 + qd0 * tc[:, None] + b2 * s[:, None] ** 2 + b3 * s[:, None] ** 3
+        q = q0 + qd0 * tc[:, None] + b2 * s2 + b3 * s3
         n_u, n_f, dn_u, dn_f = self.dfun(q, derivatives=jac)
+        r = np.empty(self._n_residuals)
+        jacobian = np.empty((self._n_residuals, 4 * nq + 1)) if jac else None
         if jac:
-            factors = np.stack([np.ones_like(t), tc, s ** 2, s ** 3], axis=1)
+            factors = np.stack([np.ones_like(t), tc, s2[:, 0], s3[:, 0]], axis=1)
             # d q(t_c) / d t_f: through s = t / t_f before t_f, through t_c = t_f after it
             dq_dtf = np.where(late[:, None], qd0[None, :],
-                              -(2.0 * b2 * s[:, None] ** 2 + 3.0 * b3 * s[:, None] ** 3) / tf)
-        res, jacs = [], []
-        for (n_obs, length, which), ok in zip(self.dirs, self._observed):
-            model, dmod = (n_u, dn_u) if which == 'upper' else (n_f, dn_f)
-            res.append((length * (model - n_obs))[ok].ravel())
+                              -(2.0 * b2 * s2 + 3.0 * b3 * s3) / tf)
+        for ok, n_obs, length, upper, rows in self._segments:
+            model, dmod = (n_u, dn_u) if upper else (n_f, dn_f)
+            r[rows] = (length * (model[ok] - n_obs)).ravel()
             if jac:    # columns: q0, qd0, b2, b3 (nq each), tf
                 dm = length * dmod[ok]                                      # (T, d, nq)
-                blocks = dm[:, :, None, :] * factors[ok][:, None, :, None]  # (T,d,4,nq)
-                d_tf = np.einsum('tdj,tj->td', dm, dq_dtf[ok])
-                jacs.append(np.concatenate(
-                    [blocks.reshape(dm.shape[0], dm.shape[1], -1), d_tf[:, :, None]],
-                    axis=2).reshape(-1, 4 * nq + 1))
-        r = np.concatenate(res)
-        return r, (np.concatenate(jacs) if jac else None)
+                out = jacobian[rows].reshape(dm.shape[0], dm.shape[1], 4 * nq + 1)
+                out[:, :, :4 * nq] = (dm[:, :, None, :] * factors[ok][:, None, :, None]
+                                      ).reshape(dm.shape[0], dm.shape[1], 4 * nq)
+                out[:, :, 4 * nq] = np.einsum('tdj,tj->td', dm, dq_dtf[ok])
+        return r, jacobian
 
     def outer_jacobian(self, ev, theta, jr, q0, qd0, z):
         """
