@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import io
 import json
+import math
 
 import numpy as np
 from ocr_nodes.core.files.bags import read_skeleton_bag, SkeletonTrack, write_skeleton_bag
@@ -643,3 +644,18 @@ def test_ml_direction_residual_jacobian_equals_finite_differences(action):
         fd[:, k] = (ref.residual(xp[:nq], xp[nq:2 * nq], xp[2 * nq:], jac=False)[0]
                     - ref.residual(xm[:nq], xm[nq:2 * nq], xm[2 * nq:], jac=False)[0]) / (2 * h)
     np.testing.assert_allclose(jac, fd, atol=1e-7)
+    # the compiled residual (the fit's) against the numpy reference: numpy's arithmetic in
+    # numpy's order, so the same bits wherever numpy's sin and cos are the C library's
+    assert ref._compiled_residual.compiled
+    angles = np.random.default_rng(0).uniform(-4.0, 4.0, 1000)
+    same_trig = all(np.cos(a) == math.cos(a) and np.sin(a) == math.sin(a) for a in angles)
+    for x_k in (x, x + 0.01 * rng.standard_normal(x.size)):
+        for with_jac in (True, False):
+            c_r, c_j = ref.residual(x_k[:nq], x_k[nq:2 * nq], x_k[2 * nq:], jac=with_jac)
+            n_r, n_j = ref.residual_numpy(x_k[:nq], x_k[nq:2 * nq], x_k[2 * nq:], jac=with_jac)
+            assert (c_j is None) == (n_j is None) == (not with_jac)
+            pairs = [(c_r, n_r)] + ([(c_j, n_j)] if with_jac else [])
+            for got, want in pairs:
+                if same_trig:
+                    np.testing.assert_array_equal(got, want)
+                np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-14)

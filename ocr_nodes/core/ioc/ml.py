@@ -38,6 +38,7 @@ import math
 import numpy as np
 from ocr_nodes.core.ioc.cubic_fit import direction_function, direction_residuals
 from ocr_nodes.core.ioc.diagnostics import cartesian_target
+from ocr_nodes.core.ioc.direction_residual import DirectionResidual
 from ocr_nodes.core.ocp.cubic import cubic_coefficients
 from ocr_nodes.core.ocp.solution import CubicFit
 
@@ -113,6 +114,9 @@ class MLRefinement:
                 ok = slice(None)    # tracked throughout: views instead of copies
             self._segments.append((ok, n_ok, length, which == 'upper', rows))
         self._n_residuals = row
+        self._compiled_residual = DirectionResidual(
+            self.nq, self.t, [(ok, n_ok, length, upper) for ok, n_ok, length, upper, _
+                              in self._segments])
         self.fit = fit
         self.max_iter = max_iter
         self.tol = tol
@@ -267,6 +271,12 @@ class MLRefinement:
             d r / d (q0, qd0, b2, b3, t_f), (len(r), 4 nq + 1).
 
         """
+        if self._compiled_residual.compiled:
+            return self._compiled_residual(q0, qd0, z, jac)
+        return self.residual_numpy(q0, qd0, z, jac)
+
+    def residual_numpy(self, q0, qd0, z, jac=True):
+        """:meth:`residual` in numpy (the reference of the compiled one, and its fallback)."""
         t, nq = self.t, self.nq
         tf = z[-1]
         # frames after the planned t_f see the arm where the plan ends (the segment's end
