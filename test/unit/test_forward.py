@@ -338,12 +338,18 @@ def test_batched_exact_solves_are_the_single_solves(punch_ocp):
     assert np.any(margin < 1e-6) and np.any(margin > 1e-2)
 
 
-@pytest.mark.parametrize('which', ['reach', 'punch'])
+@pytest.mark.parametrize('which', ['reach', 'punch', 'reach-gauss', 'punch-gauss'])
 def test_lane_derivatives_are_the_compiled_ones(which, reach_ocp, punch_ocp):
     # the grid points in SIMD lanes (grid_lanes.LaneDerivatives) give the serial map's J, g
-    # and H, and its objective, up to the order of the sums, at starts all over the box
-    ocp = reach_ocp if which == 'reach' else punch_ocp
-    x_rest, target = (HANG_3D, REACH_TARGET) if which == 'reach' else (HANG_2D, PUNCH_TARGET)
+    # and H, and its objective, up to the order of the sums, at starts all over the box: on
+    # the thesis's grid and on the inverse fit's Gauss rule (a lane block padded with weight 0)
+    from ocr_nodes.core.ioc.defaults import CUBIC_POINTS, CUBIC_QUADRATURE
+    ocp = reach_ocp if which.startswith('reach') else punch_ocp
+    if which.endswith('gauss'):
+        ocp = CubicOCP(ocp.arm, action=ocp.action, M=CUBIC_POINTS, quadrature=CUBIC_QUADRATURE)
+        assert ocp.M % 4 != 0
+    x_rest, target = ((HANG_3D, REACH_TARGET) if which.startswith('reach')
+                      else (HANG_2D, PUNCH_TARGET))
     lanes = ocp.lane_derivatives
     assert lanes is not None and lanes.compiled
     rng = np.random.default_rng(4)
