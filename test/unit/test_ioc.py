@@ -587,7 +587,7 @@ def test_ml_sensitivities_equal_finite_differences_of_forward_solves(action, log
     n_active = ref.active_constraints(np.r_[fit.q0, fit.qd0,
                                             ref._to_solver_z(fit.q0, fit.qd0, z)])[0].shape[0]
     assert (n_active > 0) == (action == 'punch')
-    jr = np.zeros((1, 4 * ocp.nq + 1))
+    jr = np.zeros((1, 4 * ocp.nq + 2))
     _, dz_dp = ref.outer_jacobian(ref.derivatives(fit.q0, fit.qd0, z, theta), theta, jr,
                                   fit.q0, fit.qd0, z)
     nq, h = ocp.nq, 1e-6
@@ -603,10 +603,11 @@ def test_ml_sensitivities_equal_finite_differences_of_forward_solves(action, log
 
 @pytest.mark.parametrize('action', ['reach', 'punch'])
 def test_ml_direction_residual_jacobian_equals_finite_differences(action):
-    # d r / d (q0, qd0, b2, b3, t_f) of the direction misfit against central differences,
-    # with frames after the plan's t_f (they see the end posture), a segment lost in some
-    # frames (its rows left out) and the planar arm's 2-vectors; the residual rows are the
-    # stacked per-segment misfits L (n(q(t)) - n_obs) of the tracked frames
+    # d r / d (q0, qd0, b2, b3, t_f, onset) of the direction misfit against central
+    # differences, with frames before the plan's onset (they see the start posture) and
+    # after its t_f (the end posture), a segment lost in some frames (its rows left out)
+    # and the planar arm's 2-vectors; the residual rows are the stacked per-segment misfits
+    # L (n(q(t)) - n_obs) of the tracked frames
     from ocr_nodes.core.ioc.cubic_fit import direction_function
     from ocr_nodes.core.ioc.ml import MLRefinement
     subject = REACH_SUBJECT if action == 'reach' else PUNCH_SUBJECT
@@ -616,46 +617,102 @@ def test_ml_direction_residual_jacobian_equals_finite_differences(action):
     nq = ocp.nq
     rng = np.random.default_rng(5)
     t = np.linspace(0.0, 1.3 * fit.tf, 23)
-    n_u, n_f = direction_function(nq)(rng.standard_normal((t.size, nq)), derivatives=False)[:2]
+    dfun = direction_function(nq)
+    n_u, n_f = dfun(rng.standard_normal((t.size, nq)), derivatives=False)[:2]
     lost = n_f.copy()
     lost[[2, 9, 10]] = np.nan
     dirs = [(n_u, 0.3, 'upper'), (lost, 0.25, 'fore'), (n_f, 0.27, 'fore')]
     ref = MLRefinement(cubic, t, dirs, fit, target)
     z = fit.z.copy()
-    r, jac = ref.residual(fit.q0, fit.qd0, z)
-    assert r.shape == ((3 * t.size - 3) * n_u.shape[1],) and jac.shape == (r.size, 4 * nq + 1)
-    assert np.array_equal(ref.residual(fit.q0, fit.qd0, z, jac=False)[0], r)
-    dfun = direction_function(nq)
-    s = np.minimum(t, z[-1]) / z[-1]
-    q = fit.q0 + fit.qd0 * np.minimum(t, z[-1])[:, None] + z[:nq] * s[:, None] ** 2 \
-        + z[nq:2 * nq] * s[:, None] ** 3
+    onset = 0.07     # frames 0-1 before it, the last frames after t_f
+    r, jac = ref.residual(fit.q0, fit.qd0, z, onset)
+    assert r.shape == ((3 * t.size - 3) * n_u.shape[1],) and jac.shape == (r.size, 4 * nq + 2)
+    assert np.array_equal(ref.residual(fit.q0, fit.qd0, z, onset, jac=False)[0], r)
+    tc = np.clip(t - onset, 0.0, z[-1])
+    assert np.sum(t - onset < 0.0) == 2 and np.sum(t - onset > z[-1]) >= 2
+    s = tc / z[-1]
+    q = fit.q0 + fit.qd0 * tc[:, None] + z[:nq] * s[:, None] ** 2 + z[nq:2 * nq] * s[:, None] ** 3
     m_u, m_f = dfun(q, derivatives=False)[:2]
     keep = ~np.isnan(lost[:, 0])
     np.testing.assert_allclose(r, np.concatenate([(0.3 * (m_u - n_u)).ravel(),
                                                   (0.25 * (m_f - lost))[keep].ravel(),
                                                   (0.27 * (m_f - n_f)).ravel()]), atol=1e-14)
-    x = np.concatenate([fit.q0, fit.qd0, z])
+    x = np.concatenate([fit.q0, fit.qd0, z, [onset]])
     h = 1e-6
+
+    def res_at(xx, jac=False, numpy_version=False):
+        fun = ref.residual_numpy if numpy_version else ref.residual
+        return fun(xx[:nq], xx[nq:2 * nq], xx[2 * nq:4 * nq + 1], xx[-1], jac=jac)
+
     fd = np.zeros_like(jac)
     for k in range(x.size):
         xp, xm = x.copy(), x.copy()
         xp[k] += h
         xm[k] -= h
-        fd[:, k] = (ref.residual(xp[:nq], xp[nq:2 * nq], xp[2 * nq:], jac=False)[0]
-                    - ref.residual(xm[:nq], xm[nq:2 * nq], xm[2 * nq:], jac=False)[0]) / (2 * h)
+        fd[:, k] = (res_at(xp)[0] - res_at(xm)[0]) / (2 * h)
     np.testing.assert_allclose(jac, fd, atol=1e-7)
     # the compiled residual (the fit's) against the numpy reference: numpy's arithmetic in
     # numpy's order, so the same bits wherever numpy's sin and cos are the C library's
     assert ref._compiled_residual.compiled
     angles = np.random.default_rng(0).uniform(-4.0, 4.0, 1000)
     same_trig = all(np.cos(a) == math.cos(a) and np.sin(a) == math.sin(a) for a in angles)
-    for x_k in (x, x + 0.01 * rng.standard_normal(x.size)):
+    for x_k in (x, x + 0.01 * rng.standard_normal(x.size), np.r_[x[:-1], 0.0]):
         for with_jac in (True, False):
-            c_r, c_j = ref.residual(x_k[:nq], x_k[nq:2 * nq], x_k[2 * nq:], jac=with_jac)
-            n_r, n_j = ref.residual_numpy(x_k[:nq], x_k[nq:2 * nq], x_k[2 * nq:], jac=with_jac)
+            c_r, c_j = res_at(x_k, with_jac)
+            n_r, n_j = res_at(x_k, with_jac, numpy_version=True)
             assert (c_j is None) == (n_j is None) == (not with_jac)
             pairs = [(c_r, n_r)] + ([(c_j, n_j)] if with_jac else [])
             for got, want in pairs:
                 if same_trig:
                     np.testing.assert_array_equal(got, want)
                 np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-14)
+
+
+@pytest.mark.parametrize('frames_off', [-2, 2])
+def test_ml_fits_the_onset_of_a_segment_cut_a_frame_or_two_off(frames_off):
+    # a segment that starts while the arm still rests (-2) or already moves (+2): with the
+    # plan held to start at the segment's first frame this biased w_v by a decade and more,
+    # noise-free ((3.5, 2.5) -> (3.66, 0.86) one frame early, w_v at its bound one frame
+    # late); the plan's onset is a parameter of the fit, as t_f is
+    from ocr_nodes.core.sim.cubic_motion import MAP_SUBJECT, optimal_motion
+    sol, fit, target, arm = optimal_motion('reach', 3.5, 2.5, *MAP_SUBJECT['reach'])
+    track, hold = skeleton_track(arm, fit, 60.0, 0.0, np.random.default_rng(0), rest_s=0.5)
+    res = fit_track(track, 'reach', target, start=hold + frames_off / 60.0,
+                    end=hold + fit.tf + 3 / 60.0, movement='window')
+    assert res.success and res.wp_identifiable and res.wv_identifiable
+    assert abs(res.log10_wp - 3.5) < 1e-3 and abs(res.log10_wv - 2.5) < 1e-3
+    onset = res.extra['ml']['onset_shift_s']
+    assert onset == pytest.approx(hold - res.segment['start_s'], abs=1e-4)
+    assert (onset > 0.0) == (frames_off < 0)
+    assert res.to_dict()['ml']['onset_shift_s'] == pytest.approx(onset)
+    # held at the segment's start (onset_bounds (0, 0)), the old answer: biased
+    held = fit_track(track, 'reach', target, start=hold + frames_off / 60.0,
+                     end=hold + fit.tf + 3 / 60.0, movement='window',
+                     ml_options={'onset_bounds': (0.0, 0.0)})
+    assert held.extra['ml']['onset_shift_s'] == 0.0
+    assert abs(held.log10_wv - 2.5) > 0.5
+
+
+def test_ml_profile_check_flags_a_weight_on_a_plateau():
+    # the local standard error (the misfit's curvature at the estimate) says w_v is known
+    # to 0.15 decade here (3 mm of noise), but above the estimate the misfit is nearly flat:
+    # held at log10 w_v + 0.5, the rest refitted, it rises by less than PROFILE_CHI2; the
+    # likelihood-ratio check flags w_v, and w_p, which the motion does determine, passes
+    from ocr_nodes.core.ioc.diagnostics import SE_LOG10_MAX
+    from ocr_nodes.core.ioc.ml import PROFILE_CHI2
+    from ocr_nodes.core.sim.cubic_motion import MAP_SUBJECT, optimal_motion
+    sol, fit, target, arm = optimal_motion('reach', 3.0, 0.5, *MAP_SUBJECT['reach'])
+    track, _ = skeleton_track(arm, fit, 60.0, 0.003, np.random.default_rng(1), rest_s=0.5)
+    res = fit_track(track, 'reach', target)
+    prof = res.extra['ml']['profile']
+    assert res.success and abs(res.log10_wp - 3.0) < 0.1
+    assert res.extra['se_log10'][1] <= SE_LOG10_MAX and prof['w_v'][0] >= PROFILE_CHI2
+    assert prof['w_v'][1] < PROFILE_CHI2
+    assert not res.wv_identifiable and 'not identifiable: w_v' in res.message
+    assert res.wp_identifiable and min(prof['w_p']) >= PROFILE_CHI2
+    assert res.to_dict()['ml']['profile_rise']['w_v'][1] == pytest.approx(prof['w_v'][1])
+    # noise-free, both weights are determined: the misfit rises by orders of magnitude
+    clean, _ = skeleton_track(arm, fit, 60.0, 0.0, np.random.default_rng(1), rest_s=0.5)
+    res = fit_track(clean, 'reach', target)
+    assert res.success and res.wp_identifiable and res.wv_identifiable
+    assert min(res.extra['ml']['profile']['w_v']) > 100 * PROFILE_CHI2

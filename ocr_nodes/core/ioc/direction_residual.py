@@ -3,9 +3,9 @@ The maximum-likelihood fit's direction misfit and its Jacobian in C, one call a 
 
 :meth:`ocr_nodes.core.ioc.ml.MLRefinement.residual` evaluates, ~140 times a fit, the misfit
 L_s (n_s(q(t)) - n_obs_s(t)) of the upper arm's and forearm's directions along a joint cubic
-and its Jacobian in (q0, qd0, b2, b3, t_f). In numpy that is ~60 array operations on a few
-hundred numbers (~120 us, ~20 ms of a real fit); here the same arithmetic runs in one C
-loop: the directions of eq. (A.4) (3D arm,
+and its Jacobian in (q0, qd0, b2, b3, t_f) and the plan's onset. In numpy that is ~60 array
+operations on a few hundred numbers (~120 us, ~20 ms of a real fit); here the same arithmetic
+runs in one C loop: the directions of eq. (A.4) (3D arm,
 :func:`ocr_nodes.core.tracking.ik.segment_directions_3d`) or eq. (B.1) (planar arm,
 :func:`~ocr_nodes.core.tracking.ik.segment_directions_2d`), their
 joint Jacobians, and the cubic's chain rule. The operations are numpy's, in numpy's order,
@@ -26,7 +26,7 @@ _RESIDUAL_C = r"""
 
 typedef long long int casadi_int;
 #define CASADI_SYMBOL_EXPORT __attribute__ ((visibility ("default")))
-#define NC (4 * NQ + 1)
+#define NC (4 * NQ + 2)
 
 /* directions n_u, n_f (D each) and their joint Jacobians dn_u, dn_f (D x NQ, row-major) */
 static void ocr_directions(const double *q, double *nu, double *nf, double *dnu, double *dnf,
@@ -80,31 +80,35 @@ static double ocr_dot(const double *a, const double *b) {
 #endif
 }
 
-/* frames: T times t; segments: n_seg, their listed frames (offsets n_seg + 1 into frames),
-   observed directions (D a listed frame), lengths and upper flags; jac may be NULL; work:
-   T (2 D + 2 D NQ + 4 + NQ) */
+/* frames: T times t; the plan's onset delta; segments: n_seg, their listed frames (offsets
+   n_seg + 1 into frames), observed directions (D a listed frame), lengths and upper flags;
+   jac may be NULL; work: T (2 D + 2 D NQ + 4 + 2 NQ) */
 CASADI_SYMBOL_EXPORT void ocr_direction_residual(
     casadi_int T, casadi_int n_seg, const double *t, const double *q0, const double *qd0,
-    const double *z, const casadi_int *offsets, const casadi_int *frames, const double *obs,
-    const double *length, const casadi_int *upper, double *r, double *jac, double *work) {
+    const double *z, const double *delta, const casadi_int *offsets,
+    const casadi_int *frames, const double *obs, const double *length,
+    const casadi_int *upper, double *r, double *jac, double *work) {
   const double tf = z[2 * NQ];
   const double *b2 = z, *b3 = z + NQ;
   double *nu = work, *nf = nu + T * D, *dnu = nf + T * D, *dnf = dnu + T * D * NQ;
-  double *factors = dnf + T * D * NQ, *dqdtf = factors + 4 * T;
+  double *factors = dnf + T * D * NQ, *dqdtf = factors + 4 * T, *dqdd = dqdtf + T * NQ;
   casadi_int k, i, j, c, s;
   for (k = 0; k < T; ++k) {
-    const int late = t[k] > tf;
-    const double tc = late ? tf : t[k];
+    const double tau = t[k] - delta[0];
+    const int late = tau > tf, early = tau < 0.0;
+    const double tc = late ? tf : (early ? 0.0 : tau);
     const double sk = tc / tf, s2 = sk * sk, s3 = pow(sk, 3.0);
     double q[NQ];
     for (j = 0; j < NQ; ++j) q[j] = q0[j] + qd0[j] * tc + b2[j] * s2 + b3[j] * s3;
     ocr_directions(q, nu + k * D, nf + k * D, dnu + k * D * NQ, dnf + k * D * NQ,
                    jac != NULL);
     if (jac) {
-      double *f = factors + 4 * k, *d = dqdtf + k * NQ;
+      double *f = factors + 4 * k, *d = dqdtf + k * NQ, *dd = dqdd + k * NQ;
       f[0] = 1.0; f[1] = tc; f[2] = s2; f[3] = s3;
-      for (j = 0; j < NQ; ++j)
-        d[j] = late ? qd0[j] : -(2.0 * b2[j] * s2 + 3.0 * b3[j] * s3) / tf;
+      for (j = 0; j < NQ; ++j) {
+        d[j] = late ? qd0[j] : (early ? 0.0 : -(2.0 * b2[j] * s2 + 3.0 * b3[j] * s3) / tf);
+        dd[j] = (late || early) ? 0.0 : -(qd0[j] + (2.0 * b2[j] * sk + 3.0 * b3[j] * s2) / tf);
+      }
     }
   }
   casadi_int row = 0;
@@ -121,6 +125,7 @@ CASADI_SYMBOL_EXPORT void ocr_direction_residual(
         for (k = 0; k < 4; ++k)
           for (j = 0; j < NQ; ++j) out[k * NQ + j] = dm[j] * factors[4 * f + k];
         out[4 * NQ] = ocr_dot(dm, dqdtf + f * NQ);
+        out[4 * NQ + 1] = ocr_dot(dm, dqdd + f * NQ);
       }
     }
   }
@@ -140,7 +145,7 @@ def _library(nq, d):
             fun = None
             if lib is not None:
                 fun = lib.ocr_direction_residual
-                fun.argtypes = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] * 12
+                fun.argtypes = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] * 13
                 fun.restype = None
             _LIBRARIES[nq] = fun
         return _LIBRARIES[nq]
@@ -185,12 +190,12 @@ class DirectionResidual:
         self.upper = np.array([bool(seg[3]) for seg in segments], dtype=np.int64)
         self.n_seg = len(segments)
         self.size = int(self.frames.size * self.d)
-        self.work = np.empty(self.t.size * (2 * self.d + 2 * self.d * self.nq + 4 + self.nq))
+        self.work = np.empty(self.t.size * (2 * self.d + 2 * self.d * self.nq + 4 + 2 * self.nq))
         self._const = [a.ctypes.data for a in (self.offsets, self.frames, self.obs,
                                                self.length, self.upper)]
         self.compiled = True
 
-    def __call__(self, q0, qd0, z, jac=True):
+    def __call__(self, q0, qd0, z, delta=0.0, jac=True):
         """
         Residual and (optionally) Jacobian, as :meth:`MLRefinement.residual` returns them.
 
@@ -200,21 +205,25 @@ class DirectionResidual:
             (nq,) start state.
         z : numpy.ndarray
             (2 nq + 1,) (b2, b3, t_f).
+        delta : float
+            The plan's onset after the first frame, s.
         jac : bool
             Also the Jacobian.
 
         Returns
         -------
         tuple
-            r (m,) and d r / d (q0, qd0, b2, b3, t_f) (m, 4 nq + 1), or None.
+            r (m,) and d r / d (q0, qd0, b2, b3, t_f, delta) (m, 4 nq + 2), or None.
 
         """
         q0 = np.ascontiguousarray(q0, dtype=float)
         qd0 = np.ascontiguousarray(qd0, dtype=float)
         z = np.ascontiguousarray(z, dtype=float)
         r = np.empty(self.size)
-        jacobian = np.empty((self.size, 4 * self.nq + 1)) if jac else None
+        jacobian = np.empty((self.size, 4 * self.nq + 2)) if jac else None
+        onset = np.array([delta], dtype=float)
         self._fun(self.t.size, self.n_seg, self.t.ctypes.data, q0.ctypes.data,
-                  qd0.ctypes.data, z.ctypes.data, *self._const, r.ctypes.data,
+                  qd0.ctypes.data, z.ctypes.data, onset.ctypes.data, *self._const,
+                  r.ctypes.data,
                   None if jacobian is None else jacobian.ctypes.data, self.work.ctypes.data)
         return r, jacobian

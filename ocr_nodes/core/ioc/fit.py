@@ -178,7 +178,13 @@ class FitResult:
                          'at_bound': list(ml.get('at_bound', ())),
                          'misfit_rms_m': num(ml.get('misfit_rms', math.nan)),
                          'misfit_floor_m': num(ml.get('misfit_floor', math.nan)),
+                         'onset_shift_s': num(ml.get('onset_shift_s', 0.0)),
                          'globally_optimal': ml.get('globally_optimal')}
+            if 'profile' in ml:
+                # the likelihood-ratio check: the misfit's rise (chi-square units) with
+                # each weight moved 0.5 decade down / up and the rest refitted
+                out['ml']['profile_rise'] = {k: [num(v) for v in ml['profile'][k]]
+                                             for k in ('w_p', 'w_v')}
         ex = self.extra
         for key in ('singular_values', 'se_log10', 'at_bound'):
             if key in ex:
@@ -395,6 +401,19 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
                                           info['at_bound'], info['relative_residual'])
                     if info.get('globally_optimal') is False:
                         diag['identifiable'] = (False, False)
+                    if (info['converged'] and not any(info['at_bound'])
+                            and info['relative_residual'] <= MAX_RELATIVE_RESIDUAL
+                            and any(diag['identifiable'])):
+                        # a fit that passes the other tests: its weights are determined
+                        # only if the misfit says so away from the estimate too
+                        info['profile'] = refinement.profile({
+                            'theta': np.log(psi), 'q0': fit_ml.q0, 'qd0': fit_ml.qd0,
+                            'delta': info['onset_shift_s'], 'z': fit_ml.z,
+                            'residual': info['residual']},
+                            weights=tuple(j for j in range(2) if diag['identifiable'][j]))
+                        diag['identifiable'] = tuple(
+                            a and b for a, b in zip(diag['identifiable'],
+                                                    info['profile']['identifiable']))
                     est = make_estimate(psi, {}, diag, 'ml', 0.0)
                     est = dataclasses.replace(est, message=est.message + (
                         f"; {info['solves']} forward solves, "
@@ -409,7 +428,10 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
             _, _, lam_of = kkt.reduce(kkt_system)
             psi = np.array([est.w_p, est.w_v])
             res = kkt.block_residuals(kkt_system, psi, lam_of(psi))
-            extra.update({'q_cubic': cfit.evaluate(grid)[0], 'z': cfit.z,
+            # the plan on the segment's clock (the fitted plan starts at its onset)
+            onset = extra.get('ml', {}).get('onset_shift_s', 0.0)
+            extra.update({'q_cubic': cfit.evaluate(np.clip(grid - onset, 0.0, None))[0],
+                          'z': cfit.z,
                           'q0': cfit.q0, 'qd0': cfit.qd0})
     extra.update({'singular_values': est.singular_values, 'se_log10': est.se_log10,
                   'at_bound': est.at_bound, 'relative_residual': est.relative_residual,

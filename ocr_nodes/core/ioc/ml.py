@@ -44,6 +44,17 @@ from ocr_nodes.core.ocp.solution import CubicFit
 
 #: a direction misfit (RMS, m) this small is the rounding of noise-free data: converged
 ROUNDING_MISFIT_M = 1e-9
+#: the likelihood-ratio check of :meth:`MLRefinement.profile`: each log10 weight moved by
+#: this much either way (twice ``diagnostics.SE_LOG10_MAX``, the local test's 2 sigma), the
+#: rest refitted with at most ``PROFILE_SOLVES`` forward solves; the weight is determined
+#: when the misfit rises by at least ``PROFILE_CHI2`` (chi-square units) on both sides
+#: how far the plan's onset may lie from the segment's first frame, s: the onset on the hand
+#: speed is uncertain by a frame or two (at 30-120 Hz), and a plan held to start at a frame
+#: where the arm still rests (or already moves) biases w_v by a decade and more, noise-free
+ONSET_SHIFT_S = 0.1
+PROFILE_DELTA_LOG10 = 0.5
+PROFILE_SOLVES = 15
+PROFILE_CHI2 = 4.0
 
 
 class MLRefinement:
@@ -87,12 +98,16 @@ class MLRefinement:
         weight grid scanned with cold-started forward solves (the model's own
         predictions) and the restart's result is kept when it passes the same check;
         ``info['globally_optimal']`` reports the check of the returned estimate.
+    onset_bounds : tuple of float
+        Range of the plan's onset after the segment's first frame, s (a free parameter of
+        the fit, as t_f is); (0, 0) holds the onset at the segment's start.
 
     """
 
     def __init__(self, ioc, t, dirs, fit, target, max_iter=30, log10_bounds=(-3.0, 6.0),
                  tol=None, max_solves=120,
-                 grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False):
+                 grid_log10=((0.0, 1.0, 2.0, 3.0, 4.0), (0.0, 1.5, 3.0)), global_check=False,
+                 onset_bounds=(-ONSET_SHIFT_S, ONSET_SHIFT_S)):
         self.ioc = ioc
         self.nq = ioc.arm.nq
         self.target = cartesian_target(ioc.arm, target)
@@ -124,6 +139,8 @@ class MLRefinement:
         self.grid_log10 = grid_log10
         self.global_check = global_check
         self.lo, self.hi = (math.log(10.0) * b for b in log10_bounds)
+        self.onset_bounds = (float(onset_bounds[0]), float(onset_bounds[1]))
+        self.free_onset = self.onset_bounds[0] < self.onset_bounds[1]
         #: forward solves so far
         self.solves = 0
         #: budget: the solve count at which forward solves stop
@@ -250,9 +267,14 @@ class MLRefinement:
         return self.ioc.evaluate(q0, qd0, z, np.exp(theta), self.target)
 
     # ------------------------------------------------------------------ direction misfit
-    def residual(self, q0, qd0, z, jac=True):
+    def residual(self, q0, qd0, z, delta=0.0, jac=True):
         """
         Direction misfit L_s (n_s(q(t)) - n_obs_s(t)) of a cubic and its Jacobian.
+
+        The plan starts ``delta`` s after the segment's first frame (the onset found on the
+        hand speed is uncertain by a frame or two, and the fit of a plan that must start
+        moving at the wrong frame is biased: :meth:`levenberg_marquardt` frees it); frames
+        before it see the arm at the start posture, frames after its t_f where it ends.
 
         Parameters
         ----------
@@ -260,6 +282,8 @@ class MLRefinement:
             (nq,) start state.
         z : numpy.ndarray
             (2 nq + 1,) (b2, b3, t_f).
+        delta : float
+            Onset of the plan after the segment's start, s.
         jac : bool
             Also return the Jacobian.
 
@@ -268,47 +292,55 @@ class MLRefinement:
         r : numpy.ndarray
             Stacked residuals of the observed frames, m.
         jacobian : numpy.ndarray or None
-            d r / d (q0, qd0, b2, b3, t_f), (len(r), 4 nq + 1).
+            d r / d (q0, qd0, b2, b3, t_f, delta), (len(r), 4 nq + 2).
 
         """
         if self._compiled_residual.compiled:
-            return self._compiled_residual(q0, qd0, z, jac)
-        return self.residual_numpy(q0, qd0, z, jac)
+            return self._compiled_residual(q0, qd0, z, delta, jac)
+        return self.residual_numpy(q0, qd0, z, delta, jac)
 
-    def residual_numpy(self, q0, qd0, z, jac=True):
+    def residual_numpy(self, q0, qd0, z, delta=0.0, jac=True):
         """:meth:`residual` in numpy (the reference of the compiled one, and its fallback)."""
         t, nq = self.t, self.nq
         tf = z[-1]
+        tau = t - delta
         # frames after the planned t_f see the arm where the plan ends (the segment's end
-        # is found on the hand speed, the model chooses its own t_f)
-        late = t > tf
-        tc = np.where(late, tf, t)
+        # is found on the hand speed, the model chooses its own t_f), frames before its
+        # onset the start posture
+        late, early = tau > tf, tau < 0.0
+        tc = np.where(late, tf, np.where(early, 0.0, tau))
         s = tc / tf
         s2, s3 = s[:, None] ** 2, s[:, None] ** 3
         b2, b3 = z[:nq], z[nq:2 * nq]
         q = q0 + qd0 * tc[:, None] + b2 * s2 + b3 * s3
         n_u, n_f, dn_u, dn_f = self.dfun(q, derivatives=jac)
         r = np.empty(self._n_residuals)
-        jacobian = np.empty((self._n_residuals, 4 * nq + 1)) if jac else None
+        nc = 4 * nq + 2
+        jacobian = np.empty((self._n_residuals, nc)) if jac else None
         if jac:
             factors = np.stack([np.ones_like(t), tc, s2[:, 0], s3[:, 0]], axis=1)
             # d q(t_c) / d t_f: through s = t / t_f before t_f, through t_c = t_f after it
             dq_dtf = np.where(late[:, None], qd0[None, :],
-                              -(2.0 * b2 * s2 + 3.0 * b3 * s3) / tf)
+                              np.where(early[:, None], 0.0,
+                                       -(2.0 * b2 * s2 + 3.0 * b3 * s3) / tf))
+            # d q / d delta = -qd(t - delta) while the plan runs
+            dq_dd = np.where((late | early)[:, None], 0.0,
+                             -(qd0 + (2.0 * b2 * s[:, None] + 3.0 * b3 * s2) / tf))
         for ok, n_obs, length, upper, rows in self._segments:
             model, dmod = (n_u, dn_u) if upper else (n_f, dn_f)
             r[rows] = (length * (model[ok] - n_obs)).ravel()
-            if jac:    # columns: q0, qd0, b2, b3 (nq each), tf
+            if jac:    # columns: q0, qd0, b2, b3 (nq each), tf, delta
                 dm = length * dmod[ok]                                      # (T, d, nq)
-                out = jacobian[rows].reshape(dm.shape[0], dm.shape[1], 4 * nq + 1)
+                out = jacobian[rows].reshape(dm.shape[0], dm.shape[1], nc)
                 out[:, :, :4 * nq] = (dm[:, :, None, :] * factors[ok][:, None, :, None]
                                       ).reshape(dm.shape[0], dm.shape[1], 4 * nq)
                 out[:, :, 4 * nq] = np.einsum('tdj,tj->td', dm, dq_dtf[ok])
+                out[:, :, 4 * nq + 1] = np.einsum('tdj,tj->td', dm, dq_dd[ok])
         return r, jacobian
 
     def outer_jacobian(self, ev, theta, jr, q0, qd0, z):
         """
-        Jacobian of the misfit with respect to p = (theta, q0, qd0) through z*(p).
+        Jacobian of the misfit with respect to p = (theta, q0, qd0, delta) through z*(p).
 
         The implicit-function theorem on the forward solver's own problem: its variables
         v = (q_f, qd_f, log t_f) (the endpoint form of z), its box on v and its path bounds
@@ -339,9 +371,10 @@ class MLRefinement:
         Returns
         -------
         jp : numpy.ndarray
-            (len(r), 2 + 2 nq) d r / d p.
+            (len(r), 3 + 2 nq) d r / d p.
         dz_dp : numpy.ndarray
-            (2 nq + 1, 2 + 2 nq) sensitivities of (b2, b3, t_f).
+            (2 nq + 1, 2 + 2 nq) sensitivities of (b2, b3, t_f) to (theta, q0, qd0) (the
+            onset delta does not change the plan).
 
         Raises
         ------
@@ -381,8 +414,10 @@ class MLRefinement:
         dzs_dp = -np.linalg.solve(kkt, rhs)[:nz]
         dz_dp = dz_dzs @ dzs_dp
         dz_dp[:, 2:] += d_w[nx:, :nx]
-        jp = jr[:, 2 * nq:] @ dz_dp
-        jp[:, 2:] += jr[:, :2 * nq]
+        jp = np.empty((jr.shape[0], 3 + 2 * nq))
+        jp[:, :2 + 2 * nq] = jr[:, 2 * nq:4 * nq + 1] @ dz_dp
+        jp[:, 2:2 + 2 * nq] += jr[:, :2 * nq]
+        jp[:, -1] = jr[:, -1]    # the onset moves the plan in time, not the plan
         return jp, dz_dp
 
     def active_constraints(self, v, tol=1e-4):
@@ -456,9 +491,10 @@ class MLRefinement:
         return float(np.sqrt(np.mean(r ** 2))) if r.size else 0.0
 
     # ------------------------------------------------------------------ the fit
-    def levenberg_marquardt(self, theta, z_guess, share=None, state=None):
+    def levenberg_marquardt(self, theta, z_guess, share=None, state=None, fixed=None,
+                            stop_below=-1.0):
         """
-        Local fit of (theta, q0, qd0) from a start (the start state at ``fit``'s by default).
+        Local fit of (theta, q0, qd0, delta) from a start (``fit``'s start state by default).
 
         Parameters
         ----------
@@ -469,51 +505,71 @@ class MLRefinement:
         share : int, optional
             Forward solves this run may use (default: up to the budget).
         state : tuple, optional
-            (q0, qd0) to start from (default ``fit``'s).
+            (q0, qd0) or (q0, qd0, delta) to start from (default ``fit``'s, delta 0).
+        fixed : int, optional
+            A log weight (0: w_p, 1: w_v) held at its start value (:meth:`profile`).
+        stop_below : float
+            Stop once the sum of squares falls below this (:meth:`profile`: the answer is
+            known then).
 
         Returns
         -------
         dict or None
-            'q0', 'qd0', 'z', 'theta', 'misfit' (RMS, m), 'iterations', 'converged',
-            'jacobian' (d r / d p), 'residual'; None when no forward solve converged.
+            'q0', 'qd0', 'delta' (the plan's onset, s), 'z', 'theta', 'misfit' (RMS, m),
+            'iterations', 'converged', 'jacobian' (d r / d p), 'residual'; None when no
+            forward solve converged.
 
         """
         nq = self.nq
+        # parameters: theta (2), q0, qd0 (nq each) and, when it is free, the onset
+        n_p = 2 + 2 * nq + (1 if self.free_onset else 0)
         limit = self.solve_limit if share is None else self.solves + share
-        q0, qd0 = (self.fit.q0, self.fit.qd0) if state is None else state
-        q0, qd0 = np.array(q0, dtype=float), np.array(qd0, dtype=float)
+        state = (self.fit.q0, self.fit.qd0) if state is None else state
+        q0, qd0 = np.array(state[0], dtype=float), np.array(state[1], dtype=float)
+        delta = float(state[2]) if len(state) > 2 else 0.0
         z = self.forward(q0, qd0, z_guess, theta)
         if z is None and z_guess is not None:
             z = self.forward(q0, qd0, None, theta)
         if z is None:
             return None
         ev = self.derivatives(q0, qd0, z, theta)
-        r, jr = self.residual(q0, qd0, z)
+        r, jr = self.residual(q0, qd0, z, delta)
         cost = float(r @ r)
         mu, it, converged = 1e-3, 0, False
         rel_tol = (0.01 / max(r.size - 2 - 2 * nq, 1)) if self.tol is None else float(self.tol)
+        free = None if fixed is None else np.arange(n_p) != fixed
         for it in range(1, self.max_iter + 1):
+            if cost < stop_below:
+                break
             try:
                 jp, dz_dp = self.outer_jacobian(ev, theta, jr, q0, qd0, z)
             except np.linalg.LinAlgError:
                 break
+            jp = np.ascontiguousarray(jp[:, :n_p])
             jtj = jp.T @ jp
             grad_p = jp.T @ r
             dscale = np.maximum(np.diag(jtj), 1e-12 * max(float(np.max(np.diag(jtj))),
                                                           1e-300))
             accepted, solved = False, 0
             while not self.exhausted() and self.solves < limit and mu <= 1e8:
-                step = -np.linalg.solve(jtj + mu * np.diag(dscale), grad_p)
+                if free is None:
+                    step = -np.linalg.solve(jtj + mu * np.diag(dscale), grad_p)
+                else:
+                    step = np.zeros(n_p)
+                    step[free] = -np.linalg.solve(
+                        jtj[np.ix_(free, free)] + mu * np.diag(dscale[free]), grad_p[free])
                 th_t = np.clip(theta + step[:2], self.lo, self.hi)
-                p_step = np.concatenate([th_t - theta, step[2:]])
-                q0_t, qd0_t = q0 + step[2:2 + nq], qd0 + step[2 + nq:]
+                p_step = np.concatenate([th_t - theta, step[2:2 + 2 * nq]])
+                q0_t, qd0_t = q0 + step[2:2 + nq], qd0 + step[2 + nq:2 + 2 * nq]
+                d_t = (float(np.clip(delta + step[-1], *self.onset_bounds))
+                       if self.free_onset else delta)
                 z_try = z + dz_dp @ p_step
                 if not z_try[-1] > 0.05 * z[-1]:
                     z_try = z.copy()
                 z_t = self.forward(q0_t, qd0_t, z_try, th_t)
                 if z_t is not None:
                     solved += 1
-                    r_t, _ = self.residual(q0_t, qd0_t, z_t, jac=False)
+                    r_t, _ = self.residual(q0_t, qd0_t, z_t, d_t, jac=False)
                     cost_t = float(r_t @ r_t)
                     if cost_t < cost:
                         accepted = True
@@ -525,10 +581,10 @@ class MLRefinement:
                 converged = mu > 1e8 and solved > 0
                 break
             rel = (cost - cost_t) / max(cost, 1e-300)
-            theta, q0, qd0 = th_t, q0_t, qd0_t
+            theta, q0, qd0, delta = th_t, q0_t, qd0_t, d_t
             z = z_t
             ev = self.derivatives(q0, qd0, z, theta)
-            r, jr = self.residual(q0, qd0, z)
+            r, jr = self.residual(q0, qd0, z, delta)
             cost = cost_t
             mu = max(mu / 10.0, 1e-9)
             if rel < rel_tol or cost < 1e-24:
@@ -539,11 +595,71 @@ class MLRefinement:
         # whatever the damping says
         converged = converged or misfit <= ROUNDING_MISFIT_M
         try:
-            jp = self.outer_jacobian(ev, theta, jr, q0, qd0, z)[0]
+            jp = np.ascontiguousarray(self.outer_jacobian(ev, theta, jr, q0, qd0, z)[0][:, :n_p])
         except np.linalg.LinAlgError:
-            jp = np.full((r.size, 2 + 2 * nq), np.nan)
-        return {'q0': q0, 'qd0': qd0, 'z': z, 'theta': theta, 'misfit': misfit,
-                'iterations': it, 'converged': converged, 'jacobian': jp, 'residual': r}
+            jp = np.full((r.size, n_p), np.nan)
+        return {'q0': q0, 'qd0': qd0, 'delta': delta, 'z': z, 'theta': theta,
+                'misfit': misfit, 'iterations': it, 'converged': converged, 'jacobian': jp,
+                'residual': r}
+
+    def profile(self, cand, weights=(0, 1), delta_log10=PROFILE_DELTA_LOG10,
+                share=PROFILE_SOLVES):
+        """
+        Likelihood-ratio check of each weight: the misfit with it moved, the rest refitted.
+
+        The local standard errors come from the curvature of the misfit at the estimate; on
+        the plateaus of this misfit surface (a weight whose effect on the motion saturates,
+        e.g. w_v once the hand stops anyway) they are too small by an order of magnitude
+        (1 mm noise on simulated reaches: errors of 8 standard errors in the median). Here
+        log10 w_j is held at the estimate -/+ ``delta_log10`` (clipped to the search's
+        bounds) while the other weight and the start state are refitted
+        (:meth:`levenberg_marquardt` with ``fixed=j``, from the estimate's state and
+        solution); the rise of the sum of squares in units of the residual variance
+        s^2 = |r|^2 / (m - p) is the likelihood-ratio statistic of the two values. These
+        solves count against no budget.
+
+        Parameters
+        ----------
+        cand : dict
+            'theta', 'q0', 'qd0', 'delta', 'z' and 'residual' of the estimate.
+        weights : tuple of int
+            The weights to check (0: w_p, 1: w_v); the others are reported as (nan, nan)
+            and not identifiable.
+        delta_log10 : float
+            How far each weight is moved, decades.
+        share : int
+            Forward solves per refit.
+
+        Returns
+        -------
+        dict
+            'w_p', 'w_v': (rise below, rise above) in chi-square units (nan when no forward
+            solve converged there), 'identifiable': per weight, both rises at least
+            ``PROFILE_CHI2``.
+
+        """
+        r = np.asarray(cand['residual'], dtype=float)
+        n_par = 2 + 2 * self.nq + (1 if self.free_onset else 0)
+        cost = float(r @ r)
+        s2 = max(cost / max(r.size - n_par, 1), ROUNDING_MISFIT_M ** 2)
+        out = {}
+        for j, name in enumerate(('w_p', 'w_v')):
+            rises = []
+            for sign in ((-1.0, 1.0) if j in weights else ()):
+                theta = np.array(cand['theta'], dtype=float)
+                theta[j] = np.clip(theta[j] + sign * delta_log10 * math.log(10.0),
+                                   self.lo, self.hi)
+                self.solve_limit = max(self.solve_limit, self.solves + share)
+                res = self.levenberg_marquardt(
+                    theta, cand['z'], share=share, fixed=j,
+                    state=(cand['q0'], cand['qd0'], cand.get('delta', 0.0)),
+                    stop_below=cost + PROFILE_CHI2 * s2)
+                rises.append(math.nan if res is None else
+                             (float(res['residual'] @ res['residual']) - cost) / s2)
+            out[name] = tuple(rises) if rises else (math.nan, math.nan)
+        out['identifiable'] = tuple(bool(all(x >= PROFILE_CHI2 for x in out[n]))
+                                    for n in ('w_p', 'w_v'))
+        return out
 
     def scan(self, cold=False):
         """
@@ -631,7 +747,8 @@ class MLRefinement:
             'iterations', 'solves', 'restarts', 'converged', 'failed', 'misfit_rms' (m),
             'misfit_floor' (m, of ``fit``), 'relative_residual' (misfit over that of a still
             arm, :meth:`still_misfit`), 'at_bound' ('lower'/'upper'/'' per weight),
-            'jacobian' (d residual / d (theta, q0, qd0) at the solution), 'residual',
+            'jacobian' (d residual / d (theta, q0, qd0, delta) at the solution), 'residual',
+            'onset_shift_s' (the plan's onset after the segment's first frame),
             'globally_optimal' (None without ``global_check``).
 
         """
@@ -646,7 +763,7 @@ class MLRefinement:
         if good and not best['converged']:
             # on the right track but stopped by its share: go on with the whole budget
             more = self.levenberg_marquardt(best['theta'], best['z'],
-                                            state=(best['q0'], best['qd0']))
+                                            state=(best['q0'], best['qd0'], best['delta']))
             if more is not None and more['misfit'] <= best['misfit']:
                 best = more
         n_restart = 0
@@ -687,6 +804,7 @@ class MLRefinement:
                 'restarts': n_restart, 'converged': best['converged'], 'failed': False,
                 'jacobian': best['jacobian'], 'residual': best['residual'],
                 'misfit_rms': best['misfit'], 'misfit_floor': floor,
+                'onset_shift_s': best['delta'],
                 'relative_residual': best['misfit'] / still if still > 0.0 else math.nan,
                 'at_bound': tuple('lower' if v <= lo + 1e-9 else ('upper' if v >= hi - 1e-9
                                                                   else '') for v in theta)}
