@@ -196,26 +196,7 @@ class DirectionResidual:
         self.compiled = True
 
     def __call__(self, q0, qd0, z, delta=0.0, jac=True):
-        """
-        Residual and (optionally) Jacobian, as :meth:`MLRefinement.residual` returns them.
-
-        Parameters
-        ----------
-        q0, qd0 : numpy.ndarray
-            (nq,) start state.
-        z : numpy.ndarray
-            (2 nq + 1,) (b2, b3, t_f).
-        delta : float
-            The plan's onset after the first frame, s.
-        jac : bool
-            Also the Jacobian.
-
-        Returns
-        -------
-        tuple
-            r (m,) and d r / d (q0, qd0, b2, b3, t_f, delta) (m, 4 nq + 2), or None.
-
-        """
+        """Return :meth:`ocr_nodes.core.ioc.ml.MLRefinement.residual` (its arguments, r, jac)."""
         q0 = np.ascontiguousarray(q0, dtype=float)
         qd0 = np.ascontiguousarray(qd0, dtype=float)
         z = np.ascontiguousarray(z, dtype=float)
