@@ -27,10 +27,16 @@ estimate is checked against the forward model's own multi-start solution at its 
 and refitted from a grid of cold-started forward solutions when it is only a local optimum.
 
 The model chooses its own t_f (the weights set the duration); observed frames after it are
-compared with the posture where the plan ends. One :class:`MLRefinement` is one
-refinement: it holds the data, the budget of forward solves (a count, so that the same
-input gives the same estimate anywhere) and the counters; the forward solvers themselves
-are built once per estimator (:meth:`CubicIOC.forward_solver`,
+compared with the posture where the plan ends. Its onset is fitted too (delta, within
+``ONSET_SHIFT_S`` of the segment's first frame; frames before it see the start posture): the
+onset found on the hand speed is uncertain by a frame or two, and a plan held to start at
+the wrong frame biases w_v by a decade. A weight is called identifiable only if, beyond the
+local standard error, the misfit rises by ``PROFILE_CHI2`` with the weight moved
+``PROFILE_DELTA_LOG10`` either way and the rest refitted (:meth:`MLRefinement.profile`).
+
+One :class:`MLRefinement` is one refinement: it holds the data, the budget of forward solves
+(a count, so that the same input gives the same estimate anywhere) and the counters; the
+forward solvers themselves are built once per estimator (:meth:`CubicIOC.forward_solver`,
 :meth:`CubicIOC.coarse_solver`).
 """
 import math
