@@ -344,6 +344,11 @@ def noise_section(action, trials, noises, rates, subjects, method, seed):
                    and c.get('success')]
             if not sel:
                 continue
+            # every fit that gave an estimate, successful or not: the successes alone are a
+            # set that moves with the success test
+            fitted = [c for c in cells if c['noise'] == noise and c['rate'] == rate
+                      and 'log10_wp' in c]
+            ep_all = np.array([abs(c['log10_wp'] - c['actual'][0]) for c in fitted])
             ep = np.array([abs(c['log10_wp'] - c['actual'][0]) for c in sel])
             ev = np.array([abs(c['log10_wv'] - c['actual'][1]) for c in sel])
             right = [c['cluster'] == c['cluster_actual'] for c in sel
@@ -353,6 +358,8 @@ def noise_section(action, trials, noises, rates, subjects, method, seed):
                                              c['rate'] == rate and not c.get('success')),
                 'median_abs_err_log10_wp': float(np.median(ep)),
                 'p90_abs_err_log10_wp': float(np.percentile(ep, 90)),
+                'n_fitted': len(fitted),
+                'median_abs_err_log10_wp_all': float(np.median(ep_all)),
                 'median_abs_err_log10_wv': float(np.median(ev)),
                 'p90_abs_err_log10_wv': float(np.percentile(ev, 90)),
                 'right_cluster': (int(sum(right)), len(right)),
@@ -432,7 +439,9 @@ def print_noise(action, section, out=sys.stdout):
               f'{g["median_abs_err_log10_wp"]:.2f} p90 {g["p90_abs_err_log10_wp"]:.2f};  '
               f'w_v median {g["median_abs_err_log10_wv"]:.2f} p90 '
               f'{g["p90_abs_err_log10_wv"]:.2f};  right cluster {g["right_cluster"][0]}/'
-              f'{g["right_cluster"][1]};  fit {g["median_fit_ms"]:.0f} ms{failed}', file=out)
+              f'{g["right_cluster"][1]};  fit {g["median_fit_ms"]:.0f} ms{failed}; '
+              f'all {g["n_fitted"]} estimates: w_p median '
+              f'{g["median_abs_err_log10_wp_all"]:.2f}', file=out)
 
 
 def plot_real(report, path):

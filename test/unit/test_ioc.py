@@ -716,3 +716,23 @@ def test_ml_profile_check_flags_a_weight_on_a_plateau():
     res = fit_track(clean, 'reach', target)
     assert res.success and res.wp_identifiable and res.wv_identifiable
     assert min(res.extra['ml']['profile']['w_v']) > 100 * PROFILE_CHI2
+
+
+def test_report_ioc_noise_study_counts_every_estimate():
+    # the noise study's medians over the successful fits move with the success test; it
+    # also gives the median over every fit that returned an estimate
+    from ocr_nodes.commands.report_ioc import noise_section, print_noise, TABLES
+    section = noise_section('reach', 1, [0.01], [60.0], [REACH_SUBJECT], 'ml', seed=3)
+    (key, g), = section['groups'].items()
+    assert key == '0.01 m, 60 Hz'
+    cells = section['cells']
+    assert len(cells) == len(TABLES['reach']) == g['n'] + g['failed']
+    fitted = [c for c in cells if 'log10_wp' in c]
+    assert g['n_fitted'] == len(fitted) >= g['n']
+    errors = [abs(c['log10_wp'] - c['actual'][0]) for c in fitted]
+    assert g['median_abs_err_log10_wp_all'] == pytest.approx(float(np.median(errors)))
+    ok = [abs(c['log10_wp'] - c['actual'][0]) for c in cells if c['success']]
+    assert g['median_abs_err_log10_wp'] == pytest.approx(float(np.median(ok)))
+    out = io.StringIO()
+    print_noise('reach', section, out)
+    assert f"all {g['n_fitted']} estimates: w_p median" in out.getvalue()
