@@ -106,8 +106,8 @@ def _dense(fun, name):
 
 
 #: fewest grid points for which a problem builds its lane derivatives: they cost a compile
-#: per subject (~1 s each for the inverse fit's 10-node Gauss rule and its 21-point coarse
-#: grid, cached on disk) and pay from a few lanes' worth of points on (the inverse fit's
+#: per subject (~1.9 s for the inverse fit's 10-node Gauss rule, which is also its coarse
+#: problem; cached on disk) and pay from a few lanes' worth of points on (the inverse fit's
 #: warm forward solves 1.5x faster, the thesis's M = 101 2x); the recognizer's M = 6 (its
 #: exact tier runs rarely) keeps the serial ones
 MIN_POINTS = 8
