@@ -26,6 +26,11 @@ Validate inverse optimal control on simulated data (thesis Tables 3.1 and 3.6, F
    detected movement against the annotated one, the weights with their flags, and with
    --real-noise the spread under tracker noise and a rerun (same input, same answer).
    With --real or --punches only these sections run.
+6. Calibration (--calibration): the pairs as whole recordings at 60 Hz with 1 / 3 / 10 mm of
+   tracker noise (--trials seeds), the movement found on the hand speed: per weight, how
+   many fits are called successful with the weight identifiable, how many of those are off
+   by more than 0.3 decade, and the median |error| / standard error (0.67 if the standard
+   errors were right). Only this section runs.
 
 --plot writes a PNG of the estimates over the cluster maps; --json prints every figure.
 
@@ -87,6 +92,10 @@ def add_arguments(parser):
                         help='fit the real punches of DIR (CSV + segments.json)')
     parser.add_argument('--real-noise', nargs='*', type=float, default=[0.01, 0.02],
                         help='tracker noise added to the real clips, m (default 0.01 0.02)')
+    parser.add_argument('--calibration', action='store_true',
+                        help='only the calibration of the success and identifiability flags '
+                             '(whole 60 Hz recordings, 1 / 3 / 10 mm of noise, --trials '
+                             'seeds)')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--plot', default=None, help='write a PNG of the estimates')
     parser.add_argument('--json', action='store_true', help='print all figures as JSON')
@@ -367,6 +376,91 @@ def noise_section(action, trials, noises, rates, subjects, method, seed):
     return {'cells': cells, 'groups': groups, 'method': method}
 
 
+#: the calibration's noise levels (m per coordinate), rate (Hz) and the error (decades) a
+#: fit called successful with an identifiable weight should stay within
+CALIBRATION_NOISE = (0.001, 0.003, 0.01)
+CALIBRATION_RATE_HZ = 60.0
+CALIBRATION_OFF_DECADES = 0.3
+
+
+def calibration_section(action, trials, seed, noises=CALIBRATION_NOISE,
+                        rate=CALIBRATION_RATE_HZ):
+    """
+    Whether the flags of ``ml`` fits mean what they say, on whole simulated recordings.
+
+    Parameters
+    ----------
+    action : str
+        'reach' or 'punch' (its table's pairs, the map's subject).
+    trials : int
+        Seeds per pair and noise level.
+    seed : int
+        First seed.
+    noises : sequence of float
+        Tracker noise, m per coordinate.
+    rate : float
+        Frame rate, Hz.
+
+    Returns
+    -------
+    dict
+        'cells' (one per fit) and 'groups' per noise level and weight: 'n' fits,
+        'success', 'trusted' (called successful with the weight identifiable), 'off' (of
+        those, off by more than ``CALIBRATION_OFF_DECADES``), 'median_z' (median |error| /
+        standard error of the trusted fits).
+
+    """
+    from ocr_nodes.core.ioc.fit import FitError
+    from ocr_nodes.core.ioc.track import fit_track
+    height, mass = MAP_SUBJECT[action]
+    cells = []
+    for (lwp, lwv), _ in TABLES[action]:
+        sol, fit, target, arm = optimal_motion(action, lwp, lwv, height, mass)
+        if not sol.success:
+            continue
+        for noise in noises:
+            for k in range(trials):
+                rng = np.random.default_rng(seed + k)
+                track, _ = skeleton_track(arm, fit, rate, noise, rng, rest_s=0.5)
+                cell = {'actual': (lwp, lwv), 'noise': noise, 'seed': seed + k}
+                try:
+                    res = fit_track(track, action, target, height, mass)
+                    cell.update({'estimate': (res.log10_wp, res.log10_wv),
+                                 'success': bool(res.success),
+                                 'identifiable': (bool(res.wp_identifiable),
+                                                  bool(res.wv_identifiable)),
+                                 'se_log10': tuple(float(v) for v in res.extra['se_log10'])})
+                except FitError as exc:
+                    cell.update({'success': False, 'error': str(exc)})
+                cells.append(cell)
+    groups = {}
+    for noise in noises:
+        sel = [c for c in cells if c['noise'] == noise]
+        for j, name in enumerate(('w_p', 'w_v')):
+            trusted = [c for c in sel if c['success'] and c['identifiable'][j]]
+            err = np.array([abs(c['estimate'][j] - c['actual'][j]) for c in trusted])
+            se = np.array([c['se_log10'][j] for c in trusted])
+            groups[f'{noise * 1e3:g} mm, {name}'] = {
+                'n': len(sel), 'success': sum(1 for c in sel if c['success']),
+                'trusted': len(trusted),
+                'off': int(np.count_nonzero(err > CALIBRATION_OFF_DECADES)),
+                'median_z': float(np.median(err / se)) if len(trusted) else math.nan}
+    return {'cells': cells, 'groups': groups, 'rate_hz': rate}
+
+
+def print_calibration(action, section, out=sys.stdout):
+    """Print the calibration of the flags."""
+    print(f'\nCalibration ({action}, ml; whole {section["rate_hz"]:g} Hz recordings of the '
+          'table pairs, the movement found on the hand speed): fits called successful with '
+          f'the weight identifiable ("trusted"), those off by more than '
+          f'{CALIBRATION_OFF_DECADES:g} decade, median |error| / standard error (0.67 if '
+          'the errors were Gaussian with those standard errors)', file=out)
+    for key, g in section['groups'].items():
+        print(f'  {key:>11}: {g["n"]} fits, {g["success"]} successful, {g["trusted"]} '
+              f'trusted, {g["off"]} of them off; median |error| / se {g["median_z"]:.2f}',
+              file=out)
+
+
 # ----------------------------------------------------------------------------- output
 def _fmt(v, width=7, prec=3):
     return f'{v:{width}.{prec}f}' if v is not None and math.isfinite(v) else ' ' * (
@@ -554,6 +648,17 @@ def run(args):
         print('ocr report-ioc: --subjects takes H:m pairs, e.g. 1.75:70', file=sys.stderr)
         return 2
     out = sys.stderr if args.json else sys.stdout
+    if args.calibration:
+        report['calibration'] = {}
+        for action in args.actions:
+            report['calibration'][action] = calibration_section(action, max(args.trials, 1),
+                                                                args.seed)
+            print_calibration(action, report['calibration'][action], out)
+        report['wall_s'] = time.perf_counter() - t0
+        print(f'\nreport-ioc took {report["wall_s"]:.0f} s', file=out)
+        if args.json:
+            print(json.dumps(report, indent=1, default=str))
+        return 0
     if args.real or args.punches:
         for folder, punches in ((args.real, False), (args.punches, True)):
             if folder:

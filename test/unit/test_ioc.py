@@ -736,3 +736,28 @@ def test_report_ioc_noise_study_counts_every_estimate():
     out = io.StringIO()
     print_noise('reach', section, out)
     assert f"all {g['n_fitted']} estimates: w_p median" in out.getvalue()
+
+
+def test_report_ioc_calibration_counts_the_trusted_fits():
+    # the calibration section: per noise level and weight, the fits called successful with
+    # the weight identifiable, those of them off by more than 0.3 decade, and the median
+    # |error| / standard error, recomputed here from its cells
+    from ocr_nodes.commands.report_ioc import (CALIBRATION_OFF_DECADES, calibration_section,
+                                               print_calibration, TABLES)
+    section = calibration_section('reach', 1, seed=0, noises=(0.003,))
+    cells = section['cells']
+    assert len(cells) == len(TABLES['reach'])
+    for j, name in enumerate(('w_p', 'w_v')):
+        g = section['groups'][f'3 mm, {name}']
+        trusted = [c for c in cells if c['success'] and c['identifiable'][j]]
+        assert g['n'] == len(cells) and g['success'] == sum(c['success'] for c in cells)
+        assert g['trusted'] == len(trusted) <= g['success']
+        errors = [abs(c['estimate'][j] - c['actual'][j]) for c in trusted]
+        assert g['off'] == sum(e > CALIBRATION_OFF_DECADES for e in errors)
+        if trusted:
+            assert g['median_z'] == pytest.approx(float(np.median(
+                [e / c['se_log10'][j] for e, c in zip(errors, trusted)])))
+    assert section['groups']['3 mm, w_p']['trusted'] > 0
+    out = io.StringIO()
+    print_calibration('reach', section, out)
+    assert '3 mm, w_v' in out.getvalue() and 'trusted' in out.getvalue()
