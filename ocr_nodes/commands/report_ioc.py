@@ -195,6 +195,15 @@ def bias_section(trapezoidal, pairs=((3.0, 2.0), (2.0, 1.5), (3.0, 0.0))):
     return out
 
 
+def _table_motions(action):
+    """Yield (log10 w_p, log10 w_v, fit, target, arm) of the table's pairs that solve."""
+    height, mass = MAP_SUBJECT[action]
+    for (lwp, lwv), _ in TABLES[action]:
+        sol, fit, target, arm = optimal_motion(action, lwp, lwv, height, mass)
+        if sol.success:
+            yield lwp, lwv, fit, target, arm
+
+
 def whole_section(action, rate, noises, rest, seed):
     """Fit the table pairs as whole recordings: the movement found, then fitted (ml)."""
     from ocr_nodes.core.ioc.fit import FitError
@@ -202,10 +211,7 @@ def whole_section(action, rate, noises, rest, seed):
     rng = np.random.default_rng(seed)
     height, mass = MAP_SUBJECT[action]
     rows = []
-    for (lwp, lwv), _ in TABLES[action]:
-        sol, fit, target, arm = optimal_motion(action, lwp, lwv, height, mass)
-        if not sol.success:
-            continue
+    for lwp, lwv, fit, target, arm in _table_motions(action):
         for noise in [0.0] + list(noises):
             track, hold = skeleton_track(arm, fit, rate, noise, rng, rest_s=rest)
             row = {'actual': (lwp, lwv), 'noise': noise,
@@ -414,10 +420,7 @@ def calibration_section(action, trials, seed, noises=CALIBRATION_NOISE,
     from ocr_nodes.core.ioc.track import fit_track
     height, mass = MAP_SUBJECT[action]
     cells = []
-    for (lwp, lwv), _ in TABLES[action]:
-        sol, fit, target, arm = optimal_motion(action, lwp, lwv, height, mass)
-        if not sol.success:
-            continue
+    for lwp, lwv, fit, target, arm in _table_motions(action):
         for noise in noises:
             for k in range(trials):
                 rng = np.random.default_rng(seed + k)
