@@ -761,3 +761,25 @@ def test_report_ioc_calibration_counts_the_trusted_fits():
     out = io.StringIO()
     print_calibration('reach', section, out)
     assert '3 mm, w_v' in out.getvalue() and 'trusted' in out.getvalue()
+
+
+def test_ml_onset_at_its_bound_fails_the_fit():
+    # a segment that starts farther before the movement than the onset's range
+    # (ml.ONSET_SHIFT_S): the onset runs to its bound, the estimate depends on that bound,
+    # and the fit says so instead of succeeding; within the range the onset is found (on a
+    # grid before the local fit: the misfit is kinked at every frame) and the weights exact
+    from ocr_nodes.core.ioc.ml import ONSET_SHIFT_S
+    from ocr_nodes.core.sim.cubic_motion import MAP_SUBJECT, optimal_motion
+    sol, fit, target, arm = optimal_motion('reach', 3.5, 2.5, *MAP_SUBJECT['reach'])
+    track, hold = skeleton_track(arm, fit, 60.0, 1e-9, np.random.default_rng(0), rest_s=0.5)
+    res = fit_track(track, 'reach', target, start=hold - 0.2, end=hold + fit.tf + 0.05,
+                    movement='window')
+    assert res.success and abs(res.log10_wp - 3.5) < 1e-3 and abs(res.log10_wv - 2.5) < 1e-3
+    assert 0.0 < res.to_dict()['ml']['onset_shift_s'] < ONSET_SHIFT_S
+    # the same segment with the onset's range narrowed to 0.05 s
+    res = fit_track(track, 'reach', target, start=hold - 0.2, end=hold + fit.tf + 0.05,
+                    movement='window', ml_options={'onset_bounds': (-0.05, 0.05)})
+    ml = res.to_dict()['ml']
+    assert ml['onset_at_bound'] == 'upper' and ml['onset_shift_s'] == pytest.approx(0.05)
+    assert not res.success and "the plan's onset at its upper bound" in res.message
+    assert 'profile_rise' not in ml

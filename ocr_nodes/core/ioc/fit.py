@@ -179,6 +179,7 @@ class FitResult:
                          'misfit_rms_m': num(ml.get('misfit_rms', math.nan)),
                          'misfit_floor_m': num(ml.get('misfit_floor', math.nan)),
                          'onset_shift_s': num(ml.get('onset_shift_s', 0.0)),
+                         'onset_at_bound': ml.get('onset_at_bound', ''),
                          'globally_optimal': ml.get('globally_optimal')}
             if 'profile' in ml:
                 # the likelihood-ratio check: the misfit's rise (chi-square units) with
@@ -402,6 +403,7 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
                     if info.get('globally_optimal') is False:
                         diag['identifiable'] = (False, False)
                     if (info['converged'] and not any(info['at_bound'])
+                            and not info['onset_at_bound']
                             and info['relative_residual'] <= MAX_RELATIVE_RESIDUAL
                             and any(diag['identifiable'])):
                         # a fit that passes the other tests: its weights are determined
@@ -461,7 +463,9 @@ def judge(est, ml_info=None):
 
     A fit fails when the estimator found no solution, a weight sits at a bound of its
     search (the motion does not determine it there: e.g. w_p at its upper bound when the
-    hand ends on the target, where any larger w_p fits as well), the maximum-likelihood
+    hand ends on the target, where any larger w_p fits as well), the plan's onset ran to a
+    bound of its range (the estimate then depends on that range, not on the motion: a
+    movement that starts more slowly than the model's plan can), the maximum-likelihood
     refinement stopped before converging, or the relative residual exceeds
     ``MAX_RELATIVE_RESIDUAL``.
 
@@ -483,6 +487,14 @@ def judge(est, ml_info=None):
         for name, side in zip(('w_p', 'w_v'), ml_info.get('at_bound', ('', ''))):
             if side:
                 reasons.append(f'{name} at its {side} bound: the motion does not determine it')
+        side = ml_info.get('onset_at_bound')
+        if side:
+            shift = float(ml_info.get('onset_shift_s', 0.0))
+            reasons.append(f"the plan's onset at its {side} bound ({shift:+.2f} s from the "
+                           'onset found on the hand speed): the movement '
+                           + ('starts more slowly than the model plans can'
+                              if side == 'upper' else 'was under way before the segment')
+                           + ', and the estimate depends on that bound')
         if not ml_info.get('failed') and not ml_info.get('converged'):
             reasons.append(f"ml did not converge ({ml_info.get('iterations')} iterations, "
                            f"{ml_info.get('solves')} forward solves)")

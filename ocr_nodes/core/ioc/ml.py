@@ -54,10 +54,13 @@ ROUNDING_MISFIT_M = 1e-9
 #: this much either way (twice ``diagnostics.SE_LOG10_MAX``, the local test's 2 sigma), the
 #: rest refitted with at most ``PROFILE_SOLVES`` forward solves; the weight is determined
 #: when the misfit rises by at least ``PROFILE_CHI2`` (chi-square units) on both sides
-#: how far the plan's onset may lie from the segment's first frame, s: the onset on the hand
-#: speed is uncertain by a frame or two (at 30-120 Hz), and a plan held to start at a frame
-#: where the arm still rests (or already moves) biases w_v by a decade and more, noise-free
-ONSET_SHIFT_S = 0.1
+#: how far the plan's onset may lie from the segment's first frame, s. The onset on the
+#: hand speed is uncertain by a frame or two on the model's own motion (a plan held to start
+#: at a frame where the arm still rests, or already moves, biases w_v by a decade and more,
+#: noise-free); on people it comes earlier than the plan's: their speed rises slowly from
+#: rest where the plan's cubics start with their full acceleration (0.1 s bound 23 of the
+#: 30 real fits, 0.2 s 13, 0.3 s 3; the simulated calibration is the same at 0.1 and 0.3)
+ONSET_SHIFT_S = 0.3
 PROFILE_DELTA_LOG10 = 0.5
 PROFILE_SOLVES = 15
 PROFILE_CHI2 = 4.0
@@ -532,12 +535,12 @@ class MLRefinement:
         limit = self.solve_limit if share is None else self.solves + share
         state = (self.fit.q0, self.fit.qd0) if state is None else state
         q0, qd0 = np.array(state[0], dtype=float), np.array(state[1], dtype=float)
-        delta = float(state[2]) if len(state) > 2 else 0.0
         z = self.forward(q0, qd0, z_guess, theta)
         if z is None and z_guess is not None:
             z = self.forward(q0, qd0, None, theta)
         if z is None:
             return None
+        delta = float(state[2]) if len(state) > 2 else self.best_onset(q0, qd0, z)
         ev = self.derivatives(q0, qd0, z, theta)
         r, jr = self.residual(q0, qd0, z, delta)
         cost = float(r @ r)
@@ -607,6 +610,25 @@ class MLRefinement:
         return {'q0': q0, 'qd0': qd0, 'delta': delta, 'z': z, 'theta': theta,
                 'misfit': misfit, 'iterations': it, 'converged': converged, 'jacobian': jp,
                 'residual': r}
+
+    def best_onset(self, q0, qd0, z):
+        """
+        Return the onset on a half-frame grid of its range that fits a plan best (0: held).
+
+        The misfit is kinked in the onset wherever a frame crosses it, so a local fit that
+        starts at 0 stops at the first kink when the movement began several frames after
+        the segment's start; the plan does not depend on its onset, so the grid costs
+        residuals only, no forward solve.
+        """
+        if not self.free_onset or self.t.size < 2:
+            return 0.0
+        step = 0.5 * float(np.median(np.diff(self.t)))
+        lo, hi = self.onset_bounds
+        grid = np.unique(np.r_[np.arange(0.0, lo - 1e-12, -step), np.arange(0.0, hi + 1e-12,
+                                                                            step)])
+        costs = [float(r @ r) for r in (self.residual(q0, qd0, z, d, jac=False)[0]
+                                        for d in grid)]
+        return float(grid[int(np.argmin(costs))])
 
     def profile(self, cand, weights=(0, 1), delta_log10=PROFILE_DELTA_LOG10,
                 share=PROFILE_SOLVES):
@@ -755,6 +777,7 @@ class MLRefinement:
             arm, :meth:`still_misfit`), 'at_bound' ('lower'/'upper'/'' per weight),
             'jacobian' (d residual / d (theta, q0, qd0, delta) at the solution), 'residual',
             'onset_shift_s' (the plan's onset after the segment's first frame),
+            'onset_at_bound' ('lower'/'upper'/'': the onset ran to a bound of its range),
             'globally_optimal' (None without ``global_check``).
 
         """
@@ -811,6 +834,9 @@ class MLRefinement:
                 'jacobian': best['jacobian'], 'residual': best['residual'],
                 'misfit_rms': best['misfit'], 'misfit_floor': floor,
                 'onset_shift_s': best['delta'],
+                'onset_at_bound': ('lower' if best['delta'] <= self.onset_bounds[0] + 1e-9
+                                   else 'upper' if best['delta'] >= self.onset_bounds[1] - 1e-9
+                                   else '') if self.free_onset else '',
                 'relative_residual': best['misfit'] / still if still > 0.0 else math.nan,
                 'at_bound': tuple('lower' if v <= lo + 1e-9 else ('upper' if v >= hi - 1e-9
                                                                   else '') for v in theta)}
