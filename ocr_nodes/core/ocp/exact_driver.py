@@ -338,6 +338,7 @@ class ExactDriver:
         self.ocp, self.solver = ocp, solver
         self.nz, self.nq, self.n_params = int(ocp.nz), int(ocp.nq), int(ocp.n_params)
         self.compiled = False
+        self._const_key = None
         graphs = (ocp.derivatives_graph, ocp.objective_graph)
         if (getattr(ocp.path, 'family', None) is not None
                 or not all(graphs[0].nnz_out(i) == graphs[0].numel_out(i) for i in range(3))):
@@ -386,20 +387,15 @@ class ExactDriver:
             str) and violation.
 
         """
-        ocp, solver = self.ocp, self.solver
+        ocp = self.ocp
         p = np.ascontiguousarray(np.atleast_2d(p), dtype=float)
         n = p.shape[0]
         z = np.array(np.reshape(z0, (n, self.nz)), dtype=float, order='C', copy=True)
         bounds = np.ascontiguousarray(np.concatenate(
             np.broadcast_arrays(*ocp.path_bounds_for(p[:, :2 * self.nq])), axis=1))
-        const = np.ascontiguousarray(np.concatenate((
-            ocp.z_lower, ocp.z_upper, (solver.gtol, solver.gtol_floor, solver.ctol,
-                                       solver.rho0, solver.rho_max))), dtype=float)
         out = np.empty((n, 5))
-        if n and self._fun(n, int(max_iter), int(solver.max_outer), self._k, p.ctypes.data,
-                           bounds.ctypes.data, const.ctypes.data, self._basis.ctypes.data,
-                           z.ctypes.data, out.ctypes.data, *self._pointers):
-            raise MemoryError('the exact driver could not allocate its work arrays')
+        if n:
+            self._run(n, max_iter, p, bounds, z, out)
         codes = out[:, 3].astype(int)
         status = np.array([self._message(c, v, max_iter) for c, v in zip(codes, out[:, 4])],
                           dtype=object)
@@ -428,21 +424,26 @@ class ExactDriver:
             (z (nz,), J, kkt, iterations, status, violation), the row of :meth:`__call__`.
 
         """
-        ocp, solver = self.ocp, self.solver
         p = np.ascontiguousarray(p, dtype=float)
         z = np.array(z0, dtype=float, copy=True)
-        bounds = np.concatenate(ocp.path_bounds_for(p[:2 * self.nq]))
-        key = (solver.gtol, solver.gtol_floor, solver.ctol, solver.rho0, solver.rho_max)
-        if getattr(self, '_const_key', None) != key:
-            self._const = np.concatenate((ocp.z_lower, ocp.z_upper, key)).astype(float)
-            self._const_key = key
+        bounds = np.concatenate(self.ocp.path_bounds_for(p[:2 * self.nq]))
         out = np.empty(5)
-        if self._fun(1, int(max_iter), int(solver.max_outer), self._k, p.ctypes.data,
+        self._run(1, max_iter, p, bounds, z, out)
+        return (z, float(out[0]), float(out[1]), int(out[2]),
+                self._message(int(out[3]), out[4], max_iter), float(out[4]))
+
+    def _run(self, n, max_iter, p, bounds, z, out):
+        """Call the C solver on n problems (contiguous arrays; z and out are written)."""
+        solver = self.solver
+        key = (solver.gtol, solver.gtol_floor, solver.ctol, solver.rho0, solver.rho_max)
+        if self._const_key != key:    # the solver's constants, as the C reads them
+            self._const = np.concatenate((self.ocp.z_lower, self.ocp.z_upper, key)).astype(
+                float)
+            self._const_key = key
+        if self._fun(n, int(max_iter), int(solver.max_outer), self._k, p.ctypes.data,
                      bounds.ctypes.data, self._const.ctypes.data, self._basis.ctypes.data,
                      z.ctypes.data, out.ctypes.data, *self._pointers):
             raise MemoryError('the exact driver could not allocate its work arrays')
-        return (z, float(out[0]), float(out[1]), int(out[2]),
-                self._message(int(out[3]), out[4], max_iter), float(out[4]))
 
     def _message(self, code, violation, max_iter):
         """Return the status string of ``ExactSolver`` for a code of the C enum."""
