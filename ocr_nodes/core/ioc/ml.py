@@ -50,10 +50,6 @@ from ocr_nodes.core.ocp.solution import CubicFit
 
 #: a direction misfit (RMS, m) this small is the rounding of noise-free data: converged
 ROUNDING_MISFIT_M = 1e-9
-#: the likelihood-ratio check of :meth:`MLRefinement.profile`: each log10 weight moved by
-#: this much either way (twice ``diagnostics.SE_LOG10_MAX``, the local test's 2 sigma), the
-#: rest refitted with at most ``PROFILE_SOLVES`` forward solves; the weight is determined
-#: when the misfit rises by at least ``PROFILE_CHI2`` (chi-square units) on both sides
 #: how far the plan's onset may lie from the segment's first frame, s. The onset on the
 #: hand speed is uncertain by a frame or two on the model's own motion (a plan held to start
 #: at a frame where the arm still rests, or already moves, biases w_v by a decade and more,
@@ -61,9 +57,18 @@ ROUNDING_MISFIT_M = 1e-9
 #: rest where the plan's cubics start with their full acceleration (0.1 s bound 23 of the
 #: 30 real fits, 0.2 s 13, 0.3 s 3; the simulated calibration is the same at 0.1 and 0.3)
 ONSET_SHIFT_S = 0.3
+#: the likelihood-ratio check of :meth:`MLRefinement.profile`: each log10 weight moved by
+#: this much either way (twice ``diagnostics.SE_LOG10_MAX``, the local test's 2 sigma), the
+#: rest refitted with at most ``PROFILE_SOLVES`` forward solves; the weight is determined
+#: when the misfit rises by at least ``PROFILE_CHI2`` (chi-square units) on both sides
 PROFILE_DELTA_LOG10 = 0.5
 PROFILE_SOLVES = 15
 PROFILE_CHI2 = 4.0
+
+
+def _bound_side(value, lo, hi):
+    """Return 'lower' / 'upper' when ``value`` sits at that end of [lo, hi], else ''."""
+    return 'lower' if value <= lo + 1e-9 else ('upper' if value >= hi - 1e-9 else '')
 
 
 class MLRefinement:
@@ -150,6 +155,8 @@ class MLRefinement:
         self.lo, self.hi = (math.log(10.0) * b for b in log10_bounds)
         self.onset_bounds = (float(onset_bounds[0]), float(onset_bounds[1]))
         self.free_onset = self.onset_bounds[0] < self.onset_bounds[1]
+        #: parameters of the fit: theta (2), q0, qd0 (nq each) and, when free, the onset
+        self.n_params = 2 + 2 * self.nq + (1 if self.free_onset else 0)
         #: forward solves so far
         self.solves = 0
         #: budget: the solve count at which forward solves stop
@@ -491,11 +498,10 @@ class MLRefinement:
         over this one (0 = every frame explained, 1 = no better than not moving).
         """
         res = []
-        for n_obs, length, _ in self.dirs:
-            ok = np.all(np.isfinite(n_obs), axis=1)
-            mean = np.mean(n_obs[ok], axis=0)
+        for _, n_ok, length, _, _ in self._segments:
+            mean = np.mean(n_ok, axis=0)
             mean = mean / max(float(np.linalg.norm(mean)), 1e-12)
-            res.append((length * (n_obs[ok] - mean)).ravel())
+            res.append((length * (n_ok - mean)).ravel())
         r = np.concatenate(res)
         return float(np.sqrt(np.mean(r ** 2))) if r.size else 0.0
 
@@ -529,9 +535,7 @@ class MLRefinement:
             forward solve converged.
 
         """
-        nq = self.nq
-        # parameters: theta (2), q0, qd0 (nq each) and, when it is free, the onset
-        n_p = 2 + 2 * nq + (1 if self.free_onset else 0)
+        nq, n_p = self.nq, self.n_params
         limit = self.solve_limit if share is None else self.solves + share
         state = (self.fit.q0, self.fit.qd0) if state is None else state
         q0, qd0 = np.array(state[0], dtype=float), np.array(state[1], dtype=float)
@@ -546,7 +550,7 @@ class MLRefinement:
         cost = float(r @ r)
         mu, it, converged = 1e-3, 0, False
         rel_tol = (0.01 / max(r.size - 2 - 2 * nq, 1)) if self.tol is None else float(self.tol)
-        free = None if fixed is None else np.arange(n_p) != fixed
+        free = np.arange(n_p) != (-1 if fixed is None else fixed)
         for it in range(1, self.max_iter + 1):
             if cost < stop_below:
                 break
@@ -561,12 +565,9 @@ class MLRefinement:
                                                           1e-300))
             accepted, solved = False, 0
             while not self.exhausted() and self.solves < limit and mu <= 1e8:
-                if free is None:
-                    step = -np.linalg.solve(jtj + mu * np.diag(dscale), grad_p)
-                else:
-                    step = np.zeros(n_p)
-                    step[free] = -np.linalg.solve(
-                        jtj[np.ix_(free, free)] + mu * np.diag(dscale[free]), grad_p[free])
+                step = np.zeros(n_p)
+                step[free] = -np.linalg.solve(
+                    jtj[np.ix_(free, free)] + mu * np.diag(dscale[free]), grad_p[free])
                 th_t = np.clip(theta + step[:2], self.lo, self.hi)
                 p_step = np.concatenate([th_t - theta, step[2:2 + 2 * nq]])
                 q0_t, qd0_t = q0 + step[2:2 + nq], qd0 + step[2 + nq:2 + 2 * nq]
@@ -640,7 +641,7 @@ class MLRefinement:
         e.g. w_v once the hand stops anyway) they are too small by an order of magnitude
         (1 mm noise on simulated reaches: errors of 8 standard errors in the median). Here
         log10 w_j is held at the estimate -/+ ``delta_log10`` (clipped to the search's
-        bounds) while the other weight and the start state are refitted
+        bounds) while the other weight, the start state and the onset are refitted
         (:meth:`levenberg_marquardt` with ``fixed=j``, from the estimate's state and
         solution); the rise of the sum of squares in units of the residual variance
         s^2 = |r|^2 / (m - p) is the likelihood-ratio statistic of the two values. These
@@ -667,9 +668,8 @@ class MLRefinement:
 
         """
         r = np.asarray(cand['residual'], dtype=float)
-        n_par = 2 + 2 * self.nq + (1 if self.free_onset else 0)
         cost = float(r @ r)
-        s2 = max(cost / max(r.size - n_par, 1), ROUNDING_MISFIT_M ** 2)
+        s2 = max(cost / max(r.size - self.n_params, 1), ROUNDING_MISFIT_M ** 2)
         out = {}
         for j, name in enumerate(('w_p', 'w_v')):
             rises = []
@@ -834,12 +834,10 @@ class MLRefinement:
                 'jacobian': best['jacobian'], 'residual': best['residual'],
                 'misfit_rms': best['misfit'], 'misfit_floor': floor,
                 'onset_shift_s': best['delta'],
-                'onset_at_bound': ('lower' if best['delta'] <= self.onset_bounds[0] + 1e-9
-                                   else 'upper' if best['delta'] >= self.onset_bounds[1] - 1e-9
-                                   else '') if self.free_onset else '',
+                'onset_at_bound': (_bound_side(best['delta'], *self.onset_bounds)
+                                   if self.free_onset else ''),
                 'relative_residual': best['misfit'] / still if still > 0.0 else math.nan,
-                'at_bound': tuple('lower' if v <= lo + 1e-9 else ('upper' if v >= hi - 1e-9
-                                                                  else '') for v in theta)}
+                'at_bound': tuple(_bound_side(v, lo, hi) for v in theta)}
         out_fit = CubicFit(q0=best['q0'], qd0=best['qd0'], z=best['z'],
                            rms=np.array([best['misfit']]))
         return out_fit, np.exp(theta), info
