@@ -402,10 +402,8 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
                                           info['at_bound'], info['relative_residual'])
                     if info.get('globally_optimal') is False:
                         diag['identifiable'] = (False, False)
-                    if (info['converged'] and not any(info['at_bound'])
-                            and not info['onset_at_bound']
-                            and info['relative_residual'] <= MAX_RELATIVE_RESIDUAL
-                            and any(diag['identifiable'])):
+                    if (not ml_failures(info) and any(diag['identifiable'])
+                            and info['relative_residual'] <= MAX_RELATIVE_RESIDUAL):
                         # a fit that passes the other tests: its weights are determined
                         # only if the misfit says so away from the estimate too
                         info['profile'] = refinement.profile({
@@ -457,6 +455,40 @@ def fit_angles(t, q, tf, action, target, height=DEFAULT_HEIGHT_M, mass=DEFAULT_M
         w_p=est.w_p, w_v=est.w_v, extra=extra)
 
 
+def ml_failures(ml_info):
+    """
+    Return the reasons the 'ml' refinement's own report gives for a failed fit (judge).
+
+    Parameters
+    ----------
+    ml_info : dict
+        The report of :meth:`MLRefinement.solve`.
+
+    Returns
+    -------
+    list of str
+        A weight at a bound of its search, the onset at a bound of its range, no
+        convergence; empty when none.
+
+    """
+    reasons = []
+    for name, side in zip(('w_p', 'w_v'), ml_info.get('at_bound', ('', ''))):
+        if side:
+            reasons.append(f'{name} at its {side} bound: the motion does not determine it')
+    side = ml_info.get('onset_at_bound')
+    if side:
+        shift = float(ml_info.get('onset_shift_s', 0.0))
+        reasons.append(f"the plan's onset at its {side} bound ({shift:+.2f} s from the "
+                       'onset found on the hand speed): the movement '
+                       + ('starts more slowly than the model plans can'
+                          if side == 'upper' else 'was under way before the segment')
+                       + ', and the estimate depends on that bound')
+    if not ml_info.get('failed') and not ml_info.get('converged'):
+        reasons.append(f"ml did not converge ({ml_info.get('iterations')} iterations, "
+                       f"{ml_info.get('solves')} forward solves)")
+    return reasons
+
+
 def judge(est, ml_info=None):
     """
     Whether an estimate explains the motion, and the reasons when it does not.
@@ -484,20 +516,7 @@ def judge(est, ml_info=None):
     """
     reasons = [] if est.success else [est.message]
     if ml_info is not None:
-        for name, side in zip(('w_p', 'w_v'), ml_info.get('at_bound', ('', ''))):
-            if side:
-                reasons.append(f'{name} at its {side} bound: the motion does not determine it')
-        side = ml_info.get('onset_at_bound')
-        if side:
-            shift = float(ml_info.get('onset_shift_s', 0.0))
-            reasons.append(f"the plan's onset at its {side} bound ({shift:+.2f} s from the "
-                           'onset found on the hand speed): the movement '
-                           + ('starts more slowly than the model plans can'
-                              if side == 'upper' else 'was under way before the segment')
-                           + ', and the estimate depends on that bound')
-        if not ml_info.get('failed') and not ml_info.get('converged'):
-            reasons.append(f"ml did not converge ({ml_info.get('iterations')} iterations, "
-                           f"{ml_info.get('solves')} forward solves)")
+        reasons += ml_failures(ml_info)
     else:
         for name, at in zip(('w_p', 'w_v'), est.at_bound):
             if at:

@@ -41,7 +41,6 @@ C compiler the same derivatives are evaluated by CasADi's virtual machine.
 import math
 
 import casadi as ca
-
 import numpy as np
 from ocr_nodes.core.codegen import buffered, compile_fast_library, load_function
 from ocr_nodes.core.ocp import THESIS_GRID_POINTS
