@@ -657,11 +657,7 @@ def run(args):
             report['calibration'][action] = calibration_section(action, max(args.trials, 1),
                                                                 args.seed)
             print_calibration(action, report['calibration'][action], out)
-        report['wall_s'] = time.perf_counter() - t0
-        print(f'\nreport-ioc took {report["wall_s"]:.0f} s', file=out)
-        if args.json:
-            print(json.dumps(report, indent=1, default=str))
-        return 0
+        return _finish(report, t0, out, args.json)
     if args.real or args.punches:
         for folder, punches in ((args.real, False), (args.punches, True)):
             if folder:
@@ -671,11 +667,7 @@ def run(args):
         if args.plot:
             plot_real(report, args.plot)
             print(f'\nplot: {args.plot}', file=out)
-        report['wall_s'] = time.perf_counter() - t0
-        print(f'\nreport-ioc took {report["wall_s"]:.0f} s', file=out)
-        if args.json:
-            print(json.dumps(report, indent=1, default=str))
-        return 0
+        return _finish(report, t0, out, args.json)
     for action in args.actions:
         report['tables'][action] = table_section(action, methods, args.rate)
         print_table(action, report['tables'][action], methods, out)
@@ -697,9 +689,14 @@ def run(args):
     if args.plot:
         plot(report, args.plot)
         print(f'\nplot: {args.plot}', file=out)
+    return _finish(report, t0, out, args.json,
+                   default=lambda v: v.tolist() if hasattr(v, 'tolist') else str(v))
+
+
+def _finish(report, t0, out, as_json, default=str):
+    """Print the report's wall time (and the report as JSON); return exit status 0."""
     report['wall_s'] = time.perf_counter() - t0
     print(f'\nreport-ioc took {report["wall_s"]:.0f} s', file=out)
-    if args.json:
-        print(json.dumps(report, indent=1, default=lambda v: v.tolist() if hasattr(
-            v, 'tolist') else str(v)))
+    if as_json:
+        print(json.dumps(report, indent=1, default=default))
     return 0
